@@ -1,0 +1,17 @@
+"""dmtjax: the Dual Marching Tetrahedra surface and its constrained, differentiable smoothing."""
+
+from ._mesh import DualMesh as DualMesh
+from ._extract import extract as extract, extract_volume as extract_volume
+from ._segment import segment as segment
+from ._surface import edge_points as edge_points, surface as surface
+from ._topology import (
+    boundary_edges as boundary_edges,
+    components as components,
+    euler_characteristic as euler_characteristic,
+    inside_surface as inside_surface,
+    is_closed as is_closed,
+    is_manifold as is_manifold,
+    point_inclusion as point_inclusion,
+    signed_volume as signed_volume,
+    vertices_in_simplices as vertices_in_simplices,
+)

@@ -1,0 +1,252 @@
+"""extract and extract_volume: densities to the unsmoothed dual mesh."""
+
+from __future__ import annotations
+
+import numpy as np
+from jaxtyping import Float, Int
+
+from ._dual import build, empty_mesh
+from ._mesh import DualMesh
+from ._segment import check_thresholds, segment
+from ._tessellate import delaunay, kuhn, neighbors_from_simplices, orient, orientations
+
+
+def _finite(name: str, a: np.ndarray) -> None:
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contain NaN or inf")
+
+
+def _active(labels: np.ndarray) -> np.ndarray:
+    """Which simplices (rows of corner labels) have both an inside and an outside corner."""
+    s = labels.sum(axis=1)
+    return (s > 0) & (s < labels.shape[1])
+
+
+def _mesh_of(points, labels, densities, simplices, neighbors, corners, ids=None) -> DualMesh:
+    """Keep the active simplices of a full tessellation and build their dual mesh.
+
+    ``ids`` are the simplices' indices to report (default: their row in ``simplices``).
+    """
+    act = np.flatnonzero(_active(labels[simplices]))
+    local = np.full(len(simplices) + 1, -1, np.int64)  # index -1 maps to -1
+    local[act] = np.arange(len(act))
+    s = simplices[act]
+    ids = act if ids is None else ids[act]
+    return build(points[s], s, labels[s], densities[s], local[neighbors[act]], ids, corners[s])
+
+
+def _cells(labels: np.ndarray):
+    """Per lattice cell: whether some corner is inside, all are, and some is unknown."""
+    any_in, all_in, unknown = labels == 1, labels == 1, labels < 0
+    d = labels.ndim
+    for ax in range(d):
+        lo = tuple(slice(None, -1) if a == ax else slice(None) for a in range(d))
+        hi = tuple(slice(1, None) if a == ax else slice(None) for a in range(d))
+        any_in = any_in[lo] | any_in[hi]
+        all_in = all_in[lo] & all_in[hi]
+        unknown = unknown[lo] | unknown[hi]
+    return any_in, all_in, unknown
+
+
+def extract(
+    points: Float[np.ndarray, "N d"],
+    densities: Float[np.ndarray, " N"],
+    *,
+    t_in: float,
+    t_out: float | None = None,
+    t_max: float | None = None,
+    simplices: Int[np.ndarray, "T d+1"] | None = None,
+) -> DualMesh:
+    """The dual mesh of scattered points that each carry a density.
+
+    Points are segmented (see :func:`dmtjax.segment`); unknown points are dropped. Without
+    ``simplices`` the remaining points are tessellated by Delaunay (a regular triangulation
+    with tiny weights that breaks co-spherical ties, so no simplex is degenerate, see
+    ``_tessellate.delaunay``); duplicate points that agree on their label are merged (the
+    first one is kept). With ``simplices`` (a triangle or tetrahedral mesh from TetGen,
+    gmsh or meshio) that tessellation is used as given; simplices with an unknown corner
+    are dropped, which leaves the surface open around them.
+
+    Where the surface reaches the convex hull of the points (or the boundary of the given
+    mesh) its rings stay open: see :func:`dmtjax.boundary_edges`.
+
+    Args:
+        points: ``(N, 2)`` or ``(N, 3)`` finite coordinates.
+        densities: ``(N,)`` finite densities.
+        t_in, t_out, t_max: thresholds, see :func:`dmtjax.segment`.
+        simplices: optional ``(T, d+1)`` point indices.
+
+    Returns:
+        The :class:`DualMesh`, its vertices at the centroids; empty when no simplex is active.
+        ``corners`` index ``points``; ``simplex_ids`` index the Delaunay simplices (or
+        ``simplices``).
+    """
+    t_in, t_out, t_max = check_thresholds(t_in, t_out, t_max)
+    points = np.asarray(points, dtype=np.float64)
+    densities = np.asarray(densities)
+    if points.ndim != 2 or points.shape[1] not in (2, 3):
+        raise ValueError(f"points must have shape (N, 2) or (N, 3), got {points.shape}")
+    n, d = points.shape
+    if densities.shape != (n,):
+        raise ValueError(f"densities must have shape ({n},) to match points, got "
+                         f"{densities.shape}")
+    _finite("points", points)
+    labels = segment(densities, t_in, t_out, t_max)
+    densities = densities.astype(np.float64)
+    if simplices is not None:
+        return _extract_given(points, labels, densities, simplices)
+
+    valid = np.flatnonzero(labels >= 0)
+    uniq, first, inverse = np.unique(points[valid], axis=0, return_index=True,
+                                     return_inverse=True)
+    inverse = inverse.ravel()
+    lab = labels[valid]
+    if np.any(lab != lab[first][inverse]):
+        raise ValueError("duplicate points with different labels")
+    keep = valid[first]
+    if len(keep) < d + 1:
+        raise ValueError(f"too few points: {len(keep)} valid (not unknown, distinct) points, "
+                         f"need at least {d + 1} in {d}D")
+    p = points[keep]
+    sv = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
+    if sv[-1] <= 1e-12 * sv[0]:
+        raise ValueError("degenerate geometry: all points are "
+                         + ("collinear" if d == 2 else "coplanar"))
+    lab = labels[keep]
+    if lab.min() == lab.max():
+        return empty_mesh(d)
+    simp, nb = delaunay(p)
+    return _mesh_of(p, lab, densities[keep], simp, nb, keep)
+
+
+def _extract_given(points, labels, densities, simplices) -> DualMesh:
+    n, d = points.shape
+    s = np.asarray(simplices)
+    if s.ndim != 2 or s.shape[1] != d + 1 or not np.issubdtype(s.dtype, np.integer):
+        raise ValueError(f"simplices must be an integer array of shape (T, {d + 1}), got "
+                         f"{s.shape} {s.dtype}")
+    if s.size and (s.min() < 0 or s.max() >= n):
+        raise ValueError(f"simplices index points out of range [0, {n})")
+    s = s.astype(np.int64)
+    det = orientations(points[s])
+    scale = np.abs(det).max() if len(det) else 1.0
+    if np.any(np.abs(det) <= 1e-12 * scale):
+        raise ValueError("degenerate geometry: some simplices have zero volume")
+    ids = np.arange(len(s))
+    known = np.all(labels[s] >= 0, axis=1)
+    s, det, ids = s[known], det[known], ids[known]
+    nb = neighbors_from_simplices(s)
+    s, nb = orient(s.copy(), nb, det)
+    return _mesh_of(points, labels, densities, s, nb, np.arange(n), ids)
+
+
+def _per_axis(name: str, v, d: int) -> np.ndarray:
+    a = np.broadcast_to(np.asarray(v, dtype=np.float64), (d,)) if np.ndim(v) == 0 else \
+        np.asarray(v, dtype=np.float64)
+    if a.shape != (d,):
+        raise ValueError(f"{name} must be a number or have length {d}, got shape {np.shape(v)}")
+    _finite(name, a)
+    return a
+
+
+def extract_volume(
+    volume: Float[np.ndarray, "*shape"],
+    *,
+    t_in: float,
+    t_out: float | None = None,
+    t_max: float | None = None,
+    spacing: float | tuple[float, ...] = 1.0,
+    origin: float | tuple[float, ...] = 0.0,
+    pad: bool = True,
+) -> DualMesh:
+    """The dual mesh of a 2D image or 3D volume.
+
+    Array index ``(i, j, k)`` is the point ``origin + (i, j, k) * spacing``. Each lattice
+    cell is split into Kuhn simplices (2 triangles about the (0,0)-(1,1) diagonal, or 6
+    tetrahedra about the (0,0,0)-(1,1,1) diagonal), consistently between neighbours: a
+    Delaunay tessellation of the lattice. Only the cells with both labels are built, so
+    the cost follows the surface, not the volume.
+
+    Unknown voxels (``t_out < d < t_in``) leave holes in the lattice. Then the valid voxels
+    inside the bounding box of every cell that is active or touches an unknown voxel,
+    grown by one cell, are tessellated by Delaunay instead. This is exact: the box's outer
+    layer of cells has valid, equal labels on its whole boundary, so no active simplex
+    crosses it and the surface inside is the whole surface.
+
+    Args:
+        volume: ``(n0, n1)`` or ``(n0, n1, n2)`` finite densities.
+        t_in, t_out, t_max: thresholds, see :func:`dmtjax.segment`.
+        spacing: positive grid spacing, a number or one per axis.
+        origin: coordinates of index 0, a number or one per axis.
+        pad: surround the volume by one layer of outside points, which closes the surface
+            where the object touches the volume's edge. Padding points have ``corners``
+            -1 and a density labelled outside.
+
+    Returns:
+        The :class:`DualMesh`; ``corners`` are flat C-order indices into ``volume``,
+        ``simplex_ids`` index the Kuhn simplices of the (padded) lattice, ``d! * cell + p``
+        for cell ``cell`` (flat C order over the cells) and permutation ``p`` (in
+        ``itertools.permutations`` order); with unknown voxels they index the Delaunay
+        simplices of the box instead.
+    """
+    t_in, t_out, t_max = check_thresholds(t_in, t_out, t_max)
+    vol = np.asarray(volume)
+    if vol.ndim not in (2, 3):
+        raise ValueError(f"volume must be a 2D or 3D array, got shape {vol.shape}")
+    d = vol.ndim
+    spacing = _per_axis("spacing", spacing, d)
+    origin = _per_axis("origin", origin, d)
+    if np.any(spacing <= 0):
+        raise ValueError(f"spacing must be positive, got {spacing}")
+    labels = segment(vol, t_in, t_out, t_max)
+    if pad:
+        low = vol.min() if t_out is None else t_out
+        fill = min(float(low), float(np.nextafter(t_in, -np.inf)))
+        labels = np.pad(labels, 1, constant_values=0)
+        dens = np.pad(vol.astype(np.float64), 1, constant_values=fill)
+        origin = origin - spacing
+    else:
+        dens = vol.astype(np.float64)
+    shape = labels.shape
+    if min(shape) < 2:
+        raise ValueError(f"volume too small: shape {vol.shape} has fewer than 2 points on "
+                         "an axis (use pad=True)")
+    if (labels == 1).all() or not (labels == 1).any():
+        return empty_mesh(d)
+    corners = np.arange(vol.size, dtype=np.int64).reshape(vol.shape)
+    if pad:
+        corners = np.pad(corners, 1, constant_values=-1)
+    if (labels < 0).any():
+        return _volume_with_unknowns(labels, dens, corners, spacing, origin)
+
+    any_in, all_in, _ = _cells(labels)
+    cells = np.argwhere(any_in & ~all_in)
+    ids, coords, nb_ids = kuhn(cells, shape)
+    flat_pts = np.ravel_multi_index(np.moveaxis(coords, -1, 0), shape)
+    lab = labels.ravel()[flat_pts]
+    act = _active(lab)
+    ids, coords, nb_ids, flat_pts, lab = ids[act], coords[act], nb_ids[act], flat_pts[act], \
+        lab[act]
+    pos = np.minimum(np.searchsorted(ids, nb_ids), len(ids) - 1)
+    nb = np.where((nb_ids >= 0) & (ids[pos] == nb_ids), pos, -1)
+    xyz = origin + coords * spacing
+    return build(xyz, flat_pts, lab, dens.ravel()[flat_pts], nb, ids, corners.ravel()[flat_pts])
+
+
+def _volume_with_unknowns(labels, dens, corners, spacing, origin) -> DualMesh:
+    d = labels.ndim
+    any_in, all_in, unknown = _cells(labels)
+    cells = np.argwhere((any_in & ~all_in) | unknown)
+    lo = np.maximum(cells.min(axis=0) - 1, 0)
+    hi = np.minimum(cells.max(axis=0) + 3, labels.shape)  # cell c spans points c..c+1
+    box = tuple(slice(a, b) for a, b in zip(lo, hi))
+    grid = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(lo, hi)], indexing="ij"),
+                    axis=-1).reshape(-1, d)
+    lab, den, cor = labels[box].ravel(), dens[box].ravel(), corners[box].ravel()
+    keep = lab >= 0
+    pts = origin + grid[keep] * spacing
+    lab, den, cor = lab[keep], den[keep], cor[keep]
+    if lab.min() == lab.max():
+        return empty_mesh(d)
+    simp, nb = delaunay(pts)
+    return _mesh_of(pts, lab, den, simp, nb, cor)

@@ -1,0 +1,116 @@
+"""The dual mesh: fixed index arrays (a JAX pytree) plus the variable vertex positions."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, Shaped
+
+
+class DualMesh(eqx.Module):
+    """The Dual Marching Tetrahedra mesh of a segmented tessellation.
+
+    One vertex per *active* simplex (a triangle in 2D, a tetrahedron in 3D, with at least
+    one inside and one outside corner). Everything except ``positions`` is fixed topology
+    and geometry of the tessellation; ``positions`` are the variables that smoothing moves.
+    All arrays are NumPy arrays as built by :func:`dmtjax.extract`; ``positions`` may be a
+    JAX array after smoothing. Write ``n`` vertices, dimension ``d`` (2 or 3).
+
+    Conventions:
+
+    - Corners of every simplex are ordered positively: ``det(c1 - c0, ..., cd - c0) > 0``.
+    - Facet ``j`` of a simplex is the facet opposite its corner ``j``.
+    - Labels: 1 inside, 0 outside (unknown points take no part in the tessellation).
+    - *Polygons* are stored as rings in CSR form: ring ``p`` is
+      ``ring_vertices[ring_offsets[p]:ring_offsets[p + 1]]``. In 3D there is one ring per
+      active edge of the tessellation (an edge with an inside and an outside endpoint): the
+      active tetrahedra around that edge, in cyclic order, counter-clockwise seen from the
+      outside endpoint, so that polygon normals point from inside to outside. In 2D a ring
+      is one connected curve, travelled with the inside region on its left (closed curves
+      around an inside region run counter-clockwise). ``ring_next[k]`` is the corner of
+      vertex ``ring_vertices[k]`` whose opposite facet is shared with the next vertex of
+      its ring (``neighbors[v, ring_next[k]]`` is that vertex, or -1 at the end of an open
+      ring). ``ring_edge[k]`` (3D only) holds the corners (inside, outside) of that vertex's
+      simplex that are the endpoints of the ring's active edge.
+    - A ring is *closed* when its last vertex connects back to its first; an open ring ends
+      where the surface reaches the boundary of the tessellation (the convex hull of
+      scattered points, or the edge of an unpadded volume).
+
+    Fields:
+        positions: ``(n, d)`` vertex positions; at extraction, the simplex centroids.
+        simplices: ``(n, d+1, d)`` corner coordinates of each vertex's own simplex.
+        neighbors: ``(n, d+1)`` int32, the vertex across facet ``j`` when that facet is
+            active (has both labels), else -1.
+        edges: ``(m, 2)`` int32 dual edges ``(i, j)`` with ``i < j``, one per active facet
+            shared by two active simplices; sorted.
+        labels: ``(n, d+1)`` int8 corner labels.
+        densities: ``(n, d+1)`` corner densities (padding gets a value labelled outside).
+        corners: ``(n, d+1)`` int64 input-point index of each corner (for volumes the flat
+            C-order index into the input array; -1 for padding).
+        simplex_ids: ``(n,)`` int64 index of each vertex's simplex in the tessellation.
+        ring_offsets, ring_vertices, ring_next, ring_edge, ring_closed: the rings above.
+    """
+
+    positions: Float[Array, "n d"]
+    simplices: Float[Array, "n d+1 d"]
+    neighbors: Int[Array, "n d+1"]
+    edges: Int[Array, "m 2"]
+    labels: Shaped[Array, "n d+1"]
+    densities: Float[Array, "n d+1"]
+    corners: Int[Array, "n d+1"]
+    simplex_ids: Int[Array, " n"]
+    ring_offsets: Int[Array, " p+1"]
+    ring_vertices: Int[Array, " k"]
+    ring_next: Int[Array, " k"]
+    ring_edge: Int[Array, "k 2"]
+    ring_closed: Bool[Array, " p"]
+
+    @property
+    def dim(self) -> int:
+        """Spatial dimension d (2 or 3)."""
+        return int(self.simplices.shape[-1])
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.positions.shape[0])
+
+    @property
+    def n_rings(self) -> int:
+        return int(self.ring_offsets.shape[0] - 1)
+
+    def rings(self) -> list[np.ndarray]:
+        """Each ring's vertex indices, in order (without repeating the first)."""
+        offsets = np.asarray(self.ring_offsets)
+        verts = np.asarray(self.ring_vertices)
+        return [verts[a:b] for a, b in zip(offsets[:-1], offsets[1:])]
+
+    def with_positions(self, x: Float[Array, "n d"]) -> DualMesh:
+        """The same mesh with other vertex positions (not checked to lie in the simplices)."""
+        if tuple(np.shape(x)) != tuple(np.shape(self.positions)):
+            raise ValueError(
+                f"positions must have shape {tuple(np.shape(self.positions))}, got {np.shape(x)}"
+            )
+        return eqx.tree_at(lambda m: m.positions, self, x)
+
+    def polylines(self) -> list[np.ndarray]:
+        """2D only: the curves as ordered vertex indices into ``positions``.
+
+        A closed curve repeats its first index at the end. Curves run with the inside region
+        on their left (counter-clockwise around an inside region).
+        """
+        if self.dim != 2:
+            raise ValueError("polylines() is for 2D meshes; use surface() in 3D")
+        closed = np.asarray(self.ring_closed)
+        return [np.append(r, r[0]) if c else r for r, c in zip(self.rings(), closed)]
+
+    def surface(self, kind: str = "conforming"):
+        """Triangles (3D) or segments (2D) drawn on the dual complex; see :func:`dmtjax.surface`."""
+        from ._surface import surface
+
+        return surface(self, kind=kind)
+
+    def write(self, path, **kwargs) -> None:
+        """Write the surface to a mesh file (.obj .ply .stl .vtk .vtu, via meshio)."""
+        from ._surface import write
+
+        write(self, path, **kwargs)
