@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from jaxtyping import Float, Int
 
 from ._dual import build, empty_mesh
 from ._mesh import DualMesh
 from ._segment import check_thresholds, segment
-from ._tessellate import delaunay, kuhn, neighbors_from_simplices, orient, orientations
+from ._tessellate import delaunay, kuhn, lattice_weights, neighbors_from_simplices, orient, orientations
 
 
 def _finite(name: str, a: np.ndarray) -> None:
@@ -167,11 +169,11 @@ def extract_volume(
     Delaunay tessellation of the lattice. Only the cells with both labels are built, so
     the cost follows the surface, not the volume.
 
-    Unknown voxels (``t_out < d < t_in``) leave holes in the lattice. Then the valid voxels
-    inside the bounding box of every cell that is active or touches an unknown voxel,
-    grown by one cell, are tessellated by Delaunay instead. This is exact: the box's outer
-    layer of cells has valid, equal labels on its whole boundary, so no active simplex
-    crosses it and the surface inside is the whole surface.
+    Unknown voxels (``t_out < d < t_in``) leave holes in the lattice: the cells with an
+    unknown corner are filled with exactly the tessellation that removing the unknown
+    points from the (Delaunay, Kuhn) lattice tessellation leaves, computed locally from
+    the valid corners of those cells (see ``_volume_with_unknowns``); the cost follows
+    the holes and the surface.
 
     Args:
         volume: ``(n0, n1)`` or ``(n0, n1, n2)`` finite densities.
@@ -186,8 +188,8 @@ def extract_volume(
         The :class:`DualMesh`; ``corners`` are flat C-order indices into ``volume``,
         ``simplex_ids`` index the Kuhn simplices of the (padded) lattice, ``d! * cell + p``
         for cell ``cell`` (flat C order over the cells) and permutation ``p`` (in
-        ``itertools.permutations`` order); with unknown voxels they index the Delaunay
-        simplices of the box instead.
+        ``itertools.permutations`` order); simplices that fill the holes of unknown voxels
+        are numbered after all of those.
     """
     t_in, t_out, t_max = check_thresholds(t_in, t_out, t_max)
     vol = np.asarray(volume)
@@ -234,19 +236,56 @@ def extract_volume(
 
 
 def _volume_with_unknowns(labels, dens, corners, spacing, origin) -> DualMesh:
+    """Kuhn cells where all corners are valid; the holes left by unknown points filled
+    with the tessellation that removing those points from the lattice leaves.
+
+    The Kuhn tessellation is the Delaunay tessellation of the lattice compressed along its
+    main diagonal (here by 0.8, which breaks all of the lattice's co-spherical ties the
+    Kuhn way). Removing points from a Delaunay (or regular) tessellation changes it only
+    inside their stars, which lie in the cells with an unknown corner (the holes H). Every
+    simplex of the new tessellation inside H has its corners among the valid corners of H,
+    so it is also a simplex of the Delaunay tessellation of those corners alone: we take
+    that local tessellation and keep its simplices whose centroid lies in H.
+    """
     d = labels.ndim
+    shape = labels.shape
     any_in, all_in, unknown = _cells(labels)
-    cells = np.argwhere((any_in & ~all_in) | unknown)
-    lo = np.maximum(cells.min(axis=0) - 1, 0)
-    hi = np.minimum(cells.max(axis=0) + 3, labels.shape)  # cell c spans points c..c+1
-    box = tuple(slice(a, b) for a, b in zip(lo, hi))
-    grid = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(lo, hi)], indexing="ij"),
-                    axis=-1).reshape(-1, d)
-    lab, den, cor = labels[box].ravel(), dens[box].ravel(), corners[box].ravel()
-    keep = lab >= 0
-    pts = origin + grid[keep] * spacing
-    lab, den, cor = lab[keep], den[keep], cor[keep]
-    if lab.min() == lab.max():
+    hole_cells = np.argwhere(unknown)
+    # Kuhn simplices of the active cells that are not holes.
+    ids, coords, nb_ids = kuhn(np.argwhere(any_in & ~all_in & ~unknown), shape)
+    flat = np.ravel_multi_index(np.moveaxis(coords, -1, 0), shape)
+    act = _active(labels.ravel()[flat])
+    kept = [flat[act]]
+    kept_ids = [ids[act]]
+    # The valid corners of the holes, tessellated alone in the compressed frame.
+    offs = np.indices((2,) * d).reshape(d, -1).T
+    pts = np.unique((hole_cells[:, None, :] + offs[None]).reshape(-1, d), axis=0)
+    pflat = np.ravel_multi_index(pts.T, shape)
+    valid = labels.ravel()[pflat] >= 0
+    pts, pflat = pts[valid], pflat[valid]
+    if len(pts) > d:
+        diag = np.ones(d) / np.sqrt(d)
+        simp, _ = delaunay(pts - 0.2 * np.outer(pts @ diag, diag), lattice_weights(pflat),
+                           strict=False)
+        centroid_cell = np.floor(pts[simp].mean(axis=1)).astype(np.int64)
+        in_hole = unknown[tuple(np.minimum(centroid_cell, np.array(shape) - 2).T)]
+        if np.any(np.abs(orientations(pts[simp[in_hole]].astype(np.float64))) < 1e-6):
+            raise ValueError("degenerate geometry: a flat simplex in a hole of unknown voxels")
+        local = pflat[simp[in_hole]]
+        act = _active(labels.ravel()[local])
+        kept.append(local[act])
+        # Hole simplices are numbered after all the lattice's Kuhn simplices.
+        n_kuhn = int(np.prod(np.array(shape) - 1)) * math.factorial(d)
+        kept_ids.append(n_kuhn + np.flatnonzero(in_hole)[act])
+    s = np.concatenate(kept)
+    sim_ids = np.concatenate(kept_ids)
+    if len(s) == 0:
         return empty_mesh(d)
-    simp, nb = delaunay(pts)
-    return _mesh_of(pts, lab, den, simp, nb, cor)
+    grid_pts = np.stack(np.unravel_index(s, shape), axis=-1)
+    det = orientations(grid_pts.astype(np.float64))
+    nb = neighbors_from_simplices(s)
+    s, nb = orient(s.copy(), nb, det)
+    idx = np.stack(np.unravel_index(s, shape), axis=-1)
+    flat_l = labels.ravel()
+    return build(origin + idx * spacing, s, flat_l[s], dens.ravel()[s], nb, sim_ids,
+                 corners.ravel()[s])

@@ -26,7 +26,22 @@ def orient(simplices: np.ndarray, neighbors: np.ndarray, det: np.ndarray):
     return simplices, neighbors
 
 
-def delaunay(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def lattice_weights(flat: np.ndarray) -> np.ndarray:
+    """Tie-breaking weights of lattice points, a function of their flat index alone (so
+    that any subset of a lattice is tessellated consistently): 1e-3 * hash in [0, 1).
+
+    The hash (splitmix64) must be non-linear: with a linear one, the four corners of a
+    lattice rectangle keep w_a + w_c = w_b + w_d and their tie survives.
+    """
+    z = flat.astype(np.uint64) + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    return 1e-3 * (z >> np.uint64(11)).astype(np.float64) / 2.0**53
+
+
+def delaunay(points: np.ndarray, weights: np.ndarray | None = None, strict: bool = True
+             ) -> tuple[np.ndarray, np.ndarray]:
     """A Delaunay tessellation of ``(N, d)`` distinct points with no degenerate simplex.
 
     Lattice-like data is full of co-spherical points, where Qhull's Delaunay returns
@@ -35,28 +50,60 @@ def delaunay(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     deterministic amount below a thousandth of the squared distance to the point's nearest
     neighbour. That is a regular triangulation for tiny weights: it breaks every
     co-spherical tie, is Delaunay wherever the Delaunay tessellation is unique, and has no
-    flat simplex (a lower facet of a lifted point set never projects to a flat one).
+    flat simplex (a lower facet of a lifted point set never projects to a flat one). An
+    apex above the paraboloid replaces the vertical hull facets (as Qhull's ``Qz`` does),
+    which otherwise break Qhull on flat hull faces.
+
+    Nearly flat simplices can remain only on a nearly flat hull (a jittered lattice's
+    faces); those with volume below 1e-4 of the median are peeled off from the hull
+    inwards, which leaves a tessellation of a region just inside the hull. A simplex
+    below 1e-8 of the median that cannot be peeled is an error.
+
+    Args:
+        points: ``(N, d)`` distinct points.
+        weights: optional ``(N,)`` lift perturbations in squared units of ``points``
+            (default: the rule above, which depends on the order of the points).
+        strict: raise ValueError for a flat simplex or a point left out; ``False`` leaves
+            those checks to a caller that keeps only some of the simplices.
     """
     n, d = points.shape
     c = points.mean(axis=0)
     u = (points - c) / np.abs(points - c).max()
-    nn = cKDTree(u).query(u, k=2)[0][:, 1]
-    w = np.random.default_rng(0).random(n)  # fixed seed: the same input gives the same mesh
-    lift = np.einsum("ij,ij->i", u, u) - 1e-3 * nn**2 * w
+    if weights is None:
+        nn = cKDTree(u).query(u, k=2)[0][:, 1]
+        # A fixed seed: the same input gives the same mesh.
+        weights_u = 1e-3 * nn**2 * np.random.default_rng(0).random(n)
+    else:
+        weights_u = weights / np.abs(points - c).max() ** 2
+    lift = np.einsum("ij,ij->i", u, u) - weights_u
+    lifted = np.vstack([np.column_stack([u, lift]), np.r_[np.zeros(d), lift.max() + 1]])
     try:
-        hull = ConvexHull(np.column_stack([u, lift]), qhull_options="Qt Qbb")
+        hull = ConvexHull(lifted, qhull_options="Qt")
     except QhullError as e:  # pragma: no cover - inputs are validated before
         raise ValueError(f"degenerate geometry: Qhull failed ({str(e).splitlines()[0]})") from e
-    lower = hull.equations[:, d] < 0
+    lower = hull.equations[:, d] < -1e-6  # vertical facets (normal ~1e-16) are not lower
     simplices = hull.simplices[lower].astype(np.int64)
     local = np.full(len(lower), -1, np.int64)
     local[lower] = np.arange(lower.sum())
     neighbors = local[hull.neighbors[lower]]
     det = orientations(points[simplices])
-    scale = np.median(nn * np.abs(points - c).max()) ** d
-    if np.any(np.abs(det) <= 1e-9 * scale):
+    rel = np.abs(det) / np.median(np.abs(det))
+    thin = rel <= 1e-4  # peeled where exposed on the hull
+    while True:
+        peel = thin & np.any(neighbors < 0, axis=1)
+        if not peel.any():
+            break
+        thin &= ~peel
+        gone = np.flatnonzero(peel)
+        neighbors[np.isin(neighbors, gone)] = -1
+        neighbors[gone] = -2  # marks removed rows
+    if strict and np.any(thin & (rel <= 1e-8)):
         raise ValueError("degenerate geometry: the tessellation has a flat simplex")
-    if len(np.unique(simplices)) != n:
+    keep = neighbors[:, 0] != -2
+    remap = np.cumsum(keep) - 1
+    simplices, det = simplices[keep], det[keep]
+    neighbors = np.where(neighbors[keep] >= 0, remap[np.maximum(neighbors[keep], 0)], -1)
+    if strict and len(np.unique(simplices)) != n:
         raise ValueError("degenerate geometry: some points are not vertices of the tessellation")
     return orient(simplices, neighbors, det)
 

@@ -1,0 +1,519 @@
+"""Criteria and energies on tiny hand-built dual meshes: hand values, finite differences,
+degenerate input, composition, dtypes."""
+
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dmtjax import criteria
+from dmtjax._mesh import DualMesh
+
+# --------------------------------------------------------------------------------------
+# Hand-built meshes
+
+
+def make_mesh(positions, edges, rings=(), closed=(), simplices=None, labels=None, densities=None):
+    """A DualMesh with the given graph and rings; unused fields get plausible arrays."""
+    x = np.asarray(positions, float)
+    n, d = x.shape
+    e = np.sort(np.asarray(edges, np.int32).reshape(-1, 2), axis=1)
+    e = e[np.lexsort((e[:, 1], e[:, 0]))]
+    neighbors = -np.ones((n, d + 1), np.int32)
+    fill = np.zeros(n, int)
+    for i, j in e:
+        neighbors[i, fill[i]], neighbors[j, fill[j]] = j, i
+        fill[i] += 1
+        fill[j] += 1
+    if simplices is None:  # a small simplex around each vertex, centroid at the vertex
+        base = np.vstack([np.zeros(d), np.eye(d)])
+        simplices = x[:, None, :] + 0.1 * (base - base.mean(0))
+    if labels is None:
+        labels = np.zeros((n, d + 1), np.int8)
+        labels[:, 0] = 1
+    if densities is None:
+        densities = np.asarray(labels, float)
+    rings = [np.asarray(r, np.int32) for r in rings]
+    offsets = np.concatenate([[0], np.cumsum([len(r) for r in rings])]).astype(np.int32)
+    verts = np.concatenate(rings).astype(np.int32) if rings else np.zeros(0, np.int32)
+    return DualMesh(
+        positions=x,
+        simplices=np.asarray(simplices, float),
+        neighbors=neighbors,
+        edges=e,
+        labels=np.asarray(labels, np.int8),
+        densities=np.asarray(densities, float),
+        corners=-np.ones((n, d + 1), np.int64),
+        simplex_ids=np.arange(n, dtype=np.int64),
+        ring_offsets=offsets,
+        ring_vertices=verts,
+        ring_next=np.zeros(len(verts), np.int8),
+        ring_edge=np.zeros((len(verts), 2), np.int8),
+        ring_closed=np.asarray(closed, bool).reshape(len(rings)),
+    )
+
+
+def polygon(k, radius=1.0, phase=0.0):
+    """2D closed curve: a regular k-gon, counter-clockwise."""
+    t = 2 * np.pi * np.arange(k) / k + phase
+    x = radius * np.stack([np.cos(t), np.sin(t)], 1)
+    return make_mesh(x, [(i, (i + 1) % k) for i in range(k)], [np.arange(k)], [True])
+
+
+def square(s):
+    """The square of side s centred at 0, corners (s/2, s/2), (-s/2, s/2), ..."""
+    return polygon(4, s / math.sqrt(2), math.pi / 4)
+
+
+def polyline(x):
+    """2D open curve through the points x."""
+    k = len(x)
+    return make_mesh(x, [(i, i + 1) for i in range(k - 1)], [np.arange(k)], [False])
+
+
+def grid(k, h=1.0, height=None):
+    """3D: a k x k grid of vertices in the plane z = 0 (or z = height(x, y)), with the
+    (k-1)^2 square cells as closed rings, counter-clockwise seen from +z."""
+    ix, iy = np.meshgrid(np.arange(k), np.arange(k), indexing="ij")
+    idx = ix * k + iy
+    x = np.stack([h * ix.ravel(), h * iy.ravel(), np.zeros(k * k)], 1)
+    if height is not None:
+        x[:, 2] = height(x[:, 0], x[:, 1])
+    edges = [(idx[a, b], idx[a + 1, b]) for a in range(k - 1) for b in range(k)]
+    edges += [(idx[a, b], idx[a, b + 1]) for a in range(k) for b in range(k - 1)]
+    rings = [
+        [idx[a, b], idx[a + 1, b], idx[a + 1, b + 1], idx[a, b + 1]]
+        for a in range(k - 1)
+        for b in range(k - 1)
+    ]
+    return make_mesh(x, edges, rings, [True] * len(rings))
+
+
+def cube():
+    """3D closed surface: the unit-half-width cube, 6 squares oriented outwards."""
+    x = np.array(list(itertools.product([-1.0, 1.0], repeat=3)))
+    edges = [(i, j) for i, j in itertools.combinations(range(8), 2) if np.sum(x[i] != x[j]) == 1]
+    rings = []
+    for axis, sign in itertools.product(range(3), [-1.0, 1.0]):
+        face = np.flatnonzero(x[:, axis] == sign)
+        normal = np.eye(3)[axis] * sign
+        u = np.eye(3)[(axis + 1) % 3]
+        v = np.cross(normal, u)
+        ang = np.arctan2(x[face] @ v, x[face] @ u)
+        rings.append(face[np.argsort(ang)])
+    return make_mesh(x, edges, rings, [True] * 6)
+
+
+def tetra_mesh(labels, densities):
+    """3D, one vertex in the standard tetrahedron (no edges)."""
+    corners = np.vstack([np.zeros(3), np.eye(3)])[None]
+    return make_mesh(
+        corners.mean(1), np.zeros((0, 2)), simplices=corners, labels=[labels], densities=[densities]
+    )
+
+
+ALL = ["angle", "vector", "energy", "area", "laplacian", "bending", "data"]
+ALL_3D = [c for c in ALL if c != "angle"]
+
+
+# Few distinct shapes, so that few compilations are needed (each criterion is jitted and
+# its compilation is cached by shape): 2D hexagon, square (4-gon), 5-point open curve; 3D
+# cube, 4 x 4 grid.
+HEX = polygon(6, 2.0)
+LINE = [[0, 0], [1, 0], [1, 1], [2, 1], [3, 1]]  # a 5-point polyline with two right angles
+
+
+def fn(name):
+    """Criterion as (x, mesh) -> scalar (data at t_iso = 0.3)."""
+    return criteria.get(name, t_iso=0.3) if name == "data" else getattr(criteria, name)
+
+
+def perturbed(mesh, scale=0.15, seed=0):
+    rng = np.random.default_rng(seed)
+    return np.asarray(mesh.positions) + scale * rng.standard_normal(mesh.positions.shape)
+
+
+def random_densities(mesh, seed=1):
+    rng = np.random.default_rng(seed)
+    n, c = mesh.labels.shape
+    labels = (rng.random((n, c)) < 0.5).astype(np.int8)
+    labels[:, 0], labels[:, 1] = 1, 0  # active
+    dens = np.where(labels == 1, 0.6 + 0.4 * rng.random((n, c)), 0.4 * rng.random((n, c)))
+    return labels, dens
+
+
+# --------------------------------------------------------------------------------------
+# The thesis' criteria: hand values
+
+
+def test_square():
+    m = square(2.0)
+    x = m.positions
+    np.testing.assert_allclose(x[0], [1, 1])
+    assert float(criteria.angle(x, m)) == pytest.approx(90.0)
+    assert float(criteria.vector(x, m)) == pytest.approx(math.sqrt(2) / 2)  # |(1,1)/2|
+    assert float(criteria.energy(x, m)) == pytest.approx(4 * 2.0**2)
+    assert float(criteria.area(x, m)) == pytest.approx(4 * 2.0)
+    # each corner's neighbours average to the centre: 4 * |(1, 1)|^2
+    assert float(criteria.laplacian(x, m)) == pytest.approx(8.0)
+
+
+@pytest.mark.parametrize("k", [4, 6])
+def test_regular_polygon(k):
+    r = 2.0
+    m = polygon(k, r)
+    x = m.positions
+    assert float(criteria.angle(x, m)) == pytest.approx(180 - 360 / k)
+    # mean of two unit vectors at interior angle pi - 2pi/k: cos(pi/2 - pi/k)
+    assert float(criteria.vector(x, m)) == pytest.approx(math.sin(math.pi / k))
+    side = 2 * r * math.sin(math.pi / k)
+    assert float(criteria.energy(x, m)) == pytest.approx(k * side**2)
+    assert float(criteria.area(x, m)) == pytest.approx(k * side)
+    # each vertex minus its neighbours' mean: r (1 - cos(2 pi / k)) radially
+    lap = r * (1 - math.cos(2 * math.pi / k))
+    assert float(criteria.laplacian(x, m)) == pytest.approx(k * lap**2)
+    # the turning angle is 2 pi / k at every vertex
+    assert float(criteria.bending(x, m)) == pytest.approx(k * (2 * math.pi / k) ** 2)
+
+
+def test_straight_curve_is_smooth():
+    t = np.array([0, 0.5, 1.5, 1.75, 3])
+    m = polyline(np.stack([t, 0.5 * t], 1))
+    x = m.positions
+    assert float(criteria.angle(x, m)) == pytest.approx(3 * 180 / 5)
+    assert float(criteria.vector(x, m)) == pytest.approx(0.0, abs=1e-15)
+    assert float(criteria.bending(x, m)) == pytest.approx(0.0, abs=1e-15)
+    assert np.all(np.isfinite(jax.grad(criteria.angle)(jnp.asarray(x), m)))
+    assert np.all(np.isfinite(jax.grad(criteria.vector)(jnp.asarray(x), m)))
+
+
+def test_open_curve_normalisation():
+    # 5 vertices; the 2 ends have one edge: they count in |V| but contribute nothing.
+    # Vertices 1 and 2 are right angles, vertex 3 is straight.
+    m = polyline(LINE)
+    x = m.positions
+    assert float(criteria.angle(x, m)) == pytest.approx((90 + 90 + 180) / 5)
+    assert float(criteria.vector(x, m)) == pytest.approx(2 * (math.sqrt(2) / 2) / 5)
+    assert float(criteria.energy(x, m)) == pytest.approx(4.0)
+    assert float(criteria.area(x, m)) == pytest.approx(4.0)
+    # ends: |x0 - x1|^2 = |x4 - x3|^2 = 1; vertices 1, 2: |(1/2, -1/2)|^2; vertex 3: 0
+    assert float(criteria.laplacian(x, m)) == pytest.approx(1 + 1 + 0.5 + 0.5)
+    assert float(criteria.bending(x, m)) == pytest.approx(2 * (math.pi / 2) ** 2)
+
+
+def test_isolated_vertices_count_in_V():
+    x = np.array([[0, 0], [1, 0], [1, 1], [5, 5], [6, 6]], float)
+    m = make_mesh(x, [(0, 1), (1, 2)])  # vertices 3, 4 have no edge
+    assert float(criteria.angle(x, m)) == pytest.approx(90 / 5)
+    assert float(criteria.vector(x, m)) == pytest.approx(math.sqrt(2) / 2 / 5)
+    assert float(criteria.laplacian(x, m)) == pytest.approx(1 + 0.5 + 1)
+
+
+def test_angle_is_2d_only():
+    m = cube()
+    with pytest.raises(ValueError, match="2D"):
+        criteria.angle(m.positions, m)
+
+
+def test_flat_patch_3d():
+    k, h = 4, 0.5
+    m = grid(k, h)
+    x = m.positions
+    # interior vertices (4 edges along +-x, +-y) give 0; only the boundary contributes:
+    # 4 corners with 2 perpendicular edges, 8 side vertices with 3 edges (mean 1/3)
+    expected = (4 * math.sqrt(2) / 2 + 8 * (1 / 3)) / (k * k)
+    assert float(criteria.vector(x, m)) == pytest.approx(expected, rel=1e-12)
+    assert float(criteria.area(x, m)) == pytest.approx(((k - 1) * h) ** 2)
+    assert float(criteria.energy(x, m)) == pytest.approx(2 * k * (k - 1) * h**2)
+    assert float(criteria.bending(x, m)) == pytest.approx(0.0, abs=1e-15)
+    # moving the plane rigidly changes none of these
+    rot = np.linalg.qr(np.random.default_rng(3).standard_normal((3, 3)))[0]
+    y = x @ rot.T + np.array([1.0, -2.0, 0.5])
+    assert float(criteria.vector(y, m)) == pytest.approx(expected, rel=1e-9)
+    assert float(criteria.area(y, m)) == pytest.approx(((k - 1) * h) ** 2)
+    assert float(criteria.bending(y, m)) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_area_3d_polygons():
+    x = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    edges = [(0, 1), (1, 2), (2, 3), (0, 3)]
+    closed = make_mesh(x, edges, [[0, 1, 2, 3]], [True])
+    assert float(criteria.area(x, closed)) == pytest.approx(1.0)
+    # open ring: fan from the vertex mean without the closing triangle (3 of 4 quarters)
+    open_ = make_mesh(x, edges, [[0, 1, 2, 3]], [False])
+    assert float(criteria.area(x, open_)) == pytest.approx(0.75)
+    m = cube()
+    assert float(criteria.area(m.positions, m)) == pytest.approx(6 * 4.0)
+
+
+def test_energy_laplacian_vector_hand_values_3d():
+    m = cube()
+    x = m.positions
+    assert float(criteria.energy(x, m)) == pytest.approx(12 * 4.0)
+    # each corner's 3 neighbours average to corner / 3: 8 * |2/3 corner|^2
+    assert float(criteria.laplacian(x, m)) == pytest.approx(8 * 4 / 9 * 3)
+    # at a cube corner: |mean of 3 orthogonal unit vectors| = 1 / sqrt(3)
+    assert float(criteria.vector(x, m)) == pytest.approx(1 / math.sqrt(3))
+
+
+# --------------------------------------------------------------------------------------
+# Bending
+
+
+def test_bending_zero_flat_positive_bent():
+    flat = grid(4)
+    assert float(criteria.bending(flat.positions, flat)) == pytest.approx(0, abs=1e-15)
+    bent = grid(4, height=lambda x, y: 0.3 * x**2)
+    assert float(criteria.bending(bent.positions, bent)) > 1e-2
+    # cube: 12 edges between perpendicular faces, |n_p - n_q|^2 = 2
+    m = cube()
+    assert float(criteria.bending(m.positions, m)) == pytest.approx(24.0)
+    # fold the grid by a right angle along the line x = 1: the 3 edges on that line are
+    # hinges between perpendicular squares, |n_p - n_q|^2 = 2 each
+    x = flat.positions.copy()
+    far = x[:, 0] > 1
+    x[far, 2], x[far, 0] = x[far, 0] - 1, 1.0
+    assert float(criteria.bending(x, flat)) == pytest.approx(3 * 2.0)
+    assert float(criteria.area(x, flat)) == pytest.approx(9.0)
+
+
+@pytest.mark.parametrize("mesh", [HEX, cube()], ids=["hexagon", "cube"])
+def test_bending_does_not_shrink(mesh):
+    """The membrane energy's descent direction points inwards at every vertex; bending's
+    gradient vanishes on these symmetric shapes and never has a scaling component."""
+    x = jnp.asarray(mesh.positions)
+    g_energy = np.asarray(jax.grad(criteria.energy)(x, mesh))
+    g_bend = np.asarray(jax.grad(criteria.bending)(x, mesh))
+    assert np.all(np.sum(-g_energy * np.asarray(x), axis=1) < -1e-3)  # inwards
+    np.testing.assert_allclose(g_bend, 0, atol=1e-12)
+    # Euler: sum x . dE/dx = 0 for the scale-invariant bending, = 2 E for energy, anywhere
+    y = jnp.asarray(perturbed(mesh, 0.1, seed=4))
+    gb = jax.grad(criteria.bending)(y, mesh)
+    ge = jax.grad(criteria.energy)(y, mesh)
+    assert float(criteria.bending(y, mesh)) > 0.1
+    assert float(jnp.sum(y * gb)) == pytest.approx(0, abs=1e-11)
+    np.testing.assert_allclose(jnp.sum(gb, 0), 0, atol=1e-11)  # translation invariance
+    assert float(jnp.sum(y * ge)) == pytest.approx(2 * float(criteria.energy(y, mesh)))
+    # so a descent step of bending keeps the size to first order, while energy shrinks it
+    size = lambda z: float(jnp.sum((z - z.mean(0)) ** 2))  # noqa: E731
+    step = 1e-4
+    assert size(y - step * gb) == pytest.approx(size(y), rel=1e-6)
+    assert size(y - step * ge) < size(y) * (1 - 1e-4)
+
+
+# --------------------------------------------------------------------------------------
+# Data term
+
+
+def test_data_term_2d_hand_values():
+    corners = np.array([[[0, 0], [1, 0], [0, 1]]], float)
+
+    def one(labels, densities):
+        return make_mesh(
+            np.zeros((1, 2)), np.zeros((0, 2)), simplices=corners, labels=[labels],
+            densities=[densities],
+        )  # fmt: skip
+
+    m = one([1, 0, 0], [1.0, 0.0, 0.5])
+    # edge 0-1 crosses 0.5 at t = 0.5 -> (0.5, 0); edge 0-2 at t = 1 -> (0, 1)
+    iso = criteria.iso_points(m, 0.5)
+    np.testing.assert_allclose(iso, [[0.25, 0.5]])
+    assert float(criteria.data(iso, m, 0.5)) == pytest.approx(0.0, abs=1e-15)
+    assert float(criteria.data(np.zeros((1, 2)), m, 0.5)) == pytest.approx(0.25**2 + 0.5**2)
+    # t_iso = 0.8: edge 0-1 at t = 0.2 -> (0.2, 0); edge 0-2 at t = 0.4 -> (0, 0.4)
+    np.testing.assert_allclose(criteria.iso_points(m, 0.8), [[0.1, 0.2]])
+    # clipped: t_iso = 2 is beyond both corners' densities: both points at corner 0
+    np.testing.assert_allclose(criteria.iso_points(m, 2.0), [[0.0, 0.0]])
+    # equal densities on the active edges: their midpoints (0.5, 0) and (0.5, 0.5)
+    m2 = one([1, 0, 1], [0.5, 0.5, 0.5])
+    np.testing.assert_allclose(criteria.iso_points(m2, 0.5), [[0.5, 0.25]])
+    g = jax.grad(criteria.data, argnums=(0, 2))(jnp.zeros((1, 2)), m2, 0.5)
+    assert np.all(np.isfinite(g[0])) and float(g[1]) == 0.0
+
+
+def test_data_term_3d_and_t_iso_gradient():
+    # labels (1, 1, 0, 0): 4 active edges 0-2, 0-3, 1-2, 1-3
+    m = tetra_mesh([1, 1, 0, 0], [1.0, 0.8, 0.0, 0.2])
+    corners, rho = m.simplices[0], m.densities[0]
+    t = 0.5
+    pts = []
+    for a, b in [(0, 2), (0, 3), (1, 2), (1, 3)]:
+        s = np.clip((t - rho[a]) / (rho[b] - rho[a]), 0, 1)
+        pts.append(corners[a] + s * (corners[b] - corners[a]))
+    np.testing.assert_allclose(criteria.iso_points(m, t), [np.mean(pts, 0)])
+    x = jnp.asarray(m.positions)
+    assert float(criteria.data(x, m, t)) == pytest.approx(np.sum((x - np.mean(pts, 0)) ** 2))
+    g = jax.grad(criteria.data, argnums=2)(x, m, t)
+    fd = (criteria.data(x, m, t + 1e-6) - criteria.data(x, m, t - 1e-6)) / 2e-6
+    assert float(g) == pytest.approx(float(fd), rel=1e-6)
+    assert abs(float(g)) > 1e-3
+
+
+# --------------------------------------------------------------------------------------
+# Gradients vs central finite differences (float64)
+
+MESHES_2D = {"hexagon": lambda: HEX, "polyline": lambda: polyline(LINE)}
+MESHES_3D = {"cube": cube, "grid": lambda: grid(4, 0.7, height=lambda x, y: 0.2 * x * y)}
+
+
+def _with_data(mesh, seed):
+    """The same mesh with random (active) labels and densities."""
+    labels, dens = random_densities(mesh, seed)
+    return make_mesh(
+        mesh.positions, mesh.edges, mesh.rings(), mesh.ring_closed, simplices=mesh.simplices,
+        labels=labels, densities=dens,
+    )  # fmt: skip
+
+
+def _check_fd(f, x, h=1e-6):
+    """Full gradient against central differences, one coordinate at a time."""
+    x = np.asarray(x, float)
+    g = np.asarray(jax.grad(f)(jnp.asarray(x)))
+    fd = np.empty(x.size)
+    for k in range(x.size):
+        e = np.zeros(x.size)
+        e[k] = h
+        e = e.reshape(x.shape)
+        fd[k] = (float(f(x + e)) - float(f(x - e))) / (2 * h)
+    scale = max(1.0, abs(float(f(x))))
+    np.testing.assert_allclose(g.ravel(), fd, rtol=1e-6, atol=1e-8 * scale)
+
+
+@pytest.mark.parametrize(
+    "name,mesh_name",
+    [(c, k) for c in ALL for k in MESHES_2D] + [(c, k) for c in ALL_3D for k in MESHES_3D],
+)
+def test_gradients_match_finite_differences(name, mesh_name):
+    mesh = _with_data({**MESHES_2D, **MESHES_3D}[mesh_name](), seed=2)
+    x = perturbed(mesh, 0.15, seed=5)
+    f = fn(name)
+    _check_fd(lambda y: f(y, mesh), x)
+
+
+# --------------------------------------------------------------------------------------
+# Degenerate input: coincident vertices, collapsed polygons
+
+
+def _assert_finite(f, x):
+    v, g = jax.value_and_grad(f)(jnp.asarray(x))
+    assert np.isfinite(float(v))
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_zero_length_edge_2d(name):
+    m = _with_data(HEX, seed=3)
+    x = np.asarray(m.positions).copy()
+    x[1] = x[0]  # edge (0, 1) has length exactly 0
+    _assert_finite(lambda y: fn(name)(y, m), x)
+    x[2] = x[0]  # vertex 1 now has two zero-length edges
+    _assert_finite(lambda y: fn(name)(y, m), x)
+    x[:] = 1.0  # everything at one point
+    _assert_finite(lambda y: fn(name)(y, m), x)
+
+
+@pytest.mark.parametrize("name", ALL_3D)
+def test_zero_length_edge_3d(name):
+    m = _with_data(cube(), seed=3)
+    x = np.asarray(m.positions).copy()
+    x[1] = x[0]  # one edge of length 0
+    _assert_finite(lambda y: fn(name)(y, m), x)
+    x[[1, 2, 3]] = x[0]  # the face {0, 1, 3, 2} collapses to a point
+    _assert_finite(lambda y: fn(name)(y, m), x)
+    x[:] = 0.0  # everything at one point
+    _assert_finite(lambda y: fn(name)(y, m), x)
+
+
+def test_degenerate_conventions():
+    m = square(2.0)  # corners (1,1), (-1,1), (-1,-1), (1,-1)
+    x = np.asarray(m.positions).copy()
+    x[1] = x[0]
+    # vertices 0 and 1 have a zero-length edge: they count as straight (180) for angle and
+    # have no turn for bending; vertex 2 now has a 45 degree angle, vertex 3 stays at 90
+    assert float(criteria.angle(x, m)) == pytest.approx((180 + 180 + 45 + 90) / 4)
+    turn = (math.pi - math.pi / 4) ** 2 + (math.pi / 2) ** 2
+    assert float(criteria.bending(x, m)) == pytest.approx(turn)
+    # vector: the zero edge adds the zero vector but counts in |E_v|, so 1/2 at 0 and 1
+    v2, v3 = math.cos(math.pi / 8), math.sqrt(2) / 2  # |mean| = cos(angle / 2)
+    assert float(criteria.vector(x, m)) == pytest.approx((0.5 + 0.5 + v2 + v3) / 4)
+
+
+# --------------------------------------------------------------------------------------
+# Composition and registry
+
+
+def test_composition():
+    m = _with_data(cube(), seed=1)
+    x = jnp.asarray(perturbed(m, 0.1, seed=6))
+    E = criteria.term("energy") + 0.1 * criteria.term("data", t_iso=0.5)
+    expected = criteria.energy(x, m) + 0.1 * criteria.data(x, m, 0.5)
+    assert float(E(x, m)) == pytest.approx(float(expected), rel=1e-14)
+    # grad w.r.t. the weight and t_iso, which are pytree leaves
+    g_w = jax.grad(lambda w: (criteria.get("energy") + w * criteria.get("data", t_iso=0.5))(x, m))
+    assert float(g_w(0.1)) == pytest.approx(float(criteria.data(x, m, 0.5)))
+    g_t = jax.grad(lambda t: (criteria.get("energy") + 0.1 * criteria.get("data", t_iso=t))(x, m))
+    assert float(g_t(0.5)) == pytest.approx(0.1 * float(jax.grad(criteria.data, 2)(x, m, 0.5)))
+    g_E = jax.grad(lambda e: e(x, m))(E)  # the same, as a gradient w.r.t. the Energy pytree
+    assert float(g_E.terms[1].weight) == pytest.approx(float(criteria.data(x, m, 0.5)))
+    # grad w.r.t. positions
+    g_x = jax.grad(criteria.energy)(x, m) + 0.1 * jax.grad(criteria.data)(x, m, 0.5)
+    np.testing.assert_allclose(jax.grad(E)(x, m), g_x)
+    # other operators
+    three = sum([criteria.get("area"), 2 * criteria.get("bending"), criteria.get("energy") / 4])
+    assert float(three(x, m)) == pytest.approx(
+        float(criteria.area(x, m) + 2 * criteria.bending(x, m) + criteria.energy(x, m) / 4)
+    )
+    diff = 3 * (criteria.get("energy") - criteria.get("laplacian")) * jnp.asarray(0.5)
+    assert float(diff(x, m)) == pytest.approx(
+        1.5 * float(criteria.energy(x, m) - criteria.laplacian(x, m))
+    )
+    assert float(criteria.Energy()(x, m)) == 0.0
+    custom = criteria.term(lambda y, mesh, p: jnp.sum(y**p), weight=2.0, p=2)
+    assert float(custom(x, m)) == pytest.approx(2 * float(jnp.sum(x**2)))
+
+
+def test_registry():
+    assert set(criteria.names()) == set(ALL)
+    for name in ALL:
+        assert isinstance(fn(name) if name == "data" else criteria.get(name), criteria.Term)
+    with pytest.raises(ValueError, match="known: angle, vector"):
+        criteria.get("curvature")
+    with pytest.raises(TypeError, match="t_iso"):
+        criteria.get("data")
+    with pytest.raises(TypeError):
+        criteria.get("energy", t_iso=0.5)
+
+
+# --------------------------------------------------------------------------------------
+# jit (mesh closed over or as an argument) and dtypes
+
+
+def test_jit():
+    m = _with_data(cube(), seed=2)
+    x = jnp.asarray(perturbed(m, 0.1, seed=7))
+    E = criteria.get("vector") + criteria.get("area") + 0.5 * criteria.get("data", t_iso=0.4)
+    eager = float(E(x, m))
+    closed_over = jax.jit(lambda y: E(y, m))
+    as_argument = jax.jit(jax.value_and_grad(lambda y, mesh, e: e(y, mesh)))
+    assert float(closed_over(x)) == pytest.approx(eager, rel=1e-12)
+    v, g = as_argument(x, m, E)
+    assert float(v) == pytest.approx(eager, rel=1e-12)
+    np.testing.assert_allclose(g, jax.grad(E)(x, m), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_float32_in_float32_out(dim):
+    m = _with_data(HEX if dim == 2 else cube(), seed=2)
+    x64 = perturbed(m, 0.1, seed=8)
+    x = jnp.asarray(x64, jnp.float32)
+    for name in ALL if dim == 2 else ALL_3D:  # dtypes by tracing only
+        v, g = jax.eval_shape(jax.value_and_grad(fn(name)), x, m)
+        assert v.dtype == jnp.float32 and g.dtype == jnp.float32, name
+    E = criteria.get("bending") + jnp.asarray(0.1, jnp.float64) * criteria.get("data", t_iso=0.5)
+    v, g = jax.value_and_grad(E)(x, m)
+    assert v.dtype == jnp.float32 and g.dtype == jnp.float32
+    assert float(v) == pytest.approx(float(E(jnp.asarray(x64), m)), rel=1e-5)
+    assert criteria.data(x, m, jnp.asarray(0.5, jnp.float64)).dtype == jnp.float32

@@ -1,0 +1,219 @@
+import numpy as np
+import pytest
+from helpers import ball, grid, naive_kuhn_active, torus
+
+import dmtjax
+
+
+def check_closed_surface(mesh, points, labels, volume=None, chi=2, ncomp=1):
+    assert dmtjax.is_closed(mesh)
+    assert dmtjax.is_manifold(mesh)
+    assert dmtjax.euler_characteristic(mesh) == chi
+    assert dmtjax.components(mesh)[0] == ncomp
+    assert dmtjax.point_inclusion(mesh, points, labels) == (0, 0)
+    if volume is not None:
+        # The dual surface sits between the inside and outside lattice points, so its
+        # volume is within a cell layer of the ball's; 10% holds from 8^3 up.
+        assert abs(dmtjax.signed_volume(mesh) / volume - 1) < 0.10
+
+
+@pytest.mark.parametrize("n", [8, 32, 64])
+def test_ball_volume(n):
+    dens, radius = ball(n)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    labels = dmtjax.segment(dens.ravel(), 0.0)
+    check_closed_surface(mesh, grid(dens.shape), labels, 4 / 3 * np.pi * radius**3)
+    assert dmtjax.vertices_in_simplices(mesh).all()
+
+
+def test_ball_scattered_points():
+    pts = np.random.default_rng(0).random((20_000, 3))
+    dens = 0.35 - np.linalg.norm(pts - 0.5, axis=1)
+    mesh = dmtjax.extract(pts, dens, t_in=0.0)
+    check_closed_surface(mesh, pts, dmtjax.segment(dens, 0.0), 4 / 3 * np.pi * 0.35**3)
+    # Every corner maps back to an input point of the right label.
+    np.testing.assert_array_equal(dmtjax.segment(dens, 0.0)[np.asarray(mesh.corners)],
+                                  mesh.labels)
+    np.testing.assert_allclose(pts[np.asarray(mesh.corners)], mesh.simplices)
+
+
+def test_torus_and_two_balls():
+    dens = torus(40)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    check_closed_surface(mesh, grid(dens.shape), dmtjax.segment(dens.ravel(), 0.0), chi=0)
+    g = np.indices((30, 20, 20)).astype(float)
+    r1 = np.sqrt((g[0] - 8) ** 2 + (g[1] - 10) ** 2 + (g[2] - 10) ** 2)
+    r2 = np.sqrt((g[0] - 21) ** 2 + (g[1] - 10) ** 2 + (g[2] - 10) ** 2)
+    dens = 5.5 - np.minimum(r1, r2)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    check_closed_surface(mesh, grid(dens.shape), dmtjax.segment(dens.ravel(), 0.0), chi=4,
+                         ncomp=2)
+
+
+def test_ball_cut_by_the_volume_edge_without_padding():
+    dens, _ = ball(16, radius=0.4)
+    cut = dens[:8]  # half the ball: inside points on the volume's face
+    closed = dmtjax.extract_volume(cut, t_in=0.0)
+    assert dmtjax.is_closed(closed) and dmtjax.euler_characteristic(closed) == 2
+    open_ = dmtjax.extract_volume(cut, t_in=0.0, pad=False)
+    assert not dmtjax.is_closed(open_)
+    b = dmtjax.boundary_edges(open_)
+    assert len(b) > 0 and b.shape[1] == 2
+    # A hemisphere is a disc: V - E + F (open rings closed by their boundary edge) = 1.
+    assert dmtjax.euler_characteristic(open_) == 1
+    # Every open ring's vertices touch the cut face (index 7 on axis 0).
+    cut_face = np.isclose(np.asarray(open_.simplices)[..., 0], 7).any(axis=1)
+    assert cut_face[b].all()
+    with pytest.raises(ValueError, match="open"):
+        dmtjax.point_inclusion(open_, grid(cut.shape), dmtjax.segment(cut.ravel(), 0.0))
+
+
+def test_disk_and_annulus_2d():
+    dens, radius = ball(40, d=2)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    lines = mesh.polylines()
+    assert len(lines) == 1 and lines[0][0] == lines[0][-1]
+    labels = dmtjax.segment(dens.ravel(), 0.0)
+    assert dmtjax.point_inclusion(mesh, grid(dens.shape), labels) == (0, 0)
+    area = dmtjax.signed_volume(mesh)
+    assert abs(area / (np.pi * radius**2) - 1) < 0.05  # positive: counter-clockwise
+    ring = np.minimum(dens, 0.5 - dens)  # inside where 0 <= dens <= 0.5
+    ann = dmtjax.extract_volume(ring, t_in=0.0)
+    lines = ann.polylines()
+    assert len(lines) == 2 and all(line[0] == line[-1] for line in lines)
+    assert dmtjax.point_inclusion(ann, grid(ring.shape), dmtjax.segment(ring.ravel(), 0.0)) \
+        == (0, 0)
+    # Inner curve is clockwise (negative area), outer counter-clockwise.
+    x = np.asarray(ann.positions)
+    areas = sorted(
+        np.sum(x[line[:-1], 0] * x[line[1:], 1] - x[line[1:], 0] * x[line[:-1], 1]) / 2
+        for line in lines
+    )
+    assert areas[0] < 0 < areas[1]
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_vertex_count_matches_brute_force(d):
+    dens, _ = ball(7 if d == 3 else 15, d=d)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    labels = np.pad(dmtjax.segment(dens, 0.0), 1)  # the outside padding layer
+    assert mesh.n_vertices == naive_kuhn_active(labels)
+    # Vertices start at their simplex's centroid; corners map back to the input.
+    np.testing.assert_allclose(mesh.positions, np.asarray(mesh.simplices).mean(axis=1))
+    c = np.asarray(mesh.corners)
+    assert np.all(np.asarray(mesh.labels)[c >= 0] == dmtjax.segment(dens, 0.0).ravel()[c[c >= 0]])
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_structured_and_delaunay_agree_on_the_lattice(d):
+    dens, _ = ball(12 if d == 3 else 24, d=d)
+    a = dmtjax.extract_volume(dens, t_in=0.0, pad=False)
+    b = dmtjax.extract(grid(dens.shape), dens.ravel(), t_in=0.0)
+    for f in (dmtjax.is_closed, dmtjax.euler_characteristic, lambda m: dmtjax.components(m)[0]):
+        assert f(a) == f(b)
+    if d == 2:
+        assert len(a.polylines()) == len(b.polylines())
+    assert np.sign(dmtjax.signed_volume(a)) == np.sign(dmtjax.signed_volume(b)) == 1
+
+
+def test_unknown_band():
+    dens, _ = ball(24)
+    labels = dmtjax.segment(dens.ravel(), 0.05, -0.05)
+    assert (labels < 0).sum() > 100
+    mesh = dmtjax.extract_volume(dens, t_in=0.05, t_out=-0.05)
+    c = np.asarray(mesh.corners)
+    assert np.all(labels[c[c >= 0]] >= 0)  # unknown points are gone
+    check_closed_surface(mesh, grid(dens.shape), labels)
+    pts = np.random.default_rng(1).random((5000, 3))
+    d = 0.35 - np.linalg.norm(pts - 0.5, axis=1)
+    m = dmtjax.extract(pts, d, t_in=0.02, t_out=-0.02)
+    lab = dmtjax.segment(d, 0.02, -0.02)
+    assert np.all(lab[np.asarray(m.corners)] >= 0)
+    check_closed_surface(m, pts, lab)
+
+
+def test_t_max_makes_a_shell():
+    dens, _ = ball(24)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0, t_max=0.5)  # the core is too dense
+    check_closed_surface(mesh, grid(dens.shape), dmtjax.segment(dens.ravel(), 0.0, t_max=0.5),
+                         chi=4, ncomp=2)
+
+
+def test_given_simplices_match_the_delaunay_path():
+    pts = np.random.default_rng(2).random((3000, 3))
+    dens = 0.3 - np.linalg.norm(pts - 0.5, axis=1)
+    ref = dmtjax.extract(pts, dens, t_in=0.0)
+    from scipy.spatial import Delaunay
+
+    given = dmtjax.extract(pts, dens, t_in=0.0, simplices=Delaunay(pts).simplices)
+    assert dmtjax.euler_characteristic(given) == 2 and dmtjax.is_manifold(given)
+    assert dmtjax.point_inclusion(given, pts, dmtjax.segment(dens, 0.0)) == (0, 0)
+    assert abs(given.n_vertices - ref.n_vertices) <= 0.01 * ref.n_vertices
+
+
+def test_empty_results():
+    for dens in (np.ones((5, 5, 5)), np.zeros((5, 5, 5))):
+        m = dmtjax.extract_volume(dens, t_in=0.5, pad=False)
+        assert m.n_vertices == 0 and m.positions.shape == (0, 3) and dmtjax.is_closed(m)
+        pts, tri = m.surface()
+        assert pts.shape == (0, 3) and tri.shape == (0, 3)
+    m = dmtjax.extract(np.random.default_rng(0).random((10, 2)), np.ones(10), t_in=0.5)
+    assert m.n_vertices == 0 and m.polylines() == []
+
+
+def test_deterministic():
+    pts = np.random.default_rng(4).random((2000, 3))
+    d = 0.3 - np.linalg.norm(pts - 0.5, axis=1)
+    a, b = dmtjax.extract(pts, d, t_in=0.0), dmtjax.extract(pts, d, t_in=0.0)
+    for f in ("positions", "edges", "ring_vertices", "corners"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+
+
+def test_spacing_and_origin():
+    dens, radius = ball(16)
+    m = dmtjax.extract_volume(dens, t_in=0.0, spacing=(0.5, 1.0, 2.0), origin=(1.0, 2.0, 3.0))
+    ref = dmtjax.extract_volume(dens, t_in=0.0)
+    np.testing.assert_allclose(m.positions, np.array([1.0, 2.0, 3.0]) + ref.positions * [0.5, 1, 2])
+    assert abs(dmtjax.signed_volume(m) / dmtjax.signed_volume(ref) - 1.0) < 1e-12
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_unknown_holes_match_the_global_tessellation(d):
+    """Local hole filling equals the tessellation of all valid lattice points (compressed
+    along the diagonal, where Kuhn is Delaunay), restricted to the active simplices."""
+    from dmtjax._tessellate import delaunay, lattice_weights
+
+    n = 9 if d == 3 else 16
+    dens, _ = ball(n, d=d)
+    rng = np.random.default_rng(0)
+    dens = dens + 0.15 * rng.standard_normal(dens.shape)  # scattered unknowns
+    t_in, t_out = 0.05, -0.05
+    mesh = dmtjax.extract_volume(dens, t_in=t_in, t_out=t_out, pad=False)
+    labels = dmtjax.segment(dens.ravel(), t_in, t_out)
+    pts = grid(dens.shape)
+    valid = np.flatnonzero(labels >= 0)
+    diag = np.ones(d) / np.sqrt(d)
+    p = pts[valid]
+    simp, _ = delaunay(p - 0.2 * np.outer(p @ diag, diag), lattice_weights(valid))
+    simp = valid[simp]
+    lab = labels[simp]
+    ref = simp[(lab.min(1) == 0) & (lab.max(1) == 1)]
+    ours = np.asarray(mesh.corners)
+    assert set(map(tuple, np.sort(ours, 1))) == set(map(tuple, np.sort(ref, 1)))
+
+
+def test_real_scan_epi_brain():
+    nib = pytest.importorskip("nibabel")
+    import os
+
+    path = os.path.join(os.path.dirname(nib.__file__), "tests", "data", "example4d.nii.gz")
+    img = nib.load(path)
+    vol = np.asarray(img.dataobj)[..., 0].astype(float)
+    zooms = np.array(img.header.get_zooms()[:3], float)
+    t_in, t_out = 300.0, 200.0  # EPI intensities: background ~0, brain 400-1100
+    labels = dmtjax.segment(vol.ravel(), t_in, t_out)
+    assert (labels < 0).sum() > 1000
+    mesh = dmtjax.extract_volume(vol, t_in=t_in, t_out=t_out, spacing=zooms)
+    assert mesh.n_vertices > 50_000
+    assert dmtjax.is_closed(mesh) and dmtjax.is_manifold(mesh)
+    assert dmtjax.point_inclusion(mesh, grid(vol.shape) * zooms, labels) == (0, 0)

@@ -1,0 +1,101 @@
+"""Every bad input gets a ValueError naming the problem, before any work."""
+
+import numpy as np
+import pytest
+
+import dmtjax
+
+rng = np.random.default_rng(0)
+P3 = rng.random((50, 3))
+D = rng.random(50)
+
+
+@pytest.mark.parametrize(
+    "points, dens, kw, msg",
+    [
+        (P3, D[:10], {}, "shape"),
+        (rng.random((50, 4)), D, {}, r"\(N, 2\) or \(N, 3\)"),
+        (rng.random(50), D, {}, r"\(N, 2\) or \(N, 3\)"),
+        (np.where(np.arange(150).reshape(50, 3) == 7, np.nan, P3), D, {}, "NaN"),
+        (P3, np.where(np.arange(50) == 3, np.inf, D), {}, "NaN or inf"),
+        (P3, D, dict(t_in=0.5, t_out=0.7), "t_out"),
+        (P3, D, dict(t_in=0.5, t_max=0.2), "t_max"),
+        (P3[:3], D[:3], {}, "too few"),
+        (P3, D, dict(t_in=0.5, t_out=0.0), None),  # fine: no error
+    ],
+)
+def test_extract_rejects(points, dens, kw, msg):
+    kw = {"t_in": 0.5, **kw}
+    if msg is None:
+        dmtjax.extract(points, dens, **kw)
+        return
+    with pytest.raises(ValueError, match=msg):
+        dmtjax.extract(points, dens, **kw)
+
+
+def test_too_few_after_dropping_unknowns():
+    with pytest.raises(ValueError, match="too few"):
+        dmtjax.extract(P3[:6], np.array([0.0, 1, 0.5, 0.5, 0.5, 0.5]), t_in=0.9, t_out=0.1)
+
+
+def test_collinear_and_coplanar():
+    t = np.linspace(0, 1, 10)
+    with pytest.raises(ValueError, match="collinear"):
+        dmtjax.extract(np.stack([t, 2 * t], 1), np.r_[np.zeros(5), np.ones(5)], t_in=0.5)
+    flat = np.column_stack([rng.random((20, 2)), np.zeros(20)])
+    with pytest.raises(ValueError, match="coplanar"):
+        dmtjax.extract(flat, rng.random(20), t_in=0.5)
+
+
+def test_duplicates():
+    p = np.vstack([P3, P3[:1]])
+    with pytest.raises(ValueError, match="duplicate"):
+        dmtjax.extract(p, np.r_[np.zeros(50), 1.0], t_in=0.5)
+    d = np.r_[D, D[0]]
+    m = dmtjax.extract(p, d, t_in=0.5)  # agreeing duplicates are merged
+    assert m.n_vertices == dmtjax.extract(P3, D, t_in=0.5).n_vertices
+
+
+def test_given_simplices():
+    good = np.array([[0, 1, 2, 3]])
+    with pytest.raises(ValueError, match="shape"):
+        dmtjax.extract(P3, D, t_in=0.5, simplices=np.array([[0, 1, 2]]))
+    with pytest.raises(ValueError, match="out of range"):
+        dmtjax.extract(P3, D, t_in=0.5, simplices=good + 100)
+    p = P3.copy()
+    p[3] = p[:3].mean(0)  # a flat tetrahedron
+    with pytest.raises(ValueError, match="zero volume"):
+        dmtjax.extract(p, D, t_in=0.5, simplices=good)
+    tri = np.array([[0, 1, 2, 3], [0, 1, 2, 4], [0, 1, 2, 5]])
+    with pytest.raises(ValueError, match="manifold"):
+        dmtjax.extract(P3, D, t_in=0.5, simplices=tri)
+
+
+@pytest.mark.parametrize(
+    "vol, kw, msg",
+    [
+        (np.zeros(5), {}, "2D or 3D"),
+        (np.zeros((3, 3, 3, 3)), {}, "2D or 3D"),
+        (np.full((4, 4), np.nan), {}, "NaN"),
+        (np.zeros((4, 4)), dict(spacing=0.0), "spacing"),
+        (np.zeros((4, 4)), dict(spacing=(1.0, 2.0, 3.0)), "spacing"),
+        (np.zeros((4, 4)), dict(origin=(0, np.nan)), "origin"),
+        (np.zeros((4, 4)), dict(t_out=2.0), "t_out"),
+        (np.zeros((1, 4)), dict(pad=False), "too small"),
+    ],
+)
+def test_extract_volume_rejects(vol, kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        dmtjax.extract_volume(vol, **{"t_in": 1.0, **kw})
+
+
+def test_with_positions_shape():
+    m = dmtjax.extract(P3, D, t_in=0.5)
+    with pytest.raises(ValueError, match="shape"):
+        m.with_positions(np.zeros((1, 3)))
+
+
+def test_surface_kind():
+    m = dmtjax.extract(P3, D, t_in=0.5)
+    with pytest.raises(ValueError, match="kind"):
+        m.surface(kind="smooth")
