@@ -1,0 +1,190 @@
+"""The thesis' smoothing (5.2): move each vertex to its neighbours' centroid, project it
+back into its simplex, k times (after Gibson's constrained Surface Nets)."""
+
+from __future__ import annotations
+
+import contextlib
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ._mesh import DualMesh
+from ._prepared import prepare, project_prepared
+from ._project import project
+
+#: Default margin: every barycentric coordinate stays >= 1e-3. With margin 0 relaxation
+#: puts vertices exactly on facets, edges and corners of their simplex, and a vertex on a
+#: corner puts that data point on the surface (282 of 20,606 on a CT surface).
+MARGIN = 1e-3
+
+
+class Result(eqx.Module):
+    """What a smoothing run returns.
+
+    Fields:
+        mesh: the smoothed :class:`DualMesh`.
+        history: criterion name -> ``(steps + 1,)`` array, the value at steps 0..steps.
+        steps: the number of steps taken.
+        stop: why it stopped (``"max_steps"``, ``"converged"``, ...).
+    """
+
+    mesh: DualMesh
+    history: dict[str, Array]
+    steps: int = eqx.field(static=True)
+    stop: str = eqx.field(static=True, default="max_steps")
+
+
+def x64_for(x) -> contextlib.AbstractContextManager:
+    """Enable JAX's x64 inside a call when its input is float64 (never globally)."""
+    return jax.enable_x64(True) if np.asarray(x).dtype == np.float64 else contextlib.nullcontext()
+
+
+def padded_neighbors(mesh: DualMesh) -> tuple[np.ndarray, np.ndarray]:
+    """``(n, d+1)`` neighbour indices with -1 replaced by ``n`` (a dummy row), and counts."""
+    nb = np.asarray(mesh.neighbors)
+    n = nb.shape[0]
+    return np.where(nb >= 0, nb, n), (nb >= 0).sum(axis=1)
+
+
+def colouring(mesh: DualMesh) -> Int[np.ndarray, " n"]:
+    """A deterministic greedy colouring of the dual graph: no two neighbours share a colour.
+
+    Jones–Plassmann rounds: an uncoloured vertex whose (hashed, fixed) priority beats all
+    its uncoloured neighbours takes the smallest colour its neighbours do not use. At most
+    ``max degree + 1`` colours (4 in 2D, 5 in 3D).
+    """
+    nb, _ = padded_neighbors(mesh)
+    n = nb.shape[0]
+    prio = np.random.default_rng(0).permutation(n)
+    prio_p = np.r_[prio, -1]
+    colour = np.full(n + 1, -1)
+    k = nb.shape[1] + 1
+    while (colour[:n] < 0).any():
+        free = colour[:n] < 0
+        nbc = colour[nb]
+        beats = np.all((nbc >= 0) | (prio_p[nb] < prio[:, None]), axis=1)
+        cand = np.flatnonzero(free & beats)
+        used = np.zeros((len(cand), k + 1), bool)
+        c = nbc[cand]
+        used[np.arange(len(cand))[:, None], np.where(c >= 0, c, k)] = True
+        colour[cand] = np.argmin(used, axis=1)
+    return colour[:n]
+
+
+def relax(
+    mesh: DualMesh,
+    iterations: int = 100,
+    *,
+    schedule: str = "jacobi",
+    projection: str = "exact",
+    relaxation: float = 1.0,
+    margin: float = MARGIN,
+    record=("vector", "energy"),
+) -> Result:
+    """Constrained relaxation: each vertex to its neighbours' centroid, then into its simplex.
+
+    Per iteration, ``x <- P(x + relaxation * (centroid - x))``, where the centroid is the mean
+    of the vertex's neighbours across active facets (2 in 2D, 3 or 4 in 3D, fewer at an open
+    boundary; a vertex without neighbours stays) and ``P`` projects into the vertex's own
+    simplex with every barycentric coordinate ``>= margin``.
+
+    Args:
+        mesh: the dual mesh (its positions are the start).
+        iterations: the number of iterations k.
+        schedule: ``"jacobi"``: all vertices at once from the previous positions (the
+            thesis); ``"gauss-seidel"``: in place, one colour class of a greedy colouring
+            of the dual graph at a time. With ``projection="exact"`` and relaxation 1 that
+            is exact block-coordinate descent on the energy criterion, which therefore
+            never increases.
+        projection: ``"exact"`` (closest point) or ``"thesis"`` (the thesis' bounding,
+            see :func:`dmtjax.project`).
+        relaxation: the factor omega in (0, 1] (VTK's relaxation factor; 1 is the thesis).
+        margin: the barycentric margin (default ``MARGIN`` = 1e-3).
+        record: names of criteria (see :mod:`dmtjax.criteria`) recorded at every iteration.
+
+    Returns:
+        :class:`Result`: ``.mesh`` smoothed, ``.history[name]`` of length iterations + 1.
+        Computed in the dtype of ``mesh.positions`` (float64 input runs with JAX's x64
+        enabled for the duration of the call).
+    """
+    from . import criteria
+
+    if schedule not in ("jacobi", "gauss-seidel"):
+        raise ValueError(f"schedule must be 'jacobi' or 'gauss-seidel', got {schedule!r}")
+    if projection not in ("exact", "thesis"):
+        raise ValueError(f"projection must be 'exact' or 'thesis', got {projection!r}")
+    if not 0.0 < float(relaxation) <= 1.0:
+        raise ValueError(f"relaxation must be in (0, 1], got {relaxation}")
+    if int(iterations) != iterations or iterations < 0:
+        raise ValueError(f"iterations must be a non-negative integer, got {iterations}")
+    terms = {name: criteria.get(name) for name in record}
+    if mesh.n_vertices == 0:
+        return Result(mesh, {k: jnp.zeros(iterations + 1) for k in terms}, int(iterations))
+    with x64_for(mesh.positions):
+        x0 = jnp.asarray(mesh.positions)
+        topo = topology(mesh, schedule, projection, float(margin), x0.dtype)
+        x, hist = _run(x0, topo, mesh, int(iterations), schedule, projection,
+                       float(relaxation), float(margin), tuple(terms.items()))
+    return Result(mesh.with_positions(x), hist, int(iterations))
+
+
+def topology(mesh: DualMesh, schedule: str, projection: str, margin: float, dtype) -> dict:
+    """The fixed arrays one relaxation step needs, as JAX arrays (passed to jit as inputs,
+    not baked in as constants)."""
+    nb, cnt = padded_neighbors(mesh)
+    topo = {
+        "nb": jnp.asarray(nb, jnp.int32),
+        "inv_cnt": jnp.asarray(1.0 / np.maximum(cnt, 1), dtype)[:, None],
+        "has": jnp.asarray(cnt > 0)[:, None],
+    }
+    if projection == "exact":
+        topo["prepared"] = prepare(mesh.simplices, margin, dtype)
+    else:
+        topo["simplices"] = jnp.asarray(mesh.simplices, dtype)
+    if schedule == "gauss-seidel":
+        colour = colouring(mesh)
+        topo["classes"] = [jnp.asarray(np.flatnonzero(colour == c), jnp.int32)
+                           for c in range(colour.max() + 1)]
+    return topo
+
+
+def step_fn(schedule: str, projection: str, relaxation: float, margin: float):
+    """The map ``(x, topology) -> x'`` of one relaxation iteration (pure, jit-able)."""
+
+    def move(x, topo, idx=None):
+        def take(a):
+            return a if idx is None else jax.tree.map(lambda b: b[idx], a)
+
+        xp = jnp.concatenate([x, jnp.zeros((1, x.shape[1]), x.dtype)])
+        xi = take(x)
+        c = xp[take(topo["nb"])].sum(axis=1) * take(topo["inv_cnt"])
+        target = jnp.where(take(topo["has"]), xi + relaxation * (c - xi), xi)
+        if projection == "exact":
+            return project_prepared(target, take(topo["prepared"]))
+        return project(target, take(topo["simplices"]), margin=margin, method=projection)
+
+    def step(x, topo):
+        if schedule == "jacobi":
+            return move(x, topo)
+        for idx in topo["classes"]:
+            x = x.at[idx].set(move(x, topo, idx))
+        return x
+
+    return step
+
+
+@eqx.filter_jit
+def _run(x0, topo, mesh, iterations, schedule, projection, relaxation, margin, terms):
+    step = step_fn(schedule, projection, relaxation, margin)
+    terms = dict(terms)
+
+    def body(x, _):
+        x = step(x, topo)
+        return x, {k: f(x, mesh) for k, f in terms.items()}
+
+    x, hist = jax.lax.scan(body, x0, None, length=iterations)
+    first = {k: f(x0, mesh) for k, f in terms.items()}
+    return x, {k: jnp.concatenate([first[k][None], hist[k]]) for k in terms}

@@ -1,0 +1,152 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import ball, grid
+
+import dmtjax
+from dmtjax._relax import colouring, step_fn, topology
+
+
+def naive_jacobi(mesh, iterations, margin):
+    """The thesis' loop written plainly: every vertex to its neighbours' centroid, then the
+    closest point of its (shrunk) simplex."""
+    nb = np.asarray(mesh.neighbors)
+    s = np.asarray(mesh.simplices)
+    x = np.asarray(mesh.positions).copy()
+    for _ in range(iterations):
+        c = np.array([x[nb[i][nb[i] >= 0]].mean(0) if (nb[i] >= 0).any() else x[i]
+                      for i in range(len(x))])
+        x = np.asarray(dmtjax.project(c, s, margin=margin))
+    return x
+
+
+@pytest.fixture(scope="module")
+def ball8():
+    dens, _ = ball(8)
+    return dens, dmtjax.extract_volume(dens, t_in=0.0)
+
+
+def test_jacobi_matches_the_plain_loop(ball8):
+    _, mesh = ball8
+    res = dmtjax.relax(mesh, 5, record=())
+    np.testing.assert_allclose(res.mesh.positions, naive_jacobi(mesh, 5, 1e-3), atol=1e-12)
+
+
+@pytest.mark.parametrize("tess", ["structured", "delaunay"])
+@pytest.mark.parametrize("schedule", ["jacobi", "gauss-seidel"])
+@pytest.mark.parametrize("projection", ["exact", "thesis"])
+def test_every_iterate_stays_in_its_simplex(tess, schedule, projection):
+    dens, _ = ball(8)
+    if tess == "structured":
+        mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    else:
+        mesh = dmtjax.extract(grid(dens.shape), dens.ravel(), t_in=0.0)
+    topo = topology(mesh, schedule, projection, 1e-3, jnp.float64)
+    step = jax.jit(step_fn(schedule, projection, 1.0, 1e-3))
+    x = jnp.asarray(mesh.positions)
+    for _ in range(30):
+        x = step(x, topo)
+        lam = np.asarray(dmtjax.barycentric(x, mesh.simplices))
+        assert lam.min() >= -1e-9
+    if projection == "exact":
+        assert lam.min() >= 1e-3 - 1e-9  # the margin holds
+
+
+def test_gauss_seidel_never_increases_energy(ball8):
+    _, mesh = ball8
+    e = np.asarray(dmtjax.relax(mesh, 60, schedule="gauss-seidel", margin=0.0,
+                                record=("energy",)).history["energy"])
+    assert np.all(np.diff(e) <= 1e-12 * e[0])
+    assert e[-1] < 0.6 * e[0]
+
+
+def test_colouring_is_proper(ball8):
+    _, mesh = ball8
+    c = colouring(mesh)
+    e = np.asarray(mesh.edges)
+    assert np.all(c[e[:, 0]] != c[e[:, 1]])
+    assert c.max() + 1 <= 5
+
+
+def test_history_and_inclusion_after_100(ball8):
+    dens, mesh = ball8
+    res = dmtjax.relax(mesh, 100)
+    h = {k: np.asarray(v) for k, v in res.history.items()}
+    assert set(h) == {"vector", "energy"} and all(len(v) == 101 for v in h.values())
+    assert h["vector"][-1] < h["vector"][0] and h["energy"][-1] < h["energy"][0]
+    np.testing.assert_allclose(h["energy"][-1], dmtjax.criteria.energy(res.mesh.positions, mesh))
+    labels = dmtjax.segment(dens.ravel(), 0.0)
+    assert dmtjax.point_inclusion(res.mesh, grid(dens.shape), labels) == (0, 0)
+    assert dmtjax.vertices_in_simplices(res.mesh, 1e-9).all()
+    assert res.mesh.positions.dtype == np.float64
+
+
+def test_ball32_keeps_inclusion():
+    dens, _ = ball(32)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    res = dmtjax.relax(mesh, 100, record=())
+    labels = dmtjax.segment(dens.ravel(), 0.0)
+    assert dmtjax.point_inclusion(res.mesh, grid(dens.shape), labels) == (0, 0)
+
+
+def test_relaxation_factor(ball8):
+    _, mesh = ball8
+    a = dmtjax.relax(mesh, 1, relaxation=0.5, record=())
+    x0 = np.asarray(mesh.positions)
+    c = naive_jacobi(mesh, 1, 0.0)  # not the same point: omega = 1/2 moves half way first
+    assert not np.allclose(a.mesh.positions, c)
+    assert dmtjax.vertices_in_simplices(a.mesh).all()
+    assert np.abs(np.asarray(a.mesh.positions) - x0).max() > 0
+
+
+def test_2d_relax_keeps_inclusion():
+    dens, _ = ball(24, d=2)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    res = dmtjax.relax(mesh, 50, record=("angle", "vector", "energy"))
+    assert np.asarray(res.history["angle"])[-1] > np.asarray(res.history["angle"])[0]
+    labels = dmtjax.segment(dens.ravel(), 0.0)
+    assert dmtjax.point_inclusion(res.mesh, grid(dens.shape), labels) == (0, 0)
+
+
+def test_float32():
+    dens, _ = ball(8)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    mesh32 = mesh.with_positions(np.asarray(mesh.positions, np.float32))
+    with jax.enable_x64(False):
+        res = dmtjax.relax(mesh32, 20, record=("energy",))
+    assert res.mesh.positions.dtype == np.float32
+    ref = dmtjax.relax(mesh, 20, record=())
+    np.testing.assert_allclose(res.mesh.positions, ref.mesh.positions, atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    "kw, msg",
+    [(dict(schedule="sor"), "schedule"), (dict(projection="clip"), "projection"),
+     (dict(relaxation=1.5), "relaxation"), (dict(iterations=-1), "iterations"),
+     (dict(record=("nope",)), "nope")],
+)
+def test_bad_arguments(ball8, kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        dmtjax.relax(ball8[1], **kw)
+
+
+def test_empty_mesh():
+    mesh = dmtjax.extract_volume(np.zeros((4, 4, 4)), t_in=1.0)
+    res = dmtjax.relax(mesh, 3)
+    assert res.mesh.n_vertices == 0 and len(res.history["energy"]) == 4
+
+
+def test_real_scan_after_relaxation():
+    nib = pytest.importorskip("nibabel")
+    import os
+
+    path = os.path.join(os.path.dirname(nib.__file__), "tests", "data", "example4d.nii.gz")
+    img = nib.load(path)
+    vol = np.asarray(img.dataobj)[..., 0].astype(float)
+    zooms = np.array(img.header.get_zooms()[:3], float)
+    mesh = dmtjax.extract_volume(vol, t_in=300.0, t_out=200.0, spacing=zooms)
+    res = dmtjax.relax(mesh, 100, record=("energy",))
+    assert np.asarray(res.history["energy"])[-1] < np.asarray(res.history["energy"])[0]
+    labels = dmtjax.segment(vol.ravel(), 300.0, 200.0)
+    assert dmtjax.point_inclusion(res.mesh, grid(vol.shape) * zooms, labels) == (0, 0)
