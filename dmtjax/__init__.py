@@ -15,3 +15,6 @@ from ._topology import (
     signed_volume as signed_volume,
     vertices_in_simplices as vertices_in_simplices,
 )
+from ._project import barycentric as barycentric, project as project
+from ._relax import Result as Result, relax as relax
+from . import criteria as criteria
