@@ -2,10 +2,11 @@
 
 Every criterion is a pure function ``(positions, mesh, ...) -> scalar``: ``positions`` are
 the ``(n, d)`` vertex positions (the variables), ``mesh`` a :class:`~dmtjax.DualMesh`
-whose other fields give the fixed topology. Everything is written with ``jnp`` operations
-on static shapes, so a criterion can be jitted with the mesh closed over (its fields are
-constants) or passed as an argument (its fields are tracers), and differentiated with
-respect to ``positions``. The result has the dtype of ``positions``.
+whose other fields give the fixed topology. The criteria are written with ``jnp``
+operations on static shapes only and are ``jax.jit``-compiled with the mesh as a (traced)
+argument, so they compile once per mesh shape and work inside a user's ``jit``, ``grad``
+or ``vmap`` whether the mesh is closed over or passed in. They are differentiable with
+respect to ``positions``; the result has the dtype of ``positions``.
 
 The thesis' criteria (chapter 4) are measurements: ``angle`` (larger is smoother),
 ``vector`` and ``energy`` (smaller is smoother). ``area``, ``laplacian``, ``bending`` and
@@ -28,7 +29,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Shaped
 
 from ._mesh import DualMesh
 
@@ -36,14 +37,14 @@ from ._mesh import DualMesh
 # Guarded helpers
 
 
-def _safe_norm(v: Float[Array, "... d"]) -> Float[Array, "..."]:
+def _safe_norm(v: Float[Array, "*batch d"]) -> Float[Array, "*batch"]:
     """``|v|`` along the last axis; 0 with zero gradient at ``v = 0``."""
     sq = jnp.sum(v * v, axis=-1)
     ok = sq > 0
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1)), 0)
 
 
-def _safe_unit(v: Float[Array, "... d"]) -> Float[Array, "... d"]:
+def _safe_unit(v: Float[Array, "*batch d"]) -> Float[Array, "*batch d"]:
     """``v / |v|`` along the last axis; the zero vector (zero gradient) at ``v = 0``."""
     sq = jnp.sum(v * v, axis=-1, keepdims=True)
     ok = sq > 0
@@ -55,34 +56,13 @@ def _edges(mesh: DualMesh) -> tuple[Int[Array, " m"], Int[Array, " m"]]:
     return edges[:, 0], edges[:, 1]
 
 
-def _degree(mesh: DualMesh, n: int) -> Int[Array, " n"]:
-    """Number of dual edges at each vertex, ``|E_v|``."""
+def _edge_sums(
+    at_i: Shaped[Array, "m c"], at_j: Shaped[Array, "m c"], mesh: DualMesh, n: int
+) -> Shaped[Array, "n c"]:
+    """Per-vertex sums over the dual edges: edge ``(i, j)`` adds ``at_i`` to vertex ``i``
+    and ``at_j`` to vertex ``j`` (one ``segment_sum``)."""
     i, j = _edges(mesh)
-    ones = jnp.ones(i.shape[0], jnp.int32)
-    return jax.ops.segment_sum(jnp.concatenate([ones, ones]), jnp.concatenate([i, j]), n)
-
-
-def _neighbour_sum(
-    values: Float[Array, "m ..."], mesh: DualMesh, n: int, antisymmetric: bool = False
-) -> Float[Array, "n ..."]:
-    """Sum per vertex of a per-edge value: edge ``(i, j)`` adds ``values`` to ``i`` and
-    ``values`` (or ``-values`` when ``antisymmetric``) to ``j``."""
-    i, j = _edges(mesh)
-    other = -values if antisymmetric else values
-    return jax.ops.segment_sum(
-        jnp.concatenate([values, other]), jnp.concatenate([i, j]), n
-    )
-
-
-def _two_neighbours(mesh: DualMesh, n: int) -> Int[Array, "n 2"]:
-    """The first two dual-edge neighbours of each vertex (in edge order), -1 where missing."""
-    i, j = _edges(mesh)
-    src, dst = jnp.concatenate([i, j]), jnp.concatenate([j, i])
-    order = jnp.argsort(src, stable=True)
-    src, dst = src[order], dst[order]
-    slot = jnp.arange(src.shape[0]) - jnp.searchsorted(src, src, side="left")
-    table = jnp.full((n, 2), -1, dtype=dst.dtype)
-    return table.at[src, slot].set(dst, mode="drop")  # slots >= 2 are dropped
+    return jax.ops.segment_sum(jnp.concatenate([at_i, at_j]), jnp.concatenate([i, j]), n)
 
 
 def _corners_2d(
@@ -90,12 +70,19 @@ def _corners_2d(
 ) -> tuple[Float[Array, " n"], Float[Array, " n"], Bool[Array, " n"], Bool[Array, " n"]]:
     """2D: at each vertex with exactly two edges ``e0 = v0 - v``, ``e1 = v1 - v``, return
     ``cross(e0, e1)``, ``dot(e0, e1)``, the mask ``|E_v| = 2``, and the mask of those whose
-    two edges both have nonzero length (``cross`` and ``dot`` are 0 elsewhere)."""
+    two edges both have nonzero length (``cross`` and ``dot`` are 0 elsewhere).
+
+    The two neighbours are found as the largest neighbour index and the sum of the
+    neighbour indices minus it (edges are distinct)."""
     n = positions.shape[0]
-    two = _degree(mesh, n) == 2
-    nb = jnp.where(two[:, None], _two_neighbours(mesh, n), jnp.arange(n)[:, None])
-    e = positions[nb] - positions[:, None, :]  # (n, 2, 2)
-    e0, e1 = e[:, 0], e[:, 1]
+    i, j = _edges(mesh)
+    ones = jnp.ones_like(i)
+    count_sum = _edge_sums(jnp.stack([ones, j], 1), jnp.stack([ones, i], 1), mesh, n)
+    largest = jax.ops.segment_max(jnp.concatenate([j, i]), jnp.concatenate([i, j]), n)
+    two = count_sum[:, 0] == 2
+    own = jnp.arange(n)
+    e0 = positions[jnp.where(two, largest, own)] - positions
+    e1 = positions[jnp.where(two, count_sum[:, 1] - largest, own)] - positions
     cross = e0[:, 0] * e1[:, 1] - e0[:, 1] * e1[:, 0]
     dot = jnp.sum(e0 * e1, axis=-1)
     ok = two & (cross * cross + dot * dot > 0)  # = |e0|^2 |e1|^2 > 0
@@ -112,7 +99,7 @@ def _ring_segments(
     verts = jnp.asarray(mesh.ring_vertices)
     closed = jnp.asarray(mesh.ring_closed, dtype=bool)
     k = jnp.arange(verts.shape[0])
-    ring = jnp.searchsorted(offsets[1:], k, side="right")
+    ring = jnp.searchsorted(offsets[1:], k, side="right", method="scan_unrolled")
     last = k + 1 == offsets[ring + 1]
     nxt = jnp.where(last, offsets[ring], k + 1)
     return ring, verts, verts[nxt], ~last | closed[ring]
@@ -120,16 +107,18 @@ def _ring_segments(
 
 def _fan_triangles(
     positions: Float[Array, "n 3"], mesh: DualMesh
-) -> tuple[Float[Array, "k 3"], Int[Array, " k"], tuple]:
+) -> tuple[Float[Array, "k 3"], Int[Array, " k"], Int[Array, " k"], Int[Array, " k"], Array]:
     """3D: the vector area ``(x_a - c) x (x_b - c) / 2`` of the fan triangle of every ring
-    segment, ``c`` the vertex mean of its ring (zero for a missing closing segment)."""
+    segment ``(a, b)``, ``c`` the vertex mean of its ring (zero for a missing closing
+    segment); also the ring ids, ``a``, ``b`` and the mask from :func:`_ring_segments`."""
     ring, a, b, active = _ring_segments(mesh)
+    xa = positions[a]
+    ones = jnp.ones_like(xa[:, :1])
     n_rings = mesh.ring_offsets.shape[0] - 1
-    count = jax.ops.segment_sum(jnp.ones(a.shape[0], jnp.int32), ring, n_rings)
-    centre = jax.ops.segment_sum(positions[a], ring, n_rings)
-    centre = centre / jnp.maximum(count, 1).astype(positions.dtype)[:, None]
-    tri = 0.5 * jnp.cross(positions[a] - centre[ring], positions[b] - centre[ring])
-    return jnp.where(active[:, None], tri, 0), ring, (a, b, active)
+    sums = jax.ops.segment_sum(jnp.concatenate([xa, ones], 1), ring, n_rings)
+    centre = (sums[:, :3] / jnp.maximum(sums[:, 3:], 1))[ring]
+    tri = 0.5 * jnp.cross(xa - centre, positions[b] - centre)
+    return jnp.where(active[:, None], tri, 0), ring, a, b, active
 
 
 def _zero(positions: Array) -> Float[Array, ""]:
@@ -140,6 +129,7 @@ def _zero(positions: Array) -> Float[Array, ""]:
 # The thesis' criteria (chapter 4)
 
 
+@jax.jit
 def angle(positions: Float[Array, "n 2"], mesh: DualMesh) -> Float[Array, ""]:
     r"""2D angle criterion (thesis 4, 3.1 a): mean non-reflex angle, in degrees.
 
@@ -174,6 +164,7 @@ def angle(positions: Float[Array, "n 2"], mesh: DualMesh) -> Float[Array, ""]:
     return jnp.sum(jnp.where(two, jnp.degrees(phi), 0)) / n
 
 
+@jax.jit
 def vector(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     r"""Vector criterion (thesis 4, 3.1 b and 3.2 a), 2D and 3D.
 
@@ -201,12 +192,15 @@ def vector(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
         return _zero(positions)
     i, j = _edges(mesh)
     unit = _safe_unit(positions[j] - positions[i])
-    total = _neighbour_sum(unit, mesh, n, antisymmetric=True)
-    deg = _degree(mesh, n)
-    mean = total / jnp.maximum(deg, 1).astype(positions.dtype)[:, None]
+    ones = jnp.ones_like(unit[:, :1])
+    at_i, at_j = jnp.concatenate([unit, ones], 1), jnp.concatenate([-unit, ones], 1)
+    sums = _edge_sums(at_i, at_j, mesh, n)
+    deg = sums[:, -1]  # |E_v|
+    mean = sums[:, :-1] / jnp.maximum(deg, 1)[:, None]
     return jnp.sum(jnp.where(deg >= 2, _safe_norm(mean), 0)) / n
 
 
+@jax.jit
 def energy(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     r"""Energy criterion (thesis 4, 3.1 c and 3.2 b; Gibson's Surface Nets energy).
 
@@ -231,6 +225,7 @@ def energy(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
 # Energies for optimisation
 
 
+@jax.jit
 def area(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     r"""Surface area (3D) or curve length (2D).
 
@@ -255,10 +250,11 @@ def area(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
         return jnp.sum(_safe_norm(positions[j] - positions[i]))
     if mesh.ring_vertices.shape[0] == 0:
         return _zero(positions)
-    tri, _, _ = _fan_triangles(positions, mesh)
+    tri = _fan_triangles(positions, mesh)[0]
     return jnp.sum(_safe_norm(tri))
 
 
+@jax.jit
 def laplacian(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     r"""Squared umbrella (uniform Laplacian) energy.
 
@@ -278,14 +274,16 @@ def laplacian(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""
     if n == 0:
         return _zero(positions)
     i, j = _edges(mesh)
-    nsum = jax.ops.segment_sum(
-        jnp.concatenate([positions[j], positions[i]]), jnp.concatenate([i, j]), n
+    ones = jnp.ones_like(positions[i][:, :1])
+    sums = _edge_sums(
+        jnp.concatenate([positions[j], ones], 1), jnp.concatenate([positions[i], ones], 1), mesh, n
     )
-    deg = _degree(mesh, n)
-    lap = positions - nsum / jnp.maximum(deg, 1).astype(positions.dtype)[:, None]
-    return jnp.sum(jnp.where(deg[:, None] > 0, lap * lap, 0))
+    deg = sums[:, -1:]
+    lap = positions - sums[:, :-1] / jnp.maximum(deg, 1)
+    return jnp.sum(jnp.where(deg > 0, lap * lap, 0))
 
 
+@jax.jit
 def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     r"""Scale-invariant hinge bending energy.
 
@@ -299,17 +297,19 @@ def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     angle at ``e``. 2D: :math:`E = \sum_{v:\,|E_v| = 2} \theta_v^2` with
     :math:`\theta_v = \pi - c(v)` the turning angle at ``v`` (zero when straight).
 
-    Why this one: it is the hinge energy of discrete shells (Grinspun, Hirani, Desbrun &
-    Schröder, "Discrete Shells", SCA 2003, which sums :math:`\theta_e^2` with the
-    dimensionless weight :math:`|e|^2/A_e`) and of discrete elastic rods (Bergou et al.,
-    "Discrete Elastic Rods", SIGGRAPH 2008, turning angles), taken without length or area
-    weights. Its terms depend only on angles, so it is invariant under translation,
-    rotation **and scaling**: :math:`\sum_i x_i \cdot \partial E/\partial x_i = 0`, so its
-    gradient has no component that shrinks (or inflates) the surface, while the membrane
-    ``energy`` has :math:`\sum_i x_i \cdot \partial E/\partial x_i = 2E > 0`. A regular
-    polygon or a cube (any shape whose vertices are all alike) is a critical point.
-    In 3D, summing :math:`\theta_e^2` over edges of size ~h approximates the (scale
-    invariant) Willmore-like :math:`\int \kappa^2 \, dA`.
+    Why this one: it is the hinge (dihedral-angle) energy of discrete shells (Grinspun,
+    Hirani, Desbrun & Schröder, "Discrete Shells", SCA 2003, which weights
+    :math:`\theta_e^2` by the dimensionless :math:`|e|/\bar h_e`) and the turning-angle
+    bending energy of discrete elastic rods (Bergou, Wardetzky, Robinson, Audoly & Grinspun,
+    "Discrete Elastic Rods", SIGGRAPH 2008), here without length or area weights. Its terms
+    depend only on angles, so it is invariant under translation, rotation **and scaling**:
+    :math:`\sum_i x_i \cdot \partial E/\partial x_i = 0`, so its gradient has no
+    component that shrinks (or inflates) the surface, whereas the membrane ``energy`` has
+    :math:`\sum_i x_i \cdot \partial E/\partial x_i = 2E > 0` and shrinks every convex
+    region. By symmetry a regular polygon or a cube is a critical point (zero gradient).
+    On a uniform 3D mesh :math:`\sum_e \theta_e^2` behaves like a multiple of the
+    scale-invariant :math:`\int \kappa^2 \, dA` (Willmore-type); in 2D
+    :math:`\sum_v \theta_v^2 \approx h \int \kappa^2 \, ds` for edges of length ``h``.
 
     Zero on a straight curve or a flat patch. A polygon with zero vector area has the zero
     normal, and a 2D vertex with a zero-length edge has no turn; both stay finite with
@@ -331,7 +331,7 @@ def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
         return jnp.sum(jnp.where(ok, theta * theta, 0))
     if mesh.ring_vertices.shape[0] < 2:
         return _zero(positions)
-    tri, ring, (a, b, active) = _fan_triangles(positions, mesh)
+    tri, ring, a, b, active = _fan_triangles(positions, mesh)
     normal = _safe_unit(jax.ops.segment_sum(tri, ring, mesh.ring_offsets.shape[0] - 1))
     # Pair up the two ring segments of each dual edge: sort segments by (min, max) vertex.
     slots = jnp.arange(a.shape[0])
@@ -348,6 +348,7 @@ def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
 # Data term (thesis chapter 7, future work)
 
 
+@jax.jit
 def iso_points(mesh: DualMesh, t_iso: ArrayLike) -> Float[Array, "n d"]:
     r"""For each vertex, the mean of the iso-crossings on its simplex's active edges.
 
@@ -390,6 +391,7 @@ def iso_points(mesh: DualMesh, t_iso: ArrayLike) -> Float[Array, "n d"]:
     return jnp.where(count[:, None] > 0, mean, centroid)
 
 
+@jax.jit
 def data(positions: Float[Array, "n d"], mesh: DualMesh, t_iso: ArrayLike) -> Float[Array, ""]:
     r"""Data term: squared distance to the iso-crossing points (thesis chapter 7).
 
@@ -458,7 +460,8 @@ class _Combinable(eqx.Module):
 
 
 class Term(_Combinable):
-    """One weighted criterion: ``Term(fn, weight, kwargs)(x, mesh) = weight * fn(x, mesh, **kwargs)``.
+    """One weighted criterion: ``Term(fn, weight, kwargs)(x, mesh)`` is
+    ``weight * fn(x, mesh, **kwargs)``.
 
     ``fn`` is static; ``weight`` and the values of ``kwargs`` are pytree leaves, so they
     may be JAX values to differentiate (e.g. ``t_iso`` of :func:`data`). The weight is cast

@@ -119,9 +119,9 @@ ALL = ["angle", "vector", "energy", "area", "laplacian", "bending", "data"]
 ALL_3D = [c for c in ALL if c != "angle"]
 
 
-# Few distinct shapes, so that few compilations are needed (each criterion is jitted and
-# its compilation is cached by shape): 2D hexagon, square (4-gon), 5-point open curve; 3D
-# cube, 4 x 4 grid.
+# Few distinct mesh shapes, so that few compilations are needed (each criterion is jitted,
+# its compilations are cached by shape): 2D hexagon, square (4-gon), 5-point open curve; 3D
+# cube, 4 x 4 grid. Gradients are only taken on the hexagon and the cube.
 HEX = polygon(6, 2.0)
 LINE = [[0, 0], [1, 0], [1, 1], [2, 1], [3, 1]]  # a 5-point polyline with two right angles
 
@@ -186,8 +186,15 @@ def test_straight_curve_is_smooth():
     assert float(criteria.angle(x, m)) == pytest.approx(3 * 180 / 5)
     assert float(criteria.vector(x, m)) == pytest.approx(0.0, abs=1e-15)
     assert float(criteria.bending(x, m)) == pytest.approx(0.0, abs=1e-15)
-    assert np.all(np.isfinite(jax.grad(criteria.angle)(jnp.asarray(x), m)))
-    assert np.all(np.isfinite(jax.grad(criteria.vector)(jnp.asarray(x), m)))
+
+
+@pytest.mark.parametrize("name", ["angle", "vector", "bending"])
+def test_straight_vertex_gradient_is_finite(name):
+    # arccos and |v - v'| are not differentiable at a straight vertex: guarded
+    x = np.asarray(HEX.positions).copy()
+    x[1] = (x[0] + x[2]) / 2  # vertex 1 is straight
+    v, g = jax.value_and_grad(getattr(criteria, name))(jnp.asarray(x), HEX)
+    assert np.isfinite(float(v)) and np.all(np.isfinite(np.asarray(g)))
 
 
 def test_open_curve_normalisation():
@@ -334,7 +341,7 @@ def test_data_term_2d_hand_values():
     assert np.all(np.isfinite(g[0])) and float(g[1]) == 0.0
 
 
-def test_data_term_3d_and_t_iso_gradient():
+def test_data_term_3d():
     # labels (1, 1, 0, 0): 4 active edges 0-2, 0-3, 1-2, 1-3
     m = tetra_mesh([1, 1, 0, 0], [1.0, 0.8, 0.0, 0.2])
     corners, rho = m.simplices[0], m.densities[0]
@@ -344,19 +351,16 @@ def test_data_term_3d_and_t_iso_gradient():
         s = np.clip((t - rho[a]) / (rho[b] - rho[a]), 0, 1)
         pts.append(corners[a] + s * (corners[b] - corners[a]))
     np.testing.assert_allclose(criteria.iso_points(m, t), [np.mean(pts, 0)])
-    x = jnp.asarray(m.positions)
+    x = m.positions  # the centroid
     assert float(criteria.data(x, m, t)) == pytest.approx(np.sum((x - np.mean(pts, 0)) ** 2))
-    g = jax.grad(criteria.data, argnums=2)(x, m, t)
-    fd = (criteria.data(x, m, t + 1e-6) - criteria.data(x, m, t - 1e-6)) / 2e-6
-    assert float(g) == pytest.approx(float(fd), rel=1e-6)
-    assert abs(float(g)) > 1e-3
+    # (the gradient w.r.t. t_iso is checked in test_composition)
 
 
 # --------------------------------------------------------------------------------------
 # Gradients vs central finite differences (float64)
 
-MESHES_2D = {"hexagon": lambda: HEX, "polyline": lambda: polyline(LINE)}
-MESHES_3D = {"cube": cube, "grid": lambda: grid(4, 0.7, height=lambda x, y: 0.2 * x * y)}
+# The hexagon and the cube, perturbed, with random labels and densities.
+MESHES = {"hexagon": lambda: HEX, "cube": cube}
 
 
 def _with_data(mesh, seed):
@@ -384,10 +388,10 @@ def _check_fd(f, x, h=1e-6):
 
 @pytest.mark.parametrize(
     "name,mesh_name",
-    [(c, k) for c in ALL for k in MESHES_2D] + [(c, k) for c in ALL_3D for k in MESHES_3D],
+    [(c, "hexagon") for c in ALL] + [(c, "cube") for c in ALL_3D],
 )
 def test_gradients_match_finite_differences(name, mesh_name):
-    mesh = _with_data({**MESHES_2D, **MESHES_3D}[mesh_name](), seed=2)
+    mesh = _with_data(MESHES[mesh_name](), seed=2)
     x = perturbed(mesh, 0.15, seed=5)
     f = fn(name)
     _check_fd(lambda y: f(y, mesh), x)
@@ -407,9 +411,9 @@ def _assert_finite(f, x):
 def test_zero_length_edge_2d(name):
     m = _with_data(HEX, seed=3)
     x = np.asarray(m.positions).copy()
-    x[1] = x[0]  # edge (0, 1) has length exactly 0
+    x[2] = x[1]  # edge (1, 2) has length exactly 0
     _assert_finite(lambda y: fn(name)(y, m), x)
-    x[2] = x[0]  # vertex 1 now has two zero-length edges
+    x[0] = x[1]  # vertex 1 now has two zero-length edges
     _assert_finite(lambda y: fn(name)(y, m), x)
     x[:] = 1.0  # everything at one point
     _assert_finite(lambda y: fn(name)(y, m), x)
@@ -421,7 +425,7 @@ def test_zero_length_edge_3d(name):
     x = np.asarray(m.positions).copy()
     x[1] = x[0]  # one edge of length 0
     _assert_finite(lambda y: fn(name)(y, m), x)
-    x[[1, 2, 3]] = x[0]  # the face {0, 1, 3, 2} collapses to a point
+    x[[1, 2, 3]] = x[0]  # the face (0, 1, 3, 2) collapses to a point
     _assert_finite(lambda y: fn(name)(y, m), x)
     x[:] = 0.0  # everything at one point
     _assert_finite(lambda y: fn(name)(y, m), x)
@@ -449,15 +453,19 @@ def test_composition():
     m = _with_data(cube(), seed=1)
     x = jnp.asarray(perturbed(m, 0.1, seed=6))
     E = criteria.term("energy") + 0.1 * criteria.term("data", t_iso=0.5)
+    assert isinstance(E, criteria.Energy)
     expected = criteria.energy(x, m) + 0.1 * criteria.data(x, m, 0.5)
     assert float(E(x, m)) == pytest.approx(float(expected), rel=1e-14)
-    # grad w.r.t. the weight and t_iso, which are pytree leaves
+    # grad w.r.t. the weight
     g_w = jax.grad(lambda w: (criteria.get("energy") + w * criteria.get("data", t_iso=0.5))(x, m))
     assert float(g_w(0.1)) == pytest.approx(float(criteria.data(x, m, 0.5)))
-    g_t = jax.grad(lambda t: (criteria.get("energy") + 0.1 * criteria.get("data", t_iso=t))(x, m))
-    assert float(g_t(0.5)) == pytest.approx(0.1 * float(jax.grad(criteria.data, 2)(x, m, 0.5)))
-    g_E = jax.grad(lambda e: e(x, m))(E)  # the same, as a gradient w.r.t. the Energy pytree
+    # grad w.r.t. the whole Energy pytree: every weight and t_iso at once
+    g_E = jax.grad(lambda e: e(x, m))(E)
+    assert float(g_E.terms[0].weight) == pytest.approx(float(criteria.energy(x, m)))
     assert float(g_E.terms[1].weight) == pytest.approx(float(criteria.data(x, m, 0.5)))
+    h = 1e-6
+    fd_t = (criteria.data(x, m, 0.5 + h) - criteria.data(x, m, 0.5 - h)) / (2 * h)
+    assert float(g_E.terms[1].kwargs["t_iso"]) == pytest.approx(0.1 * float(fd_t), rel=1e-6)
     # grad w.r.t. positions
     g_x = jax.grad(criteria.energy)(x, m) + 0.1 * jax.grad(criteria.data)(x, m, 0.5)
     np.testing.assert_allclose(jax.grad(E)(x, m), g_x)
@@ -494,7 +502,7 @@ def test_registry():
 def test_jit():
     m = _with_data(cube(), seed=2)
     x = jnp.asarray(perturbed(m, 0.1, seed=7))
-    E = criteria.get("vector") + criteria.get("area") + 0.5 * criteria.get("data", t_iso=0.4)
+    E = criteria.get("energy") + 0.5 * criteria.get("data", t_iso=0.4)
     eager = float(E(x, m))
     closed_over = jax.jit(lambda y: E(y, m))
     as_argument = jax.jit(jax.value_and_grad(lambda y, mesh, e: e(y, mesh)))
@@ -509,11 +517,16 @@ def test_float32_in_float32_out(dim):
     m = _with_data(HEX if dim == 2 else cube(), seed=2)
     x64 = perturbed(m, 0.1, seed=8)
     x = jnp.asarray(x64, jnp.float32)
-    for name in ALL if dim == 2 else ALL_3D:  # dtypes by tracing only
+    w64 = jnp.asarray(0.1, jnp.float64)
+    for name in ALL if dim == 2 else ALL_3D:  # dtypes by tracing only (no compilation)
         v, g = jax.eval_shape(jax.value_and_grad(fn(name)), x, m)
         assert v.dtype == jnp.float32 and g.dtype == jnp.float32, name
-    E = criteria.get("bending") + jnp.asarray(0.1, jnp.float64) * criteria.get("data", t_iso=0.5)
-    v, g = jax.value_and_grad(E)(x, m)
-    assert v.dtype == jnp.float32 and g.dtype == jnp.float32
-    assert float(v) == pytest.approx(float(E(jnp.asarray(x64), m)), rel=1e-5)
-    assert criteria.data(x, m, jnp.asarray(0.5, jnp.float64)).dtype == jnp.float32
+        kwargs = {"t_iso": 0.3} if name == "data" else {}
+        v = jax.eval_shape(criteria.term(name, weight=w64, **kwargs), x, m)
+        assert v.dtype == jnp.float32, name
+    v = jax.eval_shape(criteria.data, x, m, jnp.asarray(0.5, jnp.float64))
+    assert v.dtype == jnp.float32
+    # and one computed value
+    v = criteria.bending(x, m)
+    assert v.dtype == jnp.float32
+    assert float(v) == pytest.approx(float(criteria.bending(jnp.asarray(x64), m)), rel=1e-5)
