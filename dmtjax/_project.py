@@ -18,7 +18,7 @@ import itertools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Bool, Float
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 METHODS = ("exact", "thesis")
 
@@ -32,10 +32,12 @@ def barycentric(
     ``x[i] == sum_j lam[i, j] * simplices[i, j]``. A degenerate simplex (zero volume) gets
     finite but meaningless coordinates (NaN-free, also under ``jax.grad``).
     """
-    x, s = _check(x, simplices)
-    c0 = s[:, 0]
-    lam, _ = _barycentric_rel(x - c0, s - c0[:, None])
-    return lam
+    return _barycentric(*_check(x, simplices))
+
+
+@jax.jit
+def _barycentric(x: Float[Array, "n d"], s: Float[Array, "n d+1 d"]) -> Float[Array, "n d+1"]:
+    return _barycentric_rel(x - s[:, 0], s - s[:, :1])[0]
 
 
 def project(
@@ -62,6 +64,7 @@ def project(
         static) and differentiable: the gradient is finite everywhere for non-degenerate
         simplices, including points exactly inside, on facets, edges and corners.
     """
+    dtype = jnp.asarray(x).dtype
     x, s = _check(x, simplices)
     d = x.shape[1]
     if method not in METHODS:
@@ -71,22 +74,28 @@ def project(
         raise ValueError(
             f"margin must satisfy 0 <= margin < 1/(d+1) = {1 / (d + 1):.6g}, got {margin}"
         )
-    return _project(x, s, margin, method)
+    y = _project(x, s, margin, method, margin > 0)
+    return y.astype(dtype) if jnp.issubdtype(dtype, jnp.floating) else y
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3))
-def _project(x: Float[Array, "n d"], s: Float[Array, "n d+1 d"], margin: float, method: str):
+@functools.partial(jax.jit, static_argnums=(3, 4))  # margin is traced: one compile for all
+def _project(x: Float[Array, "n d"], s: Float[Array, "n d+1 d"], margin, method: str, shrink: bool):
     d = x.shape[1]
     c0 = s[:, 0]
     r, e = x - c0, s - c0[:, None]  # relative to corner 0
-    if margin > 0.0:  # shrink about the centroid: then lam >= margin <=> shrunk lam >= 0
+    o = jnp.zeros_like(c0)
+    if shrink:  # shrink about the centroid: then lam >= margin <=> shrunk lam >= 0
         g = jnp.mean(e, axis=1, keepdims=True)
         e = g + (1.0 - (d + 1) * margin) * (e - g)
+        o = e[:, 0]  # relative to the shrunk corner 0 (at c0 + o)
+        r, e = r - o, e - o[:, None]
     if method == "exact":
         y = _closest_rel(r, e)
     else:
-        y = _thesis_rel(_thesis_rel(r, e), e)  # "run the bounding a second time"
-    return c0 + y
+        y = _thesis_rel(r, e, passes=2)  # "run the bounding a second time"
+    lam, nonflat = _barycentric_rel(r, e)
+    inside = jnp.all(lam >= 0, axis=1) & nonflat
+    return jnp.where(inside[:, None], x, c0 + (o + y))  # points inside: bit for bit
 
 
 def _check(x, simplices) -> tuple[Array, Array]:
@@ -120,8 +129,11 @@ def _safe(den: Array) -> Array:
 def _barycentric_rel(
     r: Float[Array, "n d"], e: Float[Array, "n d+1 d"]
 ) -> tuple[Float[Array, "n d+1"], Bool[Array, " n"]]:
-    """Barycentric coordinates ``(n, d+1)`` of ``r`` in the simplex ``e`` (``e[:, 0] == 0``),
-    by Cramer's rule on the edge matrix; and ``(n,)`` True where the simplex is not flat."""
+    """Barycentric coordinates ``(n, d+1)`` of ``r`` in the simplex ``e``, by Cramer's rule on
+    the edge matrix; and ``(n,)`` True where the simplex is not flat.
+
+    Convention for all ``*_rel`` helpers: coordinates relative to corner 0, ``e[:, 0] == 0``.
+    """
     if r.shape[1] == 2:
         u, v = e[:, 1], e[:, 2]
         det = _cross2(u, v)
@@ -135,35 +147,42 @@ def _barycentric_rel(
     return jnp.concatenate([1 - rest.sum(-1, keepdims=True), rest], axis=-1), det != 0
 
 
+def _onto_segment(r: Float[Array, "... d"], a: Float[Array, "... d"], b: Float[Array, "... d"]):
+    """Projection of ``r`` onto the line through ``a`` and ``b``; True where it is in [a, b]."""
+    u = b - a
+    uu = _dot(u, u)
+    t = _dot(r - a, u) / _safe(uu)
+    return a + t[..., None] * u, (t >= 0) & (t <= 1) & (uu > 0)
+
+
+def _onto_triangle(r: Float[Array, "... 3"], a: Float[Array, "... 3"], b, c):
+    """Projection of ``r`` onto the plane through ``a, b, c`` (3D); True where it is in the
+    triangle. Uses the normal ``(b - a) x (c - a)`` rather than a Gram matrix: no squared
+    condition number for thin triangles."""
+    u, v, q = b - a, c - a, r - a
+    nrm = jnp.cross(u, v)
+    nn = _dot(nrm, nrm)
+    l1, l2 = _dot(jnp.cross(q, v), nrm) / _safe(nn), _dot(jnp.cross(u, q), nrm) / _safe(nn)
+    ok = (l1 >= 0) & (l2 >= 0) & (l1 + l2 <= 1) & (nn > 0)
+    return a + l1[..., None] * u + l2[..., None] * v, ok
+
+
 def _candidates(
     r: Float[Array, "n d"], e: Float[Array, "n d+1 d"]
 ) -> tuple[Float[Array, "n m d"], Bool[Array, "n m"], Float[Array, "n d+1"]]:
-    """Unclipped projection of ``r`` onto the affine hull of each face in ``_faces(d)``.
-
-    Returns ``y`` ``(n, m, d)``; ``ok`` ``(n, m)``, True where that projection lies in its
-    (closed, non-degenerate) face; and the barycentric coordinates ``(n, d+1)`` of ``r``.
-    """
+    """The (unclipped) orthogonal projection of ``r`` onto the affine hull of each of the
+    ``m`` faces in ``_faces(d)``, ``(n, m, d)``; ``(n, m)`` True where that projection lies
+    in the closed face (and the face is not degenerate); the barycentric coordinates of
+    ``r``. Faces of one size are done together (a small graph, quick to compile)."""
     n, d = r.shape
-    faces = _faces(d)
-    lam, flat_ok = _barycentric_rel(r, e)
-    ys, oks = [r[:, None]], [(jnp.all(lam >= 0, axis=-1) & flat_ok)[:, None]]
-    if d == 3:  # the 4 triangles: project onto the plane through a, along the normal u x v
-        idx = np.array([f for f in faces if len(f) == 3])
-        a = e[:, idx[:, 0]]
-        u, v = e[:, idx[:, 1]] - a, e[:, idx[:, 2]] - a
-        q = r[:, None] - a
-        nrm = jnp.cross(u, v)
-        nn = _dot(nrm, nrm)
-        l1 = _dot(jnp.cross(q, v), nrm) / _safe(nn)
-        l2 = _dot(jnp.cross(u, q), nrm) / _safe(nn)
-        ys.append(a + l1[..., None] * u + l2[..., None] * v)
-        oks.append((l1 >= 0) & (l2 >= 0) & (l1 + l2 <= 1) & (nn > 0))
-    idx = np.array([f for f in faces if len(f) == 2])  # the edges a + t u, 0 <= t <= 1
-    a, u = e[:, idx[:, 0]], e[:, idx[:, 1]] - e[:, idx[:, 0]]
-    uu = _dot(u, u)
-    t = _dot(r[:, None] - a, u) / _safe(uu)
-    ys.append(a + t[..., None] * u)
-    oks.append((t >= 0) & (t <= 1) & (uu > 0))
+    lam, nonflat = _barycentric_rel(r, e)
+    ys, oks = [r[:, None]], [(jnp.all(lam >= 0, axis=1) & nonflat)[:, None]]
+    for k in range(d, 1, -1):  # triangles (3D), then edges
+        idx = np.array([f for f in _faces(d) if len(f) == k])
+        corners = [e[:, idx[:, i]] for i in range(k)]  # each (n, faces of size k, d)
+        y, ok = (_onto_triangle if k == 3 else _onto_segment)(r[:, None], *corners)
+        ys.append(y)
+        oks.append(ok)
     ys.append(e)  # the corners
     oks.append(jnp.ones((n, d + 1), bool))
     return jnp.concatenate(ys, axis=1), jnp.concatenate(oks, axis=1), lam
@@ -172,46 +191,52 @@ def _candidates(
 def _closest_rel(r: Float[Array, "n d"], e: Float[Array, "n d+1 d"]) -> Float[Array, "n d"]:
     """Exact closest point: the nearest of the face projections that land in their face.
 
-    The closest point lies in the relative interior of exactly one face, where it equals the
+    The closest point lies in the relative interior of one face, where it equals the
     projection onto that face's affine hull; every other feasible candidate is a point of
-    the simplex, hence no nearer. Corners are always feasible. Ties (e.g. a point on a facet,
-    candidate "the simplex" at distance 0) go to the larger face, which comes first.
+    the simplex, hence no nearer. Corners are always feasible. Ties (a point on a facet:
+    "the simplex" and the facet both at distance 0) go to the larger face, which comes first.
     """
     y, ok, _ = _candidates(r, e)
-    dist2 = jnp.where(ok, _dot(y - r[:, None], y - r[:, None]), jnp.inf)
-    best = jnp.argmin(dist2, axis=1)
-    return jnp.take_along_axis(y, best[:, None, None], axis=1)[:, 0]
+    d2 = jnp.where(ok, _dot(y - r[:, None], y - r[:, None]), jnp.inf)
+    return _take(y, jnp.argmin(d2, axis=1))
 
 
 @functools.cache
 def _thesis_table(d: int) -> np.ndarray:
-    """Face index in ``_faces(d)`` for each bit mask of violated facets (bit j: facet j).
-
-    Violating facets V means projecting onto the affine hull of the corners not in V (one
-    facet: its plane; two: the line where they meet; three: their common corner). Mask 0
-    and the impossible all-violated mask map to face 0 (the point itself).
-    """
+    """Index into ``_faces(d)`` for each bit mask of violated facets (bit j: facet j): the
+    face of the corners opposite no violated facet. Mask 0 and the impossible all-violated
+    mask give face 0, the simplex itself (the point is kept)."""
     table = np.zeros(2 ** (d + 1), np.int32)
-    for i, f in enumerate(_faces(d)):
+    for i, f in enumerate(_faces(d)[1:], start=1):
         table[sum(1 << j for j in range(d + 1) if j not in f)] = i
-    table[-1] = 0
     return table
 
 
-def _thesis_rel(r: Float[Array, "n d"], e: Float[Array, "n d+1 d"]) -> Float[Array, "n d"]:
-    """One pass of the thesis' bounding (section 5.2).
+def _thesis_rel(r: Float[Array, "n d"], e: Float[Array, "n d+1 d"], passes: int):
+    """The thesis' bounding (section 5.2), ``passes`` times.
 
-    A point outside the simplex (some ``lam < 0``) "violates" every facet it is outside of
-    or *on*; "on" means ``lam[j] <= sqrt(eps)`` of the dtype, so that a point just projected
-    onto a facet counts as on it despite rounding. It is then projected onto the affine
-    hull of the unviolated corners (orthogonally, not clipped). Points inside are unchanged.
+    In each pass a point outside the simplex (some ``lam < 0``) "violates" every facet it is
+    outside of or *on*, and is projected orthogonally, not clipped, onto the affine hull of
+    the corners opposite no violated facet (one violated facet: its plane; two: the line
+    where they meet; three: their common corner). Points inside are unchanged.
+
+    "On" is ``lam[j] <= 0``, and also every facet the previous pass projected onto: the
+    point is on those by construction (the thesis' own argument), while its computed
+    coordinate there is only 0 up to rounding (which for a far point and a thin simplex
+    can exceed any fixed tolerance).
     """
-    y, _, lam = _candidates(r, e)
-    tol = float(np.sqrt(np.finfo(r.dtype).eps))
-    bits = jnp.sum(jnp.where(lam <= tol, 1 << jnp.arange(lam.shape[1]), 0), axis=1)
-    mask = jnp.where(jnp.any(lam < 0, axis=1), bits, 0)
-    best = jnp.asarray(_thesis_table(r.shape[1]))[mask]
-    return jnp.take_along_axis(y, best[:, None, None], axis=1)[:, 0]
+    on = jnp.zeros((r.shape[0], r.shape[1] + 1), bool)
+    table = jnp.asarray(_thesis_table(r.shape[1]))
+    for _ in range(passes):
+        y, _, lam = _candidates(r, e)
+        on = ((lam <= 0) | on) & jnp.any(lam < 0, axis=1, keepdims=True)
+        mask = jnp.sum(jnp.where(on, 1 << jnp.arange(lam.shape[1]), 0), axis=1)
+        r = _take(y, table[mask])
+    return r
+
+
+def _take(y: Float[Array, "n m d"], i: Int[Array, " n"]) -> Float[Array, "n d"]:
+    return jnp.take_along_axis(y, i[:, None, None], axis=1)[:, 0]
 
 
 def _dot(a: Array, b: Array) -> Array:

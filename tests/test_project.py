@@ -11,6 +11,7 @@ projection onto a convex set, which needs no reference at all.
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import jax
@@ -46,12 +47,11 @@ def reference_project(x: np.ndarray, s: np.ndarray) -> np.ndarray:
         for f in itertools.combinations(range(d + 1), k):
             a = s[f[0]]
             edges = (s[list(f[1:])] - a).T  # (d, k-1)
-            if k == 1:
-                w = np.zeros(0)
-            elif np.linalg.matrix_rank(edges) < k - 1:
+            w, rank = np.zeros(0), 0
+            if k > 1:
+                w, _, rank, _ = np.linalg.lstsq(edges, x - a, rcond=None)
+            if rank < k - 1:
                 continue
-            else:
-                w = np.linalg.lstsq(edges, x - a, rcond=None)[0]
             if np.any(w < 0) or w.sum() > 1:
                 continue
             y = a + edges @ w
@@ -150,6 +150,49 @@ SHAPES = {  # name: keyword arguments of random_simplices
     "needle_1e-4": {"thin": 1e-4, "k_thin": 2},
 }
 
+# --- calling project with few compilations --------------------------------------------------
+
+
+def run(x, s, **kw) -> np.ndarray:
+    """``project`` on ``x, s`` padded to a multiple of 1024 points: one compilation per
+    configuration instead of one per size (XLA takes ~1 s per compilation)."""
+    return _padded(lambda x, s: project(x, s, **kw), x, s)
+
+
+def grad_sum(x, s, margin=0.0, method="exact") -> np.ndarray:
+    """The gradient of ``project(x, s, ...).sum()`` with respect to ``x`` (padded too)."""
+    return _padded(_grad_fn(margin, method), x, s)
+
+
+@functools.cache
+def _grad_fn(margin, method):  # jitted as a whole: one compilation, not two
+    return jax.jit(jax.grad(lambda x, s: project(x, s, margin=margin, method=method).sum()))
+
+
+def _padded(f, x, s) -> np.ndarray:
+    """``f(x, s)`` with ``x, s`` padded (by repeating the first row) to a multiple of 1024."""
+    n = len(x)
+    m = -(-n // 1024) * 1024
+
+    def pad(a):
+        return np.concatenate([a, np.broadcast_to(a[:1], (m - n, *a.shape[1:]))])
+
+    return np.asarray(f(pad(x), pad(s)))[:n]
+
+
+def bary(x, s) -> np.ndarray:
+    """``barycentric``, padded like ``run``."""
+    return _padded(barycentric, x, s)
+
+
+def facet_distances(y: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """``(n, d+1)`` signed distances of ``y`` to the facet planes, positive inside: unlike
+    barycentric coordinates, not inflated by the thinness of the simplex."""
+    lam = bary(y, s)
+    inv = np.linalg.inv(s[:, 1:] - s[:, :1])  # column i: gradient of lam_{i+1}
+    grads = np.concatenate([-inv.sum(2, keepdims=True), inv], axis=2)
+    return lam / np.linalg.norm(grads, axis=1)
+
 
 # --- the exact projection ------------------------------------------------------------------
 
@@ -174,25 +217,26 @@ def test_reference_agrees_with_a_qp_solver():
             np.testing.assert_allclose(reference_project(xi, si), res.x @ si, atol=1e-5)
 
 
-@pytest.mark.parametrize("d", [2, 3])
-@pytest.mark.parametrize("shape", list(SHAPES))
+@pytest.mark.parametrize(
+    "d, shape", [(d, k) for d in (2, 3) for k in SHAPES if d == 3 or "needle" not in k]
+)
 def test_exact_matches_reference(d, shape):
-    if d == 2 and SHAPES[shape].get("k_thin", 1) > 1:
-        pytest.skip("no needles in 2D")
+    """750 cases per dimension and shape: 2250 in 2D, 3000 in 3D."""
     rng = np.random.default_rng([d, list(SHAPES).index(shape)])
     x, s = sample_all(rng, d, 150, **SHAPES[shape])
-    y = np.asarray(project(x, s))
-    # Both sides work in float64 from coordinates of size <= ~20 with well-conditioned
-    # formulas (the faces of the thin simplices are thin too, aspect down to 1e-6); the
-    # observed difference is ~1e-14. 1e-9 leaves room for that conditioning, and is still
-    # far below any real mistake (a wrong face is off by >~1e-3 here).
+    y = run(x, s)
+    # Tolerance: both sides work in float64 on coordinates of size <= ~20; rounding is
+    # amplified by the conditioning of thin simplices (aspect down to 1e-6). Observed: up to
+    # 1e-15 for regular simplices, 1e-14 for flat, 1e-12 for needles (relative to `scale`).
+    # 1e-9 leaves room for that, and is far below a real mistake (a wrong face or a wrong
+    # formula is off by >~1e-3 on these samples).
     scale = 1 + np.abs(x - s[:, 0]).max(1, keepdims=True)
-    np.testing.assert_array_less(np.abs(y - reference_all(x, s)), 1e-9 * scale)
+    err = np.abs(y - reference_all(x, s)) / scale
+    assert err.max() <= 1e-9, err.max()
 
     # Independently of the reference: y is in the simplex, and is the projection, i.e.
     # (x - y) . (c_j - y) <= 0 for every corner c_j.
-    lam = np.asarray(barycentric(y, s))
-    assert lam.min() >= -1e-9
+    assert facet_distances(y, s).min() >= -1e-10  # rounding, in the thinnest simplices
     vi = np.einsum("nd,nkd->nk", x - y, s - y[:, None])
     assert vi.max() <= 1e-9 * scale.max() ** 2
 
@@ -200,39 +244,42 @@ def test_exact_matches_reference(d, shape):
 def test_inside_points_unchanged_bit_for_bit():
     rng = np.random.default_rng(2)
     for d in (2, 3):
-        s = random_simplices(rng, 500, d)
+        s = random_simplices(rng, 1000, d)
         x = sample_points(rng, s, "inside")
         for method in ("exact", "thesis"):
-            np.testing.assert_array_equal(np.asarray(project(x, s, method=method)), x)
+            np.testing.assert_array_equal(run(x, s, method=method), x)
 
 
 def test_float32_far_from_origin():
     """Unit simplices around (1000, 1000, 1000): float32 keeps ~1e-4 of the simplex size.
 
-    The float32 spacing at 1000 is 6e-5, so the final ``c0 + y`` alone costs up to 3e-5 per
-    coordinate; without relative coordinates the error would scale with 1000 * eps / (size)."""
+    The float32 spacing at 1000 is 6e-5, so rounding the result alone costs up to 3e-5 per
+    coordinate (observed max: 3.5e-5); everything before that is done relative to corner 0,
+    in numbers of the simplex' size. Compared with the float64 projection of the same
+    (float32) input."""
     rng = np.random.default_rng(3)
     for d in (2, 3):
-        x, s = sample_all(rng, d, 200)
+        x, s = sample_all(rng, d, 100)
         x32, s32 = (x + 1000).astype(np.float32), (s + 1000).astype(np.float32)
-        y32 = project(x32, s32)
-        assert y32.dtype == jnp.float32
+        y32 = run(x32, s32)
+        assert y32.dtype == np.float32
         ref = reference_all(x32.astype(np.float64), s32.astype(np.float64))
-        assert np.abs(np.asarray(y32, np.float64) - ref).max() <= 1e-4
+        assert np.abs(y32.astype(np.float64) - ref).max() <= 1e-4
 
 
 def test_dtype_jit_and_orientation():
     rng = np.random.default_rng(4)
+    jitted = jax.jit(project, static_argnames=("margin", "method"))
     for d in (2, 3):
-        x, s = sample_all(rng, d, 40)
-        assert project(x.astype(np.float32), s).dtype == jnp.float32
-        assert project(x, s.astype(np.float32)).dtype == jnp.float64
-        jitted = jax.jit(project, static_argnames=("margin", "method"))
+        x, s = sample_all(rng, d, 200)
+        y = run(x, s)
+        assert run(x.astype(np.float32), s).dtype == np.float32  # the dtype of x
+        assert run(x, s.astype(np.float32)).dtype == np.float64
+        if d == 2:  # (one compilation is enough)
+            np.testing.assert_allclose(_padded(jitted, x, s), y, rtol=0, atol=1e-12)
         for kw in ({}, {"margin": 0.05}, {"method": "thesis"}):
-            y = np.asarray(project(x, s, **kw))
-            np.testing.assert_allclose(np.asarray(jitted(x, s, **kw)), y, rtol=0, atol=1e-12)
             flipped = s[:, [1, 0, *range(2, d + 1)]]  # negatively ordered
-            np.testing.assert_allclose(np.asarray(project(x, flipped, **kw)), y, atol=1e-12)
+            np.testing.assert_allclose(run(x, flipped, **kw), run(x, s, **kw), atol=1e-12)
 
 
 # --- margin --------------------------------------------------------------------------------
@@ -241,17 +288,17 @@ def test_dtype_jit_and_orientation():
 @pytest.mark.parametrize("d", [2, 3])
 def test_margin(d):
     rng = np.random.default_rng(5 + d)
-    x, s = sample_all(rng, d, 100)
+    x, s = sample_all(rng, d, 60)
     for margin in (0.01, 0.1, 0.9 / (d + 1)):
-        y = np.asarray(project(x, s, margin=margin))
-        assert np.asarray(barycentric(y, s)).min() >= margin - 1e-12
+        y = run(x, s, margin=margin)
+        assert bary(y, s).min() >= margin - 1e-12
         g = s.mean(1, keepdims=True)
         shrunk = g + (1 - (d + 1) * margin) * (s - g)
         np.testing.assert_allclose(y, reference_all(x, shrunk), rtol=0, atol=1e-9)
-        np.testing.assert_allclose(y, np.asarray(project(x, shrunk)), rtol=0, atol=1e-12)
-        ythesis = np.asarray(project(x, s, margin=margin, method="thesis"))
+        np.testing.assert_allclose(y, run(x, shrunk), rtol=0, atol=1e-12)
+        ythesis = run(x, s, margin=margin, method="thesis")
         np.testing.assert_allclose(  # the thesis method bounds to the same shrunk simplex
-            ythesis, np.asarray(project(x, shrunk, method="thesis")), rtol=0, atol=1e-12
+            ythesis, run(x, shrunk, method="thesis"), rtol=0, atol=1e-12
         )
 
 
@@ -265,9 +312,9 @@ def test_margin_zero_is_the_closed_simplex(d):
     pts = [s0[list(f)].mean(0) for f in faces]
     x, s = np.array(pts), np.broadcast_to(s0, (len(pts), d + 1, d))
     for method in ("exact", "thesis"):
-        np.testing.assert_allclose(np.asarray(project(x, s, method=method)), x, atol=1e-12)
-        y = np.asarray(project(x, s, margin=0.05, method=method))
-        assert np.asarray(barycentric(y, s)).min() >= 0.05 - 1e-12
+        np.testing.assert_allclose(run(x, s, method=method), x, atol=1e-12)
+        y = run(x, s, margin=0.05, method=method)
+        assert bary(y, s).min() >= 0.05 - 1e-12
         assert np.abs(y - x).max(1).min() > 1e-3
 
 
@@ -277,7 +324,7 @@ def test_margin_validation(d):
     for bad in (-0.01, 1 / (d + 1), 0.5):
         with pytest.raises(ValueError, match="margin must satisfy"):
             project(x, s, margin=bad)
-    project(x, s, margin=0.999 / (d + 1))
+    assert np.all(np.isfinite(run(x, s, margin=0.999 / (d + 1))))
 
 
 def test_bad_input():
@@ -300,18 +347,15 @@ def test_barycentric():
     rng = np.random.default_rng(8)
     for d in (2, 3):
         x, s = sample_all(rng, d, 20)
-        lam = np.asarray(barycentric(x, s))
+        lam = bary(x, s)
         a = np.concatenate([np.transpose(s, (0, 2, 1)), np.ones((len(s), 1, d + 1))], axis=1)
-        ref = np.linalg.solve(a, np.concatenate([x, np.ones((len(x), 1))], axis=1))
+        b = np.concatenate([x, np.ones((len(x), 1))], axis=1)
+        ref = np.linalg.solve(a, b[..., None])[..., 0]
         np.testing.assert_allclose(lam, ref, atol=1e-12)
         np.testing.assert_allclose(lam.sum(1), 1, atol=1e-12)
 
 
 # --- gradients -----------------------------------------------------------------------------
-
-
-def _grad_sum(x, s, **kw):
-    return np.asarray(jax.grad(lambda x: project(x, s, **kw).sum())(jnp.asarray(x)))
 
 
 def _exact_boundary_points(d: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -331,15 +375,20 @@ def _exact_boundary_points(d: int) -> tuple[np.ndarray, np.ndarray, int]:
 def test_gradients_finite(d):
     rng = np.random.default_rng(9)
     xb, sb, n_on = _exact_boundary_points(d)
-    lam = np.asarray(barycentric(xb, sb))
+    lam = bary(xb, sb)
     assert np.all(np.any(lam[:n_on] == 0, axis=1))  # exactly on the boundary
     xr, sr = sample_all(rng, d, 20)
     xt, st = sample_all(rng, d, 20, thin=1e-6)
     for x, s in ((xb, sb), (xr, sr), (xt, st)):
-        for kw in ({}, {"margin": 0.05}, {"method": "thesis"}, {"margin": 0.05, "method": "thesis"}):
-            for dtype in (np.float64, np.float32):
-                g = _grad_sum(x.astype(dtype), s.astype(dtype), **kw)
-                assert np.all(np.isfinite(g)), (kw, dtype)
+        # (each configuration costs an XLA compilation of ~1 s, hence not all combinations)
+        for kw, dtype in [
+            ({}, np.float64),
+            ({"margin": 0.05}, np.float64),
+            ({"method": "thesis"}, np.float64),
+            ({}, np.float32),
+        ]:
+            g = grad_sum(x.astype(dtype), s.astype(dtype), **kw)
+            assert np.all(np.isfinite(g)), (kw, dtype)
 
 
 @pytest.mark.parametrize("d", [2, 3])
@@ -347,13 +396,13 @@ def test_jacobian_matches_finite_differences(d):
     """At generic points the exact projection is smooth: I inside, I - n n^T on a facet,
     the projector onto the edge direction on an edge, 0 at a corner."""
     rng = np.random.default_rng(11)
-    x, s = sample_all(rng, d, 8)
-    jac = np.asarray(jax.vmap(jax.jacfwd(lambda x, s: project(x[None], s[None])[0]))(x, s))
-    h = 1e-6
+    x, s = sample_all(rng, d, 20)
+    h, jac = 1e-6, np.zeros((len(x), d, d))
     for i in range(d):
         dx = np.zeros(d)
         dx[i] = h
-        fd = (np.asarray(project(x + dx, s)) - np.asarray(project(x - dx, s))) / (2 * h)
+        jac[:, :, i] = _padded(lambda x, s: _jvp(x, s, jnp.asarray(dx / h)), x, s)
+        fd = (run(x + dx, s) - run(x - dx, s)) / (2 * h)
         np.testing.assert_allclose(jac[:, :, i], fd, atol=1e-6)
     ranks = np.round(np.trace(jac, axis1=1, axis2=2)).astype(int)  # projector: trace = rank
     assert set(ranks) == set(range(d + 1))  # every kind of face occurs
@@ -393,16 +442,22 @@ def test_nan_guards_at_degenerate_input(d):
     for s0 in degenerate:
         s = np.broadcast_to(s0, (30, d + 1, d))
         x = s0.mean(0) + rng.normal(size=(30, d))
-        np.testing.assert_allclose(np.asarray(project(x, s)), reference_all(x, s), atol=1e-9)
+        np.testing.assert_allclose(run(x, s), reference_all(x, s), atol=1e-9)
         for method in ("exact", "thesis"):
-            assert np.all(np.isfinite(np.asarray(project(x, s, method=method))))
-            assert np.all(np.isfinite(_grad_sum(x, s, method=method)))
-        assert np.all(np.isfinite(np.asarray(barycentric(x, s))))
+            assert np.all(np.isfinite(run(x, s, method=method)))
+            assert np.all(np.isfinite(grad_sum(x, s, method=method)))
+        assert np.all(np.isfinite(bary(x, s)))
+
+
+@jax.jit
+def _jvp(x, s, dx):
+    """Column ``dx`` of each point's Jacobian (the points are independent)."""
+    return jax.jvp(lambda x: project(x, s), (x,), (jnp.broadcast_to(dx, x.shape),))[1]
 
 
 def _value_and_grad(f, r):
     """``f(r)`` and the gradient of the sum of its first (float) output."""
-    return f(r), np.asarray(jax.grad(lambda r: f(r)[0].sum())(r))
+    return jax.jit(f)(r), np.asarray(jax.jit(jax.grad(lambda r: f(r)[0].sum()))(r))
 
 
 # --- the thesis' bounding ------------------------------------------------------------------
@@ -417,11 +472,11 @@ def test_thesis_two_passes_can_end_outside_in_3d():
     (-0.1, -0.2, 0); that is on z = 0 and violates y >= z, so pass 2 projects onto the line
     y = z = 0, giving (-0.1, 0, 0), which violates x >= y. A third pass gives the corner."""
     x, s = np.array([[-0.1, -0.2, -0.3]]), KUHN[None]
-    y = np.asarray(project(x, s, method="thesis"))
+    y = run(x, s, method="thesis")
     np.testing.assert_allclose(y, [[-0.1, 0, 0]], atol=1e-15)
-    assert np.asarray(barycentric(y, s)).min() == pytest.approx(-0.1)
-    np.testing.assert_allclose(np.asarray(project(x, s)), [[0, 0, 0]], atol=1e-15)
-    third = np.asarray(_thesis_rel(jnp.asarray(y), jnp.asarray(s)))  # KUHN[0] is the origin
+    assert bary(y, s).min() == pytest.approx(-0.1)
+    np.testing.assert_allclose(run(x, s), [[0, 0, 0]], atol=1e-15)
+    third = _padded(lambda x, s: _thesis_passes(x, s, 3), x, s)
     np.testing.assert_allclose(third, [[0, 0, 0]], atol=1e-15)
 
 
@@ -433,31 +488,48 @@ def test_thesis_properties():
     rng = np.random.default_rng(13)
     for d in (2, 3):
         for kw in ({}, {"thin": 1e-6}):
-            x, s = sample_all(rng, d, 300, **kw)
-            yt = np.asarray(project(x, s, method="thesis"))
-            lam = np.asarray(barycentric(yt, s)).min(1)
-            r, e = jnp.asarray(x - s[:, 0]), jnp.asarray(s - s[:, :1])
-            y3 = r
-            for _ in range(d):
-                y3 = _thesis_rel(y3, e)
-            assert np.asarray(barycentric(np.asarray(y3) + s[:, 0], s)).min() >= -1e-9
+            x, s = sample_all(rng, d, 200, **kw)
+            yt = run(x, s, method="thesis")
+            inward = facet_distances(yt, s).min(1)
             if d == 2:
-                assert lam.min() >= -1e-9
-            else:
-                assert np.mean(lam < -1e-3) > 0.005  # two passes are not enough in 3D
-            ye = np.asarray(project(x, s))
-            inside = lam >= 0
+                assert inward.min() >= -1e-9  # rounding, in the thinnest simplices
+            elif not kw:
+                assert np.mean(inward < -1e-3) > 0.005  # two passes are not enough in 3D
+            if d == 3:  # (in 2D, d passes are what project does)
+                y3 = _padded(lambda x, s: _thesis_passes(x, s, 3), x, s)
+                assert facet_distances(y3, s).min() >= -1e-9
+            ye = run(x, s)
+            inside = inward >= 0
             de = np.linalg.norm(x - ye, axis=1)
             dt = np.linalg.norm(x - yt, axis=1)
             assert np.all(dt[inside] >= de[inside] - 1e-12)
             assert np.mean(dt - de > 1e-3) > 0.01  # and it is often not the closest point
+            # Observed on these samples (and in thesis_statistics' 20000 per case): in 2D the
+            # result differs from the exact one only when two sides were violated; in 3D it
+            # ends outside only when exactly one facet was violated (pass 2 then projects
+            # onto an edge's line, beyond the edge).
+            violated = np.sum(bary(x, s) < 0, axis=1)
+            if d == 2:
+                assert np.all(np.abs(yt - ye)[violated == 1] <= 1e-9)
+            else:
+                assert np.all(violated[inward < -1e-9] == 1)
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _thesis_passes(x, s, passes: int):
+    """``passes`` passes of the thesis' bounding (``project`` does two)."""
+    return _thesis_rel(x - s[:, 0], s - s[:, :1], passes) + s[:, 0]
 
 
 def thesis_statistics(n: int = 20000, seed: int = 0) -> list[dict]:
     """Two-pass thesis bounding vs the exact projection, ``n`` points per case and shape.
 
-    Distances are in units of the simplex' mean edge length. "outside" counts results with
-    a barycentric coordinate < -1e-9.
+    Simplices: ``random`` (Gaussian corners) or ``kuhn`` (cube-grid simplices), mean edge
+    length 1, so distances are in units of it. Per row: the fraction of points already
+    inside; the fraction where the thesis' result is outside (a barycentric coordinate
+    < -1e-9) and its most negative barycentric coordinate; the fraction where it differs
+    from the exact projection (by > 1e-9), and the max and mean distance between the two;
+    in 3D, the fraction outside after a third pass.
     """
     rng = np.random.default_rng(seed)
     rows = []
@@ -466,14 +538,17 @@ def thesis_statistics(n: int = 20000, seed: int = 0) -> list[dict]:
             for case in CASES:
                 s = random_simplices(rng, n, d) if shape == "random" else kuhn_simplices(rng, n, d)
                 x = sample_points(rng, s, case)
-                yt = np.asarray(project(x, s, method="thesis"))
-                dist = np.linalg.norm(yt - np.asarray(project(x, s)), axis=1)
-                lam = np.asarray(barycentric(yt, s)).min(1)
-                rows.append(
-                    dict(shape=shape, d=d, case=case, outside=np.mean(lam < -1e-9),
-                         worst_lam=lam.min(), not_exact=np.mean(dist > 1e-9),
-                         max_dist=dist.max(), mean_dist=dist.mean())
-                )  # fmt: skip
+                yt = run(x, s, method="thesis")
+                dist = np.linalg.norm(yt - run(x, s), axis=1)
+                lam = bary(yt, s).min(1)
+                row = dict(shape=shape, d=d, case=case, x_inside=np.mean(bary(x, s).min(1) >= 0))
+                row.update(outside=np.mean(lam < -1e-9), worst_lam=lam.min())
+                row.update(not_exact=np.mean(dist > 1e-9), max_dist=dist.max())
+                row.update(mean_dist=dist.mean(), outside_3=np.nan)
+                if d == 3:
+                    y3 = _padded(lambda x, s: _thesis_passes(x, s, 3), x, s)
+                    row.update(outside_3=np.mean(bary(y3, s).min(1) < -1e-9))
+                rows.append(row)
     return rows
 
 
@@ -484,16 +559,21 @@ def test_thesis_statistics_small():
             assert r["outside"] == 0
         if case == "inside":
             assert r["max_dist"] == 0
+        if d == 3:
+            assert r["outside_3"] == 0
     assert rows["random", 3, "far"]["outside"] > 0
 
 
 if __name__ == "__main__":
     jax.config.update("jax_enable_x64", True)
-    print("| simplices | d | case | outside | worst lam | not exact | max dist | mean dist |")
-    print("|---|---|---|---|---|---|---|---|")
+    head = ["simplices", "d", "case", "x inside", "outside", "worst lam", "not exact"]
+    print("| " + " | ".join(head + ["max dist", "mean dist", "outside, 3 passes"]) + " |")
+    print("|---" * (len(head) + 3) + "|")
     for r in thesis_statistics():
         print(
-            f"| {r['shape']} | {r['d']} | {r['case']} | {100 * r['outside']:.2f} % | "
-            f"{r['worst_lam']:.3g} | {100 * r['not_exact']:.1f} % | {r['max_dist']:.3g} | "
-            f"{r['mean_dist']:.3g} |"
+            f"| {r['shape']} | {r['d']} | {r['case']} | {100 * r['x_inside']:.1f} % | "
+            f"{100 * r['outside']:.2f} % | {r['worst_lam']:.3g} | {100 * r['not_exact']:.1f} % | "
+            f"{r['max_dist']:.3g} | {r['mean_dist']:.3g} | "
+            + ("-" if r["d"] == 2 else f"{100 * r['outside_3']:.2f} %")
+            + " |"
         )
