@@ -18,3 +18,5 @@ from ._topology import (
 from ._project import barycentric as barycentric, project as project
 from ._relax import Result as Result, relax as relax
 from . import criteria as criteria
+from ._optimize import optimize as optimize
+from . import io as io, plot as plot, solvers as solvers

@@ -75,7 +75,9 @@ def extract(
     Args:
         points: ``(N, 2)`` or ``(N, 3)`` finite coordinates.
         densities: ``(N,)`` finite densities.
-        t_in, t_out, t_max: thresholds, see :func:`dmtjax.segment`.
+        t_in: the inside threshold, see :func:`dmtjax.segment`.
+        t_out: the outside threshold (``None``: binary).
+        t_max: the upper threshold (``None``: none).
         simplices: optional ``(T, d+1)`` point indices.
 
     Returns:
@@ -177,7 +179,9 @@ def extract_volume(
 
     Args:
         volume: ``(n0, n1)`` or ``(n0, n1, n2)`` finite densities.
-        t_in, t_out, t_max: thresholds, see :func:`dmtjax.segment`.
+        t_in: the inside threshold, see :func:`dmtjax.segment`.
+        t_out: the outside threshold (``None``: binary).
+        t_max: the upper threshold (``None``: none).
         spacing: positive grid spacing, a number or one per axis.
         origin: coordinates of index 0, a number or one per axis.
         pad: surround the volume by one layer of outside points, which closes the surface

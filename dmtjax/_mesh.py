@@ -109,8 +109,8 @@ class DualMesh(eqx.Module):
 
         return surface(self, kind=kind)
 
-    def write(self, path, **kwargs) -> None:
-        """Write the surface to a mesh file (.obj .ply .stl .vtk .vtu, via meshio)."""
-        from ._surface import write
+    def write(self, path, kind: str = "conforming") -> None:
+        """Write the surface to a file; see :func:`dmtjax.io.write_mesh`."""
+        from .io import write_mesh
 
-        write(self, path, **kwargs)
+        write_mesh(self, path, kind=kind)

@@ -84,14 +84,15 @@ def project_prepared(x: Float[Array, "n d"], p: Prepared) -> Float[Array, "n d"]
     for a, b in itertools.combinations(range(k), 2):
         v = [pts[b][c] - pts[a][c] for c in range(d)]
         q = [r[c] - pts[a][c] for c in range(d)]
-        t = jnp.clip(sum(q[c] * v[c] for c in range(d)) / sum(vc * vc for vc in v), 0, 1)
+        t = sum(q[c] * v[c] for c in range(d)) / sum(vc * vc for vc in v)
+        t = jnp.where(t < 0, 0, jnp.where(t > 1, 1, t))  # not clip: NaN-aware min/max is slow
         dist = sum((q[c] - t * v[c]) ** 2 for c in range(d))
         y = [pts[a][c] + t * v[c] for c in range(d)]
         if best is None:
             best, by = dist, y
         else:
             take = dist < best
-            best = jnp.minimum(dist, best)
+            best = jnp.where(take, dist, best)
             by = [jnp.where(take, y[c], by[c]) for c in range(d)]
     out = by
     for ok, cand in zip(oks[::-1], cands[::-1]):

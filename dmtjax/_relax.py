@@ -133,7 +133,7 @@ def relax(
 
 def topology(mesh: DualMesh, schedule: str, projection: str, margin: float, dtype) -> dict:
     """The fixed arrays one relaxation step needs, as JAX arrays (passed to jit as inputs,
-    not baked in as constants)."""
+    not baked in as constants). ``projection=None`` leaves out the projection's data."""
     nb, cnt = padded_neighbors(mesh)
     topo = {
         "nb": jnp.asarray(nb, jnp.int32),
@@ -142,7 +142,7 @@ def topology(mesh: DualMesh, schedule: str, projection: str, margin: float, dtyp
     }
     if projection == "exact":
         topo["prepared"] = prepare(mesh.simplices, margin, dtype)
-    else:
+    elif projection == "thesis":
         topo["simplices"] = jnp.asarray(mesh.simplices, dtype)
     if schedule == "gauss-seidel":
         colour = colouring(mesh)

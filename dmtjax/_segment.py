@@ -43,7 +43,9 @@ def segment(
 
     Args:
         densities: array of any shape, finite.
-        t_in, t_out, t_max: thresholds with ``t_out <= t_in <= t_max``.
+        t_in: densities ``>= t_in`` are inside.
+        t_out: densities ``<= t_out`` are outside (``None``: binary, below ``t_in``).
+        t_max: densities ``> t_max`` are outside too (``None``: no upper threshold).
 
     Returns:
         int8 array of the same shape.

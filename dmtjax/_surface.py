@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from ._mesh import DualMesh
@@ -130,23 +128,3 @@ def _hubs(mesh: DualMesh, x: np.ndarray) -> np.ndarray:
     t = np.einsum("nd,nd->n", mean - a, b - a) / np.einsum("nd,nd->n", b - a, b - a)
     t = np.clip(t, _EPS, 1 - _EPS)
     return a + t[:, None] * (b - a)
-
-
-def write(mesh: DualMesh, path, *, kind: str = "conforming") -> None:
-    """Write the surface to ``path`` (.obj .ply .stl .vtk .vtu, via meshio).
-
-    3D meshes are written as triangles, 2D meshes as line segments (z = 0 is added for
-    formats that need 3D points). The point data ``vertex`` holds the dual vertex index of
-    each point (-1 for the extra points of the conforming surface).
-    """
-    import meshio
-
-    path = Path(path)
-    pts, cells = surface(mesh, kind=kind)
-    if pts.shape[1] == 2:
-        pts = np.column_stack([pts, np.zeros(len(pts))])
-    vid = np.full(len(pts), -1, np.int64)
-    vid[: mesh.n_vertices] = np.arange(mesh.n_vertices)
-    cell_type = "triangle" if cells.shape[1] == 3 else "line"
-    point_data = {} if path.suffix.lower() in (".stl", ".obj") else {"vertex": vid}
-    meshio.write(path, meshio.Mesh(pts, [(cell_type, cells)], point_data=point_data))

@@ -1,70 +1,596 @@
-"""The ``dmtjax`` command line."""
+"""The ``dmtjax`` command line.
+
+    dmtjax extract IN -o OUT --t-in T [--t-out T] [--t-max T]
+    dmtjax smooth  IN -o OUT --t-in T [--solver relax] [--criterion energy] [--steps 100]
+    dmtjax compare IN -o DIR --t-in T [--solvers relax,relax-gs] [--criteria vector,energy]
+    dmtjax demo [-o DIR]
+
+``IN`` is a volume (.npy .npz .nii .nii.gz .png, or a folder of DICOM .dcm slices) or a
+points file (.csv .ply, or an (N, d+1) .npy); see :mod:`dmtjax.io`. Every command prints a
+summary (``--json``: one machine-readable line). Errors are one line on stderr,
+``dmtjax: error: ...``, with exit code 1 (2 for a bad command line).
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
 import sys
+import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 
+#: Solvers the command line runs with :func:`dmtjax.relax`: name -> schedule.
+RELAX_SOLVERS = {"relax": "jacobi", "relax-gs": "gauss-seidel"}
 
-def _demo(args) -> dict:
-    import matplotlib
 
-    matplotlib.use("Agg")
+class CommandError(Exception):
+    """A problem with the user's request, reported as one line."""
+
+
+# ------------------------------------------------------------------------------------------
+# progress
+
+
+def _progress(enabled, **kwargs):
+    """A tqdm bar on stderr; ``enabled=None`` shows it only on a terminal."""
+    from tqdm import tqdm
+
+    return tqdm(disable=None if enabled is None else not enabled, file=sys.stderr,
+                leave=False, dynamic_ncols=True, **kwargs)
+
+
+@contextlib.contextmanager
+def _stage(args, desc: str):
+    """A one-line timer for a single long call (extraction, checks, writing)."""
+    with _progress(args.progress, total=1, desc=desc, bar_format="{desc} [{elapsed}]") as bar:
+        yield
+        bar.update(1)
+
+
+# ------------------------------------------------------------------------------------------
+# input and extraction
+
+
+def _input_kind(path: Path, kind: str) -> str:
+    if kind != "auto":
+        return kind
+    if path.suffix.lower() in (".csv", ".ply"):
+        return "points"
+    if path.suffix.lower() == ".npy" and path.is_file():
+        try:
+            shape = np.load(path, mmap_mode="r", allow_pickle=False).shape
+        except (OSError, ValueError):
+            return "volume"  # load_volume reports the problem
+        if len(shape) == 2 and shape[1] in (3, 4) and shape[0] > shape[1]:
+            return "points"
+    return "volume"
+
+
+def _extract(args):
+    """Read ``args.input`` and extract; returns the mesh and a summary of the input."""
+    import dmtjax
+    from dmtjax import io
+
+    path = Path(args.input)
+    kind = _input_kind(path, args.input_kind)
+    thresholds = dict(t_in=args.t_in, t_out=args.t_out, t_max=args.t_max)
+    with _stage(args, f"read {path.name}"):
+        if kind == "points":
+            pts, dens = io.load_points(path)
+            info = {"input": str(path), "input_kind": "points", "points": len(pts)}
+        else:
+            vol, spacing, origin = io.load_volume(path)
+            info = {"input": str(path), "input_kind": "volume", "shape": list(vol.shape),
+                    "spacing": spacing.tolist(), "origin": origin.tolist()}
+    with _stage(args, "extract"):
+        if kind == "points":
+            mesh = dmtjax.extract(pts, dens, **thresholds)
+        else:
+            mesh = dmtjax.extract_volume(vol, spacing=spacing, origin=origin, **thresholds)
+    if mesh.n_vertices == 0:
+        raise CommandError(f"{path}: no surface at t_in={args.t_in}: every point is on the "
+                           "same side (check the thresholds)")
+    return mesh, {**info, **{k: v for k, v in thresholds.items() if v is not None}}
+
+
+def _corner_points(mesh):
+    """The corners of the active simplices and their labels (the points nearest the
+    surface, where inclusion can fail), deduplicated."""
+    pts = np.asarray(mesh.simplices, np.float64).reshape(-1, mesh.dim)
+    lab = np.asarray(mesh.labels).reshape(-1)
+    pts, first = np.unique(pts, axis=0, return_index=True)
+    return pts, lab[first]
+
+
+def _measure(mesh, points=None, labels=None) -> dict:
+    """Topology, volume and inclusion of a mesh (inclusion on ``points``, by default the
+    corners of the active simplices)."""
+    import dmtjax
+
+    if points is None:
+        points, labels = _corner_points(mesh)
+    closed = dmtjax.is_closed(mesh)
+    out = {
+        "vertices": mesh.n_vertices,
+        "edges": int(len(mesh.edges)),
+        ("polygons" if mesh.dim == 3 else "curves"): mesh.n_rings,
+        "closed": closed,
+        "manifold": dmtjax.is_manifold(mesh),
+        "euler_characteristic": dmtjax.euler_characteristic(mesh),
+        "components": int(dmtjax.components(mesh)[0]),
+        ("volume" if mesh.dim == 3 else "area"): dmtjax.signed_volume(mesh),
+        "vertices_outside_simplex": int((~dmtjax.vertices_in_simplices(mesh, 1e-9)).sum()),
+        "inclusion_checked_points": int(len(points)),
+    }
+    if closed:
+        out["inclusion_violations"] = list(dmtjax.point_inclusion(mesh, points, labels))
+    else:
+        out["inclusion_violations"] = None  # inside/outside is undefined for an open surface
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# criteria and solvers
+
+
+def _parse_criterion(spec: str) -> list[tuple[float, str]]:
+    """``"energy"``, ``"energy + 0.1*data"`` -> [(1.0, "energy"), (0.1, "data")]."""
+    from dmtjax import criteria
+
+    terms = []
+    for part in spec.replace(" ", "").split("+"):
+        w, _, name = part.rpartition("*")
+        try:
+            weight = float(w) if w else 1.0
+        except ValueError:
+            raise CommandError(f"bad weight {w!r} in criterion {spec!r}") from None
+        if name not in criteria.names():
+            raise CommandError(f"unknown criterion {name!r} in {spec!r}; known: "
+                               f"{', '.join(criteria.names())}")
+        terms.append((weight, name))
+    return terms
+
+
+def _maximised(terms) -> bool:
+    """Whether a criterion has a positive ``angle`` term (larger is smoother, not smaller)."""
+    return any(n == "angle" and w > 0 for w, n in terms)
+
+
+def _check_recordable(terms) -> None:
+    if any(n == "data" for _, n in terms):
+        raise CommandError("relax records criteria by name and cannot record 'data' "
+                           "(it needs t_iso): choose other criteria for relax")
+
+
+def _criterion(terms, t_iso: float):
+    """The weighted sum as a :class:`dmtjax.criteria.Term` or ``Energy`` (``data`` gets
+    ``t_iso``)."""
+    from dmtjax import criteria
+
+    return sum(criteria.term(n, w, **({"t_iso": t_iso} if n == "data" else {}))
+               for w, n in terms)
+
+
+def _value(crit, mesh) -> float:
+    import jax
+
+    with jax.enable_x64(True):  # positions are float64
+        return float(crit(np.asarray(mesh.positions, np.float64), mesh))
+
+
+def _solver_names() -> list[str]:
+    """The relax solvers, then the names :func:`dmtjax.optimize` knows."""
+    from dmtjax.solvers import NAMES
+
+    return list(dict.fromkeys([*RELAX_SOLVERS, *NAMES]))
+
+
+def _check_solver(name: str) -> None:
+    if name not in _solver_names():
+        raise CommandError(f"unknown solver {name!r}; known: {', '.join(_solver_names())}")
+
+
+def _chunks(steps: int, target: int = 10) -> list[int]:
+    """Equal chunks (one compilation) of about ``steps / target`` steps, for the progress
+    bar: the divisor of ``steps`` that gives the number of chunks nearest ``target``."""
+    if steps == 0:
+        return [0]
+    k = min((k for k in range(1, steps + 1) if steps % k == 0),
+            key=lambda k: (abs(steps // k - target), k))
+    return [k] * (steps // k)
+
+
+def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str = "exact"):
+    """Run one solver; returns (mesh, history, info).
+
+    relax records every term of every criterion in ``specs`` (and each weighted sum,
+    combined exactly from its terms); an optimiser minimises ``specs[0]``, the only one.
+    """
+    import dmtjax
+
+    parsed = {s: _parse_criterion(s) for s in specs}
+    names = sorted({n for terms in parsed.values() for _, n in terms})
+    if "angle" in names and mesh.dim != 2:
+        raise CommandError("the angle criterion is 2D only")
+    t0 = time.perf_counter()
+    if solver in RELAX_SOLVERS:
+        _check_recordable([t for terms in parsed.values() for t in terms])
+        hist, m = None, mesh
+        with _progress(args.progress, total=steps, desc=solver, unit="step") as bar:
+            for k in _chunks(steps):
+                r = dmtjax.relax(m, k, schedule=RELAX_SOLVERS[solver], projection=projection,
+                                 record=names)
+                h = {n: np.asarray(v) for n, v in r.history.items()}
+                hist = h if hist is None else {n: np.r_[hist[n], h[n][1:]] for n in h}
+                m = r.mesh
+                bar.update(k)
+        for s, terms in parsed.items():
+            if s not in hist:
+                hist[s] = sum(w * hist[n] for w, n in terms)
+        info = {"steps": steps, "stop": "max_steps"}
+    elif hasattr(dmtjax, "optimize"):
+        if projection != "exact":
+            raise CommandError("--projection applies to the relax solvers only")
+        (spec,) = specs
+        if _maximised(parsed[spec]):
+            raise CommandError(f"{spec!r}: angle is larger-is-smoother, minimising it "
+                               "roughens the surface; minimise '-1*angle' to maximise it")
+        bare = parsed[spec] == [(1.0, spec)] and spec != "data"
+        crit = spec if bare else _criterion(parsed[spec], args.t_in)
+        with _progress(args.progress, total=1, desc=f"{solver} (at most {steps} steps)",
+                       bar_format="{desc} [{elapsed}]") as bar:
+            r = dmtjax.optimize(mesh, crit, solver=solver, max_steps=steps,
+                                record=[n for n in names if n != "data"])
+            bar.update(1)
+        m = r.mesh
+        hist = {str(n): np.asarray(v) for n, v in r.history.items()}
+        hist.setdefault(spec, hist.get("objective"))
+        info = {"steps": getattr(r, "steps", None), "stop": str(getattr(r, "stop", "")) or None}
+    else:
+        raise CommandError(f"unknown solver {solver!r}; known: {', '.join(RELAX_SOLVERS)}")
+    info["wall_s"] = round(time.perf_counter() - t0, 3)
+    return m, hist, info
+
+
+# ------------------------------------------------------------------------------------------
+# commands
+
+
+def _cmd_extract(args) -> dict:
+    from dmtjax import io
+
+    io.check_mesh_path(args.output)
+    mesh, info = _extract(args)
+    io.check_mesh_path(args.output, mesh.dim)
+    with _stage(args, "check"):
+        summary = {**info, **_measure(mesh)}
+    with _stage(args, f"write {Path(args.output).name}"):
+        io.write_mesh(mesh, args.output, kind=args.kind)
+    return {**summary, "output": str(args.output)}
+
+
+def _cmd_smooth(args) -> dict:
+    from dmtjax import io
+
+    _check_steps(args.steps)
+    _check_solver(args.solver)
+    terms = _parse_criterion(args.criterion)
+    if args.solver in RELAX_SOLVERS:
+        _check_recordable(terms)
+    io.check_mesh_path(args.output)
+    if args.history:
+        io.check_history_path(args.history)
+    mesh, info = _extract(args)
+    io.check_mesh_path(args.output, mesh.dim)
+    crit = _criterion(terms, args.t_in)
+    before = _measure(mesh)
+    smoothed, hist, run = _run(args, mesh, args.solver, [args.criterion], args.steps,
+                               args.projection)
+    summary = {**info, "before": before, "solver": args.solver, "criterion": args.criterion,
+               **run, "criterion_start": _value(crit, mesh),
+               "criterion_end": _value(crit, smoothed)}
+    with _stage(args, "check"):
+        summary["after"] = _measure(smoothed)
+    io.write_mesh(smoothed, args.output, kind=args.kind)
+    summary["output"] = str(args.output)
+    if args.history:
+        io.write_history(hist, args.history)
+        summary["history"] = str(args.history)
+    return summary
+
+
+def _check_steps(steps):
+    if steps < 0:
+        raise CommandError(f"--steps must be >= 0, got {steps}")
+
+
+def _table(rows: list[dict], path_csv: Path, path_md: Path) -> None:
+    cols = list(rows[0])
+
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.6g}"
+        return "-" if v is None else str(v)
+
+    lines = [",".join(cols)] + [",".join(fmt(r[c]) for c in cols) for r in rows]
+    path_csv.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    md += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
+    path_md.write_text("\n".join(md) + "\n", encoding="utf-8")
+
+
+def _cmd_compare(args) -> dict:
+    import matplotlib.pyplot as plt
+
+    from dmtjax import io, plot
+
+    _check_steps(args.steps)
+    specs = [s.strip() for s in args.criteria.split(",") if s.strip()]
+    solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
+    if not specs or not solvers:
+        raise CommandError("--criteria and --solvers need at least one name each")
+    for s in solvers:
+        _check_solver(s)
+    crits = {s: _criterion(_parse_criterion(s), args.t_in) for s in specs}
+    if any(s in RELAX_SOLVERS for s in solvers):
+        _check_recordable([t for s in specs for t in _parse_criterion(s)])
+    # relax does not depend on the criterion: one run records them all. An optimiser
+    # minimises each criterion in a run of its own, except angle (larger is smoother).
+    jobs, skipped = [], []
+    for s in solvers:
+        if s in RELAX_SOLVERS:
+            jobs.append((s, s, specs))
+            continue
+        for c in specs:
+            (skipped if _maximised(_parse_criterion(c)) else jobs).append((f"{s} ({c})", s, [c]))
+    if not jobs:
+        raise CommandError("nothing to run: an optimiser does not minimise angle (larger is "
+                           "smoother); add another criterion or a relax solver")
+    mesh, info = _extract(args)
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [{"run": "start", "solver": "-", "minimises": "-", "steps": 0, "stop": None,
+             "wall_s": None, **{c: _value(crits[c], mesh) for c in specs}, **_check_row(mesh)}]
+    histories = {}
+    for name, solver, run_specs in jobs:
+        smoothed, hist, run = _run(args, mesh, solver, run_specs, args.steps, args.projection)
+        histories[name] = hist
+        rows.append({"run": name, "solver": solver,
+                     "minimises": "-" if solver in RELAX_SOLVERS else run_specs[0], **run,
+                     **{c: _value(crits[c], smoothed) for c in specs}, **_check_row(smoothed)})
+    files = _compare_figures(histories, specs, out, plot, plt)
+    io.write_history({f"{r}/{k}": v for r, h in histories.items() for k, v in h.items()},
+                     out / "histories.npz")
+    _table(rows, out / "comparison.csv", out / "comparison.md")
+    files += [str(out / f) for f in ("comparison.csv", "comparison.md", "histories.npz")]
+    summary = {**info, "runs": rows, "files": files}
+    if skipped:
+        summary["skipped"] = [f"{name}: angle is larger-is-smoother; minimise '-1*angle' to "
+                              "maximise it" for name, _, _ in skipped]
+    return summary
+
+
+def _check_row(mesh) -> dict:
+    m = _measure(mesh)
+    v = m["inclusion_violations"]
+    return {"vertices_outside_simplex": m["vertices_outside_simplex"],
+            "inclusion_violations": None if v is None else sum(v)}
+
+
+def _compare_figures(histories, specs, out, plot, plt) -> list[str]:
+    files = []
+    for x in ("step", "time"):  # time: the runs whose history has per-step times
+        if x == "time" and not any("time" in h for h in histories.values()):
+            continue
+        fig, axes = plt.subplots(1, len(specs), figsize=(5.5 * len(specs), 4), squeeze=False)
+        for ax, c in zip(axes[0], specs):
+            runs = {r: h for r, h in histories.items() if c in h and (x == "step" or "time" in h)}
+            if runs:
+                vals = np.concatenate([np.asarray(h[c], float).ravel() for h in runs.values()])
+                plot.convergence(runs, x=x, ax=ax, key=c, log=bool(np.all(vals > 0)))
+            ax.set_title(c)
+        fig.tight_layout()
+        name = "convergence.png" if x == "step" else "convergence_time.png"
+        fig.savefig(out / name, dpi=150)
+        plt.close(fig)
+        files.append(str(out / name))
+    return files
+
+
+def _ball(n: int) -> np.ndarray:
+    g = np.indices((n, n, n)).astype(float)
+    return 1 - np.sqrt(((g - (n - 1) / 2) ** 2).sum(0)) / (0.4 * n)  # a ball, radius 0.4 n
+
+
+def _cmd_demo(args) -> dict:
     import matplotlib.pyplot as plt
 
     import dmtjax
-    from dmtjax import plot
+    from dmtjax import io, plot
 
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     n = args.size
-    g = np.indices((n, n, n)).astype(float)
-    dens = 1 - np.sqrt(((g - (n - 1) / 2) ** 2).sum(0)) / (0.4 * n)  # a ball, radius 0.4 n
-    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    if n < 3:
+        raise CommandError(f"--size must be at least 3, got {n}")
+    dens = _ball(n)
+    with _stage(args, "extract"):
+        mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    points = np.indices(dens.shape).reshape(3, -1).T.astype(float)
     labels = dmtjax.segment(dens.ravel(), 0.0)
-    pts = g.reshape(3, -1).T
-    summary = {
-        "data": f"ball of radius {0.4 * n:g} on a {n}^3 lattice",
-        "vertices": mesh.n_vertices,
-        "edges": int(len(mesh.edges)),
-        "polygons": mesh.n_rings,
-        "closed": dmtjax.is_closed(mesh),
-        "manifold": dmtjax.is_manifold(mesh),
-        "euler_characteristic": dmtjax.euler_characteristic(mesh),
-        "volume": dmtjax.signed_volume(mesh),
-        "ball_volume": 4 / 3 * np.pi * (0.4 * n) ** 3,
-        "inclusion_violations": list(dmtjax.point_inclusion(mesh, pts, labels)),
-    }
-    mesh.write(out / "demo.obj")
-    plot.mesh_3d(mesh, title=f"DMT surface of a ball, {n}^3")
-    plt.savefig(out / "demo.png", dpi=120, bbox_inches="tight")
-    (out / "demo.json").write_text(json.dumps(summary, indent=2) + "\n")
-    summary["files"] = [str(out / f) for f in ("demo.obj", "demo.png", "demo.json")]
+    smoothed, hist, run = _run(args, mesh, "relax", ["vector", "energy"], 100)
+    with _stage(args, "check"):
+        summary = {
+            "data": f"ball of radius {0.4 * n:g} on a {n}^3 lattice",
+            **_measure(mesh, points, labels),
+            "ball_volume": 4 / 3 * np.pi * (0.4 * n) ** 3,
+            "smoothed": {"solver": "relax (Jacobi, exact projection)", **run,
+                         **{f"{k}_{i}": float(hist[k][j]) for k in ("vector", "energy")
+                            for i, j in (("start", 0), ("end", -1))},
+                         **_measure(smoothed, points, labels)},
+        }
+    files = {"demo.obj": mesh, "demo_smoothed.obj": smoothed}
+    with _stage(args, "write and render"):
+        for name, m in files.items():
+            io.write_mesh(m, out / name)
+        fig = plot.before_after_3d(mesh, smoothed, titles=(
+            f"DMT surface of a ball, {n}^3", "after 100 relaxation steps"))
+        fig.savefig(out / "demo.png", dpi=120, bbox_inches="tight")
+        plt.close(fig)
+    io.write_history(hist, out / "demo_history.json")
+    names = [*files, "demo.png", "demo_history.json", "demo.json"]
+    summary["files"] = [str(out / f) for f in names]
+    (out / "demo.json").write_text(json.dumps(_plain(summary), indent=2) + "\n")
     return summary
 
 
+# ------------------------------------------------------------------------------------------
+# parser and main
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit code 2
+        raise _UsageError(f"{message} (see {self.prog} --help)")
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _add_input(p):
+    p.add_argument("input", metavar="IN", help="volume (.npy .npz .nii .nii.gz .png, a DICOM "
+                   "folder) or points (.csv .ply, an (N, d+1) .npy)")
+    p.add_argument("--t-in", type=float, required=True, help="inside where density >= T")
+    p.add_argument("--t-out", type=float, help="outside where density <= T (default: below "
+                   "t-in); in between is unknown")
+    p.add_argument("--t-max", type=float, help="outside again above T")
+    p.add_argument("--input-kind", choices=("auto", "volume", "points"), default="auto",
+                   help="how to read IN (default: by extension; an .npy of shape (N, 3) or "
+                   "(N, 4) is points)")
+
+
+def _add_common(p):
+    p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="progress bars on stderr (default: when stderr is a terminal)")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="dmtjax", description="Dual Marching Tetrahedra surfaces of "
+                     "densities and their constrained smoothing.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    kinds = {"choices": ("conforming", "fan"), "default": "conforming",
+             "help": "surface to write (default: conforming, which keeps point inclusion)"}
+
+    p = sub.add_parser("extract", help="extract the DMT surface and write it")
+    _add_input(p)
+    p.add_argument("-o", "--output", required=True, help="mesh file (.obj .ply .stl .vtk "
+                   ".vtu; 2D also .csv .svg)")
+    p.add_argument("--kind", **kinds)
+    _add_common(p)
+
+    solvers = ("relax, relax-gs (dmtjax.relax: Jacobi, Gauss-Seidel) or a solver of "
+               f"dmtjax.optimize; known: {', '.join(_solver_names())}")
+    crit_help = ("a criterion name or weighted sum, e.g. 'energy' or 'energy+0.1*data' "
+                 "(data uses t_iso = t-in)")
+    p = sub.add_parser("smooth", help="extract, smooth, and write the smoothed surface")
+    _add_input(p)
+    p.add_argument("-o", "--output", required=True, help="mesh file, as for extract")
+    p.add_argument("--solver", default="relax", help=f"{solvers} (default: relax)")
+    p.add_argument("--criterion", default="energy", help=crit_help + "; relax records it, "
+                   "an optimiser minimises it (default: energy)")
+    p.add_argument("--steps", type=int, default=100, help="steps (relax) or at most steps "
+                   "(optimisers) (default: 100)")
+    p.add_argument("--projection", choices=("exact", "thesis"), default="exact",
+                   help="relax: closest point, or the thesis' bounding (default: exact)")
+    p.add_argument("--history", help="also write the per-step history (.json .npz)")
+    p.add_argument("--kind", **kinds)
+    _add_common(p)
+
+    p = sub.add_parser("compare", help="run several solvers; write a convergence figure and "
+                       "a table")
+    _add_input(p)
+    p.add_argument("-o", "--output", required=True, help="output folder")
+    p.add_argument("--solvers", default="relax,relax-gs", help=f"comma-separated: {solvers} "
+                   "(default: relax,relax-gs)")
+    p.add_argument("--criteria", default="vector,energy", help="comma-separated criteria, "
+                   "each " + crit_help + " (default: vector,energy)")
+    p.add_argument("--steps", type=int, default=100, help="steps per run (default: 100)")
+    p.add_argument("--projection", choices=("exact", "thesis"), default="exact",
+                   help="relax: closest point, or the thesis' bounding (default: exact)")
+    _add_common(p)
+
+    p = sub.add_parser("demo", help="extract a built-in ball, relax it 100 times; write "
+                       "meshes, picture, summary")
+    p.add_argument("-o", "--output", default=".", help="output folder (default: .)")
+    p.add_argument("--size", type=int, default=32, help="lattice size (default: 32)")
+    _add_common(p)
+    return parser
+
+
+def _plain(v):
+    """JSON-ready: NumPy scalars and arrays to Python, NaN/inf to None."""
+    if isinstance(v, dict):
+        return {str(k): _plain(u) for k, u in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(u) for u in v]
+    if isinstance(v, np.ndarray):
+        return _plain(v.tolist())
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def _print_summary(summary: dict, prefix: str = "") -> None:
+    for k, v in summary.items():
+        if isinstance(v, dict):
+            _print_summary(v, f"{prefix}{k}.")
+        elif k == "runs":
+            for r in v:
+                print(f"{prefix + 'run':>28}: " + ", ".join(f"{a}={b}" for a, b in r.items()))
+        else:
+            print(f"{prefix + k:>28}: {v}")
+
+
+COMMANDS = {"extract": _cmd_extract, "smooth": _cmd_smooth, "compare": _cmd_compare,
+            "demo": _cmd_demo}
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="dmtjax", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="extract a built-in ball; write mesh, picture, summary")
-    demo.add_argument("-o", "--output", default=".", help="output folder (default: .)")
-    demo.add_argument("--size", type=int, default=32, help="lattice size (default: 32)")
-    demo.add_argument("--json", action="store_true", help="print a machine-readable summary")
-    args = parser.parse_args(argv)
+    """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
+    import matplotlib
+
+    matplotlib.use("Agg")
     try:
-        summary = _demo(args)
-    except (ValueError, OSError) as e:
+        args = _parser().parse_args(argv)
+    except _UsageError as e:
         print(f"dmtjax: error: {e}", file=sys.stderr)
+        return 2
+    except SystemExit as e:  # --help
+        return int(e.code or 0)
+    error = None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UserWarning)  # ours, e.g. an unapplied rotation
+        try:
+            summary = COMMANDS[args.command](args)
+        except (CommandError, ValueError, OSError, ImportError) as e:
+            error = e
+    for w in caught:
+        print(f"dmtjax: warning: {w.message}", file=sys.stderr)
+    if error is not None:
+        print(f"dmtjax: error: {error}", file=sys.stderr)
         return 1
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(_plain(summary)))
     else:
-        for k, v in summary.items():
-            print(f"{k:>22}: {v}")
+        _print_summary(_plain(summary))
     return 0
 
 

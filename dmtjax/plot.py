@@ -1,19 +1,187 @@
-"""Figures with matplotlib: meshes before and after, curves, convergence."""
+"""Figures with matplotlib: convergence curves, 2D curves on their tessellation, shaded 3D
+meshes before and after smoothing, and volume slices with the surface's cross-section.
+
+Every function draws into ``ax`` (or a new figure when ``ax`` is None) and returns the Axes
+(or the Figure, for those that make several Axes), so the caller chooses the backend, the
+size and the file: ``plot.convergence(h).figure.savefig("c.png", dpi=200)``. Coordinates are
+labelled ``x``, ``y``, ``z`` for array axes 0, 1, 2 (as :func:`dmtjax.extract_volume` maps
+them), with ``unit`` appended when given.
+"""
 
 from __future__ import annotations
+
+from collections.abc import Mapping
 
 import numpy as np
 
 from ._mesh import DualMesh
+from .io import curves
+
+_AXES = "xyz"
 
 
-def mesh_3d(mesh: DualMesh, ax=None, *, kind: str = "fan", color="#8fb3d9", title=None):
-    """A shaded render of a 3D mesh's surface (Poly3DCollection), equal axes."""
+def _new_axes(ax, projection=None, size=(5, 5)):
     import matplotlib.pyplot as plt
+
+    return plt.figure(figsize=size).add_subplot(projection=projection) if ax is None else ax
+
+
+def _label(axis: int, unit: str | None) -> str:
+    return _AXES[axis] + (f" ({unit})" if unit else "")
+
+
+# ------------------------------------------------------------------------------------------
+# convergence
+
+
+def convergence(histories: Mapping[str, Mapping], x: str = "step", ax=None, log: bool = True,
+                *, key: str | None = None):
+    """Several runs' histories in one labelled plot: one line per run.
+
+    Args:
+        histories: run name -> history (criterion name -> per-step values, as
+            the ``history`` of a :class:`dmtjax.Result`).
+        x: ``"step"`` (the index into the history) or ``"time"`` (the history's ``time``
+            key, in seconds; every run needs it).
+        ax: the Axes to draw into (default: a new figure).
+        log: a logarithmic value axis (needs positive values).
+        key: the criterion to plot; may be left out when the runs share only one
+            (besides ``time``).
+
+    Returns:
+        The Axes, with ``len(histories)`` lines and a legend.
+    """
+    if x not in ("step", "time"):
+        raise ValueError(f"x must be 'step' or 'time', got {x!r}")
+    if not histories:
+        raise ValueError("histories is empty: nothing to plot")
+    shared = set.intersection(*(set(h) for h in histories.values())) - {"time"}
+    if key is None:
+        if len(shared) != 1:
+            raise ValueError(f"the runs share the criteria {sorted(shared)}: pass key= to "
+                             "choose one" if shared else "the runs share no criterion")
+        (key,) = shared
+    series = []
+    for name, h in histories.items():
+        if key not in h:
+            raise ValueError(f"run {name!r} has no {key!r} (has: {', '.join(h)})")
+        y = np.asarray(h[key], np.float64).reshape(-1)
+        if x == "time":
+            if "time" not in h:
+                raise ValueError(f"run {name!r} has no 'time' in its history: use x='step'")
+            t = np.asarray(h["time"], np.float64).reshape(-1)
+            if t.shape != y.shape:
+                raise ValueError(f"run {name!r}: 'time' has {len(t)} values, {key!r} {len(y)}")
+        else:
+            t = np.arange(len(y))
+        if log and not np.all(y[np.isfinite(y)] > 0):
+            raise ValueError(f"run {name!r}: {key!r} has values <= 0; a log axis needs "
+                             "positive values (pass log=False)")
+        series.append((name, t, y))
+    new = ax is None
+    ax = _new_axes(ax, size=(6, 4))
+    for name, t, y in series:
+        ax.plot(t, y, lw=1.5, label=name)
+    if log:
+        ax.set_yscale("log")
+    ax.set(xlabel="step" if x == "step" else "time (s)",
+           ylabel=key + (" (degrees)" if key == "angle" else ""))
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(frameon=False)
+    if new:
+        ax.figure.tight_layout()
+    return ax
+
+
+# ------------------------------------------------------------------------------------------
+# 2D
+
+
+def points_2d(points, labels, ax=None, *, size: float = 8):
+    """Labelled points: inside filled black, outside hollow grey, unknown grey crosses."""
+    p, lab = np.asarray(points, np.float64), np.asarray(labels)
+    if p.ndim != 2 or p.shape[1] != 2 or lab.shape != (len(p),):
+        raise ValueError(f"points must be (N, 2) with N labels, got {p.shape} and {lab.shape}")
+    ax = _new_axes(ax)
+    ax.scatter(*p[lab == 1].T, s=size, c="k", label="inside", zorder=3)
+    ax.scatter(*p[lab == 0].T, s=size, facecolors="none", edgecolors="0.45", label="outside",
+               zorder=3)
+    if np.any(lab < 0):
+        ax.scatter(*p[lab < 0].T, s=size, marker="x", c="0.6", label="unknown", zorder=3)
+    ax.set(xlabel="x", ylabel="y", aspect="equal")
+    return ax
+
+
+def tessellation_2d(mesh: DualMesh, ax=None, **style):
+    """The active triangles of a 2D mesh (``triplot``), those the curve passes through."""
+    if mesh.dim != 2:
+        raise ValueError(f"tessellation_2d is for 2D meshes, got a {mesh.dim}D mesh")
+    ax = _new_axes(ax)
+    s = np.asarray(mesh.simplices, np.float64).reshape(-1, 2)
+    if len(s):
+        corners, tri = np.unique(s, axis=0, return_inverse=True)
+        ax.triplot(corners[:, 0], corners[:, 1], tri.reshape(-1, 3),
+                   **{"color": "0.75", "lw": 0.6, **style})
+    ax.set(xlabel="x", ylabel="y", aspect="equal")
+    return ax
+
+
+def curves_2d(mesh: DualMesh, ax=None, *, points=None, labels=None, kind: str = "fan",
+              title=None, **style):
+    """The curves of a 2D mesh (:func:`dmtjax.io.curves`), optionally over the labelled
+    points (:func:`points_2d`). One line per curve; ``style`` goes to ``ax.plot``."""
+    ax = _new_axes(ax)
+    if points is not None and labels is not None:
+        points_2d(points, labels, ax)
+    style = {"color": "C3", "lw": 1.2, **style}
+    for i, line in enumerate(curves(mesh, kind)):
+        ax.plot(*line.T, **(style if i == 0 else {**style, "label": None}))
+    ax.set(xlabel="x", ylabel="y", aspect="equal")
+    if title:
+        ax.set_title(title)
+    return ax
+
+
+def before_after_2d(before: DualMesh, after: DualMesh, ax=None, *, points=None, labels=None,
+                    kind: str = "conforming", title=None):
+    """A 2D mesh before and after smoothing, on its tessellation and labelled points.
+
+    The tessellation (grey), the points (when given), the curve before (dashed) and after
+    (red), with a legend. ``before`` and ``after`` must share their topology.
+    """
+    if before.dim != 2 or after.dim != 2:
+        raise ValueError("before_after_2d is for 2D meshes")
+    if np.shape(before.positions) != np.shape(after.positions):
+        raise ValueError(f"before and after differ: {np.shape(before.positions)} vs "
+                         f"{np.shape(after.positions)} positions")
+    ax = tessellation_2d(before, ax)
+    if points is not None and labels is not None:
+        points_2d(points, labels, ax)
+    curves_2d(before, ax, kind=kind, color="0.35", ls="--", lw=1.0, label="before")
+    curves_2d(after, ax, kind=kind, color="C3", lw=1.6, label="after")
+    ax.legend(frameon=False, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    if title:
+        ax.set_title(title)
+    return ax
+
+
+# ------------------------------------------------------------------------------------------
+# 3D
+
+
+def mesh_3d(mesh: DualMesh, ax=None, *, kind: str = "fan", color="#8fb3d9", title=None,
+            unit: str | None = None):
+    """A shaded render of a 3D mesh's surface (one Poly3DCollection), equal axes.
+
+    Faces are lit by their normals (the surface is oriented outwards) from a fixed
+    direction. ``kind`` as in :func:`dmtjax.surface`.
+    """
+    import matplotlib.colors
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    if ax is None:
-        ax = plt.figure(figsize=(5, 5)).add_subplot(projection="3d")
+    if mesh.dim != 3:
+        raise ValueError(f"mesh_3d is for 3D meshes, got a {mesh.dim}D mesh")
+    ax = _new_axes(ax, projection="3d")
     pts, tri = mesh.surface(kind=kind)
     if len(tri):
         p = pts[tri]
@@ -21,33 +189,102 @@ def mesh_3d(mesh: DualMesh, ax=None, *, kind: str = "fan", color="#8fb3d9", titl
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
         light = np.array([0.4, 0.3, 0.85]) / np.linalg.norm([0.4, 0.3, 0.85])
         shade = 0.35 + 0.65 * np.clip(n @ light, 0, 1)
-        base = np.array(plt.matplotlib.colors.to_rgb(color))
+        base = np.array(matplotlib.colors.to_rgb(color))
         ax.add_collection3d(Poly3DCollection(p, facecolors=shade[:, None] * base,
                                              edgecolors="none"))
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         c, r = (lo + hi) / 2, (hi - lo).max() / 2
         ax.set(xlim=(c[0] - r, c[0] + r), ylim=(c[1] - r, c[1] + r), zlim=(c[2] - r, c[2] + r))
-    ax.set(xlabel="x", ylabel="y", zlabel="z")
+    ax.set(xlabel=_label(0, unit), ylabel=_label(1, unit), zlabel=_label(2, unit))
     ax.set_box_aspect((1, 1, 1))
     if title:
         ax.set_title(title)
     return ax
 
 
-def curves_2d(mesh: DualMesh, ax=None, *, points=None, labels=None, title=None, **style):
-    """2D curves, optionally over the labelled points (inside filled, outside hollow)."""
+def before_after_3d(before: DualMesh, after: DualMesh, *, kind: str = "fan",
+                    titles=("before", "after"), unit: str | None = None):
+    """Two shaded renders side by side (:func:`mesh_3d`); returns the Figure."""
     import matplotlib.pyplot as plt
 
-    if ax is None:
-        ax = plt.figure(figsize=(5, 5)).add_subplot()
-    if points is not None and labels is not None:
-        p, lab = np.asarray(points), np.asarray(labels)
-        ax.scatter(*p[lab == 1].T, s=6, c="k", label="inside")
-        ax.scatter(*p[lab == 0].T, s=6, facecolors="none", edgecolors="0.5", label="outside")
-    x = np.asarray(mesh.positions)
-    for line in mesh.polylines():
-        ax.plot(*x[line].T, **{"color": "C3", "lw": 1.2, **style})
-    ax.set(xlabel="x", ylabel="y", aspect="equal")
-    if title:
-        ax.set_title(title)
+    fig = plt.figure(figsize=(10, 5))
+    for i, (m, t) in enumerate(zip((before, after), titles)):
+        mesh_3d(m, fig.add_subplot(1, 2, i + 1, projection="3d"), kind=kind, title=t,
+                unit=unit)
+    fig.tight_layout()
+    return fig
+
+
+def _per_axis(name, v, d):
+    a = np.asarray(v, np.float64)
+    a = np.full(d, float(a)) if a.ndim == 0 else a
+    if a.shape != (d,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be a finite number or {d} numbers, got {v!r}")
+    return a
+
+
+def section(mesh: DualMesh, axis: int, value: float, kind: str = "conforming") -> np.ndarray:
+    """The intersection of a 3D surface with the plane ``coordinate[axis] == value``.
+
+    Returns ``(s, 2, 2)`` line segments in the two other coordinates (in increasing axis
+    order), one per triangle of :func:`dmtjax.surface` that crosses the plane. A point on
+    the plane counts as above it, so a triangle that only touches the plane gives none.
+    Each crossing point is interpolated along its edge in a fixed direction, so the two
+    triangles of an edge give the same point and the section of a closed surface is made
+    of closed polygons.
+    """
+    if mesh.dim != 3:
+        raise ValueError(f"section is for 3D meshes, got a {mesh.dim}D mesh")
+    pts, tri = mesh.surface(kind=kind)
+    above = pts[:, axis] >= value
+    side = above[tri]
+    cut = tri[side.any(axis=1) & ~side.all(axis=1)]
+    e0, e1 = cut, np.roll(cut, -1, axis=1)  # the three edges of each triangle,
+    a, b = np.minimum(e0, e1), np.maximum(e0, e1)  # in index order: neighbours agree exactly
+    crosses = above[a] != above[b]
+    pa, pb = pts[a], pts[b]
+    da, db = pa[..., axis], pb[..., axis]
+    w = np.where(crosses, (value - da) / np.where(crosses, db - da, 1.0), 0.0)
+    p = pa + w[..., None] * (pb - pa)
+    first_two = np.argsort(~crosses, axis=1, kind="stable")[:, :2]  # exactly two cross
+    seg = np.take_along_axis(p, first_two[..., None], axis=1)
+    return np.delete(seg, axis, axis=2)
+
+
+def slice(volume, mesh: DualMesh, axis: int, index: int, ax=None, *, spacing=1.0, origin=0.0,
+          kind: str = "conforming", unit: str | None = None, cmap="gray"):
+    """One slice of a 3D volume with the surface's cross-section on it.
+
+    Shows ``volume`` at ``index`` along ``axis`` (``imshow``, voxel centres at the lattice
+    points ``origin + index * spacing`` as in :func:`dmtjax.extract_volume`, the first
+    remaining axis horizontal) and the intersection of the surface's triangles with that
+    plane (:func:`section`) as red line segments.
+
+    Returns:
+        The Axes: one image, one LineCollection of the segments, and a colour bar.
+    """
+    from matplotlib.collections import LineCollection
+
+    vol = np.asarray(volume, np.float64)
+    if vol.ndim != 3:
+        raise ValueError(f"volume must be a 3D array, got shape {vol.shape}")
+    if axis not in (0, 1, 2):
+        raise ValueError(f"axis must be 0, 1 or 2, got {axis!r}")
+    if not 0 <= index < vol.shape[axis]:
+        raise ValueError(f"index must be in [0, {vol.shape[axis]}) on axis {axis}, got {index}")
+    spacing, origin = _per_axis("spacing", spacing, 3), _per_axis("origin", origin, 3)
+    u, v = (k for k in range(3) if k != axis)
+    img = np.take(vol, index, axis=axis)  # (n_u, n_v)
+    ext = []
+    for k in (u, v):
+        ext += [origin[k] - spacing[k] / 2, origin[k] + (vol.shape[k] - 0.5) * spacing[k]]
+    ax = _new_axes(ax)
+    im = ax.imshow(img.T, origin="lower", extent=ext, cmap=cmap, interpolation="nearest")
+    ax.figure.colorbar(im, ax=ax, label="density", shrink=0.8)
+    value = origin[axis] + index * spacing[axis]
+    segs = section(mesh, axis, value, kind)
+    ax.add_collection(LineCollection(segs, colors="C3", linewidths=1.2, label="surface"))
+    ax.set(xlabel=_label(u, unit), ylabel=_label(v, unit), aspect="equal",
+           title=f"{_AXES[axis]} = {value:g}" + (f" {unit}" if unit else ""))
     return ax
+

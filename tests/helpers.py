@@ -38,3 +38,41 @@ def naive_kuhn_active(labels):
                 labs.append(labels[tuple(v)])
             count += (min(labs) == 0) and (max(labs) == 1)
     return count
+
+
+def qp_energy_optimum(mesh, margin):
+    """The optimum of the energy criterion under the simplex constraints, by an independent
+    interior-point QP solver (Clarabel) in barycentric coordinates: min |D S lam|^2 with
+    sum_k lam_ik = 1 and lam >= margin. Returns (energy, positions)."""
+    import clarabel
+    import scipy.sparse as sp
+
+    s = np.asarray(mesh.simplices)
+    e = np.asarray(mesh.edges)
+    n, k, d = s.shape
+    rows = np.repeat(np.arange(n * d).reshape(n, d), k, axis=1).reshape(n, d, k)
+    cols = np.repeat(np.arange(n * k).reshape(n, 1, k), d, axis=1)
+    smap = sp.csr_matrix((np.swapaxes(s, 1, 2).ravel(), (rows.ravel(), cols.ravel())),
+                         shape=(n * d, n * k))
+    m = len(e)
+    r = np.arange(m * d)
+    c0 = (e[:, 0, None] * d + np.arange(d)).ravel()
+    c1 = (e[:, 1, None] * d + np.arange(d)).ravel()
+    diff = sp.csr_matrix((np.r_[np.ones(m * d), -np.ones(m * d)], (np.r_[r, r], np.r_[c0, c1])),
+                         shape=(m * d, n * d))
+    q = diff @ smap
+    p = sp.triu(2 * (q.T @ q)).tocsc()
+    eq = sp.csr_matrix((np.ones(n * k), (np.repeat(np.arange(n), k), np.arange(n * k))),
+                       shape=(n, n * k))
+    a = sp.vstack([eq, -sp.identity(n * k)]).tocsc()
+    b = np.r_[np.ones(n), -margin * np.ones(n * k)]
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-12
+    sol = clarabel.DefaultSolver(p, np.zeros(n * k), a, b,
+                                 [clarabel.ZeroConeT(n), clarabel.NonnegativeConeT(n * k)],
+                                 settings).solve()
+    assert str(sol.status) == "Solved"
+    x = np.einsum("nk,nkd->nd", np.asarray(sol.x).reshape(n, k), s)
+    diffs = x[e[:, 0]] - x[e[:, 1]]
+    return float((diffs**2).sum()), x

@@ -1,0 +1,7 @@
+"""Smoothing solvers: each keeps every vertex in its simplex at every step."""
+
+from ._base import AbstractSolver as AbstractSolver, Problem as Problem
+from ._fista import FISTA as FISTA
+from ._pgd import PGD as PGD, ProjectedGradientDescent as ProjectedGradientDescent
+from ._relax import Relax as Relax
+from ._reparam import BFGS as BFGS

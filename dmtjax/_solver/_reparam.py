@@ -1,0 +1,61 @@
+"""An unconstrained quasi-Newton solver on a reparametrisation that keeps vertices inside.
+
+Each vertex is ``x_i = sum_k w_ik c_ik`` over the corners of its (shrunk) simplex with
+``w_i = softmax(theta_i)``: every theta gives a feasible x, so optimistix' BFGS can run
+unconstrained. A vertex on the boundary needs theta -> infinity, so this converges slowly
+where constraints are active: it is here for comparison. Limited-memory BFGS: the dense
+inverse Hessian of BFGS would be (4n)^2 numbers.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from ._base import AbstractSolver
+
+
+class _BFGSState(eqx.Module):
+    x: Any
+    theta: Any
+    inner: Any
+    step_size: Any
+
+
+def _positions(theta, corners):
+    return jnp.einsum("nk,nkd->nd", jax.nn.softmax(theta, axis=-1), corners)
+
+
+def _fn(theta, problem):
+    return problem.value(_positions(theta, problem.corners())), None
+
+
+class BFGS(AbstractSolver):
+    """Limited-memory BFGS on softmax barycentric coordinates (``solver="bfgs"``)."""
+
+    history_length: int = 10
+
+    def _minimiser(self):
+        return optx.LBFGS(rtol=0.0, atol=0.0, history_length=self.history_length)
+
+    def init(self, problem, x0):
+        corners = problem.corners()
+        lam = jnp.linalg.solve(
+            jnp.swapaxes(corners[:, 1:] - corners[:, :1], 1, 2), (x0 - corners[:, 0])[..., None]
+        )[..., 0]
+        lam = jnp.concatenate([1 - lam.sum(-1, keepdims=True), lam], axis=-1)
+        theta = jnp.log(jnp.clip(lam, jnp.finfo(x0.dtype).tiny, None))
+        f = jnp.zeros((), x0.dtype)
+        inner = self._minimiser().init(_fn, theta, problem, {}, jax.ShapeDtypeStruct(
+            f.shape, f.dtype), None, frozenset())
+        return _BFGSState(x0, theta, inner, jnp.ones((), x0.dtype))
+
+    def step(self, problem, state):
+        theta, inner, _ = self._minimiser().step(_fn, state.theta, problem, {}, state.inner,
+                                                 frozenset())
+        x = _positions(theta, problem.corners())
+        return _BFGSState(x, theta, inner, inner.search_state.step_size)

@@ -1,0 +1,129 @@
+"""Benchmark: one relaxation iteration (centroid + exact projection, margin 1e-3).
+
+Run: python experiments/bench_relax.py [--quick]
+For balls on growing lattices (about 1e4, 1e5, 1e6 dual vertices) prints vertex updates per
+second of dmtjax's jitted Jacobi step in float32 and float64, beside a plain vectorised
+NumPy version of the same iteration measured in the same run, and beside VTK's
+vtkSurfaceNets3D (100 smoothing iterations on the same ball volume) when vtk is installed.
+"""
+
+import argparse
+import itertools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import dmtjax
+from dmtjax._relax import step_fn, topology
+
+
+def ball(n):
+    g = np.indices((n, n, n), dtype=np.float32)
+    return 1 - np.sqrt(((g - (n - 1) / 2) ** 2).sum(0)) / (0.4 * n)
+
+
+def numpy_step(x, nb, inv_cnt, s):
+    """The same iteration in plain NumPy: centroid, then the exact closest point."""
+    xp = np.concatenate([x, np.zeros((1, 3), x.dtype)])
+    c = xp[nb].sum(axis=1) * inv_cnt
+    e = s[:, 1:] - s[:, :1]
+    lam = np.linalg.solve(np.swapaxes(e, 1, 2), (c - s[:, 0])[..., None])[..., 0]
+    lam = np.concatenate([1 - lam.sum(1, keepdims=True), lam], axis=1)
+    out = c.copy()
+    todo = lam.min(axis=1) < 0
+    best = np.full(len(x), np.inf)
+    for m in (3, 2, 1):  # facets, edges, corners: closest feasible candidate
+        for f in itertools.combinations(range(4), m):
+            idx = np.flatnonzero(todo)
+            q, corners = c[idx], s[idx][:, list(f)]
+            if m == 1:
+                y = corners[:, 0]
+            else:
+                a = np.swapaxes(corners[:, 1:] - corners[:, :1], 1, 2)
+                t = np.linalg.lstsq(a[0], (q - corners[:, 0])[0], rcond=None)[0] if False else \
+                    np.linalg.solve(np.swapaxes(a, 1, 2) @ a,
+                                    (np.swapaxes(a, 1, 2) @ (q - corners[:, 0])[..., None]))[..., 0]
+                ok = (t >= 0).all(1) & (t.sum(1) <= 1)
+                y = corners[:, 0] + (a @ t[..., None])[..., 0]
+                y = np.where(ok[:, None], y, np.nan)
+            dist = np.sum((y - q) ** 2, axis=1)
+            better = dist < best[idx]
+            best[idx[better]] = dist[better]
+            out[idx[better]] = y[better]
+    return out
+
+
+def rate(fn, x, n_vertices, repeat):
+    y = fn(x)
+    jax.block_until_ready(y)
+    t = time.perf_counter()
+    for _ in range(repeat):
+        y = fn(y)
+    jax.block_until_ready(y)
+    return n_vertices * repeat / (time.perf_counter() - t)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    try:
+        import vtk  # noqa: F401
+        from vtk.util.numpy_support import numpy_to_vtk
+        have_vtk = True
+    except ImportError:
+        have_vtk = False
+    sizes = [32, 88] if args.quick else [32, 88, 270]
+    print(f"{'lattice':>8} {'vertices':>9} {'f32 upd/s':>10} {'f64 upd/s':>10} "
+          f"{'numpy upd/s':>11} {'f32/numpy':>9}" + (f" {'vtk upd/s':>10}" if have_vtk else ""))
+    for n in sizes:
+        vol = ball(n)
+        mesh = dmtjax.extract_volume(vol, t_in=0.0)
+        nv = mesh.n_vertices
+        rates = {}
+        for name, dtype, x64 in (("f32", jnp.float32, False), ("f64", jnp.float64, True)):
+            with jax.enable_x64(x64):
+                topo = topology(mesh, "jacobi", "exact", 1e-3, dtype)
+                step = jax.jit(step_fn("jacobi", "exact", 1.0, 1e-3))
+                x = jnp.asarray(mesh.positions, dtype)
+                rates[name] = rate(lambda y: step(y, topo), x, nv, 5 if n > 200 else 20)
+        nb, cnt = np.where(mesh.neighbors >= 0, mesh.neighbors, nv), (mesh.neighbors >= 0).sum(1)
+        g = np.asarray(mesh.simplices).mean(1, keepdims=True)
+        s = g + (1 - 4e-3) * (np.asarray(mesh.simplices) - g)
+        inv = (1.0 / np.maximum(cnt, 1))[:, None]
+        x = np.asarray(mesh.positions)
+        t = time.perf_counter()
+        x = numpy_step(x, nb, inv, s)
+        rates["numpy"] = nv / (time.perf_counter() - t)
+        line = (f"{n:>7}^3 {nv:>9} {rates['f32']:>10.3g} {rates['f64']:>10.3g} "
+                f"{rates['numpy']:>11.3g} {rates['f32'] / rates['numpy']:>9.1f}")
+        if have_vtk:
+            line += f" {vtk_rate(vol, numpy_to_vtk):>10.3g}"
+        print(line, flush=True)
+
+
+def vtk_rate(vol, numpy_to_vtk):
+    import vtk
+
+    img = vtk.vtkImageData()
+    img.SetDimensions(*vol.shape[::-1])
+    img.GetPointData().SetScalars(numpy_to_vtk((vol >= 0).astype(np.uint8).ravel(), deep=True))
+    nets = vtk.vtkSurfaceNets3D()
+    nets.SetInputData(img)
+    nets.SetValue(0, 1)
+    nets.SetNumberOfIterations(0)
+    nets.Update()
+    nv = nets.GetOutput().GetNumberOfPoints()
+    t0 = time.perf_counter()
+    nets.Update()
+    base = time.perf_counter() - t0
+    nets.SetNumberOfIterations(100)
+    t = time.perf_counter()
+    nets.Update()
+    return nv * 100 / max(time.perf_counter() - t - base, 1e-9)
+
+
+if __name__ == "__main__":
+    main()

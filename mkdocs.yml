@@ -1,0 +1,71 @@
+site_name: dmtjax
+site_description: The Dual Marching Tetrahedra surface of densities and its constrained, differentiable smoothing, in JAX.
+docs_dir: docs
+strict: true
+
+theme:
+  name: material
+  features:
+    - content.code.copy
+    - navigation.sections
+
+nav:
+  - Home: index.md
+  - Quickstart: quickstart.md
+  - Concepts: concepts.md
+  - How to choose: how-to-choose.md
+  - Criteria: criteria.md
+  - Projection: projection.md
+  - Reproduction: reproduction.md
+  - Gallery: gallery.md
+  - API:
+      - api/index.md
+      - Extraction: api/extraction.md
+      - Surfaces: api/surface.md
+      - Verification: api/verification.md
+      - Projection: api/projection.md
+      - Smoothing: api/smoothing.md
+      - Criteria: api/criteria.md
+      - Files: api/io.md
+      - Figures: api/plot.md
+      - Command line: api/cli.md
+
+exclude_docs: |
+  hooks/
+
+hooks:
+  - docs/hooks/gallery.py
+
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.superfences
+
+extra_javascript:
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            extensions:
+              - docs/hooks/roles.py:SphinxRoles
+            docstring_style: google
+            docstring_options:
+              warn_missing_types: false  # types live in the signatures (jaxtyping), not the docstrings
+            show_root_heading: true
+            show_root_full_path: true
+            show_source: false
+            show_signature_annotations: false
+            separate_signature: true
+            members_order: source
+            merge_init_into_class: true
+            filters: ["!^_"]
+            heading_level: 2

@@ -1,0 +1,382 @@
+import json
+import xml.etree.ElementTree as ET
+
+import meshio
+import numpy as np
+import pytest
+from helpers import ball
+
+import dmtjax
+from dmtjax import io
+
+
+@pytest.fixture(scope="module")
+def ball3():
+    dens, _ = ball(8)
+    return dmtjax.extract_volume(dens, t_in=0.0, spacing=(1.0, 0.5, 2.0), origin=(1, 2, 3))
+
+
+@pytest.fixture(scope="module")
+def disc():
+    dens, _ = ball(10, d=2)
+    return dmtjax.extract_volume(dens, t_in=0.0)
+
+
+# ------------------------------------------------------------------------------------------
+# volumes
+
+
+def test_npy_and_npz_volumes_round_trip(tmp_path):
+    vol = np.random.default_rng(0).random((4, 5, 6))
+    np.save(tmp_path / "v.npy", vol)
+    v, s, o = io.load_volume(tmp_path / "v.npy")
+    np.testing.assert_array_equal(v, vol)
+    np.testing.assert_array_equal(s, [1, 1, 1])
+    np.testing.assert_array_equal(o, [0, 0, 0])
+    np.savez(tmp_path / "v.npz", volume=vol.astype(np.int16), spacing=0.5, origin=[1, 2, 3])
+    v, s, o = io.load_volume(tmp_path / "v.npz")
+    assert v.dtype == np.float64
+    np.testing.assert_array_equal(v, vol.astype(np.int16))
+    np.testing.assert_array_equal(s, [0.5, 0.5, 0.5])
+    np.testing.assert_array_equal(o, [1, 2, 3])
+
+
+def test_nifti_round_trip(tmp_path):
+    nib = pytest.importorskip("nibabel")
+    vol = np.random.default_rng(1).random((4, 5, 6)).astype(np.float32)
+    affine = np.diag([0.5, 0.75, 2.0, 1.0])
+    affine[:3, 3] = [-10, 20, 5]
+    for name in ("v.nii", "v.nii.gz"):
+        nib.save(nib.Nifti1Image(vol, affine), tmp_path / name)
+        v, s, o = io.load_volume(tmp_path / name)
+        np.testing.assert_array_equal(v, vol)
+        np.testing.assert_allclose(s, [0.5, 0.75, 2.0])
+        np.testing.assert_allclose(o, [-10, 20, 5])
+
+
+def test_nifti_rotation_is_not_applied_and_says_so(tmp_path):
+    nib = pytest.importorskip("nibabel")
+    c, s = np.cos(0.3), np.sin(0.3)
+    affine = np.array([[c, -s, 0, 1], [s, c, 0, 2], [0, 0, 2, 3], [0, 0, 0, 1]])
+    nib.save(nib.Nifti1Image(np.zeros((3, 3, 3), np.float32), affine), tmp_path / "r.nii")
+    with pytest.warns(UserWarning, match="r.nii: the orientation .* is not applied"):
+        _, spacing, origin = io.load_volume(tmp_path / "r.nii")
+    np.testing.assert_allclose(spacing, [1, 1, 2])
+    np.testing.assert_allclose(origin, [1, 2, 3])
+
+
+def test_png_is_read_as_grey(tmp_path):
+    import matplotlib.image
+
+    rgb = np.random.default_rng(2).integers(0, 256, (5, 7, 3)).astype(np.uint8)
+    matplotlib.image.imsave(tmp_path / "c.png", rgb)  # 8 bits per channel, stored exactly
+    v, s, o = io.load_volume(tmp_path / "c.png")
+    assert v.shape == (5, 7) and s.shape == o.shape == (2,)
+    np.testing.assert_allclose(v, rgb / 255 @ [0.299, 0.587, 0.114], atol=1e-6)
+
+
+def _dicom_slice(path, img, z, spacing=(0.5, 0.8), thickness=2.0):
+    pydicom = pytest.importorskip("pydicom")
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
+
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = CTImageStorage
+    meta.MediaStorageSOPInstanceUID = generate_uid(entropy_srcs=[str(path)])
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID = CTImageStorage
+    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    ds.Modality = "CT"
+    ds.Rows, ds.Columns = img.shape
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
+    ds.PixelSpacing = list(spacing)
+    ds.SliceThickness = thickness
+    ds.ImageOrientationPatient = [1, 0, 0, 0, 1, 0]
+    ds.ImagePositionPatient = [-3.0, 4.0, z]
+    ds.RescaleSlope, ds.RescaleIntercept = 1, -1024
+    ds.PixelData = img.astype(np.int16).tobytes()
+    pydicom.dcmwrite(path, ds, enforce_file_format=True)
+
+
+def test_dicom_series_sorted_by_position(tmp_path):
+    pytest.importorskip("pydicom")
+    rng = np.random.default_rng(3)
+    imgs = rng.integers(0, 2000, (3, 4, 5))  # (slice, row, column)
+    for name, k in (("b.dcm", 2), ("c.dcm", 0), ("a.dcm", 1)):  # file order != slice order
+        _dicom_slice(tmp_path / name, imgs[k], z=10.0 + 2.5 * k)
+    v, s, o = io.load_volume(tmp_path)
+    assert v.shape == (5, 4, 3)  # (column, row, slice): x, y, z
+    np.testing.assert_array_equal(v, imgs.transpose(2, 1, 0) - 1024.0)
+    np.testing.assert_allclose(s, [0.8, 0.5, 2.5])
+    np.testing.assert_allclose(o, [-3, 4, 10])
+
+
+def test_bad_dicom_folders(tmp_path):
+    pytest.importorskip("pydicom")
+    with pytest.raises(ValueError, match="no.*dcm|found none"):
+        io.load_volume(tmp_path)
+    (tmp_path / "junk.dcm").write_text("not dicom")
+    with pytest.raises(ValueError, match="junk.dcm: cannot read as a DICOM slice"):
+        io.load_volume(tmp_path)
+    (tmp_path / "junk.dcm").unlink()
+    _dicom_slice(tmp_path / "a.dcm", np.zeros((2, 2)), z=0.0)
+    _dicom_slice(tmp_path / "b.dcm", np.zeros((2, 2)), z=0.0)
+    with pytest.raises(ValueError, match="share one position"):
+        io.load_volume(tmp_path)
+
+
+@pytest.mark.parametrize("make, problem", [
+    (lambda p: np.save(p / "v.npy", np.zeros(5)), "2D or 3D array"),
+    (lambda p: np.save(p / "v.npy", np.full((2, 2), np.nan)), "NaN or inf"),
+    (lambda p: np.save(p / "v.npy", np.array([["a", "b"]])), "real numbers"),
+    (lambda p: (p / "v.npy").write_bytes(b"garbage"), "cannot read as .npy"),
+    (lambda p: np.savez(p / "v.npz", vol=np.zeros((2, 2))), "no array 'volume'"),
+    (lambda p: np.savez(p / "v.npz", volume=np.zeros((2, 2)), spacing=[1, 2, 3]),
+     "spacing must be a number or have length 2"),
+    (lambda p: np.savez(p / "v.npz", volume=np.zeros((2, 2)), spacing=-1), "positive"),
+    (lambda p: (p / "v.npz").write_bytes(b"garbage"), "cannot read as .npz"),
+    (lambda p: (p / "v.nii").write_bytes(b"garbage"), "cannot read as NIfTI"),
+    (lambda p: (p / "v.png").write_bytes(b"garbage"), "cannot read as PNG"),
+    (lambda p: (p / "v.xyz").write_bytes(b""), "unknown volume extension '.xyz'"),
+])
+def test_bad_volume_files(tmp_path, make, problem):
+    make(tmp_path)
+    (path,) = tmp_path.iterdir()
+    with pytest.raises(ValueError, match=problem) as e:
+        io.load_volume(path)
+    assert str(e.value).startswith(str(path))
+
+
+def test_missing_files():
+    with pytest.raises(FileNotFoundError, match="nowhere.npy: no such file"):
+        io.load_volume("nowhere.npy")
+    with pytest.raises(FileNotFoundError, match="nowhere.csv"):
+        io.load_points("nowhere.csv")
+    with pytest.raises(FileNotFoundError, match="nowhere.json"):
+        io.load_history("nowhere.json")
+
+
+# ------------------------------------------------------------------------------------------
+# points
+
+
+@pytest.fixture
+def cloud():
+    rng = np.random.default_rng(4)
+    return rng.random((20, 3)), rng.standard_normal(20)
+
+
+@pytest.mark.parametrize("header", [None, "x,y,z,density", "density,z,id,y,x"])
+def test_csv_points(tmp_path, cloud, header):
+    pts, dens = cloud
+    cols = {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "density": dens,
+            "id": np.arange(20)}
+    names = (header or "x,y,z,density").split(",")
+    table = np.column_stack([cols[c] for c in names])
+    rows = [",".join(repr(float(v)) for v in r) for r in table]
+    (tmp_path / "p.csv").write_text("\n".join(([header] if header else []) + rows) + "\n")
+    p, d = io.load_points(tmp_path / "p.csv")
+    np.testing.assert_array_equal(p, pts)
+    np.testing.assert_array_equal(d, dens)
+
+
+def test_csv_2d_points(tmp_path, cloud):
+    pts, dens = cloud
+    np.savetxt(tmp_path / "p.csv", np.column_stack([pts[:, :2], dens]), delimiter=",",
+               fmt="%.17g")
+    p, d = io.load_points(tmp_path / "p.csv")
+    assert p.shape == (20, 2)
+    np.testing.assert_array_equal(p, pts[:, :2])
+    np.testing.assert_array_equal(d, dens)
+
+
+def test_npy_and_ply_points(tmp_path, cloud):
+    pts, dens = cloud
+    np.save(tmp_path / "p.npy", np.column_stack([pts, dens]))
+    p, d = io.load_points(tmp_path / "p.npy")
+    np.testing.assert_array_equal(p, pts)
+    np.testing.assert_array_equal(d, dens)
+    for binary in (True, False):
+        meshio.write(tmp_path / "p.ply", meshio.Mesh(pts, [], point_data={"density": dens}),
+                     binary=binary)
+        p, d = io.load_points(tmp_path / "p.ply")
+        np.testing.assert_allclose(p, pts, rtol=1e-12)
+        np.testing.assert_allclose(d, dens, rtol=1e-12)
+
+
+def test_loaded_points_extract(tmp_path):
+    g = np.indices((6, 6, 6)).reshape(3, -1).T.astype(float)
+    dens = 2.0 - np.linalg.norm(g - 2.5, axis=1)
+    np.savetxt(tmp_path / "p.csv", np.column_stack([g, dens]), delimiter=",",
+               header="x,y,z,density", comments="")
+    mesh = dmtjax.extract(*io.load_points(tmp_path / "p.csv"), t_in=0.0)
+    assert dmtjax.is_closed(mesh) and dmtjax.euler_characteristic(mesh) == 2
+
+
+@pytest.mark.parametrize("name, content, problem", [
+    ("p.csv", "x,y,z\n1,2,3\n", "missing density column"),
+    ("p.csv", "x,y,density\n1,2\n", "header names 3 columns|cannot read"),
+    ("p.csv", "1,2,3,4,5\n", "expected 3 or 4 columns"),
+    ("p.csv", "1,2,3\n1,two,3\n", "cannot read as CSV numbers"),
+    ("p.csv", "1,2,nan\n", "densities contain NaN"),
+    ("p.csv", "x,y,density\n", "no points"),
+    ("p.ply", "garbage", "cannot read as PLY"),
+    ("p.txt", "1,2,3", "unknown points extension '.txt'"),
+])
+def test_bad_point_files(tmp_path, name, content, problem):
+    path = tmp_path / name
+    path.write_text(content)
+    with pytest.raises(ValueError, match=problem) as e:
+        io.load_points(path)
+    assert str(e.value).startswith(str(path))
+
+
+def test_bad_point_arrays(tmp_path):
+    np.save(tmp_path / "a.npy", np.zeros((5, 2)))
+    with pytest.raises(ValueError, match=r"a.npy: points must be .* got shape \(5, 2\)"):
+        io.load_points(tmp_path / "a.npy")
+    np.save(tmp_path / "b.npy", np.array([[0, 0, np.inf, 1.0]]))
+    with pytest.raises(ValueError, match="b.npy: coordinates contain NaN"):
+        io.load_points(tmp_path / "b.npy")
+    meshio.write(tmp_path / "c.ply", meshio.Mesh(np.zeros((3, 3)), []))
+    with pytest.raises(ValueError, match="c.ply: missing vertex property 'density'"):
+        io.load_points(tmp_path / "c.ply")
+
+
+# ------------------------------------------------------------------------------------------
+# meshes and curves
+
+
+@pytest.mark.parametrize("ext", [".obj", ".ply", ".stl", ".vtk", ".vtu"])
+@pytest.mark.parametrize("kind", ["conforming", "fan"])
+def test_3d_mesh_round_trip(tmp_path, ball3, ext, kind):
+    pts, tri = dmtjax.surface(ball3, kind=kind)
+    io.write_mesh(ball3, tmp_path / f"m{ext}", kind=kind)
+    m = meshio.read(tmp_path / f"m{ext}")
+    (block,) = m.cells
+    assert block.type == "triangle" and len(block.data) == len(tri)
+    tol = 1e-6 if ext == ".stl" else 1e-12  # STL stores float32
+    # Compare the triangles' corner coordinates (STL merges and renumbers points).
+    got = np.sort(m.points[block.data].reshape(len(tri), -1), axis=0)
+    np.testing.assert_allclose(got, np.sort(pts[tri].reshape(len(tri), -1), axis=0),
+                               rtol=tol, atol=tol)
+    if ext in (".obj", ".stl"):
+        return
+    n = ball3.n_vertices
+    np.testing.assert_array_equal(m.point_data["vertex"][:n], np.arange(n))
+    assert np.all(m.point_data["vertex"][n:] == -1)
+    np.testing.assert_array_equal(m.point_data["simplex_id"][:n], ball3.simplex_ids)
+    disp = (np.column_stack([m.point_data[f"displacement_{c}"] for c in "xyz"])
+            if ext == ".ply" else m.point_data["displacement"])
+    centroid = np.asarray(ball3.simplices).mean(axis=1)
+    np.testing.assert_allclose(disp[:n], np.asarray(ball3.positions) - centroid, atol=1e-12)
+    assert np.isnan(disp[n:]).all()
+
+
+@pytest.mark.parametrize("ext", [".ply", ".vtk", ".vtu"])
+def test_2d_mesh_round_trip_through_meshio(tmp_path, disc, ext):
+    pts, seg = dmtjax.surface(disc)
+    io.write_mesh(disc, tmp_path / f"c{ext}")
+    m = meshio.read(tmp_path / f"c{ext}")
+    assert m.cells[0].type == "line"
+    np.testing.assert_array_equal(m.cells[0].data, seg)
+    np.testing.assert_allclose(m.points[:, :2], pts, atol=1e-12)
+    assert np.all(m.points[:, 2] == 0)
+
+
+def _segments(lines):
+    s = np.concatenate([np.stack([p[:-1], p[1:]], axis=1) for p in lines])
+    return np.sort(s.reshape(len(s), -1), axis=0)
+
+
+def test_curves_are_the_surface_segments(disc):
+    for kind in ("conforming", "fan"):
+        pts, seg = dmtjax.surface(disc, kind=kind)
+        lines = io.curves(disc, kind)
+        assert len(lines) == disc.n_rings
+        assert all(np.array_equal(p[0], p[-1]) for p in lines)  # the disc's curve is closed
+        np.testing.assert_array_equal(_segments(lines),
+                                      np.sort(pts[seg].reshape(len(seg), -1), axis=0))
+
+
+def test_curves_csv_and_svg_round_trip(tmp_path, disc):
+    lines = io.curves(disc)
+    io.write_mesh(disc, tmp_path / "c.csv")
+    rows = np.loadtxt(tmp_path / "c.csv", delimiter=",", skiprows=1)
+    assert (tmp_path / "c.csv").read_text().startswith("curve,x,y\n")
+    np.testing.assert_array_equal(rows[:, 0], np.repeat(np.arange(len(lines)),
+                                                        [len(p) for p in lines]))
+    np.testing.assert_array_equal(rows[:, 1:], np.concatenate(lines))
+    io.write_mesh(disc, tmp_path / "c.svg")
+    ns = {"s": "http://www.w3.org/2000/svg"}
+    root = ET.parse(tmp_path / "c.svg").getroot()
+    x0, y0, w, h = (float(v) for v in root.get("viewBox").split())
+    allp = np.concatenate(lines)  # drawn with y up: the view box holds (x, -y)
+    assert np.all((allp[:, 0] > x0) & (allp[:, 0] < x0 + w))
+    assert np.all((-allp[:, 1] > y0) & (-allp[:, 1] < y0 + h))
+    polys = root.findall(".//s:polyline", ns)
+    assert [p.get("id") for p in polys] == [f"curve-{i}" for i in range(len(lines))]
+    for p, line in zip(polys, lines):
+        xy = np.array([[float(v) for v in pair.split(",")] for pair in p.get("points").split()])
+        np.testing.assert_array_equal(xy, line)
+
+
+def test_bad_mesh_writes(tmp_path, ball3, disc):
+    with pytest.raises(ValueError, match="unknown mesh extension '.xyz'"):
+        io.write_mesh(ball3, tmp_path / "m.xyz")
+    with pytest.raises(ValueError, match="m.csv: .csv holds 2D curves"):
+        io.write_mesh(ball3, tmp_path / "m.csv")
+    with pytest.raises(ValueError, match="c.stl: .stl holds triangles only"):
+        io.write_mesh(disc, tmp_path / "c.stl")
+    with pytest.raises(ValueError, match="kind must be"):
+        io.write_mesh(ball3, tmp_path / "m.ply", kind="smooth")
+    empty = dmtjax.extract_volume(np.zeros((3, 3, 3)), t_in=0.5)
+    with pytest.raises(ValueError, match="the mesh is empty"):
+        io.write_mesh(empty, tmp_path / "e.ply")
+    with pytest.raises(ValueError, match="for 2D meshes"):
+        io.curves(ball3)
+    assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------------------------------
+# histories
+
+
+@pytest.mark.parametrize("ext", [".json", ".npz"])
+def test_history_round_trip(tmp_path, ext):
+    h = {"energy": np.linspace(3, 1, 5), "steps": np.arange(5),
+         "bad": np.array([1.0, np.nan, np.inf]), "grid": np.eye(2)}
+    io.write_history(h, tmp_path / f"h{ext}")
+    back = io.load_history(tmp_path / f"h{ext}")
+    assert set(back) == set(h)
+    np.testing.assert_array_equal(back["energy"], h["energy"])
+    np.testing.assert_array_equal(back["steps"], h["steps"])
+    np.testing.assert_array_equal(back["grid"], h["grid"])
+    expect_bad = [1.0, np.nan, np.nan] if ext == ".json" else h["bad"]  # JSON: null
+    np.testing.assert_array_equal(back["bad"], expect_bad)
+
+
+def test_history_json_is_strict_json(tmp_path):
+    io.write_history({"e": [np.nan, 1.0]}, tmp_path / "h.json")
+    assert json.loads((tmp_path / "h.json").read_text(),
+                      parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}")) == {
+        "e": [None, 1.0]}
+
+
+def test_bad_histories(tmp_path):
+    with pytest.raises(ValueError, match="h.txt: unknown history extension"):
+        io.write_history({"e": [1.0]}, tmp_path / "h.txt")
+    with pytest.raises(ValueError, match="mapping name -> array"):
+        io.write_history([1.0, 2.0], tmp_path / "h.json")
+    with pytest.raises(ValueError, match="must hold real numbers"):
+        io.write_history({"e": ["a"]}, tmp_path / "h.json")
+    (tmp_path / "b.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="b.json: a history must be a JSON object"):
+        io.load_history(tmp_path / "b.json")
+    (tmp_path / "c.json").write_text("{")
+    with pytest.raises(ValueError, match="c.json: cannot read as JSON"):
+        io.load_history(tmp_path / "c.json")

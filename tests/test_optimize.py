@@ -1,0 +1,124 @@
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+from helpers import ball, grid, qp_energy_optimum
+
+import dmtjax
+from dmtjax._prepared import prepare
+from dmtjax.solvers import Problem, ProjectedGradientDescent
+
+
+@pytest.fixture(scope="module")
+def ball10():
+    dens, _ = ball(10)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    return dens, mesh, qp_energy_optimum(mesh, 1e-3)[0]
+
+
+@pytest.mark.parametrize("solver, steps", [("fista", 2000), ("relax", 2000), ("pgd", 3000)])
+def test_convergent_solvers_reach_the_qp_optimum(ball10, solver, steps):
+    dens, mesh, e_star = ball10
+    res = dmtjax.optimize(mesh, "energy", solver=solver, max_steps=steps)
+    h = res.history
+    assert abs(h["energy"][-1] - e_star) <= 1e-6 * e_star
+    if solver == "pgd":  # linear convergence: the energy is there, the residual ~1e-7
+        assert h["residual"][-1] <= 1e-5 * h["residual"][0]
+    else:
+        assert res.stop == "converged" and h["residual"][-1] <= 1e-8
+    # The Frank-Wolfe gap bounds the suboptimality at every step (convex criterion).
+    assert np.all(h["gap"] >= h["energy"] - e_star - 1e-9 * e_star)
+    assert dmtjax.vertices_in_simplices(res.mesh).all()
+    labels = dmtjax.segment(dens.ravel(), 0.0)
+    assert dmtjax.point_inclusion(res.mesh, grid(dens.shape), labels) == (0, 0)
+
+
+def test_2d_optimum():
+    dens, _ = ball(20, d=2)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    e_star, _ = qp_energy_optimum(mesh, 1e-3)
+    res = dmtjax.optimize(mesh, "energy", max_steps=3000)
+    assert abs(res.history["energy"][-1] - e_star) <= 1e-6 * e_star
+
+
+@pytest.mark.parametrize("solver", ["fista", "pgd", "bfgs", "relax"])
+def test_every_step_is_feasible(ball10, solver):
+    _, mesh, _ = ball10
+    s = dmtjax.solvers
+    obj = {"fista": s.FISTA(), "pgd": s.PGD(), "bfgs": s.BFGS(), "relax": s.Relax()}[solver]
+    problem = Problem(dmtjax.criteria.get("energy"), jax.tree.map(jnp.asarray, mesh),
+                      prepare(mesh.simplices, 1e-3))
+    state = obj.init(problem, problem.project(jnp.asarray(mesh.positions)))
+    step = eqx.filter_jit(obj.step)
+    values = []
+    for _ in range(15):
+        state = step(problem, state)
+        lam = np.asarray(dmtjax.barycentric(state.x, mesh.simplices))
+        assert lam.min() >= 1e-3 - 1e-9
+        values.append(float(problem.value(state.x)))
+    assert values[-1] < float(problem.value(jnp.asarray(mesh.positions)))
+
+
+@pytest.mark.parametrize("criterion", ["vector", "area", "bending", "laplacian"])
+def test_other_criteria_decrease(ball10, criterion):
+    _, mesh, _ = ball10
+    res = dmtjax.optimize(mesh, criterion, max_steps=60, record=())
+    h = res.history[criterion]
+    assert h[-1] < h[0]
+    assert np.isfinite(res.history["residual"]).all()
+    assert dmtjax.vertices_in_simplices(res.mesh).all()
+
+
+def test_composite_energy_with_data(ball10):
+    _, mesh, _ = ball10
+    crit = dmtjax.criteria.term("energy") + 0.5 * dmtjax.criteria.term("data", t_iso=0.0)
+    res = dmtjax.optimize(mesh, crit, max_steps=3000)
+    assert res.stop == "converged"
+    # Between the pure energy optimum and the iso points.
+    e_only = dmtjax.optimize(mesh, "energy", max_steps=3000).history["energy"][-1]
+    assert res.history["energy"][-1] > e_only
+    assert "objective" in res.history and res.history["objective"][-1] < res.history[
+        "objective"][0]
+
+
+def test_projected_gradient_runs_under_optimistix_minimise(ball10):
+    _, mesh, e_star = ball10
+    problem = Problem(dmtjax.criteria.get("energy"), jax.tree.map(jnp.asarray, mesh),
+                      prepare(mesh.simplices, 1e-3))
+    solver = ProjectedGradientDescent(problem.project, atol=1e-6)
+    sol = optx.minimise(lambda y, p: p.value(y), solver, problem.project(
+        jnp.asarray(mesh.positions)), args=problem, max_steps=20_000,
+        adjoint=optx.RecursiveCheckpointAdjoint())
+    assert abs(float(problem.value(sol.value)) - e_star) <= 1e-6 * e_star
+    # Stepping it ourselves reproduces minimise exactly.
+    res = dmtjax.optimize(mesh, "energy", solver="pgd", max_steps=50, tol=0.0)
+    sol50 = optx.minimise(lambda y, p: p.value(y), ProjectedGradientDescent(
+        problem.project, atol=0.0), problem.project(jnp.asarray(mesh.positions)),
+        args=problem, max_steps=50, throw=False, adjoint=optx.RecursiveCheckpointAdjoint())
+    np.testing.assert_allclose(res.mesh.positions, sol50.value, rtol=0, atol=1e-13)
+
+
+def test_history_shape_and_time(ball10):
+    _, mesh, _ = ball10
+    res = dmtjax.optimize(mesh, "energy", max_steps=25, tol=0.0, record=("vector",))
+    assert res.steps == 25 and res.stop == "max_steps"
+    for key in ("energy", "objective", "vector", "residual", "gap", "step_size", "time"):
+        assert len(res.history[key]) == 26
+    assert np.all(np.diff(res.history["time"]) >= 0)
+
+
+@pytest.mark.parametrize("kw, msg", [(dict(solver="newton"), "solver"),
+                                     (dict(criterion="smooth"), "smooth"),
+                                     (dict(max_steps=-2), "max_steps"),
+                                     (dict(margin=0.5), "margin")])
+def test_bad_arguments(ball10, kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        dmtjax.optimize(ball10[1], **kw)
+
+
+def test_maximised_criterion_is_refused(ball10):
+    with pytest.raises(ValueError, match="larger when smoother"):
+        dmtjax.optimize(ball10[1], "angle")
+    assert dmtjax.solvers.NAMES == ("pgd", "fista", "bfgs", "relax")

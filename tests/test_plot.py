@@ -1,0 +1,163 @@
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from helpers import ball  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
+
+import dmtjax  # noqa: E402
+from dmtjax import plot  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def close_figures():
+    yield
+    plt.close("all")
+
+
+def moved(mesh, t=0.5):
+    """The mesh with every vertex moved towards corner 0 of its simplex (still inside)."""
+    s = np.asarray(mesh.simplices)
+    return mesh.with_positions((1 - t) * np.asarray(mesh.positions) + t * s[:, 0])
+
+
+@pytest.fixture(scope="module")
+def disc():
+    dens, _ = ball(10, d=2)
+    g = np.indices(dens.shape).reshape(2, -1).T.astype(float)
+    return dmtjax.extract_volume(dens, t_in=0.0), g, dmtjax.segment(dens.ravel(), 0.0)
+
+
+@pytest.fixture(scope="module")
+def ball3():
+    dens, radius = ball(8)
+    return dens, radius, dmtjax.extract_volume(dens, t_in=0.0)
+
+
+def saved(fig, tmp_path, name="f.png"):
+    fig.savefig(tmp_path / name, dpi=50)
+    return (tmp_path / name).stat().st_size > 0
+
+
+HISTORIES = {
+    "jacobi": {"energy": np.array([4.0, 2.0, 1.5, 1.2]), "vector": np.ones(4)},
+    "fista": {"energy": np.array([4.0, 1.0, 0.9]), "vector": np.ones(3),
+              "time": np.array([0.0, 0.5, 0.75])},
+}
+
+
+def test_convergence_one_line_per_run(tmp_path):
+    ax = plot.convergence(HISTORIES, key="energy")
+    lines = ax.get_lines()
+    assert len(lines) == 2
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["jacobi", "fista"]
+    np.testing.assert_array_equal(lines[0].get_xdata(), np.arange(4))
+    np.testing.assert_array_equal(lines[1].get_ydata(), HISTORIES["fista"]["energy"])
+    assert ax.get_yscale() == "log" and ax.get_xlabel() == "step"
+    assert saved(ax.figure, tmp_path)
+
+
+def test_convergence_against_time():
+    ax = plot.convergence({"fista": HISTORIES["fista"]}, x="time", log=False, key="energy")
+    (line,) = ax.get_lines()
+    np.testing.assert_array_equal(line.get_xdata(), HISTORIES["fista"]["time"])
+    assert ax.get_xlabel() == "time (s)" and ax.get_yscale() == "linear"
+
+
+@pytest.mark.parametrize("kwargs, problem", [
+    ({"key": "energy", "x": "time"}, "run 'jacobi' has no 'time'"),
+    ({}, "pass key="),
+    ({"key": "area"}, "has no 'area'"),
+    ({"key": "energy", "x": "wall"}, "x must be"),
+])
+def test_convergence_bad_requests(kwargs, problem):
+    with pytest.raises(ValueError, match=problem):
+        plot.convergence(HISTORIES, **kwargs)
+
+
+def test_convergence_log_needs_positive_values():
+    with pytest.raises(ValueError, match="log axis needs positive"):
+        plot.convergence({"a": {"e": np.array([1.0, 0.0])}})
+    with pytest.raises(ValueError, match="empty"):
+        plot.convergence({})
+
+
+def test_2d_points_tessellation_and_curves(disc, tmp_path):
+    mesh, points, labels = disc
+    ax = plot.before_after_2d(mesh, moved(mesh), points=points, labels=labels)
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert legend == ["inside", "outside", "before", "after"]
+    triplot = ax.get_lines()[:2]  # triplot: the edges, then the (invisible) markers
+    corners = {tuple(p) for p in np.asarray(mesh.simplices).reshape(-1, 2)}
+    xy = np.column_stack([triplot[0].get_xdata(), triplot[0].get_ydata()])
+    assert {tuple(p) for p in xy[~np.isnan(xy[:, 0])]} == corners
+    curve_lines = ax.get_lines()[2:]
+    assert len(curve_lines) == 2 * mesh.n_rings
+    before = np.column_stack([curve_lines[0].get_xdata(), curve_lines[0].get_ydata()])
+    np.testing.assert_array_equal(before, dmtjax.io.curves(mesh)[0])
+    assert len(ax.collections) == 2  # inside and outside points
+    assert saved(ax.figure, tmp_path)
+
+
+def test_2d_rejects_3d_meshes(ball3):
+    with pytest.raises(ValueError, match="2D"):
+        plot.tessellation_2d(ball3[2])
+    with pytest.raises(ValueError, match="2D"):
+        plot.before_after_2d(ball3[2], ball3[2])
+
+
+def test_3d_before_and_after(ball3, tmp_path):
+    _, _, mesh = ball3
+    fig = plot.before_after_3d(mesh, moved(mesh), unit="mm")
+    assert saved(fig, tmp_path)  # 3D collections project their paths when drawn
+    assert len(fig.axes) == 2
+    n_tri = len(dmtjax.surface(mesh, kind="fan")[1])
+    for ax, title in zip(fig.axes, ("before", "after")):
+        (coll,) = [c for c in ax.collections if isinstance(c, Poly3DCollection)]
+        assert len(coll.get_paths()) == n_tri
+        assert ax.get_title() == title and ax.get_xlabel() == "x (mm)"
+
+
+@pytest.mark.parametrize("z", [3.3, 3.0])  # between lattice planes, and on one
+def test_section_is_closed_and_on_the_sphere(ball3, z):
+    dens, radius, mesh = ball3
+    c = (dens.shape[0] - 1) / 2
+    segs = plot.section(mesh, 2, z)
+    assert len(segs) > 0
+    # Closed polygons: every crossing point ends an even number of segments (exactly two
+    # off the lattice planes; on one, the section touches itself at points on the plane).
+    _, counts = np.unique(segs.reshape(-1, 2), axis=0, return_counts=True)
+    assert np.all(counts == 2) if z == 3.3 else np.all(counts % 2 == 0)
+    # The surface lies within one lattice cell of the sphere: so does its section.
+    r_plane = np.sqrt(radius**2 - (z - c) ** 2)
+    r = np.linalg.norm(segs.reshape(-1, 2) - c, axis=1)
+    assert np.all(np.abs(r - r_plane) < np.sqrt(3))
+
+
+def test_slice_draws_the_image_and_the_section(ball3, tmp_path):
+    dens, _, mesh = ball3
+    ax = plot.slice(dens, mesh, axis=0, index=4, spacing=1.0, unit="mm")
+    (im,) = ax.images
+    np.testing.assert_array_equal(im.get_array(), dens[4].T)
+    (lines,) = [c for c in ax.collections if isinstance(c, LineCollection)]
+    np.testing.assert_array_equal(np.asarray(lines.get_segments()), plot.section(mesh, 0, 4.0))
+    assert ax.get_xlabel() == "y (mm)" and ax.get_ylabel() == "z (mm)"
+    assert ax.get_title() == "x = 4 mm"
+    assert saved(ax.figure, tmp_path)
+
+
+@pytest.mark.parametrize("kwargs, problem", [
+    ({"axis": 3, "index": 0}, "axis must be"),
+    ({"axis": 0, "index": 8}, "index must be in"),
+    ({"axis": 0, "index": 0, "spacing": (1, 2)}, "spacing must be"),
+])
+def test_slice_bad_requests(ball3, kwargs, problem):
+    dens, _, mesh = ball3
+    with pytest.raises(ValueError, match=problem):
+        plot.slice(dens, mesh, **kwargs)
+    with pytest.raises(ValueError, match="3D array"):
+        plot.slice(dens[0], mesh, 0, 0)
