@@ -12,8 +12,9 @@ import numpy as np
 from . import criteria
 from ._mesh import DualMesh
 from ._prepared import prepare
-from ._relax import MARGIN, Result, x64_for
+from ._relax import MARGIN, Result
 from ._solver import BFGS, FISTA, PGD, AbstractSolver, Problem, Relax
+from ._x64 import x64_for
 
 SOLVERS = {"pgd": PGD, "fista": FISTA, "bfgs": BFGS, "relax": Relax}
 

@@ -20,6 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from ._x64 import x64_for
+
 METHODS = ("exact", "thesis")
 
 
@@ -32,7 +34,8 @@ def barycentric(
     ``x[i] == sum_j lam[i, j] * simplices[i, j]``. A degenerate simplex (zero volume) gets
     finite but meaningless coordinates (NaN-free, also under ``jax.grad``).
     """
-    return _barycentric(*_check(x, simplices))
+    with x64_for(x, simplices):
+        return _barycentric(*_check(x, simplices))
 
 
 @jax.jit
@@ -64,18 +67,19 @@ def project(
         static) and differentiable: the gradient is finite everywhere for non-degenerate
         simplices, including points exactly inside, on facets, edges and corners.
     """
-    dtype = jnp.asarray(x).dtype
-    x, s = _check(x, simplices)
-    d = x.shape[1]
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    margin = float(margin)
-    if not 0.0 <= margin < 1.0 / (d + 1):
-        raise ValueError(
-            f"margin must satisfy 0 <= margin < 1/(d+1) = {1 / (d + 1):.6g}, got {margin}"
-        )
-    y = _project(x, s, margin, method, margin > 0)
-    return y.astype(dtype) if jnp.issubdtype(dtype, jnp.floating) else y
+    with x64_for(x, simplices):
+        dtype = jnp.asarray(x).dtype
+        x, s = _check(x, simplices)
+        d = x.shape[1]
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        margin = float(margin)
+        if not 0.0 <= margin < 1.0 / (d + 1):
+            raise ValueError(
+                f"margin must satisfy 0 <= margin < 1/(d+1) = {1 / (d + 1):.6g}, got {margin}"
+            )
+        y = _project(x, s, margin, method, margin > 0)
+        return y.astype(dtype) if jnp.issubdtype(dtype, jnp.floating) else y
 
 
 @functools.partial(jax.jit, static_argnums=(3, 4))  # margin is traced: one compile for all

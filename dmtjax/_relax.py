@@ -3,8 +3,6 @@ back into its simplex, k times (after Gibson's constrained Surface Nets)."""
 
 from __future__ import annotations
 
-import contextlib
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -14,6 +12,7 @@ from jaxtyping import Array, Float, Int
 from ._mesh import DualMesh
 from ._prepared import prepare, project_prepared
 from ._project import project
+from ._x64 import x64_for
 
 #: Default margin: every barycentric coordinate stays >= 1e-3. With margin 0 relaxation
 #: puts vertices exactly on facets, edges and corners of their simplex, and a vertex on a
@@ -35,11 +34,6 @@ class Result(eqx.Module):
     history: dict[str, Array]
     steps: int = eqx.field(static=True)
     stop: str = eqx.field(static=True, default="max_steps")
-
-
-def x64_for(x) -> contextlib.AbstractContextManager:
-    """Enable JAX's x64 inside a call when its input is float64 (never globally)."""
-    return jax.enable_x64(True) if np.asarray(x).dtype == np.float64 else contextlib.nullcontext()
 
 
 def padded_neighbors(mesh: DualMesh) -> tuple[np.ndarray, np.ndarray]:

@@ -20,6 +20,8 @@ import numpy as np
 import pytest
 import scipy.optimize
 
+import dmtjax
+
 from dmtjax._project import (
     _barycentric_rel,
     _onto_segment,
@@ -577,3 +579,14 @@ if __name__ == "__main__":
             + ("-" if r["d"] == 2 else f"{100 * r['outside_3']:.2f} %")
             + " |"
         )
+
+
+def test_float64_input_gives_float64_without_global_x64():
+    s = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]], float) + 1000.0
+    x = np.array([[1000.1, 1000.2, 1000.3]])
+    with jax.enable_x64(False):
+        lam = dmtjax.barycentric(x, s)
+        y = dmtjax.project(x - [0.5, 0, 0], s, margin=1e-3)
+        assert jnp.zeros(1).dtype == jnp.float32  # the global mode is untouched
+    assert lam.dtype == np.float64 and y.dtype == np.float64
+    np.testing.assert_allclose(lam, [[0.4, 0.1, 0.2, 0.3]], atol=1e-12)
