@@ -92,6 +92,25 @@ class DualMesh(eqx.Module):
             )
         return eqx.tree_at(lambda m: m.positions, self, x)
 
+    def with_points(self, points: Float[Array, "N d"], densities=None) -> DualMesh:
+        """The same topology on moved input points: ``simplices = points[corners]`` and the
+        positions at the new centroids (``densities[corners]`` too when given).
+
+        Differentiable: use it to take gradients with respect to the input points. Only for
+        meshes whose corners all index ``points`` (not volumes with padding).
+        """
+        import jax.numpy as jnp
+
+        corners = np.asarray(self.corners)
+        if corners.size and corners.min() < 0:
+            raise ValueError("with_points needs every corner to be an input point; this mesh "
+                             "has padding corners (extract_volume with pad=True)")
+        s = jnp.asarray(points)[corners]
+        new = eqx.tree_at(lambda m: (m.simplices, m.positions), self, (s, s.mean(axis=1)))
+        if densities is not None:
+            new = eqx.tree_at(lambda m: m.densities, new, jnp.asarray(densities)[corners])
+        return new
+
     def polylines(self) -> list[np.ndarray]:
         """2D only: the curves as ordered vertex indices into ``positions``.
 

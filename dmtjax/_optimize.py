@@ -59,8 +59,10 @@ def _diagnostics(problem: Problem, x, record):
 
 
 @eqx.filter_jit
-def _step(solver, problem, state):
-    return solver.step(problem, state)
+def _step(solver, problem, state, record):
+    """One solver step and the diagnostics at its new point, in one call."""
+    state = solver.step(problem, state)
+    return state, _diagnostics(problem, state.x, record)
 
 
 def optimize(
@@ -110,6 +112,67 @@ def optimize(
     d = mesh.dim
     if not 0.0 <= margin < 1.0 / (d + 1):
         raise ValueError(f"margin must satisfy 0 <= margin < 1/(d+1), got {margin}")
+    args = (mesh, name, solver, int(max_steps), tol, float(margin), terms)
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((fn, mesh))):
+        return _implicit(fn, *args)
+    return _solve(fn, *args)
+
+
+def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms) -> Result:
+    """``optimize`` under differentiation: the solve runs on the primal values, and the
+    gradient comes from the implicit function theorem at the projected fixed point
+    ``x = P(x - t grad E(x))`` (not from ``grad E = 0``, which is false at a constrained
+    optimum), solved by GMRES (lineax) with the transposed Jacobian of that map."""
+    import lineax as lx
+
+    diff, static = eqx.partition((fn, mesh), eqx.is_inexact_array)
+    box = {}
+
+    def fixed_point_map(x, diff, t):
+        f, m = eqx.combine(diff, static)
+        problem = Problem(f, m, prepare(m.simplices, margin, x.dtype))
+        return problem.project(x - t * jax.grad(problem.value)(x))
+
+    @jax.custom_vjp
+    def argmin(diff):
+        f, m = eqx.combine(diff, static)
+        box["result"] = _solve(f, m, name, solver, max_steps, tol, margin, terms)
+        return jnp.asarray(box["result"].mesh.positions)
+
+    def fwd(diff):
+        x = argmin(diff)
+        return x, (x, diff)
+
+    @eqx.filter_jit
+    def bwd(res, x_bar):
+        x, diff = res
+        f, m = eqx.combine(diff, static)
+        value = Problem(f, m, prepare(m.simplices, margin, x.dtype)).value
+        # t = 1 / L, L from power iteration on the Hessian at x (any t > 0 has the same
+        # fixed points; this one makes the map a contraction on the free directions).
+        def hvp(v):
+            return jax.jvp(jax.grad(value), (x,), (v,))[1]
+
+        def power(_, v):
+            w = hvp(v)
+            return w / jnp.maximum(jnp.linalg.norm(w), jnp.finfo(x.dtype).tiny)
+
+        v = jax.lax.fori_loop(0, 30, power, jnp.ones_like(x) / jnp.sqrt(x.size))
+        t = 1.0 / jnp.maximum(jnp.vdot(v, hvp(v)), jnp.finfo(x.dtype).tiny)
+        _, vjp_x = jax.vjp(lambda y: fixed_point_map(y, diff, t), x)
+        op = lx.FunctionLinearOperator(lambda u: u - vjp_x(u)[0], jax.eval_shape(lambda: x))
+        sol = lx.linear_solve(op, x_bar, lx.GMRES(rtol=1e-10, atol=1e-12, restart=50,
+                                                  max_steps=5000), throw=False)
+        _, vjp_theta = jax.vjp(lambda p: fixed_point_map(x, p, t), diff)
+        return vjp_theta(sol.value)
+
+    argmin.defvjp(fwd, bwd)
+    x = argmin(diff)
+    res = box["result"]
+    return Result(mesh.with_positions(x), res.history, res.steps, res.stop)
+
+
+def _solve(fn, mesh, name, solver, max_steps, tol, margin, terms) -> Result:
     if mesh.n_vertices == 0:
         hist = {k: np.zeros(1) for k in ("objective", "residual", "gap", "step_size", "time")}
         return Result(mesh, {**hist, **{r: np.zeros(1) for r, _ in terms}}, 0, "converged")
@@ -121,15 +184,17 @@ def optimize(
         scale = float(np.mean(np.linalg.norm(s[:, 1:] - s[:, :1], axis=-1)))
         jmesh = jax.tree.map(
             lambda a: jnp.asarray(a, dtype if np.asarray(a).dtype.kind == "f" else None), mesh)
+        # Python numbers in the criterion (weights, t_iso) become arrays: traced, not static,
+        # so that a new weight does not recompile.
+        fn = jax.tree.map(lambda v: jnp.asarray(v, dtype) if isinstance(v, float) else v, fn)
         problem = Problem(fn, jmesh, prepare(s, margin, dtype))
         x0 = problem.project(jmesh.positions)
         state = solver.init(problem, x0)
-        _step(solver, problem, state)  # compile before the clock starts
-        _diagnostics(problem, x0, terms)
+        _step(solver, problem, state, terms)  # compile before the clock starts
         hist: dict[str, list] = {}
 
-        def log(x, step_size, t):
-            diag = jax.device_get(_diagnostics(problem, x, terms))
+        def log(diag, step_size, t):
+            diag = jax.device_get(diag)
             diag["residual"] = diag["residual"] / scale
             for k, v in {**diag, "step_size": step_size, "time": t}.items():
                 hist.setdefault(k, []).append(float(v))
@@ -137,14 +202,14 @@ def optimize(
 
         stop, k = "max_steps", 0
         t0 = time.perf_counter()
-        residual = log(x0, 0.0, 0.0)
+        residual = log(_diagnostics(problem, x0, terms), 0.0, 0.0)
         if residual <= tol:
             stop = "converged"
         while stop != "converged" and k < max_steps:
-            state = _step(solver, problem, state)
-            jax.block_until_ready(state.x)
+            state, diag = _step(solver, problem, state, terms)
+            jax.block_until_ready(diag)
             k += 1
-            residual = log(state.x, state.step_size, time.perf_counter() - t0)
+            residual = log(diag, state.step_size, time.perf_counter() - t0)
             if residual <= tol:
                 stop = "converged"
         x = np.asarray(state.x)

@@ -1,8 +1,8 @@
 """The exact projection into fixed simplices, prepared once for many calls.
 
 Smoothing projects the same n points' simplices every step, so everything that depends
-only on the simplices is computed once: the shrunk simplex (the margin), the inverse edge
-matrix that gives barycentric coordinates, each facet's offset vector, each edge. Arrays are
+only on the simplices is computed once: the shrunk simplex (the margin) and the inverse
+edge matrix that gives barycentric coordinates. Arrays are
 kept as structure of arrays (one ``(n,)`` array per scalar) and coordinates relative to
 corner 0 of each simplex: XLA then fuses the step into a few vectorised loops, and float32
 keeps its accuracy for small simplices far from the origin.
@@ -38,20 +38,22 @@ class Prepared(eqx.Module):
     dim: int = eqx.field(static=True)
 
 
-def prepare(simplices: Float[np.ndarray, "n d+1 d"], margin: float = 0.0,
-            dtype=np.float64) -> Prepared:
-    """Precompute, in NumPy float64, the data to project into ``simplices`` with ``margin``."""
-    s = np.asarray(simplices, np.float64)
+def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None) -> Prepared:
+    """Precompute the data to project into ``simplices`` with ``margin``.
+
+    Differentiable with respect to ``simplices`` (so gradients flow to the input points).
+    ``dtype`` defaults to that of ``simplices``.
+    """
+    s = jnp.asarray(simplices, dtype)
     n, k, d = s.shape
     g = s.mean(axis=1, keepdims=True)
     s = g + (1.0 - k * margin) * (s - g)  # lam >= margin  <=>  shrunk lam >= 0
     c0 = s[:, 0]
     e = s[:, 1:] - c0[:, None]  # (n, d, d) rows are edge vectors
-    inv = np.linalg.inv(np.swapaxes(e, 1, 2))  # lam[1:] = inv @ (x - c0)
-    cast = lambda arrs: tuple(jnp.asarray(a, dtype) for a in arrs)  # noqa: E731
-    return Prepared(cast([c0[:, i] for i in range(d)]),
-                    cast([e[:, r, c] for r in range(d) for c in range(d)]),
-                    cast([inv[:, r, c] for r in range(d) for c in range(d)]), d)
+    inv = jnp.linalg.inv(jnp.swapaxes(e, 1, 2))  # lam[1:] = inv @ (x - c0)
+    return Prepared(tuple(c0[:, i] for i in range(d)),
+                    tuple(e[:, r, c] for r in range(d) for c in range(d)),
+                    tuple(inv[:, r, c] for r in range(d) for c in range(d)), d)
 
 
 def project_prepared(x: Float[Array, "n d"], p: Prepared) -> Float[Array, "n d"]:
