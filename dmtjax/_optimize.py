@@ -59,10 +59,8 @@ def _diagnostics(problem: Problem, x, record):
 
 
 @eqx.filter_jit
-def _step(solver, problem, state, record):
-    """One solver step and the diagnostics at its new point, in one call."""
-    state = solver.step(problem, state)
-    return state, _diagnostics(problem, state.x, record)
+def _step(solver, problem, state):
+    return solver.step(problem, state)
 
 
 def optimize(
@@ -101,8 +99,8 @@ def optimize(
         steps 0..k, ``objective``, each recorded criterion, ``residual`` (the
         stationarity residual, relative as for ``tol``), ``gap`` (the Frank-Wolfe gap, an
         upper bound on objective - optimum when the criterion is convex, as ``energy``,
-        ``laplacian`` and ``data`` are), ``step_size`` and ``time`` (seconds since the
-        start, compilation excluded); ``.stop`` is ``"converged"`` or ``"max_steps"``.
+        ``laplacian`` and ``data`` are), ``step_size`` and ``time`` (seconds spent in solver
+        steps since the start: compilation and the history's own diagnostics excluded); ``.stop`` is ``"converged"`` or ``"max_steps"``.
     """
     name, fn = _criterion(criterion)
     solver = _solver(solver)
@@ -190,7 +188,7 @@ def _solve(fn, mesh, name, solver, max_steps, tol, margin, terms) -> Result:
         problem = Problem(fn, jmesh, prepare(s, margin, dtype))
         x0 = problem.project(jmesh.positions)
         state = solver.init(problem, x0)
-        _step(solver, problem, state, terms)  # compile before the clock starts
+        _step(solver, problem, state)  # compile before the clock starts
         hist: dict[str, list] = {}
 
         def log(diag, step_size, t):
@@ -200,16 +198,17 @@ def _solve(fn, mesh, name, solver, max_steps, tol, margin, terms) -> Result:
                 hist.setdefault(k, []).append(float(v))
             return diag["residual"]
 
-        stop, k = "max_steps", 0
-        t0 = time.perf_counter()
+        # The clock runs during solver steps only, not during the history's diagnostics.
+        stop, k, elapsed = "max_steps", 0, 0.0
         residual = log(_diagnostics(problem, x0, terms), 0.0, 0.0)
         if residual <= tol:
             stop = "converged"
         while stop != "converged" and k < max_steps:
-            state, diag = _step(solver, problem, state, terms)
-            jax.block_until_ready(diag)
+            t0 = time.perf_counter()
+            state = jax.block_until_ready(_step(solver, problem, state))
+            elapsed += time.perf_counter() - t0
             k += 1
-            residual = log(diag, state.step_size, time.perf_counter() - t0)
+            residual = log(_diagnostics(problem, state.x, terms), state.step_size, elapsed)
             if residual <= tol:
                 stop = "converged"
         x = np.asarray(state.x)

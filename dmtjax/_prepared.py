@@ -19,6 +19,7 @@ from __future__ import annotations
 import itertools
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -59,6 +60,9 @@ def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None)
 def project_prepared(x: Float[Array, "n d"], p: Prepared) -> Float[Array, "n d"]:
     """The exact projection of ``x`` (row i into simplex i), as :func:`dmtjax.project`."""
     d, k = p.dim, p.dim + 1
+    # Materialise x: fused into its producer (a gradient, a gather), XLA would recompute
+    # the producer at every one of its many uses here (4x slower measured).
+    x = jax.lax.optimization_barrier(x)
     r = [x[:, i] - p.c0[i] for i in range(d)]
     inv = [[p.inv[row * d + c] for c in range(d)] for row in range(d)]
     # Barycentric gradients: rows of inv for lam_1..d, minus their sum for lam_0.

@@ -9,7 +9,6 @@ from __future__ import annotations
 from typing import Any
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 
 from ._base import AbstractSolver
@@ -26,46 +25,49 @@ class _FISTAState(eqx.Module):
 class FISTA(AbstractSolver):
     """FISTA (``solver="fista"``).
 
-    Per step: from the extrapolated point y, the projected step ``P(y - g/L)`` with the
-    Lipschitz estimate L doubled until the quadratic upper bound holds (and relaxed by
-    ``shrink`` each step so it can also fall); momentum restarts whenever the step and the
-    momentum disagree. The bound is tested with a tolerance of 100 eps |f|, so that in
-    float32 rounding noise does not inflate L forever.
+    Per step one trial: from the extrapolated point y, the projected step
+    ``x = P(y - D^-1 g / L)``. If the quadratic upper bound (in the metric D) holds at x,
+    the step is taken and L relaxed by ``shrink`` (so it can fall); otherwise x is
+    rejected and L doubled, and the next step retries (as optimistix' searches do: one
+    evaluation per step, no inner loop, which XLA runs slower). Momentum restarts whenever
+    the step and the momentum disagree. The bound is tested with a tolerance of
+    100 eps |f|, so that in float32 rounding noise does not inflate L forever.
+
+    ``precondition=True`` (default) takes D_i = 2 * (number of neighbours of vertex i), the
+    diagonal of the energy criterion's Hessian. It is one number per vertex, so the
+    projection in the metric D is still each vertex's Euclidean projection; for the energy
+    the plain step with L = 1 is then exactly the Jacobi relaxation, and FISTA accelerates
+    it (L <= 2 for the normalised graph Laplacian).
     """
 
-    lipschitz0: float = 1.0
-    shrink: float = 0.9
-    max_backtracks: int = 30
+    lipschitz0: float = 2.0
+    shrink: float = 0.95
+    precondition: bool = True
 
     def init(self, problem, x0):
         one = jnp.ones((), x0.dtype)
         return _FISTAState(x0, x0, one, self.lipschitz0 * one, one / self.lipschitz0)
 
+    def _metric(self, problem, x):
+        if not self.precondition:
+            return jnp.ones((x.shape[0], 1), x.dtype)
+        deg = jnp.sum(jnp.asarray(problem.mesh.neighbors) >= 0, axis=1)
+        return 2.0 * jnp.maximum(deg, 1).astype(x.dtype)[:, None]
+
     def step(self, problem, state):
-        y = state.y
+        y, lip = state.y, state.lipschitz
         fy, gy = problem.value_and_grad(y)
-        eps = jnp.finfo(y.dtype).eps
-
-        def trial(lip):
-            x = problem.project(y - gy / lip)
-            dx = x - y
-            bound = fy + jnp.vdot(gy, dx) + 0.5 * lip * jnp.vdot(dx, dx)
-            return x, problem.value(x) <= bound + 100 * eps * jnp.abs(fy)
-
-        def cond(c):
-            return (~c[2]) & (c[3] < self.max_backtracks)
-
-        def body(c):
-            lip = 2 * c[0]
-            x, ok = trial(lip)
-            return lip, x, ok, c[3] + 1
-
-        lip = state.lipschitz * self.shrink
-        x, ok = trial(lip)
-        lip, x, _, _ = jax.lax.while_loop(cond, body, (lip, x, ok, 0))
+        metric = self._metric(problem, y)
+        x = problem.project(y - gy / (metric * lip))
+        dx = x - y
+        bound = fy + jnp.vdot(gy, dx) + 0.5 * lip * jnp.vdot(dx, metric * dx)
+        ok = problem.value(x) <= bound + 100 * jnp.finfo(y.dtype).eps * jnp.abs(fy)
         t_new = (1 + jnp.sqrt(1 + 4 * state.t**2)) / 2
         restart = jnp.vdot(y - x, x - state.x) > 0
         t_new = jnp.where(restart, jnp.ones_like(t_new), t_new)
         beta = jnp.where(restart, 0.0, (state.t - 1) / t_new)
-        y_new = problem.project(x + beta * (x - state.x))
-        return _FISTAState(x, y_new, t_new, lip, 1 / lip)
+        y_new = x + beta * (x - state.x)  # the extrapolated point need not be feasible
+        keep = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
+        lip = jnp.where(ok, lip * self.shrink, 2 * lip)
+        return _FISTAState(keep(x, state.x), keep(y_new, y), keep(t_new, state.t), lip,
+                           1 / lip)

@@ -1,0 +1,69 @@
+"""Benchmark: seconds and steps to a relative optimality gap of 1e-6 on the energy criterion.
+
+Run: python experiments/bench_optimize.py [--quick]
+For ball meshes (64^3 and 128^3 lattices; --quick: 32^3 and 64^3) every solver runs long;
+the reference optimum E* is the best energy any of them reached, and each solver's time
+and steps to (E - E*) / E* <= 1e-6 are read off its history (history["time"] excludes
+compilation). Printed beside the relaxation baselines measured in the same run, as ratios.
+"""
+
+import argparse
+
+import numpy as np
+
+import dmtjax
+from dmtjax import solvers
+
+GAP = 1e-6
+
+
+def ball(n):
+    g = np.indices((n, n, n), dtype=np.float64)
+    return 1 - np.sqrt(((g - (n - 1) / 2) ** 2).sum(0)) / (0.4 * n)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--steps", type=int, default=3000, help="steps per solver")
+    args = ap.parse_args()
+    runs = {
+        "fista": solvers.FISTA(),
+        "pgd": solvers.PGD(),
+        "bfgs": solvers.BFGS(),
+        "relax (gauss-seidel)": solvers.Relax(schedule="gauss-seidel"),
+        "relax (jacobi)": solvers.Relax(schedule="jacobi"),
+    }
+    for n in ([32, 64] if args.quick else [64, 128]):
+        mesh = dmtjax.extract_volume(ball(n), t_in=0.0)
+        hist = {}
+        for name, solver in runs.items():
+            res = dmtjax.optimize(mesh, "energy", solver=solver, max_steps=args.steps, tol=0.0,
+                                  record=())
+            hist[name] = res.history
+        e_star = min(h["energy"].min() for h in hist.values())
+        print(f"\nball {n}^3: {mesh.n_vertices} vertices, E* = {e_star:.10g} "
+              f"(best of all runs, {args.steps} steps each)")
+        print(f"{'solver':>22} {'steps':>6} {'seconds':>8} {'s/step':>8} {'final gap':>10} "
+              f"{'x faster than relax-GS':>22} {'x faster than Jacobi':>20}")
+        reach = {}
+        for name, h in hist.items():
+            gap = (h["energy"] - e_star) / e_star
+            hit = np.flatnonzero(gap <= GAP)
+            reach[name] = (int(hit[0]), float(h["time"][hit[0]])) if len(hit) else None
+        base_gs, base_j = reach["relax (gauss-seidel)"], reach["relax (jacobi)"]
+        for name, h in hist.items():
+            r = reach[name]
+            per = h["time"][-1] / max(len(h["time"]) - 1, 1)
+            final = (h["energy"][-1] - e_star) / e_star
+            if r is None:
+                print(f"{name:>22} {'-':>6} {'-':>8} {per:>8.4f} {final:>10.2e}  (gap 1e-6 "
+                      "not reached)")
+                continue
+            fmt = lambda b: f"{b[1] / r[1]:.1f}" if b and r[1] > 0 else "-"  # noqa: E731
+            print(f"{name:>22} {r[0]:>6} {r[1]:>8.2f} {per:>8.4f} {final:>10.2e} "
+                  f"{fmt(base_gs):>22} {fmt(base_j):>20}")
+
+
+if __name__ == "__main__":
+    main()
