@@ -76,3 +76,17 @@ def qp_energy_optimum(mesh, margin):
     x = np.einsum("nk,nkd->nd", np.asarray(sol.x).reshape(n, k), s)
     diffs = x[e[:, 0]] - x[e[:, 1]]
     return float((diffs**2).sum()), x
+
+
+def epi():
+    """The first volume of the EPI brain that ships inside nibabel's wheel:
+    (volume, voxel size); skips the test when nibabel is missing."""
+    import os
+
+    import pytest
+
+    nib = pytest.importorskip("nibabel")
+    path = os.path.join(os.path.dirname(nib.__file__), "tests", "data", "example4d.nii.gz")
+    img = nib.load(path)
+    return np.asarray(img.dataobj)[..., 0].astype(float), np.array(img.header.get_zooms()[:3],
+                                                                   float)

@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from helpers import ball, grid, naive_kuhn_active, torus
+from helpers import ball, epi, grid, naive_kuhn_active, torus
 
 import dmtjax
 
@@ -203,13 +203,7 @@ def test_unknown_holes_match_the_global_tessellation(d):
 
 
 def test_real_scan_epi_brain():
-    nib = pytest.importorskip("nibabel")
-    import os
-
-    path = os.path.join(os.path.dirname(nib.__file__), "tests", "data", "example4d.nii.gz")
-    img = nib.load(path)
-    vol = np.asarray(img.dataobj)[..., 0].astype(float)
-    zooms = np.array(img.header.get_zooms()[:3], float)
+    vol, zooms = epi()
     t_in, t_out = 300.0, 200.0  # EPI intensities: background ~0, brain 400-1100
     labels = dmtjax.segment(vol.ravel(), t_in, t_out)
     assert (labels < 0).sum() > 1000

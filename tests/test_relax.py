@@ -2,7 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import ball, grid
+from helpers import ball, epi, grid
 
 import dmtjax
 from dmtjax._relax import colouring, step_fn, topology
@@ -138,13 +138,7 @@ def test_empty_mesh():
 
 
 def test_real_scan_after_relaxation():
-    nib = pytest.importorskip("nibabel")
-    import os
-
-    path = os.path.join(os.path.dirname(nib.__file__), "tests", "data", "example4d.nii.gz")
-    img = nib.load(path)
-    vol = np.asarray(img.dataobj)[..., 0].astype(float)
-    zooms = np.array(img.header.get_zooms()[:3], float)
+    vol, zooms = epi()
     mesh = dmtjax.extract_volume(vol, t_in=300.0, t_out=200.0, spacing=zooms)
     res = dmtjax.relax(mesh, 100, record=("energy",))
     assert np.asarray(res.history["energy"])[-1] < np.asarray(res.history["energy"])[0]
