@@ -42,9 +42,8 @@ def numpy_step(x, nb, inv_cnt, s):
                 y = corners[:, 0]
             else:
                 a = np.swapaxes(corners[:, 1:] - corners[:, :1], 1, 2)
-                t = np.linalg.lstsq(a[0], (q - corners[:, 0])[0], rcond=None)[0] if False else \
-                    np.linalg.solve(np.swapaxes(a, 1, 2) @ a,
-                                    (np.swapaxes(a, 1, 2) @ (q - corners[:, 0])[..., None]))[..., 0]
+                at = np.swapaxes(a, 1, 2)  # normal equations of the face's affine hull
+                t = np.linalg.solve(at @ a, at @ (q - corners[:, 0])[..., None])[..., 0]
                 ok = (t >= 0).all(1) & (t.sum(1) <= 1)
                 y = corners[:, 0] + (a @ t[..., None])[..., 0]
                 y = np.where(ok[:, None], y, np.nan)
