@@ -26,6 +26,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--steps", type=int, default=3000, help="steps per solver")
+    ap.add_argument("--sizes", type=int, nargs="*", help="lattice sizes (default 64 128)")
+    ap.add_argument("--solvers", nargs="*", help="a subset of the solvers below, by name")
     args = ap.parse_args()
     runs = {
         "fista": solvers.FISTA(),
@@ -34,7 +36,10 @@ def main():
         "relax (gauss-seidel)": solvers.Relax(schedule="gauss-seidel"),
         "relax (jacobi)": solvers.Relax(schedule="jacobi"),
     }
-    for n in ([32, 64] if args.quick else [64, 128]):
+    if args.solvers:
+        runs = {k: v for k, v in runs.items() if k.split()[0] in args.solvers or k in
+                args.solvers}
+    for n in args.sizes or ([32, 64] if args.quick else [64, 128]):
         mesh = dmtjax.extract_volume(ball(n), t_in=0.0)
         hist = {}
         for name, solver in runs.items():
@@ -51,7 +56,7 @@ def main():
             gap = (h["energy"] - e_star) / e_star
             hit = np.flatnonzero(gap <= GAP)
             reach[name] = (int(hit[0]), float(h["time"][hit[0]])) if len(hit) else None
-        base_gs, base_j = reach["relax (gauss-seidel)"], reach["relax (jacobi)"]
+        base_gs, base_j = reach.get("relax (gauss-seidel)"), reach.get("relax (jacobi)")
         for name, h in hist.items():
             r = reach[name]
             per = h["time"][-1] / max(len(h["time"]) - 1, 1)
