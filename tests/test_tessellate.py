@@ -44,9 +44,8 @@ def test_delaunay_empty_circumspheres():
     c = np.linalg.solve(a, b[..., None])[..., 0]
     r2 = ((p[:, 0] - c) ** 2).sum(-1)
     dist2 = ((pts[None] - c[:, None]) ** 2).sum(-1)
-    # Regular for weights below 1e-3 nn^2 (in coordinates scaled by the half-extent s):
-    # the power distance of every point to every circumsphere is >= -2 * max weight.
-    s = np.abs(pts - pts.mean(0)).max()
+    # Regular for weights below 1e-3 nn^2 (scale-free, so in these units too): the power
+    # distance of every point to every circumsphere is >= -2 * max weight.
     nn = np.sort(np.sqrt(((pts[None] - pts[:, None]) ** 2).sum(-1)), axis=1)[:, 1]
     assert np.all(dist2 - r2[:, None] >= -2e-3 * nn.max() ** 2 - 1e-12)
     assert np.mean(dist2 - r2[:, None] >= -1e-12) > 0.999
