@@ -150,8 +150,10 @@ def accuracy_figure(summary):
         ax.set_title(title, fontsize=9)
         ax.grid(axis="y", alpha=0.3)
     axes[2].axhline(0, color="k", lw=0.6)
-    axes[0].legend(fontsize=7, ncol=2, frameon=False)
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8,
+               frameon=False)
     save(fig, "accuracy.png")
 
 

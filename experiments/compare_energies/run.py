@@ -48,6 +48,7 @@ RELAX_ITER = 100   # the thesis' 100 iterations
 W_DATA = 1.0       # energy + W_DATA * data (see README: why 1)
 MEASURED = ("vector", "energy", "area", "laplacian", "bending", "data")
 ROWS = ("extracted", "relax", "energy", "vector", "area", "bending", "energy+data")
+ROWS_QUICK = ("extracted", "relax", "energy", "vector", "energy+data")  # compile-bound
 EPI_T_IN, EPI_T_OUT = 300.0, 200.0
 SIZES, SIZES_QUICK = (24, 40), (12,)
 MAX_STEPS, MAX_STEPS_EPI, MAX_STEPS_QUICK = 300, 100, 20
@@ -185,7 +186,7 @@ def run_case(job):
     if keep:  # renders: the smaller resolution's synthetic meshes only
         for f, v in vars(mesh).items():
             meshes[f"{name}/mesh/{f}"] = np.asarray(v)
-    for row in ROWS:
+    for row in ROWS_QUICK if quick else ROWS:
         x, h, steps, stop, wall = smooth(mesh, row, t_iso, max_steps)
         rec = {**info, "row": row, "steps": steps, "stop": stop, "wall_s": wall}
         if "residual" in h:
@@ -246,7 +247,8 @@ def main():
                "loadavg_start": load0, "loadavg_end": os.getloadavg(),
                "workers": args.workers,
                "settings": {"relax_iterations": RELAX_ITER, "w_data": W_DATA, "solver": "fista",
-                            "margin": 1e-3, "rows": ROWS, "measured": MEASURED,
+                            "margin": 1e-3,
+                            "rows": ROWS_QUICK if args.quick else ROWS, "measured": MEASURED,
                             "epi": {"t_in": EPI_T_IN, "t_out": EPI_T_OUT}},
                "records": records}
     (RESULTS / "summary.json").write_text(json.dumps(summary, indent=1))
