@@ -67,7 +67,7 @@ def histograms(summary):
                 ax.axvline(c[key], color="k", ls=":", lw=1)
                 ax.text(c[key], counts.max() * 0.95, lab, rotation=90, ha="right", va="top",
                         fontsize=7)
-            ax.set_title(f"{name}: brain (nonzero) voxels", fontsize=9)
+            ax.set_title(f"{name}: brain voxels (> 0.01)", fontsize=9)
         else:
             ax.set_yscale("log")
             ax.set_title(f"{name}: all voxels (log count)", fontsize=9)

@@ -55,7 +55,7 @@ def mni(quick):
     img = load_mni152_template(resolution=2)
     vol = np.asarray(img.get_fdata(), np.float64)
     load_s = time.perf_counter() - t
-    brain = vol[vol > 0]
+    brain = vol[vol > 0.01]  # the masked background is 0 or below 1e-20; the brain > 0.1
     counts, edges = np.histogram(brain, bins=100, range=(0, 1))
     centres = (edges[:-1] + edges[1:]) / 2
     smooth = np.convolve(counts, np.ones(5) / 5, mode="same")
@@ -71,7 +71,7 @@ def mni(quick):
             "t_in": t_in, "t_out": t_out, "load_s": load_s, "counts": counts, "edges": edges,
             "choice": {"grey_peak": gm, "white_peak": wm, "band": BAND,
                        "how": "peaks of the 5-bin moving average of a 100-bin histogram of "
-                              "the nonzero (brain) voxels in (0.5, 0.75) and [0.75, 0.95); "
+                              "the brain voxels (> 0.01) in (0.5, 0.75) and [0.75, 0.95); "
                               "t_out = GM + 0.3 (WM - GM), t_in = GM + 0.7 (WM - GM)"}}
 
 
