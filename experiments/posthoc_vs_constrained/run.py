@@ -313,8 +313,7 @@ def main():
                             rec["check_gwn_last"] = check_sample(x, bf, points, labels, rng)
                 rec["wall_s"] = time.perf_counter() - t
                 info["methods"][f"{base}+{method}"] = rec
-                print(f"  {base}+{method}: wrong {[a + b for a, b in zip(rec['inside_wrong'], rec['outside_wrong'])]}",
-                      flush=True)
+                print(f"  {base}+{method}: wrong {_sum(rec)}", flush=True)
         # constrained: relax (chained single iterations: Jacobi relaxation is memoryless)
         t = time.perf_counter()
         rec = {"inside_wrong": [], "outside_wrong": [], "volume": [], "fan_inside_wrong": [],

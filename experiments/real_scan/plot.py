@@ -63,7 +63,8 @@ def histograms(summary):
         ax.axvline(rec["t_in"], color="C3", lw=1, label=f"t_in = {rec['t_in']:g}")
         c = rec["choice"]
         if "grey_peak" in c:
-            for key, lab in (("grey_peak", "grey-matter peak"), ("white_peak", "white-matter peak")):
+            for key, lab in (("grey_peak", "grey-matter peak"),
+                             ("white_peak", "white-matter peak")):
                 ax.axvline(c[key], color="k", ls=":", lw=1)
                 ax.text(c[key], counts.max() * 0.95, lab, rotation=90, ha="right", va="top",
                         fontsize=7)
