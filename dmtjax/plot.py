@@ -288,3 +288,22 @@ def slice(volume, mesh: DualMesh, axis: int, index: int, ax=None, *, spacing=1.0
            title=f"{_AXES[axis]} = {value:g}" + (f" {unit}" if unit else ""))
     return ax
 
+
+
+def save_png(fig, path, dpi: int = 100):
+    """Save ``fig`` as a PNG with a 256-colour palette (small files for shaded renders),
+    close it, and return the path."""
+    import io
+    from pathlib import Path
+
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    plt.close(fig)
+    buf.seek(0)
+    Image.open(buf).convert("RGB").quantize(256).save(path, optimize=True)
+    return path

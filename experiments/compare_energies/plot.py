@@ -7,7 +7,6 @@ table.md, criteria.png, accuracy.png, renders.png.
 
 from __future__ import annotations
 
-import io
 import json
 import pathlib
 
@@ -28,16 +27,8 @@ LABELS = {"extracted": "extracted (no smoothing)", "relax": "relax, 100 it.",
 
 
 def save(fig, name, dpi=100):
-    """PNG with a 256-colour palette (keeps the renders small)."""
-    from PIL import Image
-
-    FIGURES.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    plt.close(fig)
-    buf.seek(0)
-    path = FIGURES / name
-    Image.open(buf).convert("RGB").quantize(256).save(path, optimize=True)
+    """PNG with a 256-colour palette, see dmtjax.plot.save_png."""
+    path = dmtjax.plot.save_png(fig, FIGURES / name, dpi)
     print(f"{path.relative_to(HERE.parents[1])}: {path.stat().st_size / 1024:.0f} KB")
 
 

@@ -7,7 +7,6 @@ mesh (<mesh>.png, drawn with dmtjax.plot.convergence) and table.md.
 
 from __future__ import annotations
 
-import io
 import json
 import pathlib
 
@@ -26,15 +25,8 @@ KEYS = ("objective - best", "residual", "gap")
 
 
 def save(fig, name, dpi=90):
-    from PIL import Image
-
-    FIGURES.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    plt.close(fig)
-    buf.seek(0)
-    path = FIGURES / name
-    Image.open(buf).convert("RGB").quantize(256).save(path, optimize=True)
+    """PNG with a 256-colour palette, see dmtjax.plot.save_png."""
+    path = dmtjax.plot.save_png(fig, FIGURES / name, dpi)
     print(f"{path.relative_to(HERE.parents[1])}: {path.stat().st_size / 1024:.0f} KB")
 
 

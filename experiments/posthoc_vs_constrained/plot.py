@@ -7,10 +7,10 @@ wrong_points.png, sections.png and table.md.
 
 from __future__ import annotations
 
-import io
 import json
 import pathlib
 
+import dmtjax
 import matplotlib
 
 matplotlib.use("Agg")
@@ -36,15 +36,8 @@ NAMES = {"mc+laplacian": "marching cubes + Laplacian",
 
 
 def save(fig, name, dpi=100):
-    from PIL import Image
-
-    FIGURES.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    plt.close(fig)
-    buf.seek(0)
-    path = FIGURES / name
-    Image.open(buf).convert("RGB").quantize(256).save(path, optimize=True)
+    """PNG with a 256-colour palette, see dmtjax.plot.save_png."""
+    path = dmtjax.plot.save_png(fig, FIGURES / name, dpi)
     print(f"{path.relative_to(HERE.parents[1])}: {path.stat().st_size / 1024:.0f} KB")
 
 

@@ -6,10 +6,10 @@ Reads experiments/thesis_spheres/results/, writes PNGs to docs/figures/thesis_sp
 
 from __future__ import annotations
 
-import io
 import json
 import pathlib
 
+import dmtjax
 import matplotlib
 
 matplotlib.use("Agg")
@@ -33,16 +33,8 @@ def label(r):
 
 
 def save(fig, name, dpi=100):
-    """PNG with a 256-colour palette (keeps the shaded renders well under 300 KB)."""
-    from PIL import Image
-
-    FIGURES.mkdir(parents=True, exist_ok=True)
-    path = FIGURES / name
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    plt.close(fig)
-    buf.seek(0)
-    Image.open(buf).convert("RGB").quantize(256).save(path, optimize=True)
+    """PNG with a 256-colour palette, see dmtjax.plot.save_png."""
+    path = dmtjax.plot.save_png(fig, FIGURES / name, dpi)
     print(f"{path.relative_to(HERE.parents[1])}: {path.stat().st_size / 1024:.0f} KB")
 
 
