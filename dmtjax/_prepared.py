@@ -1,18 +1,33 @@
 """The exact projection into fixed simplices, prepared once for many calls.
 
 Smoothing projects the same n points' simplices every step, so everything that depends
-only on the simplices is computed once: the shrunk simplex (the margin) and the inverse
-edge matrix that gives barycentric coordinates. Arrays are
-kept as structure of arrays (one ``(n,)`` array per scalar) and coordinates relative to
-corner 0 of each simplex: XLA then fuses the step into a few vectorised loops, and float32
-keeps its accuracy for small simplices far from the origin.
+only on the simplices is computed once: the shrunk simplex (the margin) and what the
+projection needs of it. Arrays are kept as structure of arrays (one ``(n,)`` array per
+scalar) and coordinates relative to a corner of each simplex: XLA then fuses the step
+into a few vectorised loops, and float32 keeps its accuracy for small simplices far from
+the origin.
 
-The algorithm (exact Euclidean closest point of a simplex): a point with all barycentric
-coordinates >= 0 stays. Otherwise, if its orthogonal projection onto the plane of a facet
-it lies outside of falls inside that facet, that is the closest point (every point of the
-simplex is at least that far). Otherwise the closest point lies on an edge or a corner:
-the nearest of the clamped projections onto the edges. In 2D the facets are the edges.
+Two exact algorithms, chosen per simplex by :func:`prepare`:
+
+* :class:`Orthoscheme`, for simplices whose corners form a path ``v_0 -> ... -> v_d`` of
+  mutually orthogonal steps ``u_k = v_k - v_{k-1}``: every Kuhn (Freudenthal) simplex of a
+  lattice, so every simplex of :func:`dmtjax.extract_volume` without unknown voxels, and
+  the right triangles of a 2D image. Writing ``x = v_0 + sum_k y_k u_k``, the simplex is
+  ``1 >= y_1 >= ... >= y_d >= 0`` and ``|x - x'|^2 = sum_k |u_k|^2 (y_k - y'_k)^2``: the
+  closest point is the weighted isotonic (non-increasing) regression of ``y`` with weights
+  ``|u_k|^2``, clipped to ``[0, 1]`` (clipping an isotonic regression solves it with equal
+  bounds on every coordinate). For ``d <= 3`` the regression has the closed min-max form
+  ``y_i = min_{j<=i} max_{k>=i} mean_w(y_j..y_k)``: about 60 operations, against about 450
+  for the general algorithm.
+* :class:`Prepared`, for any simplex: a point with all barycentric coordinates >= 0
+  stays. Otherwise, if its orthogonal projection onto the plane of a facet it lies outside
+  of falls inside that facet, that is the closest point (every point of the simplex is at
+  least that far). Otherwise the closest point lies on an edge or a corner: the nearest of
+  the clamped projections onto the edges. In 2D the facets are the edges.
+
+Both return points inside their simplex bit for bit unchanged.
 """
+
 
 from __future__ import annotations
 
@@ -21,33 +36,235 @@ import itertools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 
+def _where_min(a, b):
+    return jnp.where(a < b, a, b)  # not jnp.minimum: NaN-aware min/max is slow on CPU
+
+
+def _where_max(a, b):
+    return jnp.where(a > b, a, b)
+
+
 class Prepared(eqx.Module):
-    """Per-simplex data for :func:`project_prepared`; build it with :func:`prepare`.
+    """Any simplices, for :func:`project_prepared`; build it with :func:`prepare`.
 
     Only ``d + d*d + d*d`` numbers per simplex (corner 0, the other corners relative to it,
-    the inverse edge matrix): at a million vertices the step is bound by memory traffic,
-    so facet and edge data are recomputed from these rather than stored.
+    the inverse edge matrix): facet and edge data are recomputed from these rather than
+    stored, which measured faster at a million vertices (memory traffic).
     """
 
     c0: tuple  # d arrays (n,): corner 0 of the shrunk simplex
-    corners: tuple  # d*d arrays (n,): corners 1..d relative to corner 0, row-major
+    rel: tuple  # d*d arrays (n,): corners 1..d relative to corner 0, row-major
     inv: tuple  # d*d arrays (n,): row-major inverse of the edge matrix
     dim: int = eqx.field(static=True)
 
+    def corners(self) -> Float[Array, "n d+1 d"]:
+        """The shrunk simplices (the feasible set of each point)."""
+        d = self.dim
+        c0 = jnp.stack(self.c0, axis=-1)
+        rest = jnp.stack(self.rel, axis=-1).reshape(-1, d, d) + c0[:, None]
+        return jnp.concatenate([c0[:, None], rest], axis=1)
 
-def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None) -> Prepared:
+    def take(self, idx) -> Prepared:
+        """The same for the points ``idx`` only."""
+        return jax.tree.map(lambda a: a[idx], self)
+
+    def project(self, x: Float[Array, "n d"]) -> Float[Array, "n d"]:
+        d, k = self.dim, self.dim + 1
+        # Materialise x: fused into its producer (a gradient, a gather), XLA would recompute
+        # the producer at every one of its many uses here (4x slower measured).
+        x = jax.lax.optimization_barrier(x)
+        r = [x[:, i] - self.c0[i] for i in range(d)]
+        inv = [[self.inv[row * d + c] for c in range(d)] for row in range(d)]
+        # Barycentric gradients: rows of inv for lam_1..d, minus their sum for lam_0.
+        grad = [[-sum(inv[row][c] for row in range(d)) for c in range(d)]] + inv
+        lam_rest = [sum(inv[row][c] * r[c] for c in range(d)) for row in range(d)]
+        lam = [1 - sum(lam_rest)] + lam_rest
+        inside = lam[0] >= 0
+        for lj in lam[1:]:
+            inside &= lj >= 0
+        # Facets: orthogonal projection onto facet j's plane, r - lam_j grad_j / |grad_j|^2,
+        # feasible when it lands in the facet (if two are, they coincide).
+        oks, cands = [], []
+        for j in range(k):
+            s = lam[j] / sum(g * g for g in grad[j])
+            ok = lam[j] < 0
+            for i in range(k):
+                if i != j:
+                    ok &= lam[i] - s * sum(grad[i][c] * grad[j][c] for c in range(d)) >= 0
+            oks.append(ok)
+            cands.append([r[c] - s * grad[j][c] for c in range(d)])
+        # Edges (and with them corners): the nearest clamped projection.
+        pts = [[jnp.zeros_like(r[0])] * d] + [[self.rel[a * d + c] for c in range(d)]
+                                              for a in range(d)]
+        best = by = None
+        for a, b in itertools.combinations(range(k), 2):
+            v = [pts[b][c] - pts[a][c] for c in range(d)]
+            q = [r[c] - pts[a][c] for c in range(d)]
+            t = sum(q[c] * v[c] for c in range(d)) / sum(vc * vc for vc in v)
+            t = _where_max(_where_min(t, 1), 0)
+            dist = sum((q[c] - t * v[c]) ** 2 for c in range(d))
+            y = [pts[a][c] + t * v[c] for c in range(d)]
+            if best is None:
+                best, by = dist, y
+            else:
+                closer = dist < best
+                best = jnp.where(closer, dist, best)
+                by = [jnp.where(closer, y[c], by[c]) for c in range(d)]
+        out = by
+        for ok, cand in zip(oks[::-1], cands[::-1]):
+            out = [jnp.where(ok, cand[c], out[c]) for c in range(d)]
+        # Points inside come back bit for bit.
+        return jnp.stack([jnp.where(inside, x[:, i], out[i] + self.c0[i]) for i in range(d)],
+                         axis=1)
+
+
+class Orthoscheme(eqx.Module):
+    """Simplices that are orthoschemes (see the module docstring), for :func:`project_prepared`.
+
+    ``d + d*d + d(d+1)/2`` numbers per simplex: the path's first corner, its steps, and
+    the reciprocal sums of their squared lengths (so the step multiplies, never divides).
+    """
+
+    v0: tuple  # d arrays (n,): the first corner of the path (of the shrunk simplex)
+    steps: tuple  # d*d arrays (n,): step k, coordinate c at k * d + c
+    inv_sums: dict  # (j, k) -> (n,): 1 / sum of |step i|^2 for j <= i <= k
+    dim: int = eqx.field(static=True)
+
+    def corners(self) -> Float[Array, "n d+1 d"]:
+        """The shrunk simplices, corners in path order."""
+        d = self.dim
+        v0 = jnp.stack(self.v0, axis=-1)
+        u = jnp.stack(self.steps, axis=-1).reshape(-1, d, d)
+        return jnp.concatenate([v0[:, None], v0[:, None] + jnp.cumsum(u, axis=1)], axis=1)
+
+    def take(self, idx) -> Orthoscheme:
+        return jax.tree.map(lambda a: a[idx], self)
+
+    def project(self, x: Float[Array, "n d"]) -> Float[Array, "n d"]:
+        d, u, inv = self.dim, self.steps, self.inv_sums
+        r = [x[:, c] - self.v0[c] for c in range(d)]
+        p = [sum(r[c] * u[k * d + c] for c in range(d)) for k in range(d)]  # = w_k y_k
+        # mean[j, k]: the weighted mean of y_j..y_k; mean[k, k] = y_k.
+        mean = {(j, k): sum(p[j:k + 1]) * inv[j, k] for j in range(d) for k in range(j, d)}
+        y = [mean[k, k] for k in range(d)]
+        inside = (y[0] <= 1) & (y[-1] >= 0)
+        for k in range(d - 1):
+            inside &= y[k] >= y[k + 1]
+        z = []
+        for i in range(d):  # min over j <= i of max over k >= i
+            lo = None
+            for j in range(i + 1):
+                hi = mean[j, i]
+                for k in range(i + 1, d):
+                    hi = _where_max(hi, mean[j, k])
+                lo = hi if lo is None else _where_min(lo, hi)
+            z.append(_where_max(_where_min(lo, 1), 0))
+        return jnp.stack([jnp.where(inside, x[:, c],
+                                    self.v0[c] + sum(z[k] * u[k * d + c] for k in range(d)))
+                          for c in range(d)], axis=1)
+
+
+class Split(eqx.Module):
+    """Orthoschemes and other simplices side by side: each part projects its own points."""
+
+    parts: tuple  # (Orthoscheme, Prepared)
+    index: tuple  # per part, int32 (n_part,): the rows of its points, increasing
+
+    def corners(self):
+        out = None
+        for idx, p in zip(self.index, self.parts):
+            c = p.corners()
+            if out is None:
+                out = jnp.zeros((sum(len(i) for i in self.index),) + c.shape[1:], c.dtype)
+            out = out.at[idx].set(c)
+        return out
+
+    def take(self, idx):
+        """The same for the points ``idx`` only (eager: ``idx`` and ``index`` concrete)."""
+        part = np.zeros(sum(len(i) for i in self.index), np.int64)
+        local = np.zeros_like(part)
+        for i, rows in enumerate(self.index):
+            part[np.asarray(rows)] = i
+            local[np.asarray(rows)] = np.arange(len(rows))
+        idx = np.asarray(idx)
+        return _split([p.take(local[idx][part[idx] == i]) for i, p in enumerate(self.parts)],
+                      part[idx])
+
+    def project(self, x):
+        out = x
+        for idx, p in zip(self.index, self.parts):
+            out = out.at[idx].set(p.project(x[idx]))
+        return out
+
+
+def _split(parts, part):
+    """The :class:`Split` of ``parts`` (the points with ``part == i`` in parts[i], in
+    order), or the one part that holds all points."""
+    rows = [np.flatnonzero(part == i) for i in range(len(parts))]
+    for p, r in zip(parts, rows):
+        if len(r) == len(part):
+            return p
+    return Split(tuple(parts), tuple(jnp.asarray(r, jnp.int32) for r in rows))
+
+
+def orthoscheme_paths(simplices: np.ndarray) -> np.ndarray:
+    """Per simplex a corner order ``(d+1,)`` along which it is an orthoscheme (the steps
+    between consecutive corners mutually orthogonal, to rounding of the input), or -1s."""
+    s = np.asarray(simplices)
+    n, k, d = s.shape
+    eps = np.finfo(s.dtype).eps if s.dtype.kind == "f" else np.finfo(float).eps
+    s = s.astype(np.float64)
+    scale = np.abs(s).max(axis=(1, 2))
+    found = np.full((n, k), -1)
+    for path in itertools.permutations(range(k)):
+        if path[0] > path[-1]:
+            continue  # a path and its reverse are the same orthoscheme
+        u = [s[:, path[i + 1]] - s[:, path[i]] for i in range(d)]
+        norm = [np.sqrt((ui * ui).sum(axis=1)) for ui in u]
+        ok = found[:, 0] < 0
+        for i, j in itertools.combinations(range(d), 2):
+            # Rounding of coordinates of size `scale` moves a dot product by about this.
+            tol = 16 * eps * scale * (norm[i] + norm[j])
+            ok &= np.abs((u[i] * u[j]).sum(axis=1)) <= tol
+        found[ok] = path
+    return found
+
+
+def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None):
     """Precompute the data to project into ``simplices`` with ``margin``.
 
-    Differentiable with respect to ``simplices`` (so gradients flow to the input points).
-    ``dtype`` defaults to that of ``simplices``.
+    Orthoschemes get :class:`Orthoscheme`, other simplices :class:`Prepared`, a mix a
+    :class:`Split`. Traced ``simplices`` (under differentiation with respect to them) all
+    get :class:`Prepared`: its formula stays exact when corners move, the orthoscheme's
+    does not. ``dtype`` defaults to that of ``simplices``.
     """
+    paths = None
+    if not isinstance(simplices, jax.core.Tracer):
+        paths = orthoscheme_paths(np.asarray(simplices))
     s = jnp.asarray(simplices, dtype)
     n, k, d = s.shape
     g = s.mean(axis=1, keepdims=True)
     s = g + (1.0 - k * margin) * (s - g)  # lam >= margin  <=>  shrunk lam >= 0
+    if paths is None or n == 0:
+        return _general(s)
+    part = (paths[:, 0] < 0).astype(np.int64)
+    parts = []
+    for i, rows in enumerate((np.flatnonzero(part == 0), np.flatnonzero(part == 1))):
+        sub = s[rows]
+        if i == 0:
+            sub = jnp.take_along_axis(sub, jnp.asarray(paths[rows])[:, :, None], axis=1)
+            parts.append(_orthoscheme(sub))
+        else:
+            parts.append(_general(sub))
+    return _split(parts, part)
+
+
+def _general(s) -> Prepared:
+    d = s.shape[-1]
     c0 = s[:, 0]
     e = s[:, 1:] - c0[:, None]  # (n, d, d) rows are edge vectors
     inv = jnp.linalg.inv(jnp.swapaxes(e, 1, 2))  # lam[1:] = inv @ (x - c0)
@@ -56,51 +273,17 @@ def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None)
                     tuple(inv[:, r, c] for r in range(d) for c in range(d)), d)
 
 
-def project_prepared(x: Float[Array, "n d"], p: Prepared) -> Float[Array, "n d"]:
-    """The exact projection of ``x`` (row i into simplex i), as :func:`dmtjax.project`."""
-    d, k = p.dim, p.dim + 1
-    # Materialise x: fused into its producer (a gradient, a gather), XLA would recompute
-    # the producer at every one of its many uses here (4x slower measured).
-    x = jax.lax.optimization_barrier(x)
-    r = [x[:, i] - p.c0[i] for i in range(d)]
-    inv = [[p.inv[row * d + c] for c in range(d)] for row in range(d)]
-    # Barycentric gradients: rows of inv for lam_1..d, minus their sum for lam_0.
-    grad = [[-sum(inv[row][c] for row in range(d)) for c in range(d)]] + inv
-    lam_rest = [sum(inv[row][c] * r[c] for c in range(d)) for row in range(d)]
-    lam = [1 - sum(lam_rest)] + lam_rest
-    inside = lam[0] >= 0
-    for lj in lam[1:]:
-        inside &= lj >= 0
-    # Facets: orthogonal projection onto facet j's plane, r - lam_j grad_j / |grad_j|^2,
-    # feasible when it lands in the facet (if two are, they coincide).
-    oks, cands = [], []
-    for j in range(k):
-        s = lam[j] / sum(g * g for g in grad[j])
-        ok = lam[j] < 0
-        for i in range(k):
-            if i != j:
-                ok &= lam[i] - s * sum(grad[i][c] * grad[j][c] for c in range(d)) >= 0
-        oks.append(ok)
-        cands.append([r[c] - s * grad[j][c] for c in range(d)])
-    # Edges (and with them corners): the nearest clamped projection.
-    pts = [[jnp.zeros_like(r[0])] * d] + [[p.corners[a * d + c] for c in range(d)]
-                                          for a in range(d)]
-    best = by = None
-    for a, b in itertools.combinations(range(k), 2):
-        v = [pts[b][c] - pts[a][c] for c in range(d)]
-        q = [r[c] - pts[a][c] for c in range(d)]
-        t = sum(q[c] * v[c] for c in range(d)) / sum(vc * vc for vc in v)
-        t = jnp.where(t < 0, 0, jnp.where(t > 1, 1, t))  # not clip: NaN-aware min/max is slow
-        dist = sum((q[c] - t * v[c]) ** 2 for c in range(d))
-        y = [pts[a][c] + t * v[c] for c in range(d)]
-        if best is None:
-            best, by = dist, y
-        else:
-            take = dist < best
-            best = jnp.where(take, dist, best)
-            by = [jnp.where(take, y[c], by[c]) for c in range(d)]
-    out = by
-    for ok, cand in zip(oks[::-1], cands[::-1]):
-        out = [jnp.where(ok, cand[c], out[c]) for c in range(d)]
-    # Points inside come back bit for bit.
-    return jnp.stack([jnp.where(inside, x[:, i], out[i] + p.c0[i]) for i in range(d)], axis=1)
+def _orthoscheme(s) -> Orthoscheme:
+    """``s`` (n, d+1, d): corners in path order."""
+    d = s.shape[-1]
+    u = s[:, 1:] - s[:, :-1]
+    w = (u * u).sum(axis=-1)
+    inv = {(j, k): 1 / w[:, j:k + 1].sum(axis=1) for j in range(d) for k in range(j, d)}
+    return Orthoscheme(tuple(s[:, 0, c] for c in range(d)),
+                       tuple(u[:, k, c] for k in range(d) for c in range(d)), inv, d)
+
+
+def project_prepared(x: Float[Array, "n d"], p) -> Float[Array, "n d"]:
+    """The exact projection of ``x`` (row i into simplex i), as :func:`dmtjax.project`;
+    ``p`` from :func:`prepare`."""
+    return p.project(x)

@@ -125,46 +125,55 @@ def relax(
     return Result(mesh.with_positions(x), hist, int(iterations))
 
 
-def topology(mesh: DualMesh, schedule: str, projection: str, margin: float, dtype) -> dict:
+def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: float, dtype,
+             prepared=None) -> dict:
     """The fixed arrays one relaxation step needs, as JAX arrays (passed to jit as inputs,
-    not baked in as constants). ``projection=None`` leaves out the projection's data."""
+    not baked in as constants). ``prepared`` (from :func:`dmtjax._prepared.prepare`) is
+    used for the exact projection instead of preparing it anew. Gauss-Seidel gets one
+    such dict per colour class, with the class' rows ``idx``, under ``"classes"``."""
     nb, cnt = padded_neighbors(mesh)
-    topo = {
-        "nb": jnp.asarray(nb, jnp.int32),
-        "inv_cnt": jnp.asarray(1.0 / np.maximum(cnt, 1), dtype)[:, None],
-        "has": jnp.asarray(cnt > 0)[:, None],
-    }
-    if projection == "exact":
-        topo["prepared"] = prepare(mesh.simplices, margin, dtype)
-    elif projection == "thesis":
-        topo["simplices"] = jnp.asarray(mesh.simplices, dtype)
-    if schedule == "gauss-seidel":
-        colour = colouring(mesh)
-        topo["classes"] = [jnp.asarray(np.flatnonzero(colour == c), jnp.int32)
-                           for c in range(colour.max() + 1)]
-    return topo
+    if projection == "exact" and prepared is None:
+        prepared = prepare(mesh.simplices, margin, dtype)
+
+    def arrays(rows):
+        topo = {
+            "nb": jnp.asarray(nb[rows], jnp.int32),
+            "inv_cnt": jnp.asarray(1.0 / np.maximum(cnt[rows], 1), dtype)[:, None],
+            "has": jnp.asarray(cnt[rows] > 0)[:, None],
+        }
+        if projection == "exact":
+            topo["prepared"] = prepared if rows is ... else prepared.take(rows)
+        elif projection == "thesis":
+            topo["simplices"] = jnp.asarray(np.asarray(mesh.simplices)[rows], dtype)
+        return topo
+
+    if schedule == "jacobi":
+        return arrays(...)
+    colour = colouring(mesh)
+    classes = [np.flatnonzero(colour == c) for c in range(colour.max() + 1)]
+    return {"classes": [{**arrays(rows), "idx": jnp.asarray(rows, jnp.int32)}
+                        for rows in classes]}
 
 
 def step_fn(schedule: str, projection: str, relaxation: float, margin: float):
     """The map ``(x, topology) -> x'`` of one relaxation iteration (pure, jit-able)."""
 
-    def move(x, topo, idx=None):
-        def take(a):
-            return a if idx is None else jax.tree.map(lambda b: b[idx], a)
-
-        xp = jnp.concatenate([x, jnp.zeros((1, x.shape[1]), x.dtype)])
-        xi = take(x)
-        c = xp[take(topo["nb"])].sum(axis=1) * take(topo["inv_cnt"])
-        target = jnp.where(take(topo["has"]), xi + relaxation * (c - xi), xi)
+    def move(x, topo):
+        """New positions of the rows ``topo["idx"]`` (all rows when absent)."""
+        xi = x[topo["idx"]] if "idx" in topo else x
+        c = x.at[topo["nb"]].get(mode="fill", fill_value=0).sum(axis=1) * topo["inv_cnt"]
+        if relaxation != 1.0:
+            c = xi + relaxation * (c - xi)
+        target = jnp.where(topo["has"], c, xi)
         if projection == "exact":
-            return project_prepared(target, take(topo["prepared"]))
-        return project(target, take(topo["simplices"]), margin=margin, method=projection)
+            return project_prepared(target, topo["prepared"])
+        return project(target, topo["simplices"], margin=margin, method=projection)
 
     def step(x, topo):
         if schedule == "jacobi":
             return move(x, topo)
-        for idx in topo["classes"]:
-            x = x.at[idx].set(move(x, topo, idx))
+        for cls in topo["classes"]:
+            x = x.at[cls["idx"]].set(move(x, cls))
         return x
 
     return step

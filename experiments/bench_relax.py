@@ -1,10 +1,14 @@
-"""Benchmark: one relaxation iteration (centroid + exact projection, margin 1e-3).
+"""Benchmark: relaxation iterations (centroid + exact projection, margin 1e-3).
 
 Run: python experiments/bench_relax.py [--quick]
 For balls on growing lattices (about 1e4, 1e5, 1e6 dual vertices) prints vertex updates per
-second of dmtjax's jitted Jacobi step in float32 and float64, beside a plain vectorised
-NumPy version of the same iteration measured in the same run, and beside VTK's
-vtkSurfaceNets3D (100 smoothing iterations on the same ball volume) when vtk is installed.
+second of dmtjax's jitted Jacobi iterations (the compiled loop ``relax`` runs, nothing
+recorded) in float32 and float64, beside two plain vectorised NumPy versions of the same
+iteration measured in the same run: ``numpy`` projects by enumerating faces (any simplex),
+``numpy-ortho`` with the orthoscheme formula dmtjax itself uses on these meshes (see
+``dmtjax/_prepared.py``), so that the ratio to it measures the implementation alone. Beside
+them VTK's vtkSurfaceNets3D (100 smoothing iterations on the same ball volume) when vtk is
+installed.
 """
 
 import argparse
@@ -16,7 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import dmtjax
-from dmtjax._relax import step_fn, topology
+from dmtjax._prepared import orthoscheme_paths
+from dmtjax._relax import _run, topology
 
 
 def ball(n):
@@ -54,14 +59,40 @@ def numpy_step(x, nb, inv_cnt, s):
     return out
 
 
-def rate(fn, x, n_vertices, repeat):
-    y = fn(x)
-    jax.block_until_ready(y)
+def numpy_ortho_step(x, nb, inv_cnt, v0, u):
+    """The same iteration in plain NumPy, projecting by the orthoscheme formula: ``v0``
+    (n, 3) and steps ``u`` (n, 3, 3) of each (shrunk) simplex's orthogonal path."""
+    xp = np.concatenate([x, np.zeros((1, 3), x.dtype)])
+    c = xp[nb].sum(axis=1) * inv_cnt
+    w = (u * u).sum(-1)
+    y = np.einsum("nkc,nc->nk", u, c - v0) / w
+    wy = w * y
+    m12 = wy[:, :2].sum(1) / w[:, :2].sum(1)
+    m23 = wy[:, 1:].sum(1) / w[:, 1:].sum(1)
+    m13 = wy.sum(1) / w.sum(1)
+    z = np.stack([np.maximum(np.maximum(y[:, 0], m12), m13),
+                  np.minimum(np.maximum(m12, m13), np.maximum(y[:, 1], m23)),
+                  np.minimum(np.minimum(m13, m23), y[:, 2])], axis=1)
+    inside = (y[:, 0] <= 1) & (y[:, 0] >= y[:, 1]) & (y[:, 1] >= y[:, 2]) & (y[:, 2] >= 0)
+    out = v0 + np.einsum("nk,nkc->nc", np.clip(z, 0, 1), u)
+    return np.where(inside[:, None], c, out)
+
+
+def rate(mesh, dtype, iterations):
+    """Vertex updates per second of ``relax``'s compiled loop (the second, timed run)."""
+    topo = topology(mesh, "jacobi", "exact", 1e-3, dtype)
+    x = jnp.asarray(mesh.positions, dtype)
+    args = (topo, mesh, iterations, "jacobi", "exact", 1.0, 1e-3, ())
+    jax.block_until_ready(_run(x, *args))
     t = time.perf_counter()
-    for _ in range(repeat):
-        y = fn(y)
-    jax.block_until_ready(y)
-    return n_vertices * repeat / (time.perf_counter() - t)
+    jax.block_until_ready(_run(x, *args))
+    return mesh.n_vertices * iterations / (time.perf_counter() - t)
+
+
+def timed(fn, *args):
+    t = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - t
 
 
 def main():
@@ -76,7 +107,7 @@ def main():
         have_vtk = False
     sizes = [32, 88] if args.quick else [32, 88, 270]
     print(f"{'lattice':>8} {'vertices':>9} {'f32 upd/s':>10} {'f64 upd/s':>10} "
-          f"{'numpy upd/s':>11} {'f32/numpy':>9}" + (f" {'vtk upd/s':>10}" if have_vtk else ""))
+          f"{'numpy upd/s':>11} {'f32/numpy':>9} {'numpy-ortho':>11} {'f32/ortho':>9}" + (f" {'vtk upd/s':>10}" if have_vtk else ""))
     for n in sizes:
         vol = ball(n)
         mesh = dmtjax.extract_volume(vol, t_in=0.0)
@@ -84,20 +115,18 @@ def main():
         rates = {}
         for name, dtype, x64 in (("f32", jnp.float32, False), ("f64", jnp.float64, True)):
             with jax.enable_x64(x64):
-                topo = topology(mesh, "jacobi", "exact", 1e-3, dtype)
-                step = jax.jit(step_fn("jacobi", "exact", 1.0, 1e-3))
-                x = jnp.asarray(mesh.positions, dtype)
-                rates[name] = rate(lambda y: step(y, topo), x, nv, 5 if n > 200 else 20)
+                rates[name] = rate(mesh, dtype, 10 if n > 200 else 50)
         nb, cnt = np.where(mesh.neighbors >= 0, mesh.neighbors, nv), (mesh.neighbors >= 0).sum(1)
         g = np.asarray(mesh.simplices).mean(1, keepdims=True)
         s = g + (1 - 4e-3) * (np.asarray(mesh.simplices) - g)
         inv = (1.0 / np.maximum(cnt, 1))[:, None]
         x = np.asarray(mesh.positions)
-        t = time.perf_counter()
-        x = numpy_step(x, nb, inv, s)
-        rates["numpy"] = nv / (time.perf_counter() - t)
+        rates["numpy"] = nv / timed(numpy_step, x, nb, inv, s)
+        path = np.take_along_axis(s, orthoscheme_paths(s)[:, :, None], axis=1)
+        rates["ortho"] = nv / timed(numpy_ortho_step, x, nb, inv, path[:, 0], np.diff(path, axis=1))
         line = (f"{n:>7}^3 {nv:>9} {rates['f32']:>10.3g} {rates['f64']:>10.3g} "
-                f"{rates['numpy']:>11.3g} {rates['f32'] / rates['numpy']:>9.1f}")
+                f"{rates['numpy']:>11.3g} {rates['f32'] / rates['numpy']:>9.1f} "
+                f"{rates['ortho']:>11.3g} {rates['f32'] / rates['ortho']:>9.1f}")
         if have_vtk:
             line += f" {vtk_rate(vol, numpy_to_vtk):>10.3g}"
         print(line, flush=True)

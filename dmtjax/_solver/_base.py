@@ -7,11 +7,10 @@ from typing import Any
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._mesh import DualMesh
-from .._prepared import Prepared, project_prepared
+from .._prepared import project_prepared
 
 
 class Problem(eqx.Module):
@@ -20,7 +19,7 @@ class Problem(eqx.Module):
 
     criterion: Any  # (x, mesh) -> scalar, e.g. a dmtjax.criteria.Term
     mesh: DualMesh
-    prepared: Prepared
+    prepared: Any  # from dmtjax._prepared.prepare
 
     def value(self, x: Float[Array, "n d"]) -> Float[Array, ""]:
         return self.criterion(x, self.mesh)
@@ -33,11 +32,7 @@ class Problem(eqx.Module):
 
     def corners(self) -> Float[Array, "n d+1 d"]:
         """Corners of the shrunk simplices (the feasible set of each vertex)."""
-        p = self.prepared
-        d = p.dim
-        c0 = jnp.stack(p.c0, axis=-1)
-        rest = jnp.stack(p.corners, axis=-1).reshape(-1, d, d) + c0[:, None]
-        return jnp.concatenate([c0[:, None], rest], axis=1)
+        return self.prepared.corners()
 
 
 class AbstractSolver(eqx.Module):

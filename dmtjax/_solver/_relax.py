@@ -29,11 +29,10 @@ class Relax(AbstractSolver):
     relaxation: float = eqx.field(static=True, default=1.0)
 
     def init(self, problem, x0):
-        # The problem's prepared projection is used in step, so none is built here.
-        topo = topology(problem.mesh, self.schedule, None, 0.0, x0.dtype)
+        # The problem's prepared projection (with its margin), by colour class if need be.
+        topo = topology(problem.mesh, self.schedule, "exact", 0.0, x0.dtype, problem.prepared)
         return _RelaxState(x0, topo, jnp.ones((), x0.dtype))
 
     def step(self, problem, state):
-        topo = {**state.topo, "prepared": problem.prepared}
         step = step_fn(self.schedule, "exact", self.relaxation, 0.0)
-        return _RelaxState(step(state.x, topo), state.topo, state.step_size)
+        return _RelaxState(step(state.x, state.topo), state.topo, state.step_size)
