@@ -217,13 +217,33 @@ def energy(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     Returns:
         Scalar >= 0, dtype of ``positions``.
     """
-    # Summed over the (n, d+1) neighbour table, each edge twice, rather than over the edge
-    # list: XLA compiles the gradient of this gather far better when it is fused with a
-    # projection (a FISTA step: 12 ms instead of 40 ms at 56k vertices).
-    nb = jnp.asarray(mesh.neighbors)
-    d = positions[jnp.maximum(nb, 0)] - positions[:, None]
-    d = jnp.where((nb >= 0)[..., None], d, 0)
+    return _energy(positions, jnp.asarray(mesh.neighbors))
+
+
+def _neighbor_differences(x, nb):
+    """``(n, d+1, d)``: x_j - x_i for each neighbour j of i (0 where there is none)."""
+    d = x[jnp.maximum(nb, 0)] - x[:, None]
+    return jnp.where((nb >= 0)[..., None], d, 0)
+
+
+# Summed over the (n, d+1) neighbour table, each edge twice, rather than over the edge
+# list; the gradient is given as a gather too (2 sum_j (x_i - x_j), the table being
+# symmetric), where autodiff would scatter-add: 2.5x faster on CPU.
+@jax.custom_jvp
+def _energy(x, nb):
+    d = _neighbor_differences(x, nb)
     return 0.5 * jnp.sum(d * d)
+
+
+@_energy.defjvp
+def _energy_jvp(primals, tangents):
+    x, nb = primals
+    # A reduction over the table, not a sum of d+1 gathers: XLA fuses such a sum into
+    # its consumers (the projection) and recomputes it at every use there (20x slower).
+    grad = -2 * _neighbor_differences(x, nb).sum(axis=1)
+    return _energy(x, nb), jnp.vdot(grad, tangents[0])
+
+
 
 
 # --------------------------------------------------------------------------------------
@@ -481,6 +501,12 @@ class Term(_Combinable):
         value = self.fn(positions, mesh, **self.kwargs)
         return jnp.asarray(self.weight).astype(value.dtype) * value
 
+    @property
+    def quadratic(self) -> bool:
+        """Whether the value is a quadratic function of the positions (its gradient
+        affine), which solvers may use: true for ``energy``, ``laplacian`` and ``data``."""
+        return self.fn in _QUADRATIC
+
     def _terms(self) -> tuple[Term, ...]:
         return (self,)
 
@@ -503,6 +529,11 @@ class Energy(_Combinable):
             total = total + t(positions, mesh)
         return total
 
+    @property
+    def quadratic(self) -> bool:
+        """Whether every term is quadratic (see :attr:`Term.quadratic`)."""
+        return all(t.quadratic for t in self.terms)
+
     def _terms(self) -> tuple[Term, ...]:
         return self.terms
 
@@ -519,6 +550,9 @@ _REGISTRY: dict[str, Callable[..., Array]] = {
     "bending": bending,
     "data": data,
 }
+
+
+_QUADRATIC = (energy, laplacian, data)
 
 
 def names() -> tuple[str, ...]:

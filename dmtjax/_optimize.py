@@ -59,8 +59,20 @@ def _diagnostics(problem: Problem, x, record):
 
 
 @eqx.filter_jit
+def _step_changed(solver, problem, state):
+    old = {id(a): i for i, a in enumerate(jax.tree.leaves(state))}
+    new, treedef = jax.tree.flatten(solver.step(problem, state))
+    source = tuple(old.get(id(a), -1) for a in new)
+    return [None if i >= 0 else a for a, i in zip(new, source)], (source, treedef)
+
+
 def _step(solver, problem, state):
-    return solver.step(problem, state)
+    """One solver step, jitted. The state's leaves that the step passes through (fixed
+    tables such as the relaxation's) are not returned from the jitted function but reused:
+    XLA would copy them at every step (+0.8 ms of 3 ms per step at 56k vertices)."""
+    new, (source, treedef) = _step_changed(solver, problem, state)
+    old = jax.tree.leaves(state)
+    return jax.tree.unflatten(treedef, [a if i < 0 else old[i] for a, i in zip(new, source)])
 
 
 def optimize(

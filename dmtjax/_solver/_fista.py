@@ -20,6 +20,8 @@ class _FISTAState(eqx.Module):
     t: Any
     lipschitz: Any
     step_size: Any
+    grad_x: Any = None  # quadratic criteria only: the gradients at x and y
+    grad_y: Any = None
 
 
 class FISTA(AbstractSolver):
@@ -31,7 +33,14 @@ class FISTA(AbstractSolver):
     rejected and L doubled, and the next step retries (as optimistix' searches do: one
     evaluation per step, no inner loop, which XLA runs slower). Momentum restarts whenever
     the step and the momentum disagree. The bound is tested with a tolerance of
-    100 eps |f|, so that in float32 rounding noise does not inflate L forever.
+    100 eps |f| (|g . dx| for quadratic criteria), so that in float32 rounding noise does
+    not inflate L forever.
+
+    For a quadratic criterion (``criterion.quadratic``: ``energy``, ``laplacian``,
+    ``data`` and their sums) each step costs one gradient and no function value: the
+    gradient is affine, so the gradient at ``y = x + beta (x - x_prev)`` is the same
+    combination of the gradients at x and x_prev, and the bound's slack
+    ``f(x) - f(y) - g_y . dx`` is exactly ``(g_x - g_y) . dx / 2``.
 
     ``precondition=True`` (default) takes D_i = 2 * (number of neighbours of vertex i), the
     diagonal of the energy criterion's Hessian. It is one number per vertex, so the
@@ -46,7 +55,11 @@ class FISTA(AbstractSolver):
 
     def init(self, problem, x0):
         one = jnp.ones((), x0.dtype)
-        return _FISTAState(x0, x0, one, self.lipschitz0 * one, one / self.lipschitz0)
+        grad = None
+        if getattr(problem.criterion, "quadratic", False):
+            grad = problem.value_and_grad(x0)[1]
+        return _FISTAState(x0, x0, one, self.lipschitz0 * one, one / self.lipschitz0,
+                           grad, grad)
 
     def _metric(self, problem, x):
         if not self.precondition:
@@ -56,18 +69,29 @@ class FISTA(AbstractSolver):
 
     def step(self, problem, state):
         y, lip = state.y, state.lipschitz
-        fy, gy = problem.value_and_grad(y)
+        eps = 100 * jnp.finfo(y.dtype).eps
         metric = self._metric(problem, y)
+        if state.grad_y is None:
+            fy, gy = problem.value_and_grad(y)
+        else:
+            gy = state.grad_y
         x = problem.project(y - gy / (metric * lip))
         dx = x - y
-        bound = fy + jnp.vdot(gy, dx) + 0.5 * lip * jnp.vdot(dx, metric * dx)
-        ok = problem.value(x) <= bound + 100 * jnp.finfo(y.dtype).eps * jnp.abs(fy)
+        model = 0.5 * lip * jnp.vdot(dx, metric * dx)
+        if state.grad_y is None:
+            ok = problem.value(x) <= fy + jnp.vdot(gy, dx) + model + eps * jnp.abs(fy)
+        else:
+            gx = problem.value_and_grad(x)[1]
+            ok = 0.5 * jnp.vdot(gx - gy, dx) <= model + eps * jnp.abs(jnp.vdot(gy, dx))
         t_new = (1 + jnp.sqrt(1 + 4 * state.t**2)) / 2
         restart = jnp.vdot(y - x, x - state.x) > 0
         t_new = jnp.where(restart, jnp.ones_like(t_new), t_new)
         beta = jnp.where(restart, 0.0, (state.t - 1) / t_new)
         y_new = x + beta * (x - state.x)  # the extrapolated point need not be feasible
         keep = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
+        grads = (None, None)
+        if state.grad_y is not None:
+            grads = (keep(gx, state.grad_x), keep(gx + beta * (gx - state.grad_x), gy))
         lip = jnp.where(ok, lip * self.shrink, 2 * lip)
         return _FISTAState(keep(x, state.x), keep(y_new, y), keep(t_new, state.t), lip,
-                           1 / lip)
+                           1 / lip, *grads)
