@@ -6,7 +6,8 @@ whose other fields give the fixed topology. The criteria are written with ``jnp`
 operations on static shapes only and are ``jax.jit``-compiled with the mesh as a (traced)
 argument, so they compile once per mesh shape and work inside a user's ``jit``, ``grad``
 or ``vmap`` whether the mesh is closed over or passed in. They are differentiable with
-respect to ``positions``; the result has the dtype of ``positions``.
+respect to ``positions``; the result has the dtype of ``positions`` (float64 NumPy input
+runs with JAX's x64 on for the call, as everywhere in dmtjax).
 
 The thesis' criteria (chapter 4) are measurements: ``angle`` (larger is smoother),
 ``vector`` and ``energy`` (smaller is smoother). ``area``, ``laplacian``, ``bending`` and
@@ -21,6 +22,7 @@ convention each criterion takes for such an edge is written in its docstring.
 
 from __future__ import annotations
 
+import functools
 import inspect
 import itertools
 from collections.abc import Callable
@@ -32,6 +34,20 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Shaped
 
 from ._mesh import DualMesh
+from ._x64 import x64_for
+
+
+def _float64_in_float64_out(fn):
+    """Run ``fn`` with JAX's x64 on when ``positions`` (or, for :func:`iso_points`, the
+    mesh) is float64, so that NumPy float64 input is not silently computed in float32."""
+
+    @functools.wraps(fn)
+    def call(first, *args, **kwargs):
+        with x64_for(first.positions if isinstance(first, DualMesh) else first):
+            return fn(first, *args, **kwargs)
+
+    return call
+
 
 # --------------------------------------------------------------------------------------
 # Guarded helpers
@@ -129,6 +145,7 @@ def _zero(positions: Array) -> Float[Array, ""]:
 # The thesis' criteria (chapter 4)
 
 
+@_float64_in_float64_out
 @jax.jit
 def angle(positions: Float[Array, "n 2"], mesh: DualMesh) -> Float[Array, ""]:
     r"""2D angle criterion (thesis 4, 3.1 a): mean non-reflex angle, in degrees.
@@ -164,6 +181,7 @@ def angle(positions: Float[Array, "n 2"], mesh: DualMesh) -> Float[Array, ""]:
     return jnp.sum(jnp.where(two, jnp.degrees(phi), 0)) / n
 
 
+@_float64_in_float64_out
 @jax.jit
 def vector(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     r"""Vector criterion (thesis 4, 3.1 b and 3.2 a), 2D and 3D.
@@ -200,6 +218,7 @@ def vector(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     return jnp.sum(jnp.where(deg >= 2, _safe_norm(mean), 0)) / n
 
 
+@_float64_in_float64_out
 @jax.jit
 def energy(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     r"""Energy criterion (thesis 4, 3.1 c and 3.2 b; Gibson's Surface Nets energy).
@@ -250,6 +269,7 @@ def _energy_jvp(primals, tangents):
 # Energies for optimisation
 
 
+@_float64_in_float64_out
 @jax.jit
 def area(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     r"""Surface area (3D) or curve length (2D).
@@ -279,6 +299,7 @@ def area(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     return jnp.sum(_safe_norm(tri))
 
 
+@_float64_in_float64_out
 @jax.jit
 def laplacian(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     r"""Squared umbrella (uniform Laplacian) energy.
@@ -308,6 +329,7 @@ def laplacian(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""
     return jnp.sum(jnp.where(deg > 0, lap * lap, 0))
 
 
+@_float64_in_float64_out
 @jax.jit
 def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     r"""Scale-invariant hinge bending energy.
@@ -373,6 +395,7 @@ def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
 # Data term (thesis chapter 7, future work)
 
 
+@_float64_in_float64_out
 @jax.jit
 def iso_points(mesh: DualMesh, t_iso: ArrayLike) -> Float[Array, "n d"]:
     r"""For each vertex, the mean of the iso-crossings on its simplex's active edges.
@@ -416,6 +439,7 @@ def iso_points(mesh: DualMesh, t_iso: ArrayLike) -> Float[Array, "n d"]:
     return jnp.where(count[:, None] > 0, mean, centroid)
 
 
+@_float64_in_float64_out
 @jax.jit
 def data(positions: Float[Array, "n d"], mesh: DualMesh, t_iso: ArrayLike) -> Float[Array, ""]:
     r"""Data term: squared distance to the iso-crossing points (thesis chapter 7).

@@ -200,7 +200,9 @@ def _solve(fn, mesh, name, solver, max_steps, tol, margin, terms) -> Result:
         problem = Problem(fn, jmesh, prepare(s, margin, dtype))
         x0 = problem.project(jmesh.positions)
         state = solver.init(problem, x0)
-        _step(solver, problem, state)  # compile before the clock starts
+        # Compile before the clock starts: for the initial state and for the states steps
+        # return, which can differ in weak types (optimistix' solvers: a recompile at step 2).
+        jax.block_until_ready(_step(solver, problem, _step(solver, problem, state)))
         hist: dict[str, list] = {}
 
         def log(diag, step_size, t):

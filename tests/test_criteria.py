@@ -530,3 +530,18 @@ def test_float32_in_float32_out(dim):
     v = criteria.bending(x, m)
     assert v.dtype == jnp.float32
     assert float(v) == pytest.approx(float(criteria.bending(jnp.asarray(x64), m)), rel=1e-5)
+
+
+def test_float64_numpy_input_without_x64():
+    # As a user calls them, with JAX's x64 off: NumPy float64 positions give float64
+    # values (computed with x64 on for the call), and x64 is off again afterwards.
+    m = _with_data(cube(), seed=2)
+    x = np.asarray(perturbed(m, 0.1, seed=9), np.float64)
+    a, b = np.asarray(m.edges).T
+    ref = np.sum((x[a] - x[b]) ** 2)  # the energy criterion in plain NumPy
+    with jax.enable_x64(False):
+        v = criteria.energy(x, m)
+        assert v.dtype == np.float64 and float(v) == pytest.approx(ref, rel=1e-14)
+        assert criteria.vector(x, m).dtype == np.float64
+        assert criteria.iso_points(m, 0.3).dtype == np.float64
+        assert jnp.zeros(1).dtype == jnp.float32

@@ -18,11 +18,18 @@ def ball10():
     return dens, mesh, qp_energy_optimum(mesh, 1e-3)[0]
 
 
-@pytest.mark.parametrize("solver, steps", [("fista", 2000), ("relax", 2000), ("pgd", 3000)])
+@pytest.mark.parametrize("solver, steps", [("fista", 2000), ("fista-callable", 2000),
+                                          ("relax", 2000), ("pgd", 3000)])
 def test_convergent_solvers_reach_the_qp_optimum(ball10, solver, steps):
     dens, mesh, e_star = ball10
-    res = dmtjax.optimize(mesh, "energy", solver=solver, max_steps=steps)
+    criterion = "energy"
+    if solver == "fista-callable":
+        # A plain function is not known to be quadratic: FISTA evaluates f at each trial
+        # instead of reusing gradients (criterion.quadratic): both paths must converge.
+        solver, criterion = "fista", lambda x, m: dmtjax.criteria.energy(x, m)
+    res = dmtjax.optimize(mesh, criterion, solver=solver, max_steps=steps)
     h = res.history
+    h["energy"] = h["objective"]
     assert abs(h["energy"][-1] - e_star) <= 1e-6 * e_star
     if solver == "pgd":  # linear convergence: the energy is there, the residual ~1e-7
         assert h["residual"][-1] <= 1e-5 * h["residual"][0]
@@ -33,6 +40,14 @@ def test_convergent_solvers_reach_the_qp_optimum(ball10, solver, steps):
     assert dmtjax.vertices_in_simplices(res.mesh).all()
     labels = dmtjax.segment(dens.ravel(), 0.0)
     assert dmtjax.point_inclusion(res.mesh, grid(dens.shape), labels) == (0, 0)
+
+
+def test_quadratic_flag():
+    c = dmtjax.criteria
+    assert c.get("energy").quadratic and c.get("laplacian").quadratic
+    assert (c.term("energy") + 0.1 * c.term("data", t_iso=0.5)).quadratic
+    assert not c.get("vector").quadratic and not c.get("area").quadratic
+    assert not (c.term("energy") + c.term("bending")).quadratic
 
 
 def test_2d_optimum():
@@ -93,7 +108,8 @@ def test_projected_gradient_runs_under_optimistix_minimise(ball10):
         adjoint=optx.RecursiveCheckpointAdjoint())
     assert abs(float(problem.value(sol.value)) - e_star) <= 1e-6 * e_star
     # Stepping it ourselves reproduces minimise exactly.
-    res = dmtjax.optimize(mesh, "energy", solver="pgd", max_steps=50, tol=0.0)
+    res = dmtjax.optimize(mesh, "energy", solver=dmtjax.solvers.PGD(step_init=1.0),
+                          max_steps=50, tol=0.0)
     sol50 = optx.minimise(lambda y, p: p.value(y), ProjectedGradientDescent(
         problem.project, atol=0.0), problem.project(jnp.asarray(mesh.positions)),
         args=problem, max_steps=50, throw=False, adjoint=optx.RecursiveCheckpointAdjoint())

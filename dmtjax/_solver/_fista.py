@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 from ._base import AbstractSolver
@@ -47,19 +48,40 @@ class FISTA(AbstractSolver):
     projection in the metric D is still each vertex's Euclidean projection; for the energy
     the plain step with L = 1 is then exactly the Jacobi relaxation, and FISTA accelerates
     it (L <= 2 for the normalised graph Laplacian).
+
+    ``lipschitz0`` is the first L; the default (None) is the curvature of the criterion
+    along the first step (see ``init``), so that criteria of any scale (``vector`` is
+    normalised by the number of vertices, ``energy`` is not) start with a useful step.
+    An L too small costs one rejected step per doubling, one too large many slow steps
+    (it falls by ``shrink`` per step), so the estimate is not inflated. (On the energy,
+    L = 2 is the bound for the preconditioned Laplacian.)
     """
 
-    lipschitz0: float = 2.0
+    lipschitz0: float | None = None
     shrink: float = 0.95
     precondition: bool = True
 
     def init(self, problem, x0):
+        fx, grad = problem.value_and_grad(x0)
+        metric = self._metric(problem, x0)
+        lip = self.lipschitz0
+        if lip is None:
+            # The curvature along the first (preconditioned) step, <v, Hv> / <v, Dv>: the
+            # exact line minimum for a quadratic, in the criterion's own units. Where it
+            # is not positive, a first step that moves the fastest vertex by the mean
+            # simplex edge h.
+            v = grad / metric
+            hv = jax.jvp(jax.grad(problem.value), (x0,), (v,))[1]
+            curv = jnp.vdot(v, hv) / jnp.vdot(v, metric * v)
+            c = problem.corners()
+            h = jnp.mean(jnp.linalg.norm(c[:, 1:] - c[:, :1], axis=-1))
+            fallback = jnp.max(jnp.abs(v)) / h
+            lip = jnp.where(curv > 0, curv, jnp.where(fallback > 0, fallback, 1.0))
+        lip = jnp.asarray(lip, x0.dtype)
         one = jnp.ones((), x0.dtype)
-        grad = None
-        if getattr(problem.criterion, "quadratic", False):
-            grad = problem.value_and_grad(x0)[1]
-        return _FISTAState(x0, x0, one, self.lipschitz0 * one, one / self.lipschitz0,
-                           grad, grad)
+        if not getattr(problem.criterion, "quadratic", False):
+            grad = None
+        return _FISTAState(x0, x0, one, lip, 1 / lip, grad, grad)
 
     def _metric(self, problem, x):
         if not self.precondition:

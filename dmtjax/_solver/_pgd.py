@@ -70,30 +70,39 @@ class _PGDState(eqx.Module):
     x: Any
     inner: Any
     step_size: Any
+    step_init: Any
 
 
 class PGD(AbstractSolver):
     """Projected gradient descent with Armijo backtracking (``solver="pgd"``).
 
     Each step is one optimistix step: one evaluation of the criterion and its gradient at
-    a trial point, accepted or not.
+    a trial point, accepted or not. Every search starts from ``step_init``; the default
+    (None) is scaled to the problem, ``h / max|grad f(x0)|`` with h the mean edge length
+    of the simplices: a first trial that moves the fastest vertex by about one simplex.
+    (A fixed 1.0 barely moves normalised criteria such as ``vector``, whose gradients are
+    O(1/n), and overshoots ``energy`` on fine meshes.)
     """
 
-    step_init: float = 1.0
-
-    def _minimiser(self, problem: Problem):
-        return ProjectedGradientDescent(problem.project, atol=0.0, step_init=self.step_init)
+    step_init: float | None = None
 
     def init(self, problem, x0):
-        m = self._minimiser(problem)
+        step_init = self.step_init
+        if step_init is None:
+            c = problem.corners()
+            h = jnp.mean(jnp.linalg.norm(c[:, 1:] - c[:, :1], axis=-1))
+            g = jnp.max(jnp.abs(problem.value_and_grad(x0)[1]))
+            step_init = jnp.where(g > 0, h / jnp.where(g > 0, g, 1), 1.0)
+        step_init = jnp.asarray(step_init, x0.dtype)
+        m = ProjectedGradientDescent(problem.project, atol=0.0, step_init=step_init)
         f = jnp.zeros((), x0.dtype)
         inner = m.init(_fn, x0, problem, {}, _struct(f), None, frozenset())
-        return _PGDState(x0, inner, jnp.asarray(self.step_init, x0.dtype))
+        return _PGDState(x0, inner, step_init, step_init)
 
     def step(self, problem, state):
-        m = self._minimiser(problem)
+        m = ProjectedGradientDescent(problem.project, atol=0.0, step_init=state.step_init)
         y, inner, _ = m.step(_fn, state.x, problem, {}, state.inner, frozenset())
-        return _PGDState(y, inner, inner.search_state.step_size)
+        return _PGDState(y, inner, inner.search_state.step_size, state.step_init)
 
 
 def _fn(y, problem):

@@ -24,18 +24,25 @@ class _BFGSState(eqx.Module):
     theta: Any
     inner: Any
     step_size: Any
+    scale: Any
 
 
 def _positions(theta, corners):
     return jnp.einsum("nk,nkd->nd", jax.nn.softmax(theta, axis=-1), corners)
 
 
-def _fn(theta, problem):
-    return problem.value(_positions(theta, problem.corners())), None
+def _fn(theta, args):
+    problem, scale = args
+    return scale * problem.value(_positions(theta, problem.corners())), None
 
 
 class BFGS(AbstractSolver):
-    """Limited-memory BFGS on softmax barycentric coordinates (``solver="bfgs"``)."""
+    """Limited-memory BFGS on softmax barycentric coordinates (``solver="bfgs"``).
+
+    The criterion is scaled by ``1 / max|d f / d theta|`` at the start, so that the first
+    step (along the gradient, step 1) changes the logits theta by at most 1 whatever the
+    criterion's units; without it normalised criteria such as ``vector`` barely move.
+    """
 
     history_length: int = 10
 
@@ -49,13 +56,15 @@ class BFGS(AbstractSolver):
         )[..., 0]
         lam = jnp.concatenate([1 - lam.sum(-1, keepdims=True), lam], axis=-1)
         theta = jnp.log(jnp.clip(lam, jnp.finfo(x0.dtype).tiny, None))
+        g = jnp.max(jnp.abs(jax.grad(lambda t: _fn(t, (problem, 1.0))[0])(theta)))
+        scale = jnp.where(g > 0, 1 / jnp.where(g > 0, g, 1), 1.0).astype(x0.dtype)
         f = jnp.zeros((), x0.dtype)
-        inner = self._minimiser().init(_fn, theta, problem, {}, jax.ShapeDtypeStruct(
+        inner = self._minimiser().init(_fn, theta, (problem, scale), {}, jax.ShapeDtypeStruct(
             f.shape, f.dtype), None, frozenset())
-        return _BFGSState(x0, theta, inner, jnp.ones((), x0.dtype))
+        return _BFGSState(x0, theta, inner, jnp.ones((), x0.dtype), scale)
 
     def step(self, problem, state):
-        theta, inner, _ = self._minimiser().step(_fn, state.theta, problem, {}, state.inner,
-                                                 frozenset())
+        theta, inner, _ = self._minimiser().step(_fn, state.theta, (problem, state.scale), {},
+                                                 state.inner, frozenset())
         x = _positions(theta, problem.corners())
-        return _BFGSState(x, theta, inner, inner.search_state.step_size)
+        return _BFGSState(x, theta, inner, inner.search_state.step_size, state.scale)
