@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from ._mesh import DualMesh
+from ._tessellate import kuhn
 
 # The 6 edges (i, j) of a tetrahedron with its two other corners (k, l), each row an even
 # permutation of (0, 1, 2, 3): for a positively ordered tetrahedron det(pj-pi, pk-pi, pl-pi)
@@ -14,6 +15,14 @@ from ._mesh import DualMesh
 _TET_EDGES = np.array(
     [(0, 1, 2, 3), (0, 2, 3, 1), (0, 3, 1, 2), (1, 2, 0, 3), (1, 3, 2, 0), (2, 3, 0, 1)]
 )
+# _ABC[edge, i_is_outside]: corners (a, b, c) of a ring entry: a inside, b outside, c the
+# corner across whose opposite facet the ring continues (swapping i, j and k, l keeps the
+# permutation even).
+_ABC = np.stack([_TET_EDGES[:, :3], _TET_EDGES[:, [1, 0, 3]]], axis=1)
+# _SLOT[i, j]: the edge (row of _TET_EDGES) between corners i and j.
+_SLOT = np.zeros((4, 4), np.int64)
+_SLOT[_TET_EDGES[:, 0], _TET_EDGES[:, 1]] = _SLOT[_TET_EDGES[:, 1], _TET_EDGES[:, 0]] = range(6)
+_NON_CONFORMING = "the tessellation is not a conforming simplicial complex"
 
 
 def empty_mesh(d: int, dtype=np.float64) -> DualMesh:
@@ -35,36 +44,101 @@ def empty_mesh(d: int, dtype=np.float64) -> DualMesh:
     )
 
 
-def _order_rings(group: np.ndarray, nxt: np.ndarray):
+def _chain_minima(nxt: np.ndarray):
+    """For each entry, the smallest entry reached from it by following ``nxt`` (-1 ends a
+    chain; a closed cycle is all reached) and whether its chain ends.
+
+    Pointer doubling: after round r, ``m[i]`` is the minimum and ``end[i]`` whether the
+    chain ends within the 2^r entries from i on. Once a round changes neither, no later
+    round does (each entry already has the minimum and end of the window after it).
+    """
+    idx = np.arange(len(nxt), dtype=nxt.dtype)
+    jump = np.where(nxt >= 0, nxt, idx)
+    m, end = idx, nxt < 0
+    while True:
+        m2, end2 = np.minimum(m, m[jump]), end | end[jump]
+        if np.array_equal(m2, m) and np.array_equal(end2, end):
+            return m, end
+        m, end, jump = m2, end2, jump[jump]
+
+
+def _walk_rings(nxt: np.ndarray, closed_start: np.ndarray, key: np.ndarray):
     """Order entries into rings by following ``nxt`` (-1 ends an open ring).
 
-    ``group[k]`` is entry k's ring (entries sorted by group). Returns the permutation that
-    lists each ring from its start (the entry without predecessor, else its first entry),
-    the ring offsets and whether each ring is closed.
+    A ring starts at its entry without predecessor, or where closed at its entry marked in
+    ``closed_start`` (one per closed ring; marks on open rings are ignored). Rings are
+    sorted by the ``key`` of their entries. Returns the entries ring after ring, the ring
+    offsets and whether each ring is closed.
     """
-    k = len(group)
-    starts = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
-    sizes = np.diff(np.r_[starts, k])
-    has_pred = np.zeros(k, bool)
+    has_pred = np.zeros(len(nxt), bool)
     has_pred[nxt[nxt >= 0]] = True
-    key = np.where(has_pred, k, np.arange(k))
-    first_open = np.minimum.reduceat(key, starts)
-    closed = first_open == k
-    start = np.where(closed, starts, first_open)
-    rank = np.full(k, -1, np.int64)
-    cur, live = start.copy(), np.arange(len(start))
-    for r in range(sizes.max()):
-        rank[cur] = r
+    if has_pred.sum() != (nxt >= 0).sum():  # an entry with two predecessors
+        raise ValueError(_NON_CONFORMING)
+    start = np.flatnonzero(~has_pred | closed_start)
+    steps = []  # (ring, entry) at each rank
+    cur, live = start, np.arange(len(start))
+    closed = np.zeros(len(start), bool)
+    while len(cur):
+        steps.append((live, cur))
         cur = nxt[cur]
-        keep = (cur >= 0) & (cur != start[live])
+        back = cur == start[live]
+        closed[live[back]] = True
+        keep = (cur >= 0) & ~back
         cur, live = cur[keep], live[keep]
-    if len(live) or np.any(rank < 0):
-        raise ValueError("the tessellation is not a conforming simplicial complex")
-    order = np.lexsort((rank, group))
-    return order, np.r_[0, np.cumsum(sizes)].astype(np.int32), closed
+    # Walks from marks on open rings reach the end without being a start: drop them.
+    valid = closed | ~has_pred[start]
+    size = np.zeros(len(start), np.int64)
+    for live, _ in steps:
+        size[live] += 1
+    if size[valid].sum() != len(nxt):
+        raise ValueError(_NON_CONFORMING)
+    ring = np.flatnonzero(valid)
+    k = key[start[ring]]
+    order = np.argsort(k)
+    if np.any(k[order[1:]] == k[order[:-1]]):  # two rings about one edge
+        raise ValueError(_NON_CONFORMING)
+    ring = ring[order]
+    offsets = np.r_[0, np.cumsum(size[ring])]
+    at = np.full(len(start), -1, np.int64)  # each ring's offset in the output
+    at[ring] = offsets[:-1]
+    out = np.empty(len(nxt), np.int64)
+    for r, (live, cur) in enumerate(steps):
+        pos = at[live]
+        ok = pos >= 0
+        out[pos[ok] + r] = cur[ok]
+    return out, offsets.astype(np.int32), closed[ring]
 
 
-def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners) -> DualMesh:
+@functools.cache
+def _kuhn_ring_tables():
+    """Tables for the rings of the 3D Kuhn tetrahedra, with corners ordered as ``kuhn``
+    orders them, by permutation index p, facet c and edge e (a row of _TET_EDGES):
+
+    - ``next_edge[p, c, e]``: the row of the same edge in the tetrahedron across facet c;
+    - ``first[p, e]``: whether p's tetrahedron has the smallest id of those about edge e
+      (the start of a closed ring).
+
+    Read off the centre cell of a 3^3-cell lattice, which holds every tetrahedron that
+    shares an edge with the centre cell's.
+    """
+    ids, coords, nb_ids = kuhn(np.argwhere(np.ones((3, 3, 3))), (4, 4, 4))
+    next_edge = np.zeros((6, 4, 6), np.int64)
+    first = np.zeros((6, 6), bool)
+    for p in range(6):
+        t = 13 * 6 + p  # the centre cell's tetrahedra
+        for e, (i, j) in enumerate(_TET_EDGES[:, :2]):
+            has = [np.all(coords == coords[t, c], axis=2).any(axis=1) for c in (i, j)]
+            first[p, e] = ids[has[0] & has[1]].min() == ids[t]
+            for c in range(4):
+                q = coords[nb_ids[t, c]]
+                ends = [np.flatnonzero(np.all(q == coords[t, c2], axis=1)) for c2 in (i, j)]
+                if c not in (i, j):
+                    next_edge[p, c, e] = _SLOT[ends[0][0], ends[1][0]]
+    return next_edge, first
+
+
+def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
+          kuhn_perm=None) -> DualMesh:
     """The dual mesh of the given active simplices.
 
     Args:
@@ -75,6 +149,9 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners)
         neighbors: ``(n, d+1)`` index (among these n) of the simplex across facet j, or -1;
             needed at least for the active facets.
         simplex_ids, corners: carried into the mesh (see DualMesh).
+        kuhn_perm: 3D only, optional ``(n,)``: the simplices are the Kuhn tetrahedra
+            (``_tessellate.kuhn``) with these permutation indices; their rings then come from
+            tables rather than from matching corners.
     """
     n, k, d = coords.shape
     if n == 0:
@@ -84,32 +161,50 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners)
     lsum = labels.sum(axis=1, keepdims=True) - labels
     active_facet = (lsum > 0) & (lsum < d)
     nb = np.where(active_facet, neighbors, -1).astype(np.int32)
-    src = np.repeat(np.arange(n), k).reshape(n, k)
-    pair = (nb >= 0) & (src < nb)
-    edges = np.stack([src[pair], nb[pair]], axis=1).astype(np.int32)
-    edges = edges[np.lexsort(edges.T[::-1])]
+    # Dual edges (i, j), i < j, sorted: rows are i, and each row's j sorted.
+    big = np.iinfo(np.int32).max
+    row_j = np.where(nb > np.arange(n, dtype=np.int32)[:, None], nb, big)
+    row_j.sort(axis=1)
+    i, slot = np.nonzero(row_j < big)
+    edges = np.stack([i.astype(np.int32), row_j[i, slot]], axis=1)
 
     if d == 3:
-        e = _TET_EDGES
-        li, lj = labels[:, e[:, 0]], labels[:, e[:, 1]]
-        t, ei = np.nonzero(li != lj)
-        row = e[ei]
-        inside_first = (li[t, ei] == 1)[:, None]
-        # (a, b, c, e): a inside, b outside, still an even permutation of the corners.
-        abce = np.where(inside_first, row, row[:, [1, 0, 3, 2]])
-        nxt_corner = abce[:, 2]  # the next tet counter-clockwise is across facet (a, b, e)
-        pa, pb = point_ids[t, abce[:, 0]], point_ids[t, abce[:, 1]]
+        # One ring entry per (simplex, edge) whose edge joins an inside and an outside
+        # corner; entries numbered in (simplex, edge) order.
+        li = labels[:, _TET_EDGES[:, 0]]
+        is_entry = (li != labels[:, _TET_EDGES[:, 1]]).ravel()
+        f = np.flatnonzero(is_entry)
+        t, edge = np.divmod(f, 6)
+        abc = _ABC[edge, (li.ravel()[f] == 0).astype(np.intp)]
+        a, b, nxt_corner = abc[:, 0], abc[:, 1], abc[:, 2]
+        pa = point_ids.ravel()[t * 4 + a]
+        pb = point_ids.ravel()[t * 4 + b]
+        nt = nb.ravel()[t * 4 + nxt_corner].astype(np.int64)  # the next simplex
+        has_next = nt >= 0
+        nt0 = np.maximum(nt, 0)
+        # The next simplex's edge with the same endpoints.
+        if kuhn_perm is not None:
+            next_slot, ring_start = _kuhn_ring_tables()
+            code = (kuhn_perm[t] * 4 + nxt_corner) * 6 + edge
+            next_edge = next_slot.ravel()[code]
+        else:
+            q = point_ids[nt0]
+            qa, qb = np.argmax(q == pa[:, None], axis=1), np.argmax(q == pb[:, None], axis=1)
+            found = (q[np.arange(len(t)), qa] == pa) & (q[np.arange(len(t)), qb] == pb)
+            if np.any(has_next & ~found):
+                raise ValueError(_NON_CONFORMING)
+            next_edge = _SLOT[qa, qb]
+        entry_of = np.cumsum(is_entry) - 1  # (simplex, edge) -> entry
+        nxt = np.where(has_next, entry_of[nt0 * 6 + next_edge], -1)
+        if kuhn_perm is not None:
+            # A closed ring starts at the first of its simplices: one Kuhn table lookup.
+            closed_start = ring_start.ravel()[kuhn_perm[t] * 6 + edge]
+        else:
+            m, end = _chain_minima(nxt)
+            closed_start = (m == np.arange(len(nxt))) & ~end
         key = pa * (int(point_ids.max()) + 1) + pb
-        order = np.argsort(key, kind="stable")
-        t, abce, nxt_corner, key = t[order], abce[order], nxt_corner[order], key[order]
-        _, group = np.unique(key, return_inverse=True)
-        nt = nb[t, nxt_corner]
-        combined = group * n + t
-        pos = np.minimum(np.searchsorted(combined, group * n + nt), len(t) - 1)
-        if np.any((nt >= 0) & (combined[pos] != group * n + nt)):
-            raise ValueError("the tessellation is not a conforming simplicial complex")
-        nxt = np.where(nt >= 0, pos, -1)
-        ring_edge = abce[:, :2]
+        perm, offsets, closed = _walk_rings(nxt, closed_start, key)
+        ring_edge = np.stack([a, b], axis=1)
     else:
         # Triangles: the curve leaves through the counter-clockwise edge (j+1 -> j+2) that
         # goes from an outside to an inside corner; that keeps the inside on its left.
@@ -119,22 +214,18 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners)
         t = np.arange(n)
         nt = nb[t, nxt_corner]
         nxt = nt.astype(np.int64)
-        graph = coo_matrix((np.ones(int((nt >= 0).sum())), (t[nt >= 0], nt[nt >= 0])), (n, n))
-        _, comp = connected_components(graph, directed=True, connection="weak")
-        # Renumber components by their smallest vertex so the order is deterministic.
-        first = np.full(comp.max() + 1, n)
-        np.minimum.at(first, comp, t)
-        group = np.argsort(np.argsort(first))[comp]
-        order = np.argsort(group, kind="stable")
-        inv = np.empty(n, np.int64)
-        inv[order] = np.arange(n)
-        t, group, nxt_corner = t[order], group[order], nxt_corner[order]
-        nxt = np.where(nxt[order] >= 0, inv[np.maximum(nxt[order], 0)], -1)
+        # Curves are sorted by their smallest vertex and a closed one starts there.
+        m, end = _chain_minima(nxt)
+        perm, offsets, closed = _walk_rings(nxt, (m == t) & ~end, m)
         ring_edge = np.stack([(nxt_corner + 2) % 3, (nxt_corner + 1) % 3], axis=1)
 
-    perm, offsets, closed = _order_rings(group, nxt)
+    # The centroids, summed in the order np.mean uses (and cheaper than it).
+    positions = coords[:, 0] + coords[:, 1]
+    for i in range(2, k):
+        positions += coords[:, i]
+    positions /= k
     return DualMesh(
-        positions=coords.mean(axis=1),
+        positions=positions,
         simplices=coords,
         neighbors=nb,
         edges=edges,
