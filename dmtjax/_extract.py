@@ -10,7 +10,8 @@ from jaxtyping import Float, Int
 from ._dual import build, empty_mesh
 from ._mesh import DualMesh
 from ._segment import check_thresholds, segment
-from ._tessellate import delaunay, kuhn, lattice_weights, neighbors_from_simplices, orient, orientations
+from ._tessellate import (delaunay, kuhn, kuhn_active, lattice_weights, neighbors_from_simplices,
+                          orient, orientations)
 
 
 def _finite(name: str, a: np.ndarray) -> None:
@@ -209,34 +210,36 @@ def extract_volume(
         low = vol.min() if t_out is None else t_out
         fill = min(float(low), float(np.nextafter(t_in, -np.inf)))
         labels = np.pad(labels, 1, constant_values=0)
-        dens = np.pad(vol.astype(np.float64), 1, constant_values=fill)
         origin = origin - spacing
-    else:
-        dens = vol.astype(np.float64)
     shape = labels.shape
     if min(shape) < 2:
         raise ValueError(f"volume too small: shape {vol.shape} has fewer than 2 points on "
                          "an axis (use pad=True)")
     if (labels == 1).all() or not (labels == 1).any():
         return empty_mesh(d)
-    corners = np.arange(vol.size, dtype=np.int64).reshape(vol.shape)
-    if pad:
-        corners = np.pad(corners, 1, constant_values=-1)
     if (labels < 0).any():
+        dens = vol.astype(np.float64)
+        if pad:
+            dens = np.pad(dens, 1, constant_values=fill)
+        corners = np.arange(vol.size, dtype=np.int64).reshape(vol.shape)
+        if pad:
+            corners = np.pad(corners, 1, constant_values=-1)
         return _volume_with_unknowns(labels, dens, corners, spacing, origin)
 
     any_in, all_in, _ = _cells(labels)
-    cells = np.argwhere(any_in & ~all_in)
-    ids, coords, nb_ids = kuhn(cells, shape)
-    flat_pts = np.ravel_multi_index(np.moveaxis(coords, -1, 0), shape)
-    lab = labels.ravel()[flat_pts]
-    act = _active(lab)
-    ids, coords, nb_ids, flat_pts, lab = ids[act], coords[act], nb_ids[act], flat_pts[act], \
-        lab[act]
-    pos = np.minimum(np.searchsorted(ids, nb_ids), len(ids) - 1)
-    nb = np.where((nb_ids >= 0) & (ids[pos] == nb_ids), pos, -1)
-    xyz = origin + coords * spacing
-    return build(xyz, flat_pts, lab, dens.ravel()[flat_pts], nb, ids, corners.ravel()[flat_pts])
+    ids, perm, cube, corner, nb = kuhn_active(labels, np.flatnonzero(any_in & ~all_in))
+    # The cells' corners: lattice coordinates, position, input index and density.
+    pts = cube.ravel()
+    idx = np.stack(np.unravel_index(pts, shape), axis=-1)
+    xyz = origin + idx * spacing
+    vidx = idx - 1 if pad else idx
+    valid = np.all((vidx >= 0) & (vidx < vol.shape), axis=1)  # not padding
+    vflat = np.full(len(pts), -1, np.int64)
+    vflat[valid] = np.ravel_multi_index(vidx[valid].T, vol.shape)
+    dens = np.full(len(pts), fill if pad else 0.0)
+    dens[valid] = vol[tuple(vidx[valid].T)]
+    return build(xyz[corner], pts[corner], labels.ravel()[pts][corner], dens[corner], nb, ids,
+                 vflat[corner], kuhn_perm=perm if d == 3 else None)
 
 
 def _volume_with_unknowns(labels, dens, corners, spacing, origin) -> DualMesh:

@@ -7,6 +7,7 @@ facet opposite corner ``j`` (-1 on the boundary).
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
@@ -135,13 +136,20 @@ def neighbors_from_simplices(simplices: np.ndarray) -> np.ndarray:
 # face the same way, and the result is a Delaunay tessellation of the lattice.
 
 
+@functools.cache
 def _kuhn_tables(d: int):
+    """Per permutation: corner offsets within the cell ``(d!, d+1, d)``, and across each
+    facet the neighbour's cell offset ``(d!, d+1, d)`` and permutation ``(d!, d+1)``.
+
+    Odd permutations have their last two corners (and facets) swapped, which orders every
+    simplex positively. The arrays are shared: do not modify them.
+    """
     perms = list(itertools.permutations(range(d)))
     index = {p: i for i, p in enumerate(perms)}
     eye = np.eye(d, dtype=np.int64)
     steps = np.array([[np.zeros(d, np.int64)] + [eye[p[i]] for i in range(d)] for p in perms])
-    offsets = np.cumsum(steps, axis=1)  # (d!, d+1, d) corner offsets within the cell
-    nb_cell = np.zeros((len(perms), d + 1, d), np.int64)  # neighbour's cell offset
+    offsets = np.cumsum(steps, axis=1)
+    nb_cell = np.zeros((len(perms), d + 1, d), np.int64)
     nb_perm = np.zeros((len(perms), d + 1), np.int64)
     for i, p in enumerate(perms):
         nb_cell[i, 0] = eye[p[0]]
@@ -152,8 +160,10 @@ def _kuhn_tables(d: int):
             q = list(p)
             q[j - 1], q[j] = q[j], q[j - 1]
             nb_perm[i, j] = index[tuple(q)]
-    parity = np.array([np.linalg.det(eye[list(p)]) for p in perms]) > 0
-    return offsets, nb_cell, nb_perm, parity
+    odd = np.array([np.linalg.det(eye[list(p)]) for p in perms]) < 0
+    for a in (offsets, nb_cell, nb_perm):
+        a[odd, -2:] = a[odd, -1:-3:-1]
+    return offsets, nb_cell, nb_perm
 
 
 def kuhn(cells: np.ndarray, shape: tuple[int, ...]):
@@ -171,7 +181,7 @@ def kuhn(cells: np.ndarray, shape: tuple[int, ...]):
         the lattice.
     """
     d = len(shape)
-    offsets, nb_cell, nb_perm, parity = _kuhn_tables(d)
+    offsets, nb_cell, nb_perm = _kuhn_tables(d)
     nperm = len(offsets)
     cell_shape = np.array(shape) - 1
     flat = np.ravel_multi_index(cells.T, cell_shape)
@@ -182,7 +192,58 @@ def kuhn(cells: np.ndarray, shape: tuple[int, ...]):
     nflat = np.ravel_multi_index(np.moveaxis(np.where(inside[..., None], ncells, 0), -1, 0),
                                  cell_shape)
     nb_ids = np.where(inside, nflat * nperm + nb_perm[None], -1).reshape(-1, d + 1)
-    odd = np.tile(~parity, len(cells))
-    for a in (simplices, nb_ids):
-        a[odd, -2:] = a[odd, -1:-3:-1]
     return ids, simplices, nb_ids
+
+
+def kuhn_active(labels: np.ndarray, cells: np.ndarray):
+    """The active Kuhn simplices (with both an inside and an outside corner) of some cells.
+
+    Unlike ``kuhn`` this never builds all d! simplices of a cell in full, nor searches
+    for neighbours by simplex id: a neighbour lies in the same cell or in a face-adjacent
+    one, found among ``cells`` by one sorted search per direction.
+
+    Args:
+        labels: the lattice's point labels (0 or 1).
+        cells: sorted flat C-order indices (over the ``shape - 1`` cells) of the cells.
+
+    Returns:
+        ``(ids, perm, cube, corner, neighbors)``: for the n active simplices, sorted by
+        ``ids`` (as in ``kuhn``), their permutation index; ``cube``, the ``(K, 2^d)`` flat
+        point indices of each cell's corners, and ``corner``, the ``(n, d+1)`` index into
+        ``cube.ravel()`` of each simplex's corners (ordered as ``kuhn`` orders them);
+        ``neighbors``, the ``(n, d+1)`` index (among the n) of the simplex across each
+        facet, valid where that facet has both labels (else it may be anything).
+    """
+    d, shape = labels.ndim, np.array(labels.shape)
+    offsets, nb_cell, nb_perm = _kuhn_tables(d)
+    nperm, k = len(offsets), len(cells)
+    bits = 2 ** np.arange(d - 1, -1, -1)
+    stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
+    cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride  # corner b: binary digits
+    coords = np.stack(np.unravel_index(cells, shape - 1), axis=-1)
+    cube = (coords @ stride)[:, None] + cube_off
+    in_cube = offsets @ bits  # (d!, d+1) each simplex corner's index in the cube
+    lab = labels.ravel()[cube][:, in_cube]  # (K, d!, d+1)
+    s = lab.sum(axis=-1, dtype=np.int64)
+    act = ((s > 0) & (s < d + 1)).ravel()
+    sel = np.flatnonzero(act)
+    cell, perm = np.divmod(sel, nperm)
+    local = np.cumsum(act) - 1  # (cell, perm) -> index among the active simplices
+    # Each cell's face neighbour in direction 2a (+e_a) and 2a+1 (-e_a) as an index into
+    # cells, -1 where it is not listed; the last column is the cell itself.
+    cstride = np.r_[np.cumprod(shape[:0:-1] - 1)[::-1], 1]
+    ncell = np.full((k, 2 * d + 1), -1, np.int64)
+    ncell[:, 2 * d] = np.arange(k)
+    for a in range(d):
+        for sign in (1, -1):
+            q = cells + sign * cstride[a]
+            pos = np.minimum(np.searchsorted(cells, q), k - 1)
+            ok = (cells[pos] == q) & (coords[:, a] + sign >= 0) & \
+                (coords[:, a] + sign < shape[a] - 1)
+            ncell[:, 2 * a + (sign < 0)] = np.where(ok, pos, -1)
+    nz = nb_cell != 0
+    direction = np.where(nz.any(-1), 2 * np.argmax(nz, -1) + (nb_cell.sum(-1) < 0), 2 * d)
+    nc = ncell[cell[:, None], direction[perm]]
+    neighbors = np.where(nc >= 0, local[nc * nperm + nb_perm[perm]], -1)
+    corner = cell[:, None] * 2**d + in_cube[perm]
+    return cells[cell] * nperm + perm, perm, cube, corner, neighbors
