@@ -15,7 +15,7 @@ from ._tessellate import kuhn
 _TET_EDGES = np.array(
     [(0, 1, 2, 3), (0, 2, 3, 1), (0, 3, 1, 2), (1, 2, 0, 3), (1, 3, 2, 0), (2, 3, 0, 1)]
 )
-# _ABC[edge, i_is_outside]: corners (a, b, c) of a ring entry: a inside, b outside, c the
+# _ABC[edge, i is outside]: corners (a, b, c) of a ring entry: a inside, b outside, c the
 # corner across whose opposite facet the ring continues (swapping i, j and k, l keeps the
 # permutation even).
 _ABC = np.stack([_TET_EDGES[:, :3], _TET_EDGES[:, [1, 0, 3]]], axis=1)
@@ -62,24 +62,28 @@ def _chain_minima(nxt: np.ndarray):
         m, end, jump = m2, end2, jump[jump]
 
 
-def _walk_rings(nxt: np.ndarray, closed_start: np.ndarray, key: np.ndarray):
+def _walk_rings(nxt: np.ndarray, closed_start: np.ndarray, key):
     """Order entries into rings by following ``nxt`` (-1 ends an open ring).
 
     A ring starts at its entry without predecessor, or where closed at its entry marked in
     ``closed_start`` (one per closed ring; marks on open rings are ignored). Rings are
-    sorted by the ``key`` of their entries. Returns the entries ring after ring, the ring
-    offsets and whether each ring is closed.
+    sorted by ``key(start entries)``. Returns the entries ring after ring, the ring offsets
+    and whether each ring is closed.
     """
-    has_pred = np.zeros(len(nxt), bool)
-    has_pred[nxt[nxt >= 0]] = True
-    if has_pred.sum() != (nxt >= 0).sum():  # an entry with two predecessors
+    n = len(nxt)
+    has_pred = np.zeros(n + 1, bool)
+    has_pred[nxt] = True  # nxt = -1 marks the spare last slot
+    has_pred = has_pred[:-1]
+    if has_pred.sum() != n - (nxt < 0).sum():  # an entry with two predecessors
         raise ValueError(_NON_CONFORMING)
     start = np.flatnonzero(~has_pred | closed_start)
     steps = []  # (ring, entry) at each rank
     cur, live = start, np.arange(len(start))
     closed = np.zeros(len(start), bool)
+    size = np.zeros(len(start), np.int64)
     while len(cur):
         steps.append((live, cur))
+        size[live] += 1
         cur = nxt[cur]
         back = cur == start[live]
         closed[live[back]] = True
@@ -87,13 +91,10 @@ def _walk_rings(nxt: np.ndarray, closed_start: np.ndarray, key: np.ndarray):
         cur, live = cur[keep], live[keep]
     # Walks from marks on open rings reach the end without being a start: drop them.
     valid = closed | ~has_pred[start]
-    size = np.zeros(len(start), np.int64)
-    for live, _ in steps:
-        size[live] += 1
-    if size[valid].sum() != len(nxt):
+    if size[valid].sum() != n:
         raise ValueError(_NON_CONFORMING)
     ring = np.flatnonzero(valid)
-    k = key[start[ring]]
+    k = key(start[ring])
     order = np.argsort(k)
     if np.any(k[order[1:]] == k[order[:-1]]):  # two rings about one edge
         raise ValueError(_NON_CONFORMING)
@@ -101,11 +102,12 @@ def _walk_rings(nxt: np.ndarray, closed_start: np.ndarray, key: np.ndarray):
     offsets = np.r_[0, np.cumsum(size[ring])]
     at = np.full(len(start), -1, np.int64)  # each ring's offset in the output
     at[ring] = offsets[:-1]
-    out = np.empty(len(nxt), np.int64)
+    out = np.empty(n, np.int64)
     for r, (live, cur) in enumerate(steps):
         pos = at[live]
-        ok = pos >= 0
-        out[pos[ok] + r] = cur[ok]
+        if len(ring) < len(start):
+            pos, cur = pos[pos >= 0], cur[pos >= 0]
+        out[pos + r] = cur
     return out, offsets.astype(np.int32), closed[ring]
 
 
@@ -114,9 +116,10 @@ def _kuhn_ring_tables():
     """Tables for the rings of the 3D Kuhn tetrahedra, with corners ordered as ``kuhn``
     orders them, by permutation index p, facet c and edge e (a row of _TET_EDGES):
 
-    - ``next_edge[p, c, e]``: the row of the same edge in the tetrahedron across facet c;
-    - ``first[p, e]``: whether p's tetrahedron has the smallest id of those about edge e
-      (the start of a closed ring).
+    - ``next_edge[p, 2 * e + s]``: the row of the same edge in the tetrahedron across the
+      facet that a ring entry with code ``2 * e + s`` continues through (see ``build``);
+    - ``first[p, 2 * e + s]``: whether p's tetrahedron has the smallest id of those about
+      edge e (where a closed ring starts).
 
     Read off the centre cell of a 3^3-cell lattice, which holds every tetrahedron that
     shares an edge with the centre cell's.
@@ -134,7 +137,8 @@ def _kuhn_ring_tables():
                 ends = [np.flatnonzero(np.all(q == coords[t, c2], axis=1)) for c2 in (i, j)]
                 if c not in (i, j):
                     next_edge[p, c, e] = _SLOT[ends[0][0], ends[1][0]]
-    return next_edge, first
+    c = _ABC[:, :, 2].ravel()  # by code, the facet the ring continues through
+    return next_edge[:, c, np.arange(12) // 2], first[:, np.arange(12) // 2]
 
 
 def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
@@ -164,47 +168,60 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
     # Dual edges (i, j), i < j, sorted: rows are i, and each row's j sorted.
     big = np.iinfo(np.int32).max
     row_j = np.where(nb > np.arange(n, dtype=np.int32)[:, None], nb, big)
-    row_j.sort(axis=1)
+    for i, j in [(0, 1), (1, 2), (0, 1)] if k == 3 else [(0, 1), (2, 3), (0, 2), (1, 3), (1, 2)]:
+        row_j[:, i], row_j[:, j] = np.minimum(row_j[:, i], row_j[:, j]), \
+            np.maximum(row_j[:, i], row_j[:, j])  # a sorting network for the rows
     i, slot = np.nonzero(row_j < big)
     edges = np.stack([i.astype(np.int32), row_j[i, slot]], axis=1)
 
     if d == 3:
         # One ring entry per (simplex, edge) whose edge joins an inside and an outside
-        # corner; entries numbered in (simplex, edge) order.
+        # corner; entries numbered in (simplex, edge) order. Each entry's code is
+        # 2 * edge + (whether the edge's first corner is the outside one).
         li = labels[:, _TET_EDGES[:, 0]]
         is_entry = (li != labels[:, _TET_EDGES[:, 1]]).ravel()
         f = np.flatnonzero(is_entry)
-        t, edge = np.divmod(f, 6)
-        abc = _ABC[edge, (li.ravel()[f] == 0).astype(np.intp)]
-        a, b, nxt_corner = abc[:, 0], abc[:, 1], abc[:, 2]
-        pa = point_ids.ravel()[t * 4 + a]
-        pb = point_ids.ravel()[t * 4 + b]
-        nt = nb.ravel()[t * 4 + nxt_corner].astype(np.int64)  # the next simplex
+        t = f // 6
+        code = 2 * (f - 6 * t) + (li.ravel()[f] == 0)
+        abc = _ABC.reshape(12, 3)
+        nxt_corner = abc[code, 2]
+        nt = nb.ravel()[t * 4 + nxt_corner]  # the next simplex
         has_next = nt >= 0
-        nt0 = np.maximum(nt, 0)
+        point_ids = point_ids.ravel()
+
+        def ends(e):  # point ids (inside, outside) of entries e's edge
+            return point_ids[t[e] * 4 + abc[code[e], 0]], point_ids[t[e] * 4 + abc[code[e], 1]]
+
         # The next simplex's edge with the same endpoints.
         if kuhn_perm is not None:
-            next_slot, ring_start = _kuhn_ring_tables()
-            code = (kuhn_perm[t] * 4 + nxt_corner) * 6 + edge
-            next_edge = next_slot.ravel()[code]
+            next_edge, first = _kuhn_ring_tables()
+            pc = kuhn_perm[t] * 12 + code
+            next_edge = next_edge.ravel()[pc]
         else:
-            q = point_ids[nt0]
+            pa, pb = ends(slice(None))
+            q = point_ids.reshape(n, 4)[np.maximum(nt, 0)]
             qa, qb = np.argmax(q == pa[:, None], axis=1), np.argmax(q == pb[:, None], axis=1)
-            found = (q[np.arange(len(t)), qa] == pa) & (q[np.arange(len(t)), qb] == pb)
-            if np.any(has_next & ~found):
+            rows = np.arange(len(t))
+            if np.any(has_next & ((q[rows, qa] != pa) | (q[rows, qb] != pb))):
                 raise ValueError(_NON_CONFORMING)
             next_edge = _SLOT[qa, qb]
         entry_of = np.cumsum(is_entry) - 1  # (simplex, edge) -> entry
-        nxt = np.where(has_next, entry_of[nt0 * 6 + next_edge], -1)
+        nxt = np.where(has_next, entry_of[nt * 6 + next_edge], -1)  # (nt = -1 wraps around)
         if kuhn_perm is not None:
-            # A closed ring starts at the first of its simplices: one Kuhn table lookup.
-            closed_start = ring_start.ravel()[kuhn_perm[t] * 6 + edge]
+            # A closed ring starts at the first of its simplices: a Kuhn table lookup.
+            closed_start = first.ravel()[pc]
         else:
             m, end = _chain_minima(nxt)
             closed_start = (m == np.arange(len(nxt))) & ~end
-        key = pa * (int(point_ids.max()) + 1) + pb
+        span = int(point_ids.max()) + 1
+
+        def key(e):
+            pa, pb = ends(e)
+            return pa * span + pb
+
         perm, offsets, closed = _walk_rings(nxt, closed_start, key)
-        ring_edge = np.stack([a, b], axis=1)
+        t, code = t[perm], code[perm]
+        ring_next, ring_edge = abc[code, 2], abc[code, :2]
     else:
         # Triangles: the curve leaves through the counter-clockwise edge (j+1 -> j+2) that
         # goes from an outside to an inside corner; that keeps the inside on its left.
@@ -216,7 +233,9 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
         nxt = nt.astype(np.int64)
         # Curves are sorted by their smallest vertex and a closed one starts there.
         m, end = _chain_minima(nxt)
-        perm, offsets, closed = _walk_rings(nxt, (m == t) & ~end, m)
+        perm, offsets, closed = _walk_rings(nxt, (m == t) & ~end, lambda e: m[e])
+        t, nxt_corner = perm, nxt_corner[perm]
+        ring_next = nxt_corner
         ring_edge = np.stack([(nxt_corner + 2) % 3, (nxt_corner + 1) % 3], axis=1)
 
     # The centroids, summed in the order np.mean uses (and cheaper than it).
@@ -234,8 +253,8 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
         corners=np.asarray(corners, np.int64),
         simplex_ids=np.asarray(simplex_ids, np.int64),
         ring_offsets=offsets,
-        ring_vertices=t[perm].astype(np.int32),
-        ring_next=nxt_corner[perm].astype(np.int8),
-        ring_edge=ring_edge[perm].astype(np.int8),
+        ring_vertices=t.astype(np.int32),
+        ring_next=ring_next.astype(np.int8),
+        ring_edge=ring_edge.astype(np.int8),
         ring_closed=closed,
     )

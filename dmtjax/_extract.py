@@ -227,19 +227,21 @@ def extract_volume(
         return _volume_with_unknowns(labels, dens, corners, spacing, origin)
 
     any_in, all_in, _ = _cells(labels)
-    ids, perm, cube, corner, nb = kuhn_active(labels, np.flatnonzero(any_in & ~all_in))
-    # The cells' corners: lattice coordinates, position, input index and density.
-    pts = cube.ravel()
-    idx = np.stack(np.unravel_index(pts, shape), axis=-1)
-    xyz = origin + idx * spacing
-    vidx = idx - 1 if pad else idx
-    valid = np.all((vidx >= 0) & (vidx < vol.shape), axis=1)  # not padding
-    vflat = np.full(len(pts), -1, np.int64)
-    vflat[valid] = np.ravel_multi_index(vidx[valid].T, vol.shape)
-    dens = np.full(len(pts), fill if pad else 0.0)
-    dens[valid] = vol[tuple(vidx[valid].T)]
-    return build(xyz[corner], pts[corner], labels.ravel()[pts][corner], dens[corner], nb, ids,
-                 vflat[corner], kuhn_perm=perm if d == 3 else None)
+    ids, perm, corner, lab, nb, cell_coords = kuhn_active(labels, np.flatnonzero(any_in & ~all_in))
+    # Per corner of the cells (axis a's lattice coordinates in idx[a], (K, 2^d)): position,
+    # lattice and input index, density. Padding has input index -1.
+    bits = np.indices((2,) * d).reshape(d, -1)
+    idx = [cell_coords[:, a, None] + bits[a] for a in range(d)]
+    xyz = np.stack([origin[a] + idx[a] * spacing[a] for a in range(d)], axis=-1).reshape(-1, d)
+    pts = np.ravel_multi_index(idx, shape).ravel()
+    vidx = [i - 1 for i in idx] if pad else idx
+    valid = np.logical_and.reduce([(i >= 0) & (i < n) for i, n in zip(vidx, vol.shape)]).ravel()
+    vflat = np.ravel_multi_index(vidx, vol.shape, mode="clip").ravel()
+    dens = np.ravel(vol)[vflat].astype(np.float64)  # a copy of vol only if not contiguous
+    dens[~valid] = fill if pad else 0.0
+    vflat[~valid] = -1
+    return build(xyz[corner], pts[corner], lab, dens[corner], nb, ids, vflat[corner],
+                 kuhn_perm=perm if d == 3 else None)
 
 
 def _volume_with_unknowns(labels, dens, corners, spacing, origin) -> DualMesh:

@@ -207,30 +207,30 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
         cells: sorted flat C-order indices (over the ``shape - 1`` cells) of the cells.
 
     Returns:
-        ``(ids, perm, cube, corner, neighbors)``: for the n active simplices, sorted by
-        ``ids`` (as in ``kuhn``), their permutation index; ``cube``, the ``(K, 2^d)`` flat
-        point indices of each cell's corners, and ``corner``, the ``(n, d+1)`` index into
-        ``cube.ravel()`` of each simplex's corners (ordered as ``kuhn`` orders them);
-        ``neighbors``, the ``(n, d+1)`` index (among the n) of the simplex across each
-        facet, valid where that facet has both labels (else it may be anything).
+        For the n active simplices, sorted by id: ``ids`` (as in ``kuhn``), ``perm`` their
+        permutation index, ``corner`` ``(n, d+1)`` their corners (ordered as in ``kuhn``)
+        as ``2^d * i + b``: corner b of ``cells[i]`` (b's binary digits are the offsets
+        along the axes), ``corner_labels`` ``(n, d+1)``, and ``neighbors`` ``(n, d+1)``,
+        the index (among the n) of the simplex across each facet, valid where that facet
+        has both labels (else anything). Also ``coords``: the ``(K, d)`` cells' lattice
+        coordinates.
     """
     d, shape = labels.ndim, np.array(labels.shape)
     offsets, nb_cell, nb_perm = _kuhn_tables(d)
     nperm, k = len(offsets), len(cells)
-    bits = 2 ** np.arange(d - 1, -1, -1)
     stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
-    cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride  # corner b: binary digits
+    cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
+    in_cube = offsets @ 2 ** np.arange(d - 1, -1, -1)  # (d!, d+1) corners' b
     coords = np.stack(np.unravel_index(cells, shape - 1), axis=-1)
-    cube = (coords @ stride)[:, None] + cube_off
-    in_cube = offsets @ bits  # (d!, d+1) each simplex corner's index in the cube
-    lab = labels.ravel()[cube][:, in_cube]  # (K, d!, d+1)
-    s = lab.sum(axis=-1, dtype=np.int64)
+    lab = labels.ravel()[(coords @ stride)[:, None] + cube_off][:, in_cube]  # (K, d!, d+1)
+    s = lab.sum(axis=-1, dtype=np.int8)
     act = ((s > 0) & (s < d + 1)).ravel()
     sel = np.flatnonzero(act)
-    cell, perm = np.divmod(sel, nperm)
+    cell = sel // nperm
+    perm = sel - cell * nperm
     local = np.cumsum(act) - 1  # (cell, perm) -> index among the active simplices
     # Each cell's face neighbour in direction 2a (+e_a) and 2a+1 (-e_a) as an index into
-    # cells, -1 where it is not listed; the last column is the cell itself.
+    # cells, -1 where it is not listed; direction 2d is the cell itself.
     cstride = np.r_[np.cumprod(shape[:0:-1] - 1)[::-1], 1]
     ncell = np.full((k, 2 * d + 1), -1, np.int64)
     ncell[:, 2 * d] = np.arange(k)
@@ -243,7 +243,10 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
             ncell[:, 2 * a + (sign < 0)] = np.where(ok, pos, -1)
     nz = nb_cell != 0
     direction = np.where(nz.any(-1), 2 * np.argmax(nz, -1) + (nb_cell.sum(-1) < 0), 2 * d)
-    nc = ncell[cell[:, None], direction[perm]]
-    neighbors = np.where(nc >= 0, local[nc * nperm + nb_perm[perm]], -1)
+    neighbors = np.empty((len(sel), d + 1), np.int64)
+    for j in range(d + 1):
+        nc = ncell.ravel()[cell * (2 * d + 1) + direction[perm, j]]
+        neighbors[:, j] = np.where(nc >= 0, local[nc * nperm + nb_perm[perm, j]], -1)
     corner = cell[:, None] * 2**d + in_cube[perm]
-    return cells[cell] * nperm + perm, perm, cube, corner, neighbors
+    return cells[cell] * nperm + perm, perm, corner, lab.reshape(-1, d + 1)[sel], neighbors, \
+        coords
