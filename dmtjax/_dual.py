@@ -19,6 +19,7 @@ _TET_EDGES = np.array(
 # corner across whose opposite facet the ring continues (swapping i, j and k, l keeps the
 # permutation even).
 _ABC = np.stack([_TET_EDGES[:, :3], _TET_EDGES[:, [1, 0, 3]]], axis=1)
+_CORNERS = _ABC.reshape(12, 3).T.astype(np.int8)  # by code = 2 * edge + i is outside
 # _SLOT[i, j]: the edge (row of _TET_EDGES) between corners i and j.
 _SLOT = np.zeros((4, 4), np.int64)
 _SLOT[_TET_EDGES[:, 0], _TET_EDGES[:, 1]] = _SLOT[_TET_EDGES[:, 1], _TET_EDGES[:, 0]] = range(6)
@@ -62,21 +63,15 @@ def _chain_minima(nxt: np.ndarray):
         m, end, jump = m2, end2, jump[jump]
 
 
-def _walk_rings(nxt: np.ndarray, closed_start: np.ndarray, key):
-    """Order entries into rings by following ``nxt`` (-1 ends an open ring).
+def _walk_rings(start, advance, open_start, n_entries: int, key):
+    """Walk the rings from their start entries.
 
-    A ring starts at its entry without predecessor, or where closed at its entry marked in
-    ``closed_start`` (one per closed ring; marks on open rings are ignored). Rings are
-    sorted by ``key(start entries)``. Returns the entries ring after ring, the ring offsets
-    and whether each ring is closed.
+    Entries are integers; ``advance(u)`` gives the entries after entries ``u`` (-1 where a
+    ring ends). A walk stops where it ends or comes back to its start. Walks that end are
+    kept only from ``open_start`` (marks meant for closed rings may also lie on open ones).
+    Rings are sorted by ``key(start entries)``. Returns the entries ring after ring, the
+    ring offsets and whether each ring is closed.
     """
-    n = len(nxt)
-    has_pred = np.zeros(n + 1, bool)
-    has_pred[nxt] = True  # nxt = -1 marks the spare last slot
-    has_pred = has_pred[:-1]
-    if has_pred.sum() != n - (nxt < 0).sum():  # an entry with two predecessors
-        raise ValueError(_NON_CONFORMING)
-    start = np.flatnonzero(~has_pred | closed_start)
     steps = []  # (ring, entry) at each rank
     cur, live = start, np.arange(len(start))
     closed = np.zeros(len(start), bool)
@@ -84,16 +79,14 @@ def _walk_rings(nxt: np.ndarray, closed_start: np.ndarray, key):
     while len(cur):
         steps.append((live, cur))
         size[live] += 1
-        cur = nxt[cur]
+        cur = advance(cur)
         back = cur == start[live]
         closed[live[back]] = True
         keep = (cur >= 0) & ~back
         cur, live = cur[keep], live[keep]
-    # Walks from marks on open rings reach the end without being a start: drop them.
-    valid = closed | ~has_pred[start]
-    if size[valid].sum() != n:
+    ring = np.flatnonzero(closed | open_start)
+    if size[ring].sum() != n_entries:
         raise ValueError(_NON_CONFORMING)
-    ring = np.flatnonzero(valid)
     k = key(start[ring])
     order = np.argsort(k)
     if np.any(k[order[1:]] == k[order[:-1]]):  # two rings about one edge
@@ -102,7 +95,7 @@ def _walk_rings(nxt: np.ndarray, closed_start: np.ndarray, key):
     offsets = np.r_[0, np.cumsum(size[ring])]
     at = np.full(len(start), -1, np.int64)  # each ring's offset in the output
     at[ring] = offsets[:-1]
-    out = np.empty(n, np.int64)
+    out = np.empty(n_entries, start.dtype)
     for r, (live, cur) in enumerate(steps):
         pos = at[live]
         if len(ring) < len(start):
@@ -111,34 +104,42 @@ def _walk_rings(nxt: np.ndarray, closed_start: np.ndarray, key):
     return out, offsets.astype(np.int32), closed[ring]
 
 
+def _has_pred(nxt: np.ndarray) -> np.ndarray:
+    """Whether each entry is some entry's ``nxt``; raises if one is two entries'."""
+    has_pred = np.zeros(len(nxt) + 1, bool)
+    has_pred[nxt] = True  # nxt = -1 marks the spare last slot
+    if has_pred[:-1].sum() != (nxt >= 0).sum():
+        raise ValueError(_NON_CONFORMING)
+    return has_pred[:-1]
+
+
 @functools.cache
 def _kuhn_ring_tables():
-    """Tables for the rings of the 3D Kuhn tetrahedra, with corners ordered as ``kuhn``
-    orders them, by permutation index p, facet c and edge e (a row of _TET_EDGES):
+    """Tables for the rings of the 3D Kuhn tetrahedra (corners ordered as ``kuhn`` orders
+    them), by permutation index p:
 
-    - ``next_edge[p, 2 * e + s]``: the row of the same edge in the tetrahedron across the
-      facet that a ring entry with code ``2 * e + s`` continues through (see ``build``);
-    - ``first[p, 2 * e + s]``: whether p's tetrahedron has the smallest id of those about
-      edge e (where a closed ring starts).
+    - ``next_code[p, code]``: the code (see ``build``) of the same edge in the tetrahedron
+      that a ring entry with this code continues to;
+    - ``first[p, e]``: whether p's tetrahedron has the smallest id of those about its edge
+      e (a row of _TET_EDGES): where a closed ring starts.
 
     Read off the centre cell of a 3^3-cell lattice, which holds every tetrahedron that
     shares an edge with the centre cell's.
     """
     ids, coords, nb_ids = kuhn(np.argwhere(np.ones((3, 3, 3))), (4, 4, 4))
-    next_edge = np.zeros((6, 4, 6), np.int64)
+    next_code = np.zeros((6, 12), np.int64)
     first = np.zeros((6, 6), bool)
     for p in range(6):
         t = 13 * 6 + p  # the centre cell's tetrahedra
         for e, (i, j) in enumerate(_TET_EDGES[:, :2]):
-            has = [np.all(coords == coords[t, c], axis=2).any(axis=1) for c in (i, j)]
+            has = [np.all(coords == coords[t, k], axis=2).any(axis=1) for k in (i, j)]
             first[p, e] = ids[has[0] & has[1]].min() == ids[t]
-            for c in range(4):
-                q = coords[nb_ids[t, c]]
-                ends = [np.flatnonzero(np.all(q == coords[t, c2], axis=1)) for c2 in (i, j)]
-                if c not in (i, j):
-                    next_edge[p, c, e] = _SLOT[ends[0][0], ends[1][0]]
-    c = _ABC[:, :, 2].ravel()  # by code, the facet the ring continues through
-    return next_edge[:, c, np.arange(12) // 2], first[:, np.arange(12) // 2]
+        for code, (a, b, c) in enumerate(_CORNERS.T):
+            q = coords[nb_ids[t, c]]
+            qa, qb = (np.flatnonzero(np.all(q == coords[t, k], axis=1))[0] for k in (a, b))
+            e = _SLOT[qa, qb]
+            next_code[p, code] = 2 * e + (_TET_EDGES[e, 0] == qb)
+    return next_code, first
 
 
 def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
@@ -162,7 +163,7 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
         return empty_mesh(d, coords.dtype)
     labels = labels.astype(np.int8)
     # Facet j is active when the corners other than j carry both labels.
-    lsum = labels.sum(axis=1, keepdims=True) - labels
+    lsum = labels.sum(axis=1, keepdims=True, dtype=np.int8) - labels
     active_facet = (lsum > 0) & (lsum < d)
     nb = np.where(active_facet, neighbors, -1).astype(np.int32)
     # Dual edges (i, j), i < j, sorted: rows are i, and each row's j sorted.
@@ -171,72 +172,91 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
     for i, j in [(0, 1), (1, 2), (0, 1)] if k == 3 else [(0, 1), (2, 3), (0, 2), (1, 3), (1, 2)]:
         row_j[:, i], row_j[:, j] = np.minimum(row_j[:, i], row_j[:, j]), \
             np.maximum(row_j[:, i], row_j[:, j])  # a sorting network for the rows
-    i, slot = np.nonzero(row_j < big)
-    edges = np.stack([i.astype(np.int32), row_j[i, slot]], axis=1)
+    f = np.flatnonzero(row_j < big)
+    edges = np.stack([(f // k).astype(np.int32), row_j.ravel()[f]], axis=1)
 
     if d == 3:
-        # One ring entry per (simplex, edge) whose edge joins an inside and an outside
-        # corner; entries numbered in (simplex, edge) order. Each entry's code is
-        # 2 * edge + (whether the edge's first corner is the outside one).
+        # One ring entry per (simplex t, edge) whose edge joins an inside and an outside
+        # corner, written u = 16 t + code with code = 2 edge + (whether the edge's first
+        # corner is the outside one); _CORNERS[:, code] are its corners (a, b, c).
         li = labels[:, _TET_EDGES[:, 0]]
-        is_entry = (li != labels[:, _TET_EDGES[:, 1]]).ravel()
-        f = np.flatnonzero(is_entry)
-        t = f // 6
-        code = 2 * (f - 6 * t) + (li.ravel()[f] == 0)
-        abc = _ABC.reshape(12, 3)
-        nxt_corner = abc[code, 2]
-        nt = nb.ravel()[t * 4 + nxt_corner]  # the next simplex
-        has_next = nt >= 0
+        is_entry = li != labels[:, _TET_EDGES[:, 1]]
+        n_entries = int(is_entry.sum())
+        a, b, c = _CORNERS
         point_ids = point_ids.ravel()
 
-        def ends(e):  # point ids (inside, outside) of entries e's edge
-            return point_ids[t[e] * 4 + abc[code[e], 0]], point_ids[t[e] * 4 + abc[code[e], 1]]
+        def unpack(u):
+            return u >> 4, u & 15
 
-        # The next simplex's edge with the same endpoints.
+        def entries(mask):  # the entries u where mask (n, 6) holds, in (t, edge) order
+            f = np.flatnonzero(mask)
+            t = f // 6
+            return 16 * t + 2 * (f - 6 * t) + (li.ravel()[f] == 0)
+
+        def key(u):  # sorts rings by their edge's point ids (inside, outside)
+            t, code = unpack(u)
+            return point_ids[t * 4 + a[code]] * span + point_ids[t * 4 + b[code]]
+
+        span = int(point_ids.max()) + 1
         if kuhn_perm is not None:
-            next_edge, first = _kuhn_ring_tables()
-            pc = kuhn_perm[t] * 12 + code
-            next_edge = next_edge.ravel()[pc]
+            # Kuhn tables give each entry's successor, and where a closed ring starts (at
+            # the first of its simplices); an open ring starts where its predecessor, across
+            # the facet opposite the corner other than a, b and c, is missing.
+            next_code, first = _kuhn_ring_tables()
+
+            def advance(u):
+                t, code = unpack(u)
+                nt = nb.ravel()[t * 4 + c[code]]
+                return np.where(nt >= 0, 16 * nt + next_code.ravel()[kuhn_perm[t] * 12 + code],
+                                -1)
+
+            start = entries(is_entry & first[kuhn_perm])
+            open_start = np.zeros(len(start), bool)
+            if np.any(active_facet & (nb < 0)):  # the tessellation's boundary: open rings
+                u = entries(is_entry)
+                t, code = unpack(u)
+                u = u[nb.ravel()[t * 4 + 6 - a[code] - b[code] - c[code]] < 0]
+                start = np.union1d(start, u)
+                open_start = np.isin(start, u)
+            ring_u, offsets, closed = _walk_rings(start, advance, open_start, n_entries, key)
         else:
-            pa, pb = ends(slice(None))
+            # The successor: the next simplex's entry with the same edge end points.
+            u = entries(is_entry)
+            t, code = unpack(u)
+            nt = nb.ravel()[t * 4 + c[code]]
+            pa, pb = point_ids[t * 4 + a[code]], point_ids[t * 4 + b[code]]
             q = point_ids.reshape(n, 4)[np.maximum(nt, 0)]
             qa, qb = np.argmax(q == pa[:, None], axis=1), np.argmax(q == pb[:, None], axis=1)
-            rows = np.arange(len(t))
-            if np.any(has_next & ((q[rows, qa] != pa) | (q[rows, qb] != pb))):
+            rows = np.arange(len(u))
+            if np.any((nt >= 0) & ((q[rows, qa] != pa) | (q[rows, qb] != pb))):
                 raise ValueError(_NON_CONFORMING)
-            next_edge = _SLOT[qa, qb]
-        entry_of = np.cumsum(is_entry) - 1  # (simplex, edge) -> entry
-        nxt = np.where(has_next, entry_of[nt * 6 + next_edge], -1)  # (nt = -1 wraps around)
-        if kuhn_perm is not None:
-            # A closed ring starts at the first of its simplices: a Kuhn table lookup.
-            closed_start = first.ravel()[pc]
-        else:
+            entry_of = np.cumsum(is_entry) - 1  # (simplex, edge) -> entry
+            nxt = np.where(nt >= 0, entry_of[nt * 6 + _SLOT[qa, qb]], -1)  # nt = -1 wraps
+            # A ring starts at its entry without predecessor, else at its first entry.
+            has_pred = _has_pred(nxt)
             m, end = _chain_minima(nxt)
-            closed_start = (m == np.arange(len(nxt))) & ~end
-        span = int(point_ids.max()) + 1
-
-        def key(e):
-            pa, pb = ends(e)
-            return pa * span + pb
-
-        perm, offsets, closed = _walk_rings(nxt, closed_start, key)
-        t, code = t[perm], code[perm]
-        ring_next, ring_edge = abc[code, 2], abc[code, :2]
+            start = np.flatnonzero(~has_pred | ((m == rows) & ~end))
+            ring, offsets, closed = _walk_rings(start, lambda e: nxt[e], ~has_pred[start],
+                                                n_entries, lambda e: key(u[e]))
+            ring_u = u[ring]
+        t, code = unpack(ring_u)
+        ring_next, ring_edge = c[code], np.stack([a[code], b[code]], axis=1)
     else:
         # Triangles: the curve leaves through the counter-clockwise edge (j+1 -> j+2) that
         # goes from an outside to an inside corner; that keeps the inside on its left.
         j = np.arange(3)
         exits = (labels[:, (j + 1) % 3] == 0) & (labels[:, (j + 2) % 3] == 1)
         nxt_corner = np.argmax(exits, axis=1)
-        t = np.arange(n)
-        nt = nb[t, nxt_corner]
-        nxt = nt.astype(np.int64)
-        # Curves are sorted by their smallest vertex and a closed one starts there.
+        nxt = nb[np.arange(n), nxt_corner].astype(np.int64)
+        # Curves are sorted by their smallest vertex; one starts at its vertex without
+        # predecessor, else (closed) at its smallest.
+        has_pred = _has_pred(nxt)
         m, end = _chain_minima(nxt)
-        perm, offsets, closed = _walk_rings(nxt, (m == t) & ~end, lambda e: m[e])
-        t, nxt_corner = perm, nxt_corner[perm]
-        ring_next = nxt_corner
-        ring_edge = np.stack([(nxt_corner + 2) % 3, (nxt_corner + 1) % 3], axis=1)
+        start = np.flatnonzero(~has_pred | ((m == np.arange(n)) & ~end))
+        t, offsets, closed = _walk_rings(start, lambda e: nxt[e], ~has_pred[start], n,
+                                         lambda e: m[e])
+        ring_next = nxt_corner[t]
+        ring_edge = np.stack([(ring_next + 2) % 3, (ring_next + 1) % 3], axis=1)
 
     # The centroids, summed in the order np.mean uses (and cheaper than it).
     positions = coords[:, 0] + coords[:, 1]

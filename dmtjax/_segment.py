@@ -54,16 +54,15 @@ def segment(
     d = np.asarray(densities)
     if not np.issubdtype(d.dtype, np.number) or np.issubdtype(d.dtype, np.complexfloating):
         raise ValueError(f"densities must be real numbers, got dtype {d.dtype}")
-    if not np.all(np.isfinite(d)):
+    if d.size and not (np.isfinite(d.min()) and np.isfinite(d.max())):  # NaN propagates
         raise ValueError("densities contain NaN or inf")
-    inside = d >= t_in
+    inside = np.asarray(d >= t_in)
     if t_max is not None:
         inside &= d <= t_max
-    if t_out is None:
-        labels = np.where(inside, INSIDE, OUTSIDE)
-    else:
+    labels = inside.view(np.int8)  # INSIDE 1, else OUTSIDE 0
+    if t_out is not None:
         outside = d <= t_out
         if t_max is not None:
             outside |= d > t_max
-        labels = np.where(inside, INSIDE, np.where(outside, OUTSIDE, UNKNOWN))
-    return labels.astype(np.int8)
+        labels[~(inside | outside)] = UNKNOWN
+    return labels
