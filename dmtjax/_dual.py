@@ -179,8 +179,8 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
         # One ring entry per (simplex t, edge) whose edge joins an inside and an outside
         # corner, written u = 16 t + code with code = 2 edge + (whether the edge's first
         # corner is the outside one); _CORNERS[:, code] are its corners (a, b, c).
-        li = labels[:, _TET_EDGES[:, 0]]
-        is_entry = li != labels[:, _TET_EDGES[:, 1]]
+        li = np.take(labels, _TET_EDGES[:, 0], axis=1)
+        is_entry = li != np.take(labels, _TET_EDGES[:, 1], axis=1)
         n_entries = int(is_entry.sum())
         a, b, c = _CORNERS
         point_ids = point_ids.ravel()
@@ -210,7 +210,7 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
                 return np.where(nt >= 0, 16 * nt + next_code.ravel()[kuhn_perm[t] * 12 + code],
                                 -1)
 
-            start = entries(is_entry & first[kuhn_perm])
+            start = entries(is_entry & np.take(first, kuhn_perm, axis=0))
             open_start = np.zeros(len(start), bool)
             if np.any(active_facet & (nb < 0)):  # the tessellation's boundary: open rings
                 u = entries(is_entry)

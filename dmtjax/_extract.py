@@ -240,8 +240,9 @@ def extract_volume(
     dens = np.ravel(vol)[vflat].astype(np.float64)  # a copy of vol only if not contiguous
     dens[~valid] = fill if pad else 0.0
     vflat[~valid] = -1
-    return build(xyz[corner], pts[corner], lab, dens[corner], nb, ids, vflat[corner],
-                 kuhn_perm=perm if d == 3 else None)
+    # (np.take is much faster than fancy indexing for rows.)
+    xyz, pts, dens, vflat = np.take(xyz, corner, axis=0), pts[corner], dens[corner], vflat[corner]
+    return build(xyz, pts, lab, dens, nb, ids, vflat, kuhn_perm=perm if d == 3 else None)
 
 
 def _volume_with_unknowns(labels, dens, corners, spacing, origin) -> DualMesh:

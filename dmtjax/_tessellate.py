@@ -222,7 +222,7 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
     in_cube = offsets @ 2 ** np.arange(d - 1, -1, -1)  # (d!, d+1) corners' b
     coords = np.stack(np.unravel_index(cells, shape - 1), axis=-1)
-    lab = labels.ravel()[(coords @ stride)[:, None] + cube_off][:, in_cube]  # (K, d!, d+1)
+    lab = np.take(labels.ravel()[(coords @ stride)[:, None] + cube_off], in_cube, axis=1)
     s = lab.sum(axis=-1, dtype=np.int8)
     act = ((s > 0) & (s < d + 1)).ravel()
     sel = np.flatnonzero(act)
@@ -245,8 +245,8 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     direction = np.where(nz.any(-1), 2 * np.argmax(nz, -1) + (nb_cell.sum(-1) < 0), 2 * d)
     neighbors = np.empty((len(sel), d + 1), np.int64)
     for j in range(d + 1):
-        nc = ncell.ravel()[cell * (2 * d + 1) + direction[perm, j]]
-        neighbors[:, j] = np.where(nc >= 0, local[nc * nperm + nb_perm[perm, j]], -1)
-    corner = cell[:, None] * 2**d + in_cube[perm]
-    return cells[cell] * nperm + perm, perm, corner, lab.reshape(-1, d + 1)[sel], neighbors, \
-        coords
+        nc = ncell.ravel()[cell * (2 * d + 1) + np.take(direction[:, j], perm)]
+        neighbors[:, j] = np.where(nc >= 0, local[nc * nperm + np.take(nb_perm[:, j], perm)], -1)
+    corner = cell[:, None] * 2**d + np.take(in_cube, perm, axis=0)
+    lab = np.take(lab.reshape(-1, d + 1), sel, axis=0)
+    return cells[cell] * nperm + perm, perm, corner, lab, neighbors, coords
