@@ -78,12 +78,13 @@ def _walk_rings(start, advance, open_start, n_entries: int, key):
     size = np.zeros(len(start), np.int64)
     while len(cur):
         steps.append((live, cur))
-        size[live] += 1
         cur = advance(cur)
         back = cur == start[live]
-        closed[live[back]] = True
         keep = (cur >= 0) & ~back
-        cur, live = cur[keep], live[keep]
+        if not keep.all():
+            closed[live[back]] = True
+            size[live[~keep]] = len(steps)
+            cur, live = cur[keep], live[keep]
     ring = np.flatnonzero(closed | open_start)
     if size[ring].sum() != n_entries:
         raise ValueError(_NON_CONFORMING)
@@ -163,12 +164,16 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
         return empty_mesh(d, coords.dtype)
     labels = labels.astype(np.int8)
     # Facet j is active when the corners other than j carry both labels.
-    lsum = labels.sum(axis=1, keepdims=True, dtype=np.int8) - labels
+    lsum = labels[:, 0] + labels[:, 1]
+    for i in range(2, k):
+        lsum += labels[:, i]
+    lsum = lsum[:, None] - labels
     active_facet = (lsum > 0) & (lsum < d)
-    nb = np.where(active_facet, neighbors, -1).astype(np.int32)
+    nb = np.where(active_facet, neighbors, -1).astype(np.int64, copy=False)
+    nb32 = nb.astype(np.int32)
     # Dual edges (i, j), i < j, sorted: rows are i, and each row's j sorted.
     big = np.iinfo(np.int32).max
-    row_j = np.where(nb > np.arange(n, dtype=np.int32)[:, None], nb, big)
+    row_j = np.where(nb32 > np.arange(n, dtype=np.int32)[:, None], nb32, big)
     for i, j in [(0, 1), (1, 2), (0, 1)] if k == 3 else [(0, 1), (2, 3), (0, 2), (1, 3), (1, 2)]:
         row_j[:, i], row_j[:, j] = np.minimum(row_j[:, i], row_j[:, j]), \
             np.maximum(row_j[:, i], row_j[:, j])  # a sorting network for the rows
@@ -266,7 +271,7 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
     return DualMesh(
         positions=positions,
         simplices=coords,
-        neighbors=nb,
+        neighbors=nb32,
         edges=edges,
         labels=labels,
         densities=np.asarray(densities, coords.dtype),

@@ -51,6 +51,16 @@ def _cells(labels: np.ndarray):
     return any_in, all_in, unknown
 
 
+def _mixed_cells(labels: np.ndarray) -> np.ndarray:
+    """Flat C-order indices of the lattice cells with both labels (labels all 0 or 1)."""
+    count = labels.view(np.uint8)  # per cell: its corners inside, summed axis by axis
+    for ax in range(labels.ndim):
+        lo = tuple(slice(None, -1) if a == ax else slice(None) for a in range(labels.ndim))
+        hi = tuple(slice(1, None) if a == ax else slice(None) for a in range(labels.ndim))
+        count = count[lo] + count[hi]
+    return np.flatnonzero(count - 1 < 2**labels.ndim - 1)  # neither 0 (wraps) nor all
+
+
 def extract(
     points: Float[np.ndarray, "N d"],
     densities: Float[np.ndarray, " N"],
@@ -226,8 +236,7 @@ def extract_volume(
             corners = np.pad(corners, 1, constant_values=-1)
         return _volume_with_unknowns(labels, dens, corners, spacing, origin)
 
-    any_in, all_in, _ = _cells(labels)
-    ids, perm, corner, lab, nb, cell_coords = kuhn_active(labels, np.flatnonzero(any_in & ~all_in))
+    ids, perm, corner, lab, nb, cell_coords = kuhn_active(labels, _mixed_cells(labels))
     # Per corner of the cells (axis a's lattice coordinates in idx[a], (K, 2^d)): position,
     # lattice and input index, density. Padding has input index -1.
     bits = np.indices((2,) * d).reshape(d, -1)

@@ -223,8 +223,10 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     in_cube = offsets @ 2 ** np.arange(d - 1, -1, -1)  # (d!, d+1) corners' b
     coords = np.stack(np.unravel_index(cells, shape - 1), axis=-1)
     lab = np.take(labels.ravel()[(coords @ stride)[:, None] + cube_off], in_cube, axis=1)
-    s = lab.sum(axis=-1, dtype=np.int8)
-    act = ((s > 0) & (s < d + 1)).ravel()
+    s = lab[..., 0] + lab[..., 1]
+    for i in range(2, d + 1):
+        s += lab[..., i]
+    act = ((s > 0) & (s < d + 1)).ravel()  # (K * d!,)
     sel = np.flatnonzero(act)
     cell = sel // nperm
     perm = sel - cell * nperm
@@ -237,16 +239,20 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     for a in range(d):
         for sign in (1, -1):
             q = cells + sign * cstride[a]
-            pos = np.minimum(np.searchsorted(cells, q), k - 1)
+            # Along the last axis the neighbour, if listed, is the next (previous) cell.
+            pos = np.clip(np.arange(k) + sign if a == d - 1 else np.searchsorted(cells, q), 0,
+                          k - 1)
             ok = (cells[pos] == q) & (coords[:, a] + sign >= 0) & \
                 (coords[:, a] + sign < shape[a] - 1)
             ncell[:, 2 * a + (sign < 0)] = np.where(ok, pos, -1)
     nz = nb_cell != 0
     direction = np.where(nz.any(-1), 2 * np.argmax(nz, -1) + (nb_cell.sum(-1) < 0), 2 * d)
-    neighbors = np.empty((len(sel), d + 1), np.int64)
-    for j in range(d + 1):
-        nc = ncell.ravel()[cell * (2 * d + 1) + np.take(direction[:, j], perm)]
-        neighbors[:, j] = np.where(nc >= 0, local[nc * nperm + np.take(nb_perm[:, j], perm)], -1)
-    corner = cell[:, None] * 2**d + np.take(in_cube, perm, axis=0)
+    # For all d! simplices of the cells (broadcast, cheaper than per active simplex), then
+    # those of the active ones. np.take is much faster than fancy indexing for rows.
+    nc = np.take(ncell, direction, axis=1)  # (K, d!, d+1)
+    neighbors = np.where(nc >= 0, local[nc * nperm + nb_perm], -1).reshape(-1, d + 1)
+    neighbors = np.take(neighbors, sel, axis=0)
+    corner = np.take((np.arange(k)[:, None, None] * 2**d + in_cube).reshape(-1, d + 1), sel,
+                     axis=0)
     lab = np.take(lab.reshape(-1, d + 1), sel, axis=0)
     return cells[cell] * nperm + perm, perm, corner, lab, neighbors, coords
