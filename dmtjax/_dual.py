@@ -66,8 +66,8 @@ def _chain_minima(nxt: np.ndarray):
 def _walk_rings(start, advance, open_start, n_entries: int, key):
     """Walk the rings from their start entries.
 
-    Entries are integers; ``advance(u)`` gives the entries after entries ``u`` (-1 where a
-    ring ends). A walk stops where it ends or comes back to its start. Walks that end are
+    Entries are integers; ``advance(u)`` gives the entries after entries ``u`` (negative
+    where a ring ends). A walk stops where it ends or comes back to its start. Walks that end are
     kept only from ``open_start`` (marks meant for closed rings may also lie on open ones).
     Rings are sorted by ``key(start entries)``. Returns the entries ring after ring, the
     ring offsets and whether each ring is closed.
@@ -140,7 +140,7 @@ def _kuhn_ring_tables():
             qa, qb = (np.flatnonzero(np.all(q == coords[t, k], axis=1))[0] for k in (a, b))
             e = _SLOT[qa, qb]
             next_code[p, code] = 2 * e + (_TET_EDGES[e, 0] == qb)
-    return next_code, first
+    return next_code.ravel(), first
 
 
 def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
@@ -208,12 +208,14 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
             # the first of its simplices); an open ring starts where its predecessor, across
             # the facet opposite the corner other than a, b and c, is missing.
             next_code, first = _kuhn_ring_tables()
+            nb16 = 16 * nb.ravel()  # next simplex t' as 16 t' (negative: none)
+            facet = _CORNERS[2] - np.arange(12) // 4  # (u >> 2) + facet[code] = 4 t + c
+            perm12 = 12 * kuhn_perm
 
             def advance(u):
-                t, code = unpack(u)
-                nt = nb.ravel()[t * 4 + c[code]]
-                return np.where(nt >= 0, 16 * nt + next_code.ravel()[kuhn_perm[t] * 12 + code],
-                                -1)
+                code = u & 15
+                nt = np.take(nb16, (u >> 2) + np.take(facet, code))
+                return nt + np.take(next_code, np.take(perm12, u >> 4) + code)
 
             start = entries(is_entry & np.take(first, kuhn_perm, axis=0))
             open_start = np.zeros(len(start), bool)
