@@ -119,8 +119,8 @@ def _kuhn_ring_tables():
     """Tables for the rings of the 3D Kuhn tetrahedra (corners ordered as ``kuhn`` orders
     them), by permutation index p:
 
-    - ``next_code[p, code]``: the code (see ``build``) of the same edge in the tetrahedron
-      that a ring entry with this code continues to;
+    - ``next_code[12 p + code]``: the code (see ``_rings_3d``) of the same edge in the
+      tetrahedron that a ring entry with this code continues to;
     - ``first[p, e]``: whether p's tetrahedron has the smallest id of those about its edge
       e (a row of _TET_EDGES): where a closed ring starts.
 
@@ -143,6 +143,114 @@ def _kuhn_ring_tables():
     return next_code.ravel(), first
 
 
+def _edges(nb: np.ndarray) -> np.ndarray:
+    """Dual edges (i, j), i < j, sorted: row i's neighbours j, each row sorted."""
+    n, k = nb.shape
+    big = np.iinfo(np.int32).max
+    row_j = np.where(nb > np.arange(n, dtype=np.int32)[:, None], nb, big)
+    for i, j in [(0, 1), (1, 2), (0, 1)] if k == 3 else [(0, 1), (2, 3), (0, 2), (1, 3), (1, 2)]:
+        row_j[:, i], row_j[:, j] = np.minimum(row_j[:, i], row_j[:, j]), \
+            np.maximum(row_j[:, i], row_j[:, j])  # a sorting network for the rows
+    f = np.flatnonzero(row_j < big)
+    return np.stack([(f // k).astype(np.int32), row_j.ravel()[f]], axis=1)
+
+
+def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
+    """The rings of tetrahedra: (vertices, next corner, edge corners, offsets, closed).
+
+    ``open_ends``: whether some active facet has no neighbour (so rings may be open).
+    """
+    n = len(labels)
+    # One ring entry per (simplex t, edge) whose edge joins an inside and an outside
+    # corner, written u = 16 t + code with code = 2 edge + (whether the edge's first
+    # corner is the outside one); _CORNERS[:, code] are its corners (a, b, c).
+    li = np.take(labels, _TET_EDGES[:, 0], axis=1)
+    is_entry = li != np.take(labels, _TET_EDGES[:, 1], axis=1)
+    n_entries = int(is_entry.sum())
+    a, b, c = _CORNERS
+    point_ids = point_ids.ravel()
+    span = int(point_ids.max()) + 1
+
+    def unpack(u):
+        return u >> 4, u & 15
+
+    def entries(mask):  # the entries u where mask (n, 6) holds, in (t, edge) order
+        f = np.flatnonzero(mask)
+        t = f // 6
+        return 16 * t + 2 * (f - 6 * t) + (li.ravel()[f] == 0)
+
+    def key(u):  # sorts rings by their edge's point ids (inside, outside)
+        t, code = unpack(u)
+        return point_ids[t * 4 + a[code]] * span + point_ids[t * 4 + b[code]]
+
+    if kuhn_perm is not None:
+        # Kuhn tables give each entry's successor, and where a closed ring starts (at the
+        # first of its simplices); an open ring starts where its predecessor, across the
+        # facet opposite the corner other than a, b and c, is missing.
+        next_code, first = _kuhn_ring_tables()
+        nb16 = 16 * nb.ravel()  # next simplex t' as 16 t' (negative: none)
+        facet = _CORNERS[2] - np.arange(12) // 4  # (u >> 2) + facet[code] = 4 t + c
+        perm12 = 12 * kuhn_perm
+
+        def advance(u):
+            code = u & 15
+            nt = np.take(nb16, (u >> 2) + np.take(facet, code))
+            return nt + np.take(next_code, np.take(perm12, u >> 4) + code)
+
+        start = entries(is_entry & np.take(first, kuhn_perm, axis=0))
+        open_start = np.zeros(len(start), bool)
+        if open_ends:
+            u = entries(is_entry)
+            t, code = unpack(u)
+            u = u[nb.ravel()[t * 4 + 6 - a[code] - b[code] - c[code]] < 0]
+            start = np.union1d(start, u)
+            open_start = np.isin(start, u)
+        ring_u, offsets, closed = _walk_rings(start, advance, open_start, n_entries, key)
+    else:
+        # The successor: the next simplex's entry with the same edge end points.
+        u = entries(is_entry)
+        t, code = unpack(u)
+        nt = nb.ravel()[t * 4 + c[code]]
+        pa, pb = point_ids[t * 4 + a[code]], point_ids[t * 4 + b[code]]
+        q = point_ids.reshape(n, 4)[np.maximum(nt, 0)]
+        qa, qb = np.argmax(q == pa[:, None], axis=1), np.argmax(q == pb[:, None], axis=1)
+        rows = np.arange(len(u))
+        if np.any((nt >= 0) & ((q[rows, qa] != pa) | (q[rows, qb] != pb))):
+            raise ValueError(_NON_CONFORMING)
+        entry_of = np.cumsum(is_entry) - 1  # (simplex, edge) -> entry
+        nxt = np.where(nt >= 0, entry_of[nt * 6 + _SLOT[qa, qb]], -1)  # nt = -1 wraps
+        # A ring starts at its entry without predecessor, else at its first entry.
+        has_pred = _has_pred(nxt)
+        m, end = _chain_minima(nxt)
+        start = np.flatnonzero(~has_pred | ((m == rows) & ~end))
+        ring, offsets, closed = _walk_rings(start, lambda e: nxt[e], ~has_pred[start],
+                                            n_entries, lambda e: key(u[e]))
+        ring_u = u[ring]
+    t, code = unpack(ring_u)
+    return t.astype(np.int32), c[code], np.stack([a[code], b[code]], axis=1), offsets, closed
+
+
+def _rings_2d(labels, nb):
+    """The curves of triangles: (vertices, next corner, edge corners, offsets, closed)."""
+    n = len(labels)
+    # The curve leaves through the counter-clockwise edge (j+1 -> j+2) that goes from an
+    # outside to an inside corner; that keeps the inside on its left.
+    j = np.arange(3)
+    exits = (labels[:, (j + 1) % 3] == 0) & (labels[:, (j + 2) % 3] == 1)
+    nxt_corner = np.argmax(exits, axis=1)
+    nxt = nb[np.arange(n), nxt_corner]
+    # Curves are sorted by their smallest vertex; one starts at its vertex without
+    # predecessor, else (closed) at its smallest.
+    has_pred = _has_pred(nxt)
+    m, end = _chain_minima(nxt)
+    start = np.flatnonzero(~has_pred | ((m == np.arange(n)) & ~end))
+    t, offsets, closed = _walk_rings(start, lambda e: nxt[e], ~has_pred[start], n,
+                                     lambda e: m[e])
+    ring_next = nxt_corner[t].astype(np.int8)
+    ring_edge = np.stack([(ring_next + 2) % 3, (ring_next + 1) % 3], axis=1)
+    return t.astype(np.int32), ring_next, ring_edge, offsets, closed
+
+
 def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
           kuhn_perm=None) -> DualMesh:
     """The dual mesh of the given active simplices.
@@ -162,109 +270,24 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
     n, k, d = coords.shape
     if n == 0:
         return empty_mesh(d, coords.dtype)
-    labels = labels.astype(np.int8)
+    labels = labels.astype(np.int8, copy=False)
     # Facet j is active when the corners other than j carry both labels.
     lsum = labels[:, 0] + labels[:, 1]
     for i in range(2, k):
         lsum += labels[:, i]
     lsum = lsum[:, None] - labels
-    active_facet = (lsum > 0) & (lsum < d)
-    nb = np.where(active_facet, neighbors, -1).astype(np.int64, copy=False)
+    active = (lsum > 0) & (lsum < d)
+    del lsum
+    nb = np.where(active, neighbors, -1).astype(np.int64, copy=False)
+    open_ends = bool(np.any(active & (nb < 0)))
+    del active
     nb32 = nb.astype(np.int32)
-    # Dual edges (i, j), i < j, sorted: rows are i, and each row's j sorted.
-    big = np.iinfo(np.int32).max
-    row_j = np.where(nb32 > np.arange(n, dtype=np.int32)[:, None], nb32, big)
-    for i, j in [(0, 1), (1, 2), (0, 1)] if k == 3 else [(0, 1), (2, 3), (0, 2), (1, 3), (1, 2)]:
-        row_j[:, i], row_j[:, j] = np.minimum(row_j[:, i], row_j[:, j]), \
-            np.maximum(row_j[:, i], row_j[:, j])  # a sorting network for the rows
-    f = np.flatnonzero(row_j < big)
-    edges = np.stack([(f // k).astype(np.int32), row_j.ravel()[f]], axis=1)
-
+    edges = _edges(nb32)
     if d == 3:
-        # One ring entry per (simplex t, edge) whose edge joins an inside and an outside
-        # corner, written u = 16 t + code with code = 2 edge + (whether the edge's first
-        # corner is the outside one); _CORNERS[:, code] are its corners (a, b, c).
-        li = np.take(labels, _TET_EDGES[:, 0], axis=1)
-        is_entry = li != np.take(labels, _TET_EDGES[:, 1], axis=1)
-        n_entries = int(is_entry.sum())
-        a, b, c = _CORNERS
-        point_ids = point_ids.ravel()
-
-        def unpack(u):
-            return u >> 4, u & 15
-
-        def entries(mask):  # the entries u where mask (n, 6) holds, in (t, edge) order
-            f = np.flatnonzero(mask)
-            t = f // 6
-            return 16 * t + 2 * (f - 6 * t) + (li.ravel()[f] == 0)
-
-        def key(u):  # sorts rings by their edge's point ids (inside, outside)
-            t, code = unpack(u)
-            return point_ids[t * 4 + a[code]] * span + point_ids[t * 4 + b[code]]
-
-        span = int(point_ids.max()) + 1
-        if kuhn_perm is not None:
-            # Kuhn tables give each entry's successor, and where a closed ring starts (at
-            # the first of its simplices); an open ring starts where its predecessor, across
-            # the facet opposite the corner other than a, b and c, is missing.
-            next_code, first = _kuhn_ring_tables()
-            nb16 = 16 * nb.ravel()  # next simplex t' as 16 t' (negative: none)
-            facet = _CORNERS[2] - np.arange(12) // 4  # (u >> 2) + facet[code] = 4 t + c
-            perm12 = 12 * kuhn_perm
-
-            def advance(u):
-                code = u & 15
-                nt = np.take(nb16, (u >> 2) + np.take(facet, code))
-                return nt + np.take(next_code, np.take(perm12, u >> 4) + code)
-
-            start = entries(is_entry & np.take(first, kuhn_perm, axis=0))
-            open_start = np.zeros(len(start), bool)
-            if np.any(active_facet & (nb < 0)):  # the tessellation's boundary: open rings
-                u = entries(is_entry)
-                t, code = unpack(u)
-                u = u[nb.ravel()[t * 4 + 6 - a[code] - b[code] - c[code]] < 0]
-                start = np.union1d(start, u)
-                open_start = np.isin(start, u)
-            ring_u, offsets, closed = _walk_rings(start, advance, open_start, n_entries, key)
-        else:
-            # The successor: the next simplex's entry with the same edge end points.
-            u = entries(is_entry)
-            t, code = unpack(u)
-            nt = nb.ravel()[t * 4 + c[code]]
-            pa, pb = point_ids[t * 4 + a[code]], point_ids[t * 4 + b[code]]
-            q = point_ids.reshape(n, 4)[np.maximum(nt, 0)]
-            qa, qb = np.argmax(q == pa[:, None], axis=1), np.argmax(q == pb[:, None], axis=1)
-            rows = np.arange(len(u))
-            if np.any((nt >= 0) & ((q[rows, qa] != pa) | (q[rows, qb] != pb))):
-                raise ValueError(_NON_CONFORMING)
-            entry_of = np.cumsum(is_entry) - 1  # (simplex, edge) -> entry
-            nxt = np.where(nt >= 0, entry_of[nt * 6 + _SLOT[qa, qb]], -1)  # nt = -1 wraps
-            # A ring starts at its entry without predecessor, else at its first entry.
-            has_pred = _has_pred(nxt)
-            m, end = _chain_minima(nxt)
-            start = np.flatnonzero(~has_pred | ((m == rows) & ~end))
-            ring, offsets, closed = _walk_rings(start, lambda e: nxt[e], ~has_pred[start],
-                                                n_entries, lambda e: key(u[e]))
-            ring_u = u[ring]
-        t, code = unpack(ring_u)
-        ring_next, ring_edge = c[code], np.stack([a[code], b[code]], axis=1)
+        rings = _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends)
     else:
-        # Triangles: the curve leaves through the counter-clockwise edge (j+1 -> j+2) that
-        # goes from an outside to an inside corner; that keeps the inside on its left.
-        j = np.arange(3)
-        exits = (labels[:, (j + 1) % 3] == 0) & (labels[:, (j + 2) % 3] == 1)
-        nxt_corner = np.argmax(exits, axis=1)
-        nxt = nb[np.arange(n), nxt_corner].astype(np.int64)
-        # Curves are sorted by their smallest vertex; one starts at its vertex without
-        # predecessor, else (closed) at its smallest.
-        has_pred = _has_pred(nxt)
-        m, end = _chain_minima(nxt)
-        start = np.flatnonzero(~has_pred | ((m == np.arange(n)) & ~end))
-        t, offsets, closed = _walk_rings(start, lambda e: nxt[e], ~has_pred[start], n,
-                                         lambda e: m[e])
-        ring_next = nxt_corner[t]
-        ring_edge = np.stack([(ring_next + 2) % 3, (ring_next + 1) % 3], axis=1)
-
+        rings = _rings_2d(labels, nb)
+    del nb
     # The centroids, summed in the order np.mean uses (and cheaper than it).
     positions = coords[:, 0] + coords[:, 1]
     for i in range(2, k):
@@ -279,9 +302,9 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
         densities=np.asarray(densities, coords.dtype),
         corners=np.asarray(corners, np.int64),
         simplex_ids=np.asarray(simplex_ids, np.int64),
-        ring_offsets=offsets,
-        ring_vertices=t.astype(np.int32),
-        ring_next=ring_next.astype(np.int8),
-        ring_edge=ring_edge.astype(np.int8),
-        ring_closed=closed,
+        ring_offsets=rings[3],
+        ring_vertices=rings[0],
+        ring_next=rings[1].astype(np.int8),
+        ring_edge=rings[2].astype(np.int8),
+        ring_closed=rings[4],
     )

@@ -216,6 +216,7 @@ def extract_volume(
     if np.any(spacing <= 0):
         raise ValueError(f"spacing must be positive, got {spacing}")
     labels = segment(vol, t_in, t_out, t_max)
+    fill = 0.0  # the density of padding (when pad)
     if pad:
         low = vol.min() if t_out is None else t_out
         fill = min(float(low), float(np.nextafter(t_in, -np.inf)))
@@ -237,21 +238,30 @@ def extract_volume(
         return _volume_with_unknowns(labels, dens, corners, spacing, origin)
 
     ids, perm, corner, lab, nb, cell_coords = kuhn_active(labels, _mixed_cells(labels))
-    # Per corner of the cells (axis a's lattice coordinates in idx[a], (K, 2^d)): position,
-    # lattice and input index, density. Padding has input index -1.
+    del labels
+    xyz, pts, dens, inputs = _corner_data(corner, cell_coords, shape, vol, pad, fill,
+                                          spacing, origin)
+    del corner
+    return build(xyz, pts, lab, dens, nb, ids, inputs, kuhn_perm=perm if d == 3 else None)
+
+
+def _corner_data(corner, cell_coords, shape, vol, pad, fill, spacing, origin):
+    """Position, lattice index, density and input index (-1: padding) of each simplex
+    corner, given as ``corner`` = 2^d * cell + corner of the cell (see ``kuhn_active``)."""
+    d = len(shape)
+    # First per corner of the cells: axis a's lattice coordinates idx[a], (K, 2^d).
     bits = np.indices((2,) * d).reshape(d, -1)
     idx = [cell_coords[:, a, None] + bits[a] for a in range(d)]
     xyz = np.stack([origin[a] + idx[a] * spacing[a] for a in range(d)], axis=-1).reshape(-1, d)
     pts = np.ravel_multi_index(idx, shape).ravel()
     vidx = [i - 1 for i in idx] if pad else idx
     valid = np.logical_and.reduce([(i >= 0) & (i < n) for i, n in zip(vidx, vol.shape)]).ravel()
-    vflat = np.ravel_multi_index(vidx, vol.shape, mode="clip").ravel()
-    dens = np.ravel(vol)[vflat].astype(np.float64)  # a copy of vol only if not contiguous
-    dens[~valid] = fill if pad else 0.0
-    vflat[~valid] = -1
+    inputs = np.ravel_multi_index(vidx, vol.shape, mode="clip").ravel()
+    dens = np.ravel(vol)[inputs].astype(np.float64)  # a copy of vol only if not contiguous
+    dens[~valid] = fill
+    inputs[~valid] = -1
     # (np.take is much faster than fancy indexing for rows.)
-    xyz, pts, dens, vflat = np.take(xyz, corner, axis=0), pts[corner], dens[corner], vflat[corner]
-    return build(xyz, pts, lab, dens, nb, ids, vflat, kuhn_perm=perm if d == 3 else None)
+    return np.take(xyz, corner, axis=0), pts[corner], dens[corner], inputs[corner]
 
 
 def _volume_with_unknowns(labels, dens, corners, spacing, origin) -> DualMesh:
