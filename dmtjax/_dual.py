@@ -15,11 +15,12 @@ from ._tessellate import kuhn
 _TET_EDGES = np.array(
     [(0, 1, 2, 3), (0, 2, 3, 1), (0, 3, 1, 2), (1, 2, 0, 3), (1, 3, 2, 0), (2, 3, 0, 1)]
 )
-# _ABC[edge, i is outside]: corners (a, b, c) of a ring entry: a inside, b outside, c the
-# corner across whose opposite facet the ring continues (swapping i, j and k, l keeps the
-# permutation even).
-_ABC = np.stack([_TET_EDGES[:, :3], _TET_EDGES[:, [1, 0, 3]]], axis=1)
-_CORNERS = _ABC.reshape(12, 3).T.astype(np.int8)  # by code = 2 * edge + i is outside
+# _CORNERS[:, code]: corners (a, b, c) of a ring entry about edge (i, j) = _TET_EDGES[e],
+# code = 2 e + (whether i is the outside end): a inside, b outside, c the corner across
+# whose opposite facet the ring continues (swapping i, j and k, l keeps the permutation
+# even, so (a, b, c, the fourth corner) is always (i, j, k, l) or (j, i, l, k)).
+_CORNERS = np.stack([_TET_EDGES[:, :3], _TET_EDGES[:, [1, 0, 3]]], axis=1).reshape(12, 3).T \
+    .astype(np.int8)
 # _SLOT[i, j]: the edge (row of _TET_EDGES) between corners i and j.
 _SLOT = np.zeros((4, 4), np.int64)
 _SLOT[_TET_EDGES[:, 0], _TET_EDGES[:, 1]] = _SLOT[_TET_EDGES[:, 1], _TET_EDGES[:, 0]] = range(6)
@@ -67,16 +68,19 @@ def _walk_rings(start, advance, open_start, n_entries: int, key):
     """Walk the rings from their start entries.
 
     Entries are integers; ``advance(u)`` gives the entries after entries ``u`` (negative
-    where a ring ends). A walk stops where it ends or comes back to its start. Walks that end are
-    kept only from ``open_start`` (marks meant for closed rings may also lie on open ones).
-    Rings are sorted by ``key(start entries)``. Returns the entries ring after ring, the
-    ring offsets and whether each ring is closed.
+    where a ring ends). A walk stops where it ends or comes back to its start. Walks that
+    end are kept only from ``open_start`` (marks meant for closed rings may also lie on
+    open ones). Rings are sorted by ``key(start entries)``, which must differ between
+    rings. Returns the entries ring after ring, the ring offsets and whether each ring is
+    closed.
     """
     steps = []  # (ring, entry) at each rank
     cur, live = start, np.arange(len(start))
     closed = np.zeros(len(start), bool)
     size = np.zeros(len(start), np.int64)
     while len(cur):
+        if len(steps) > n_entries:  # a walk caught in a cycle that misses its start
+            raise ValueError(_NON_CONFORMING)
         steps.append((live, cur))
         cur = advance(cur)
         back = cur == start[live]
@@ -304,7 +308,7 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
         simplex_ids=np.asarray(simplex_ids, np.int64),
         ring_offsets=rings[3],
         ring_vertices=rings[0],
-        ring_next=rings[1].astype(np.int8),
-        ring_edge=rings[2].astype(np.int8),
+        ring_next=rings[1].astype(np.int8, copy=False),
+        ring_edge=rings[2].astype(np.int8, copy=False),
         ring_closed=rings[4],
     )

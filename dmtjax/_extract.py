@@ -10,8 +10,15 @@ from jaxtyping import Float, Int
 from ._dual import build, empty_mesh
 from ._mesh import DualMesh
 from ._segment import check_thresholds, segment
-from ._tessellate import (delaunay, kuhn, kuhn_active, lattice_weights, neighbors_from_simplices,
-                          orient, orientations)
+from ._tessellate import (
+    delaunay,
+    kuhn,
+    kuhn_active,
+    lattice_weights,
+    neighbors_from_simplices,
+    orient,
+    orientations,
+)
 
 
 def _finite(name: str, a: np.ndarray) -> None:

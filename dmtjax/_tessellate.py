@@ -142,7 +142,7 @@ def _kuhn_tables(d: int):
     facet the neighbour's cell offset ``(d!, d+1, d)`` and permutation ``(d!, d+1)``.
 
     Odd permutations have their last two corners (and facets) swapped, which orders every
-    simplex positively. The arrays are shared: do not modify them.
+    simplex positively. The arrays are shared (cached), hence read-only.
     """
     perms = list(itertools.permutations(range(d)))
     index = {p: i for i, p in enumerate(perms)}
@@ -163,6 +163,7 @@ def _kuhn_tables(d: int):
     odd = np.array([np.linalg.det(eye[list(p)]) for p in perms]) < 0
     for a in (offsets, nb_cell, nb_perm):
         a[odd, -2:] = a[odd, -1:-3:-1]
+        a.flags.writeable = False
     return offsets, nb_cell, nb_perm
 
 
@@ -207,13 +208,14 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
         cells: sorted flat C-order indices (over the ``shape - 1`` cells) of the cells.
 
     Returns:
-        For the n active simplices, sorted by id: ``ids`` (as in ``kuhn``), ``perm`` their
-        permutation index, ``corner`` ``(n, d+1)`` their corners (ordered as in ``kuhn``)
-        as ``2^d * i + b``: corner b of ``cells[i]`` (b's binary digits are the offsets
-        along the axes), ``corner_labels`` ``(n, d+1)``, and ``neighbors`` ``(n, d+1)``,
-        the index (among the n) of the simplex across each facet, valid where that facet
-        has both labels (else anything). Also ``coords``: the ``(K, d)`` cells' lattice
-        coordinates.
+        ``(ids, perm, corner, corner_labels, neighbors, coords)``. For the n active
+        simplices, sorted by id: ``ids`` (as in ``kuhn``); ``perm``, their permutation
+        index; ``corner`` ``(n, d+1)``, their corners (ordered as in ``kuhn``) as
+        ``2^d * i + b``, corner b of ``cells[i]`` (b's binary digits, most significant
+        first, are its offsets along the axes); ``corner_labels`` ``(n, d+1)``;
+        ``neighbors`` ``(n, d+1)``, the index among the n of the simplex across each facet,
+        valid where that facet has both labels (elsewhere anything). ``coords``: the cells'
+        ``(K, d)`` lattice coordinates.
     """
     d, shape = labels.ndim, np.array(labels.shape)
     offsets, nb_cell, nb_perm = _kuhn_tables(d)
