@@ -230,8 +230,10 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
         ring, offsets, closed = _walk_rings(start, lambda e: nxt[e], ~has_pred[start],
                                             n_entries, lambda e: key(u[e]))
         ring_u = u[ring]
-    t, code = unpack(ring_u)
-    return t.astype(np.int32), c[code], np.stack([a[code], b[code]], axis=1), offsets, closed
+    t = np.right_shift(ring_u, 4, out=np.empty(len(ring_u), np.int32), casting="unsafe")
+    code = ring_u & 15
+    return t, np.take(c, code), np.stack([np.take(a, code), np.take(b, code)], axis=1), \
+        offsets, closed
 
 
 def _rings_2d(labels, nb):

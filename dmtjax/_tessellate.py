@@ -232,7 +232,9 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     sel = np.flatnonzero(act)
     cell = sel // nperm
     perm = sel - cell * nperm
-    local = np.cumsum(act) - 1  # (cell, perm) -> index among the active simplices
+    # (cell, perm) -> index among the active simplices; the d! trailing -1 are read for a
+    # neighbour not listed (cell index -1).
+    local = np.r_[np.cumsum(act) - 1, np.full(nperm, -1)]
     # Each cell's face neighbour in direction 2a (+e_a) and 2a+1 (-e_a) as an index into
     # cells, -1 where it is not listed; direction 2d is the cell itself.
     cstride = np.r_[np.cumprod(shape[:0:-1] - 1)[::-1], 1]
@@ -249,12 +251,9 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
             ncell[:, 2 * a + (sign < 0)] = np.where(ok, pos, -1)
     nz = nb_cell != 0
     direction = np.where(nz.any(-1), 2 * np.argmax(nz, -1) + (nb_cell.sum(-1) < 0), 2 * d)
-    # For all d! simplices of the cells (broadcast, cheaper than per active simplex), then
-    # those of the active ones. np.take is much faster than fancy indexing for rows.
-    nc = np.take(ncell, direction, axis=1)  # (K, d!, d+1)
-    neighbors = np.where(nc >= 0, local[nc * nperm + nb_perm], -1).reshape(-1, d + 1)
-    neighbors = np.take(neighbors, sel, axis=0)
-    corner = np.take((np.arange(k)[:, None, None] * 2**d + in_cube).reshape(-1, d + 1), sel,
-                     axis=0)
+    # (np.take is much faster than fancy indexing for rows.)
+    across = np.take(nperm * ncell, direction, axis=1) + nb_perm  # (K, d!, d+1)
+    neighbors = local[np.take(across.reshape(-1, d + 1), sel, axis=0)]
+    corner = (cell * 2**d)[:, None] + np.take(in_cube, perm, axis=0)
     lab = np.take(lab.reshape(-1, d + 1), sel, axis=0)
     return cells[cell] * nperm + perm, perm, corner, lab, neighbors, coords
