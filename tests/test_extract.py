@@ -104,6 +104,23 @@ def test_vertex_count_matches_brute_force(d):
     assert np.all(np.asarray(mesh.labels)[c >= 0] == dmtjax.segment(dens, 0.0).ravel()[c[c >= 0]])
 
 
+@pytest.mark.parametrize("pad", [True, False])
+def test_kuhn_ring_tables_match_corner_matching(pad):
+    """extract_volume's rings (from Kuhn tables) equal the generic rings of build (from
+    matching corners) of the same simplices, open rings at the volume's edge included."""
+    from dmtjax._dual import build
+
+    dens = np.random.default_rng(1).random((9, 8, 10)) - 0.5
+    m = dmtjax.extract_volume(dens, t_in=0.0, pad=pad)
+    pts = np.asarray(m.simplices) @ np.array([100**2, 100, 1]) + 10**5  # distinct ids
+    g = build(m.simplices, pts.astype(np.int64), m.labels, m.densities, m.neighbors,
+              m.simplex_ids, m.corners)
+    for f in ("neighbors", "edges", "ring_offsets", "ring_vertices", "ring_next", "ring_edge",
+              "ring_closed"):
+        np.testing.assert_array_equal(getattr(g, f), getattr(m, f))
+    assert pad == bool(np.all(m.ring_closed))
+
+
 @pytest.mark.parametrize("d", [2, 3])
 def test_structured_and_delaunay_agree_on_the_lattice(d):
     dens, _ = ball(12 if d == 3 else 24, d=d)

@@ -3,7 +3,13 @@ import pytest
 from helpers import grid
 from scipy.spatial import ConvexHull, Delaunay
 
-from dmtjax._tessellate import delaunay, kuhn, neighbors_from_simplices, orientations
+from dmtjax._tessellate import (
+    delaunay,
+    kuhn,
+    kuhn_active,
+    neighbors_from_simplices,
+    orientations,
+)
 
 
 def test_lattice_has_no_flat_simplex():
@@ -83,3 +89,30 @@ def test_kuhn_cells_tile_and_match_neighbors(d):
     flat = np.ravel_multi_index(np.moveaxis(coords, -1, 0), shape)
     np.testing.assert_array_equal(nb_ids, np.where(neighbors_from_simplices(flat) >= 0,
                                                    ids[neighbors_from_simplices(flat)], -1))
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_kuhn_active_matches_kuhn(d):
+    """The active simplices of some cells, their corners and their neighbours across
+    facets with both labels: as ``kuhn`` gives them, filtered."""
+    shape = (6, 5, 7)[:d]
+    labels = (np.random.default_rng(d).random(shape) < 0.4).astype(np.int8)
+    cell_shape = np.array(shape) - 1
+    cells = np.flatnonzero(np.random.default_rng(0).random(np.prod(cell_shape)) < 0.7)
+    ids, perm, corner, lab, nb, coords = kuhn_active(labels, cells)
+    ref_ids, ref_coords, ref_nb = kuhn(np.argwhere(np.ones(cell_shape))[cells], shape)
+    ref_pts = np.ravel_multi_index(np.moveaxis(ref_coords, -1, 0), shape)
+    ref_lab = labels.ravel()[ref_pts]
+    act = (ref_lab.min(1) == 0) & (ref_lab.max(1) == 1)
+    np.testing.assert_array_equal(ids, ref_ids[act])
+    np.testing.assert_array_equal(perm, ids % (6 if d == 3 else 2))  # id = d! cell + perm
+    np.testing.assert_array_equal(lab, ref_lab[act])
+    cube = np.indices((2,) * d).reshape(d, -1).T  # corner b of a cell, binary digits
+    np.testing.assert_array_equal(coords[corner // 2**d] + cube[corner % 2**d],
+                                  ref_coords[act])
+    # Neighbours across the facets with both labels, as indices among the active ones.
+    pos = np.searchsorted(ids, ref_nb[act])
+    ref_local = np.where(np.isin(ref_nb[act], ids), pos, -1)
+    lsum = lab.sum(1, keepdims=True) - lab
+    both = (lsum > 0) & (lsum < d)
+    np.testing.assert_array_equal(nb[both], ref_local[both])
