@@ -192,7 +192,7 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
         # first of its simplices); an open ring starts where its predecessor, across the
         # facet opposite the corner other than a, b and c, is missing.
         next_code, first = _kuhn_ring_tables()
-        nb16 = 16 * nb.ravel()  # next simplex t' as 16 t' (negative: none)
+        nb16 = 16 * nb.ravel().astype(np.int64)  # next simplex t' as 16 t' (negative: none)
         facet = _CORNERS[2] - np.arange(12) // 4  # (u >> 2) + facet[code] = 4 t + c
         perm12 = 12 * kuhn_perm
 
@@ -214,7 +214,7 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
         # The successor: the next simplex's entry with the same edge end points.
         u = entries(is_entry)
         t, code = unpack(u)
-        nt = nb.ravel()[t * 4 + c[code]]
+        nt = nb.ravel()[t * 4 + c[code]].astype(np.int64)
         pa, pb = point_ids[t * 4 + a[code]], point_ids[t * 4 + b[code]]
         q = point_ids.reshape(n, 4)[np.maximum(nt, 0)]
         qa, qb = np.argmax(q == pa[:, None], axis=1), np.argmax(q == pb[:, None], axis=1)
@@ -244,7 +244,7 @@ def _rings_2d(labels, nb):
     j = np.arange(3)
     exits = (labels[:, (j + 1) % 3] == 0) & (labels[:, (j + 2) % 3] == 1)
     nxt_corner = np.argmax(exits, axis=1)
-    nxt = nb[np.arange(n), nxt_corner]
+    nxt = nb[np.arange(n), nxt_corner].astype(np.int64)
     # Curves are sorted by their smallest vertex; one starts at its vertex without
     # predecessor, else (closed) at its smallest.
     has_pred = _has_pred(nxt)
@@ -284,16 +284,14 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
     lsum = lsum[:, None] - labels
     active = (lsum > 0) & (lsum < d)
     del lsum
-    nb = np.where(active, neighbors, -1).astype(np.int64, copy=False)
+    nb = np.where(active, neighbors, -1).astype(np.int32)
     open_ends = bool(np.any(active & (nb < 0)))
     del active
-    nb32 = nb.astype(np.int32)
-    edges = _edges(nb32)
+    edges = _edges(nb)
     if d == 3:
         rings = _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends)
     else:
         rings = _rings_2d(labels, nb)
-    del nb
     # The centroids, summed in the order np.mean uses (and cheaper than it).
     positions = coords[:, 0] + coords[:, 1]
     for i in range(2, k):
@@ -302,7 +300,7 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
     return DualMesh(
         positions=positions,
         simplices=coords,
-        neighbors=nb32,
+        neighbors=nb,
         edges=edges,
         labels=labels,
         densities=np.asarray(densities, coords.dtype),
