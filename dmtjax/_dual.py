@@ -216,7 +216,7 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
         t, code = unpack(u)
         nt = nb.ravel()[t * 4 + c[code]].astype(np.int64)
         pa, pb = point_ids[t * 4 + a[code]], point_ids[t * 4 + b[code]]
-        q = point_ids.reshape(n, 4)[np.maximum(nt, 0)]
+        q = np.take(point_ids.reshape(n, 4), np.maximum(nt, 0), axis=0)  # its corners
         qa, qb = np.argmax(q == pa[:, None], axis=1), np.argmax(q == pb[:, None], axis=1)
         rows = np.arange(len(u))
         if np.any((nt >= 0) & ((q[rows, qa] != pa) | (q[rows, qb] != pb))):
