@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from ._mesh import DualMesh
+from ._tessellate import kuhn
 
 # The 6 edges (i, j) of a tetrahedron with its two other corners (k, l), each row an even
 # permutation of (0, 1, 2, 3): for a positively ordered tetrahedron det(pj-pi, pk-pi, pl-pi)
@@ -14,6 +15,16 @@ from ._mesh import DualMesh
 _TET_EDGES = np.array(
     [(0, 1, 2, 3), (0, 2, 3, 1), (0, 3, 1, 2), (1, 2, 0, 3), (1, 3, 2, 0), (2, 3, 0, 1)]
 )
+# _CORNERS[:, code]: corners (a, b, c) of a ring entry about edge (i, j) = _TET_EDGES[e],
+# code = 2 e + (whether i is the outside end): a inside, b outside, c the corner across
+# whose opposite facet the ring continues (swapping i, j and k, l keeps the permutation
+# even, so (a, b, c, the fourth corner) is always (i, j, k, l) or (j, i, l, k)).
+_CORNERS = np.stack([_TET_EDGES[:, :3], _TET_EDGES[:, [1, 0, 3]]], axis=1).reshape(12, 3).T \
+    .astype(np.int8)
+# _SLOT[i, j]: the edge (row of _TET_EDGES) between corners i and j.
+_SLOT = np.zeros((4, 4), np.int64)
+_SLOT[_TET_EDGES[:, 0], _TET_EDGES[:, 1]] = _SLOT[_TET_EDGES[:, 1], _TET_EDGES[:, 0]] = range(6)
+_NON_CONFORMING = "the tessellation is not a conforming simplicial complex"
 
 
 def empty_mesh(d: int, dtype=np.float64) -> DualMesh:
@@ -35,36 +46,219 @@ def empty_mesh(d: int, dtype=np.float64) -> DualMesh:
     )
 
 
-def _order_rings(group: np.ndarray, nxt: np.ndarray):
-    """Order entries into rings by following ``nxt`` (-1 ends an open ring).
+def _chain_minima(nxt: np.ndarray):
+    """For each entry, the smallest entry reached from it by following ``nxt`` (-1 ends a
+    chain; a closed cycle is all reached) and whether its chain ends.
 
-    ``group[k]`` is entry k's ring (entries sorted by group). Returns the permutation that
-    lists each ring from its start (the entry without predecessor, else its first entry),
-    the ring offsets and whether each ring is closed.
+    Pointer doubling: after round r, ``m[i]`` is the minimum and ``end[i]`` whether the
+    chain ends within the 2^r entries from i on. Once a round changes neither, no later
+    round does (each entry already has the minimum and end of the window after it).
     """
-    k = len(group)
-    starts = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
-    sizes = np.diff(np.r_[starts, k])
-    has_pred = np.zeros(k, bool)
-    has_pred[nxt[nxt >= 0]] = True
-    key = np.where(has_pred, k, np.arange(k))
-    first_open = np.minimum.reduceat(key, starts)
-    closed = first_open == k
-    start = np.where(closed, starts, first_open)
-    rank = np.full(k, -1, np.int64)
-    cur, live = start.copy(), np.arange(len(start))
-    for r in range(sizes.max()):
-        rank[cur] = r
-        cur = nxt[cur]
-        keep = (cur >= 0) & (cur != start[live])
-        cur, live = cur[keep], live[keep]
-    if len(live) or np.any(rank < 0):
-        raise ValueError("the tessellation is not a conforming simplicial complex")
-    order = np.lexsort((rank, group))
-    return order, np.r_[0, np.cumsum(sizes)].astype(np.int32), closed
+    idx = np.arange(len(nxt), dtype=nxt.dtype)
+    jump = np.where(nxt >= 0, nxt, idx)
+    m, end = idx, nxt < 0
+    while True:
+        m2, end2 = np.minimum(m, m[jump]), end | end[jump]
+        if np.array_equal(m2, m) and np.array_equal(end2, end):
+            return m, end
+        m, end, jump = m2, end2, jump[jump]
 
 
-def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners) -> DualMesh:
+def _walk_rings(start, advance, open_start, n_entries: int, key):
+    """Walk the rings from their start entries.
+
+    Entries are integers; ``advance(u)`` gives the entries after entries ``u`` (negative
+    where a ring ends). A walk stops where it ends or comes back to its start. Walks that
+    end are kept only from ``open_start`` (marks meant for closed rings may also lie on
+    open ones). Rings are sorted by ``key(start entries)``, which must differ between
+    rings. Returns the entries ring after ring, the ring offsets and whether each ring is
+    closed.
+    """
+    steps = []  # (ring, entry) at each rank
+    cur, live = start, np.arange(len(start))
+    closed = np.zeros(len(start), bool)
+    size = np.zeros(len(start), np.int64)
+    while len(cur):
+        if len(steps) > n_entries:  # a walk caught in a cycle that misses its start
+            raise ValueError(_NON_CONFORMING)
+        steps.append((live, cur))
+        cur = advance(cur)
+        back = cur == start[live]
+        keep = (cur >= 0) & ~back
+        if not keep.all():
+            closed[live[back]] = True
+            size[live[~keep]] = len(steps)
+            cur, live = cur[keep], live[keep]
+    ring = np.flatnonzero(closed | open_start)
+    if size[ring].sum() != n_entries:
+        raise ValueError(_NON_CONFORMING)
+    k = key(start[ring])
+    order = np.argsort(k)
+    if np.any(k[order[1:]] == k[order[:-1]]):  # two rings about one edge
+        raise ValueError(_NON_CONFORMING)
+    ring = ring[order]
+    offsets = np.r_[0, np.cumsum(size[ring])]
+    at = np.full(len(start), -1, np.int64)  # each ring's offset in the output
+    at[ring] = offsets[:-1]
+    out = np.empty(n_entries, start.dtype)
+    for r, (live, cur) in enumerate(steps):
+        pos = at[live]
+        if len(ring) < len(start):
+            pos, cur = pos[pos >= 0], cur[pos >= 0]
+        out[pos + r] = cur
+    return out, offsets.astype(np.int32), closed[ring]
+
+
+def _has_pred(nxt: np.ndarray) -> np.ndarray:
+    """Whether each entry is some entry's ``nxt``; raises if one is two entries'."""
+    has_pred = np.zeros(len(nxt) + 1, bool)
+    has_pred[nxt] = True  # nxt = -1 marks the spare last slot
+    if has_pred[:-1].sum() != (nxt >= 0).sum():
+        raise ValueError(_NON_CONFORMING)
+    return has_pred[:-1]
+
+
+@functools.cache
+def _kuhn_ring_tables():
+    """Tables for the rings of the 3D Kuhn tetrahedra (corners ordered as ``kuhn`` orders
+    them), by permutation index p:
+
+    - ``next_code[12 p + code]``: the code (see ``_rings_3d``) of the same edge in the
+      tetrahedron that a ring entry with this code continues to;
+    - ``first[p, e]``: whether p's tetrahedron has the smallest id of those about its edge
+      e (a row of _TET_EDGES): where a closed ring starts.
+
+    Read off the centre cell of a 3^3-cell lattice, which holds every tetrahedron that
+    shares an edge with the centre cell's.
+    """
+    ids, coords, nb_ids = kuhn(np.argwhere(np.ones((3, 3, 3))), (4, 4, 4))
+    next_code = np.zeros((6, 12), np.int64)
+    first = np.zeros((6, 6), bool)
+    for p in range(6):
+        t = 13 * 6 + p  # the centre cell's tetrahedra
+        for e, (i, j) in enumerate(_TET_EDGES[:, :2]):
+            has = [np.all(coords == coords[t, k], axis=2).any(axis=1) for k in (i, j)]
+            first[p, e] = ids[has[0] & has[1]].min() == ids[t]
+        for code, (a, b, c) in enumerate(_CORNERS.T):
+            q = coords[nb_ids[t, c]]
+            qa, qb = (np.flatnonzero(np.all(q == coords[t, k], axis=1))[0] for k in (a, b))
+            e = _SLOT[qa, qb]
+            next_code[p, code] = 2 * e + (_TET_EDGES[e, 0] == qb)
+    return next_code.ravel(), first
+
+
+def _edges(nb: np.ndarray) -> np.ndarray:
+    """Dual edges (i, j), i < j, sorted: row i's neighbours j, each row sorted."""
+    n, k = nb.shape
+    big = np.iinfo(np.int32).max
+    row_j = np.where(nb > np.arange(n, dtype=np.int32)[:, None], nb, big)
+    for i, j in [(0, 1), (1, 2), (0, 1)] if k == 3 else [(0, 1), (2, 3), (0, 2), (1, 3), (1, 2)]:
+        row_j[:, i], row_j[:, j] = np.minimum(row_j[:, i], row_j[:, j]), \
+            np.maximum(row_j[:, i], row_j[:, j])  # a sorting network for the rows
+    f = np.flatnonzero(row_j < big)
+    return np.stack([(f // k).astype(np.int32), row_j.ravel()[f]], axis=1)
+
+
+def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
+    """The rings of tetrahedra: (vertices, next corner, edge corners, offsets, closed).
+
+    ``open_ends``: whether some active facet has no neighbour (so rings may be open).
+    """
+    n = len(labels)
+    # One ring entry per (simplex t, edge) whose edge joins an inside and an outside
+    # corner, written u = 16 t + code with code = 2 edge + (whether the edge's first
+    # corner is the outside one); _CORNERS[:, code] are its corners (a, b, c).
+    li = np.take(labels, _TET_EDGES[:, 0], axis=1)
+    is_entry = li != np.take(labels, _TET_EDGES[:, 1], axis=1)
+    n_entries = int(is_entry.sum())
+    a, b, c = _CORNERS
+    point_ids = point_ids.ravel()
+    span = int(point_ids.max()) + 1
+
+    def unpack(u):
+        return u >> 4, u & 15
+
+    def entries(mask):  # the entries u where mask (n, 6) holds, in (t, edge) order
+        f = np.flatnonzero(mask)
+        t = f // 6
+        return 16 * t + 2 * (f - 6 * t) + (li.ravel()[f] == 0)
+
+    def key(u):  # sorts rings by their edge's point ids (inside, outside)
+        t, code = unpack(u)
+        return point_ids[t * 4 + a[code]] * span + point_ids[t * 4 + b[code]]
+
+    if kuhn_perm is not None:
+        # Kuhn tables give each entry's successor, and where a closed ring starts (at the
+        # first of its simplices); an open ring starts where its predecessor, across the
+        # facet opposite the corner other than a, b and c, is missing.
+        next_code, first = _kuhn_ring_tables()
+        nb16 = 16 * nb.ravel().astype(np.int64)  # next simplex t' as 16 t' (negative: none)
+        facet = _CORNERS[2] - np.arange(12) // 4  # (u >> 2) + facet[code] = 4 t + c
+        perm12 = 12 * kuhn_perm
+
+        def advance(u):
+            code = u & 15
+            nt = np.take(nb16, (u >> 2) + np.take(facet, code))
+            return nt + np.take(next_code, np.take(perm12, u >> 4) + code)
+
+        start = entries(is_entry & np.take(first, kuhn_perm, axis=0))
+        open_start = np.zeros(len(start), bool)
+        if open_ends:
+            u = entries(is_entry)
+            t, code = unpack(u)
+            u = u[nb.ravel()[t * 4 + 6 - a[code] - b[code] - c[code]] < 0]
+            start = np.union1d(start, u)
+            open_start = np.isin(start, u)
+        ring_u, offsets, closed = _walk_rings(start, advance, open_start, n_entries, key)
+    else:
+        # The successor: the next simplex's entry with the same edge end points.
+        u = entries(is_entry)
+        t, code = unpack(u)
+        nt = nb.ravel()[t * 4 + c[code]].astype(np.int64)
+        pa, pb = point_ids[t * 4 + a[code]], point_ids[t * 4 + b[code]]
+        q = np.take(point_ids.reshape(n, 4), np.maximum(nt, 0), axis=0)  # its corners
+        qa, qb = np.argmax(q == pa[:, None], axis=1), np.argmax(q == pb[:, None], axis=1)
+        rows = np.arange(len(u))
+        if np.any((nt >= 0) & ((q[rows, qa] != pa) | (q[rows, qb] != pb))):
+            raise ValueError(_NON_CONFORMING)
+        entry_of = np.cumsum(is_entry) - 1  # (simplex, edge) -> entry
+        nxt = np.where(nt >= 0, entry_of[nt * 6 + _SLOT[qa, qb]], -1)  # nt = -1 wraps
+        # A ring starts at its entry without predecessor, else at its first entry.
+        has_pred = _has_pred(nxt)
+        m, end = _chain_minima(nxt)
+        start = np.flatnonzero(~has_pred | ((m == rows) & ~end))
+        ring, offsets, closed = _walk_rings(start, lambda e: nxt[e], ~has_pred[start],
+                                            n_entries, lambda e: key(u[e]))
+        ring_u = u[ring]
+    t = np.right_shift(ring_u, 4, out=np.empty(len(ring_u), np.int32), casting="unsafe")
+    code = ring_u & 15
+    return t, np.take(c, code), np.stack([np.take(a, code), np.take(b, code)], axis=1), \
+        offsets, closed
+
+
+def _rings_2d(labels, nb):
+    """The curves of triangles: (vertices, next corner, edge corners, offsets, closed)."""
+    n = len(labels)
+    # The curve leaves through the counter-clockwise edge (j+1 -> j+2) that goes from an
+    # outside to an inside corner; that keeps the inside on its left.
+    j = np.arange(3)
+    exits = (labels[:, (j + 1) % 3] == 0) & (labels[:, (j + 2) % 3] == 1)
+    nxt_corner = np.argmax(exits, axis=1)
+    nxt = nb[np.arange(n), nxt_corner].astype(np.int64)
+    # Curves are sorted by their smallest vertex; one starts at its vertex without
+    # predecessor, else (closed) at its smallest.
+    has_pred = _has_pred(nxt)
+    m, end = _chain_minima(nxt)
+    start = np.flatnonzero(~has_pred | ((m == np.arange(n)) & ~end))
+    t, offsets, closed = _walk_rings(start, lambda e: nxt[e], ~has_pred[start], n,
+                                     lambda e: m[e])
+    ring_next = nxt_corner[t].astype(np.int8)
+    ring_edge = np.stack([(ring_next + 2) % 3, (ring_next + 1) % 3], axis=1)
+    return t.astype(np.int32), ring_next, ring_edge, offsets, closed
+
+
+def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
+          kuhn_perm=None) -> DualMesh:
     """The dual mesh of the given active simplices.
 
     Args:
@@ -75,66 +269,36 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners)
         neighbors: ``(n, d+1)`` index (among these n) of the simplex across facet j, or -1;
             needed at least for the active facets.
         simplex_ids, corners: carried into the mesh (see DualMesh).
+        kuhn_perm: 3D only, optional ``(n,)``: the simplices are the Kuhn tetrahedra
+            (``_tessellate.kuhn``) with these permutation indices; their rings then come from
+            tables rather than from matching corners.
     """
     n, k, d = coords.shape
     if n == 0:
         return empty_mesh(d, coords.dtype)
-    labels = labels.astype(np.int8)
+    labels = labels.astype(np.int8, copy=False)
     # Facet j is active when the corners other than j carry both labels.
-    lsum = labels.sum(axis=1, keepdims=True) - labels
-    active_facet = (lsum > 0) & (lsum < d)
-    nb = np.where(active_facet, neighbors, -1).astype(np.int32)
-    src = np.repeat(np.arange(n), k).reshape(n, k)
-    pair = (nb >= 0) & (src < nb)
-    edges = np.stack([src[pair], nb[pair]], axis=1).astype(np.int32)
-    edges = edges[np.lexsort(edges.T[::-1])]
-
+    lsum = labels[:, 0] + labels[:, 1]
+    for i in range(2, k):
+        lsum += labels[:, i]
+    lsum = lsum[:, None] - labels
+    active = (lsum > 0) & (lsum < d)
+    del lsum
+    nb = np.where(active, neighbors, -1).astype(np.int32)
+    open_ends = bool(np.any(active & (nb < 0)))
+    del active
+    edges = _edges(nb)
     if d == 3:
-        e = _TET_EDGES
-        li, lj = labels[:, e[:, 0]], labels[:, e[:, 1]]
-        t, ei = np.nonzero(li != lj)
-        row = e[ei]
-        inside_first = (li[t, ei] == 1)[:, None]
-        # (a, b, c, e): a inside, b outside, still an even permutation of the corners.
-        abce = np.where(inside_first, row, row[:, [1, 0, 3, 2]])
-        nxt_corner = abce[:, 2]  # the next tet counter-clockwise is across facet (a, b, e)
-        pa, pb = point_ids[t, abce[:, 0]], point_ids[t, abce[:, 1]]
-        key = pa * (int(point_ids.max()) + 1) + pb
-        order = np.argsort(key, kind="stable")
-        t, abce, nxt_corner, key = t[order], abce[order], nxt_corner[order], key[order]
-        _, group = np.unique(key, return_inverse=True)
-        nt = nb[t, nxt_corner]
-        combined = group * n + t
-        pos = np.minimum(np.searchsorted(combined, group * n + nt), len(t) - 1)
-        if np.any((nt >= 0) & (combined[pos] != group * n + nt)):
-            raise ValueError("the tessellation is not a conforming simplicial complex")
-        nxt = np.where(nt >= 0, pos, -1)
-        ring_edge = abce[:, :2]
+        rings = _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends)
     else:
-        # Triangles: the curve leaves through the counter-clockwise edge (j+1 -> j+2) that
-        # goes from an outside to an inside corner; that keeps the inside on its left.
-        j = np.arange(3)
-        exits = (labels[:, (j + 1) % 3] == 0) & (labels[:, (j + 2) % 3] == 1)
-        nxt_corner = np.argmax(exits, axis=1)
-        t = np.arange(n)
-        nt = nb[t, nxt_corner]
-        nxt = nt.astype(np.int64)
-        graph = coo_matrix((np.ones(int((nt >= 0).sum())), (t[nt >= 0], nt[nt >= 0])), (n, n))
-        _, comp = connected_components(graph, directed=True, connection="weak")
-        # Renumber components by their smallest vertex so the order is deterministic.
-        first = np.full(comp.max() + 1, n)
-        np.minimum.at(first, comp, t)
-        group = np.argsort(np.argsort(first))[comp]
-        order = np.argsort(group, kind="stable")
-        inv = np.empty(n, np.int64)
-        inv[order] = np.arange(n)
-        t, group, nxt_corner = t[order], group[order], nxt_corner[order]
-        nxt = np.where(nxt[order] >= 0, inv[np.maximum(nxt[order], 0)], -1)
-        ring_edge = np.stack([(nxt_corner + 2) % 3, (nxt_corner + 1) % 3], axis=1)
-
-    perm, offsets, closed = _order_rings(group, nxt)
+        rings = _rings_2d(labels, nb)
+    # The centroids, summed in the order np.mean uses (and cheaper than it).
+    positions = coords[:, 0] + coords[:, 1]
+    for i in range(2, k):
+        positions += coords[:, i]
+    positions /= k
     return DualMesh(
-        positions=coords.mean(axis=1),
+        positions=positions,
         simplices=coords,
         neighbors=nb,
         edges=edges,
@@ -142,9 +306,9 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners)
         densities=np.asarray(densities, coords.dtype),
         corners=np.asarray(corners, np.int64),
         simplex_ids=np.asarray(simplex_ids, np.int64),
-        ring_offsets=offsets,
-        ring_vertices=t[perm].astype(np.int32),
-        ring_next=nxt_corner[perm].astype(np.int8),
-        ring_edge=ring_edge[perm].astype(np.int8),
-        ring_closed=closed,
+        ring_offsets=rings[3],
+        ring_vertices=rings[0],
+        ring_next=rings[1].astype(np.int8, copy=False),
+        ring_edge=rings[2].astype(np.int8, copy=False),
+        ring_closed=rings[4],
     )

@@ -10,7 +10,15 @@ from jaxtyping import Float, Int
 from ._dual import build, empty_mesh
 from ._mesh import DualMesh
 from ._segment import check_thresholds, segment
-from ._tessellate import delaunay, kuhn, lattice_weights, neighbors_from_simplices, orient, orientations
+from ._tessellate import (
+    delaunay,
+    kuhn,
+    kuhn_active,
+    lattice_weights,
+    neighbors_from_simplices,
+    orient,
+    orientations,
+)
 
 
 def _finite(name: str, a: np.ndarray) -> None:
@@ -48,6 +56,16 @@ def _cells(labels: np.ndarray):
         all_in = all_in[lo] & all_in[hi]
         unknown = unknown[lo] | unknown[hi]
     return any_in, all_in, unknown
+
+
+def _mixed_cells(labels: np.ndarray) -> np.ndarray:
+    """Flat C-order indices of the lattice cells with both labels (labels all 0 or 1)."""
+    count = labels.view(np.uint8)  # per cell: its corners inside, summed axis by axis
+    for ax in range(labels.ndim):
+        lo = tuple(slice(None, -1) if a == ax else slice(None) for a in range(labels.ndim))
+        hi = tuple(slice(1, None) if a == ax else slice(None) for a in range(labels.ndim))
+        count = count[lo] + count[hi]
+    return np.flatnonzero(count - 1 < 2**labels.ndim - 1)  # neither 0 (wraps) nor all
 
 
 def extract(
@@ -205,38 +223,52 @@ def extract_volume(
     if np.any(spacing <= 0):
         raise ValueError(f"spacing must be positive, got {spacing}")
     labels = segment(vol, t_in, t_out, t_max)
+    fill = 0.0  # the density of padding (when pad)
     if pad:
         low = vol.min() if t_out is None else t_out
         fill = min(float(low), float(np.nextafter(t_in, -np.inf)))
         labels = np.pad(labels, 1, constant_values=0)
-        dens = np.pad(vol.astype(np.float64), 1, constant_values=fill)
         origin = origin - spacing
-    else:
-        dens = vol.astype(np.float64)
     shape = labels.shape
     if min(shape) < 2:
         raise ValueError(f"volume too small: shape {vol.shape} has fewer than 2 points on "
                          "an axis (use pad=True)")
     if (labels == 1).all() or not (labels == 1).any():
         return empty_mesh(d)
-    corners = np.arange(vol.size, dtype=np.int64).reshape(vol.shape)
-    if pad:
-        corners = np.pad(corners, 1, constant_values=-1)
     if (labels < 0).any():
+        dens = vol.astype(np.float64)
+        if pad:
+            dens = np.pad(dens, 1, constant_values=fill)
+        corners = np.arange(vol.size, dtype=np.int64).reshape(vol.shape)
+        if pad:
+            corners = np.pad(corners, 1, constant_values=-1)
         return _volume_with_unknowns(labels, dens, corners, spacing, origin)
 
-    any_in, all_in, _ = _cells(labels)
-    cells = np.argwhere(any_in & ~all_in)
-    ids, coords, nb_ids = kuhn(cells, shape)
-    flat_pts = np.ravel_multi_index(np.moveaxis(coords, -1, 0), shape)
-    lab = labels.ravel()[flat_pts]
-    act = _active(lab)
-    ids, coords, nb_ids, flat_pts, lab = ids[act], coords[act], nb_ids[act], flat_pts[act], \
-        lab[act]
-    pos = np.minimum(np.searchsorted(ids, nb_ids), len(ids) - 1)
-    nb = np.where((nb_ids >= 0) & (ids[pos] == nb_ids), pos, -1)
-    xyz = origin + coords * spacing
-    return build(xyz, flat_pts, lab, dens.ravel()[flat_pts], nb, ids, corners.ravel()[flat_pts])
+    ids, perm, corner, lab, nb, cell_coords = kuhn_active(labels, _mixed_cells(labels))
+    del labels
+    xyz, pts, dens, inputs = _corner_data(corner, cell_coords, shape, vol, pad, fill,
+                                          spacing, origin)
+    del corner
+    return build(xyz, pts, lab, dens, nb, ids, inputs, kuhn_perm=perm if d == 3 else None)
+
+
+def _corner_data(corner, cell_coords, shape, vol, pad, fill, spacing, origin):
+    """Position, lattice index, density and input index (-1: padding) of each simplex
+    corner, given as ``corner`` = 2^d * cell + corner of the cell (see ``kuhn_active``)."""
+    d = len(shape)
+    # First per corner of the cells: axis a's lattice coordinates idx[a], (K, 2^d).
+    bits = np.indices((2,) * d).reshape(d, -1)
+    idx = [cell_coords[:, a, None] + bits[a] for a in range(d)]
+    xyz = np.stack([origin[a] + idx[a] * spacing[a] for a in range(d)], axis=-1).reshape(-1, d)
+    pts = np.ravel_multi_index(idx, shape).ravel()
+    vidx = [i - 1 for i in idx] if pad else idx
+    valid = np.logical_and.reduce([(i >= 0) & (i < n) for i, n in zip(vidx, vol.shape)]).ravel()
+    inputs = np.ravel_multi_index(vidx, vol.shape, mode="clip").ravel()
+    dens = np.ravel(vol)[inputs].astype(np.float64)  # a copy of vol only if not contiguous
+    dens[~valid] = fill
+    inputs[~valid] = -1
+    # (np.take is much faster than fancy indexing for rows.)
+    return np.take(xyz, corner, axis=0), pts[corner], dens[corner], inputs[corner]
 
 
 def _volume_with_unknowns(labels, dens, corners, spacing, origin) -> DualMesh:

@@ -7,6 +7,7 @@ facet opposite corner ``j`` (-1 on the boundary).
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
@@ -135,13 +136,20 @@ def neighbors_from_simplices(simplices: np.ndarray) -> np.ndarray:
 # face the same way, and the result is a Delaunay tessellation of the lattice.
 
 
+@functools.cache
 def _kuhn_tables(d: int):
+    """Per permutation: corner offsets within the cell ``(d!, d+1, d)``, and across each
+    facet the neighbour's cell offset ``(d!, d+1, d)`` and permutation ``(d!, d+1)``.
+
+    Odd permutations have their last two corners (and facets) swapped, which orders every
+    simplex positively. The arrays are shared (cached), hence read-only.
+    """
     perms = list(itertools.permutations(range(d)))
     index = {p: i for i, p in enumerate(perms)}
     eye = np.eye(d, dtype=np.int64)
     steps = np.array([[np.zeros(d, np.int64)] + [eye[p[i]] for i in range(d)] for p in perms])
-    offsets = np.cumsum(steps, axis=1)  # (d!, d+1, d) corner offsets within the cell
-    nb_cell = np.zeros((len(perms), d + 1, d), np.int64)  # neighbour's cell offset
+    offsets = np.cumsum(steps, axis=1)
+    nb_cell = np.zeros((len(perms), d + 1, d), np.int64)
     nb_perm = np.zeros((len(perms), d + 1), np.int64)
     for i, p in enumerate(perms):
         nb_cell[i, 0] = eye[p[0]]
@@ -152,8 +160,11 @@ def _kuhn_tables(d: int):
             q = list(p)
             q[j - 1], q[j] = q[j], q[j - 1]
             nb_perm[i, j] = index[tuple(q)]
-    parity = np.array([np.linalg.det(eye[list(p)]) for p in perms]) > 0
-    return offsets, nb_cell, nb_perm, parity
+    odd = np.array([np.linalg.det(eye[list(p)]) for p in perms]) < 0
+    for a in (offsets, nb_cell, nb_perm):
+        a[odd, -2:] = a[odd, -1:-3:-1]
+        a.flags.writeable = False
+    return offsets, nb_cell, nb_perm
 
 
 def kuhn(cells: np.ndarray, shape: tuple[int, ...]):
@@ -171,7 +182,7 @@ def kuhn(cells: np.ndarray, shape: tuple[int, ...]):
         the lattice.
     """
     d = len(shape)
-    offsets, nb_cell, nb_perm, parity = _kuhn_tables(d)
+    offsets, nb_cell, nb_perm = _kuhn_tables(d)
     nperm = len(offsets)
     cell_shape = np.array(shape) - 1
     flat = np.ravel_multi_index(cells.T, cell_shape)
@@ -182,7 +193,67 @@ def kuhn(cells: np.ndarray, shape: tuple[int, ...]):
     nflat = np.ravel_multi_index(np.moveaxis(np.where(inside[..., None], ncells, 0), -1, 0),
                                  cell_shape)
     nb_ids = np.where(inside, nflat * nperm + nb_perm[None], -1).reshape(-1, d + 1)
-    odd = np.tile(~parity, len(cells))
-    for a in (simplices, nb_ids):
-        a[odd, -2:] = a[odd, -1:-3:-1]
     return ids, simplices, nb_ids
+
+
+def kuhn_active(labels: np.ndarray, cells: np.ndarray):
+    """The active Kuhn simplices (with both an inside and an outside corner) of some cells.
+
+    Unlike ``kuhn`` this never builds all d! simplices of a cell in full, nor searches
+    for neighbours by simplex id: a neighbour lies in the same cell or in a face-adjacent
+    one, found among ``cells`` by one sorted search per direction.
+
+    Args:
+        labels: the lattice's point labels (0 or 1).
+        cells: sorted flat C-order indices (over the ``shape - 1`` cells) of the cells.
+
+    Returns:
+        ``(ids, perm, corner, corner_labels, neighbors, coords)``. For the n active
+        simplices, sorted by id: ``ids`` (as in ``kuhn``); ``perm``, their permutation
+        index; ``corner`` ``(n, d+1)``, their corners (ordered as in ``kuhn``) as
+        ``2^d * i + b``, corner b of ``cells[i]`` (b's binary digits, most significant
+        first, are its offsets along the axes); ``corner_labels`` ``(n, d+1)``;
+        ``neighbors`` ``(n, d+1)``, the index among the n of the simplex across each facet,
+        valid where that facet has both labels (elsewhere anything). ``coords``: the cells'
+        ``(K, d)`` lattice coordinates.
+    """
+    d, shape = labels.ndim, np.array(labels.shape)
+    offsets, nb_cell, nb_perm = _kuhn_tables(d)
+    nperm, k = len(offsets), len(cells)
+    stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
+    cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
+    in_cube = offsets @ 2 ** np.arange(d - 1, -1, -1)  # (d!, d+1) corners' b
+    coords = np.stack(np.unravel_index(cells, shape - 1), axis=-1)
+    lab = np.take(labels.ravel()[(coords @ stride)[:, None] + cube_off], in_cube, axis=1)
+    s = lab[..., 0] + lab[..., 1]
+    for i in range(2, d + 1):
+        s += lab[..., i]
+    act = ((s > 0) & (s < d + 1)).ravel()  # (K * d!,)
+    sel = np.flatnonzero(act)
+    cell = sel // nperm
+    perm = sel - cell * nperm
+    # (cell, perm) -> index among the active simplices; the d! trailing -1 are read for a
+    # neighbour not listed (cell index -1).
+    local = np.r_[np.cumsum(act) - 1, np.full(nperm, -1)]
+    # Each cell's face neighbour in direction 2a (+e_a) and 2a+1 (-e_a) as an index into
+    # cells, -1 where it is not listed; direction 2d is the cell itself.
+    cstride = np.r_[np.cumprod(shape[:0:-1] - 1)[::-1], 1]
+    ncell = np.full((k, 2 * d + 1), -1, np.int64)
+    ncell[:, 2 * d] = np.arange(k)
+    for a in range(d):
+        for sign in (1, -1):
+            q = cells + sign * cstride[a]
+            # Along the last axis the neighbour, if listed, is the next (previous) cell.
+            pos = np.clip(np.arange(k) + sign if a == d - 1 else np.searchsorted(cells, q), 0,
+                          k - 1)
+            ok = (cells[pos] == q) & (coords[:, a] + sign >= 0) & \
+                (coords[:, a] + sign < shape[a] - 1)
+            ncell[:, 2 * a + (sign < 0)] = np.where(ok, pos, -1)
+    nz = nb_cell != 0
+    direction = np.where(nz.any(-1), 2 * np.argmax(nz, -1) + (nb_cell.sum(-1) < 0), 2 * d)
+    # (np.take is much faster than fancy indexing for rows.)
+    across = np.take(nperm * ncell, direction, axis=1) + nb_perm  # (K, d!, d+1)
+    neighbors = local[np.take(across.reshape(-1, d + 1), sel, axis=0)]
+    corner = (cell * 2**d)[:, None] + np.take(in_cube, perm, axis=0)
+    lab = np.take(lab.reshape(-1, d + 1), sel, axis=0)
+    return cells[cell] * nperm + perm, perm, corner, lab, neighbors, coords
