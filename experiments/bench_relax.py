@@ -32,7 +32,7 @@ def ball(n):
 def numpy_step(x, nb, inv_cnt, s):
     """The same iteration in plain NumPy: centroid, then the exact closest point."""
     xp = np.concatenate([x, np.zeros((1, 3), x.dtype)])
-    c = xp[nb].sum(axis=1) * inv_cnt
+    c = np.take(xp, nb, axis=0).sum(axis=1) * inv_cnt  # np.take: faster than xp[nb]
     e = s[:, 1:] - s[:, :1]
     lam = np.linalg.solve(np.swapaxes(e, 1, 2), (c - s[:, 0])[..., None])[..., 0]
     lam = np.concatenate([1 - lam.sum(1, keepdims=True), lam], axis=1)
@@ -61,20 +61,22 @@ def numpy_step(x, nb, inv_cnt, s):
 
 def numpy_ortho_step(x, nb, inv_cnt, v0, u):
     """The same iteration in plain NumPy, projecting by the orthoscheme formula: ``v0``
-    (n, 3) and steps ``u`` (n, 3, 3) of each (shrunk) simplex's orthogonal path."""
+    (n, 3) and steps ``u`` (n, 3, 3) of each (shrunk) simplex's orthogonal path. Written
+    column by column (no einsum, no (n, k, 3) temporaries beyond the gather)."""
     xp = np.concatenate([x, np.zeros((1, 3), x.dtype)])
-    c = xp[nb].sum(axis=1) * inv_cnt
-    w = (u * u).sum(-1)
-    y = np.einsum("nkc,nc->nk", u, c - v0) / w
-    wy = w * y
-    m12 = wy[:, :2].sum(1) / w[:, :2].sum(1)
-    m23 = wy[:, 1:].sum(1) / w[:, 1:].sum(1)
-    m13 = wy.sum(1) / w.sum(1)
-    z = np.stack([np.maximum(np.maximum(y[:, 0], m12), m13),
-                  np.minimum(np.maximum(m12, m13), np.maximum(y[:, 1], m23)),
-                  np.minimum(np.minimum(m13, m23), y[:, 2])], axis=1)
-    inside = (y[:, 0] <= 1) & (y[:, 0] >= y[:, 1]) & (y[:, 1] >= y[:, 2]) & (y[:, 2] >= 0)
-    out = v0 + np.einsum("nk,nkc->nc", np.clip(z, 0, 1), u)
+    c = np.take(xp, nb, axis=0).sum(axis=1) * inv_cnt  # np.take: faster than xp[nb]
+    r = c - v0
+    w = [(u[:, k] ** 2).sum(1) for k in range(3)]
+    p = [(r * u[:, k]).sum(1) for k in range(3)]  # w_k y_k
+    y = [p[k] / w[k] for k in range(3)]
+    m12 = (p[0] + p[1]) / (w[0] + w[1])
+    m23 = (p[1] + p[2]) / (w[1] + w[2])
+    m13 = (p[0] + p[1] + p[2]) / (w[0] + w[1] + w[2])
+    z = [np.maximum(np.maximum(y[0], m12), m13),
+         np.minimum(np.maximum(m12, m13), np.maximum(y[1], m23)),
+         np.minimum(np.minimum(m13, m23), y[2])]
+    inside = (y[0] <= 1) & (y[0] >= y[1]) & (y[1] >= y[2]) & (y[2] >= 0)
+    out = v0 + sum(np.clip(z[k], 0, 1)[:, None] * u[:, k] for k in range(3))
     return np.where(inside[:, None], c, out)
 
 
@@ -91,8 +93,8 @@ def rate(mesh, dtype, iterations):
 
 def timed(fn, *args):
     t = time.perf_counter()
-    fn(*args)
-    return time.perf_counter() - t
+    out = fn(*args)
+    return time.perf_counter() - t, out
 
 
 def main():
@@ -121,9 +123,12 @@ def main():
         s = g + (1 - 4e-3) * (np.asarray(mesh.simplices) - g)
         inv = (1.0 / np.maximum(cnt, 1))[:, None]
         x = np.asarray(mesh.positions)
-        rates["numpy"] = nv / timed(numpy_step, x, nb, inv, s)
+        t, general = timed(numpy_step, x, nb, inv, s)
+        rates["numpy"] = nv / t
         path = np.take_along_axis(s, orthoscheme_paths(s)[:, :, None], axis=1)
-        rates["ortho"] = nv / timed(numpy_ortho_step, x, nb, inv, path[:, 0], np.diff(path, axis=1))
+        t, ortho = timed(numpy_ortho_step, x, nb, inv, path[:, 0], np.diff(path, axis=1))
+        rates["ortho"] = nv / t
+        assert np.abs(general - ortho).max() < 1e-9  # the two NumPy versions agree
         line = (f"{n:>7}^3 {nv:>9} {rates['f32']:>10.3g} {rates['f64']:>10.3g} "
                 f"{rates['numpy']:>11.3g} {rates['f32'] / rates['numpy']:>9.1f} "
                 f"{rates['ortho']:>11.3g} {rates['f32'] / rates['ortho']:>9.1f}")
