@@ -360,9 +360,10 @@ def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     scale-invariant :math:`\int \kappa^2 \, dA` (Willmore-type); in 2D
     :math:`\sum_v \theta_v^2 \approx h \int \kappa^2 \, ds` for edges of length ``h``.
 
-    Zero on a straight curve or a flat patch. A polygon with zero vector area has the zero
-    normal, and a 2D vertex with a zero-length edge has no turn; both stay finite with
-    finite gradients.
+    Zero on a straight curve or a flat patch. A polygon with zero vector area (and an open
+    ring of two vertices, whose fan has none) has the zero normal, and a 2D vertex with a
+    zero-length edge has no turn; both stay finite with finite gradients. Each dual edge
+    lies in at most two rings (the dual mesh is manifold), which pairs them.
 
     Args:
         positions: ``(n, d)`` vertex positions.
@@ -381,16 +382,24 @@ def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     if mesh.ring_vertices.shape[0] < 2:
         return _zero(positions)
     tri, ring, a, b, active = _fan_triangles(positions, mesh)
-    normal = _safe_unit(jax.ops.segment_sum(tri, ring, mesh.ring_offsets.shape[0] - 1))
-    # Pair up the two ring segments of each dual edge: sort segments by (min, max) vertex.
-    slots = jnp.arange(a.shape[0])
-    lo = jnp.where(active, jnp.minimum(a, b), n + slots)  # missing segments: unique keys
-    hi = jnp.where(active, jnp.maximum(a, b), 0)
-    order = jnp.lexsort((hi, lo))
-    lo, hi, ring = lo[order], hi[order], ring[order]
-    same = (lo[1:] == lo[:-1]) & (hi[1:] == hi[:-1])
-    diff = normal[ring[1:]] - normal[ring[:-1]]
-    return jnp.sum(jnp.where(same[:, None], diff * diff, 0))
+    n_rings = mesh.ring_offsets.shape[0] - 1
+    normal = _safe_unit(jax.ops.segment_sum(tri, ring, n_rings))
+    # An open ring of two vertices has no area: its "normal" would be rounding noise.
+    normal = jnp.where((jnp.diff(jnp.asarray(mesh.ring_offsets)) >= 3)[:, None], normal, 0)
+    # The two rings of each dual edge (a, b) (a dual mesh is manifold: at most two). The
+    # edge is named by its lower end and the neighbour slot of the other end there,
+    # lo * (d+1) + slot, and the rings of its segments gathered by a scatter-min and -max
+    # on that name: no sort per evaluation (a lexsort was 3x slower).
+    nb = jnp.asarray(mesh.neighbors)
+    k = nb.shape[1]
+    lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
+    slot = jnp.argmax(nb[lo] == hi[:, None], axis=1)
+    key = jnp.where(active, lo * k + slot, n * k)  # missing closing segments: a dummy
+    first = jnp.full(n * k + 1, n_rings, ring.dtype).at[key].min(ring)
+    second = jnp.full(n * k + 1, -1, ring.dtype).at[key].max(ring)
+    pair = (first < second)[:-1]
+    diff = normal[jnp.where(pair, first[:-1], 0)] - normal[jnp.where(pair, second[:-1], 0)]
+    return jnp.sum(jnp.where(pair[:, None], diff * diff, 0))
 
 
 # --------------------------------------------------------------------------------------

@@ -545,3 +545,32 @@ def test_float64_numpy_input_without_x64():
         assert criteria.vector(x, m).dtype == np.float64
         assert criteria.iso_points(m, 0.3).dtype == np.float64
         assert jnp.zeros(1).dtype == jnp.float32
+
+
+def test_bending_3d_matches_brute_force():
+    # Plain loops over rings and their segments, rings paired by the dual edge they share;
+    # on a cut ball (open rings at the volume's edge) with perturbed positions.
+    from helpers import ball
+
+    import dmtjax
+
+    mesh = dmtjax.extract_volume(ball(10)[0][3:, :, 2:], t_in=0.0, pad=False)
+    assert not mesh.ring_closed.all()
+    x = np.asarray(mesh.positions) + 0.1 * np.random.default_rng(4).standard_normal(
+        mesh.positions.shape)
+    normals, rings_of = [], {}
+    for r, ring in enumerate(mesh.rings()):
+        v = x[ring]
+        c = v.mean(axis=0)
+        segments = list(zip(ring, np.roll(ring, -1)))
+        if not mesh.ring_closed[r]:
+            segments = segments[:-1]
+        area = sum(np.cross(x[a] - c, x[b] - c) for a, b in segments) / 2
+        # An open ring of two vertices has no area (the criterion's convention: no normal).
+        normals.append(area / np.linalg.norm(area) if len(ring) >= 3 else np.zeros(3))
+        for a, b in segments:
+            rings_of.setdefault((min(a, b), max(a, b)), []).append(r)
+    ref = sum(np.sum((normals[p[0]] - normals[p[1]]) ** 2)
+              for p in rings_of.values() if len(p) == 2)
+    assert max(len(p) for p in rings_of.values()) == 2
+    assert float(criteria.bending(jnp.asarray(x), mesh)) == pytest.approx(ref, rel=1e-12)
