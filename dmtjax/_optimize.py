@@ -112,7 +112,8 @@ def optimize(
         stationarity residual, relative as for ``tol``), ``gap`` (the Frank-Wolfe gap, an
         upper bound on objective - optimum when the criterion is convex, as ``energy``,
         ``laplacian`` and ``data`` are), ``step_size`` and ``time`` (seconds spent in solver
-        steps since the start: compilation and the history's own diagnostics excluded); ``.stop`` is ``"converged"`` or ``"max_steps"``.
+        steps since the start: compilation and the history's own diagnostics excluded);
+        ``.stop`` is ``"converged"`` or ``"max_steps"``.
     """
     name, fn = _criterion(criterion)
     solver = _solver(solver)

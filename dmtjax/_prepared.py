@@ -28,7 +28,6 @@ Two exact algorithms, chosen per simplex by :func:`prepare`:
 Both return points inside their simplex bit for bit unchanged.
 """
 
-
 from __future__ import annotations
 
 import itertools

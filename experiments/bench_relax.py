@@ -109,7 +109,8 @@ def main():
         have_vtk = False
     sizes = [32, 88] if args.quick else [32, 88, 270]
     print(f"{'lattice':>8} {'vertices':>9} {'f32 upd/s':>10} {'f64 upd/s':>10} "
-          f"{'numpy upd/s':>11} {'f32/numpy':>9} {'numpy-ortho':>11} {'f32/ortho':>9}" + (f" {'vtk upd/s':>10}" if have_vtk else ""))
+          f"{'numpy upd/s':>11} {'f32/numpy':>9} {'numpy-ortho':>11} {'f32/ortho':>9}"
+          + (f" {'vtk upd/s':>10}" if have_vtk else ""))
     for n in sizes:
         vol = ball(n)
         mesh = dmtjax.extract_volume(vol, t_in=0.0)

@@ -75,7 +75,8 @@ def orthoschemes(rng, n, d):
     steps = q * rng.uniform(0.2, 3.0, (n, d, 1))
     path = np.concatenate([np.zeros((n, 1, d)), np.cumsum(steps, axis=1)], axis=1)
     path += rng.uniform(-50, 50, (n, 1, d))
-    return np.take_along_axis(path, rng.permuted(np.tile(np.arange(d + 1), (n, 1)), axis=1)[..., None], 1)
+    order = rng.permuted(np.tile(np.arange(d + 1), (n, 1)), axis=1)
+    return np.take_along_axis(path, order[..., None], axis=1)
 
 
 def kuhn_simplices(shape, spacing):

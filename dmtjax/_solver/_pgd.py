@@ -20,7 +20,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import optimistix as optx
 
-from ._base import AbstractSolver, Problem
+from ._base import AbstractSolver
 
 
 class _ArcState(eqx.Module):
