@@ -161,7 +161,11 @@ def step_fn(schedule: str, projection: str, relaxation: float, margin: float):
     def move(x, topo):
         """New positions of the rows ``topo["idx"]`` (all rows when absent)."""
         xi = x[topo["idx"]] if "idx" in topo else x
-        c = x.at[topo["nb"]].get(mode="fill", fill_value=0).sum(axis=1) * topo["inv_cnt"]
+        # The neighbours' sum as d+1 slices added, not a reduction over the table's axis:
+        # XLA:CPU hands such reductions to a YNNPACK kernel, which measured 1.4x slower
+        # here (float32, 10^6 vertices) than the one fused loop this gives.
+        t = x.at[topo["nb"]].get(mode="fill", fill_value=0)
+        c = sum(t[:, k] for k in range(t.shape[1])) * topo["inv_cnt"]
         if relaxation != 1.0:
             c = xi + relaxation * (c - xi)
         target = jnp.where(topo["has"], c, xi)
