@@ -28,7 +28,7 @@ import json
 import multiprocessing
 import os
 import pathlib
-import platform
+import sys
 import time
 
 import jax
@@ -40,6 +40,9 @@ import numpy as np  # noqa: E402
 
 import dmtjax  # noqa: E402
 from dmtjax import criteria  # noqa: E402
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+from _common import environment  # noqa: E402  (experiments/_common.py)
 
 HERE = pathlib.Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -206,14 +209,6 @@ def run_case(job):
     return records, hist, meshes
 
 
-def environment():
-    import importlib.metadata as md
-
-    return {"python": platform.python_version(), "machine": platform.machine(),
-            "cpus": os.cpu_count(), "backend": jax.default_backend(),
-            **{p: md.version(p) for p in ("jax", "numpy", "dmtjax", "nibabel")}}
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes (< 1 minute)")
@@ -243,7 +238,8 @@ def main():
         hist.update(h)
         meshes.update(m)
     total = time.perf_counter() - t_start
-    summary = {"environment": environment(), "quick": args.quick, "total_s": total,
+    env = environment("nibabel")
+    summary = {"environment": env, "quick": args.quick, "total_s": total,
                "loadavg_start": load0, "loadavg_end": os.getloadavg(),
                "workers": args.workers,
                "settings": {"relax_iterations": RELAX_ITER, "w_data": W_DATA, "solver": "fista",

@@ -21,14 +21,16 @@ import argparse
 import json
 import os
 import pathlib
-import platform
+import sys
 import time
 
-import jax
 import nibabel
 import numpy as np
 
 import dmtjax
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+from _common import environment  # noqa: E402  (experiments/_common.py)
 
 HERE = pathlib.Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -58,14 +60,6 @@ def meshes(quick):
     vol = np.asarray(img.dataobj[..., 0], np.float64)
     spacing = tuple(float(z) for z in img.header.get_zooms()[:3])
     return {"ball32": case(ball(32), 0.0), "epi": case(vol, 300.0, 200.0, spacing)}
-
-
-def environment():
-    import importlib.metadata as md
-
-    return {"python": platform.python_version(), "machine": platform.machine(),
-            "cpus": os.cpu_count(), "backend": jax.default_backend(),
-            **{p: md.version(p) for p in ("jax", "numpy", "dmtjax", "optimistix")}}
 
 
 def main():
@@ -105,7 +99,8 @@ def main():
                       f"{h['gap'][-1]:.2e}  run {h['time'][-1]:.1f}s wall {wall:.1f}s",
                       flush=True)
     total = time.perf_counter() - t_start
-    summary = {"environment": environment(), "quick": args.quick, "total_s": total,
+    env = environment("optimistix")
+    summary = {"environment": env, "quick": args.quick, "total_s": total,
                "loadavg_start": load0, "loadavg_end": os.getloadavg(),
                "settings": {"criteria": CRITERIA, "solvers": list(dmtjax.solvers.NAMES),
                             "max_steps": MAX_STEPS_QUICK if args.quick else MAX_STEPS,

@@ -29,7 +29,7 @@ import argparse
 import json
 import os
 import pathlib
-import platform
+import sys
 import time
 
 import jax
@@ -43,6 +43,9 @@ import trimesh  # noqa: E402
 import trimesh.smoothing  # noqa: E402
 
 import dmtjax  # noqa: E402
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+from _common import environment  # noqa: E402  (experiments/_common.py)
 
 HERE = pathlib.Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -233,15 +236,6 @@ def section_segments(vertices, faces, axis, value):
     return np.delete(out, axis, axis=2)
 
 
-def environment():
-    import importlib.metadata as md
-
-    return {"python": platform.python_version(), "machine": platform.machine(),
-            "cpus": os.cpu_count(), "backend": jax.default_backend(),
-            **{p: md.version(p) for p in ("jax", "numpy", "dmtjax", "nibabel", "trimesh",
-                                          "scikit-image")}}
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes (< 1 minute)")
@@ -342,7 +336,8 @@ def main():
         info["wall_s"] = time.perf_counter() - t_case
         out[name] = info
     total = time.perf_counter() - t_start
-    summary = {"environment": environment(), "quick": args.quick, "total_s": total,
+    env = environment("nibabel", "trimesh", "scikit-image")
+    summary = {"environment": env, "quick": args.quick, "total_s": total,
                "loadavg_start": load0, "loadavg_end": os.getloadavg(),
                "settings": {"counts": counts, "lamb": LAMB, "nu": NU, "slice_axis": 2,
                             "counter": "signed ray crossings (winding number), own code"},

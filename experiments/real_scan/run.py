@@ -24,7 +24,7 @@ import argparse
 import json
 import os
 import pathlib
-import platform
+import sys
 import time
 
 import jax
@@ -36,6 +36,9 @@ import numpy as np  # noqa: E402
 
 import dmtjax  # noqa: E402
 from dmtjax import criteria  # noqa: E402
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+from _common import environment  # noqa: E402  (experiments/_common.py)
 
 HERE = pathlib.Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -163,14 +166,6 @@ def run_scan(scan, max_steps):
     return rec
 
 
-def environment():
-    import importlib.metadata as md
-
-    return {"python": platform.python_version(), "machine": platform.machine(),
-            "cpus": os.cpu_count(), "backend": jax.default_backend(),
-            **{p: md.version(p) for p in ("jax", "numpy", "dmtjax", "nibabel", "nilearn")}}
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="cropped scans (< 1 minute)")
@@ -194,7 +189,8 @@ def main():
               f"{r['components']} components; stages "
               + ", ".join(f"{k} {v:.1f}s" for k, v in r["stages_s"].items()), flush=True)
     total = time.perf_counter() - t_start
-    summary = {"environment": environment(), "quick": args.quick, "total_s": total,
+    env = environment("nibabel", "nilearn")
+    summary = {"environment": env, "quick": args.quick, "total_s": total,
                "loadavg_start": load0, "loadavg_end": os.getloadavg(),
                "settings": {"relax_iterations": RELAX_ITER, "fista_max_steps": max_steps,
                             "criterion": "energy", "margin": 1e-3, "measured": MEASURED},

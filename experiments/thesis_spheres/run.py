@@ -19,13 +19,15 @@ from __future__ import annotations
 
 import json
 import pathlib
-import platform
+import sys
 import time
 
-import jax
 import numpy as np
 
 import dmtjax
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+from _common import environment  # noqa: E402  (experiments/_common.py)
 
 HERE = pathlib.Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -405,9 +407,7 @@ def main():
     t_start = time.perf_counter()
     RESULTS.mkdir(parents=True, exist_ok=True)
     summary = {
-        "environment": {"python": platform.python_version(), "jax": jax.__version__,
-                        "numpy": np.__version__, "machine": platform.machine(),
-                        "backend": jax.default_backend(), "cpus": __import__("os").cpu_count()},
+        "environment": environment(),
         "settings": {"iterations": ITER, "margin": MARGIN, "in_simplex_tol": IN_TOL,
                      "at_margin_tol": AT_TOL, "long_iterations": LONG, "radius": 0.4},
         "balls": [],
