@@ -13,10 +13,10 @@ from . import criteria
 from ._mesh import DualMesh
 from ._prepared import prepare
 from ._relax import MARGIN, Result
-from ._solver import BFGS, FISTA, PGD, AbstractSolver, Problem, Relax
+from ._solver import BFGS, FISTA, PGD, SOR, AbstractSolver, Problem, Relax
 from ._x64 import x64_for
 
-SOLVERS = {"pgd": PGD, "fista": FISTA, "bfgs": BFGS, "relax": Relax}
+SOLVERS = {"pgd": PGD, "fista": FISTA, "bfgs": BFGS, "relax": Relax, "sor": SOR}
 
 
 def _solver(solver) -> AbstractSolver:
@@ -97,8 +97,9 @@ def optimize(
         solver: ``"fista"`` (accelerated projected gradient, the default), ``"pgd"``
             (projected gradient with Armijo backtracking, in the optimistix idiom),
             ``"bfgs"`` (optimistix BFGS on a softmax reparametrisation), ``"relax"`` (the
-            thesis' relaxation, colour-ordered Gauss-Seidel), or an instance of one of
-            ``dmtjax.solvers``.
+            thesis' relaxation, colour-ordered Gauss-Seidel), ``"sor"`` (that relaxation
+            over-relaxed, omega chosen online: the fastest on ``energy``), or an instance
+            of one of ``dmtjax.solvers``.
         max_steps: the most steps to take.
         tol: stop when the stationarity residual ``max |x - P(x - grad E(x))|``, divided by
             the mean edge length of the simplices, is at most ``tol`` (default 1e-10 in

@@ -129,15 +129,25 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
              prepared=None) -> dict:
     """The fixed arrays one relaxation step needs, as JAX arrays (passed to jit as inputs,
     not baked in as constants). ``prepared`` (from :func:`dmtjax._prepared.prepare`) is
-    used for the exact projection instead of preparing it anew. Gauss-Seidel gets one
-    such dict per colour class, with the class' rows ``idx``, under ``"classes"``."""
+    used for the exact projection instead of preparing it anew.
+
+    Neighbour indices point into the positions with one zero row appended (index ``n``
+    for "no neighbour"), so that the gather needs no bounds test or mask: XLA:CPU
+    otherwise materialises the masked ``(n, d+1, d)`` table (1.3x slower step).
+
+    Gauss-Seidel works in *class order*: the vertices renumbered so that each colour class
+    is one contiguous block, each block in mesh order (``order``: class order -> mesh
+    index; ``inverse``: mesh index -> class order). A class then reads and writes slices,
+    not scattered rows (1.2x faster than scattering into mesh order). ``"classes"`` holds
+    per class its neighbour table (in class order) and its simplices' data."""
     nb, cnt = padded_neighbors(mesh)
+    n = nb.shape[0]
     if projection == "exact" and prepared is None:
         prepared = prepare(mesh.simplices, margin, dtype)
 
-    def arrays(rows):
+    def arrays(rows, table):
         topo = {
-            "nb": jnp.asarray(nb[rows], jnp.int32),
+            "nb": jnp.asarray(table, jnp.int32),
             "inv_cnt": jnp.asarray(1.0 / np.maximum(cnt[rows], 1), dtype)[:, None],
             "has": jnp.asarray(cnt[rows] > 0)[:, None],
         }
@@ -148,50 +158,75 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
         return topo
 
     if schedule == "jacobi":
-        return arrays(...)
+        return arrays(..., nb)
     colour = colouring(mesh)
-    classes = [np.flatnonzero(colour == c) for c in range(colour.max() + 1)]
-    return {"classes": [{**arrays(rows), "idx": jnp.asarray(rows, jnp.int32)}
-                        for rows in classes]}
+    order = np.argsort(colour, kind="stable")
+    inverse = np.empty(n + 1, np.int64)
+    inverse[order], inverse[n] = np.arange(n), n
+    table = inverse[nb[order]]
+    ends = np.cumsum(np.bincount(colour))
+    return {"classes": [arrays(order[a:b], table[a:b]) for a, b in zip(np.r_[0, ends], ends)],
+            "order": jnp.asarray(order, jnp.int32),
+            "inverse": jnp.asarray(inverse[:n], jnp.int32)}
 
 
-def step_fn(schedule: str, projection: str, relaxation: float, margin: float):
-    """The map ``(x, topology) -> x'`` of one relaxation iteration (pure, jit-able)."""
+def _padded(x):
+    return jnp.concatenate([x, jnp.zeros((1, x.shape[1]), x.dtype)])
 
-    def move(x, topo):
-        """New positions of the rows ``topo["idx"]`` (all rows when absent)."""
-        xi = x[topo["idx"]] if "idx" in topo else x
+
+def step_fn(schedule: str, projection: str, relaxation, margin: float, ordered: bool = False):
+    """The map ``(x, topology) -> x'`` of one relaxation iteration (pure, jit-able).
+
+    ``relaxation`` may be traced (the over-relaxation of :class:`dmtjax.solvers.SOR`).
+    For Gauss-Seidel with ``ordered=True``, ``x`` is in the topology's class order
+    (cheaper: no renumbering per step); otherwise in mesh order."""
+
+    def move(x, padded, topo):
+        """New positions of the rows of ``topo`` (whose current positions are ``x``)."""
         # The neighbours' sum as d+1 slices added, not a reduction over the table's axis:
         # XLA:CPU hands such reductions to a YNNPACK kernel, which measured 1.4x slower
         # here (float32, 10^6 vertices) than the one fused loop this gives.
-        t = x.at[topo["nb"]].get(mode="fill", fill_value=0)
+        t = padded.at[topo["nb"]].get(mode="promise_in_bounds")
         c = sum(t[:, k] for k in range(t.shape[1])) * topo["inv_cnt"]
-        if relaxation != 1.0:
-            c = xi + relaxation * (c - xi)
-        target = jnp.where(topo["has"], c, xi)
+        if not (isinstance(relaxation, float) and relaxation == 1.0):
+            c = x + relaxation * (c - x)
+        target = jnp.where(topo["has"], c, x)
         if projection == "exact":
             return project_prepared(target, topo["prepared"])
         return project(target, topo["simplices"], margin=margin, method=projection)
 
+    def sweep(x, topo):
+        """One Gauss-Seidel sweep in class order: each class from the current positions."""
+        parts, start = [], 0
+        for cls in topo["classes"]:
+            parts.append(x[start:start + cls["nb"].shape[0]])
+            start += cls["nb"].shape[0]
+        zero = jnp.zeros((1, x.shape[1]), x.dtype)
+        for i, cls in enumerate(topo["classes"]):
+            parts[i] = move(parts[i], jnp.concatenate(parts + [zero]), cls)
+        return jnp.concatenate(parts)
+
     def step(x, topo):
         if schedule == "jacobi":
-            return move(x, topo)
-        for cls in topo["classes"]:
-            x = x.at[cls["idx"]].set(move(x, cls))
-        return x
+            return move(x, _padded(x), topo)
+        if ordered:
+            return sweep(x, topo)
+        return sweep(x[topo["order"]], topo)[topo["inverse"]]
 
     return step
 
 
 @eqx.filter_jit
 def _run(x0, topo, mesh, iterations, schedule, projection, relaxation, margin, terms):
-    step = step_fn(schedule, projection, relaxation, margin)
+    gs = schedule == "gauss-seidel"
+    step = step_fn(schedule, projection, relaxation, margin, ordered=True)
     terms = dict(terms)
+    in_mesh_order = (lambda x: x[topo["inverse"]]) if gs else (lambda x: x)  # noqa: E731
 
     def body(x, _):
         x = step(x, topo)
-        return x, {k: f(x, mesh) for k, f in terms.items()}
+        return x, {k: f(in_mesh_order(x), mesh) for k, f in terms.items()}
 
-    x, hist = jax.lax.scan(body, x0, None, length=iterations)
+    x, hist = jax.lax.scan(body, x0[topo["order"]] if gs else x0, None, length=iterations)
     first = {k: f(x0, mesh) for k, f in terms.items()}
-    return x, {k: jnp.concatenate([first[k][None], hist[k]]) for k in terms}
+    return in_mesh_order(x), {k: jnp.concatenate([first[k][None], hist[k]]) for k in terms}

@@ -30,6 +30,7 @@ def main():
     ap.add_argument("--solvers", nargs="*", help="a subset of the solvers below, by name")
     args = ap.parse_args()
     runs = {
+        "sor": solvers.SOR(),
         "fista": solvers.FISTA(),
         "pgd": solvers.PGD(),
         "bfgs": solvers.BFGS(),

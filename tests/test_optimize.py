@@ -19,7 +19,7 @@ def ball10():
 
 
 @pytest.mark.parametrize("solver, steps", [("fista", 2000), ("fista-callable", 2000),
-                                          ("relax", 2000), ("pgd", 3000)])
+                                          ("relax", 2000), ("sor", 2000), ("pgd", 3000)])
 def test_convergent_solvers_reach_the_qp_optimum(ball10, solver, steps):
     dens, mesh, e_star = ball10
     criterion = "energy"
@@ -50,19 +50,21 @@ def test_quadratic_flag():
     assert not (c.term("energy") + c.term("bending")).quadratic
 
 
-def test_2d_optimum():
+@pytest.mark.parametrize("solver", ["fista", "sor"])
+def test_2d_optimum(solver):
     dens, _ = ball(20, d=2)
     mesh = dmtjax.extract_volume(dens, t_in=0.0)
     e_star, _ = qp_energy_optimum(mesh, 1e-3)
-    res = dmtjax.optimize(mesh, "energy", max_steps=3000)
+    res = dmtjax.optimize(mesh, "energy", solver=solver, max_steps=3000)
     assert abs(res.history["energy"][-1] - e_star) <= 1e-6 * e_star
 
 
-@pytest.mark.parametrize("solver", ["fista", "pgd", "bfgs", "relax"])
+@pytest.mark.parametrize("solver", ["fista", "pgd", "bfgs", "relax", "sor"])
 def test_every_step_is_feasible(ball10, solver):
     _, mesh, _ = ball10
     s = dmtjax.solvers
-    obj = {"fista": s.FISTA(), "pgd": s.PGD(), "bfgs": s.BFGS(), "relax": s.Relax()}[solver]
+    obj = {"fista": s.FISTA(), "pgd": s.PGD(), "bfgs": s.BFGS(), "relax": s.Relax(),
+           "sor": s.SOR()}[solver]
     problem = Problem(dmtjax.criteria.get("energy"), jax.tree.map(jnp.asarray, mesh),
                       prepare(mesh.simplices, 1e-3))
     state = obj.init(problem, problem.project(jnp.asarray(mesh.positions)))
@@ -137,4 +139,25 @@ def test_bad_arguments(ball10, kw, msg):
 def test_maximised_criterion_is_refused(ball10):
     with pytest.raises(ValueError, match="larger when smoother"):
         dmtjax.optimize(ball10[1], "angle")
-    assert dmtjax.solvers.NAMES == ("pgd", "fista", "bfgs", "relax")
+    assert dmtjax.solvers.NAMES == ("pgd", "fista", "bfgs", "relax", "sor")
+
+
+def test_sor(ball10):
+    _, mesh, e_star = ball10
+    s = dmtjax.solvers
+    run = lambda solver, k: dmtjax.optimize(mesh, "energy", solver=solver, max_steps=k,  # noqa: E731
+                                            tol=0.0, record=())
+    # omega = 1 is the Gauss-Seidel relaxation, bit for bit.
+    np.testing.assert_array_equal(run(s.SOR(relaxation=1.0), 7).mesh.positions,
+                                  run(s.Relax(), 7).mesh.positions)
+    # The online omega starts at 1, never falls, stays below 2 ...
+    auto = run(s.SOR(), 300)
+    omega = auto.history["step_size"][1:]
+    assert omega[0] == 1.0 and np.all(np.diff(omega) >= 0) and omega[-1] < 2.0
+    assert omega[-1] > 1.2
+    # ... and reaches the optimum in fewer sweeps than Gauss-Seidel.
+    gap = lambda h: (h["objective"] - e_star) / e_star  # noqa: E731
+    sweeps = lambda h: int(np.flatnonzero(gap(h) <= 1e-6)[0])  # noqa: E731
+    assert sweeps(auto.history) < 0.7 * sweeps(run(s.Relax(), 300).history)
+    with pytest.raises(ValueError, match="relaxation"):
+        s.SOR(relaxation=2.0)
