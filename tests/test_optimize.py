@@ -161,3 +161,5 @@ def test_sor(ball10):
     assert sweeps(auto.history) < 0.7 * sweeps(run(s.Relax(), 300).history)
     with pytest.raises(ValueError, match="relaxation"):
         s.SOR(relaxation=2.0)
+    with pytest.raises(ValueError, match="quotient_scale"):
+        s.SOR(quotient_scale=0.0)

@@ -71,24 +71,33 @@ class SOR(AbstractSolver):
     For other criteria this is still the energy's relaxation (a smoothing heuristic, as
     :class:`Relax` is): it does not minimise them.
 
-    ``relaxation=None`` (default) chooses omega online. mu = 1 - q, with q the smallest
-    Rayleigh quotient ``(d^T H d) / (d^T D d)`` of the steps d taken so far (H the
-    energy's Hessian, D its diagonal). Once the active constraints settle, the steps move
-    free coordinates only, so q is at least the smallest eigenvalue of ``D^-1 H`` there:
-    omega approaches omega* from below, the safe side (64³ ball: omega = 1.6, 1.7, 1.8,
-    1.9 take 30, 21, 29, 58 sweeps).
-    It starts at 1 (a Gauss-Seidel sweep); each estimate costs one more neighbour gather.
-    (Hageman & Young, *Applied Iterative Methods*, 1981, ch. 9, adapt omega from ratios
-    of successive step norms instead; on these meshes that lagged far behind.)
+    ``relaxation=None`` (default) chooses omega online: mu = 1 - ``quotient_scale`` * q,
+    with q the smallest Rayleigh quotient ``(d^T H d) / (d^T D d)`` of the steps d taken
+    so far (H the energy's Hessian, D its diagonal), estimated every other step. Once the
+    active constraints settle, the steps move free coordinates only, so q is at least the
+    smallest eigenvalue of ``D^-1 H`` there; but a step mixes several slow modes, and q
+    came out about 2x that eigenvalue (64³ ball: 0.018 against 0.0096 from a sparse
+    eigensolver), hence the default scale 0.5. Sweeps to a 1e-6 gap on the energy, scale
+    1 against 0.5: balls 64³ 31 / 25, 128³ 43 / 35; torus 64³ 27 / 23; ellipsoid 64³
+    45 / 36; 2D ellipse 400² 76 / 66; EPI scan with an unknown band 133 / 107; MNI152
+    template 23 / 18. The best fixed omega takes 21 (ball 64³, 1.7), 20 (torus, 1.7),
+    33 (ellipsoid, 1.8), 58 (2D, 1.9) and 162 (EPI, 1.9 of 1.5..1.9): the optimum is
+    sharp (ball 64³: 1.6, 1.7, 1.8, 1.9 take 30, 21, 29, 58) and moves from mesh to mesh.
+    omega starts at 1 (a Gauss-Seidel sweep); each estimate costs one more neighbour
+    gather. (Hageman & Young, *Applied Iterative Methods*, 1981, ch. 9, adapt omega from
+    ratios of successive step norms instead; on these meshes that lagged far behind.)
     A fixed ``relaxation`` in (0, 2) skips the estimate.
     """
 
     relaxation: float | None = eqx.field(static=True, default=None)
     max_relaxation: float = eqx.field(static=True, default=1.98)
+    quotient_scale: float = eqx.field(static=True, default=0.5)
 
     def __check_init__(self):
         if self.relaxation is not None and not 0.0 < self.relaxation < 2.0:
             raise ValueError(f"relaxation must be in (0, 2) or None, got {self.relaxation}")
+        if not 0.0 < self.quotient_scale <= 1.0:
+            raise ValueError(f"quotient_scale must be in (0, 1], got {self.quotient_scale}")
         if not 1.0 <= self.max_relaxation < 2.0:
             raise ValueError(f"max_relaxation must be in [1, 2), got {self.max_relaxation}")
 
@@ -98,7 +107,8 @@ class SOR(AbstractSolver):
         deg = jnp.sum(table < table.shape[0], axis=1, keepdims=True).astype(x0.dtype)
         omega = 1.0 if self.relaxation is None else self.relaxation
         xc = x0[topo["order"]]
-        return _SORState(x0, xc, xc, topo, table, deg, jnp.ones((), x0.dtype),
+        no_estimate = jnp.full((), jnp.inf, x0.dtype)  # omega = 1 until the first one
+        return _SORState(x0, xc, xc, topo, table, deg, no_estimate,
                          jnp.asarray(omega, x0.dtype), jnp.zeros((), jnp.int32))
 
     def step(self, problem, state):
@@ -108,7 +118,7 @@ class SOR(AbstractSolver):
             # ball took 30 sweeps instead of 31, at 4.5 instead of 4.0 ms each).
             quotient = jax.lax.cond(state.count % 2 == 1, self._quotient,
                                     lambda s: s.quotient, state)
-            q = jnp.clip(quotient, 0.0, 1.0)
+            q = jnp.clip(self.quotient_scale * quotient, 0.0, 1.0)
             omega = jnp.clip(2 / (1 + jnp.sqrt(q * (2 - q))), 1.0, self.max_relaxation)
             omega = omega.astype(state.xc.dtype)
         xc = step_fn("gauss-seidel", "exact", omega, 0.0, ordered=True)(state.xc, state.topo)
