@@ -46,13 +46,16 @@ def padded_neighbors(mesh: DualMesh) -> tuple[np.ndarray, np.ndarray]:
 def colouring(mesh: DualMesh) -> Int[np.ndarray, " n"]:
     """A deterministic greedy colouring of the dual graph: no two neighbours share a colour.
 
-    Jones–Plassmann rounds: an uncoloured vertex whose (hashed, fixed) priority beats all
+    Jones–Plassmann rounds: an uncoloured vertex whose (fixed) priority beats all
     its uncoloured neighbours takes the smallest colour its neighbours do not use. At most
     ``max degree + 1`` colours (4 in 2D, 5 in 3D).
     """
-    nb, _ = padded_neighbors(mesh)
+    nb, cnt = padded_neighbors(mesh)
     n = nb.shape[0]
-    prio = np.random.default_rng(0).permutation(n)
+    # Larger degree first, ties by a fixed hash (Welsh-Powell order): on the 64³ and 128³
+    # balls this gives 4 classes where random priorities give 5 (the last of 5 to 15
+    # vertices), and each class is one more pass per sweep.
+    prio = cnt * n + np.random.default_rng(0).permutation(n)
     prio_p = np.r_[prio, -1]
     colour = np.full(n + 1, -1)
     k = nb.shape[1] + 1
