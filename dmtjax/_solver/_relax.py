@@ -79,7 +79,7 @@ class SOR(AbstractSolver):
     came out about 2x that eigenvalue (64³ ball: 0.018 against 0.0096 from a sparse
     eigensolver), hence the default scale 0.5. Sweeps to a 1e-6 gap on the energy, scale
     1 against 0.5: balls 64³ 31 / 25, 128³ 43 / 35; torus 64³ 27 / 23; ellipsoid 64³
-    45 / 36; 2D ellipse 400² 76 / 66; EPI scan with an unknown band 133 / 107; MNI152
+    45 / 36; 2D ellipse 400² 76 / 65; EPI scan with an unknown band 133 / 106; MNI152
     template 23 / 18. The best fixed omega takes 21 (ball 64³, 1.7), 20 (torus, 1.7),
     33 (ellipsoid, 1.8), 58 (2D, 1.9) and 162 (EPI, 1.9 of 1.5..1.9): the optimum is
     sharp (ball 64³: 1.6, 1.7, 1.8, 1.9 take 30, 21, 29, 58) and moves from mesh to mesh.
