@@ -173,8 +173,18 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
             "inverse": jnp.asarray(inverse[:n], jnp.int32)}
 
 
-def _padded(x):
+def padded(x):
+    """``x`` with one zero row appended, for neighbour tables that use ``n`` for none."""
     return jnp.concatenate([x, jnp.zeros((1, x.shape[1]), x.dtype)])
+
+
+def neighbour_sum(x_padded, nb):
+    """``(m, d)``: per row of ``nb`` the sum of its neighbours' rows of ``x_padded``."""
+    t = x_padded.at[nb].get(mode="promise_in_bounds")
+    # The d+1 slices added, not a reduction over the table's axis: XLA:CPU hands such
+    # reductions to a YNNPACK kernel, which measured 1.4x slower here (float32, 10^6
+    # vertices) than the one fused loop this gives.
+    return sum(t[:, k] for k in range(t.shape[1]))
 
 
 def step_fn(schedule: str, projection: str, relaxation, margin: float, ordered: bool = False):
@@ -184,13 +194,9 @@ def step_fn(schedule: str, projection: str, relaxation, margin: float, ordered: 
     For Gauss-Seidel with ``ordered=True``, ``x`` is in the topology's class order
     (cheaper: no renumbering per step); otherwise in mesh order."""
 
-    def move(x, padded, topo):
-        """New positions of the rows of ``topo`` (whose current positions are ``x``)."""
-        # The neighbours' sum as d+1 slices added, not a reduction over the table's axis:
-        # XLA:CPU hands such reductions to a YNNPACK kernel, which measured 1.4x slower
-        # here (float32, 10^6 vertices) than the one fused loop this gives.
-        t = padded.at[topo["nb"]].get(mode="promise_in_bounds")
-        c = sum(t[:, k] for k in range(t.shape[1])) * topo["inv_cnt"]
+    def move(x, full, topo):
+        """New positions of the rows of ``topo`` (now at ``x``; all rows: ``full``)."""
+        c = neighbour_sum(full, topo["nb"]) * topo["inv_cnt"]
         if not (isinstance(relaxation, float) and relaxation == 1.0):
             c = x + relaxation * (c - x)
         target = jnp.where(topo["has"], c, x)
@@ -204,14 +210,13 @@ def step_fn(schedule: str, projection: str, relaxation, margin: float, ordered: 
         for cls in topo["classes"]:
             parts.append(x[start:start + cls["nb"].shape[0]])
             start += cls["nb"].shape[0]
-        zero = jnp.zeros((1, x.shape[1]), x.dtype)
         for i, cls in enumerate(topo["classes"]):
-            parts[i] = move(parts[i], jnp.concatenate(parts + [zero]), cls)
+            parts[i] = move(parts[i], padded(jnp.concatenate(parts)), cls)
         return jnp.concatenate(parts)
 
     def step(x, topo):
         if schedule == "jacobi":
-            return move(x, _padded(x), topo)
+            return move(x, padded(x), topo)
         if ordered:
             return sweep(x, topo)
         return sweep(x[topo["order"]], topo)[topo["inverse"]]

@@ -9,7 +9,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._relax import step_fn, topology
+from .._relax import neighbour_sum, padded, step_fn, topology
 from ._base import AbstractSolver
 
 
@@ -131,9 +131,7 @@ class SOR(AbstractSolver):
         # From the last step, both inputs here: computed after the sweep, XLA would fuse
         # the sweep into the gather below and recompute it per neighbour (2x slower).
         d = state.xc - state.xc_prev
-        pad = jnp.concatenate([d, jnp.zeros((1, d.shape[1]), d.dtype)])
-        t = pad.at[state.table].get(mode="promise_in_bounds")
-        nsum = sum(t[:, k] for k in range(t.shape[1]))
+        nsum = neighbour_sum(padded(d), state.table)
         # d^T L d / d^T deg d, both sums in one reduction (two measured 4x slower).
         dd, dnd = jnp.sum(jnp.stack([state.deg * d * d, d * nsum], -1), axis=(0, 1))
         q = (dd - dnd) / jnp.where(dd > 0, dd, 1)
