@@ -115,7 +115,7 @@ class SOR(AbstractSolver):
         omega, quotient = state.step_size, state.quotient
         if self.relaxation is None:
             # Every other step: the estimate is one more gather (at every step, a 64^3
-            # ball took 30 sweeps instead of 31, at 4.5 instead of 4.0 ms each).
+            # ball took 24 sweeps instead of 25, at 4.4 instead of 3.9 ms each).
             quotient = jax.lax.cond(state.count % 2 == 1, self._quotient,
                                     lambda s: s.quotient, state)
             q = jnp.clip(self.quotient_scale * quotient, 0.0, 1.0)
