@@ -7,6 +7,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
 from jaxtyping import Array, Int
 
 from ._mesh import DualMesh
@@ -44,17 +46,24 @@ def padded_neighbors(mesh: DualMesh) -> tuple[np.ndarray, np.ndarray]:
 
 
 def colouring(mesh: DualMesh) -> Int[np.ndarray, " n"]:
-    """A deterministic greedy colouring of the dual graph: no two neighbours share a colour.
+    """A deterministic colouring of the dual graph: no two neighbours share a colour.
 
-    Jones–Plassmann rounds: an uncoloured vertex whose (fixed) priority beats all
-    its uncoloured neighbours takes the smallest colour its neighbours do not use. At most
+    Two colours where the graph is bipartite, as it is for every mesh of a structured
+    volume (face-adjacent tetrahedra of the decomposition alternate in parity; triangles
+    in 2D likewise), most Delaunay meshes not: colour 0 holds the vertices at an even
+    distance from the first vertex of their component. Otherwise greedy Jones–Plassmann
+    rounds: an uncoloured vertex whose (fixed) priority beats all its uncoloured
+    neighbours takes the smallest colour its neighbours do not use; at most
     ``max degree + 1`` colours (4 in 2D, 5 in 3D).
     """
     nb, cnt = padded_neighbors(mesh)
     n = nb.shape[0]
+    two = _two_colouring(nb)
+    if two is not None:
+        return two
     # Larger degree first, ties by a fixed hash (Welsh-Powell order): on the 64³ and 128³
-    # balls this gives 4 classes where random priorities give 5 (the last of 5 to 15
-    # vertices), and each class is one more pass per sweep.
+    # balls' graphs this gave 4 classes where random priorities give 5 (the last of 5 to
+    # 15 vertices), and each class is one more pass per sweep.
     prio = cnt * n + np.random.default_rng(0).permutation(n)
     prio_p = np.r_[prio, -1]
     colour = np.full(n + 1, -1)
@@ -69,6 +78,20 @@ def colouring(mesh: DualMesh) -> Int[np.ndarray, " n"]:
         used[np.arange(len(cand))[:, None], np.where(c >= 0, c, k)] = True
         colour[cand] = np.argmin(used, axis=1)
     return colour[:n]
+
+
+def _two_colouring(nb: Int[np.ndarray, "n k"]) -> Int[np.ndarray, " n"] | None:
+    """The parity of each vertex's graph distance to its component's first vertex, or
+    None if some edge joins two vertices of equal parity (the graph is not bipartite)."""
+    n = nb.shape[0]
+    rows, cols = np.nonzero(nb < n)
+    graph = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, nb[rows, cols])), (n, n))
+    _, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    roots = np.unique(label, return_index=True)[1]
+    dist = scipy.sparse.csgraph.dijkstra(graph, directed=False, indices=roots,
+                                         unweighted=True, min_only=True)
+    side = dist.astype(np.int64) % 2
+    return None if np.any(side[rows] == side[nb[rows, cols]]) else side
 
 
 def relax(
@@ -92,10 +115,11 @@ def relax(
         mesh: the dual mesh (its positions are the start).
         iterations: the number of iterations k.
         schedule: ``"jacobi"``: all vertices at once from the previous positions (the
-            thesis); ``"gauss-seidel"``: in place, one colour class of a greedy colouring
-            of the dual graph at a time. With ``projection="exact"`` and relaxation 1 that
-            is exact block-coordinate descent on the energy criterion, which therefore
-            never increases.
+            thesis); ``"gauss-seidel"``: in place, one colour class of the dual graph at a
+            time (red-black where it is bipartite, as on every lattice mesh; see
+            :func:`colouring`). With ``projection="exact"`` and relaxation 1 that is exact
+            block-coordinate descent on the energy criterion, which therefore never
+            increases.
         projection: ``"exact"`` (closest point) or ``"thesis"`` (the thesis' bounding,
             see :func:`dmtjax.project`).
         relaxation: the factor omega in (0, 1] (VTK's relaxation factor; 1 is the thesis).
@@ -142,7 +166,8 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
     is one contiguous block, each block in mesh order (``order``: class order -> mesh
     index; ``inverse``: mesh index -> class order). A class then reads and writes slices,
     not scattered rows (1.2x faster than scattering into mesh order). ``"classes"`` holds
-    per class its neighbour table (in class order) and its simplices' data."""
+    per class its neighbour table (in class order) and its simplices' data, ``"table"``
+    the whole neighbour table in class order."""
     nb, cnt = padded_neighbors(mesh)
     n = nb.shape[0]
     if projection == "exact" and prepared is None:
@@ -168,7 +193,17 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
     inverse[order], inverse[n] = np.arange(n), n
     table = inverse[nb[order]]
     ends = np.cumsum(np.bincount(colour))
-    return {"classes": [arrays(order[a:b], table[a:b]) for a, b in zip(np.r_[0, ends], ends)],
+    starts = np.r_[0, ends[:-1]]
+    local = table.copy()
+    if len(ends) == 2:
+        # Two classes: each class's neighbours all lie in the other one, and its table
+        # indexes that class's block directly (its size for none), so that a class reads
+        # the other block, not the whole array rebuilt (see step_fn).
+        k = ends[0]
+        local[:k] = np.where(table[:k] < n, table[:k] - k, n - k)
+        local[k:] = np.where(table[k:] < n, table[k:], k)
+    return {"classes": [arrays(order[a:b], local[a:b]) for a, b in zip(starts, ends)],
+            "table": jnp.asarray(table, jnp.int32),
             "order": jnp.asarray(order, jnp.int32),
             "inverse": jnp.asarray(inverse[:n], jnp.int32)}
 
@@ -187,6 +222,18 @@ def neighbour_sum(x_padded, nb):
     return sum(t[:, k] for k in range(t.shape[1]))
 
 
+def move(x, nsum, topo, relaxation, projection="exact", margin=0.0):
+    """New positions of the rows of ``topo``, now at ``x``, their neighbours' sums ``nsum``:
+    ``P(x + relaxation * (centroid - x))``."""
+    c = nsum * topo["inv_cnt"]
+    if not (isinstance(relaxation, float) and relaxation == 1.0):
+        c = x + relaxation * (c - x)
+    target = jnp.where(topo["has"], c, x)
+    if projection == "exact":
+        return project_prepared(target, topo["prepared"])
+    return project(target, topo["simplices"], margin=margin, method=projection)
+
+
 def step_fn(schedule: str, projection: str, relaxation, margin: float, ordered: bool = False):
     """The map ``(x, topology) -> x'`` of one relaxation iteration (pure, jit-able).
 
@@ -194,29 +241,27 @@ def step_fn(schedule: str, projection: str, relaxation, margin: float, ordered: 
     For Gauss-Seidel with ``ordered=True``, ``x`` is in the topology's class order
     (cheaper: no renumbering per step); otherwise in mesh order."""
 
-    def move(x, full, topo):
-        """New positions of the rows of ``topo`` (now at ``x``; all rows: ``full``)."""
-        c = neighbour_sum(full, topo["nb"]) * topo["inv_cnt"]
-        if not (isinstance(relaxation, float) and relaxation == 1.0):
-            c = x + relaxation * (c - x)
-        target = jnp.where(topo["has"], c, x)
-        if projection == "exact":
-            return project_prepared(target, topo["prepared"])
-        return project(target, topo["simplices"], margin=margin, method=projection)
+    def step_of(x, full, topo):
+        return move(x, neighbour_sum(full, topo["nb"]), topo, relaxation, projection, margin)
 
     def sweep(x, topo):
         """One Gauss-Seidel sweep in class order: each class from the current positions."""
+        if len(topo["classes"]) == 2:  # red-black: each half from the other half alone
+            red, black = topo["classes"]
+            k = red["nb"].shape[0]
+            a = step_of(x[:k], padded(x[k:]), red)
+            return jnp.concatenate([a, step_of(x[k:], padded(a), black)])
         parts, start = [], 0
         for cls in topo["classes"]:
             parts.append(x[start:start + cls["nb"].shape[0]])
             start += cls["nb"].shape[0]
         for i, cls in enumerate(topo["classes"]):
-            parts[i] = move(parts[i], padded(jnp.concatenate(parts)), cls)
+            parts[i] = step_of(parts[i], padded(jnp.concatenate(parts)), cls)
         return jnp.concatenate(parts)
 
     def step(x, topo):
         if schedule == "jacobi":
-            return move(x, padded(x), topo)
+            return step_of(x, padded(x), topo)
         if ordered:
             return sweep(x, topo)
         return sweep(x[topo["order"]], topo)[topo["inverse"]]

@@ -5,7 +5,7 @@ import pytest
 from helpers import ball, epi, grid
 
 import dmtjax
-from dmtjax._relax import colouring, step_fn, topology
+from dmtjax._relax import _two_colouring, colouring, step_fn, topology
 
 
 def naive_jacobi(mesh, iterations, margin):
@@ -18,6 +18,21 @@ def naive_jacobi(mesh, iterations, margin):
         c = np.array([x[nb[i][nb[i] >= 0]].mean(0) if (nb[i] >= 0).any() else x[i]
                       for i in range(len(x))])
         x = np.asarray(dmtjax.project(c, s, margin=margin))
+    return x
+
+
+def naive_gauss_seidel(mesh, iterations, margin):
+    """Gauss-Seidel written plainly: colour class after colour class, each vertex of the
+    class to the centroid of its neighbours' current positions, then into its simplex."""
+    nb = np.asarray(mesh.neighbors)
+    s = np.asarray(mesh.simplices)
+    x = np.asarray(mesh.positions).copy()
+    colour = colouring(mesh)
+    for _ in range(iterations):
+        for c in range(colour.max() + 1):
+            rows = colour == c
+            cen = np.array([x[nb[i][nb[i] >= 0]].mean(0) for i in range(len(x))])
+            x[rows] = np.asarray(dmtjax.project(cen, s, margin=margin))[rows]
     return x
 
 
@@ -61,12 +76,39 @@ def test_gauss_seidel_never_increases_energy(ball8):
     assert e[-1] < 0.6 * e[0]
 
 
-def test_colouring_is_proper(ball8):
-    _, mesh = ball8
+@pytest.mark.parametrize("tess", ["structured", "delaunay"])
+def test_colouring_is_proper(tess):
+    dens, _ = ball(8)
+    mesh = (dmtjax.extract_volume(dens, t_in=0.0) if tess == "structured" else
+            dmtjax.extract(grid(dens.shape), dens.ravel(), t_in=0.0))
     c = colouring(mesh)
     e = np.asarray(mesh.edges)
     assert np.all(c[e[:, 0]] != c[e[:, 1]])
-    assert c.max() + 1 <= 5
+    # Kuhn meshes of a lattice have bipartite dual graphs: red-black; Delaunay's do not.
+    assert c.max() + 1 == 2 if tess == "structured" else 3 <= c.max() + 1 <= 5
+
+
+def test_two_colouring_of_cycles():
+    def cycle(n):  # (n, 2) neighbour table of an n-cycle, with two isolated vertices
+        i = np.arange(n)
+        return np.r_[np.c_[(i - 1) % n, (i + 1) % n], [[n + 2, n + 2]] * 2]
+    assert _two_colouring(cycle(5)) is None
+    np.testing.assert_array_equal(_two_colouring(cycle(6)), [0, 1, 0, 1, 0, 1, 0, 0])
+
+
+@pytest.mark.parametrize("tess, classes", [("structured", 2), ("delaunay", 3)])
+def test_gauss_seidel_matches_the_plain_loop(tess, classes):
+    # Red-black (a 3D lattice mesh) and the general sweep (a 2D Delaunay mesh with an odd
+    # cycle; 2D compiles faster).
+    if tess == "structured":
+        mesh = dmtjax.extract_volume(ball(6)[0], t_in=0.0)
+    else:
+        dens, _ = ball(16, d=2)
+        mesh = dmtjax.extract(grid(dens.shape), dens.ravel(), t_in=0.0)
+    assert colouring(mesh).max() + 1 == classes
+    res = dmtjax.relax(mesh, 4, schedule="gauss-seidel", record=())
+    np.testing.assert_allclose(res.mesh.positions, naive_gauss_seidel(mesh, 4, 1e-3),
+                               atol=1e-12)
 
 
 def test_history_and_inclusion_after_100(ball8):
