@@ -2,9 +2,13 @@
 
 Run: python experiments/bench_optimize.py [--quick]
 For ball meshes (64^3 and 128^3 lattices; --quick: 32^3 and 64^3) every solver runs long;
-the reference optimum E* is the best energy any of them reached, and each solver's time
-and steps to (E - E*) / E* <= 1e-6 are read off its history (history["time"] excludes
-compilation). Printed beside the relaxation baselines measured in the same run, as ratios.
+the reference optimum E* is the best energy any of them reached, and each solver's steps
+to (E - E*) / E* <= 1e-6 are read off its history. The seconds to the gap
+(history["time"], which excludes compilation and the history's diagnostics) are the
+least of --repeats runs (the long one, then runs stopped at the gap): this shared
+machine's step times vary by +-20% between runs. Printed beside the relaxation
+baselines measured in the same run, as ratios; last, the fastest solver against the
+thesis' (Jacobi) relaxation, the bar of issue 4.
 """
 
 import argparse
@@ -28,6 +32,7 @@ def main():
     ap.add_argument("--steps", type=int, default=3000, help="steps per solver")
     ap.add_argument("--sizes", type=int, nargs="*", help="lattice sizes (default 64 128)")
     ap.add_argument("--solvers", nargs="*", help="a subset of the solvers below, by name")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs to the gap, least kept")
     args = ap.parse_args()
     runs = {
         "sor": solvers.SOR(),
@@ -56,7 +61,15 @@ def main():
         for name, h in hist.items():
             gap = (h["energy"] - e_star) / e_star
             hit = np.flatnonzero(gap <= GAP)
-            reach[name] = (int(hit[0]), float(h["time"][hit[0]])) if len(hit) else None
+            if not len(hit):
+                reach[name] = None
+                continue
+            k, seconds = int(hit[0]), float(h["time"][hit[0]])
+            for _ in range(args.repeats - 1):
+                again = dmtjax.optimize(mesh, "energy", solver=runs[name], max_steps=k,
+                                        tol=0.0, record=())
+                seconds = min(seconds, float(again.history["time"][k]))
+            reach[name] = (k, seconds)
         base_gs, base_j = reach.get("relax (gauss-seidel)"), reach.get("relax (jacobi)")
         for name, h in hist.items():
             r = reach[name]
@@ -69,6 +82,11 @@ def main():
             fmt = lambda b: f"{b[1] / r[1]:.1f}" if b and r[1] > 0 else "-"  # noqa: E731
             print(f"{name:>22} {r[0]:>6} {r[1]:>8.2f} {per:>8.4f} {final:>10.2e} "
                   f"{fmt(base_gs):>22} {fmt(base_j):>20}")
+        fastest = min((r[1], name) for name, r in reach.items() if r)[1]
+        if base_j and fastest != "relax (jacobi)":
+            ratio = base_j[1] / reach[fastest][1]
+            print(f"fastest: {fastest}, {ratio:.1f}x sooner than the Jacobi relaxation "
+                  f"(bar 5x: {'met' if ratio >= 5 else 'not met'})")
 
 
 if __name__ == "__main__":
