@@ -222,18 +222,6 @@ def neighbour_sum(x_padded, nb):
     return sum(t[:, k] for k in range(t.shape[1]))
 
 
-def move(x, nsum, topo, relaxation, projection="exact", margin=0.0):
-    """New positions of the rows of ``topo``, now at ``x``, their neighbours' sums ``nsum``:
-    ``P(x + relaxation * (centroid - x))``."""
-    c = nsum * topo["inv_cnt"]
-    if not (isinstance(relaxation, float) and relaxation == 1.0):
-        c = x + relaxation * (c - x)
-    target = jnp.where(topo["has"], c, x)
-    if projection == "exact":
-        return project_prepared(target, topo["prepared"])
-    return project(target, topo["simplices"], margin=margin, method=projection)
-
-
 def step_fn(schedule: str, projection: str, relaxation, margin: float, ordered: bool = False):
     """The map ``(x, topology) -> x'`` of one relaxation iteration (pure, jit-able).
 
@@ -241,27 +229,34 @@ def step_fn(schedule: str, projection: str, relaxation, margin: float, ordered: 
     For Gauss-Seidel with ``ordered=True``, ``x`` is in the topology's class order
     (cheaper: no renumbering per step); otherwise in mesh order."""
 
-    def step_of(x, full, topo):
-        return move(x, neighbour_sum(full, topo["nb"]), topo, relaxation, projection, margin)
+    def move(x, full, topo):
+        """New positions of the rows of ``topo`` (now at ``x``; all rows: ``full``)."""
+        c = neighbour_sum(full, topo["nb"]) * topo["inv_cnt"]
+        if not (isinstance(relaxation, float) and relaxation == 1.0):
+            c = x + relaxation * (c - x)
+        target = jnp.where(topo["has"], c, x)
+        if projection == "exact":
+            return project_prepared(target, topo["prepared"])
+        return project(target, topo["simplices"], margin=margin, method=projection)
 
     def sweep(x, topo):
         """One Gauss-Seidel sweep in class order: each class from the current positions."""
         if len(topo["classes"]) == 2:  # red-black: each half from the other half alone
             red, black = topo["classes"]
             k = red["nb"].shape[0]
-            a = step_of(x[:k], padded(x[k:]), red)
-            return jnp.concatenate([a, step_of(x[k:], padded(a), black)])
+            a = move(x[:k], padded(x[k:]), red)
+            return jnp.concatenate([a, move(x[k:], padded(a), black)])
         parts, start = [], 0
         for cls in topo["classes"]:
             parts.append(x[start:start + cls["nb"].shape[0]])
             start += cls["nb"].shape[0]
         for i, cls in enumerate(topo["classes"]):
-            parts[i] = step_of(parts[i], padded(jnp.concatenate(parts)), cls)
+            parts[i] = move(parts[i], padded(jnp.concatenate(parts)), cls)
         return jnp.concatenate(parts)
 
     def step(x, topo):
         if schedule == "jacobi":
-            return step_of(x, padded(x), topo)
+            return move(x, padded(x), topo)
         if ordered:
             return sweep(x, topo)
         return sweep(x[topo["order"]], topo)[topo["inverse"]]

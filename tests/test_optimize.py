@@ -159,16 +159,6 @@ def test_sor(ball10):
     gap = lambda h: (h["objective"] - e_star) / e_star  # noqa: E731
     sweeps = lambda h: int(np.flatnonzero(gap(h) <= 1e-6)[0])  # noqa: E731
     assert sweeps(auto.history) < 0.7 * sweeps(run(s.Relax(), 300).history)
-    # On this (bipartite) mesh the estimate comes from the sweep's own red neighbour sums;
-    # it equals the quotient from a separate gather over the whole table.
-    sor, problem = s.SOR(), Problem(dmtjax.criteria.energy, mesh, prepare(mesh.simplices))
-    state = sor.init(problem, jnp.asarray(mesh.positions))
-    assert state.red_sum is not None
-    for _ in range(5):
-        state = sor.step(problem, state)
-    fresh = eqx.tree_at(lambda st: st.quotient, state, jnp.inf)
-    np.testing.assert_allclose(sor.step(problem, fresh).quotient, s.SOR._quotient(fresh),
-                               rtol=1e-10)
     with pytest.raises(ValueError, match="relaxation"):
         s.SOR(relaxation=2.0)
     with pytest.raises(ValueError, match="quotient_scale"):

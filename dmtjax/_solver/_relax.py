@@ -9,7 +9,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._relax import move, neighbour_sum, padded, step_fn, topology
+from .._relax import neighbour_sum, padded, step_fn, topology
 from ._base import AbstractSolver
 
 
@@ -55,7 +55,6 @@ class _SORState(eqx.Module):
     quotient: Any  # the smallest Rayleigh quotient of a step so far
     step_size: Any  # the omega of the last step
     count: Any  # steps taken
-    red_sum: Any  # two classes: the first class's neighbour sums in the last step
 
 
 class SOR(AbstractSolver):
@@ -84,11 +83,10 @@ class SOR(AbstractSolver):
     unknown band 133 / 106; MNI152 template 23 / 18. A fixed omega does better only where
     it is tuned, and the optimum is sharp and moves from mesh to mesh (ball 64³: 1.6, 1.7,
     1.8, 1.9 take 30, 21, 29, 58 sweeps; the 2D ellipse 1.8, 1.85, 1.9, 1.95 take 144,
-    99, 70, 105). omega starts at 1 (a Gauss-Seidel sweep). On a bipartite graph (two
-    colour classes, every lattice mesh) the estimate costs no extra gather (see
-    ``_red_black``), otherwise one. (Hageman & Young, *Applied Iterative Methods*, 1981,
-    ch. 9, adapt omega from ratios of successive step norms instead; on these meshes that
-    lagged far behind.)
+    99, 70, 105). omega starts at 1 (a Gauss-Seidel sweep); each estimate costs one more
+    neighbour gather. (Hageman & Young, *Applied Iterative Methods*, 1981, ch. 9, adapt
+    omega from ratios of successive step norms instead; on these meshes that lagged far
+    behind.)
     A fixed ``relaxation`` in (0, 2) skips the estimate.
     """
 
@@ -111,69 +109,31 @@ class SOR(AbstractSolver):
         omega = 1.0 if self.relaxation is None else self.relaxation
         xc = x0[topo["order"]]
         no_estimate = jnp.full((), jnp.inf, x0.dtype)  # omega = 1 until the first one
-        red_sum = None
-        if len(topo["classes"]) == 2:
-            red_sum = jnp.zeros((topo["classes"][0]["nb"].shape[0], x0.shape[1]), x0.dtype)
         return _SORState(x0, xc, xc, topo, table, deg, no_estimate,
-                         jnp.asarray(omega, x0.dtype), jnp.zeros((), jnp.int32), red_sum)
-
-    def _omega(self, quotient, dtype):
-        q = jnp.clip(self.quotient_scale * quotient, 0.0, 1.0)
-        return jnp.clip(2 / (1 + jnp.sqrt(q * (2 - q))), 1.0, self.max_relaxation).astype(dtype)
+                         jnp.asarray(omega, x0.dtype), jnp.zeros((), jnp.int32))
 
     def step(self, problem, state):
-        if state.red_sum is not None:
-            return self._red_black(state)
         omega, quotient = state.step_size, state.quotient
         if self.relaxation is None:
+            # Every other step: the estimate is one more gather (at every step, a 64^3
+            # ball took 24 sweeps instead of 25, at 4.4 instead of 3.9 ms each).
             quotient = jax.lax.cond(state.count % 2 == 1, self._quotient,
                                     lambda s: s.quotient, state)
-            omega = self._omega(quotient, state.xc.dtype)
+            q = jnp.clip(self.quotient_scale * quotient, 0.0, 1.0)
+            omega = jnp.clip(2 / (1 + jnp.sqrt(q * (2 - q))), 1.0, self.max_relaxation)
+            omega = omega.astype(state.xc.dtype)
         xc = step_fn("gauss-seidel", "exact", omega, 0.0, ordered=True)(state.xc, state.topo)
         return _SORState(xc[state.topo["inverse"]], xc, state.xc, state.topo, state.table,
-                         state.deg, quotient, omega, state.count + 1, None)
+                         state.deg, quotient, omega, state.count + 1)
 
     @staticmethod
     def _quotient(state):
-        """min(state.quotient, Rayleigh quotient of the last step), by one more gather."""
-        # Every other step (at every step, a 64^3 ball took 24 sweeps instead of 25, at
-        # 4.4 instead of 3.9 ms each). From the last step, both inputs here: computed
-        # after the sweep, XLA would fuse the sweep into the gather below and recompute
-        # it per neighbour (2x slower).
+        """min(state.quotient, Rayleigh quotient of the last step)."""
+        # From the last step, both inputs here: computed after the sweep, XLA would fuse
+        # the sweep into the gather below and recompute it per neighbour (2x slower).
         d = state.xc - state.xc_prev
-        return _min_quotient(state.quotient, state.deg, d, neighbour_sum(padded(d), state.table))
-
-    def _red_black(self, state):
-        """A step on a bipartite graph (two colour classes, red then black). The Rayleigh
-        quotient of the last step d needs no gather of its own: every edge joins red to
-        black, so d^T A d = 2 d_red . (A d)_red, and (A d)_red is the red neighbour sums
-        that this sweep needs anyway less those of the last one."""
-        red, black = state.topo["classes"]
-        k = red["nb"].shape[0]
-        xc, omega, quotient = state.xc, state.step_size, state.quotient
-        red_sum = neighbour_sum(padded(xc[k:]), red["nb"])
-        if self.relaxation is None:
-            def estimate(red_sum):
-                d = xc - state.xc_prev
-                ad = jnp.concatenate([2 * (red_sum - state.red_sum), jnp.zeros_like(d[k:])])
-                return _min_quotient(quotient, state.deg, d, ad)
-
-            # Every other step, as in _quotient: one reduction, ~0.3 ms at 56k vertices.
-            quotient = jax.lax.cond(state.count % 2 == 1, estimate, lambda _: quotient,
-                                    red_sum)
-            omega = self._omega(quotient, xc.dtype)
-        a = move(xc[:k], red_sum, red, omega)
-        xc_new = jnp.concatenate([a, move(xc[k:], neighbour_sum(padded(a), black["nb"]),
-                                          black, omega)])
-        return _SORState(xc_new[state.topo["inverse"]], xc_new, xc, state.topo, state.table,
-                         state.deg, quotient, omega, state.count + 1,
-                         state.red_sum if self.relaxation is not None else red_sum)
-
-
-def _min_quotient(quotient, deg, d, ad):
-    """min(quotient, d^T (D - A) d / d^T D d) given ``ad`` (A d, or any array with the
-    same dot with d); ``quotient`` where d = 0."""
-    # Both sums in one reduction (two measured 4x slower).
-    dd, dad = jnp.sum(jnp.stack([deg * d * d, d * ad], -1), axis=(0, 1))
-    q = (dd - dad) / jnp.where(dd > 0, dd, 1)
-    return jnp.where(dd > 0, jnp.minimum(quotient, q), quotient)
+        nsum = neighbour_sum(padded(d), state.table)
+        # d^T L d / d^T deg d, both sums in one reduction (two measured 4x slower).
+        dd, dnd = jnp.sum(jnp.stack([state.deg * d * d, d * nsum], -1), axis=(0, 1))
+        q = (dd - dnd) / jnp.where(dd > 0, dd, 1)
+        return jnp.where(dd > 0, jnp.minimum(state.quotient, q), state.quotient)
