@@ -48,10 +48,11 @@ def padded_neighbors(mesh: DualMesh) -> tuple[np.ndarray, np.ndarray]:
 def colouring(mesh: DualMesh) -> Int[np.ndarray, " n"]:
     """A deterministic colouring of the dual graph: no two neighbours share a colour.
 
-    Two colours where the graph is bipartite, as it is for every mesh of a structured
-    volume (face-adjacent tetrahedra of the decomposition alternate in parity; triangles
-    in 2D likewise), most Delaunay meshes not: colour 0 holds the vertices at an even
-    distance from the first vertex of their component. Otherwise greedy Jones–Plassmann
+    Two colours where the graph is bipartite, as it is for every Kuhn mesh of a lattice
+    (face-adjacent tetrahedra alternate in permutation parity plus cell-coordinate sum;
+    triangles in 2D likewise); Delaunay meshes, and volumes with an unknown band, mostly
+    are not. Colour 0 holds the vertices at an even distance from the first vertex of
+    their component. Otherwise greedy Jones–Plassmann
     rounds: an uncoloured vertex whose (fixed) priority beats all its uncoloured
     neighbours takes the smallest colour its neighbours do not use; at most
     ``max degree + 1`` colours (4 in 2D, 5 in 3D).

@@ -85,7 +85,7 @@ def test_colouring_is_proper(tess):
     e = np.asarray(mesh.edges)
     assert np.all(c[e[:, 0]] != c[e[:, 1]])
     # Kuhn meshes of a lattice have bipartite dual graphs: red-black; Delaunay's do not.
-    assert c.max() + 1 == 2 if tess == "structured" else 3 <= c.max() + 1 <= 5
+    assert (c.max() + 1 == 2) if tess == "structured" else (3 <= c.max() + 1 <= 5)
 
 
 def test_two_colouring_of_cycles():
