@@ -16,7 +16,9 @@ from ._topology import (
     vertices_in_simplices as vertices_in_simplices,
 )
 from ._project import barycentric as barycentric, project as project
-from ._relax import Result as Result, relax as relax
+from ._loop import Result as Result
+from ._problem import PreparedMesh as PreparedMesh, prepare as prepare
+from ._relax import relax as relax
 from . import criteria as criteria
 from ._optimize import optimize as optimize
 from . import io as io, plot as plot, solvers as solvers

@@ -210,14 +210,19 @@ def vector(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     n = positions.shape[0]
     if n == 0:
         return _zero(positions)
-    i, j = _edges(mesh)
-    unit = _safe_unit(positions[j] - positions[i])
-    ones = jnp.ones_like(unit[:, :1])
-    at_i, at_j = jnp.concatenate([unit, ones], 1), jnp.concatenate([-unit, ones], 1)
-    sums = _edge_sums(at_i, at_j, mesh, n)
-    deg = sums[:, -1]  # |E_v|
-    mean = sums[:, :-1] / jnp.maximum(deg, 1)[:, None]
-    return jnp.sum(jnp.where(deg >= 2, _safe_norm(mean), 0)) / n
+    # Over the neighbour table (the dual edges at v are its active facets), one coordinate
+    # column at a time: 4x faster on CPU than over the edge list (a scatter) or over
+    # (n, d+1, d) arrays (XLA:CPU vectorises reductions over an axis of 3 poorly).
+    nb = jnp.asarray(mesh.neighbors)
+    deg = jnp.sum(nb >= 0, axis=1)  # |E_v|
+    total = [0.0] * positions.shape[1]
+    for diff in _neighbor_columns(positions, nb):
+        sq = sum(v * v for v in diff)
+        inv = jnp.where(sq > 0, jax.lax.rsqrt(jnp.where(sq > 0, sq, 1)), 0)  # 0 at v = 0
+        total = [t + v * inv for t, v in zip(total, diff)]
+    sq = sum(t * t for t in total) / jnp.maximum(deg, 1) ** 2  # |mean|^2
+    norm = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1)), 0)  # zero gradient at 0
+    return jnp.sum(jnp.where(deg >= 2, norm, 0)) / n
 
 
 @_float64_in_float64_out
@@ -239,6 +244,19 @@ def energy(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
         Scalar >= 0, dtype of ``positions``.
     """
     return _energy(positions, jnp.asarray(mesh.neighbors))
+
+
+def _neighbor_columns(x, nb) -> list[list[Array]]:
+    """Per neighbour slot k, the d coordinates ``(n,)`` of x_j - x_i for the neighbour j
+    of i in that slot (0 where there is none)."""
+    n, d = x.shape
+    g = jnp.concatenate([x, jnp.zeros((1, d), x.dtype)]).at[jnp.where(nb >= 0, nb, n)].get(
+        mode="promise_in_bounds")
+    # Materialised: fused into its many uses, XLA would gather again at each (inside the
+    # smoothing loop, 6x slower).
+    g = jax.lax.optimization_barrier(g)
+    return [[jnp.where(nb[:, k] >= 0, g[:, k, c] - x[:, c], 0) for c in range(d)]
+            for k in range(nb.shape[1])]
 
 
 def _neighbor_differences(x, nb):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import time
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -10,9 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import criteria
+from ._loop import Result, auto_record_every, iterate, record_steps
 from ._mesh import DualMesh
-from ._prepared import prepare
-from ._relax import MARGIN, Result
+from ._prepared import prepare as prepare_projection
+from ._problem import MARGIN, PreparedMesh, prepare
 from ._solver import BFGS, FISTA, PGD, SOR, AbstractSolver, Problem, Relax
 from ._x64 import x64_for
 
@@ -44,39 +45,44 @@ def _criterion(criterion):
                      f"callable (positions, mesh) -> scalar, got {criterion!r}")
 
 
-@eqx.filter_jit
-def _diagnostics(problem: Problem, x, record):
-    """Objective, recorded criteria, stationarity residual and Frank-Wolfe gap at x."""
-    f, g = problem.value_and_grad(x)
-    out = {name: fn(x, problem.mesh) for name, fn in record}
-    out["objective"] = f
-    out["residual"] = jnp.max(jnp.abs(x - problem.project(x - g)))
-    # Frank-Wolfe gap: sum_i max over corners v of g_i . (x_i - v) >= f(x) - f* (convex f).
-    v = problem.corners()
-    out["gap"] = jnp.sum(jnp.einsum("nd,nd->n", g, x) - jnp.min(jnp.einsum("nd,nkd->nk", g, v),
-                                                                  axis=1))
-    return out
+def recorded_terms(record) -> tuple:
+    """``record`` (criterion names) as ``((name, Term), ...)``, checked."""
+    if isinstance(record, str):
+        record = (record,)
+    terms = []
+    for name in record:
+        if name == "data":
+            raise ValueError("the 'data' criterion needs t_iso and cannot be recorded by "
+                             "name; put criteria.term('data', t_iso=...) in the objective")
+        terms.append((name, criteria.get(name)))
+    return tuple(terms)
 
 
-@eqx.filter_jit
-def _step_changed(solver, problem, state):
-    old = {id(a): i for i, a in enumerate(jax.tree.leaves(state))}
-    new, treedef = jax.tree.flatten(solver.step(problem, state))
-    source = tuple(old.get(id(a), -1) for a in new)
-    return [None if i >= 0 else a for a, i in zip(new, source)], (source, treedef)
+class Diagnostics(eqx.Module):
+    """What the history records at ``x``: the criteria ``terms``; with an objective, also
+    its value, the stationarity residual (relative to the mean simplex edge), the
+    Frank-Wolfe gap and the solver's step size."""
 
+    terms: tuple
+    objective: bool = eqx.field(static=True)
 
-def _step(solver, problem, state):
-    """One solver step, jitted. The state's leaves that the step passes through (fixed
-    tables such as the relaxation's) are not returned from the jitted function but reused:
-    XLA would copy them at every step (+0.8 ms of 3 ms per step at 56k vertices)."""
-    new, (source, treedef) = _step_changed(solver, problem, state)
-    old = jax.tree.leaves(state)
-    return jax.tree.unflatten(treedef, [a if i < 0 else old[i] for a, i in zip(new, source)])
+    def __call__(self, problem: Problem, x, state) -> dict:
+        out = {name: fn(x, problem.mesh) for name, fn in self.terms}
+        if not self.objective:
+            return out
+        f, g = problem.value_and_grad(x)
+        out["objective"] = f
+        out["residual"] = jnp.max(jnp.abs(x - problem.project(x - g))) / problem.scale
+        # Frank-Wolfe gap: sum_i max over corners v of g_i . (x_i - v) >= f(x) - f*
+        # (convex f); coordinate by coordinate (no (n, d+1, d) array of corners).
+        gx = sum(g[:, c] * x[:, c] for c in range(x.shape[1]))
+        out["gap"] = jnp.sum(gx - problem.prepared.min_dot(g))
+        out["step_size"] = jnp.asarray(state.step_size, x.dtype)
+        return out
 
 
 def optimize(
-    mesh: DualMesh,
+    mesh: DualMesh | PreparedMesh,
     criterion="energy",
     *,
     solver="fista",
@@ -84,12 +90,18 @@ def optimize(
     tol: float | None = None,
     margin: float = MARGIN,
     record=("energy", "vector"),
+    record_every: int | None = None,
+    callback: Callable[[int, dict], None] | None = None,
 ) -> Result:
     """Minimise a criterion over the vertex positions, each vertex kept in its simplex.
 
+    The solver runs in one compiled loop on the device (see :mod:`dmtjax._loop`): the
+    stopping test and the history are evaluated inside it, every ``record_every`` steps.
+
     Args:
-        mesh: the dual mesh; its positions are the start (they must lie in the simplices
-            shrunk by ``margin``; they are projected there first).
+        mesh: the dual mesh, or a :func:`dmtjax.prepare`-d one; its positions are the
+            start (they must lie in the simplices shrunk by ``margin``; they are projected
+            there first). Preparation and compilation are paid once per mesh and reused.
         criterion: a name (``"energy"``, ``"vector"``, ``"area"``, ``"laplacian"``,
             ``"bending"``, ...; see :mod:`dmtjax.criteria`) or any callable
             ``(positions, mesh) -> scalar``, such as ``criteria.term("energy") +
@@ -98,68 +110,133 @@ def optimize(
             (projected gradient with Armijo backtracking, in the optimistix idiom),
             ``"bfgs"`` (optimistix BFGS on a softmax reparametrisation), ``"relax"`` (the
             thesis' relaxation, colour-ordered Gauss-Seidel), ``"sor"`` (that relaxation
-            over-relaxed, omega chosen online: the fastest on ``energy``), or an instance
-            of one of ``dmtjax.solvers``.
+            over-relaxed, omega chosen online: the fastest on ``energy``, and it minimises
+            ``energy`` only), or an instance of one of ``dmtjax.solvers``.
         max_steps: the most steps to take.
-        tol: stop when the stationarity residual ``max |x - P(x - grad E(x))|``, divided by
-            the mean edge length of the simplices, is at most ``tol`` (default 1e-10 in
-            float64, 1e-5 in float32).
+        tol: stop at the first record where the stationarity residual ``max |x - P(x -
+            grad E(x))|``, divided by the mean edge length of the simplices, is at most
+            ``tol`` (default 1e-10 in float64, 1e-5 in float32).
         margin: every barycentric coordinate stays ``>= margin`` (default 1e-3).
-        record: names of criteria recorded at every step, besides the objective.
+        record: names of criteria recorded, besides the objective.
+        record_every: record (and test for convergence) every this many steps; the
+            default (None) about 10 times in ``max_steps``. ``1``: every step.
+        callback: ``callback(step, values)``, called on the host at every record.
 
     Returns:
-        :class:`Result` like :func:`dmtjax.relax`'s: ``.mesh`` and ``.history`` with, at
-        steps 0..k, ``objective``, each recorded criterion, ``residual`` (the
-        stationarity residual, relative as for ``tol``), ``gap`` (the Frank-Wolfe gap, an
-        upper bound on objective - optimum when the criterion is convex, as ``energy``,
-        ``laplacian`` and ``data`` are), ``step_size`` and ``time`` (seconds spent in solver
-        steps since the start: compilation and the history's own diagnostics excluded);
-        ``.stop`` is ``"converged"`` or ``"max_steps"``.
+        :class:`Result`, as :func:`dmtjax.relax`'s: ``.mesh`` and ``.history`` with, at
+        the recorded steps ``history["step"]``, ``objective`` (also under the criterion's
+        name), each recorded criterion, ``residual`` (the stationarity residual, relative
+        as for ``tol``), ``gap`` (the Frank-Wolfe gap, an upper bound on objective -
+        optimum when the criterion is convex, as ``energy``, ``laplacian`` and ``data``
+        are), ``step_size`` and ``time`` (seconds since the loop started, the history's
+        evaluations included, compilation not); ``.stop`` is ``"converged"`` or
+        ``"max_steps"``. Differentiable: under ``jax.grad`` the gradient with respect to
+        criterion weights, iso-values and input points comes from the implicit function
+        theorem at the projected fixed point.
     """
     name, fn = _criterion(criterion)
     solver = _solver(solver)
-    terms = tuple((r, criteria.get(r)) for r in record)
+    terms = recorded_terms(record)
     if int(max_steps) != max_steps or max_steps < 0:
         raise ValueError(f"max_steps must be a non-negative integer, got {max_steps}")
-    d = mesh.dim
-    if not 0.0 <= margin < 1.0 / (d + 1):
-        raise ValueError(f"margin must satisfy 0 <= margin < 1/(d+1), got {margin}")
-    args = (mesh, name, solver, int(max_steps), tol, float(margin), terms)
-    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((fn, mesh))):
-        return _implicit(fn, *args)
-    return _solve(fn, *args)
+    if tol is not None and not float(tol) >= 0:
+        raise ValueError(f"tol must be a non-negative number or None, got {tol}")
+    every = auto_record_every(int(max_steps)) if record_every is None else record_every
+    args = (solver, int(max_steps), tol, margin, terms, every, callback)
+    base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((fn, base))):
+        return _implicit(fn, mesh, name, *args)
+    res = run(mesh, fn, *args)
+    return Result(res.mesh, {**res.history, name: res.history["objective"]}, res.steps,
+                  res.stop)
 
 
-def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms) -> Result:
+def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback) -> Result:
+    """The spine: prepare (cached), then the compiled loop of :func:`dmtjax._loop.iterate`.
+    ``fn`` None: no objective and no stopping test (``relax``)."""
+    if isinstance(record_every, bool) or int(record_every) != record_every \
+            or record_every < 1:
+        raise ValueError(f"record_every must be a positive integer, got {record_every}")
+    prep = prepare(mesh, margin)
+    mesh = prep.mesh
+    with x64_for(mesh.positions):
+        dtype = prep.dtype
+        if tol is None and fn is not None:
+            tol = 1e-10 if dtype == jnp.float64 else 1e-5
+        if mesh.n_vertices == 0:
+            return _empty(mesh, fn, max_steps, record_every, terms)
+        jmesh = prep.device_mesh()
+        if fn is not None:
+            # Python numbers in the criterion (weights, t_iso) become arrays: traced, not
+            # static, so that a new weight does not recompile.
+            fn = jax.tree.map(lambda v: jnp.asarray(v, dtype) if isinstance(v, float) else v,
+                              fn)
+        problem = Problem(fn, jmesh, prep.projection(),
+                          {key: prep.tables(*key) for key in solver.tables()},
+                          jnp.asarray(prep.scale(), dtype))
+        x0 = jnp.asarray(mesh.positions, dtype)
+        if fn is not None:
+            x0 = _project(problem, x0)
+        x, hist, k, stop = iterate(solver, problem, x0, max_steps=max_steps,
+                                   record_every=int(record_every), tol=tol,
+                                   diagnostics=Diagnostics(terms, fn is not None),
+                                   callback=callback)
+    return Result(mesh.with_positions(x), hist, k, stop)
+
+
+@eqx.filter_jit
+def _project(problem, x):
+    return problem.project(x)
+
+
+def _empty(mesh, fn, max_steps, record_every, terms) -> Result:
+    """The result on a mesh without vertices: nothing moves, every value is 0."""
+    if fn is None:  # relax: the records of a run
+        steps = record_steps(max_steps, record_every)
+        keys, k, stop = [name for name, _ in terms], max_steps, "max_steps"
+    else:
+        steps = np.zeros(1, np.int64)
+        keys = ["objective", "residual", "gap", "step_size", *(n for n, _ in terms)]
+        k, stop = 0, "converged"
+    hist = {key: jnp.zeros(len(steps)) for key in (*keys, "time")}
+    return Result(mesh, {"step": jnp.asarray(steps, jnp.int32), **hist}, k, stop)
+
+
+def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_every,
+              callback) -> Result:
     """``optimize`` under differentiation: the solve runs on the primal values, and the
     gradient comes from the implicit function theorem at the projected fixed point
     ``x = P(x - t grad E(x))`` (not from ``grad E = 0``, which is false at a constrained
     optimum), solved by GMRES (lineax) with the transposed Jacobian of that map."""
     import lineax as lx
 
+    if isinstance(mesh, PreparedMesh):
+        mesh = mesh.mesh
     diff, static = eqx.partition((fn, mesh), eqx.is_inexact_array)
-    box = {}
 
     def fixed_point_map(x, diff, t):
         f, m = eqx.combine(diff, static)
-        problem = Problem(f, m, prepare(m.simplices, margin, x.dtype))
+        problem = Problem(f, m, prepare_projection(m.simplices, margin, x.dtype))
         return problem.project(x - t * jax.grad(problem.value)(x))
 
     @jax.custom_vjp
     def argmin(diff):
         f, m = eqx.combine(diff, static)
-        box["result"] = _solve(f, m, name, solver, max_steps, tol, margin, terms)
-        return jnp.asarray(box["result"].mesh.positions)
+        res = run(m, f, solver, max_steps, tol, margin, terms, record_every, callback)
+        # The history and the step count ride along as outputs (no gradient).
+        return jnp.asarray(res.mesh.positions), (res.history, jnp.asarray(res.steps),
+                                                 jnp.asarray(res.stop == "converged"))
 
     def fwd(diff):
-        x = argmin(diff)
-        return x, (x, diff)
+        x, aux = argmin(diff)
+        return (x, aux), (x, diff)
 
     @eqx.filter_jit
-    def bwd(res, x_bar):
+    def bwd(res, cotangents):
         x, diff = res
+        x_bar = cotangents[0]
         f, m = eqx.combine(diff, static)
-        value = Problem(f, m, prepare(m.simplices, margin, x.dtype)).value
+        value = Problem(f, m, prepare_projection(m.simplices, margin, x.dtype)).value
         # t = 1 / L, L from power iteration on the Hessian at x (any t > 0 has the same
         # fixed points; this one makes the map a contraction on the free directions).
         def hvp(v):
@@ -179,55 +256,7 @@ def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms) -> Result:
         return vjp_theta(sol.value)
 
     argmin.defvjp(fwd, bwd)
-    x = argmin(diff)
-    res = box["result"]
-    return Result(mesh.with_positions(x), res.history, res.steps, res.stop)
-
-
-def _solve(fn, mesh, name, solver, max_steps, tol, margin, terms) -> Result:
-    if mesh.n_vertices == 0:
-        hist = {k: np.zeros(1) for k in ("objective", "residual", "gap", "step_size", "time")}
-        return Result(mesh, {**hist, **{r: np.zeros(1) for r, _ in terms}}, 0, "converged")
-    with x64_for(mesh.positions):
-        dtype = jnp.asarray(mesh.positions).dtype
-        if tol is None:
-            tol = 1e-10 if dtype == jnp.float64 else 1e-5
-        s = np.asarray(mesh.simplices)
-        scale = float(np.mean(np.linalg.norm(s[:, 1:] - s[:, :1], axis=-1)))
-        jmesh = jax.tree.map(
-            lambda a: jnp.asarray(a, dtype if np.asarray(a).dtype.kind == "f" else None), mesh)
-        # Python numbers in the criterion (weights, t_iso) become arrays: traced, not static,
-        # so that a new weight does not recompile.
-        fn = jax.tree.map(lambda v: jnp.asarray(v, dtype) if isinstance(v, float) else v, fn)
-        problem = Problem(fn, jmesh, prepare(s, margin, dtype))
-        x0 = problem.project(jmesh.positions)
-        state = solver.init(problem, x0)
-        # Compile before the clock starts: for the initial state and for the states steps
-        # return, which can differ in weak types (optimistix' solvers: a recompile at step 2).
-        jax.block_until_ready(_step(solver, problem, _step(solver, problem, state)))
-        hist: dict[str, list] = {}
-
-        def log(diag, step_size, t):
-            diag = jax.device_get(diag)
-            diag["residual"] = diag["residual"] / scale
-            for k, v in {**diag, "step_size": step_size, "time": t}.items():
-                hist.setdefault(k, []).append(float(v))
-            return diag["residual"]
-
-        # The clock runs during solver steps only, not during the history's diagnostics.
-        stop, k, elapsed = "max_steps", 0, 0.0
-        residual = log(_diagnostics(problem, x0, terms), 0.0, 0.0)
-        if residual <= tol:
-            stop = "converged"
-        while stop != "converged" and k < max_steps:
-            t0 = time.perf_counter()
-            state = jax.block_until_ready(_step(solver, problem, state))
-            elapsed += time.perf_counter() - t0
-            k += 1
-            residual = log(_diagnostics(problem, state.x, terms), state.step_size, elapsed)
-            if residual <= tol:
-                stop = "converged"
-        x = np.asarray(state.x)
-    history = {key: np.asarray(v) for key, v in hist.items()}
-    history[name] = history["objective"]
-    return Result(mesh.with_positions(x), history, k, stop)
+    x, (history, steps, converged) = argmin(diff)
+    history = {**history, name: history["objective"]}
+    return Result(mesh.with_positions(x), history, int(steps),
+                  "converged" if bool(converged) else "max_steps")

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from ._prepared import shrink as shrunk
 from ._x64 import x64_for
 
 METHODS = ("exact", "thesis")
@@ -84,13 +85,11 @@ def project(
 
 @functools.partial(jax.jit, static_argnums=(3, 4))  # margin is traced: one compile for all
 def _project(x: Float[Array, "n d"], s: Float[Array, "n d+1 d"], margin, method: str, shrink: bool):
-    d = x.shape[1]
     c0 = s[:, 0]
     r, e = x - c0, s - c0[:, None]  # relative to corner 0
     o = jnp.zeros_like(c0)
     if shrink:  # shrink about the centroid: then lam >= margin <=> shrunk lam >= 0
-        g = jnp.mean(e, axis=1, keepdims=True)
-        e = g + (1.0 - (d + 1) * margin) * (e - g)
+        e = shrunk(e, margin)
         o = e[:, 0]  # relative to the shrunk corner 0 (at c0 + o)
         r, e = r - o, e - o[:, None]
     if method == "exact":

@@ -3,100 +3,17 @@ back into its simplex, k times (after Gibson's constrained Surface Nets)."""
 
 from __future__ import annotations
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
-import numpy as np
-import scipy.sparse
-import scipy.sparse.csgraph
-from jaxtyping import Array, Int
+from collections.abc import Callable
 
+from ._loop import Result, auto_record_every
 from ._mesh import DualMesh
-from ._prepared import prepare, project_prepared
-from ._project import project
-from ._x64 import x64_for
-
-#: Default margin: every barycentric coordinate stays >= 1e-3. With margin 0 relaxation
-#: puts vertices exactly on facets, edges and corners of their simplex, and a vertex on a
-#: corner puts that data point on the surface (282 of 20,606 on a CT surface).
-MARGIN = 1e-3
-
-
-class Result(eqx.Module):
-    """What a smoothing run returns.
-
-    Fields:
-        mesh: the smoothed :class:`DualMesh`.
-        history: criterion name -> ``(steps + 1,)`` array, the value at steps 0..steps.
-        steps: the number of steps taken.
-        stop: why it stopped (``"max_steps"``, ``"converged"``, ...).
-    """
-
-    mesh: DualMesh
-    history: dict[str, Array]
-    steps: int = eqx.field(static=True)
-    stop: str = eqx.field(static=True, default="max_steps")
-
-
-def padded_neighbors(mesh: DualMesh) -> tuple[np.ndarray, np.ndarray]:
-    """``(n, d+1)`` neighbour indices with -1 replaced by ``n`` (a dummy row), and counts."""
-    nb = np.asarray(mesh.neighbors)
-    n = nb.shape[0]
-    return np.where(nb >= 0, nb, n), (nb >= 0).sum(axis=1)
-
-
-def colouring(mesh: DualMesh) -> Int[np.ndarray, " n"]:
-    """A deterministic colouring of the dual graph: no two neighbours share a colour.
-
-    Two colours where the graph is bipartite, as it is for every Kuhn mesh of a lattice
-    (face-adjacent tetrahedra alternate in permutation parity plus cell-coordinate sum;
-    triangles in 2D likewise); Delaunay meshes, and volumes with an unknown band, mostly
-    are not. Colour 0 holds the vertices at an even distance from the first vertex of
-    their component. Otherwise greedy Jones–Plassmann
-    rounds: an uncoloured vertex whose (fixed) priority beats all its uncoloured
-    neighbours takes the smallest colour its neighbours do not use; at most
-    ``max degree + 1`` colours (4 in 2D, 5 in 3D).
-    """
-    nb, cnt = padded_neighbors(mesh)
-    n = nb.shape[0]
-    two = _two_colouring(nb)
-    if two is not None:
-        return two
-    # Larger degree first, ties by a fixed hash (Welsh-Powell order): on the 64³ and 128³
-    # balls' graphs this gave 4 classes where random priorities give 5 (the last of 5 to
-    # 15 vertices), and each class is one more pass per sweep.
-    prio = cnt * n + np.random.default_rng(0).permutation(n)
-    prio_p = np.r_[prio, -1]
-    colour = np.full(n + 1, -1)
-    k = nb.shape[1] + 1
-    while (colour[:n] < 0).any():
-        free = colour[:n] < 0
-        nbc = colour[nb]
-        beats = np.all((nbc >= 0) | (prio_p[nb] < prio[:, None]), axis=1)
-        cand = np.flatnonzero(free & beats)
-        used = np.zeros((len(cand), k + 1), bool)
-        c = nbc[cand]
-        used[np.arange(len(cand))[:, None], np.where(c >= 0, c, k)] = True
-        colour[cand] = np.argmin(used, axis=1)
-    return colour[:n]
-
-
-def _two_colouring(nb: Int[np.ndarray, "n k"]) -> Int[np.ndarray, " n"] | None:
-    """The parity of each vertex's graph distance to its component's first vertex, or
-    None if some edge joins two vertices of equal parity (the graph is not bipartite)."""
-    n = nb.shape[0]
-    rows, cols = np.nonzero(nb < n)
-    graph = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, nb[rows, cols])), (n, n))
-    _, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
-    roots = np.unique(label, return_index=True)[1]
-    dist = scipy.sparse.csgraph.dijkstra(graph, directed=False, indices=roots,
-                                         unweighted=True, min_only=True)
-    side = dist.astype(np.int64) % 2
-    return None if np.any(side[rows] == side[nb[rows, cols]]) else side
+from ._optimize import recorded_terms, run
+from ._problem import MARGIN, PreparedMesh
+from ._solver import Relax
 
 
 def relax(
-    mesh: DualMesh,
+    mesh: DualMesh | PreparedMesh,
     iterations: int = 100,
     *,
     schedule: str = "jacobi",
@@ -104,6 +21,8 @@ def relax(
     relaxation: float = 1.0,
     margin: float = MARGIN,
     record=("vector", "energy"),
+    record_every: int | None = None,
+    callback: Callable[[int, dict], None] | None = None,
 ) -> Result:
     """Constrained relaxation: each vertex to its neighbours' centroid, then into its simplex.
 
@@ -112,170 +31,42 @@ def relax(
     boundary; a vertex without neighbours stays) and ``P`` projects into the vertex's own
     simplex with every barycentric coordinate ``>= margin``.
 
+    This is :func:`dmtjax.optimize` with the solver ``Relax(schedule, relaxation,
+    projection)`` and no stopping test: exactly ``iterations`` steps, in one compiled loop.
+
     Args:
-        mesh: the dual mesh (its positions are the start).
+        mesh: the dual mesh (its positions are the start), or a
+            :func:`dmtjax.prepare`-d one. Preparation (projection tables, colouring) and
+            compilation are paid on the first call for a mesh and reused after.
         iterations: the number of iterations k.
         schedule: ``"jacobi"``: all vertices at once from the previous positions (the
             thesis); ``"gauss-seidel"``: in place, one colour class of the dual graph at a
             time (red-black where it is bipartite, as on every lattice mesh; see
-            :func:`colouring`). With ``projection="exact"`` and relaxation 1 that is exact
-            block-coordinate descent on the energy criterion, which therefore never
-            increases.
+            ``colouring`` in ``dmtjax/_sweep.py``). With ``projection="exact"`` and relaxation 1
+            that is exact block-coordinate descent on the energy criterion, which
+            therefore never increases.
         projection: ``"exact"`` (closest point) or ``"thesis"`` (the thesis' bounding,
             see :func:`dmtjax.project`).
-        relaxation: the factor omega in (0, 1] (VTK's relaxation factor; 1 is the thesis).
-        margin: the barycentric margin (default ``MARGIN`` = 1e-3).
-        record: names of criteria (see :mod:`dmtjax.criteria`) recorded at every iteration.
+        relaxation: the factor omega: in (0, 1] for Jacobi, (0, 2) for Gauss-Seidel
+            (VTK's relaxation factor; 1 is the thesis).
+        margin: the barycentric margin, ``0 <= margin < 1/(d+1)`` (default ``MARGIN`` =
+            1e-3).
+        record: names of criteria (see :mod:`dmtjax.criteria`) recorded in the history.
+        record_every: record every this many iterations (and at 0 and at the end); the
+            default (None) records about 10 times in a run, which keeps the history to
+            about a tenth of the run's time. ``1`` records every iteration.
+        callback: ``callback(step, values)``, called on the host at every record with the
+            recorded values (for progress bars).
 
     Returns:
-        :class:`Result`: ``.mesh`` smoothed, ``.history[name]`` of length iterations + 1.
-        Computed in the dtype of ``mesh.positions`` (float64 input runs with JAX's x64
-        enabled for the duration of the call).
+        :class:`Result`: ``.mesh`` smoothed, ``.history`` with ``step``, ``time`` and each
+        recorded criterion. Computed in the dtype of ``mesh.positions`` (float64 input
+        runs with JAX's x64 enabled for the duration of the call). Differentiable: gradients
+        flow through the unrolled iterations (``mesh.with_points`` for the input points).
     """
-    from . import criteria
-
-    if schedule not in ("jacobi", "gauss-seidel"):
-        raise ValueError(f"schedule must be 'jacobi' or 'gauss-seidel', got {schedule!r}")
-    if projection not in ("exact", "thesis"):
-        raise ValueError(f"projection must be 'exact' or 'thesis', got {projection!r}")
-    if not 0.0 < float(relaxation) <= 1.0:
-        raise ValueError(f"relaxation must be in (0, 1], got {relaxation}")
     if int(iterations) != iterations or iterations < 0:
         raise ValueError(f"iterations must be a non-negative integer, got {iterations}")
-    terms = {name: criteria.get(name) for name in record}
-    if mesh.n_vertices == 0:
-        return Result(mesh, {k: jnp.zeros(iterations + 1) for k in terms}, int(iterations))
-    with x64_for(mesh.positions):
-        x0 = jnp.asarray(mesh.positions)
-        topo = topology(mesh, schedule, projection, float(margin), x0.dtype)
-        x, hist = _run(x0, topo, mesh, int(iterations), schedule, projection,
-                       float(relaxation), float(margin), tuple(terms.items()))
-    return Result(mesh.with_positions(x), hist, int(iterations))
-
-
-def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: float, dtype,
-             prepared=None) -> dict:
-    """The fixed arrays one relaxation step needs, as JAX arrays (passed to jit as inputs,
-    not baked in as constants). ``prepared`` (from :func:`dmtjax._prepared.prepare`) is
-    used for the exact projection instead of preparing it anew.
-
-    Neighbour indices point into the positions with one zero row appended (index ``n``
-    for "no neighbour"), so that the gather needs no bounds test or mask: XLA:CPU
-    otherwise materialises the masked ``(n, d+1, d)`` table (1.3x slower step).
-
-    Gauss-Seidel works in *class order*: the vertices renumbered so that each colour class
-    is one contiguous block, each block in mesh order (``order``: class order -> mesh
-    index; ``inverse``: mesh index -> class order). A class then reads and writes slices,
-    not scattered rows (1.2x faster than scattering into mesh order). ``"classes"`` holds
-    per class its neighbour table (in class order) and its simplices' data, ``"table"``
-    the whole neighbour table in class order."""
-    nb, cnt = padded_neighbors(mesh)
-    n = nb.shape[0]
-    if projection == "exact" and prepared is None:
-        prepared = prepare(mesh.simplices, margin, dtype)
-
-    def arrays(rows, table):
-        topo = {
-            "nb": jnp.asarray(table, jnp.int32),
-            "inv_cnt": jnp.asarray(1.0 / np.maximum(cnt[rows], 1), dtype)[:, None],
-            "has": jnp.asarray(cnt[rows] > 0)[:, None],
-        }
-        if projection == "exact":
-            topo["prepared"] = prepared if rows is ... else prepared.take(rows)
-        elif projection == "thesis":
-            topo["simplices"] = jnp.asarray(np.asarray(mesh.simplices)[rows], dtype)
-        return topo
-
-    if schedule == "jacobi":
-        return arrays(..., nb)
-    colour = colouring(mesh)
-    order = np.argsort(colour, kind="stable")
-    inverse = np.empty(n + 1, np.int64)
-    inverse[order], inverse[n] = np.arange(n), n
-    table = inverse[nb[order]]
-    ends = np.cumsum(np.bincount(colour))
-    starts = np.r_[0, ends[:-1]]
-    local = table.copy()
-    if len(ends) == 2:
-        # Two classes: each class's neighbours all lie in the other one, and its table
-        # indexes that class's block directly (its size for none), so that a class reads
-        # the other block, not the whole array rebuilt (see step_fn).
-        k = ends[0]
-        local[:k] = np.where(table[:k] < n, table[:k] - k, n - k)
-        local[k:] = np.where(table[k:] < n, table[k:], k)
-    return {"classes": [arrays(order[a:b], local[a:b]) for a, b in zip(starts, ends)],
-            "table": jnp.asarray(table, jnp.int32),
-            "order": jnp.asarray(order, jnp.int32),
-            "inverse": jnp.asarray(inverse[:n], jnp.int32)}
-
-
-def padded(x):
-    """``x`` with one zero row appended, for neighbour tables that use ``n`` for none."""
-    return jnp.concatenate([x, jnp.zeros((1, x.shape[1]), x.dtype)])
-
-
-def neighbour_sum(x_padded, nb):
-    """``(m, d)``: per row of ``nb`` the sum of its neighbours' rows of ``x_padded``."""
-    t = x_padded.at[nb].get(mode="promise_in_bounds")
-    # The d+1 slices added, not a reduction over the table's axis: XLA:CPU hands such
-    # reductions to a YNNPACK kernel, which measured 1.4x slower here (float32, 10^6
-    # vertices) than the one fused loop this gives.
-    return sum(t[:, k] for k in range(t.shape[1]))
-
-
-def step_fn(schedule: str, projection: str, relaxation, margin: float, ordered: bool = False):
-    """The map ``(x, topology) -> x'`` of one relaxation iteration (pure, jit-able).
-
-    ``relaxation`` may be traced (the over-relaxation of :class:`dmtjax.solvers.SOR`).
-    For Gauss-Seidel with ``ordered=True``, ``x`` is in the topology's class order
-    (cheaper: no renumbering per step); otherwise in mesh order."""
-
-    def move(x, full, topo):
-        """New positions of the rows of ``topo`` (now at ``x``; all rows: ``full``)."""
-        c = neighbour_sum(full, topo["nb"]) * topo["inv_cnt"]
-        if not (isinstance(relaxation, float) and relaxation == 1.0):
-            c = x + relaxation * (c - x)
-        target = jnp.where(topo["has"], c, x)
-        if projection == "exact":
-            return project_prepared(target, topo["prepared"])
-        return project(target, topo["simplices"], margin=margin, method=projection)
-
-    def sweep(x, topo):
-        """One Gauss-Seidel sweep in class order: each class from the current positions."""
-        if len(topo["classes"]) == 2:  # red-black: each half from the other half alone
-            red, black = topo["classes"]
-            k = red["nb"].shape[0]
-            a = move(x[:k], padded(x[k:]), red)
-            return jnp.concatenate([a, move(x[k:], padded(a), black)])
-        parts, start = [], 0
-        for cls in topo["classes"]:
-            parts.append(x[start:start + cls["nb"].shape[0]])
-            start += cls["nb"].shape[0]
-        for i, cls in enumerate(topo["classes"]):
-            parts[i] = move(parts[i], padded(jnp.concatenate(parts)), cls)
-        return jnp.concatenate(parts)
-
-    def step(x, topo):
-        if schedule == "jacobi":
-            return move(x, padded(x), topo)
-        if ordered:
-            return sweep(x, topo)
-        return sweep(x[topo["order"]], topo)[topo["inverse"]]
-
-    return step
-
-
-@eqx.filter_jit
-def _run(x0, topo, mesh, iterations, schedule, projection, relaxation, margin, terms):
-    gs = schedule == "gauss-seidel"
-    step = step_fn(schedule, projection, relaxation, margin, ordered=True)
-    terms = dict(terms)
-    in_mesh_order = (lambda x: x[topo["inverse"]]) if gs else (lambda x: x)  # noqa: E731
-
-    def body(x, _):
-        x = step(x, topo)
-        return x, {k: f(in_mesh_order(x), mesh) for k, f in terms.items()}
-
-    x, hist = jax.lax.scan(body, x0[topo["order"]] if gs else x0, None, length=iterations)
-    first = {k: f(x0, mesh) for k, f in terms.items()}
-    return in_mesh_order(x), {k: jnp.concatenate([first[k][None], hist[k]]) for k in terms}
+    solver = Relax(schedule=schedule, relaxation=relaxation, projection=projection)
+    terms = recorded_terms(record)
+    every = auto_record_every(int(iterations)) if record_every is None else record_every
+    return run(mesh, None, solver, int(iterations), None, margin, terms, every, callback)

@@ -3,7 +3,7 @@
 Run: python experiments/bench_relax.py [--quick]
 For balls on growing lattices (about 1e4, 1e5, 1e6 dual vertices) prints vertex updates per
 second of dmtjax's jitted Jacobi iterations (the compiled loop ``relax`` runs, nothing
-recorded) in float32 and float64, beside two plain vectorised NumPy versions of the same
+recorded: ``kernel``) in float32 and float64, beside two plain vectorised NumPy versions of the same
 iteration measured in the same run: ``numpy`` projects by enumerating faces (any simplex),
 ``numpy-ortho`` with the orthoscheme formula dmtjax itself uses on these meshes (see
 ``dmtjax/_prepared.py``), so that the ratio to it measures the implementation alone. Beside
@@ -21,7 +21,7 @@ import numpy as np
 
 import dmtjax
 from dmtjax._prepared import orthoscheme_paths
-from dmtjax._relax import _run, topology
+from dmtjax._sweep import step_fn
 
 
 def ball(n):
@@ -80,14 +80,23 @@ def numpy_ortho_step(x, nb, inv_cnt, v0, u):
     return np.where(inside[:, None], c, out)
 
 
+def kernel(mesh, iterations):
+    """The compiled loop alone: ``iterations`` Jacobi steps (``relax``'s step map) in one
+    ``fori_loop`` on prepared tables, nothing recorded; returns ``run(x) -> x``."""
+    topo = dmtjax.prepare(mesh).tables("jacobi")
+    step = step_fn("jacobi", "exact", 1.0)
+    loop = jax.jit(lambda x, t: jax.lax.fori_loop(0, iterations, lambda _, y: step(y, t), x))
+    return lambda x: loop(x, topo)
+
+
 def rate(mesh, dtype, iterations):
-    """Vertex updates per second of ``relax``'s compiled loop (the second, timed run)."""
-    topo = topology(mesh, "jacobi", "exact", 1e-3, dtype)
-    x = jnp.asarray(mesh.positions, dtype)
-    args = (topo, mesh, iterations, "jacobi", "exact", 1.0, 1e-3, ())
-    jax.block_until_ready(_run(x, *args))
+    """Vertex updates per second of the compiled loop (the second, timed run)."""
+    mesh = mesh.with_positions(np.asarray(mesh.positions, dtype))
+    run = kernel(mesh, iterations)
+    x = jnp.asarray(mesh.positions)
+    jax.block_until_ready(run(x))
     t = time.perf_counter()
-    jax.block_until_ready(_run(x, *args))
+    jax.block_until_ready(run(x))
     return mesh.n_vertices * iterations / (time.perf_counter() - t)
 
 

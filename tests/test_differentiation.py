@@ -39,6 +39,18 @@ def test_relax_gradient_wrt_points_and_iso(cloud):
                                rtol=1e-6)
 
 
+def test_relax_gradient_through_the_thesis_bounding(cloud):
+    pts, mesh, rng = cloud
+
+    def f(p):
+        r = dmtjax.relax(mesh.with_points(p), 5, projection="thesis", record=())
+        return C.energy(r.mesh.positions, mesh)
+
+    g = jax.grad(f)(jnp.asarray(pts))
+    dp = rng.standard_normal(pts.shape) * 1e-6
+    np.testing.assert_allclose(float(jnp.vdot(g, dp)), central(f, pts, dp), rtol=1e-5)
+
+
 def test_optimize_implicit_gradient(cloud):
     pts, mesh, rng = cloud
 

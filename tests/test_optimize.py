@@ -65,16 +65,18 @@ def test_every_step_is_feasible(ball10, solver):
     s = dmtjax.solvers
     obj = {"fista": s.FISTA(), "pgd": s.PGD(), "bfgs": s.BFGS(), "relax": s.Relax(),
            "sor": s.SOR()}[solver]
-    problem = Problem(dmtjax.criteria.get("energy"), jax.tree.map(jnp.asarray, mesh),
-                      prepare(mesh.simplices, 1e-3))
+    prep = dmtjax.prepare(mesh, 1e-3)
+    problem = Problem(dmtjax.criteria.get("energy"), prep.device_mesh(), prep.projection(),
+                      {key: prep.tables(*key) for key in obj.tables()})
     state = obj.init(problem, problem.project(jnp.asarray(mesh.positions)))
     step = eqx.filter_jit(obj.step)
     values = []
     for _ in range(15):
         state = step(problem, state)
-        lam = np.asarray(dmtjax.barycentric(state.x, mesh.simplices))
+        x = obj.positions(problem, state)
+        lam = np.asarray(dmtjax.barycentric(x, mesh.simplices))
         assert lam.min() >= 1e-3 - 1e-9
-        values.append(float(problem.value(state.x)))
+        values.append(float(problem.value(x)))
     assert values[-1] < float(problem.value(jnp.asarray(mesh.positions)))
 
 
@@ -120,11 +122,18 @@ def test_projected_gradient_runs_under_optimistix_minimise(ball10):
 
 def test_history_shape_and_time(ball10):
     _, mesh, _ = ball10
-    res = dmtjax.optimize(mesh, "energy", max_steps=25, tol=0.0, record=("vector",))
+    res = dmtjax.optimize(mesh, "energy", max_steps=25, tol=0.0, record=("vector",),
+                          record_every=1)
     assert res.steps == 25 and res.stop == "max_steps"
     for key in ("energy", "objective", "vector", "residual", "gap", "step_size", "time"):
         assert len(res.history[key]) == 26
     assert np.all(np.diff(res.history["time"]) >= 0)
+    # By default about ten records, the last one at the last step; the same values.
+    sparse = dmtjax.optimize(mesh, "energy", max_steps=25, tol=0.0, record=("vector",))
+    np.testing.assert_array_equal(sparse.history["step"], [0, 3, 6, 9, 12, 15, 18, 21, 24, 25])
+    np.testing.assert_allclose(sparse.history["energy"],
+                               np.asarray(res.history["energy"])[sparse.history["step"]],
+                               rtol=1e-12)
 
 
 @pytest.mark.parametrize("kw, msg", [(dict(solver="newton"), "solver"),
@@ -146,7 +155,7 @@ def test_sor(ball10):
     _, mesh, e_star = ball10
     s = dmtjax.solvers
     run = lambda solver, k: dmtjax.optimize(mesh, "energy", solver=solver, max_steps=k,  # noqa: E731
-                                            tol=0.0, record=())
+                                            tol=0.0, record=(), record_every=1)
     # omega = 1 is the Gauss-Seidel relaxation, bit for bit.
     np.testing.assert_array_equal(run(s.SOR(relaxation=1.0), 7).mesh.positions,
                                   run(s.Relax(), 7).mesh.positions)

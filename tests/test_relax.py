@@ -5,7 +5,7 @@ import pytest
 from helpers import ball, epi, grid
 
 import dmtjax
-from dmtjax._relax import _two_colouring, colouring, step_fn, topology
+from dmtjax._sweep import _two_colouring, colouring, step_fn, topology
 
 
 def naive_jacobi(mesh, iterations, margin):
@@ -58,7 +58,7 @@ def test_every_iterate_stays_in_its_simplex(tess, schedule, projection):
     else:
         mesh = dmtjax.extract(grid(dens.shape), dens.ravel(), t_in=0.0)
     topo = topology(mesh, schedule, projection, 1e-3, jnp.float64)
-    step = jax.jit(step_fn(schedule, projection, 1.0, 1e-3))
+    step = jax.jit(step_fn(schedule, projection, 1.0))
     x = jnp.asarray(mesh.positions)
     for _ in range(30):
         x = step(x, topo)
@@ -71,7 +71,7 @@ def test_every_iterate_stays_in_its_simplex(tess, schedule, projection):
 def test_gauss_seidel_never_increases_energy(ball8):
     _, mesh = ball8
     e = np.asarray(dmtjax.relax(mesh, 60, schedule="gauss-seidel", margin=0.0,
-                                record=("energy",)).history["energy"])
+                                record=("energy",), record_every=1).history["energy"])
     assert np.all(np.diff(e) <= 1e-12 * e[0])
     assert e[-1] < 0.6 * e[0]
 
@@ -115,7 +115,9 @@ def test_history_and_inclusion_after_100(ball8):
     dens, mesh = ball8
     res = dmtjax.relax(mesh, 100)
     h = {k: np.asarray(v) for k, v in res.history.items()}
-    assert set(h) == {"vector", "energy"} and all(len(v) == 101 for v in h.values())
+    assert set(h) == {"step", "time", "vector", "energy"}
+    np.testing.assert_array_equal(h["step"], np.arange(0, 101, 10))  # the default: 10 records
+    assert np.all(np.diff(h["time"]) >= 0) and h["time"][0] == 0
     assert h["vector"][-1] < h["vector"][0] and h["energy"][-1] < h["energy"][0]
     np.testing.assert_allclose(h["energy"][-1], dmtjax.criteria.energy(res.mesh.positions, mesh))
     labels = dmtjax.segment(dens.ravel(), 0.0)
@@ -151,26 +153,54 @@ def test_2d_relax_keeps_inclusion():
     assert dmtjax.point_inclusion(res.mesh, grid(dens.shape), labels) == (0, 0)
 
 
-def test_float32():
-    dens, _ = ball(8)
-    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+def test_dtype_follows_the_positions(ball8):
+    _, mesh = ball8
     mesh32 = mesh.with_positions(np.asarray(mesh.positions, np.float32))
-    with jax.enable_x64(False):
-        res = dmtjax.relax(mesh32, 20, record=("energy",))
+    res = dmtjax.relax(mesh32, 20, record=("energy",))
     assert res.mesh.positions.dtype == np.float32
+    assert res.history["energy"].dtype == np.float32
     ref = dmtjax.relax(mesh, 20, record=())
+    assert ref.mesh.positions.dtype == np.float64
     np.testing.assert_allclose(res.mesh.positions, ref.mesh.positions, atol=1e-4)
+    opt = dmtjax.optimize(mesh32, "energy", solver="sor", max_steps=5, record=())
+    assert opt.mesh.positions.dtype == np.float32 and opt.history["gap"].dtype == np.float32
+
+
+def test_preparation_is_reused_and_progress_reported(ball8):
+    _, mesh = ball8
+    seen = []
+    first = dmtjax.relax(mesh, 4, record=("energy",), record_every=2,
+                         callback=lambda k, v: seen.append((k, v["energy"])))
+    assert [k for k, _ in seen] == [0, 2, 4]
+    np.testing.assert_allclose([e for _, e in seen], first.history["energy"], rtol=1e-6)
+    # The result's mesh shares the arrays: the same preparation, not a new one.
+    prep = dmtjax.prepare(first.mesh)
+    assert prep._parts is dmtjax.prepare(mesh)._parts and ("tables", "jacobi", "exact") in \
+        prep._parts
+    again = dmtjax.relax(dmtjax.prepare(mesh), 4, record=())  # accepted as a mesh
+    np.testing.assert_array_equal(again.mesh.positions, first.mesh.positions)
+    assert dmtjax.prepare(mesh, margin=0.0)._parts is not prep._parts
 
 
 @pytest.mark.parametrize(
     "kw, msg",
     [(dict(schedule="sor"), "schedule"), (dict(projection="clip"), "projection"),
      (dict(relaxation=1.5), "relaxation"), (dict(iterations=-1), "iterations"),
-     (dict(record=("nope",)), "nope")],
+     (dict(record=("nope",)), "nope"), (dict(record=("data",)), "t_iso"),
+     (dict(margin=0.5), "margin"), (dict(margin=-0.1), "margin"),
+     (dict(margin=float("nan")), "margin"), (dict(record_every=0), "record_every"),
+     (dict(schedule="gauss-seidel", relaxation=2.0), "relaxation")],
 )
 def test_bad_arguments(ball8, kw, msg):
     with pytest.raises(ValueError, match=msg):
         dmtjax.relax(ball8[1], **kw)
+
+
+@pytest.mark.parametrize("kw", [dict(schedule="jacobbi"), dict(relaxation=5.0),
+                                dict(relaxation=0.0), dict(projection="closest")])
+def test_solver_checks_its_fields(kw):
+    with pytest.raises(ValueError, match=next(iter(kw))):
+        dmtjax.solvers.Relax(**kw)
 
 
 def test_empty_mesh():

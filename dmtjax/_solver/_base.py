@@ -7,7 +7,8 @@ from typing import Any
 
 import equinox as eqx
 import jax
-from jaxtyping import Array, Float
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
 
 from .._mesh import DualMesh
 from .._prepared import project_prepared
@@ -15,11 +16,15 @@ from .._prepared import project_prepared
 
 class Problem(eqx.Module):
     """Minimise ``criterion(x, mesh)`` over positions with every vertex in its (shrunk)
-    simplex. ``prepared`` holds the projection (:func:`dmtjax._prepared.prepare`)."""
+    simplex. ``prepared`` holds the projection (:func:`dmtjax._prepared.prepare`),
+    ``tables`` the relaxation's neighbour tables by ``(schedule, projection)`` (those the
+    solver's :meth:`AbstractSolver.tables` names), ``scale`` the mean simplex edge."""
 
-    criterion: Any  # (x, mesh) -> scalar, e.g. a dmtjax.criteria.Term
+    criterion: Any  # (x, mesh) -> scalar, e.g. a dmtjax.criteria.Term; None for relax
     mesh: DualMesh
     prepared: Any  # from dmtjax._prepared.prepare
+    tables: dict = eqx.field(default_factory=dict)
+    scale: Any = 1.0
 
     def value(self, x: Float[Array, "n d"]) -> Float[Array, ""]:
         return self.criterion(x, self.mesh)
@@ -36,12 +41,34 @@ class Problem(eqx.Module):
 
 
 class AbstractSolver(eqx.Module):
-    """A smoothing solver: ``state = init(problem, x0)`` (eager, may use NumPy), then
-    ``state = step(problem, state)`` (pure, jitted by :func:`dmtjax.optimize`). Every
-    state has ``x`` (the current feasible positions) and ``step_size``."""
+    """A smoothing solver, run by the compiled loop of :func:`dmtjax.optimize` and
+    :func:`dmtjax.relax`:
+
+    - ``state = init(problem, x0)``: pure (traced inside the loop's compiled function);
+    - ``state = step(problem, state)``: one step, pure; the state's types never change;
+    - ``positions(problem, state)``: the current feasible positions, in mesh order
+      (default ``state.x``);
+    - ``terminate(problem, state, values, tol)``: whether to stop, from the recorded
+      ``values`` (default: the stationarity residual ``<= tol``).
+
+    Every state has ``step_size``. Fields are validated at construction (``ValueError``).
+    """
 
     @abc.abstractmethod
     def init(self, problem: Problem, x0: Float[Array, "n d"]) -> Any: ...
 
     @abc.abstractmethod
     def step(self, problem: Problem, state: Any) -> Any: ...
+
+    def positions(self, problem: Problem, state: Any) -> Float[Array, "n d"]:
+        return state.x
+
+    def terminate(self, problem: Problem, state: Any, values: dict, tol) -> Bool[Array, ""]:
+        if tol is None or "residual" not in values:
+            return jnp.asarray(False)
+        return values["residual"] <= tol
+
+    def tables(self) -> tuple[tuple[str, str], ...]:
+        """The ``(schedule, projection)`` neighbour tables the solver reads from the
+        problem (see :func:`dmtjax._sweep.topology`); none by default."""
+        return ()

@@ -9,49 +9,79 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._relax import neighbour_sum, padded, step_fn, topology
+from .._sweep import neighbour_sum, padded, step_fn
 from ._base import AbstractSolver
+
+SCHEDULES = ("jacobi", "gauss-seidel")
+PROJECTIONS = ("exact", "thesis")
+
+
+def check_relaxation(schedule: str, projection: str, relaxation) -> None:
+    """ValueError unless the schedule and projection are known and the relaxation factor
+    converges: in (0, 1] for Jacobi (its iteration has eigenvalues down to 1 - 2 omega on
+    a bipartite dual graph, so omega > 1 diverges), in (0, 2) for Gauss-Seidel (SOR)."""
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+    if projection not in PROJECTIONS:
+        raise ValueError(f"projection must be one of {PROJECTIONS}, got {projection!r}")
+    hi = 1.0 if schedule == "jacobi" else 2.0
+    try:
+        ok = 0.0 < float(relaxation) < hi or (hi == 1.0 and float(relaxation) == 1.0)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        interval = "(0, 1]" if hi == 1.0 else "(0, 2)"
+        raise ValueError(f"relaxation must be in {interval} for schedule {schedule!r}, got "
+                         f"{relaxation!r}")
 
 
 class _RelaxState(eqx.Module):
-    x: Any  # mesh order
-    xc: Any  # Gauss-Seidel: class order (see dmtjax._relax.topology); else None
-    topo: Any
-    step_size: Any  # the relaxation factor omega used by the last step
+    x: Any  # Jacobi: mesh order; Gauss-Seidel: class order (see dmtjax._sweep.topology)
+    step_size: Any  # the relaxation factor omega
 
 
 class Relax(AbstractSolver):
     """Constrained relaxation (``solver="relax"``), see :func:`dmtjax.relax`.
 
     It moves vertices to their neighbours' centroid whatever the criterion: it is the
-    baseline, and with ``schedule="gauss-seidel"`` exact block-coordinate descent on the
-    ``energy`` criterion.
+    baseline, and with ``schedule="gauss-seidel"`` (the default here) and the exact
+    projection, exact block-coordinate descent on the ``energy`` criterion.
+
+    Fields: ``schedule`` (``"jacobi"`` or ``"gauss-seidel"``), ``relaxation`` (the
+    factor omega: (0, 1] for Jacobi, (0, 2) for Gauss-Seidel), ``projection``
+    (``"exact"`` or ``"thesis"``).
     """
 
     schedule: str = eqx.field(static=True, default="gauss-seidel")
     relaxation: float = eqx.field(static=True, default=1.0)
+    projection: str = eqx.field(static=True, default="exact")
+
+    def __check_init__(self):
+        check_relaxation(self.schedule, self.projection, self.relaxation)
+
+    def tables(self):
+        return ((self.schedule, self.projection),)
+
+    def _topo(self, problem):
+        return problem.tables[self.schedule, self.projection]
 
     def init(self, problem, x0):
-        # The problem's prepared projection (with its margin), by colour class if need be.
-        topo = topology(problem.mesh, self.schedule, "exact", 0.0, x0.dtype, problem.prepared)
-        xc = x0[topo["order"]] if self.schedule == "gauss-seidel" else None
-        return _RelaxState(x0, xc, topo, jnp.asarray(self.relaxation, x0.dtype))
+        x = x0 if self.schedule == "jacobi" else x0[self._topo(problem)["order"]]
+        return _RelaxState(x, jnp.asarray(self.relaxation, x0.dtype))
 
     def step(self, problem, state):
-        step = step_fn(self.schedule, "exact", self.relaxation, 0.0, ordered=True)
-        if state.xc is None:
-            return _RelaxState(step(state.x, state.topo), None, state.topo, state.step_size)
-        xc = step(state.xc, state.topo)
-        return _RelaxState(xc[state.topo["inverse"]], xc, state.topo, state.step_size)
+        step = step_fn(self.schedule, self.projection, float(self.relaxation), ordered=True)
+        return _RelaxState(step(state.x, self._topo(problem)), state.step_size)
+
+    def positions(self, problem, state):
+        if self.schedule == "jacobi":
+            return state.x
+        return state.x[self._topo(problem)["inverse"]]
 
 
 class _SORState(eqx.Module):
-    x: Any  # mesh order
     xc: Any  # class order
     xc_prev: Any  # class order, before the last step
-    topo: Any
-    table: Any  # (n, d+1) neighbours in class order, n for none
-    deg: Any  # (n, 1) neighbour counts, class order
     quotient: Any  # the smallest Rayleigh quotient of a step so far
     step_size: Any  # the omega of the last step
     count: Any  # steps taken
@@ -102,38 +132,48 @@ class SOR(AbstractSolver):
         if not 1.0 <= self.max_relaxation < 2.0:
             raise ValueError(f"max_relaxation must be in [1, 2), got {self.max_relaxation}")
 
+    def tables(self):
+        return (("gauss-seidel", "exact"),)
+
     def init(self, problem, x0):
-        topo = topology(problem.mesh, "gauss-seidel", "exact", 0.0, x0.dtype, problem.prepared)
-        table = topo["table"]
-        deg = jnp.sum(table < table.shape[0], axis=1, keepdims=True).astype(x0.dtype)
+        topo = problem.tables["gauss-seidel", "exact"]
         omega = 1.0 if self.relaxation is None else self.relaxation
         xc = x0[topo["order"]]
         no_estimate = jnp.full((), jnp.inf, x0.dtype)  # omega = 1 until the first one
-        return _SORState(x0, xc, xc, topo, table, deg, no_estimate,
-                         jnp.asarray(omega, x0.dtype), jnp.zeros((), jnp.int32))
+        return _SORState(xc, xc, no_estimate, jnp.asarray(omega, x0.dtype),
+                         jnp.zeros((), jnp.int32))
+
+    def positions(self, problem, state):
+        return state.xc[problem.tables["gauss-seidel", "exact"]["inverse"]]
 
     def step(self, problem, state):
         omega, quotient = state.step_size, state.quotient
         if self.relaxation is None:
-            # Every other step: the estimate is one more gather (at every step, a 64^3
-            # ball took 24 sweeps instead of 25, at 4.4 instead of 3.9 ms each).
-            quotient = jax.lax.cond(state.count % 2 == 1, self._quotient,
-                                    lambda s: s.quotient, state)
+            # Every other step for the first 24 steps, then every 8th: each estimate is
+            # one more gather and reduction, about a third of a sweep (at every step, a
+            # 64^3 ball took 24 sweeps instead of 25, at 4.4 instead of 3.9 ms each), and
+            # the smallest quotient is mostly found early.
+            topo = problem.tables["gauss-seidel", "exact"]
+            due = (state.count % 2 == 1) & ((state.count < 24) | (state.count % 8 == 1))
+            quotient = jax.lax.cond(due, self._quotient,
+                                    lambda s, t, g: s.quotient, state, topo["table"],
+                                    topo["deg"])
             q = jnp.clip(self.quotient_scale * quotient, 0.0, 1.0)
             omega = jnp.clip(2 / (1 + jnp.sqrt(q * (2 - q))), 1.0, self.max_relaxation)
             omega = omega.astype(state.xc.dtype)
-        xc = step_fn("gauss-seidel", "exact", omega, 0.0, ordered=True)(state.xc, state.topo)
-        return _SORState(xc[state.topo["inverse"]], xc, state.xc, state.topo, state.table,
-                         state.deg, quotient, omega, state.count + 1)
+        topo = problem.tables["gauss-seidel", "exact"]
+        xc = step_fn("gauss-seidel", "exact", omega, ordered=True)(state.xc, topo)
+        return _SORState(xc, state.xc, quotient, omega, state.count + 1)
 
     @staticmethod
-    def _quotient(state):
-        """min(state.quotient, Rayleigh quotient of the last step)."""
+    def _quotient(state, table, deg):
+        """min(state.quotient, Rayleigh quotient of the last step); ``table`` the
+        neighbours in class order (n for none), ``deg`` their counts."""
         # From the last step, both inputs here: computed after the sweep, XLA would fuse
         # the sweep into the gather below and recompute it per neighbour (2x slower).
         d = state.xc - state.xc_prev
-        nsum = neighbour_sum(padded(d), state.table)
+        nsum = neighbour_sum(padded(d), table)
         # d^T L d / d^T deg d, both sums in one reduction (two measured 4x slower).
-        dd, dnd = jnp.sum(jnp.stack([state.deg * d * d, d * nsum], -1), axis=(0, 1))
+        dd, dnd = jnp.sum(jnp.stack([deg * d * d, d * nsum], -1), axis=(0, 1))
         q = (dd - dnd) / jnp.where(dd > 0, dd, 1)
         return jnp.where(dd > 0, jnp.minimum(state.quotient, q), state.quotient)

@@ -1,0 +1,190 @@
+"""The smoothing spine: one compiled loop that runs any solver and records its history.
+
+:func:`dmtjax.relax` and :func:`dmtjax.optimize` both end here. The loop is compiled once
+per solver, mesh size, dtype and recorded criteria (the mesh's arrays are inputs, not
+constants), and runs on the device: ``record_every`` solver steps (an inner loop), then the
+diagnostics of the history and the stopping test, until the test or ``max_steps`` ends it.
+With no stopping test (``relax``) it is a ``lax.scan`` (differentiable: gradients flow
+through the unrolled steps); with one, a ``lax.while_loop``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import io_callback
+from jaxtyping import Array
+
+from ._mesh import DualMesh
+
+
+class Result(eqx.Module):
+    """What a smoothing run (:func:`dmtjax.relax`, :func:`dmtjax.optimize`) returns.
+
+    All arrays are JAX arrays, in the dtype the run computed in (that of the positions).
+
+    Fields:
+        mesh: the smoothed :class:`DualMesh`.
+        history: name -> ``(r,)`` array, one value per recorded step: ``step`` holds the
+            step indices (0, ``record_every``, 2 ``record_every``, ..., and the last step);
+            ``time`` the seconds since the loop started (NaN under differentiation); the
+            recorded criteria; for ``optimize`` also ``objective``, ``residual``, ``gap``
+            and ``step_size``.
+        steps: the number of steps taken.
+        stop: why it stopped: ``"max_steps"`` or ``"converged"``.
+    """
+
+    mesh: DualMesh
+    history: dict[str, Array]
+    steps: int = eqx.field(static=True)
+    stop: str = eqx.field(static=True, default="max_steps")
+
+
+def record_steps(max_steps: int, record_every: int) -> np.ndarray:
+    """The steps at which the loop records: 0, every ``record_every``-th, and the last."""
+    return np.unique(np.r_[np.arange(0, max_steps, record_every), max_steps])
+
+
+def auto_record_every(max_steps: int, records: int = 10) -> int:
+    """The default ``record_every``: about ``records`` records in a run of ``max_steps``.
+
+    A record evaluates the criteria, which costs about one relaxation step each (the
+    vector criterion, normals per ring, a little more): ten records in a run keep the
+    history to about 10% of a short run and less of a long one."""
+    return max(1, math.ceil(max_steps / records))
+
+
+class _Clock:
+    """Host time read from inside the compiled loop, and the progress callback: a
+    module-level object, because the loop is compiled once and calls the same function
+    every run (XLA calls it from threads of its own). One run at a time sets them."""
+
+    def __init__(self):
+        self.start = None
+        self.callback = None
+
+    def now(self, values):
+        """The seconds since the first record; hands ``values`` to the callback."""
+        t = time.perf_counter()
+        if self.start is None:
+            self.start = t
+        t = np.asarray(t - self.start, np.float32)
+        if self.callback is not None:
+            self.callback(int(values["step"]), {k: float(v) for k, v in values.items()}
+                          | {"time": float(t)})
+        return t
+
+
+_clock = _Clock()
+_TIME = True
+
+
+def iterate(solver, problem, x0, *, max_steps: int, record_every: int, tol, diagnostics,
+            callback=None) -> tuple[Array, dict, int, str]:
+    """Run ``solver`` from ``x0`` for at most ``max_steps`` steps.
+
+    ``diagnostics(problem, x, state) -> dict`` of scalars is recorded every
+    ``record_every`` steps (and at 0 and at the end); with ``tol`` not None, the run stops
+    at the first record whose ``residual`` is ``<= tol``. ``callback(step, values)`` is
+    called on the host at every record.
+
+    Returns positions (mesh order), history (trimmed to the records made), steps, stop.
+    """
+    traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves((problem, x0)))
+    _clock.start, _clock.callback = None, callback
+    try:
+        x, hist, k, done, r = _run(solver, problem, x0, int(max_steps), int(record_every),
+                                   None if tol is None else float(tol), diagnostics,
+                                   not traced and _TIME)
+    finally:
+        _clock.callback = None
+    r = int(r) if tol is not None else len(record_steps(max_steps, record_every))
+    hist = {key: v[:r] for key, v in hist.items()}
+    stop = "converged" if (tol is not None and bool(done)) else "max_steps"
+    return x, hist, int(k), stop
+
+
+@eqx.filter_jit
+def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, clock):
+    state = solver.init(problem, x0)
+    # The loop carries the state's arrays; the rest (optimistix' closure-converted
+    # operators) is fixed, as in optimistix' own loop. The carry must keep its types: take
+    # the dtypes a step returns (optimistix' states start with weakly typed scalars).
+    dynamic, static = eqx.partition(state, eqx.is_array)
+    out, _ = eqx.partition(eqx.filter_eval_shape(solver.step, problem, state),
+                           lambda a: isinstance(a, jax.ShapeDtypeStruct))
+    dynamic = jax.tree.map(lambda a, s: jnp.asarray(a, s.dtype), dynamic, out)
+
+    def one_step(_, dynamic):
+        new, _ = eqx.partition(solver.step(problem, eqx.combine(dynamic, static)), eqx.is_array)
+        return new
+
+    def positions(dynamic):
+        return solver.positions(problem, eqx.combine(dynamic, static))
+
+    def record(dynamic, k):
+        state = eqx.combine(dynamic, static)
+        # Materialised: fused into the criteria's gathers, XLA would recompute the last
+        # step at each use (the vector criterion 4x slower).
+        x = jax.lax.optimization_barrier(solver.positions(problem, state))
+        values = diagnostics(problem, x, state)
+        values = {"step": jnp.asarray(k, jnp.int32), **values}
+        if clock:  # ordered: records reach the host in step order
+            values["time"] = io_callback(_clock.now, jax.ShapeDtypeStruct((), jnp.float32),
+                                         values, ordered=True)
+        else:
+            values["time"] = jnp.full((), jnp.nan, jnp.float32)
+        return values
+
+    def steps(dynamic, m):
+        return jax.lax.fori_loop(0, m, one_step, dynamic)
+
+    state = dynamic  # from here on, "state" is the carried arrays
+    first = record(state, 0)
+    if tol is None:  # a fixed number of steps: scan over chunks (reverse-differentiable)
+        n_full, rest = divmod(max_steps, record_every)
+
+        def chunk(carry, _):
+            state, k = carry
+            state = steps(state, record_every)
+            return (state, k + record_every), record(state, k + record_every)
+
+        (state, k), hist = jax.lax.scan(chunk, (state, 0), None, length=n_full)
+        hist = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, hist)
+        if rest:
+            state = steps(state, rest)
+            last = record(state, max_steps)
+            hist = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), hist, last)
+        return positions(state), hist, jnp.asarray(max_steps), jnp.asarray(False), \
+            len(hist["step"])
+
+    n_rec = len(record_steps(max_steps, record_every))
+    hist = jax.tree.map(lambda v: jnp.zeros((n_rec,), v.dtype).at[0].set(v), first)
+
+    def cond(carry):
+        _, k, done, _, _ = carry
+        return (k < max_steps) & ~done
+
+    def body(carry):
+        state, k, _, r, hist = carry
+        m = jnp.minimum(record_every, max_steps - k)
+        state = steps(state, m)
+        values = record(state, k + m)
+        hist = jax.tree.map(lambda h, v: h.at[r].set(v), hist, values)
+        done = solver.terminate(problem, eqx.combine(state, static), values, tol)
+        return state, k + m, done, r + 1, hist
+
+    done0 = solver.terminate(problem, eqx.combine(state, static), first, tol)
+    state, k, done, r, hist = jax.lax.while_loop(
+        cond, body, (state, jnp.asarray(0), done0, jnp.asarray(1), hist))
+    return positions(state), hist, k, done, r
+
+
+def no_diagnostics(problem, x, state) -> dict[str, Any]:
+    return {}

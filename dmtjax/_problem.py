@@ -1,0 +1,154 @@
+"""prepare: what smoothing needs of a mesh, built once and reused by every smoothing call."""
+
+from __future__ import annotations
+
+import collections
+import threading
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._mesh import DualMesh
+from ._prepared import prepare as prepare_projection
+from ._sweep import topology
+
+#: Default margin: every barycentric coordinate stays >= 1e-3. With margin 0 relaxation
+#: puts vertices exactly on facets, edges and corners of their simplex, and a vertex on a
+#: corner puts that data point on the surface (282 of 20,606 on a CT surface).
+MARGIN = 1e-3
+
+#: How many prepared meshes :func:`prepare` keeps (least recently used goes first).
+CACHE_SIZE = 4
+
+
+def check_margin(margin, d: int) -> float:
+    """``margin`` as a float, or a ValueError unless ``0 <= margin < 1/(d+1)``."""
+    try:
+        m = float(margin)
+    except (TypeError, ValueError):
+        raise ValueError(f"margin must be a number, got {margin!r}") from None
+    if not 0.0 <= m < 1.0 / (d + 1):  # False for NaN too
+        raise ValueError(f"margin must satisfy 0 <= margin < 1/(d+1) = {1 / (d + 1):.6g}, "
+                         f"got {margin}")
+    return m
+
+
+def _is_traced(tree) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
+
+
+class PreparedMesh:
+    """A mesh with what smoothing needs of it at one margin, in one dtype: the exact
+    projection into the shrunk simplices, the neighbour tables of each schedule, the
+    colouring of the dual graph, the mesh's arrays on the device. Built by
+    :func:`dmtjax.prepare`; :func:`dmtjax.relax` and :func:`dmtjax.optimize` accept it
+    wherever they accept a mesh. Parts are built on first use and then kept.
+
+    Attributes:
+        mesh: the mesh (its positions are the start of a smoothing run).
+        margin: the barycentric margin.
+        dtype: the floating dtype smoothing runs in (that of ``mesh.positions``).
+    """
+
+    def __init__(self, mesh: DualMesh, margin: float, dtype):
+        self.mesh, self.margin, self.dtype = mesh, margin, jnp.dtype(dtype)
+        self._parts: dict = {}
+        self._lock = threading.RLock()
+
+    def __repr__(self) -> str:
+        return (f"PreparedMesh({self.mesh.n_vertices} vertices, d={self.mesh.dim}, "
+                f"margin={self.margin}, {self.dtype.name})")
+
+    def _part(self, key, build):
+        with self._lock:
+            if key not in self._parts:
+                self._parts[key] = build()
+            return self._parts[key]
+
+    def device_mesh(self) -> DualMesh:
+        """The mesh with its floating arrays as JAX arrays in ``dtype`` (others as JAX
+        integer arrays); positions as given."""
+        def build():
+            def conv(a):
+                if isinstance(a, jax.Array) or _is_traced(a):
+                    return a.astype(self.dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+                a = np.asarray(a)
+                return jnp.asarray(a, self.dtype if a.dtype.kind == "f" else None)
+            return jax.tree.map(conv, self.mesh)
+        return self._part("mesh", build)
+
+    def projection(self):
+        """The exact projection into the simplices shrunk by ``margin``."""
+        return self._part("projection", lambda: prepare_projection(
+            self.mesh.simplices if _is_traced(self.mesh.simplices)
+            else np.asarray(self.mesh.simplices), self.margin, self.dtype))
+
+    def tables(self, schedule: str, projection: str = "exact") -> dict:
+        """The fixed arrays of one relaxation step (see :func:`dmtjax._sweep.topology`)."""
+        return self._part(("tables", schedule, projection), lambda: topology(
+            self.mesh, schedule, projection, self.margin, self.dtype,
+            self.projection() if projection == "exact" else None))
+
+    def scale(self) -> float:
+        """The mean edge length of the simplices (the unit of the stationarity residual)."""
+        def build():
+            s = np.asarray(self.mesh.simplices) if not _is_traced(self.mesh.simplices) \
+                else np.asarray(jax.lax.stop_gradient(self.mesh.simplices))
+            e = s[:, 1:] - s[:, :1]
+            return float(np.mean(np.sqrt(np.einsum("nkd,nkd->nk", e, e)))) if len(s) else 1.0
+        return self._part("scale", build)
+
+
+_cache: collections.OrderedDict = collections.OrderedDict()
+_cache_lock = threading.Lock()
+
+
+def prepare(mesh: DualMesh | PreparedMesh, margin: float = MARGIN) -> PreparedMesh:
+    """What smoothing needs of ``mesh`` at ``margin``, built once and reused.
+
+    :func:`dmtjax.relax` and :func:`dmtjax.optimize` call this themselves, so a second
+    smoothing call on the same mesh (or on a mesh that shares its arrays, such as a
+    result's ``.mesh`` or ``mesh.with_positions(x)``) pays no preparation: the last
+    ``CACHE_SIZE`` (4) prepared meshes are kept, keyed by the identity of the mesh's
+    topology and simplex arrays, the margin and the dtype of the positions. Call it
+    yourself to hold a preparation beyond that, or to pay for it at a time of your choice.
+    Meshes whose simplices are traced (under ``jax.grad`` with respect to the input points)
+    are prepared afresh every time.
+
+    Args:
+        mesh: a :class:`DualMesh` (or a ``PreparedMesh``, returned as it is if its margin
+            is ``margin``).
+        margin: every barycentric coordinate stays ``>= margin``; ``0 <= margin < 1/(d+1)``.
+
+    Returns:
+        a :class:`PreparedMesh`.
+    """
+    if isinstance(mesh, PreparedMesh):
+        if check_margin(margin, mesh.mesh.dim) == mesh.margin:
+            return mesh
+        mesh = mesh.mesh
+    if not isinstance(mesh, DualMesh):
+        raise ValueError(f"expected a DualMesh or PreparedMesh, got {type(mesh).__name__}")
+    margin = check_margin(margin, mesh.dim)
+    dtype = np.dtype(getattr(mesh.positions, "dtype", None) or np.asarray(mesh.positions).dtype)
+    if dtype.kind != "f":
+        dtype = np.dtype(np.float64)
+    fixed = (mesh.simplices, mesh.neighbors, mesh.edges, mesh.ring_vertices)
+    if _is_traced((mesh.simplices, mesh.densities)):
+        return PreparedMesh(mesh, margin, dtype)
+    key = (tuple(id(a) for a in fixed), margin, dtype.name)
+    with _cache_lock:
+        hit = _cache.get(key)
+        # The arrays must still be the ones the key names (ids are reused after a free).
+        if hit is not None and all(a is b for a, b in zip(hit[0], fixed)):
+            _cache.move_to_end(key)
+            prepared = PreparedMesh(mesh, margin, dtype)
+            # Shared parts; this mesh's positions.
+            prepared._parts, prepared._lock = hit[1]._parts, hit[1]._lock
+            return prepared
+        prepared = PreparedMesh(mesh, margin, dtype)
+        _cache[key] = (fixed, prepared)
+        while len(_cache) > CACHE_SIZE:
+            _cache.popitem(last=False)
+        return prepared
