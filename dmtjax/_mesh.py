@@ -6,6 +6,8 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, Shaped
 
+from ._surface import surface as _surface
+
 
 class DualMesh(eqx.Module):
     """The Dual Marching Tetrahedra mesh of a segmented tessellation.
@@ -124,12 +126,10 @@ class DualMesh(eqx.Module):
 
     def surface(self, kind: str = "conforming"):
         """Triangles (3D) or segments (2D) drawn on the dual complex; see :func:`dmtjax.surface`."""
-        from ._surface import surface
-
-        return surface(self, kind=kind)
+        return _surface(self, kind=kind)
 
     def write(self, path, kind: str = "conforming") -> None:
         """Write the surface to a file; see :func:`dmtjax.io.write_mesh`."""
-        from .io import write_mesh
+        from .io import write_mesh  # io reads meshes too (it imports this module)
 
         write_mesh(self, path, kind=kind)

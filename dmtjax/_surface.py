@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from ._mesh import DualMesh
+if TYPE_CHECKING:  # annotations only: DualMesh.surface() calls this module
+    from ._mesh import DualMesh
 
 # Extra points are kept this far (in barycentric coordinates) from the boundary of the
 # edge or facet they lie on, so that no corner of the tessellation ends on the surface.

@@ -3,10 +3,10 @@
 Run: python experiments/bench_optimize.py [--quick]
 For ball meshes (64^3 and 128^3 lattices; --quick: 32^3 and 64^3) every solver runs long;
 the reference optimum E* is the best energy any of them reached, and each solver's steps
-to (E - E*) / E* <= 1e-6 are read off its history. The seconds to the gap
-(history["time"], which excludes compilation and the history's diagnostics) are the
-least of --repeats runs (the long one, then runs stopped at the gap): this shared
-machine's step times vary by +-20% between runs. Printed beside the relaxation
+to (E - E*) / E* <= 1e-6 are read off its history (recorded at every step). The seconds
+to the gap are the least of --repeats runs stopped there, each recording only its first
+and last step (history["time"] at the end: the compiled loop's time, compilation
+excluded): this shared machine's step times vary by +-20% between runs. Printed beside the relaxation
 baselines measured in the same run, as ratios; last, the fastest solver against the
 thesis' (Jacobi) relaxation, the bar of issue 4.
 """
@@ -50,7 +50,7 @@ def main():
         hist = {}
         for name, solver in runs.items():
             res = dmtjax.optimize(mesh, "energy", solver=solver, max_steps=args.steps, tol=0.0,
-                                  record=())
+                                  record=(), record_every=1)
             hist[name] = res.history
         e_star = min(h["energy"].min() for h in hist.values())
         print(f"\nball {n}^3: {mesh.n_vertices} vertices, E* = {e_star:.10g} "
@@ -64,16 +64,16 @@ def main():
             if not len(hit):
                 reach[name] = None
                 continue
-            k, seconds = int(hit[0]), float(h["time"][hit[0]])
-            for _ in range(args.repeats - 1):
+            k, seconds = int(hit[0]), np.inf
+            for _ in range(max(args.repeats, 1)):
                 again = dmtjax.optimize(mesh, "energy", solver=runs[name], max_steps=k,
-                                        tol=0.0, record=())
-                seconds = min(seconds, float(again.history["time"][k]))
+                                        tol=0.0, record=(), record_every=max(k, 1))
+                seconds = min(seconds, float(again.history["time"][-1]))
             reach[name] = (k, seconds)
         base_gs, base_j = reach.get("relax (gauss-seidel)"), reach.get("relax (jacobi)")
         for name, h in hist.items():
             r = reach[name]
-            per = h["time"][-1] / max(len(h["time"]) - 1, 1)
+            per = r[1] / max(r[0], 1) if r else h["time"][-1] / max(len(h["time"]) - 1, 1)
             final = (h["energy"][-1] - e_star) / e_star
             if r is None:
                 print(f"{name:>22} {'-':>6} {'-':>8} {per:>8.4f} {final:>10.2e}  (gap 1e-6 "

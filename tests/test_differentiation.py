@@ -47,7 +47,9 @@ def test_relax_gradient_through_the_thesis_bounding(cloud):
         return C.energy(r.mesh.positions, mesh)
 
     g = jax.grad(f)(jnp.asarray(pts))
-    dp = rng.standard_normal(pts.shape) * 1e-6
+    # A short difference step: the bounding is discontinuous where a point changes which
+    # facets it violates, and here steps of 1e-6 already cross such a jump.
+    dp = rng.standard_normal(pts.shape) * 1e-8
     np.testing.assert_allclose(float(jnp.vdot(g, dp)), central(f, pts, dp), rtol=1e-5)
 
 

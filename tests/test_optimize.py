@@ -145,6 +145,16 @@ def test_bad_arguments(ball10, kw, msg):
         dmtjax.optimize(ball10[1], **kw)
 
 
+@pytest.mark.parametrize("make, msg", [
+    (lambda s: s.FISTA(shrink=0.0), "shrink"), (lambda s: s.FISTA(lipschitz0=-1.0), "lipschitz0"),
+    (lambda s: s.PGD(step_init=0.0), "step_init"), (lambda s: s.BFGS(history_length=0), "history"),
+    (lambda s: s.SOR(max_relaxation=2.0), "max_relaxation"),
+    (lambda s: s.Relax(schedule="jacobbi"), "schedule")])
+def test_solvers_check_their_fields(make, msg):
+    with pytest.raises(ValueError, match=msg):
+        make(dmtjax.solvers)
+
+
 def test_maximised_criterion_is_refused(ball10):
     with pytest.raises(ValueError, match="larger when smoother"):
         dmtjax.optimize(ball10[1], "angle")

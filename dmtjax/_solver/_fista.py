@@ -61,6 +61,13 @@ class FISTA(AbstractSolver):
     shrink: float = 0.95
     precondition: bool = True
 
+    def __check_init__(self):
+        if self.lipschitz0 is not None and not 0 < float(self.lipschitz0) < float("inf"):
+            raise ValueError(f"lipschitz0 must be a positive number or None, got "
+                             f"{self.lipschitz0!r}")
+        if not 0 < float(self.shrink) <= 1:
+            raise ValueError(f"shrink must be in (0, 1], got {self.shrink!r}")
+
     def init(self, problem, x0):
         fx, grad = problem.value_and_grad(x0)
         metric = self._metric(problem, x0)

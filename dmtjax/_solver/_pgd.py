@@ -86,6 +86,11 @@ class PGD(AbstractSolver):
 
     step_init: float | None = None
 
+    def __check_init__(self):
+        if self.step_init is not None and not 0 < float(self.step_init) < float("inf"):
+            raise ValueError(f"step_init must be a positive number or None, got "
+                             f"{self.step_init!r}")
+
     def init(self, problem, x0):
         step_init = self.step_init
         if step_init is None:

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
+from .._project import _barycentric
 from ._base import AbstractSolver
 
 
@@ -46,15 +47,16 @@ class BFGS(AbstractSolver):
 
     history_length: int = 10
 
+    def __check_init__(self):
+        if int(self.history_length) != self.history_length or self.history_length < 1:
+            raise ValueError(f"history_length must be a positive integer, got "
+                             f"{self.history_length!r}")
+
     def _minimiser(self):
         return optx.LBFGS(rtol=0.0, atol=0.0, history_length=self.history_length)
 
     def init(self, problem, x0):
-        corners = problem.corners()
-        lam = jnp.linalg.solve(
-            jnp.swapaxes(corners[:, 1:] - corners[:, :1], 1, 2), (x0 - corners[:, 0])[..., None]
-        )[..., 0]
-        lam = jnp.concatenate([1 - lam.sum(-1, keepdims=True), lam], axis=-1)
+        lam = _barycentric(x0, problem.corners())
         theta = jnp.log(jnp.clip(lam, jnp.finfo(x0.dtype).tiny, None))
         g = jnp.max(jnp.abs(jax.grad(lambda t: _fn(t, (problem, 1.0))[0])(theta)))
         scale = jnp.where(g > 0, 1 / jnp.where(g > 0, g, 1), 1.0).astype(x0.dtype)
