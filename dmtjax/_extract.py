@@ -7,6 +7,7 @@ import math
 import numpy as np
 from jaxtyping import Float, Int
 
+from ._affine import check_affine, mapped
 from ._dual import build, empty_mesh
 from ._mesh import DualMesh
 from ._segment import check_thresholds, segment
@@ -179,6 +180,7 @@ def extract_volume(
     t_max: float | None = None,
     spacing: float | tuple[float, ...] = 1.0,
     origin: float | tuple[float, ...] = 0.0,
+    affine: Float[np.ndarray, "d+1 d+1"] | None = None,
     pad: bool = True,
 ) -> DualMesh:
     """The dual mesh of a 2D image or 3D volume.
@@ -202,6 +204,12 @@ def extract_volume(
         t_max: the upper threshold (``None``: none).
         spacing: positive grid spacing, a number or one per axis.
         origin: coordinates of index 0, a number or one per axis.
+        affine: instead of ``spacing`` and ``origin``, a ``(d+1, d+1)`` voxel-to-world
+            matrix ``[[L, t], [0, 1]]`` (as NIfTI's, or :func:`dmtjax.io.load_volume`'s
+            with ``return_affine=True``): index ``(i, j, k)`` is the point
+            ``L (i, j, k) + t``. The mesh is the voxel-space mesh with every coordinate
+            mapped; under a map with ``det L < 0`` (a flip) its simplices are reordered
+            so that the surface still faces outwards.
         pad: surround the volume by one layer of outside points, which closes the surface
             where the object touches the volume's edge. Padding points have ``corners``
             -1 and a density labelled outside.
@@ -218,6 +226,11 @@ def extract_volume(
     if vol.ndim not in (2, 3):
         raise ValueError(f"volume must be a 2D or 3D array, got shape {vol.shape}")
     d = vol.ndim
+    if affine is not None:
+        if np.any(np.asarray(spacing) != 1.0) or np.any(np.asarray(origin) != 0.0):
+            raise ValueError("give either affine or spacing/origin, not both")
+        a = check_affine(affine, d)
+        return mapped(extract_volume(vol, t_in=t_in, t_out=t_out, t_max=t_max, pad=pad), a)
     spacing = _per_axis("spacing", spacing, d)
     origin = _per_axis("origin", origin, d)
     if np.any(spacing <= 0):

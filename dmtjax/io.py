@@ -67,51 +67,107 @@ def _unknown(path, kinds: str, known) -> ValueError:
 # volumes
 
 
-def load_volume(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def load_volume(path, *, volume: int | None = None, return_affine: bool = False):
     """Read a 2D image or 3D volume of densities.
 
-    Array index ``(i, j[, k])`` is the point ``origin + (i, j[, k]) * spacing``, as in
-    :func:`dmtjax.extract_volume`:
+    With ``return_affine=True`` it returns ``(volume, affine)``: the ``(d+1, d+1)``
+    voxel-to-world matrix of the file, for ``dmtjax.extract_volume(volume,
+    affine=affine, ...)``, which puts the mesh in the file's world coordinates. What
+    *world* is, by format:
 
-    - ``.npy``: the array; spacing 1, origin 0.
+    - ``.npy``: the array indices (the identity).
     - ``.npz``: key ``volume``, optional keys ``spacing`` and ``origin`` (a number or one
-      per axis).
-    - NIfTI ``.nii`` / ``.nii.gz``: the scaled voxel data (``get_fdata``), a 4D file only
-      with a single volume; spacing from the header's zooms, origin the affine's
-      translation. **The affine's rotation or axis flips are not applied**: coordinates are
-      the voxel axes scaled by the zooms. A ``UserWarning`` says so when the affine is not
-      diagonal with positive entries.
-    - ``.png``: grey levels in [0, 1] (colour as Rec. 601 luma, alpha dropped); index
-      ``(row, column)``, row 0 the top of the picture.
-    - a folder of DICOM ``.dcm`` files, one slice each: the slices sorted by their position
-      along the slice normal (``ImagePositionPatient``), ``RescaleSlope`` /
-      ``RescaleIntercept`` applied (Hounsfield units for CT). The volume is indexed
-      ``(column, row, slice)``, so that for the usual axial orientation its axes are the
-      patient's x, y, z; spacing ``PixelSpacing`` (column, row) and the distance between
-      slice positions (``SliceThickness`` for a single slice); origin the first slice's
-      position in those axes. As for NIfTI, an oblique orientation is not applied (warned).
+      per axis): ``origin + index * spacing``.
+    - NIfTI ``.nii`` / ``.nii.gz``: the file's affine (``img.affine``, the sform or qform):
+      RAS+ millimetres, as FreeSurfer, nilearn and nibabel use them. The data are the
+      scaled voxel values. A 4D series needs ``volume=K``: its ``K``-th volume (from 0).
+    - ``.png``: the picture as it is seen: ``x`` the column, ``y`` up (``y = rows - 1 -
+      row``), in pixels, so curves come out in the picture's orientation. Grey levels are
+      the stored ones scaled to [0, 1] (colour as Rec. 601 luma, alpha dropped).
+    - a folder of DICOM ``.dcm`` files, one slice each: the patient coordinates of DICOM
+      (LPS+ millimetres: x to the patient's left, y to the back, z to the head; not
+      NIfTI's RAS+) from ``ImageOrientationPatient``, ``ImagePositionPatient``,
+      ``PixelSpacing`` and the distance between slices. The slices are sorted by their
+      position along the slice normal, ``RescaleSlope`` / ``RescaleIntercept`` applied
+      (Hounsfield units for CT), and the volume is indexed ``(column, row, slice)``.
+
+    Without ``return_affine`` it returns ``(volume, spacing, origin)`` as earlier
+    versions did: index ``(i, j[, k])`` is the point ``origin + (i, j[, k]) * spacing``
+    (for :func:`dmtjax.extract_volume`'s ``spacing`` and ``origin``): spacing the voxel
+    sizes and origin the affine's translation (the first slice's position along the
+    slice axes for DICOM; the indices for ``.png``). A rotation or axis flip of the file
+    is then **not applied**, and a ``UserWarning`` says so.
+
+    Args:
+        path: the file or DICOM folder.
+        volume: which volume of a 4D series (NIfTI, or a 4D ``.npy`` / ``.npz`` array,
+            the last axis the series); ``None`` for a 3D file or a series of one.
+        return_affine: return ``(volume, affine)`` instead of ``(volume, spacing,
+            origin)``.
 
     Returns:
-        ``(volume, spacing, origin)``: a float64 ``(n0, n1[, n2])`` array and two float64
-        arrays of length ``volume.ndim``.
+        ``(volume, affine)`` or ``(volume, spacing, origin)``: a float64 ``(n0, n1[, n2])``
+        array and a float64 ``(d+1, d+1)`` matrix, or two float64 arrays of length ``d``.
 
     Raises:
         FileNotFoundError: no such file.
-        ValueError: an unknown extension, an unreadable file, or data that is not a finite
-            2D or 3D array with positive finite spacing and finite origin.
+        ValueError: an unknown extension, an unreadable file, data that is not a finite
+            real 2D or 3D array (or a 4D series without ``volume``) with positive finite
+            spacing and finite origin.
         ImportError: NIfTI without nibabel, DICOM without pydicom.
     """
     path = _existing(path)
+    if volume is not None and (isinstance(volume, bool)
+                               or not isinstance(volume, int | np.integer)):
+        raise _bad(path, f"volume must be an integer, got {volume!r}")
     if path.is_dir():
-        vol, spacing, origin = _read_dicom(path)
+        vol, spacing, origin, affine, axes = _read_dicom(path, volume)
     else:
         readers = {".npy": _read_npy_volume, ".npz": _read_npz, ".nii": _read_nifti,
                    ".nii.gz": _read_nifti, ".png": _read_png}
         suffix = _suffix(path)
         if suffix not in readers:
             raise _unknown(path, "volume", VOLUME_FORMATS)
-        vol, spacing, origin = readers[suffix](path)
-    return _checked_volume(path, vol, spacing, origin)
+        vol, spacing, origin, affine, axes = readers[suffix](path, volume)
+    vol, spacing, origin = _checked_volume(path, vol, spacing, origin)
+    if return_affine:
+        return vol, _affine_of(spacing, origin) if affine is None else affine
+    if axes is not None:
+        _warn_orientation(path, axes)
+    return vol, spacing, origin
+
+
+def _affine_of(spacing, origin) -> np.ndarray:
+    d = len(spacing)
+    a = np.eye(d + 1)
+    a[:d, :d] = np.diag(spacing)
+    a[:d, d] = origin
+    return a
+
+
+def _pick(path, data, volume):
+    """``data`` (an array or nibabel's array proxy) as one 2D or 3D volume: a 4D series'
+    ``volume``-th (the only one if it has one)."""
+    return np.asarray(data[_index(path, data.shape, volume)])
+
+
+def _index(path, shape, volume) -> tuple:
+    """The index into data of ``shape`` that picks ``volume`` (see ``_pick``)."""
+    shape = tuple(shape)
+    if len(shape) != 4:
+        if volume is not None:
+            raise _bad(path, f"volume={volume} picks one volume of a 4D series, but the data "
+                             f"has shape {shape}")
+        return (...,)
+    n = shape[3]
+    if volume is None and n > 1:
+        raise _bad(path, f"a 4D series of {n} volumes (shape {shape}): choose one with "
+                         f"volume=K (on the command line --volume K), K from 0 to {n - 1}")
+    volume = 0 if volume is None else int(volume)
+    if not 0 <= volume < n:
+        raise _bad(path, f"volume={volume} is out of range: the series has {n} volumes "
+                         f"(0 to {n - 1})")
+    return (..., volume)
 
 
 def _checked_volume(path, vol, spacing, origin):
@@ -129,7 +185,10 @@ def _checked_volume(path, vol, spacing, origin):
     d = vol.ndim
     out = []
     for name, v, default in (("spacing", spacing, 1.0), ("origin", origin, 0.0)):
-        a = np.asarray(default if v is None else v, dtype=np.float64)
+        v = np.asarray(default if v is None else v)
+        if v.dtype.kind not in "biuf":
+            raise _bad(path, f"{name} must hold numbers, got {v.tolist()!r} (dtype {v.dtype})")
+        a = v.astype(np.float64)
         if a.ndim == 0:
             a = np.full(d, float(a))
         if a.shape != (d,):
@@ -143,18 +202,18 @@ def _checked_volume(path, vol, spacing, origin):
     return vol, out[0], out[1]
 
 
-def _load_npy(path):
+def _load_npy(path, mmap_mode=None):
     try:
-        return np.load(path, allow_pickle=False)
+        return np.load(path, allow_pickle=False, mmap_mode=mmap_mode)
     except (OSError, ValueError, EOFError) as e:
         raise _bad(path, f"cannot read as .npy: {e}") from e
 
 
-def _read_npy_volume(path):
-    return _load_npy(path), None, None
+def _read_npy_volume(path, volume):
+    return _pick(path, _load_npy(path, "r"), volume), None, None, None, None
 
 
-def _read_npz(path):
+def _read_npz(path, volume):
     try:
         with np.load(path, allow_pickle=False) as f:
             arrays = {k: f[k] for k in f.files}
@@ -162,7 +221,8 @@ def _read_npz(path):
         raise _bad(path, f"cannot read as .npz: {e}") from e
     if "volume" not in arrays:
         raise _bad(path, f"no array 'volume' in the .npz (has: {', '.join(arrays) or 'none'})")
-    return arrays["volume"], arrays.get("spacing"), arrays.get("origin")
+    return (_pick(path, arrays["volume"], volume), arrays.get("spacing"),
+            arrays.get("origin"), None, None)
 
 
 def _warn_orientation(path, axes: np.ndarray) -> None:
@@ -170,10 +230,15 @@ def _warn_orientation(path, axes: np.ndarray) -> None:
     if not np.allclose(axes, np.eye(len(axes)), atol=1e-6):
         warnings.warn(f"{path}: the orientation (rotation or flip) "
                       f"{np.round(axes, 6).tolist()} is not applied; coordinates are the "
-                      "array axes scaled by the spacing, shifted by the origin", stacklevel=3)
+                      "array axes scaled by the spacing, shifted by the origin (ask for "
+                      "the affine, return_affine=True, to apply it)", stacklevel=3)
 
 
-def _read_nifti(path):
+def _one_line(e: Exception) -> str:
+    return " ".join(str(e).split())
+
+
+def _read_nifti(path, volume):
     try:
         import nibabel
         from nibabel.filebasedimages import ImageFileError
@@ -182,27 +247,36 @@ def _read_nifti(path):
                           "(pip install 'dmtjax[nifti]')") from e
     try:
         img = nibabel.load(path)
-        data = img.get_fdata(dtype=np.float64)
     except (ImageFileError, OSError, EOFError, ValueError, zlib.error) as e:
-        raise _bad(path, f"cannot read as NIfTI: {e}") from e
-    if data.ndim == 4 and data.shape[3] == 1:
-        data = data[..., 0]
+        raise _bad(path, f"cannot read as NIfTI: {_one_line(e)}") from e
+    dtype = img.get_data_dtype()
+    if dtype.kind == "c":
+        raise _bad(path, f"complex voxel data ({dtype}): densities must be real; save the "
+                         "magnitude (np.abs) or the real part as a file of its own")
+    index = _index(path, img.shape, volume)
+    try:
+        data = np.asarray(img.dataobj[index], np.float64)
+    except (OSError, EOFError, ValueError, zlib.error) as e:
+        raise _bad(path, f"cannot read as NIfTI: {_one_line(e)}") from e
     if data.ndim not in (2, 3):
-        raise _bad(path, f"volume must be a 2D or 3D array, got shape {data.shape} "
-                         "(a 4D series: save one volume)")
+        raise _bad(path, f"volume must be a 2D or 3D array, got shape {data.shape}")
     d = data.ndim
-    zooms = np.asarray(img.header.get_zooms()[:d], np.float64)
     a = np.asarray(img.affine, np.float64)
-    lin = a[:3, :3]
+    keep = [*range(d), 3]
+    affine = a[np.ix_(keep, keep)]
+    zooms = np.asarray(img.header.get_zooms()[:d], np.float64)
+    lin = affine[:d, :d]
     with np.errstate(divide="ignore", invalid="ignore"):
-        axes = (lin / np.linalg.norm(lin, axis=0)).T[:d, :d]
-    _warn_orientation(path, axes)
-    return data, zooms, a[:d, 3]
+        axes = (lin / np.linalg.norm(lin, axis=0)).T
+    return data, zooms, affine[:d, d], affine, axes
 
 
-def _read_png(path):
+def _read_png(path, volume):
     import matplotlib.image
 
+    if volume is not None:
+        raise _bad(path, f"volume={volume} picks one volume of a 4D series; a PNG holds one "
+                         "picture")
     try:
         img = np.asarray(matplotlib.image.imread(path), np.float64)
     except (OSError, ValueError, SyntaxError) as e:
@@ -211,16 +285,21 @@ def _read_png(path):
         img = img[..., :3] @ np.array([0.299, 0.587, 0.114])
     elif img.ndim == 3 and img.shape[2] in (1, 2):  # grey (+ alpha)
         img = img[..., 0]
-    return img, None, None
+    # index (row, column) -> (x, y) = (column, rows - 1 - row): the picture, y up
+    affine = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, img.shape[0] - 1.0], [0.0, 0.0, 1.0]])
+    return img, None, None, affine, None
 
 
-def _read_dicom(folder: Path):
+def _read_dicom(folder: Path, volume):
     try:
         import pydicom
         from pydicom.errors import InvalidDicomError
     except ImportError as e:
         raise ImportError(f"{folder}: reading DICOM needs pydicom "
                           "(pip install 'dmtjax[dicom]')") from e
+    if volume is not None:
+        raise _bad(folder, f"volume={volume} picks one volume of a 4D series; a DICOM folder "
+                           "is read as one volume")
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".dcm")
     if not files:
         raise _bad(folder, "a folder must hold DICOM slices (.dcm files); found none")
@@ -263,8 +342,12 @@ def _read_dicom(folder: Path):
     vol = np.stack([slices[i][0] for i in order], axis=-1).transpose(1, 0, 2)  # (col, row, z)
     first = slices[order[0]][2]
     axes = np.stack([row, col, normal])
-    _warn_orientation(folder, axes)
-    return vol, np.array([ps[1], ps[0], dz]), axes @ first
+    spacing = np.array([ps[1], ps[0], dz])
+    affine = np.eye(4)
+    affine[:3, :3] = axes.T * spacing
+    affine[:3, 3] = first
+    return vol, spacing, axes @ first, affine, axes
+
 
 
 # ------------------------------------------------------------------------------------------
@@ -306,7 +389,7 @@ def load_points(path) -> tuple[np.ndarray, np.ndarray]:
 
 def _read_csv(path):
     try:
-        with open(path, encoding="utf-8") as f:
+        with open(path, encoding="utf-8-sig") as f:  # -sig: a BOM is dropped
             lines = [line for line in f if line.strip()]
     except (OSError, UnicodeDecodeError) as e:
         raise _bad(path, f"cannot read as CSV text: {e}") from e
@@ -353,6 +436,10 @@ def _read_ply(path):
     import meshio
     from meshio import ply
 
+    n = _ply_vertex_count(path)
+    if n == 0:
+        raise _bad(path, "no vertices (the header declares no 'element vertex' or zero of "
+                         "them): points need vertices with x, y, z and density")
     try:  # meshio.read would print and sys.exit(1) on a bad file
         m = ply.read(str(path))
     except (meshio.ReadError, OSError, ValueError, KeyError, IndexError,
@@ -362,6 +449,20 @@ def _read_ply(path):
         raise _bad(path, "missing vertex property 'density' (has: "
                          f"{', '.join(['x', 'y', 'z', *m.point_data]) })")
     return m.points, np.asarray(m.point_data["density"]).reshape(-1)
+
+
+def _ply_vertex_count(path) -> int | None:
+    """The vertex count a PLY header declares (0 if none; None if there is no header to
+    read, which meshio then reports)."""
+    with open(path, "rb") as f:
+        head = f.read(65536)
+    if not head.startswith(b"ply") or b"end_header" not in head:
+        return None
+    for line in head[:head.index(b"end_header")].decode("ascii", "replace").splitlines():
+        w = line.split()
+        if len(w) == 3 and w[:2] == ["element", "vertex"] and w[2].isdigit():
+            return int(w[2])
+    return 0
 
 
 # ------------------------------------------------------------------------------------------

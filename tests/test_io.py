@@ -65,6 +65,80 @@ def test_nifti_rotation_is_not_applied_and_says_so(tmp_path):
     np.testing.assert_allclose(origin, [1, 2, 3])
 
 
+def _rotated_flipped(d=3):
+    """A voxel-to-world affine with a rotation, a flip (det < 0) and unequal voxel sizes."""
+    c, s = np.cos(0.4), np.sin(0.4)
+    lin = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([-0.8, 1.1, 2.5])
+    a = np.eye(4)
+    a[:3, :3], a[:3, 3] = lin, [-30.0, 12.0, 7.5]
+    return a if d == 3 else a[np.ix_([0, 1, 3], [0, 1, 3])]
+
+
+def test_nifti_affine_and_4d_series(tmp_path):
+    nib = pytest.importorskip("nibabel")
+    series = np.random.default_rng(5).random((3, 4, 5, 2)).astype(np.float32)
+    affine = _rotated_flipped()
+    nib.save(nib.Nifti1Image(series, affine), tmp_path / "s.nii.gz")
+    v, a = io.load_volume(tmp_path / "s.nii.gz", volume=1, return_affine=True)
+    np.testing.assert_array_equal(v, series[..., 1])
+    np.testing.assert_allclose(a, affine, atol=1e-6)  # stored as float32
+    with pytest.raises(ValueError, match=r"s.nii.gz: a 4D series of 2 volumes .* volume=K "
+                                         r"\(on the command line --volume K\)"):
+        io.load_volume(tmp_path / "s.nii.gz")
+    with pytest.raises(ValueError, match="volume=2 is out of range: the series has 2"):
+        io.load_volume(tmp_path / "s.nii.gz", volume=2)
+    nib.save(nib.Nifti1Image(series[..., 0], affine), tmp_path / "v.nii")
+    with pytest.raises(ValueError, match=r"volume=0 picks one volume of a 4D series, but "
+                                         r"the data has shape \(3, 4, 5\)"):
+        io.load_volume(tmp_path / "v.nii", volume=0)
+
+
+def test_affines_of_the_other_formats(tmp_path):
+    np.save(tmp_path / "v.npy", np.zeros((2, 3)))
+    np.testing.assert_array_equal(io.load_volume(tmp_path / "v.npy", return_affine=True)[1],
+                                  np.eye(3))
+    np.savez(tmp_path / "v.npz", volume=np.zeros((2, 3, 4)), spacing=[1, 2, 3], origin=-1)
+    np.testing.assert_array_equal(io.load_volume(tmp_path / "v.npz", return_affine=True)[1],
+                                  [[1, 0, 0, -1], [0, 2, 0, -1], [0, 0, 3, -1], [0, 0, 0, 1]])
+    import matplotlib.image
+
+    matplotlib.image.imsave(tmp_path / "p.png", np.zeros((4, 6)), cmap="gray")
+    v, a = io.load_volume(tmp_path / "p.png", return_affine=True)
+    # row 0 is the top of the picture: pixel (row 0, column 5) is at x = 5, y = 3 (up)
+    np.testing.assert_array_equal(a @ [0, 5, 1], [5, 3, 1])
+    np.testing.assert_array_equal(a @ [3, 0, 1], [0, 0, 1])
+
+
+@pytest.mark.parametrize("flip", [1.0, -1.0])
+def test_extract_volume_in_world_coordinates(disc, flip):
+    dens, _ = ball(10, d=2)
+    a = _rotated_flipped(d=2) @ np.diag([flip, 1.0, 1.0])  # det < 0 without the flip
+    mesh = dmtjax.extract_volume(dens, t_in=0.0, affine=a)
+    lin, t = a[:2, :2], a[:2, 2]
+    np.testing.assert_allclose((mesh.positions - t) @ np.linalg.inv(lin).T, disc.positions,
+                               atol=1e-12)
+    order = [0, 1, 2] if np.linalg.det(lin) > 0 else [0, 2, 1]  # the last two swapped
+    np.testing.assert_allclose(np.asarray(mesh.simplices)[:, order],
+                               np.asarray(disc.simplices) @ lin.T + t, atol=1e-12)
+    assert dmtjax.is_closed(mesh)  # still oriented: inside on the left, positive area
+    assert dmtjax.signed_volume(mesh) == pytest.approx(
+        dmtjax.signed_volume(disc) * abs(np.linalg.det(lin)), rel=1e-12)
+    assert np.all(np.linalg.det(np.asarray(mesh.simplices)[:, 1:] - mesh.simplices[:, :1]) > 0)
+    grid = np.indices(dens.shape).reshape(2, -1).T @ lin.T + t
+    assert dmtjax.point_inclusion(mesh, grid, dmtjax.segment(dens.ravel(), 0.0)) == (0, 0)
+
+
+def test_extract_volume_bad_affine():
+    v = np.zeros((3, 3))
+    v[1, 1] = 1
+    for a, problem in [(np.eye(4), r"\(3, 3\) matrix"), (np.diag([1, 0, 1]), "singular"),
+                       (np.ones((3, 3)), "last row"), (np.full((3, 3), np.nan), "NaN")]:
+        with pytest.raises(ValueError, match=problem):
+            dmtjax.extract_volume(v, t_in=0.5, affine=a)
+    with pytest.raises(ValueError, match="either affine or spacing"):
+        dmtjax.extract_volume(v, t_in=0.5, affine=np.eye(3), spacing=2)
+
+
 def test_png_is_read_as_grey(tmp_path):
     import matplotlib.image
 
@@ -115,6 +189,16 @@ def test_dicom_series_sorted_by_position(tmp_path):
     np.testing.assert_allclose(o, [-3, 4, 10])
 
 
+def test_dicom_affine_is_patient_space(tmp_path):
+    pytest.importorskip("pydicom")
+    imgs = np.zeros((2, 4, 5))
+    for k in range(2):
+        _dicom_slice(tmp_path / f"{k}.dcm", imgs[k], z=10.0 + 2.5 * k)
+    v, a = io.load_volume(tmp_path, return_affine=True)
+    # voxel (column i, row j, slice k) at ImagePositionPatient + (0.8 i, 0.5 j, 2.5 k)
+    np.testing.assert_allclose(a @ [4, 3, 1, 1], [-3 + 3.2, 4 + 1.5, 12.5, 1])
+
+
 def test_bad_dicom_folders(tmp_path):
     pytest.importorskip("pydicom")
     with pytest.raises(ValueError, match="no.*dcm|found none"):
@@ -142,6 +226,9 @@ def test_bad_dicom_folders(tmp_path):
     (lambda p: (p / "v.nii").write_bytes(b"garbage"), "cannot read as NIfTI"),
     (lambda p: (p / "v.png").write_bytes(b"garbage"), "cannot read as PNG"),
     (lambda p: (p / "v.xyz").write_bytes(b""), "unknown volume extension '.xyz'"),
+    (lambda p: np.savez(p / "v.npz", volume=np.zeros((2, 2)), spacing="1.5"),
+     r"spacing must hold numbers, got '1.5'"),
+    (lambda p: np.save(p / "v.npy", np.zeros((2, 2, 2, 3))), "a 4D series of 3 volumes"),
 ])
 def test_bad_volume_files(tmp_path, make, problem):
     make(tmp_path)
@@ -149,6 +236,19 @@ def test_bad_volume_files(tmp_path, make, problem):
     with pytest.raises(ValueError, match=problem) as e:
         io.load_volume(path)
     assert str(e.value).startswith(str(path))
+
+
+def test_truncated_and_complex_nifti(tmp_path):
+    nib = pytest.importorskip("nibabel")
+    nib.save(nib.Nifti1Image(np.zeros((4, 4, 4), np.float32), np.eye(4)), tmp_path / "t.nii")
+    data = (tmp_path / "t.nii").read_bytes()
+    (tmp_path / "t.nii").write_bytes(data[:-50])
+    with pytest.raises(ValueError, match=r"t.nii: cannot read as NIfTI: .*") as e:
+        io.load_volume(tmp_path / "t.nii")
+    assert "\n" not in str(e.value)
+    nib.save(nib.Nifti1Image(np.ones((2, 2, 2), np.complex64), np.eye(4)), tmp_path / "c.nii")
+    with pytest.raises(ValueError, match=r"c.nii: complex voxel data \(complex64\)"):
+        io.load_volume(tmp_path / "c.nii")
 
 
 def test_missing_files():
@@ -182,6 +282,13 @@ def test_csv_points(tmp_path, cloud, header):
     p, d = io.load_points(tmp_path / "p.csv")
     np.testing.assert_array_equal(p, pts)
     np.testing.assert_array_equal(d, dens)
+
+
+def test_csv_with_a_byte_order_mark(tmp_path):
+    (tmp_path / "p.csv").write_bytes("x,y,density\n1,2,3\n".encode("utf-8-sig"))
+    p, d = io.load_points(tmp_path / "p.csv")
+    np.testing.assert_array_equal(p, [[1, 2]])
+    np.testing.assert_array_equal(d, [3])
 
 
 def test_csv_2d_points(tmp_path, cloud):
@@ -225,6 +332,8 @@ def test_loaded_points_extract(tmp_path):
     ("p.csv", "1,2,nan\n", "densities contain NaN"),
     ("p.csv", "x,y,density\n", "no points"),
     ("p.ply", "garbage", "cannot read as PLY"),
+    ("p.ply", "ply\nformat ascii 1.0\nelement face 1\nproperty list uchar int "
+     "vertex_indices\nend_header\n3 0 1 2\n", "no vertices"),
     ("p.txt", "1,2,3", "unknown points extension '.txt'"),
 ])
 def test_bad_point_files(tmp_path, name, content, problem):
