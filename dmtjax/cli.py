@@ -1,14 +1,19 @@
 """The ``dmtjax`` command line.
 
-    dmtjax extract IN -o OUT --t-in T [--t-out T] [--t-max T]
+    dmtjax extract IN -o OUT --t-in T [--t-out T] [--t-max T] [--preview PNG]
     dmtjax smooth  IN -o OUT --t-in T [--solver relax] [--criterion energy] [--steps 100]
     dmtjax compare IN -o DIR --t-in T [--solvers relax,relax-gs] [--criteria vector,energy]
     dmtjax demo [-o DIR]
 
 ``IN`` is a volume (.npy .npz .nii .nii.gz .png, or a folder of DICOM .dcm slices) or a
-points file (.csv .ply, or an (N, d+1) .npy); see :mod:`dmtjax.io`. Every command prints a
-summary (``--json``: one machine-readable line). Errors are one line on stderr,
-``dmtjax: error: ...``, with exit code 1 (2 for a bad command line).
+points file (.csv .ply, or an (N, d+1) .npy); see :mod:`dmtjax.io`. Meshes are written in
+the file's world coordinates (``--voxel-space``: in array indices). A threshold is a number,
+a percentile of the data (``60%``) or ``otsu``. Every command prints a summary (``--json``:
+one machine-readable line) with the data's range; progress goes to stderr (bars on a
+terminal, otherwise one line per phase; ``--quiet``: none). Errors are one line on stderr,
+``dmtjax: error: ...``, with exit code 1 (2 for a bad command line), and leave no output
+behind. The command line parses and checks its arguments and output paths before it
+imports JAX.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import argparse
 import contextlib
 import json
 import math
+import os
 import sys
 import time
 import warnings
@@ -26,6 +32,14 @@ import numpy as np
 
 #: Solvers the command line runs with :func:`dmtjax.relax`: name -> schedule.
 RELAX_SOLVERS = {"relax": "jacobi", "relax-gs": "gauss-seidel"}
+#: ``dmtjax.solvers.NAMES`` and ``dmtjax.criteria.names()``, spelled out so that the
+#: command line checks its arguments without importing JAX (a test keeps them equal).
+OPTIMIZERS = ("pgd", "fista", "bfgs", "relax", "sor")
+CRITERIA = ("angle", "vector", "energy", "area", "laplacian", "bending", "data")
+#: Optimizers that relax the energy whatever the criterion: they minimise only energy.
+ENERGY_ONLY = ("relax", "sor")
+#: Percentiles shown with the data's range in summaries and threshold errors.
+PERCENTILES = (1, 10, 50, 90, 99)
 
 
 class CommandError(Exception):
@@ -36,12 +50,34 @@ class CommandError(Exception):
 # progress
 
 
-def _progress(enabled, **kwargs):
-    """A tqdm bar on stderr; ``enabled=None`` shows it only on a terminal."""
+class _Line:
+    """Progress as one line on stderr when the phase ends (stderr is not a terminal)."""
+
+    def __init__(self, desc, total=None, unit=None, **_):
+        self.desc, self.total, self.unit, self.n = desc, total, unit, 0
+
+    def __enter__(self):
+        self.t0 = time.perf_counter()
+        return self
+
+    def update(self, n=1):
+        self.n += n
+
+    def __exit__(self, kind, *_):
+        if kind is None:
+            done = f" {self.n} {self.unit}s" if self.unit else ""
+            print(f"dmtjax: {self.desc}:{done} {time.perf_counter() - self.t0:.2f} s",
+                  file=sys.stderr, flush=True)
+
+
+def _progress(mode, **kwargs):
+    """Progress on stderr: ``mode`` "bars" (a tqdm bar), "lines" (``_Line``) or None."""
+    if mode == "lines":
+        return _Line(**kwargs)
     from tqdm import tqdm
 
-    return tqdm(disable=None if enabled is None else not enabled, file=sys.stderr,
-                leave=False, dynamic_ncols=True, **kwargs)
+    return tqdm(disable=mode is None, file=sys.stderr, leave=False, dynamic_ncols=True,
+                **kwargs)
 
 
 @contextlib.contextmanager
@@ -50,6 +86,46 @@ def _stage(args, desc: str):
     with _progress(args.progress, total=1, desc=desc, bar_format="{desc} [{elapsed}]") as bar:
         yield
         bar.update(1)
+
+
+# ------------------------------------------------------------------------------------------
+# output paths: checked before the work, removed when the command fails
+
+
+def _check_output(path, folder: bool = False) -> Path:
+    """``path`` if the command can write there (a file, or a folder it may create)."""
+    path = Path(path)
+    parent = path.absolute().parent
+    if folder and path.exists() and not path.is_dir():
+        raise CommandError(f"{path}: exists and is not a folder")
+    if not folder and path.is_dir():
+        raise CommandError(f"{path}: is a folder, not a file")
+    if not parent.is_dir():
+        raise CommandError(f"{path}: cannot write there: the folder {parent} does not exist")
+    if not os.access(path if path.exists() else parent, os.W_OK):
+        raise CommandError(f"{path}: cannot write there: permission denied")
+    return path
+
+
+def _written(args, path) -> Path:
+    """``path``, noted as written by this command (removed if the command fails)."""
+    path = Path(path)
+    args.created.append(path)
+    return path
+
+
+def _make_folder(args, path) -> Path:
+    path = Path(path)
+    if not path.exists():
+        path.mkdir()
+        args.created.append(path)
+    return path
+
+
+def _remove(created) -> None:
+    for p in reversed(created):
+        with contextlib.suppress(OSError):
+            p.rmdir() if p.is_dir() else p.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------------------------------------
@@ -71,31 +147,110 @@ def _input_kind(path: Path, kind: str) -> str:
     return "volume"
 
 
+def _threshold(text: str):
+    """argparse type of ``--t-in`` etc.: a number, a percentile (``"60%"``) or ``"otsu"``."""
+    t = text.strip().lower()
+    if t == "otsu":
+        return t
+    try:
+        v = float(t[:-1] if t.endswith("%") else t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number, a percentile such as "
+                                         "'60%' or 'otsu'") from None
+    if not math.isfinite(v) or (t.endswith("%") and not 0 <= v <= 100):
+        raise argparse.ArgumentTypeError(f"{text!r}: a threshold must be finite, a "
+                                         "percentile between 0% and 100%")
+    return t if t.endswith("%") else v
+
+
+def otsu(values, bins: int = 256) -> float:
+    """Otsu's threshold of ``values``: the bin centre of a ``bins``-bin histogram over
+    their range that maximises the variance between the values below and above it (as
+    ``skimage.filters.threshold_otsu`` computes it for float images)."""
+    v = np.asarray(values, np.float64).ravel()
+    if v.min() == v.max():
+        return float(v.min())
+    counts, edges = np.histogram(v, bins=bins, range=(v.min(), v.max()))
+    centres = (edges[:-1] + edges[1:]) / 2
+    w1, w2 = np.cumsum(counts), np.cumsum(counts[::-1])[::-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m1 = np.cumsum(counts * centres) / w1
+        m2 = (np.cumsum((counts * centres)[::-1]) / w2[::-1])[::-1]
+    between = w1[:-1] * w2[1:] * (m1[:-1] - m2[1:]) ** 2
+    return float(centres[np.nanargmax(between)])
+
+
+def _resolve(spec, values) -> float | None:
+    """A threshold from ``_threshold`` as a number, computed on ``values`` if need be."""
+    if not isinstance(spec, str):
+        return spec
+    return otsu(values) if spec == "otsu" else float(np.percentile(values, float(spec[:-1])))
+
+
+def _data_stats(values) -> dict:
+    v = np.asarray(values, np.float64).ravel()
+    q = np.percentile(v, PERCENTILES)
+    return {"min": float(v.min()), "max": float(v.max()),
+            "percentiles": {f"{p}%": float(x) for p, x in zip(PERCENTILES, q)}}
+
+
+def _data_text(stats: dict) -> str:
+    pct = ", ".join(f"{p} {v:.6g}" for p, v in stats["percentiles"].items())
+    return f"the data range from {stats['min']:.6g} to {stats['max']:.6g} (percentiles {pct})"
+
+
 def _extract(args):
-    """Read ``args.input`` and extract; returns the mesh and a summary of the input."""
+    """Read ``args.input`` and extract; returns the mesh, a summary of the input, and the
+    volume and its affine (None for points). Thresholds given as a percentile or ``otsu``
+    are computed here and written back into ``args`` as numbers."""
     import dmtjax
     from dmtjax import io
+    from dmtjax._segment import check_thresholds
 
     path = Path(args.input)
     kind = _input_kind(path, args.input_kind)
-    thresholds = dict(t_in=args.t_in, t_out=args.t_out, t_max=args.t_max)
+    if kind == "points" and (args.voxel_space or args.volume is not None):
+        raise CommandError(f"{path}: --voxel-space and --volume are for volumes; this file "
+                           "is read as points")
     with _stage(args, f"read {path.name}"):
         if kind == "points":
-            pts, dens = io.load_points(path)
+            pts, values = io.load_points(path)
             info = {"input": str(path), "input_kind": "points", "points": len(pts)}
+            source = None
         else:
-            vol, spacing, origin = io.load_volume(path)
-            info = {"input": str(path), "input_kind": "volume", "shape": list(vol.shape),
-                    "spacing": spacing.tolist(), "origin": origin.tolist()}
+            values, affine = io.load_volume(path, volume=args.volume, return_affine=True)
+            if args.voxel_space:
+                affine = np.eye(values.ndim + 1)
+            info = {"input": str(path), "input_kind": "volume", "shape": list(values.shape),
+                    **({} if args.volume is None else {"volume": args.volume}),
+                    "coordinates": "voxel" if args.voxel_space else "world",
+                    "affine": affine.tolist()}
+            source = values, affine
+    stats = _data_stats(values)
+    names = ("t_in", "t_out", "t_max")
+    given = {n: getattr(args, n) for n in names}
+    thresholds = {n: _resolve(v, values) for n, v in given.items()}
+    try:
+        check_thresholds(**thresholds)
+    except ValueError as e:
+        raise CommandError(f"{e}; {_data_text(stats)}") from None
+    for n in names:
+        setattr(args, n, thresholds[n])
     with _stage(args, "extract"):
         if kind == "points":
-            mesh = dmtjax.extract(pts, dens, **thresholds)
+            mesh = dmtjax.extract(pts, values, **thresholds)
         else:
-            mesh = dmtjax.extract_volume(vol, spacing=spacing, origin=origin, **thresholds)
+            mesh = dmtjax.extract_volume(values, affine=affine, **thresholds)
     if mesh.n_vertices == 0:
-        raise CommandError(f"{path}: no surface at t_in={args.t_in}: every point is on the "
-                           "same side (check the thresholds)")
-    return mesh, {**info, **{k: v for k, v in thresholds.items() if v is not None}}
+        raise CommandError(f"{path}: no surface at t_in={args.t_in:.6g}: every point is on "
+                           f"the same side; {_data_text(stats)}")
+    if kind == "volume" and not np.any(dmtjax.segment(values, **thresholds) == 0):
+        warnings.warn(f"{path}: no voxel is outside (t_in={args.t_in:.6g}, "
+                      f"{_data_text(stats)}): the surface is the box of padding around the "
+                      "volume, not an object in it")
+    info = {**info, "data": stats, **{n: v for n, v in thresholds.items() if v is not None},
+            **{f"{n}_from": v for n, v in given.items() if isinstance(v, str)}}
+    return mesh, info, source
 
 
 def _corner_points(mesh):
@@ -140,8 +295,6 @@ def _measure(mesh, points=None, labels=None) -> dict:
 
 def _parse_criterion(spec: str) -> list[tuple[float, str]]:
     """``"energy"``, ``"energy + 0.1*data"`` -> [(1.0, "energy"), (0.1, "data")]."""
-    from dmtjax import criteria
-
     terms = []
     for part in spec.replace(" ", "").split("+"):
         w, _, name = part.rpartition("*")
@@ -149,9 +302,9 @@ def _parse_criterion(spec: str) -> list[tuple[float, str]]:
             weight = float(w) if w else 1.0
         except ValueError:
             raise CommandError(f"bad weight {w!r} in criterion {spec!r}") from None
-        if name not in criteria.names():
+        if name not in CRITERIA:
             raise CommandError(f"unknown criterion {name!r} in {spec!r}; known: "
-                               f"{', '.join(criteria.names())}")
+                               f"{', '.join(CRITERIA)}")
         terms.append((weight, name))
     return terms
 
@@ -185,9 +338,7 @@ def _value(crit, mesh) -> float:
 
 def _solver_names() -> list[str]:
     """The relax solvers, then the names :func:`dmtjax.optimize` knows."""
-    from dmtjax.solvers import NAMES
-
-    return list(dict.fromkeys([*RELAX_SOLVERS, *NAMES]))
+    return list(dict.fromkeys([*RELAX_SOLVERS, *OPTIMIZERS]))
 
 
 def _check_solver(name: str) -> None:
@@ -220,7 +371,7 @@ def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str 
     t0 = time.perf_counter()
     if solver in RELAX_SOLVERS:
         _check_recordable([t for terms in parsed.values() for t in terms])
-        hist, m = None, mesh
+        hist, m, ends = None, mesh, [time.perf_counter()]
         with _progress(args.progress, total=steps, desc=solver, unit="step") as bar:
             for k in _chunks(steps):
                 r = dmtjax.relax(m, k, schedule=RELAX_SOLVERS[solver], projection=projection,
@@ -229,14 +380,19 @@ def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str 
                 hist = h if hist is None else {n: np.r_[hist[n], h[n][1:]] for n in h}
                 m = r.mesh
                 bar.update(k)
+                ends.append(time.perf_counter())
         for s, terms in parsed.items():
             if s not in hist:
                 hist[s] = sum(w * hist[n] for w, n in terms)
+        hist.setdefault("time", _relax_times(np.diff(ends), _chunks(steps)))
         info = {"steps": steps, "stop": "max_steps"}
     elif hasattr(dmtjax, "optimize"):
         if projection != "exact":
             raise CommandError("--projection applies to the relax solvers only")
         (spec,) = specs
+        if solver in ENERGY_ONLY and parsed[spec] != [(1.0, "energy")]:
+            raise CommandError(f"solver {solver!r} relaxes the energy: it minimises "
+                               f"'energy' only, not {spec!r}")
         if _maximised(parsed[spec]):
             raise CommandError(f"{spec!r}: angle is larger-is-smoother, minimising it "
                                "roughens the surface; minimise '-1*angle' to maximise it")
@@ -257,6 +413,17 @@ def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str 
     return m, hist, info
 
 
+def _relax_times(durations, chunks) -> np.ndarray:
+    """Seconds after each relax step, as optimize's ``time`` (compilation excluded): each
+    chunk's time spread evenly over its steps, the first chunk (which compiles) counted
+    as the median of the others."""
+    d = np.array(durations, np.float64)
+    if len(d) > 1:
+        d[0] = np.median(d[1:])
+    per_step = np.repeat(d / np.maximum(chunks, 1), chunks)
+    return np.r_[0.0, np.cumsum(per_step)]
+
+
 # ------------------------------------------------------------------------------------------
 # commands
 
@@ -265,13 +432,46 @@ def _cmd_extract(args) -> dict:
     from dmtjax import io
 
     io.check_mesh_path(args.output)
-    mesh, info = _extract(args)
+    _check_output(args.output)
+    _check_preview(args)
+    mesh, info, source = _extract(args)
     io.check_mesh_path(args.output, mesh.dim)
-    with _stage(args, "check"):
-        summary = {**info, **_measure(mesh)}
+    summary = {**info, **_checks(args, mesh)}
     with _stage(args, f"write {Path(args.output).name}"):
-        io.write_mesh(mesh, args.output, kind=args.kind)
+        io.write_mesh(mesh, _written(args, args.output), kind=args.kind)
+    _preview(args, mesh, source, "extracted")
     return {**summary, "output": str(args.output)}
+
+
+def _checks(args, mesh) -> dict:
+    """``_measure(mesh)``, or nothing with ``--no-check``."""
+    if args.no_check:
+        return {"checked": False}
+    with _stage(args, "check"):
+        return _measure(mesh)
+
+
+def _preview(args, mesh, source, what: str) -> None:
+    """With ``--preview``: a render and three slices (3D), or the curves on the image."""
+    if not args.preview:
+        return
+    import matplotlib.pyplot as plt
+
+    from dmtjax import plot
+
+    with _stage(args, f"write {Path(args.preview).name}"):
+        volume, affine = source if source is not None else (None, None)
+        fig = plot.preview(mesh, volume, affine, title=f"{Path(args.input).name}: {what} "
+                           f"surface, t_in = {args.t_in:.6g}")
+        fig.savefig(_written(args, args.preview), dpi=100)
+        plt.close(fig)
+
+
+def _check_preview(args) -> None:
+    if args.preview:
+        if Path(args.preview).suffix.lower() != ".png":
+            raise CommandError(f"{args.preview}: --preview writes a .png picture")
+        _check_output(args.preview)
 
 
 def _cmd_smooth(args) -> dict:
@@ -283,24 +483,26 @@ def _cmd_smooth(args) -> dict:
     if args.solver in RELAX_SOLVERS:
         _check_recordable(terms)
     io.check_mesh_path(args.output)
+    _check_output(args.output)
     if args.history:
         io.check_history_path(args.history)
-    mesh, info = _extract(args)
+        _check_output(args.history)
+    _check_preview(args)
+    mesh, info, source = _extract(args)
     io.check_mesh_path(args.output, mesh.dim)
     crit = _criterion(terms, args.t_in)
-    before = _measure(mesh)
     smoothed, hist, run = _run(args, mesh, args.solver, [args.criterion], args.steps,
                                args.projection)
-    summary = {**info, "before": before, "solver": args.solver, "criterion": args.criterion,
-               **run, "criterion_start": _value(crit, mesh),
-               "criterion_end": _value(crit, smoothed)}
-    with _stage(args, "check"):
-        summary["after"] = _measure(smoothed)
-    io.write_mesh(smoothed, args.output, kind=args.kind)
+    summary = {**info, "solver": args.solver, "criterion": args.criterion, **run,
+               "criterion_start": _value(crit, mesh), "criterion_end": _value(crit, smoothed),
+               "after": _checks(args, smoothed)}
+    with _stage(args, f"write {Path(args.output).name}"):
+        io.write_mesh(smoothed, _written(args, args.output), kind=args.kind)
     summary["output"] = str(args.output)
     if args.history:
-        io.write_history(hist, args.history)
+        io.write_history(hist, _written(args, args.history))
         summary["history"] = str(args.history)
+    _preview(args, smoothed, source, f"{args.solver}-smoothed")
     return summary
 
 
@@ -336,37 +538,40 @@ def _cmd_compare(args) -> dict:
         raise CommandError("--criteria and --solvers need at least one name each")
     for s in solvers:
         _check_solver(s)
-    crits = {s: _criterion(_parse_criterion(s), args.t_in) for s in specs}
     if any(s in RELAX_SOLVERS for s in solvers):
         _check_recordable([t for s in specs for t in _parse_criterion(s)])
-    # relax does not depend on the criterion: one run records them all. An optimiser
-    # minimises each criterion in a run of its own, except angle (larger is smoother).
+    # relax does not depend on the criterion: one run records them all; sor and
+    # optimize's relax minimise the energy alone. Another optimiser minimises each
+    # criterion in a run of its own, except angle (larger is smoother).
     jobs, skipped = [], []
     for s in solvers:
-        if s in RELAX_SOLVERS:
-            jobs.append((s, s, specs))
+        if s in RELAX_SOLVERS or s in ENERGY_ONLY:
+            jobs.append((s, s, specs if s in RELAX_SOLVERS else ["energy"]))
             continue
         for c in specs:
             (skipped if _maximised(_parse_criterion(c)) else jobs).append((f"{s} ({c})", s, [c]))
     if not jobs:
         raise CommandError("nothing to run: an optimiser does not minimise angle (larger is "
                            "smoother); add another criterion or a relax solver")
-    mesh, info = _extract(args)
-    out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _check_output(args.output, folder=True)
+    mesh, info, _ = _extract(args)
+    crits = {s: _criterion(_parse_criterion(s), args.t_in) for s in specs}
     rows = [{"run": "start", "solver": "-", "minimises": "-", "steps": 0, "stop": None,
-             "wall_s": None, **{c: _value(crits[c], mesh) for c in specs}, **_check_row(mesh)}]
+             "wall_s": None, **{c: _value(crits[c], mesh) for c in specs},
+             **_check_row(args, mesh)}]
     histories = {}
     for name, solver, run_specs in jobs:
         smoothed, hist, run = _run(args, mesh, solver, run_specs, args.steps, args.projection)
         histories[name] = hist
         rows.append({"run": name, "solver": solver,
                      "minimises": "-" if solver in RELAX_SOLVERS else run_specs[0], **run,
-                     **{c: _value(crits[c], smoothed) for c in specs}, **_check_row(smoothed)})
-    files = _compare_figures(histories, specs, out, plot, plt)
+                     **{c: _value(crits[c], smoothed) for c in specs},
+                     **_check_row(args, smoothed)})
+    _make_folder(args, out)
+    files = _compare_figures(args, histories, specs, out, plot, plt)
     io.write_history({f"{r}/{k}": v for r, h in histories.items() for k, v in h.items()},
-                     out / "histories.npz")
-    _table(rows, out / "comparison.csv", out / "comparison.md")
+                     _written(args, out / "histories.npz"))
+    _table(rows, _written(args, out / "comparison.csv"), _written(args, out / "comparison.md"))
     files += [str(out / f) for f in ("comparison.csv", "comparison.md", "histories.npz")]
     summary = {**info, "runs": rows, "files": files}
     if skipped:
@@ -375,14 +580,16 @@ def _cmd_compare(args) -> dict:
     return summary
 
 
-def _check_row(mesh) -> dict:
+def _check_row(args, mesh) -> dict:
+    if args.no_check:
+        return {}
     m = _measure(mesh)
     v = m["inclusion_violations"]
     return {"vertices_outside_simplex": m["vertices_outside_simplex"],
             "inclusion_violations": None if v is None else sum(v)}
 
 
-def _compare_figures(histories, specs, out, plot, plt) -> list[str]:
+def _compare_figures(args, histories, specs, out, plot, plt) -> list[str]:
     files = []
     for x in ("step", "time"):  # time: the runs whose history has per-step times
         if x == "time" and not any("time" in h for h in histories.values()):
@@ -396,7 +603,7 @@ def _compare_figures(histories, specs, out, plot, plt) -> list[str]:
             ax.set_title(c)
         fig.tight_layout()
         name = "convergence.png" if x == "step" else "convergence_time.png"
-        fig.savefig(out / name, dpi=150)
+        fig.savefig(_written(args, out / name), dpi=150)
         plt.close(fig)
         files.append(str(out / name))
     return files
@@ -413,11 +620,10 @@ def _cmd_demo(args) -> dict:
     import dmtjax
     from dmtjax import io, plot
 
-    out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
     n = args.size
     if n < 3:
         raise CommandError(f"--size must be at least 3, got {n}")
+    out = _check_output(args.output, folder=True)
     dens = _ball(n)
     with _stage(args, "extract"):
         mesh = dmtjax.extract_volume(dens, t_in=0.0)
@@ -435,17 +641,18 @@ def _cmd_demo(args) -> dict:
                          **_measure(smoothed, points, labels)},
         }
     files = {"demo.obj": mesh, "demo_smoothed.obj": smoothed}
+    _make_folder(args, out)
     with _stage(args, "write and render"):
         for name, m in files.items():
-            io.write_mesh(m, out / name)
+            io.write_mesh(m, _written(args, out / name))
         fig = plot.before_after_3d(mesh, smoothed, titles=(
             f"DMT surface of a ball, {n}^3", "after 100 relaxation steps"))
-        fig.savefig(out / "demo.png", dpi=120, bbox_inches="tight")
+        fig.savefig(_written(args, out / "demo.png"), dpi=120, bbox_inches="tight")
         plt.close(fig)
-    io.write_history(hist, out / "demo_history.json")
+    io.write_history(hist, _written(args, out / "demo_history.json"))
     names = [*files, "demo.png", "demo_history.json", "demo.json"]
     summary["files"] = [str(out / f) for f in names]
-    (out / "demo.json").write_text(json.dumps(_plain(summary), indent=2) + "\n")
+    _written(args, out / "demo.json").write_text(json.dumps(_plain(summary), indent=2) + "\n")
     return summary
 
 
@@ -465,19 +672,29 @@ class _UsageError(Exception):
 def _add_input(p):
     p.add_argument("input", metavar="IN", help="volume (.npy .npz .nii .nii.gz .png, a DICOM "
                    "folder) or points (.csv .ply, an (N, d+1) .npy)")
-    p.add_argument("--t-in", type=float, required=True, help="inside where density >= T")
-    p.add_argument("--t-out", type=float, help="outside where density <= T (default: below "
-                   "t-in); in between is unknown")
-    p.add_argument("--t-max", type=float, help="outside again above T")
+    t = ("a number, a percentile of the data such as 60%% (its value at 60%% of the "
+         "sorted data), or otsu (Otsu's threshold)")
+    p.add_argument("--t-in", type=_threshold, required=True, metavar="T",
+                   help=f"inside where density >= T; T is {t}")
+    p.add_argument("--t-out", type=_threshold, metavar="T", help="outside where density <= T "
+                   "(default: below t-in); in between is unknown")
+    p.add_argument("--t-max", type=_threshold, metavar="T", help="outside again above T")
     p.add_argument("--input-kind", choices=("auto", "volume", "points"), default="auto",
                    help="how to read IN (default: by extension; an .npy of shape (N, 3) or "
                    "(N, 4) is points)")
+    p.add_argument("--volume", type=int, metavar="K", help="the K-th volume (from 0) of a 4D "
+                   "series")
+    p.add_argument("--voxel-space", action="store_true", help="write the mesh in array "
+                   "indices (voxel units) instead of the file's world coordinates (the "
+                   "NIfTI affine, DICOM patient space, a PNG's picture axes)")
+    p.add_argument("--no-check", action="store_true", help="skip the verification (topology, "
+                   "vertices in simplices, point inclusion) of the result")
 
 
 def _add_common(p):
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="progress bars on stderr (default: when stderr is a terminal)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr "
+                   "(default: bars on a terminal, else one line per phase)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -492,6 +709,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="mesh file (.obj .ply .stl .vtk "
                    ".vtu; 2D also .csv .svg)")
     p.add_argument("--kind", **kinds)
+    p.add_argument("--preview", metavar="PNG", help="also write a picture: a render and three "
+                   "slices through the volume with the surface (2D: the curves on the image)")
     _add_common(p)
 
     solvers = ("relax, relax-gs (dmtjax.relax: Jacobi, Gauss-Seidel) or a solver of "
@@ -503,13 +722,16 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="mesh file, as for extract")
     p.add_argument("--solver", default="relax", help=f"{solvers} (default: relax)")
     p.add_argument("--criterion", default="energy", help=crit_help + "; relax records it, "
-                   "an optimiser minimises it (default: energy)")
+                   "an optimiser minimises it (sor: energy only; angle, larger when "
+                   "smoother, as -1*angle) (default: energy)")
     p.add_argument("--steps", type=int, default=100, help="steps (relax) or at most steps "
                    "(optimisers) (default: 100)")
     p.add_argument("--projection", choices=("exact", "thesis"), default="exact",
                    help="relax: closest point, or the thesis' bounding (default: exact)")
     p.add_argument("--history", help="also write the per-step history (.json .npz)")
     p.add_argument("--kind", **kinds)
+    p.add_argument("--preview", metavar="PNG", help="also write a picture of the smoothed "
+                   "surface, as for extract")
     _add_common(p)
 
     p = sub.add_parser("compare", help="run several solvers; write a convergence figure and "
@@ -563,11 +785,26 @@ COMMANDS = {"extract": _cmd_extract, "smooth": _cmd_smooth, "compare": _cmd_comp
             "demo": _cmd_demo}
 
 
+#: Options whose value may start with "-" (``--t-in -1e3``, ``--criterion -1*angle``), which
+#: argparse would take for an option: they are joined as ``--t-in=-1e3`` first.
+_SIGNED = ("--t-in", "--t-out", "--t-max", "--criterion", "--criteria")
+
+
+def _joined(argv: list[str]) -> list[str]:
+    out, i = [], 0
+    while i < len(argv):
+        if argv[i] in _SIGNED and i + 1 < len(argv) and argv[i + 1].startswith("-"):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
 def main(argv=None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+    argv = _joined([str(a) for a in (sys.argv[1:] if argv is None else argv)])
     try:
         args = _parser().parse_args(argv)
     except _UsageError as e:
@@ -575,16 +812,27 @@ def main(argv=None) -> int:
         return 2
     except SystemExit as e:  # --help
         return int(e.code or 0)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    args.progress = None if args.quiet else "bars" if sys.stderr.isatty() else "lines"
+    args.created = []  # what the command wrote, removed if it fails
+    for name in ("voxel_space", "no_check", "preview"):
+        args.__dict__.setdefault(name, None)
     error = None
     with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", UserWarning)  # ours, e.g. an unapplied rotation
+        warnings.simplefilter("always", UserWarning)  # ours, e.g. a padding-box surface
         try:
             summary = COMMANDS[args.command](args)
         except (CommandError, ValueError, OSError, ImportError) as e:
             error = e
+        except BaseException:
+            _remove(args.created)
+            raise
     for w in caught:
         print(f"dmtjax: warning: {w.message}", file=sys.stderr)
     if error is not None:
+        _remove(args.created)
         print(f"dmtjax: error: {error}", file=sys.stderr)
         return 1
     if args.json:

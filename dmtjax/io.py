@@ -30,10 +30,12 @@ import zlib
 from collections.abc import Mapping
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from ._mesh import DualMesh
-from ._surface import edge_points, surface
+if TYPE_CHECKING:  # imported where used: reading files and checking paths need no JAX
+    from ._mesh import DualMesh
 
 VOLUME_FORMATS = (".npy", ".npz", ".nii", ".nii.gz", ".png", "a folder of .dcm files")
 POINT_FORMATS = (".csv", ".npy", ".ply")
@@ -479,6 +481,8 @@ def curves(mesh: DualMesh, kind: str = "conforming") -> list[np.ndarray]:
     """
     if mesh.dim != 2:
         raise ValueError(f"curves are for 2D meshes, got a {mesh.dim}D mesh")
+    from ._surface import edge_points
+
     if kind not in ("conforming", "fan"):
         raise ValueError(f"kind must be 'conforming' or 'fan', got {kind!r}")
     x = np.asarray(mesh.positions, np.float64)
@@ -559,6 +563,8 @@ def check_history_path(path) -> str:
 
 def _write_meshio(mesh, path, kind, suffix):
     import meshio
+
+    from ._surface import surface
 
     pts, cells = surface(mesh, kind=kind)
     n, d = mesh.n_vertices, mesh.dim

@@ -289,6 +289,57 @@ def slice(volume, mesh: DualMesh, axis: int, index: int, ax=None, *, spacing=1.0
     return ax
 
 
+def preview(mesh: DualMesh, volume=None, affine=None, *, title: str | None = None):
+    """A picture to check a result without a mesh viewer; returns the Figure.
+
+    3D: a shaded render (:func:`mesh_3d`) and, with ``volume``, three orthogonal slices
+    through the middle of the surface (:func:`slice`), drawn in voxel indices ``i, j, k``
+    with the surface mapped back there by the inverse of ``affine``. 2D: the curves on the
+    image, both in the mesh's coordinates (the image's pixels drawn through ``affine``).
+
+    Args:
+        mesh: the mesh, in the coordinates ``affine`` maps voxel indices to.
+        volume: the densities it was extracted from (``None``: the render or curves only).
+        affine: ``(d+1, d+1)`` voxel-to-world matrix (``None``: the identity).
+        title: the figure's title.
+    """
+    import matplotlib.pyplot as plt
+
+    from ._affine import check_affine, mapped
+
+    d = mesh.dim
+    a = np.eye(d + 1) if affine is None else check_affine(affine, d)
+    if volume is not None and np.ndim(volume) != d:
+        raise ValueError(f"volume must be {d}D like the mesh, got shape {np.shape(volume)}")
+    if d == 2:
+        fig, ax = plt.subplots(figsize=(6, 5))
+        if volume is not None:
+            img = np.asarray(volume, np.float64)
+            corners = np.indices(np.add(img.shape, 1)).astype(float) - 0.5
+            xy = np.einsum("ab,bij->aij", a[:2, :2], corners) + a[:2, 2, None, None]
+            im = ax.pcolormesh(xy[0], xy[1], img, cmap="gray", shading="flat")
+            fig.colorbar(im, ax=ax, label="density", shrink=0.8)
+        curves_2d(mesh, ax, kind="conforming", color="C3", lw=1.4)
+    else:
+        n = 1 if volume is None else 4
+        fig = plt.figure(figsize=(4.2 * n, 4.2))
+        mesh_3d(mesh, fig.add_subplot(1, n, 1, projection="3d"), title="surface")
+        if volume is not None:
+            vol = np.asarray(volume, np.float64)
+            vmesh = mapped(mesh, np.linalg.inv(a))
+            pts = vmesh.surface()[0]
+            middle = np.rint((pts.min(axis=0) + pts.max(axis=0)) / 2).astype(int)
+            for axis in range(3):
+                index = int(np.clip(middle[axis], 0, vol.shape[axis] - 1))
+                ax = slice(vol, vmesh, axis, index, fig.add_subplot(1, n, 2 + axis))
+                u, v = (k for k in range(3) if k != axis)
+                ax.set(xlabel=f"{'ijk'[u]} (voxels)", ylabel=f"{'ijk'[v]} (voxels)",
+                       title=f"slice {'ijk'[axis]} = {index}")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
 
 def save_png(fig, path, dpi: int = 100):
     """Save ``fig`` as a PNG with a 256-colour palette (small files for shaded renders),

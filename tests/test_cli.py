@@ -37,7 +37,7 @@ def run(capsys, *argv):
 
 def test_extract_volume_writes_the_mesh_and_a_summary(files, tmp_path, capsys):
     code, out, err = run(capsys, "extract", files / "ball.npy", "-o", tmp_path / "b.vtu",
-                         "--t-in", 0, "--json")
+                         "--t-in", 0, "--json", "--quiet")
     assert code == 0 and err == ""
     s = json.loads(out)
     mesh = dmtjax.extract_volume(np.load(files / "ball.npy"), t_in=0.0)
@@ -84,7 +84,8 @@ def test_compare_writes_figure_and_tables(files, tmp_path, capsys):
     assert code == 0
     s = json.loads(out)
     assert [r["run"] for r in s["runs"]] == ["start", "relax"]
-    for f in ("convergence.png", "comparison.csv", "comparison.md", "histories.npz"):
+    for f in ("convergence.png", "convergence_time.png", "comparison.csv", "comparison.md",
+              "histories.npz"):
         assert (tmp_path / "cmp" / f).stat().st_size > 0
     table = (tmp_path / "cmp" / "comparison.csv").read_text().splitlines()
     assert table[0].split(",")[:3] == ["run", "solver", "minimises"]
@@ -93,6 +94,8 @@ def test_compare_writes_figure_and_tables(files, tmp_path, capsys):
     assert len(md) == 4 and md[2].startswith("| start |")
     h = io.load_history(tmp_path / "cmp" / "histories.npz")
     np.testing.assert_allclose(h["relax/2*energy"], 2 * h["relax/energy"], rtol=1e-12)
+    t = h["relax/time"]  # relax is on the time axis too: per step, compilation left out
+    assert len(t) == 5 and t[0] == 0 and np.all(np.diff(t) > 0)
     for c in ("energy", "2*energy"):  # the table's values are the history's first and last
         assert s["runs"][0][c] == pytest.approx(h[f"relax/{c}"][0], rel=1e-9)
         assert s["runs"][1][c] == pytest.approx(h[f"relax/{c}"][-1], rel=1e-9)
@@ -147,22 +150,27 @@ def test_demo_writes_meshes_picture_and_summary(tmp_path, capsys):
     assert len(io.load_history(tmp_path / "demo_history.json")["vector"]) == 101
 
 
-def test_progress_bar_on_request(files, tmp_path, capsys):
+def test_progress_is_a_line_per_phase_off_a_terminal(files, tmp_path, capsys):
     code, _, err = run(capsys, "extract", files / "disc.npy", "-o", tmp_path / "d.svg",
-                       "--t-in", 0, "--progress")
-    assert code == 0 and "extract" in err
-
-
-def test_warnings_are_one_line(tmp_path, capsys):
-    nib = pytest.importorskip("nibabel")
-    vol, _ = ball(6)
-    affine = np.diag([-1.0, 1, 1, 1])  # a flipped x axis: not applied, and said so
-    nib.save(nib.Nifti1Image(vol.astype(np.float32), affine), tmp_path / "b.nii.gz")
-    code, _, err = run(capsys, "extract", tmp_path / "b.nii.gz", "-o", tmp_path / "b.ply",
-                       "--t-in", 0)
+                       "--t-in", 0, "--no-check")
     assert code == 0
-    assert err.startswith("dmtjax: warning: ") and "not applied" in err
+    phases = [line.split(":")[1].strip() for line in err.splitlines()]
+    assert phases == ["read disc.npy", "extract", "write d.svg"]
+    assert all(line.startswith("dmtjax: ") and line.endswith(" s") for line in err.splitlines())
+    code, out, err = run(capsys, "extract", files / "disc.npy", "-o", tmp_path / "d.svg",
+                         "--t-in", 0, "--no-check", "--quiet", "--json")
+    assert code == 0 and err == ""
+    assert json.loads(out)["checked"] is False and "closed" not in json.loads(out)
+
+
+def test_padding_box_warning_is_one_line(files, tmp_path, capsys):
+    code, out, err = run(capsys, "extract", files / "ball.npy", "-o", tmp_path / "b.ply",
+                         "--t-in", -1000, "--quiet", "--json")
+    assert code == 0
+    assert err.startswith("dmtjax: warning: ") and "the box of padding" in err
     assert len(err.strip().splitlines()) == 1
+    vol = np.load(files / "ball.npy")
+    assert f"from {vol.min():.6g} to {vol.max():.6g}" in err  # the data's range
 
 
 @pytest.mark.parametrize("argv, code, message", [
@@ -190,13 +198,137 @@ def test_warnings_are_one_line(tmp_path, capsys):
      1, "unknown history extension"),
     (["extract", "{d}/ball.npy", "-o", "{t}/x.svg", "--t-in", "0"], 1, ".svg holds 2D curves"),
     (["frobnicate"], 2, "invalid choice"),
+    (["extract", "{d}/ball.npy", "-o", "{t}/x.ply", "--t-in", "5%", "--t-out", "90%"], 1,
+     "thresholds out of order"),
+    (["extract", "{d}/ball.npy", "-o", "{t}/x.ply", "--t-in", "101%"], 2,
+     "between 0% and 100%"),
+    (["extract", "{d}/ball.npy", "-o", "{t}/x.ply", "--t-in", "0", "--volume", "1"], 1,
+     "volume=1 picks one volume of a 4D series"),
+    (["smooth", "{d}/disc.npy", "-o", "{t}/x.svg", "--t-in", "0", "--solver", "sor",
+      "--criterion", "vector"], 1, "minimises 'energy' only"),
+    (["extract", "{d}/ball.npy", "-o", "{t}/x.ply", "--t-in", "0", "--preview", "{t}/p.jpg"],
+     1, "--preview writes a .png"),
+    (["compare", "{d}/ball.npy", "-o", "{d}/ball.npy", "--t-in", "0"], 1,
+     "exists and is not a folder"),
 ])
 def test_errors_are_one_line_with_an_exit_code(files, tmp_path, capsys, argv, code, message):
     argv = [a.format(d=files, t=tmp_path) for a in argv]
+    argv += ["--quiet"] * (argv[0] != "frobnicate")  # no progress lines before the error
     got, out, err = run(capsys, *argv)
     assert got == code and out == ""
     assert err.startswith("dmtjax: error: ") and message in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_bad_output_path_fails_at_once_with_one_line(files, capsys):
+    code, out, err = run(capsys, "smooth", files / "ball.npy", "-o", "/no/such/dir/x.ply",
+                         "--t-in", 0)
+    assert code == 1 and out == ""
+    assert err == ("dmtjax: error: /no/such/dir/x.ply: cannot write there: the folder "
+                   "/no/such/dir does not exist\n")  # no phase ran before it
+
+
+def test_nothing_half_written(files, tmp_path, capsys, monkeypatch):
+    code, _, _ = run(capsys, "smooth", files / "disc.npy", "-o", tmp_path / "sm.svg",
+                     "--t-in", 0, "--history", tmp_path / "nodir" / "h.json")
+    assert code == 1 and list(tmp_path.iterdir()) == []
+    code, _, _ = run(capsys, "demo", "-o", tmp_path / "d", "--size", 2)
+    assert code == 1 and list(tmp_path.iterdir()) == []
+
+    def fail(*_):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(io, "write_history", fail)  # after the mesh is written
+    code, _, err = run(capsys, "smooth", files / "disc.npy", "-o", tmp_path / "sm.svg",
+                       "--t-in", 0, "--steps", 4, "--history", tmp_path / "h.json", "-q")
+    assert code == 1 and "disk full" in err and list(tmp_path.iterdir()) == []
+
+
+def test_nifti_meshes_in_world_coordinates(tmp_path, capsys):
+    # A rotated, flipped (det < 0), anisotropic affine and a 4D series of two volumes.
+    nib = pytest.importorskip("nibabel")
+    c, s = np.cos(0.5), np.sin(0.5)
+    affine = np.eye(4)
+    affine[:3, :3] = np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]]) @ np.diag([-1.5, 0.8, 2.0])
+    affine[:3, 3] = [40.0, -20.0, 5.0]
+    first, _ = ball(7)
+    second, _ = ball(7, radius=0.3)
+    series = np.stack([first, second], axis=-1).astype(np.float32)
+    nib.save(nib.Nifti1Image(series, affine), tmp_path / "s.nii.gz")
+    a = nib.load(tmp_path / "s.nii.gz").affine  # as stored (float32)
+    for name, extra in (("w.ply", []), ("v.ply", ["--voxel-space"])):
+        code, _, err = run(capsys, "extract", tmp_path / "s.nii.gz", "-o", tmp_path / name,
+                           "--t-in", 0, "--volume", 1, "-q", *extra)
+        assert code == 0 and err == ""
+    world, voxel = meshio.read(tmp_path / "w.ply"), meshio.read(tmp_path / "v.ply")
+    expect = dmtjax.extract_volume(series[..., 1], t_in=0.0)  # the second volume's mesh
+    n = expect.n_vertices
+    np.testing.assert_allclose(voxel.points[:n], expect.positions, atol=1e-6)
+    back = (world.points - a[:3, 3]) @ np.linalg.inv(a[:3, :3]).T
+    np.testing.assert_allclose(back[:n], voxel.points[:n], atol=1e-6)
+    for m, scale in ((voxel, 1.0), (world, abs(np.linalg.det(a[:3, :3])))):
+        p = m.points[m.cells_dict["triangle"]]  # signed volume by the divergence theorem
+        vol = np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6
+        assert vol == pytest.approx(dmtjax.signed_volume(expect) * scale, rel=1e-6)
+        assert vol > 0  # outward, although the affine flips
+
+
+def test_png_curves_in_picture_orientation(tmp_path, capsys):
+    import matplotlib.image
+
+    img = np.zeros((20, 30))
+    img[2:6, 3:9] = 1.0  # a bright patch near the top left of the picture
+    matplotlib.image.imsave(tmp_path / "p.png", img, cmap="gray")
+    code, _, _ = run(capsys, "extract", tmp_path / "p.png", "-o", tmp_path / "p.csv",
+                     "--t-in", 0.5, "-q", "--preview", tmp_path / "view.png")
+    assert code == 0
+    xy = np.loadtxt(tmp_path / "p.csv", delimiter=",", skiprows=1)[:, 1:]
+    assert 2 < xy[:, 0].min() and xy[:, 0].max() < 9  # x: the columns 3 to 8
+    assert 20 - 1 - 6 < xy[:, 1].min() and xy[:, 1].max() < 20 - 1 - 1  # y: up from the bottom
+    assert matplotlib.image.imread(tmp_path / "view.png").shape[2] in (3, 4)
+
+
+def test_percentile_and_otsu_thresholds(files, tmp_path, capsys):
+    vol = np.load(files / "ball.npy")
+    code, out, _ = run(capsys, "extract", files / "ball.npy", "-o", tmp_path / "b.ply",
+                       "--t-in", "60%", "--t-out", "otsu", "--json", "-q", "--no-check")
+    assert code == 0
+    s = json.loads(out)
+    assert s["t_in"] == np.percentile(vol, 60) and s["t_in_from"] == "60%"
+    # Otsu, naively: the bin centre that maximises w0 w1 (mu0 - mu1)^2 over 256 bins.
+    counts, edges = np.histogram(vol, bins=256, range=(vol.min(), vol.max()))
+    centres = (edges[:-1] + edges[1:]) / 2
+    best = max(range(255), key=lambda k: counts[:k + 1].sum() * counts[k + 1:].sum() * (
+        np.average(centres[:k + 1], weights=counts[:k + 1] + 1e-300)
+        - np.average(centres[k + 1:], weights=counts[k + 1:] + 1e-300)) ** 2)
+    assert s["t_out"] == pytest.approx(centres[best], rel=1e-12)
+    assert s["t_out_from"] == "otsu"
+    assert s["data"]["min"] == vol.min() and s["data"]["max"] == vol.max()
+    assert s["data"]["percentiles"]["50%"] == np.median(vol)
+
+
+def test_negative_values_and_weights_parse():
+    args = cli._parser().parse_args(cli._joined(
+        ["smooth", "d.npy", "-o", "x.svg", "--t-in", "-1e3", "--criterion", "-1*angle"]))
+    assert args.t_in == -1000.0 and args.criterion == "-1*angle"
+
+
+def test_names_match_the_library():
+    assert cli.OPTIMIZERS == dmtjax.solvers.NAMES
+    assert cli.CRITERIA == dmtjax.criteria.names()
+
+
+def test_help_does_not_import_jax():
+    import sys
+    from pathlib import Path
+
+    root = Path(dmtjax.__file__).parents[1]  # the package under test, not an installed one
+    code = ("import sys; from dmtjax import cli; cli.main(['smooth', '--help']); "
+            "print('jax' in sys.modules, 'matplotlib' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=60, cwd=root, env={"PYTHONPATH": str(root), "PATH": ""})
+    assert r.returncode == 0, r.stderr
+    assert "--voxel-space" in r.stdout and r.stdout.splitlines()[-1] == "False False"
 
 
 def test_console_script_help():
