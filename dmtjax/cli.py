@@ -540,8 +540,8 @@ def _cmd_compare(args) -> dict:
         _check_solver(s)
     if any(s in RELAX_SOLVERS for s in solvers):
         _check_recordable([t for s in specs for t in _parse_criterion(s)])
-    # relax does not depend on the criterion: one run records them all; sor and
-    # optimize's relax minimise the energy alone. Another optimiser minimises each
+    # relax (the energy's relaxation) does not depend on the criterion: one run records
+    # them all; sor and optimize's relax minimise the energy too. Another optimiser minimises each
     # criterion in a run of its own, except angle (larger is smoother).
     jobs, skipped = [], []
     for s in solvers:
@@ -564,7 +564,7 @@ def _cmd_compare(args) -> dict:
         smoothed, hist, run = _run(args, mesh, solver, run_specs, args.steps, args.projection)
         histories[name] = hist
         rows.append({"run": name, "solver": solver,
-                     "minimises": "-" if solver in RELAX_SOLVERS else run_specs[0], **run,
+                     "minimises": "energy" if solver in RELAX_SOLVERS else run_specs[0], **run,
                      **{c: _value(crits[c], smoothed) for c in specs},
                      **_check_row(args, smoothed)})
     _make_folder(args, out)

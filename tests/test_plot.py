@@ -161,3 +161,33 @@ def test_slice_bad_requests(ball3, kwargs, problem):
         plot.slice(dens, mesh, **kwargs)
     with pytest.raises(ValueError, match="3D array"):
         plot.slice(dens[0], mesh, 0, 0)
+
+
+def test_preview_slices_a_world_mesh_in_voxels(tmp_path):
+    dens, _ = ball(6)
+    affine = np.diag([-2.0, 1.0, 0.5, 1.0])  # a flip and unequal voxel sizes
+    affine[:3, 3] = [10, 0, -3]
+    world = dmtjax.extract_volume(dens, t_in=0.0, affine=affine)
+    voxel = dmtjax.extract_volume(dens, t_in=0.0)
+    fig = plot.preview(world, dens, affine, title="t")
+    render, slices = fig.axes[0], fig.axes[1::2]  # each slice has a colour bar after it
+    assert len(slices) == 3 and len(render.collections) == 1
+    for axis, ax in enumerate(slices):  # the same section as the voxel-space mesh's
+        (segs,) = [c for c in ax.collections if isinstance(c, LineCollection)]
+        expect = plot.section(voxel, axis, 2)  # the middle of the surface: index 2 of 0..5
+        assert ax.get_title() == f"slice {'ijk'[axis]} = 2"
+        np.testing.assert_allclose(np.sort(np.concatenate(segs.get_segments()), axis=0),
+                                   np.sort(expect.reshape(-1, 2), axis=0), atol=1e-9)
+    fig.savefig(tmp_path / "p.png")
+
+
+def test_preview_2d_draws_the_image_through_the_affine(disc):
+    dens, _ = ball(10, d=2)
+    affine = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 9.0], [0.0, 0.0, 1.0]])  # a PNG's
+    mesh = dmtjax.extract_volume(dens, t_in=0.0, affine=affine)
+    ax = plot.preview(mesh, dens, affine).axes[0]
+    (mesh_img,) = ax.collections
+    x, y = mesh_img.get_coordinates()[..., 0], mesh_img.get_coordinates()[..., 1]
+    assert (x.min(), x.max(), y.min(), y.max()) == (-0.5, 9.5, -0.5, 9.5)
+    (line,) = ax.lines
+    np.testing.assert_allclose(line.get_xydata(), dmtjax.io.curves(mesh)[0])
