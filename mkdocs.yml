@@ -5,6 +5,7 @@ strict: true
 
 theme:
   name: material
+  font: false  # the system fonts: no request to a font service, the site works offline
   features:
     - content.code.copy
     - navigation.sections
@@ -32,9 +33,12 @@ nav:
 
 exclude_docs: |
   hooks/
+  images/*.py
+  figures/captions.yml
 
 hooks:
   - docs/hooks/gallery.py
+  - docs/hooks/math.py  # formulas to MathML at build time: no MathJax, no network
 
 markdown_extensions:
   - admonition
@@ -44,9 +48,6 @@ markdown_extensions:
   - pymdownx.arithmatex:
       generic: true
   - pymdownx.superfences
-
-extra_javascript:
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
 
 plugins:
   - search

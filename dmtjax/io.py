@@ -29,7 +29,6 @@ import zipfile
 import zlib
 from collections.abc import Mapping
 from pathlib import Path
-
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -513,7 +512,8 @@ def write_mesh(mesh: DualMesh, path, kind: str = "conforming") -> None:
     - ``vertex``: the dual vertex index (-1 for the extra points of the conforming surface);
     - ``simplex_id``: ``mesh.simplex_ids`` of the vertex's simplex (-1 for extra points);
     - ``displacement``: the position minus its simplex's centroid (NaN for extra points);
-      a 3-vector in ``.vtk .vtu``, the scalars ``displacement_x``, ``_y``, ``_z`` in
+      a 3-vector in ``.vtk .vtu``, the scalars ``displacement_x``, ``displacement_y``,
+      ``displacement_z`` in
       ``.ply``.
 
     2D curves only: ``.csv`` with the header ``curve,x,y`` and one row per point of

@@ -1,7 +1,8 @@
 """Thesis chapter 6 reproduced: balls on 32^3 and 8^3 lattices, smoothed 100 times.
 
-Run from the repository root:  python experiments/thesis_spheres/run.py
-Writes raw results only (no figures) into experiments/thesis_spheres/results/:
+Run from the repository root:  python experiments/thesis_spheres/run.py [--quick] [--out DIR]
+Writes raw results only (no figures) into experiments/thesis_spheres/results/ (--quick:
+the 8^3 ball only, continued to 200 iterations, into results/quick/, in 1-2 minutes):
 
 - summary.json     scalars of every run (see README.md for the keys)
 - histories.npz    per-iteration arrays: "<run>/vector", "<run>/energy" (length 101),
@@ -17,6 +18,7 @@ points)} x {jacobi, gauss-seidel} x {exact, thesis} x {32, 8}. plot.py makes the
 
 from __future__ import annotations
 
+import argparse
 import json
 import pathlib
 import sys
@@ -155,8 +157,8 @@ def probe(mesh, schedule, projection, iterations=ITER):
 # the experiments
 
 
-def run_balls(summary, hist_out, mesh_out):
-    for n in (8, 32):
+def run_balls(summary, hist_out, mesh_out, sizes=(8, 32)):
+    for n in sizes:
         vol = ball(n)
         pts = lattice(vol.shape)
         labels = dmtjax.segment(vol.ravel(), 0.0)
@@ -404,16 +406,26 @@ def run_cube(summary):
 
 
 def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="the 8^3 ball only, continued to "
+                    "200 iterations (1-2 minutes); into results/quick/ unless --out")
+    ap.add_argument("--out", type=pathlib.Path, help="results folder (default: "
+                    f"{RESULTS.relative_to(HERE.parents[1])})")
+    args = ap.parse_args()
+    out = args.out or (RESULTS / "quick" if args.quick else RESULTS)
+    if args.quick:
+        LONG[8] = 200
     t_start = time.perf_counter()
-    RESULTS.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     summary = {
         "environment": environment(),
         "settings": {"iterations": ITER, "margin": MARGIN, "in_simplex_tol": IN_TOL,
-                     "at_margin_tol": AT_TOL, "long_iterations": LONG, "radius": 0.4},
+                     "at_margin_tol": AT_TOL, "long_iterations": LONG, "radius": 0.4,
+                     "quick": args.quick},
         "balls": [],
     }
     hist, meshes = {}, {}
-    run_balls(summary, hist, meshes)
+    run_balls(summary, hist, meshes, sizes=(8,) if args.quick else (8, 32))
     single = run_single_point(summary)
     cube = run_cube(summary)
     summary["total_s"] = time.perf_counter() - t_start
@@ -427,12 +439,12 @@ def main():
             return o.item()
         return o
 
-    (RESULTS / "summary.json").write_text(json.dumps(plain(summary), indent=1))
-    np.savez_compressed(RESULTS / "histories.npz", **hist)
-    np.savez_compressed(RESULTS / "meshes.npz", **meshes)
-    np.savez_compressed(RESULTS / "single_point.npz", **single)
-    np.savez_compressed(RESULTS / "cube.npz", **cube)
-    print(f"wrote {RESULTS} in {summary['total_s']:.0f} s")
+    (out / "summary.json").write_text(json.dumps(plain(summary), indent=1))
+    np.savez_compressed(out / "histories.npz", **hist)
+    np.savez_compressed(out / "meshes.npz", **meshes)
+    np.savez_compressed(out / "single_point.npz", **single)
+    np.savez_compressed(out / "cube.npz", **cube)
+    print(f"wrote {out} in {summary['total_s']:.0f} s")
 
 
 if __name__ == "__main__":
