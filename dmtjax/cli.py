@@ -163,7 +163,7 @@ def _threshold(text: str):
     return t if t.endswith("%") else v
 
 
-def otsu(values, bins: int = 256) -> float:
+def _otsu(values, bins: int = 256) -> float:
     """Otsu's threshold of ``values``: the bin centre of a ``bins``-bin histogram over
     their range that maximises the variance between the values below and above it (as
     ``skimage.filters.threshold_otsu`` computes it for float images)."""
@@ -184,7 +184,7 @@ def _resolve(spec, values) -> float | None:
     """A threshold from ``_threshold`` as a number, computed on ``values`` if need be."""
     if not isinstance(spec, str):
         return spec
-    return otsu(values) if spec == "otsu" else float(np.percentile(values, float(spec[:-1])))
+    return _otsu(values) if spec == "otsu" else float(np.percentile(values, float(spec[:-1])))
 
 
 def _data_stats(values) -> dict:
@@ -390,12 +390,7 @@ def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str 
         if projection != "exact":
             raise CommandError("--projection applies to the relax solvers only")
         (spec,) = specs
-        if solver in ENERGY_ONLY and parsed[spec] != [(1.0, "energy")]:
-            raise CommandError(f"solver {solver!r} relaxes the energy: it minimises "
-                               f"'energy' only, not {spec!r}")
-        if _maximised(parsed[spec]):
-            raise CommandError(f"{spec!r}: angle is larger-is-smoother, minimising it "
-                               "roughens the surface; minimise '-1*angle' to maximise it")
+        _check_objective(solver, spec, parsed[spec])
         bare = parsed[spec] == [(1.0, spec)] and spec != "data"
         crit = spec if bare else _criterion(parsed[spec], args.t_in)
         with _progress(args.progress, total=1, desc=f"{solver} (at most {steps} steps)",
@@ -411,6 +406,16 @@ def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str 
         raise CommandError(f"unknown solver {solver!r}; known: {', '.join(RELAX_SOLVERS)}")
     info["wall_s"] = round(time.perf_counter() - t0, 3)
     return m, hist, info
+
+
+def _check_objective(solver: str, spec: str, terms) -> None:
+    """What an optimiser (not relax) can minimise: sor only the energy, nothing with angle."""
+    if solver in ENERGY_ONLY and terms != [(1.0, "energy")]:
+        raise CommandError(f"solver {solver!r} relaxes the energy: it minimises 'energy' "
+                           f"only, not {spec!r}")
+    if _maximised(terms):
+        raise CommandError(f"{spec!r}: angle is larger-is-smoother, minimising it roughens "
+                           "the surface; minimise '-1*angle' to maximise it")
 
 
 def _relax_times(durations, chunks) -> np.ndarray:
@@ -482,6 +487,8 @@ def _cmd_smooth(args) -> dict:
     terms = _parse_criterion(args.criterion)
     if args.solver in RELAX_SOLVERS:
         _check_recordable(terms)
+    else:
+        _check_objective(args.solver, args.criterion, terms)
     io.check_mesh_path(args.output)
     _check_output(args.output)
     if args.history:
