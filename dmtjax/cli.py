@@ -653,7 +653,7 @@ def _cmd_demo(args) -> dict:
         for name, m in files.items():
             io.write_mesh(m, _written(args, out / name))
         fig = plot.before_after_3d(mesh, smoothed, titles=(
-            f"DMT surface of a ball, {n}^3", "after 100 relaxation steps"))
+            f"DMT surface of a ball, {n}³", "after 100 relaxation steps"))
         fig.savefig(_written(args, out / "demo.png"), dpi=120, bbox_inches="tight")
         plt.close(fig)
     io.write_history(hist, _written(args, out / "demo_history.json"))
@@ -842,6 +842,8 @@ def main(argv=None) -> int:
         _remove(args.created)
         print(f"dmtjax: error: {error}", file=sys.stderr)
         return 1
+    if caught:  # also in the summary, for those who read --json
+        summary["warnings"] = [str(w.message) for w in caught]
     if args.json:
         print(json.dumps(_plain(summary)))
     else:

@@ -173,8 +173,9 @@ def mesh_3d(mesh: DualMesh, ax=None, *, kind: str = "fan", color="#8fb3d9", titl
             unit: str | None = None):
     """A shaded render of a 3D mesh's surface (one Poly3DCollection), equal axes.
 
-    Faces are lit by their normals (the surface is oriented outwards) from a fixed
-    direction. ``kind`` as in :func:`dmtjax.surface`.
+    Faces are lit by their normals (the surface is oriented outwards) from the camera's
+    direction at the time of drawing (``ax.elev``, ``ax.azim``), slightly raised. ``kind``
+    as in :func:`dmtjax.surface`.
     """
     import matplotlib.colors
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
@@ -187,7 +188,10 @@ def mesh_3d(mesh: DualMesh, ax=None, *, kind: str = "fan", color="#8fb3d9", titl
         p = pts[tri]
         n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-        light = np.array([0.4, 0.3, 0.85]) / np.linalg.norm([0.4, 0.3, 0.85])
+        # lit from the camera (and a little from above), so no face the viewer sees is black
+        el, az = np.radians(ax.elev), np.radians(ax.azim)
+        eye = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        light = (eye + [0, 0, 0.5]) / np.linalg.norm(eye + [0, 0, 0.5])
         shade = 0.35 + 0.65 * np.clip(n @ light, 0, 1)
         base = np.array(matplotlib.colors.to_rgb(color))
         ax.add_collection3d(Poly3DCollection(p, facecolors=shade[:, None] * base,

@@ -171,6 +171,7 @@ def test_padding_box_warning_is_one_line(files, tmp_path, capsys):
     assert len(err.strip().splitlines()) == 1
     vol = np.load(files / "ball.npy")
     assert f"from {vol.min():.6g} to {vol.max():.6g}" in err  # the data's range
+    assert json.loads(out)["warnings"] == [err.strip().removeprefix("dmtjax: warning: ")]
 
 
 @pytest.mark.parametrize("argv, code, message", [
