@@ -199,10 +199,11 @@ def _data_text(stats: dict) -> str:
     return f"the data range from {stats['min']:.6g} to {stats['max']:.6g} (percentiles {pct})"
 
 
-def _extract(args):
+def _extract(args, mesh_path=None):
     """Read ``args.input`` and extract; returns the mesh, a summary of the input, and the
     volume and its affine (None for points). Thresholds given as a percentile or ``otsu``
-    are computed here and written back into ``args`` as numbers."""
+    are computed here and written back into ``args`` as numbers. ``mesh_path``: checked,
+    once the dimension is known, to hold such a mesh (before the extraction)."""
     import dmtjax
     from dmtjax import io
     from dmtjax._segment import check_thresholds
@@ -226,6 +227,8 @@ def _extract(args):
                     "coordinates": "voxel" if args.voxel_space else "world",
                     "affine": affine.tolist()}
             source = values, affine
+    if mesh_path is not None:
+        io.check_mesh_path(mesh_path, pts.shape[1] if kind == "points" else values.ndim)
     stats = _data_stats(values)
     names = ("t_in", "t_out", "t_max")
     given = {n: getattr(args, n) for n in names}
@@ -439,8 +442,7 @@ def _cmd_extract(args) -> dict:
     io.check_mesh_path(args.output)
     _check_output(args.output)
     _check_preview(args)
-    mesh, info, source = _extract(args)
-    io.check_mesh_path(args.output, mesh.dim)
+    mesh, info, source = _extract(args, args.output)
     summary = {**info, **_checks(args, mesh)}
     with _stage(args, f"write {Path(args.output).name}"):
         io.write_mesh(mesh, _written(args, args.output), kind=args.kind)
@@ -495,8 +497,7 @@ def _cmd_smooth(args) -> dict:
         io.check_history_path(args.history)
         _check_output(args.history)
     _check_preview(args)
-    mesh, info, source = _extract(args)
-    io.check_mesh_path(args.output, mesh.dim)
+    mesh, info, source = _extract(args, args.output)
     crit = _criterion(terms, args.t_in)
     smoothed, hist, run = _run(args, mesh, args.solver, [args.criterion], args.steps,
                                args.projection)
@@ -684,8 +685,9 @@ def _add_input(p):
     p.add_argument("--t-in", type=_threshold, required=True, metavar="T",
                    help=f"inside where density >= T; T is {t}")
     p.add_argument("--t-out", type=_threshold, metavar="T", help="outside where density <= T "
-                   "(default: below t-in); in between is unknown")
-    p.add_argument("--t-max", type=_threshold, metavar="T", help="outside again above T")
+                   "(default: below t-in); in between is unknown; T as for --t-in")
+    p.add_argument("--t-max", type=_threshold, metavar="T", help="outside again above T; T as "
+                   "for --t-in")
     p.add_argument("--input-kind", choices=("auto", "volume", "points"), default="auto",
                    help="how to read IN (default: by extension; an .npy of shape (N, 3) or "
                    "(N, 4) is points)")

@@ -198,6 +198,8 @@ def test_padding_box_warning_is_one_line(files, tmp_path, capsys):
     (["smooth", "{d}/ball.npy", "-o", "{t}/x.ply", "--t-in", "0", "--history", "{t}/h.txt"],
      1, "unknown history extension"),
     (["extract", "{d}/ball.npy", "-o", "{t}/x.svg", "--t-in", "0"], 1, ".svg holds 2D curves"),
+    (["extract", "{d}/ball.npy", "-o", "{t}/x.svg", "--t-in", "1000"], 1,
+     ".svg holds 2D curves"),  # said before the extraction, which would find no surface
     (["frobnicate"], 2, "invalid choice"),
     (["extract", "{d}/ball.npy", "-o", "{t}/x.ply", "--t-in", "5%", "--t-out", "90%"], 1,
      "thresholds out of order"),
