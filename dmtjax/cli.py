@@ -468,8 +468,9 @@ def _preview(args, mesh, source, what: str) -> None:
 
     with _stage(args, f"write {Path(args.preview).name}"):
         volume, affine = source if source is not None else (None, None)
+        shape = "surface" if mesh.dim == 3 else "curves"
         fig = plot.preview(mesh, volume, affine, title=f"{Path(args.input).name}: {what} "
-                           f"surface, t_in = {args.t_in:.6g}")
+                           f"{shape}, t_in = {args.t_in:.6g}")
         fig.savefig(_written(args, args.preview), dpi=100)
         plt.close(fig)
 
