@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._dual import build
 from ._mesh import DualMesh
 
 
@@ -32,24 +31,50 @@ def mapped(mesh: DualMesh, affine: np.ndarray) -> DualMesh:
     An affine map keeps simplices simplices and vertices inside them. A map that turns
     space over (``det L < 0``) would leave the corners negatively ordered and the surface
     facing inwards, so then the last two corners of every simplex are swapped (with their
-    facets, as ``_tessellate.orient`` does) and the rings are built again from the
-    reordered simplices: the surface faces outwards, as :class:`DualMesh` promises.
+    facets, as ``_tessellate.orient`` does) and every ring is walked the other way round:
+    the surface faces outwards, as :class:`DualMesh` promises.
     """
     d = mesh.dim
     lin, t = affine[:d, :d], affine[:d, d]
-    coords = np.asarray(mesh.simplices, np.float64) @ lin.T + t
-    positions = np.asarray(mesh.positions, np.float64) @ lin.T + t
-    if np.linalg.det(lin) > 0 or mesh.n_vertices == 0:
-        return DualMesh(**{**_fields(mesh), "simplices": coords, "positions": positions})
-    swap = np.r_[np.arange(d - 1), d, d - 1]
-    coords = coords[:, swap]
-    # Corners are the same point exactly when their coordinates are.
-    _, ids = np.unique(coords.reshape(-1, d), axis=0, return_inverse=True)
-    new = build(coords, ids.reshape(-1, d + 1), np.asarray(mesh.labels)[:, swap],
-                np.asarray(mesh.densities)[:, swap], np.asarray(mesh.neighbors)[:, swap],
-                np.asarray(mesh.simplex_ids), np.asarray(mesh.corners)[:, swap])
-    return new.with_positions(positions)
+    fields = {k: getattr(mesh, k) for k in DualMesh.__dataclass_fields__}
+    fields["simplices"] = np.asarray(mesh.simplices, np.float64) @ lin.T + t
+    fields["positions"] = np.asarray(mesh.positions, np.float64) @ lin.T + t
+    if np.linalg.det(lin) < 0 and mesh.n_vertices:
+        fields.update(_turned_over(mesh, fields["simplices"]))
+    return DualMesh(**fields)
 
 
-def _fields(mesh: DualMesh) -> dict:
-    return {k: getattr(mesh, k) for k in DualMesh.__dataclass_fields__}
+def _turned_over(mesh: DualMesh, coords: np.ndarray) -> dict:
+    """The fields that change when the last two corners of every simplex swap places and
+    every ring is reversed (a closed ring keeps its first vertex).
+
+    In the reversed ring a vertex's next one is its old predecessor, across its other
+    active facet: in 3D the facet opposite the corner that is neither an end of the ring's
+    edge nor the old ``ring_next``; in 2D the other of the two facets the curve crosses.
+    """
+    d = mesh.dim
+    swap = np.r_[np.arange(d - 1), d, d - 1]  # old corner c is new corner swap[c]
+    offsets = np.asarray(mesh.ring_offsets, np.int64)
+    size = np.diff(offsets)
+    ring = np.repeat(np.arange(len(size)), size)
+    start, n, at = offsets[ring], size[ring], np.arange(offsets[-1]) - offsets[ring]
+    src = np.where(np.asarray(mesh.ring_closed)[ring], start + (n - at) % n,
+                   start + n - 1 - at)  # the old entry that each new entry takes
+    verts = np.asarray(mesh.ring_vertices)[src]
+    old_next = np.asarray(mesh.ring_next, np.int64)[src]
+    labels = np.asarray(mesh.labels)
+    if d == 3:
+        edge = np.asarray(mesh.ring_edge, np.int64)[src]
+        nxt = swap[6 - edge[:, 0] - edge[:, 1] - old_next]
+        edge = swap[edge]
+    else:
+        lab = labels[verts]
+        crossed = lab[:, [1, 2, 0]] != lab[:, [2, 0, 1]]  # corner j: its facet has both labels
+        nxt = swap[crossed @ np.arange(3) - old_next]
+        edge = np.stack([(nxt + 2) % 3, (nxt + 1) % 3], axis=1)
+    return {"simplices": coords[:, swap], "labels": labels[:, swap],
+            "densities": np.asarray(mesh.densities)[:, swap],
+            "corners": np.asarray(mesh.corners)[:, swap],
+            "neighbors": np.asarray(mesh.neighbors)[:, swap],
+            "ring_vertices": verts.astype(np.int32), "ring_next": nxt.astype(np.int8),
+            "ring_edge": edge.astype(np.int8)}

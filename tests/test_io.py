@@ -128,6 +128,42 @@ def test_extract_volume_in_world_coordinates(disc, flip):
     assert dmtjax.point_inclusion(mesh, grid, dmtjax.segment(dens.ravel(), 0.0)) == (0, 0)
 
 
+def _rings(mesh) -> set:
+    """Each ring as (vertices, next corners, edge corners), a closed one from its smallest
+    vertex: the rings whatever order they are stored in and wherever a closed one starts."""
+    out, off = set(), np.asarray(mesh.ring_offsets)
+    for r, (a, b) in enumerate(zip(off[:-1], off[1:])):
+        v, nx = np.asarray(mesh.ring_vertices)[a:b], np.asarray(mesh.ring_next)[a:b]
+        e = np.asarray(mesh.ring_edge)[a:b]
+        k = int(np.argmin(v)) if mesh.ring_closed[r] else 0
+        out.add((*np.roll(v, -k).tolist(), *np.roll(nx, -k).tolist(),
+                 *map(tuple, np.roll(e, -k, axis=0).tolist())))
+    return out
+
+
+@pytest.mark.parametrize("case", ["padded", "open", "unknown band", "2d open"])
+def test_flipping_affine_gives_the_rings_built_from_scratch(case):
+    from dmtjax._dual import build
+
+    vol = {"padded": ball(6)[0], "open": ball(6)[0][1:], "unknown band": ball(7)[0],
+           "2d open": ball(9, d=2)[0][2:]}[case]
+    kw = {"padded": {}, "open": {"pad": False}, "unknown band": {"t_out": -0.3},
+          "2d open": {"pad": False}}[case]
+    d = vol.ndim
+    a = np.eye(d + 1)
+    a[0, 0], a[:d, d] = -1.5, 3.0
+    mesh = dmtjax.extract_volume(vol, t_in=0.0, affine=a, **kw)
+    # The reference: the same (reordered) simplices, their rings built by _dual.build
+    _, ids = np.unique(mesh.simplices.reshape(-1, d), axis=0, return_inverse=True)
+    ref = build(mesh.simplices, ids.reshape(-1, d + 1), mesh.labels, mesh.densities,
+                mesh.neighbors, mesh.simplex_ids, mesh.corners)
+    assert np.all(np.linalg.det(mesh.simplices[:, 1:] - mesh.simplices[:, :1]) > 0)
+    np.testing.assert_array_equal(mesh.edges, ref.edges)
+    np.testing.assert_array_equal(mesh.neighbors, ref.neighbors)
+    assert _rings(mesh) == _rings(ref)
+    assert dmtjax.is_closed(mesh) == (case in ("padded", "unknown band"))
+
+
 def test_extract_volume_bad_affine():
     v = np.zeros((3, 3))
     v[1, 1] = 1
