@@ -2,9 +2,10 @@
 
 Readers return NumPy arrays ready for :func:`dmtjax.extract_volume` and
 :func:`dmtjax.extract`; writers take a :class:`~dmtjax.DualMesh` or a history mapping.
-Every reader checks what it read: a file that cannot be read, or that holds the wrong
-kind of data (wrong shape, NaN or inf, a missing density column, an unknown extension),
-raises one ``ValueError`` whose message starts with the file name and names the problem;
+Every reader checks what it read: a file that cannot be read (truncated, say), or that
+holds the wrong kind of data (wrong shape, complex numbers, NaN or inf, a missing density
+column, no vertices, an unknown extension), raises one ``ValueError`` on one line whose
+message starts with the file name and names the problem;
 a missing file raises ``FileNotFoundError``.
 
 Formats:
@@ -12,7 +13,9 @@ Formats:
 - volumes (:func:`load_volume`): ``.npy``; ``.npz`` with key ``volume`` and optional
   ``spacing``, ``origin``; NIfTI ``.nii`` / ``.nii.gz`` (needs nibabel, the ``nifti``
   extra); 2D images ``.png`` (converted to grey); a folder of DICOM ``.dcm`` slices (needs
-  pydicom, the ``dicom`` extra).
+  pydicom, the ``dicom`` extra). With ``return_affine=True`` it also gives each file's
+  voxel-to-world matrix, for ``extract_volume(..., affine=...)``; ``volume=K`` picks one
+  volume of a 4D series.
 - scattered points (:func:`load_points`): ``.csv`` (columns ``x, y, [z,] density``, with or
   without a header row), ``.npy`` (an ``(N, d+1)`` array), ``.ply`` (vertex properties
   ``x, y, z, density``).
