@@ -349,16 +349,6 @@ def _check_solver(name: str) -> None:
         raise CommandError(f"unknown solver {name!r}; known: {', '.join(_solver_names())}")
 
 
-def _chunks(steps: int, target: int = 10) -> list[int]:
-    """Equal chunks (one compilation) of about ``steps / target`` steps, for the progress
-    bar: the divisor of ``steps`` that gives the number of chunks nearest ``target``."""
-    if steps == 0:
-        return [0]
-    k = min((k for k in range(1, steps + 1) if steps % k == 0),
-            key=lambda k: (abs(steps // k - target), k))
-    return [k] * (steps // k)
-
-
 def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str = "exact"):
     """Run one solver; returns (mesh, history, info).
 
@@ -372,23 +362,16 @@ def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str 
     if "angle" in names and mesh.dim != 2:
         raise CommandError("the angle criterion is 2D only")
     t0 = time.perf_counter()
+    every = max(1, -(-steps // 100))  # the history: at most about 100 points of the curve
     if solver in RELAX_SOLVERS:
         _check_recordable([t for terms in parsed.values() for t in terms])
-        hist, m, ends = None, mesh, [time.perf_counter()]
         with _progress(args.progress, total=steps, desc=solver, unit="step") as bar:
-            for k in _chunks(steps):
-                r = dmtjax.relax(m, k, schedule=RELAX_SOLVERS[solver], projection=projection,
-                                 record=names)
-                h = {n: np.asarray(v) for n, v in r.history.items()}
-                hist = h if hist is None else {n: np.r_[hist[n], h[n][1:]] for n in h}
-                m = r.mesh
-                bar.update(k)
-                ends.append(time.perf_counter())
+            r = dmtjax.relax(mesh, steps, schedule=RELAX_SOLVERS[solver], projection=projection,
+                             record=names, record_every=every, callback=_advance(bar))
+        hist = {n: np.asarray(v) for n, v in r.history.items()}
         for s, terms in parsed.items():
             if s not in hist:
                 hist[s] = sum(w * hist[n] for w, n in terms)
-        hist.setdefault("time", _relax_times(np.diff(ends), _chunks(steps)))
-        info = {"steps": steps, "stop": "max_steps"}
     elif hasattr(dmtjax, "optimize"):
         if projection != "exact":
             raise CommandError("--projection applies to the relax solvers only")
@@ -396,19 +379,22 @@ def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str 
         _check_objective(solver, spec, parsed[spec])
         bare = parsed[spec] == [(1.0, spec)] and spec != "data"
         crit = spec if bare else _criterion(parsed[spec], args.t_in)
-        with _progress(args.progress, total=1, desc=f"{solver} (at most {steps} steps)",
-                       bar_format="{desc} [{elapsed}]") as bar:
+        with _progress(args.progress, total=steps, desc=f"{solver} (at most {steps} steps)",
+                       unit="step") as bar:
             r = dmtjax.optimize(mesh, crit, solver=solver, max_steps=steps,
-                                record=[n for n in names if n != "data"])
-            bar.update(1)
-        m = r.mesh
+                                record=[n for n in names if n != "data"], record_every=every,
+                                callback=_advance(bar))
         hist = {str(n): np.asarray(v) for n, v in r.history.items()}
         hist.setdefault(spec, hist.get("objective"))
-        info = {"steps": getattr(r, "steps", None), "stop": str(getattr(r, "stop", "")) or None}
     else:
         raise CommandError(f"unknown solver {solver!r}; known: {', '.join(RELAX_SOLVERS)}")
-    info["wall_s"] = round(time.perf_counter() - t0, 3)
-    return m, hist, info
+    info = {"steps": r.steps, "stop": r.stop, "wall_s": round(time.perf_counter() - t0, 3)}
+    return r.mesh, hist, info
+
+
+def _advance(bar):
+    """The smoothing callback that moves ``bar`` to each recorded step."""
+    return lambda step, values: bar.update(step - bar.n)
 
 
 def _check_objective(solver: str, spec: str, terms) -> None:
@@ -419,21 +405,6 @@ def _check_objective(solver: str, spec: str, terms) -> None:
     if _maximised(terms):
         raise CommandError(f"{spec!r}: angle is larger-is-smoother, minimising it roughens "
                            "the surface; minimise '-1*angle' to maximise it")
-
-
-def _relax_times(durations, chunks) -> np.ndarray:
-    """Seconds after each relax step, as optimize's ``time`` (compilation excluded): each
-    chunk's time spread evenly over its steps, the first chunk (which compiles) counted
-    as the median of the others."""
-    d = np.array(durations, np.float64)
-    if len(d) > 1:
-        d[0] = np.median(d[1:])
-    per_step = np.repeat(d / np.maximum(chunks, 1), chunks)
-    return np.r_[0.0, np.cumsum(per_step)]
-
-
-# ------------------------------------------------------------------------------------------
-# commands
 
 
 def _cmd_extract(args) -> dict:

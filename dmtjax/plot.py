@@ -41,8 +41,9 @@ def convergence(histories: Mapping[str, Mapping], x: str = "step", ax=None, log:
     Args:
         histories: run name -> history (criterion name -> per-step values, as
             the ``history`` of a :class:`dmtjax.Result`).
-        x: ``"step"`` (the index into the history) or ``"time"`` (the history's ``time``
-            key, in seconds; every run needs it).
+        x: ``"step"`` (the history's ``step`` key, the recorded steps; the index into
+            the history where there is none) or ``"time"`` (the history's ``time`` key,
+            in seconds; every run needs it).
         ax: the Axes to draw into (default: a new figure).
         log: a logarithmic value axis (needs positive values).
         key: the criterion to plot; may be left out when the runs share only one
@@ -55,7 +56,7 @@ def convergence(histories: Mapping[str, Mapping], x: str = "step", ax=None, log:
         raise ValueError(f"x must be 'step' or 'time', got {x!r}")
     if not histories:
         raise ValueError("histories is empty: nothing to plot")
-    shared = set.intersection(*(set(h) for h in histories.values())) - {"time"}
+    shared = set.intersection(*(set(h) for h in histories.values())) - {"time", "step"}
     if key is None:
         if len(shared) != 1:
             raise ValueError(f"the runs share the criteria {sorted(shared)}: pass key= to "
@@ -73,7 +74,7 @@ def convergence(histories: Mapping[str, Mapping], x: str = "step", ax=None, log:
             if t.shape != y.shape:
                 raise ValueError(f"run {name!r}: 'time' has {len(t)} values, {key!r} {len(y)}")
         else:
-            t = np.arange(len(y))
+            t = np.asarray(h["step"]).reshape(-1) if "step" in h else np.arange(len(y))
         if log and not np.all(y[np.isfinite(y)] > 0):
             raise ValueError(f"run {name!r}: {key!r} has values <= 0; a log axis needs "
                              "positive values (pass log=False)")
