@@ -235,7 +235,7 @@ def _split(parts, part):
     for p, r in zip(parts, rows):
         if len(r) == len(part):
             return p
-    return Split(tuple(parts), tuple(jnp.asarray(r, jnp.int32) for r in rows))
+    return Split(tuple(parts), tuple(r.astype(np.int32) for r in rows))
 
 
 def orthoscheme_paths(simplices: np.ndarray) -> np.ndarray:
@@ -243,17 +243,16 @@ def orthoscheme_paths(simplices: np.ndarray) -> np.ndarray:
     between consecutive corners mutually orthogonal, to rounding of the input), or -1s.
 
     Every path's steps are edges of the simplex, so the edges' lengths and the dot products
-    of all pairs of edges are computed once (15 products in 3D), and each of the 12 paths
-    is three comparisons of those: 6x faster than forming each path's steps."""
+    of pairs of edges are computed once, coordinate by coordinate on contiguous ``(n,)``
+    rows, and each of the 12 paths (3D) is three comparisons of those."""
     s = np.asarray(simplices)
     n, k, d = s.shape
     eps = np.finfo(s.dtype).eps if s.dtype.kind == "f" else np.finfo(float).eps
-    s = s.astype(np.float64, copy=False)
-    scale = np.abs(s).max(axis=(1, 2))
-    pairs = list(itertools.combinations(range(k), 2))
-    edge = {p: s[:, p[1]] - s[:, p[0]] for p in pairs}
-    norm = {p: np.sqrt(np.einsum("nd,nd->n", e, e)) for p, e in edge.items()}
-    dots = {}
+    t = np.ascontiguousarray(s.transpose(1, 2, 0), dtype=np.float64)  # (k, d, n)
+    scale = np.abs(t).max(axis=(0, 1)) * (16 * eps)
+    edge = {p: t[p[1]] - t[p[0]] for p in itertools.combinations(range(k), 2)}
+    norm = {p: np.sqrt(np.einsum("dn,dn->n", e, e)) for p, e in edge.items()}
+    tol, dots = {}, {}
     choice = np.full(n, -1)
     paths = [p for p in itertools.permutations(range(k)) if p[0] < p[-1]]  # not reversed
     for i, path in enumerate(paths):
@@ -261,9 +260,11 @@ def orthoscheme_paths(simplices: np.ndarray) -> np.ndarray:
         ok = choice < 0
         for a, b in itertools.combinations(steps, 2):
             if (a, b) not in dots:
-                dots[a, b] = np.abs(np.einsum("nd,nd->n", edge[a], edge[b]))
-            # Rounding of coordinates of size `scale` moves a dot product by about this.
-            ok &= dots[a, b] <= 16 * eps * scale * (norm[a] + norm[b])
+                dots[a, b] = np.abs(np.einsum("dn,dn->n", edge[a], edge[b]))
+                # Rounding of coordinates of size `scale` moves a dot product by about
+                # this.
+                tol[a, b] = scale * (norm[a] + norm[b])
+            ok &= dots[a, b] <= tol[a, b]
         choice[ok] = i
     found = np.asarray(paths)[choice]
     found[choice < 0] = -1
@@ -273,8 +274,8 @@ def orthoscheme_paths(simplices: np.ndarray) -> np.ndarray:
 def shrink(s: Float[Array, "n d+1 d"], margin) -> Float[Array, "n d+1 d"]:
     """The simplices shrunk about their centroids by ``1 - (d+1) margin``: a point's
     barycentric coordinates are all ``>= margin`` exactly when those in the shrunk simplex
-    are ``>= 0``."""
-    g = jnp.mean(s, axis=1, keepdims=True)
+    are ``>= 0``. NumPy in, NumPy out; JAX arrays (or tracers) in, JAX out."""
+    g = s.mean(axis=1, keepdims=True)
     return g + (1.0 - s.shape[1] * margin) * (s - g)
 
 
@@ -285,32 +286,37 @@ def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None)
     :class:`Split`. Traced ``simplices`` (under differentiation with respect to them) all
     get :class:`Prepared`: its formula stays exact when corners move, the orthoscheme's
     does not. ``dtype`` defaults to that of ``simplices``.
+
+    Concrete simplices are prepared in NumPy, in float64, and the result holds NumPy
+    arrays of ``dtype`` (a jitted call moves them to the device; :func:`dmtjax.prepare`
+    does so once): done eagerly in JAX, each of its dozens of small operations compiled
+    on its own, several seconds for a large mesh. Traced ones are prepared in JAX.
     """
-    paths = None
-    if not isinstance(simplices, jax.core.Tracer):
-        paths = orthoscheme_paths(np.asarray(simplices))
-    s = shrink(jnp.asarray(simplices, dtype), margin)
-    n, k, d = s.shape
-    if paths is None or n == 0:
-        return _general(s)
+    if isinstance(simplices, jax.core.Tracer):
+        return _general(shrink(jnp.asarray(simplices, dtype), margin), jnp)
+    s = np.asarray(simplices)
+    dtype = np.dtype(dtype or (s.dtype if s.dtype.kind == "f" else np.float64))
+    paths = orthoscheme_paths(s)
+    s = shrink(s.astype(np.float64), margin)
+    if len(s) == 0:
+        return _cast(_general(s, np), dtype)
     part = (paths[:, 0] < 0).astype(np.int64)
-    parts = []
-    for i, rows in enumerate((np.flatnonzero(part == 0), np.flatnonzero(part == 1))):
-        sub = s[rows]
-        if i == 0:
-            sub = jnp.take_along_axis(sub, jnp.asarray(paths[rows])[:, :, None], axis=1)
-            parts.append(_orthoscheme(sub))
-        else:
-            parts.append(_general(sub))
-    return _split(parts, part)
+    rows = [np.flatnonzero(part == i) for i in (0, 1)]
+    ortho = np.take_along_axis(s[rows[0]], paths[rows[0]][:, :, None], axis=1)
+    return _cast(_split([_orthoscheme(ortho), _general(s[rows[1]], np)], part), dtype)
 
 
-def _general(s) -> Prepared:
+def _cast(p, dtype):
+    """``p`` with its floating arrays in ``dtype``."""
+    return jax.tree.map(lambda a: a.astype(dtype) if a.dtype.kind == "f" else a, p)
+
+
+def _general(s, xp) -> Prepared:
     d = s.shape[-1]
     c0 = s[:, 0]
     e = s[:, 1:] - c0[:, None]  # (n, d, d) rows are edge vectors
-    inv = jnp.linalg.inv(jnp.swapaxes(e, 1, 2))  # lam[1:] = inv @ (x - c0)
-    return Prepared(tuple(c0[:, i] for i in range(d)),
+    inv = xp.linalg.inv(xp.swapaxes(e, 1, 2)) if len(s) else xp.zeros_like(e)
+    return Prepared(tuple(c0[:, i] for i in range(d)),  # lam[1:] = inv @ (x - c0)
                     tuple(e[:, r, c] for r in range(d) for c in range(d)),
                     tuple(inv[:, r, c] for r in range(d) for c in range(d)), d)
 

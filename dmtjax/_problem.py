@@ -12,6 +12,7 @@ import numpy as np
 from ._mesh import DualMesh
 from ._prepared import prepare as prepare_projection
 from ._sweep import topology
+from ._x64 import x64_for
 
 #: Default margin: every barycentric coordinate stays >= 1e-3. With margin 0 relaxation
 #: puts vertices exactly on facets, edges and corners of their simplex, and a vertex on a
@@ -61,7 +62,7 @@ class PreparedMesh:
                 f"margin={self.margin}, {self.dtype.name})")
 
     def _part(self, key, build):
-        with self._lock:
+        with self._lock, x64_for(np.zeros(0, self.dtype)):
             if key not in self._parts:
                 self._parts[key] = build()
             return self._parts[key]
@@ -78,17 +79,28 @@ class PreparedMesh:
             return jax.tree.map(conv, self.mesh)
         return self._part("mesh", build)
 
-    def projection(self):
-        """The exact projection into the simplices shrunk by ``margin``."""
-        return self._part("projection", lambda: prepare_projection(
+    def _host_projection(self):
+        """The projection's data in NumPy (see :func:`dmtjax._prepared.prepare`)."""
+        return self._part("host projection", lambda: prepare_projection(
             self.mesh.simplices if _is_traced(self.mesh.simplices)
             else np.asarray(self.mesh.simplices), self.margin, self.dtype))
 
+    def projection(self):
+        """The exact projection into the simplices shrunk by ``margin``, on the device."""
+        return self._part("projection", lambda: jax.tree.map(jnp.asarray,
+                                                             self._host_projection()))
+
     def tables(self, schedule: str, projection: str = "exact") -> dict:
-        """The fixed arrays of one relaxation step (see :func:`dmtjax._sweep.topology`)."""
-        return self._part(("tables", schedule, projection), lambda: topology(
-            self.mesh, schedule, projection, self.margin, self.dtype,
-            self.projection() if projection == "exact" else None))
+        """The fixed arrays of one relaxation step (see :func:`dmtjax._sweep.topology`),
+        on the device."""
+        def build():
+            exact = projection == "exact"
+            topo = topology(self.mesh, schedule, projection, self.margin, self.dtype,
+                            self._host_projection() if exact else None)
+            if exact and schedule == "jacobi":  # the whole projection: the device copy
+                topo["prepared"] = self.projection()
+            return jax.tree.map(jnp.asarray, topo)
+        return self._part(("tables", schedule, projection), build)
 
     def scale(self) -> float:
         """The mean edge length of the simplices (the unit of the stationarity residual)."""

@@ -3,6 +3,7 @@ one relaxation step (Jacobi, or Gauss-Seidel one colour class at a time)."""
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse
@@ -73,9 +74,11 @@ def _two_colouring(nb: Int[np.ndarray, "n k"]) -> Int[np.ndarray, " n"] | None:
 
 def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: float, dtype,
              prepared=None) -> dict:
-    """The fixed arrays one relaxation step needs, as JAX arrays (passed to jit as inputs,
-    not baked in as constants). ``prepared`` (from :func:`dmtjax._prepared.prepare`) is
-    used for the exact projection instead of preparing it anew.
+    """The fixed arrays one relaxation step needs, as NumPy arrays (JAX ones where the
+    simplices are traced), to pass to jit as inputs, not bake in as constants
+    (:func:`dmtjax.prepare` moves them to the device once). ``prepared`` (from
+    :func:`dmtjax._prepared.prepare`) is used for the exact projection instead of
+    preparing it anew.
 
     Neighbour indices point into the positions with one zero row appended (index ``n``
     for "no neighbour"), so that the gather needs no bounds test or mask: XLA:CPU
@@ -94,16 +97,19 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
 
     def arrays(rows, table):
         topo = {
-            "nb": jnp.asarray(table, jnp.int32),
-            "inv_cnt": jnp.asarray(1.0 / np.maximum(cnt[rows], 1), dtype)[:, None],
-            "has": jnp.asarray(cnt[rows] > 0)[:, None],
+            "nb": table.astype(np.int32),
+            "inv_cnt": (1.0 / np.maximum(cnt[rows], 1)).astype(dtype)[:, None],
+            "has": (cnt[rows] > 0)[:, None],
         }
         if projection == "exact":
             topo["prepared"] = prepared if rows is ... else prepared.take(rows)
         elif projection == "thesis":
-            # Shrunk here once (the step bounds into them with margin 0); jnp indexing:
-            # the simplices may be traced (gradients through with_points).
-            topo["simplices"] = shrink(jnp.asarray(mesh.simplices, dtype), margin)[rows]
+            # Shrunk here once (the step bounds into them with margin 0); they may be
+            # traced (gradients through with_points).
+            s = mesh.simplices
+            s = s.astype(dtype) if isinstance(s, jax.Array | jax.core.Tracer) \
+                else np.asarray(s, np.float64)
+            topo["simplices"] = shrink(s, margin)[rows].astype(dtype)
         return topo
 
     if schedule == "jacobi":
@@ -124,10 +130,10 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
         local[:k] = np.where(table[:k] < n, table[:k] - k, n - k)
         local[k:] = np.where(table[k:] < n, table[k:], k)
     return {"classes": [arrays(order[a:b], local[a:b]) for a, b in zip(starts, ends)],
-            "table": jnp.asarray(table, jnp.int32),
-            "deg": jnp.asarray(cnt[order], dtype)[:, None],
-            "order": jnp.asarray(order, jnp.int32),
-            "inverse": jnp.asarray(inverse[:n], jnp.int32)}
+            "table": table.astype(np.int32),
+            "deg": cnt[order].astype(dtype)[:, None],
+            "order": order.astype(np.int32),
+            "inverse": inverse[:n].astype(np.int32)}
 
 
 def padded(x):
