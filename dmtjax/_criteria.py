@@ -533,8 +533,9 @@ class Term(_Combinable):
     kwargs: dict[str, Any] = eqx.field(default_factory=dict)
 
     def __call__(self, positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
-        value = self.fn(positions, mesh, **self.kwargs)
-        return jnp.asarray(self.weight).astype(value.dtype) * value
+        with x64_for(positions):  # a float64 value stays float64 through the weighting
+            value = self.fn(positions, mesh, **self.kwargs)
+            return jnp.asarray(self.weight).astype(value.dtype) * value
 
     @property
     def quadratic(self) -> bool:
@@ -559,10 +560,11 @@ class Energy(_Combinable):
     terms: tuple[Term, ...] = ()
 
     def __call__(self, positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
-        total = _zero(positions)
-        for t in self.terms:
-            total = total + t(positions, mesh)
-        return total
+        with x64_for(positions):
+            total = _zero(positions)
+            for t in self.terms:
+                total = total + t(positions, mesh)
+            return total
 
     @property
     def quadratic(self) -> bool:

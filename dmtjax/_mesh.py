@@ -98,6 +98,10 @@ class DualMesh(eqx.Module):
 
         Differentiable: use it to take gradients with respect to the input points. Only for
         meshes whose corners all index ``points`` (not volumes with padding).
+
+        Raises:
+            ValueError: for padding corners, or ``points`` (``densities``) not of shape
+                ``(N, d)`` (``(N,)``) with every corner index below ``N``.
         """
         import jax.numpy as jnp
 
@@ -105,6 +109,14 @@ class DualMesh(eqx.Module):
         if corners.size and corners.min() < 0:
             raise ValueError("with_points needs every corner to be an input point; this mesh "
                              "has padding corners (extract_volume with pad=True)")
+        # JAX clamps out-of-range indices: too few points would give a wrong mesh silently.
+        need = int(corners.max(initial=-1)) + 1
+        if np.ndim(points) != 2 or np.shape(points)[0] < need or np.shape(points)[1] != self.dim:
+            raise ValueError(f"points must have shape (N, {self.dim}) with N >= {need} (the "
+                             f"mesh's corners index them), got {np.shape(points)}")
+        if densities is not None and (np.ndim(densities) != 1 or len(densities) < need):
+            raise ValueError(f"densities must have shape (N,) with N >= {need}, got "
+                             f"{np.shape(densities)}")
         s = jnp.asarray(points)[corners]
         new = eqx.tree_at(lambda m: (m.simplices, m.positions), self, (s, s.mean(axis=1)))
         if densities is not None:

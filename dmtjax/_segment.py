@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 from jaxtyping import Float, Int8
 
@@ -16,7 +18,8 @@ def check_thresholds(t_in, t_out=None, t_max=None) -> tuple[float, float | None,
             if name == "t_in":
                 raise ValueError("t_in is required")
             continue
-        if not np.isscalar(v) or not np.isfinite(float(v)):
+        if isinstance(v, bool | np.bool_) or not isinstance(v, numbers.Real) \
+                or not np.isfinite(float(v)):
             raise ValueError(f"{name} must be a finite number, got {v!r}")
     t_in = float(t_in)
     t_out = None if t_out is None else float(t_out)
@@ -26,6 +29,19 @@ def check_thresholds(t_in, t_out=None, t_max=None) -> tuple[float, float | None,
     if t_max is not None and t_max < t_in:
         raise ValueError(f"thresholds out of order: t_max={t_max} < t_in={t_in}")
     return t_in, t_out, t_max
+
+
+def _threshold(t: float, dtype: np.dtype, up: bool):
+    """``t`` in the densities' ``dtype`` when that is a float narrower than float64, rounded
+    up (``up``) or down to a number of that dtype, so that ``d >= t`` (``d <= t``) compared
+    there gives the float64 answer; otherwise ``t`` itself (NumPy compares in float64)."""
+    if not np.issubdtype(dtype, np.floating) or np.finfo(dtype).bits >= 64:
+        return t
+    with np.errstate(over="ignore"):
+        r = dtype.type(t)
+    if (float(r) < t) if up else (float(r) > t):
+        r = np.nextafter(r, dtype.type(np.inf if up else -np.inf))
+    return r
 
 
 def segment(
@@ -40,6 +56,9 @@ def segment(
 
     ``t_out=None`` means a binary segmentation: ``d >= t_in`` inside, otherwise outside.
     When ``t_out == t_in`` a density equal to both is inside.
+
+    The numbers decide, not their dtype: densities and thresholds are compared as exact
+    values (in float64), so a float32 density 0.7 (0.699999988) is below a threshold of 0.7.
 
     Args:
         densities: array of any shape, finite.
@@ -56,12 +75,13 @@ def segment(
         raise ValueError(f"densities must be real numbers, got dtype {d.dtype}")
     if d.size and not (np.isfinite(d.min()) and np.isfinite(d.max())):  # NaN propagates
         raise ValueError("densities contain NaN or inf")
-    inside = np.asarray(d >= t_in)
+    inside = np.asarray(d >= _threshold(t_in, d.dtype, up=True))
     if t_max is not None:
+        t_max = _threshold(t_max, d.dtype, up=False)
         inside &= d <= t_max
     labels = inside.view(np.int8)  # INSIDE 1, else OUTSIDE 0
     if t_out is not None:
-        outside = d <= t_out
+        outside = d <= _threshold(t_out, d.dtype, up=False)
         if t_max is not None:
             outside |= d > t_max
         labels[~(inside | outside)] = UNKNOWN

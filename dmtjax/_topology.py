@@ -74,17 +74,42 @@ def vertices_in_simplices(mesh: DualMesh, tol: float = 0.0) -> Bool[np.ndarray, 
 
 def signed_volume(mesh: DualMesh, kind: str = "conforming") -> float:
     """Signed volume (3D) or area (2D) enclosed by the surface; positive when the surface
-    is oriented outwards around the inside region."""
+    is oriented outwards around the inside region, negative when it encloses the outside
+    (an unpadded volume whose edge is inside). Computed in coordinates normalised by the
+    surface's bounding box, so that only the final scaling can under- or overflow."""
+    v, e = _normalised_volume(mesh, kind)
+    return float(np.ldexp(v, mesh.dim * e))
+
+
+def _normalised_volume(mesh: DualMesh, kind: str) -> tuple[float, int]:
+    """``(v, e)``: the signed volume is ``v * 2**(d * e)``."""
     pts, cells = surface(mesh, kind=kind)
-    p = pts[cells]
+    if len(cells) == 0:
+        return 0.0, 0
+    p, e = _normalised(pts)
+    p = p[cells]
     if mesh.dim == 2:
-        return float(np.sum(p[:, 0, 0] * p[:, 1, 1] - p[:, 1, 0] * p[:, 0, 1]) / 2)
-    return float(np.einsum("ni,ni->n", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6)
+        return float(np.sum(p[:, 0, 0] * p[:, 1, 1] - p[:, 1, 0] * p[:, 0, 1]) / 2), e
+    return float(np.einsum("ni,ni->n", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6), e
+
+
+def _normalised(pts, *others):
+    """``pts`` and ``others`` moved by the centre of the bounding box of ``pts`` and divided
+    by ``2**e``, its half-size rounded up to a power of two: ``pts`` then lie in [-1, 1]^d,
+    where products of coordinates neither over- nor underflow, whatever the input's scale.
+    Returns the moved arrays, then ``e``."""
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    half = float(np.max(hi / 2 - lo / 2))
+    e = int(np.ceil(np.log2(max(half, np.finfo(float).tiny))))
+    centre = np.ldexp(lo / 2 + hi / 2, -e)
+    return *(np.ldexp(a, -e) - centre for a in (pts, *others)), e
 
 
 # Fixed rotations, so that axis-aligned rays through lattice data rarely meet an edge or a
 # vertex of the surface exactly; the exact ties that remain are broken consistently below.
+# Proper rotations (determinant +1), so that they keep the orientation.
 _R3 = np.linalg.qr(np.random.default_rng(7).standard_normal((3, 3)))[0]
+_R3 *= np.sign(np.linalg.det(_R3))
 _R2 = np.array([[np.cos(0.4321), -np.sin(0.4321)], [np.sin(0.4321), np.cos(0.4321)]])
 
 
@@ -121,20 +146,23 @@ def _candidates(cmin, cmax, q):
     return qi, ci
 
 
-def _crossings_2d(pts, seg, q):
-    """Parity of crossings of the rays q + t (1, 0), t > 0, with the segments.
+def _winding_2d(pts, seg, q):
+    """Winding numbers of the curves about the points: the signed crossings of the rays
+    q + t (1, 0), t > 0, +1 where a segment crosses upwards.
 
     Half-open in y (a segment counts when min y <= qy < max y), so a vertex shared by two
-    segments is counted once.
+    segments is counted once; whether the crossing is right of q is the sign of one
+    orientation, without a division.
     """
     y = pts[seg][:, :, 1]
     qi, si = _candidates(y.min(axis=1)[:, None], y.max(axis=1)[:, None], q[:, 1:])
     a, b, qq = pts[seg[si, 0]], pts[seg[si, 1]], q[qi]
     lo, hi = np.minimum(a[:, 1], b[:, 1]), np.maximum(a[:, 1], b[:, 1])
     span = (lo <= qq[:, 1]) & (qq[:, 1] < hi)
-    t = (qq[:, 1] - a[:, 1]) / np.where(span, b[:, 1] - a[:, 1], 1.0)
-    hit = span & (a[:, 0] + t * (b[:, 0] - a[:, 0]) > qq[:, 0])
-    return np.bincount(qi[hit], minlength=len(q)) % 2 == 1
+    up = np.sign(b[:, 1] - a[:, 1])
+    o = (b[:, 0] - a[:, 0]) * (qq[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (qq[:, 0] - a[:, 0])
+    hit = span & (np.sign(o) == up)  # q left of an upward segment, right of a downward one
+    return np.bincount(qi[hit], weights=up[hit], minlength=len(q)).astype(np.int64)
 
 
 def _sign_orient(pm, pM, q):
@@ -145,17 +173,19 @@ def _sign_orient(pm, pM, q):
     return np.where(o != 0, np.sign(o), tie)
 
 
-def _crossings_3d(pts, tri, q, chunk=2_000_000):
-    """Parity of crossings of the rays q + t (1, 0, 0), t > 0, with the triangles.
+def _winding_3d(pts, tri, q, chunk=2_000_000):
+    """Winding numbers of the surface about the points: the signed crossings of the rays
+    q + t (1, 0, 0), t > 0, +1 where the ray leaves through a triangle's front.
 
-    Projected onto (y, z), a query is in a triangle when the three edge orientations agree;
-    each edge's orientation is computed from its endpoints in index order, so two
-    triangles sharing an edge see it identically and ties resolve the same way
-    (simulation of simplicity for the query point).
+    Projected onto (y, z), a query is in a triangle when the three edge orientations agree,
+    and their common sign is the triangle's orientation seen along the ray. Each edge's
+    orientation is computed from its endpoints in index order, so two triangles sharing an
+    edge see it identically and ties resolve the same way (simulation of simplicity for the
+    query point): every crossing is counted once, with its sign.
     """
     yz = pts[:, 1:]
     qi_all, ti_all = _candidates(yz[tri].min(axis=1), yz[tri].max(axis=1), q[:, 1:])
-    parity = np.zeros(len(q), np.int64)
+    w = np.zeros(len(q), np.int64)
     for s in range(0, len(qi_all), chunk):
         qi, ti = qi_all[s:s + chunk], ti_all[s:s + chunk]
         t, qq = tri[ti], q[qi]
@@ -167,43 +197,86 @@ def _crossings_3d(pts, tri, q, chunk=2_000_000):
         s0, s1, s2 = signs
         inside = (s0 == s1) & (s1 == s2) & (s0 != 0)
         p0, p1, p2 = pts[t[:, 0]], pts[t[:, 1]], pts[t[:, 2]]
-        n = np.cross(p1 - p0, p2 - p0)
-        nx = np.where(n[:, 0] != 0, n[:, 0], 1.0)
-        xc = p0[:, 0] - (n[:, 1] * (qq[:, 1] - p0[:, 1]) + n[:, 2] * (qq[:, 2] - p0[:, 2])) / nx
-        hit = inside & (n[:, 0] != 0) & (xc > qq[:, 0])
-        parity += np.bincount(qi[hit], minlength=len(q))
-    return parity % 2 == 1
+        ahead = np.sign(np.einsum("ni,ni->n", np.cross(p1 - p0, p2 - p0), p0 - qq)) == s0
+        hit = inside & ahead
+        w += np.bincount(qi[hit], weights=s0[hit], minlength=len(q)).astype(np.int64)
+    return w
+
+
+def _winding(mesh: DualMesh, points, kind: str) -> Int[np.ndarray, " N"]:
+    """Integer winding numbers of the closed surface about ``points`` (checked)."""
+    if not is_closed(mesh):
+        raise ValueError("the surface is open: inside/outside is undefined "
+                         f"({len(boundary_edges(mesh))} open rings)")
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != mesh.dim:
+        raise ValueError(f"points must have shape (N, {mesh.dim}), got {points.shape}")
+    if not np.issubdtype(points.dtype, np.number) or np.iscomplexobj(points):
+        raise ValueError(f"points must be real numbers, got dtype {points.dtype}")
+    points = points.astype(np.float64)
+    if not np.isfinite(points).all():
+        raise ValueError("points contain NaN or inf")
+    pts, cells = surface(mesh, kind=kind)
+    w = np.zeros(len(points), np.int64)
+    if len(cells) == 0:
+        return w
+    if not np.isfinite(pts).all():
+        raise ValueError("the surface has non-finite vertex positions")
+    # Outside the bounding box the winding number is 0; inside it, normalised coordinates.
+    near = np.all((points >= pts.min(axis=0)) & (points <= pts.max(axis=0)), axis=1)
+    if near.any():
+        p, q, _ = _normalised(pts, points[near])
+        r = _R2 if mesh.dim == 2 else _R3
+        p, q = p @ r.T, q @ r.T
+        w[near] = (_winding_2d if mesh.dim == 2 else _winding_3d)(p, cells, q)
+    return w
 
 
 def inside_surface(mesh: DualMesh, points: Float[np.ndarray, "N d"],
                    kind: str = "conforming") -> Bool[np.ndarray, " N"]:
-    """Whether each point lies inside the closed surface (exact ray parity with
-    consistent tie-breaking). Raises ValueError for an open surface."""
-    if not is_closed(mesh):
-        raise ValueError("the surface is open: inside/outside is undefined "
-                         f"({len(boundary_edges(mesh))} open rings)")
-    points = np.asarray(points, np.float64)
-    if points.ndim != 2 or points.shape[1] != mesh.dim:
-        raise ValueError(f"points must have shape (N, {mesh.dim}), got {points.shape}")
-    if mesh.n_vertices == 0:
-        return np.zeros(len(points), bool)
-    pts, cells = surface(mesh, kind=kind)
-    if mesh.dim == 2:
-        return _crossings_2d(pts @ _R2.T, cells, points @ _R2.T)
-    return _crossings_3d(pts @ _R3.T, cells, points @ _R3.T)
+    """Whether each point lies on the inside of the closed surface.
+
+    From the surface's winding number ``w`` about the point (exact ray crossings, signed,
+    with consistent tie-breaking, in coordinates normalised by the bounding box): inside
+    is ``w > 0`` when the surface encloses the inside region (:func:`signed_volume` >= 0),
+    and ``w >= 0`` when it encloses the outside (an unpadded volume whose edge is inside:
+    outside pockets have ``w = -1``).
+
+    Raises:
+        ValueError: for an open surface, or points not of shape ``(N, d)`` or not finite.
+    """
+    w = _winding(mesh, points, kind)
+    return w >= 0 if _normalised_volume(mesh, kind)[0] < 0 else w > 0
 
 
 def point_inclusion(mesh: DualMesh, points: Float[np.ndarray, "N d"],
                     labels: Int[np.ndarray, " N"], kind: str = "conforming") -> tuple[int, int]:
     """Count the points on the wrong side of the closed surface.
 
+    The surface is right when the winding number ``w`` about each point is ``w_out`` for
+    outside points and ``w_in = w_out + 1`` for inside points (the polygons face from
+    inside to outside). ``w_out`` is 0 when the surface encloses the inside region and -1
+    when it encloses the outside (an unpadded volume whose edge is inside, around outside
+    pockets); the one of the two that fits more points is taken, so a right surface gives
+    ``(0, 0)`` either way, and a reversed one counts its points as wrong.
+
     Returns:
-        ``(inside_wrong, outside_wrong)``: the number of points labelled inside (1) that
-        lie outside the surface, and of points labelled outside (0) that lie inside it.
-        Unknown points (-1) are ignored.
+        ``(inside_wrong, outside_wrong)``: the number of points labelled inside (1) with
+        ``w != w_in``, and of points labelled outside (0) with ``w != w_out``. Unknown
+        points (-1) are ignored.
+
+    Raises:
+        ValueError: for an open surface, no points, labels not of shape ``(N,)`` or not in
+            {-1, 0, 1}, or points not of shape ``(N, d)`` or not finite.
     """
     labels = np.asarray(labels)
     if labels.shape != (len(points),):
         raise ValueError(f"labels must have shape ({len(points)},), got {labels.shape}")
-    inside = inside_surface(mesh, points, kind=kind)
-    return int(np.sum((labels == 1) & ~inside)), int(np.sum((labels == 0) & inside))
+    if len(labels) == 0:
+        raise ValueError("no points to check")
+    if not np.isin(labels, (-1, 0, 1)).all():
+        raise ValueError("labels must be 1 (inside), 0 (outside) or -1 (unknown)")
+    w = _winding(mesh, points, kind)
+    counts = [(int(np.sum((labels == 1) & (w != w_out + 1))),
+               int(np.sum((labels == 0) & (w != w_out)))) for w_out in (0, -1)]
+    return min(counts, key=sum)

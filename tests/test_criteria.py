@@ -544,6 +544,11 @@ def test_float64_numpy_input_without_x64():
         assert v.dtype == np.float64 and float(v) == pytest.approx(ref, rel=1e-14)
         assert criteria.vector(x, m).dtype == np.float64
         assert criteria.iso_points(m, 0.3).dtype == np.float64
+        # and through get / term / their sums, whose weighting ran in float32 once
+        for e, r in [(criteria.get("energy"), ref), (criteria.term("energy", 0.5), ref / 2),
+                     (criteria.get("energy") + criteria.term("energy"), 2 * ref)]:
+            v = e(x, m)
+            assert v.dtype == np.float64 and float(v) == pytest.approx(r, rel=1e-14)
         assert jnp.zeros(1).dtype == jnp.float32
 
 

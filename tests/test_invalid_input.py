@@ -99,3 +99,47 @@ def test_surface_kind():
     m = dmtjax.extract(P3, D, t_in=0.5)
     with pytest.raises(ValueError, match="kind"):
         m.surface(kind="smooth")
+
+
+def test_with_points_too_few():
+    # JAX clamps out-of-range indices: points[:10] once gave a mesh, silently wrong.
+    m = dmtjax.extract(P3, D, t_in=0.5)
+    with pytest.raises(ValueError, match=r"shape \(N, 3\) with N >= 50"):
+        m.with_points(P3[:10])
+    with pytest.raises(ValueError, match="shape"):
+        m.with_points(P3[:, :2])
+    with pytest.raises(ValueError, match="densities"):
+        m.with_points(P3, D[:10])
+
+
+def test_thresholds_must_be_real():
+    with pytest.raises(ValueError, match="t_in must be a finite number"):
+        dmtjax.extract(P3, D, t_in=1j)
+    with pytest.raises(ValueError, match="t_max must be a finite number"):
+        dmtjax.extract_volume(np.zeros((4, 4)), t_in=0.5, t_max=True)
+
+
+@pytest.mark.xfail(strict=True, reason="extract_volume takes vol.min() of an empty volume "
+                   "(dmtjax/_extract.py, the extraction issue)")
+def test_empty_volume():
+    with pytest.raises(ValueError, match="empty"):
+        dmtjax.extract_volume(np.zeros((0, 4)), t_in=0.5)
+
+
+def test_point_inclusion_rejects():
+    closed = dmtjax.extract_volume(np.ones((3, 3)), t_in=0.5)
+    g = np.indices((3, 3)).reshape(2, -1).T.astype(float)
+    good = np.ones(9, np.int8)
+    assert dmtjax.point_inclusion(closed, g, good) == (0, 0)
+    with pytest.raises(ValueError, match="no points"):
+        dmtjax.point_inclusion(closed, np.zeros((0, 2)), np.zeros(0))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        dmtjax.point_inclusion(closed, np.where(g == 2, np.nan, g), good)
+    with pytest.raises(ValueError, match="labels must be 1"):
+        dmtjax.point_inclusion(closed, g, good * 2)
+    with pytest.raises(ValueError, match=r"labels must have shape \(9,\)"):
+        dmtjax.point_inclusion(closed, g, good[:3])
+    with pytest.raises(ValueError, match=r"points must have shape \(N, 2\)"):
+        dmtjax.point_inclusion(closed, g[:, :1], good)
+    with pytest.raises(ValueError, match="open"):
+        dmtjax.point_inclusion(dmtjax.extract(P3, D, t_in=0.5), P3, np.zeros(50))

@@ -1,15 +1,28 @@
 import numpy as np
+import pytest
 from helpers import ball, grid
+from scipy.spatial import ConvexHull
 
 import dmtjax
 
 
-def winding_numbers(pts, tri, q):
-    """Generalized winding number by solid angles (Van Oosterom & Strackee), brute force."""
-    a = pts[tri[:, 0]][None] - q[:, None]
-    b = pts[tri[:, 1]][None] - q[:, None]
-    c = pts[tri[:, 2]][None] - q[:, None]
-    la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+def winding_numbers(pts, cells, q):
+    """Generalized winding numbers of a surface about the points q, brute force: solid
+    angles of the triangles (Van Oosterom & Strackee) in 3D, angles of the segments in 2D,
+    each in coordinates normalised by the points' bounding box."""
+    lo, hi = np.minimum(pts.min(0), q.min(0)), np.maximum(pts.max(0), q.max(0))
+    scale = np.max(hi - lo)
+    pts, q = (pts - lo) / scale, (q - lo) / scale
+    if len(q) > 64:  # in chunks, small enough for the cache
+        return np.concatenate([winding_numbers(pts, cells, q[i:i + 64])
+                               for i in range(0, len(q), 64)])
+    v = [pts[cells[:, k]][None] - q[:, None] for k in range(cells.shape[1])]
+    if pts.shape[1] == 2:
+        a, b = v
+        ang = np.arctan2(a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0], (a * b).sum(-1))
+        return ang.sum(axis=1) / (2 * np.pi)
+    a, b, c = v
+    la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
     num = np.einsum("qti,qti->qt", a, np.cross(b, c))
     den = la * lb * lc + (a * b).sum(-1) * lc + (b * c).sum(-1) * la + (c * a).sum(-1) * lb
     return 2 * np.arctan2(num, den).sum(axis=1) / (4 * np.pi)
@@ -33,11 +46,8 @@ def test_inside_surface_matches_winding_numbers():
 def test_inside_curve_matches_winding_numbers():
     dens, _ = ball(20, d=2)
     mesh = dmtjax.extract_volume(dens, t_in=0.0)
-    pts, seg = mesh.surface()
     q = np.concatenate([np.random.default_rng(1).random((2000, 2)) * 21 - 0.5, grid((20, 20))])
-    a, b = pts[seg[:, 0]][None] - q[:, None], pts[seg[:, 1]][None] - q[:, None]
-    ang = np.arctan2(a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0], (a * b).sum(-1))
-    w = ang.sum(axis=1) / (2 * np.pi)
+    w = winding_numbers(*mesh.surface(), q)
     np.testing.assert_array_equal(dmtjax.inside_surface(mesh, q), w > 0.5)
 
 
@@ -87,3 +97,52 @@ def test_vertices_in_simplices_and_orientation():
         p = x[ring] - a
         area = np.cross(p, np.roll(p, -1, axis=0)).sum(axis=0) / 2
         assert area @ (b - a) > 0
+
+
+def _hull_outside(n, d, seed):
+    """n random points with random labels, the convex hull outside: a closed surface."""
+    rng = np.random.default_rng(seed)
+    pts = rng.random((n, d))
+    dens = (rng.random(n) < 0.5).astype(float)
+    dens[ConvexHull(pts).vertices] = 0.0
+    return pts, dens
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_inclusion_is_scale_free(d):
+    # Issue 15: at 1e120 the ray-plane intersection overflowed ((4, 4) wrong points), at
+    # 1e-110 its products underflowed. The same mesh, scaled, gives the same answers.
+    pts, dens = _hull_outside(60, d, seed=0)
+    labels = dmtjax.segment(dens, 0.5)
+    mesh = dmtjax.extract(pts, dens, t_in=0.5)
+    q = np.random.default_rng(1).random((500, d)) * 1.2 - 0.1
+    ref = dmtjax.inside_surface(mesh, q)
+    assert ref.any() and not ref.all()
+    vol = dmtjax.signed_volume(mesh)
+    for s in (1e120, 1e-110, 1e-100, 1e100):
+        m = mesh.with_points(pts * s)
+        assert dmtjax.point_inclusion(m, pts * s, labels) == (0, 0), s
+        np.testing.assert_array_equal(dmtjax.inside_surface(m, q * s), ref, err_msg=str(s))
+        if abs(np.log10(s)) * d < 300:  # the volume itself representable
+            assert dmtjax.signed_volume(m) / s**d == pytest.approx(vol, rel=1e-12)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_surface_around_an_outside_pocket(d):
+    # Issue 15: unpadded, the volume's edge inside and its centre outside. The surface is
+    # closed around the outside pocket and faces into it (from inside to outside): winding
+    # number -1 there and 0 at the inside points, which is right (w_in = w_out + 1).
+    v = np.ones((3,) * d)
+    v[(1,) * d] = -1
+    mesh = dmtjax.extract_volume(v, t_in=0, pad=False)
+    g, labels = grid(v.shape), dmtjax.segment(v, 0).ravel()
+    assert dmtjax.is_closed(mesh) and dmtjax.signed_volume(mesh) < 0
+    w = winding_numbers(*mesh.surface(), g)  # independent: angles
+    np.testing.assert_allclose(w, labels - 1, atol=1e-9)
+    assert dmtjax.point_inclusion(mesh, g, labels) == (0, 0)
+    np.testing.assert_array_equal(dmtjax.inside_surface(mesh, g), labels == 1)
+    # The labels swapped do not fit either constant: the orientation is checked too.
+    assert dmtjax.point_inclusion(mesh, g, 1 - labels) != (0, 0)
+    padded = dmtjax.extract_volume(v, t_in=0)  # the same with padding: two surfaces
+    assert dmtjax.point_inclusion(padded, g, labels) == (0, 0)
+    assert dmtjax.point_inclusion(padded, g, 1 - labels) != (0, 0)
