@@ -1,4 +1,14 @@
+import os
+
 import jax
+from hypothesis import settings
 
 # Accuracy is tested in float64; dmtjax itself never turns this on globally.
 jax.config.update("jax_enable_x64", True)
+
+# The fuzz suite's size (tests/test_property.py): "dmtjax" by default, the same examples
+# every run and within a minute; "long" for long runs of new random examples, by
+# --hypothesis-profile=long or DMTJAX_HYPOTHESIS=long.
+settings.register_profile("dmtjax", max_examples=100, deadline=None, derandomize=True)
+settings.register_profile("long", max_examples=2000, deadline=None)
+settings.load_profile(os.environ.get("DMTJAX_HYPOTHESIS", "dmtjax"))

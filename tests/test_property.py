@@ -1,39 +1,229 @@
-"""Random point sets with random labels: the surface is always closed, manifold, oriented
-outwards and keeps every point on its side."""
+"""The standing fuzz suite: random small volumes and point sets through ``extract``,
+``relax`` and ``optimize``, each result checked by independent code here, not the
+library's own verification:
+
+- every vertex lies in its simplex (barycentric coordinates solved here), and every
+  simplex is active under labels computed here from the thresholds;
+- the surface's triangles (segments in 2D) are consistently oriented, and closed exactly
+  when the labels on the boundary of the tessellation's domain (the convex hull of the
+  valid points, found here by Qhull) are all one;
+- on a closed surface the generalised winding number (solid angles, angle sums) of every
+  labelled point is its label plus a constant: 0 when the domain's boundary is outside,
+  -1 when it is inside (the surface then bounds outside pockets).
+
+Examples per run: the hypothesis profile (``tests/conftest.py``): by default the same 100
+extractions and 3 smoothing runs each time (about 25 s, the smoothing runs compiling JAX
+afresh for each new mesh size); ``--hypothesis-profile=long`` (or ``DMTJAX_HYPOTHESIS=long``)
+for 2000 and 66 new ones, about 12 minutes.
+"""
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import ConvexHull
+from test_topology import winding_numbers
 
 import dmtjax
 
+EXAMPLES = settings().max_examples  # from the loaded profile
+SEEDS = st.integers(0, 2**32 - 1)
+
+
+def _labels(d, t_in, t_out, t_max):
+    """1 inside, 0 outside, -1 unknown, by the thresholds' definition, in float64."""
+    d = np.asarray(d, np.float64)
+    inside = (d >= t_in) & (d <= (np.inf if t_max is None else t_max))
+    if t_out is None:
+        return inside.astype(int)
+    outside = (d <= t_out) | (d > (np.inf if t_max is None else t_max))
+    return np.where(inside, 1, np.where(outside, 0, -1))
+
 
 @st.composite
-def labelled_points(draw, d):
-    n = draw(st.integers(d + 6, 120))
-    seed = draw(st.integers(0, 2**31 - 1))
-    rng = np.random.default_rng(seed)
-    pts = rng.random((n, d))
-    p_in = draw(st.floats(0.1, 0.9))
-    dens = (rng.random(n) < p_in).astype(float)
-    dens[ConvexHull(pts).vertices] = 0.0  # the hull is outside: the surface closes
-    return pts, dens
+def thresholds(draw):
+    t_in = draw(st.sampled_from([0.5, 0.25]) | st.floats(0.1, 0.9))
+    t_out = draw(st.none() | st.floats(0, 0.3).map(lambda w: t_in - w))
+    t_max = draw(st.none() | st.floats(0, 0.5).map(lambda w: t_in + w))
+    return dict(t_in=t_in, t_out=t_out, t_max=t_max)
 
 
-@settings(max_examples=40, deadline=None)
-@given(data=st.data(), d=st.sampled_from([2, 3]))
-def test_random_labels(data, d):
-    pts, dens = data.draw(labelled_points(d))
-    mesh = dmtjax.extract(pts, dens, t_in=0.5)
-    labels = dmtjax.segment(dens, 0.5)
-    assert dmtjax.is_closed(mesh)
+def _densities(draw, rng, n):
+    """Uniform noise, or a few exact levels (ties with the thresholds 0.25 and 0.5)."""
+    if draw(st.booleans()):
+        return rng.random(n)
+    return rng.integers(0, 5, n) / 4
+
+
+def _boundary(draw, dens, boundary, t_in):
+    """The densities, those on the boundary of the domain made outside or inside, or not:
+    closed surfaces around inside regions or around outside pockets."""
+    value = draw(st.sampled_from([None, -1.0, t_in]))
+    return dens if value is None else np.where(boundary, value, dens)
+
+
+def _on_hull(p):
+    """Whether each point lies on the boundary of its convex hull (a vertex or on a face)."""
+    eq = ConvexHull(p).equations
+    return (p @ eq[:, :-1].T + eq[:, -1]).max(axis=1) >= -1e-9 * np.ptp(p, axis=0).max()
+
+
+@st.composite
+def volume_case(draw, small=False):
+    """A random small volume: its arguments to ``extract_volume``, and the points of its
+    tessellation (padding last) with their labels."""
+    d = draw(st.sampled_from([2, 3]))
+    hi = (5 if d == 2 else 4) if small else (7 if d == 2 else 5)
+    shape = tuple(draw(st.lists(st.integers(2, hi), min_size=d, max_size=d)))
+    rng = np.random.default_rng(draw(SEEDS))
+    kw = draw(thresholds())
+    vol = _densities(draw, rng, int(np.prod(shape))).reshape(shape)
+    edge = np.any((np.indices(shape) == 0) | (np.indices(shape).T == np.subtract(shape, 1)).T,
+                  axis=0)
+    vol = _boundary(draw, vol, edge, kw["t_in"])
+    vol = vol.astype(draw(st.sampled_from([np.float64, np.float32])))
+    spacing = np.array(draw(st.lists(st.floats(0.25, 4), min_size=d, max_size=d)))
+    origin = rng.standard_normal(d)
+    kw.update(spacing=spacing, origin=origin, pad=draw(st.booleans()))
+    idx = np.indices(shape).reshape(d, -1).T
+    lab = _labels(vol.ravel(), kw["t_in"], kw["t_out"], kw["t_max"])
+    if kw["pad"]:
+        ring = np.indices(np.add(shape, 2)).reshape(d, -1).T - 1
+        ring = ring[np.any((ring < 0) | (ring >= shape), axis=1)]
+        idx, lab = np.vstack([idx, ring]), np.r_[lab, np.zeros(len(ring), int)]
+    return ("volume", vol, kw), origin + idx * spacing, lab
+
+
+@st.composite
+def points_case(draw, small=False):
+    """A random point set (uniform, lattice-like or clustered, with duplicates or not):
+    its arguments to ``extract``, and the points with their labels."""
+    d = draw(st.sampled_from([2, 3]))
+    n = draw(st.integers(d + 3, 30 if small else 60))
+    rng = np.random.default_rng(draw(SEEDS))
+    layout = draw(st.sampled_from(["uniform", "lattice", "clustered"]))
+    if layout == "uniform":
+        pts = rng.random((n, d))
+    elif layout == "lattice":  # exact lattice points: cocircular and cospherical ties
+        side = draw(st.integers(2, 5))
+        cells = np.indices((side,) * d).reshape(d, -1).T
+        pts = cells[rng.permutation(len(cells))[:n]] * draw(st.sampled_from([1.0, 0.1, 3.0]))
+    else:
+        centres = rng.random((draw(st.integers(1, 4)), d))
+        pts = centres[rng.integers(0, len(centres), n)] + 0.02 * rng.standard_normal((n, d))
+    kw = draw(thresholds())
+    dens = _densities(draw, rng, len(pts))
+    if len(pts) > d and np.linalg.matrix_rank(pts - pts[0]) == d:
+        dens = _boundary(draw, dens, _on_hull(pts), kw["t_in"])
+    if draw(st.booleans()):  # duplicates with their densities: merged
+        k = rng.integers(0, len(pts), draw(st.integers(1, 5)))
+        pts, dens = np.vstack([pts, pts[k]]), np.r_[dens, dens[k]]
+    return ("points", pts, dens, kw), pts, _labels(dens, **kw)
+
+
+def _extract(args):
+    if args[0] == "volume":
+        return dmtjax.extract_volume(args[1], **args[2])
+    return dmtjax.extract(args[1], args[2], **args[3])
+
+
+def _expected(points, labels):
+    """From the valid points alone: (degenerate, closed, label of the domain's boundary)."""
+    p, lab = points[labels >= 0], labels[labels >= 0]
+    if len(p) < p.shape[1] + 1 or np.linalg.matrix_rank(p - p[0]) < p.shape[1]:
+        return True, True, int(lab[0]) if len(lab) else 0  # at most an empty mesh
+    on_boundary = lab[_on_hull(p)]
+    return False, on_boundary.min() == on_boundary.max(), int(on_boundary[0])
+
+
+def _check(mesh, points, labels, expect):
+    """The properties of the module docstring, by code independent of dmtjax."""
+    closed, outer = expect
+    x = np.asarray(mesh.positions, np.float64)
+    s = np.asarray(mesh.simplices, np.float64)
+    n, d = x.shape
+    # Every vertex in its simplex: barycentric coordinates >= 0, up to the solve's rounding.
+    t = np.swapaxes(s[:, 1:] - s[:, :1], 1, 2)
+    lam = np.linalg.solve(t, (x - s[:, 0])[..., None])[..., 0] if n else np.zeros((0, d))
+    lam = np.c_[1 - lam.sum(axis=1), lam]
+    assert lam.min(initial=0) >= -1e-9, "a vertex outside its simplex"
+    # Every simplex active: its corners (input points first, then padding) carry both labels.
+    corners = np.asarray(mesh.corners)
+    corner_labels = np.where(corners < 0, 0, labels[np.maximum(corners, 0)])
+    assert np.all(corner_labels.min(axis=1, initial=1) == 0), "a simplex without outside"
+    assert np.all(corner_labels.max(axis=1, initial=0) == 1), "a simplex without inside"
+    # Orientation and closedness from the surface's own cells.
+    pts, cells = mesh.surface()
+    if d == 3:
+        directed = np.concatenate([cells[:, [0, 1]], cells[:, [1, 2]], cells[:, [2, 0]]])
+    else:
+        directed = cells
+    key = directed[:, 0] * len(pts) + directed[:, 1]
+    assert len(np.unique(key)) == len(key), "a directed edge twice: inconsistent orientation"
+    # Closed: each directed edge has its reverse (in 2D, as many segments in as out of each
+    # point), and no dual vertex is missing (an open ring of one vertex has no cell).
+    surface_closed = bool(np.isin(np.arange(n), cells).all())
+    if d == 3:
+        surface_closed &= bool(np.isin(directed[:, 1] * len(pts) + directed[:, 0], key).all())
+    else:
+        ins = np.bincount(cells[:, 1], minlength=len(pts))
+        outs = np.bincount(cells[:, 0], minlength=len(pts))
+        assert ins.max(initial=0) <= 1 and outs.max(initial=0) <= 1, "a branching curve"
+        surface_closed &= bool(np.all(ins == outs))
+    assert surface_closed == closed, f"the surface is {'closed' if surface_closed else 'open'}"
+    assert dmtjax.is_closed(mesh) == closed
+    if not closed:
+        return
+    # Winding numbers: the label plus -(the boundary's label), at every labelled point.
+    known = labels >= 0
+    w = winding_numbers(pts, cells, points[known]) if len(cells) else np.zeros(known.sum())
+    assert np.abs(w - np.round(w)).max(initial=0) < 1e-6, "a point on the surface"
+    np.testing.assert_array_equal(np.round(w), labels[known] - outer)
+    # and the library's own checks agree.
+    assert dmtjax.point_inclusion(mesh, points, labels) == (0, 0)
     assert dmtjax.is_manifold(mesh)
-    assert dmtjax.point_inclusion(mesh, pts, labels) == (0, 0)
-    if mesh.n_vertices:
-        # Outwards: each component encloses a positive volume (area in 2D).
-        assert dmtjax.signed_volume(mesh) > 0
-        if d == 3:
-            assert dmtjax.euler_characteristic(mesh) % 2 == 0
-        else:
-            assert all(line[0] == line[-1] for line in mesh.polylines())
+    if n:
+        assert np.sign(dmtjax.signed_volume(mesh)) == (1 if outer == 0 else -1)
+
+
+def _extracted(case):
+    args, points, labels = case
+    degenerate, closed, outer = _expected(points, labels)
+    try:
+        mesh = _extract(args)
+    except ValueError as e:
+        assert degenerate, f"unexpected error: {e}"
+        event("degenerate: ValueError")
+        return None
+    both = np.isin([0, 1], labels).all()
+    if degenerate and both and args[0] == "volume":
+        # Known, for the extraction issue: where unknowns leave too few or flat valid
+        # voxels, extract_volume returns an empty mesh (extract raises ValueError).
+        assert mesh.n_vertices == 0
+        event("degenerate volume: empty mesh")
+        return None
+    assert not (degenerate and both), "no error for a degenerate point set"
+    assert (mesh.n_vertices > 0) == both
+    padded = " padded" if args[0] == "volume" and args[2]["pad"] else ""
+    kind = "empty" if not both else "open" if not closed else \
+        "closed around outside pockets" if outer == 1 else "closed"
+    event(f"{points.shape[1]}D {args[0]}{padded}, {kind}")
+    return mesh, (closed, outer)
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(case=volume_case() | points_case())
+def test_extraction(case):
+    got = _extracted(case)
+    if got is not None:
+        _check(got[0], *case[1:], got[1])
+
+
+@settings(max_examples=max(3, EXAMPLES // 30), deadline=None,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(case=volume_case(small=True) | points_case(small=True))
+def test_smoothing(case):
+    got = _extracted(case)
+    assume(got is not None and got[0].n_vertices > 0)
+    mesh, expect = got
+    _check(dmtjax.relax(mesh, 20, record=()).mesh, *case[1:], expect)
+    _check(dmtjax.optimize(mesh, "energy", max_steps=50, record=()).mesh, *case[1:], expect)
