@@ -77,18 +77,17 @@ def signed_volume(mesh: DualMesh, kind: str = "conforming") -> float:
     is oriented outwards around the inside region, negative when it encloses the outside
     (an unpadded volume whose edge is inside). Computed in coordinates normalised by the
     surface's bounding box, so that only the final scaling can under- or overflow."""
-    v, e = _normalised_volume(mesh, kind)
+    v, e = _normalised_volume(*surface(mesh, kind=kind))
     return float(np.ldexp(v, mesh.dim * e))
 
 
-def _normalised_volume(mesh: DualMesh, kind: str) -> tuple[float, int]:
-    """``(v, e)``: the signed volume is ``v * 2**(d * e)``."""
-    pts, cells = surface(mesh, kind=kind)
+def _normalised_volume(pts, cells) -> tuple[float, int]:
+    """``(v, e)``: the signed volume of the surface ``(pts, cells)`` is ``v * 2**(d * e)``."""
     if len(cells) == 0:
         return 0.0, 0
     p, e = _normalised(pts)
     p = p[cells]
-    if mesh.dim == 2:
+    if pts.shape[1] == 2:
         return float(np.sum(p[:, 0, 0] * p[:, 1, 1] - p[:, 1, 0] * p[:, 0, 1]) / 2), e
     return float(np.einsum("ni,ni->n", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6), e
 
@@ -203,8 +202,9 @@ def _winding_3d(pts, tri, q, chunk=2_000_000):
     return w
 
 
-def _winding(mesh: DualMesh, points, kind: str) -> Int[np.ndarray, " N"]:
-    """Integer winding numbers of the closed surface about ``points`` (checked)."""
+def _winding(mesh: DualMesh, points, kind: str):
+    """Integer winding numbers ``(N,)`` of the closed surface about ``points`` (checked),
+    and the surface ``(pts, cells)``."""
     if not is_closed(mesh):
         raise ValueError("the surface is open: inside/outside is undefined "
                          f"({len(boundary_edges(mesh))} open rings)")
@@ -219,7 +219,7 @@ def _winding(mesh: DualMesh, points, kind: str) -> Int[np.ndarray, " N"]:
     pts, cells = surface(mesh, kind=kind)
     w = np.zeros(len(points), np.int64)
     if len(cells) == 0:
-        return w
+        return w, (pts, cells)
     if not np.isfinite(pts).all():
         raise ValueError("the surface has non-finite vertex positions")
     # Outside the bounding box the winding number is 0; inside it, normalised coordinates.
@@ -229,7 +229,7 @@ def _winding(mesh: DualMesh, points, kind: str) -> Int[np.ndarray, " N"]:
         r = _R2 if mesh.dim == 2 else _R3
         p, q = p @ r.T, q @ r.T
         w[near] = (_winding_2d if mesh.dim == 2 else _winding_3d)(p, cells, q)
-    return w
+    return w, (pts, cells)
 
 
 def inside_surface(mesh: DualMesh, points: Float[np.ndarray, "N d"],
@@ -245,8 +245,8 @@ def inside_surface(mesh: DualMesh, points: Float[np.ndarray, "N d"],
     Raises:
         ValueError: for an open surface, or points not of shape ``(N, d)`` or not finite.
     """
-    w = _winding(mesh, points, kind)
-    return w >= 0 if _normalised_volume(mesh, kind)[0] < 0 else w > 0
+    w, surf = _winding(mesh, points, kind)
+    return w >= 0 if _normalised_volume(*surf)[0] < 0 else w > 0
 
 
 def point_inclusion(mesh: DualMesh, points: Float[np.ndarray, "N d"],
@@ -276,7 +276,7 @@ def point_inclusion(mesh: DualMesh, points: Float[np.ndarray, "N d"],
         raise ValueError("no points to check")
     if not np.isin(labels, (-1, 0, 1)).all():
         raise ValueError("labels must be 1 (inside), 0 (outside) or -1 (unknown)")
-    w = _winding(mesh, points, kind)
+    w, _ = _winding(mesh, points, kind)
     counts = [(int(np.sum((labels == 1) & (w != w_out + 1))),
                int(np.sum((labels == 0) & (w != w_out)))) for w_out in (0, -1)]
     return min(counts, key=sum)
