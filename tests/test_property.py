@@ -18,7 +18,7 @@ for 2000 and 66 new ones, about 12 minutes.
 """
 
 import numpy as np
-from hypothesis import HealthCheck, assume, event, given, settings
+from hypothesis import HealthCheck, assume, event, example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import ConvexHull
 from test_topology import winding_numbers
@@ -69,28 +69,32 @@ def _on_hull(p):
 
 @st.composite
 def volume_case(draw, small=False):
-    """A random small volume: its arguments to ``extract_volume``, and the points of its
-    tessellation (padding last) with their labels."""
+    """A random small volume (see :func:`_volume`)."""
     d = draw(st.sampled_from([2, 3]))
     hi = (5 if d == 2 else 4) if small else (7 if d == 2 else 5)
     shape = tuple(draw(st.lists(st.integers(2, hi), min_size=d, max_size=d)))
     rng = np.random.default_rng(draw(SEEDS))
     kw = draw(thresholds())
     vol = _densities(draw, rng, int(np.prod(shape))).reshape(shape)
-    edge = np.any((np.indices(shape) == 0) | (np.indices(shape).T == np.subtract(shape, 1)).T,
-                  axis=0)
+    edge = ~np.pad(np.ones(np.subtract(shape, 2), bool), 1)
     vol = _boundary(draw, vol, edge, kw["t_in"])
     vol = vol.astype(draw(st.sampled_from([np.float64, np.float32])))
     spacing = np.array(draw(st.lists(st.floats(0.25, 4), min_size=d, max_size=d)))
-    origin = rng.standard_normal(d)
-    kw.update(spacing=spacing, origin=origin, pad=draw(st.booleans()))
+    return _volume(vol, **kw, spacing=spacing, origin=rng.standard_normal(d),
+                   pad=draw(st.booleans()))
+
+
+def _volume(vol, **kw):
+    """A volume's arguments to ``extract_volume``, and the points of its tessellation
+    (padding last) with their labels."""
+    d, shape = vol.ndim, vol.shape
     idx = np.indices(shape).reshape(d, -1).T
-    lab = _labels(vol.ravel(), kw["t_in"], kw["t_out"], kw["t_max"])
-    if kw["pad"]:
+    lab = _labels(vol.ravel(), kw["t_in"], kw.get("t_out"), kw.get("t_max"))
+    if kw.get("pad", True):
         ring = np.indices(np.add(shape, 2)).reshape(d, -1).T - 1
         ring = ring[np.any((ring < 0) | (ring >= shape), axis=1)]
         idx, lab = np.vstack([idx, ring]), np.r_[lab, np.zeros(len(ring), int)]
-    return ("volume", vol, kw), origin + idx * spacing, lab
+    return ("volume", vol, kw), kw.get("origin", 0) + idx * kw.get("spacing", 1), lab
 
 
 @st.composite
@@ -203,7 +207,7 @@ def _extracted(case):
         return None
     assert not (degenerate and both), "no error for a degenerate point set"
     assert (mesh.n_vertices > 0) == both
-    padded = " padded" if args[0] == "volume" and args[2]["pad"] else ""
+    padded = " padded" if args[0] == "volume" and args[2].get("pad", True) else ""
     kind = "empty" if not both else "open" if not closed else \
         "closed around outside pockets" if outer == 1 else "closed"
     event(f"{points.shape[1]}D {args[0]}{padded}, {kind}")
@@ -218,9 +222,17 @@ def test_extraction(case):
         _check(got[0], *case[1:], got[1])
 
 
-@settings(max_examples=max(3, EXAMPLES // 30), deadline=None,
+def _pocket():
+    v = np.ones((3, 3, 3))
+    v[1, 1, 1] = -1
+    return v
+
+
+@settings(max_examples=max(2, EXAMPLES // 40), deadline=None,
           suppress_health_check=[HealthCheck.too_slow])
 @given(case=volume_case(small=True) | points_case(small=True))
+@example(case=_volume(np.random.default_rng(0).random((4, 4, 4)), t_in=0.5, t_out=0.3))
+@example(case=_volume(_pocket(), t_in=0.0, pad=False))  # a surface around an outside pocket
 def test_smoothing(case):
     got = _extracted(case)
     assume(got is not None and got[0].n_vertices > 0)
