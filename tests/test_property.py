@@ -12,9 +12,9 @@ library's own verification:
   -1 when it is inside (the surface then bounds outside pockets).
 
 Examples per run: the hypothesis profile (``tests/conftest.py``): by default the same 100
-extractions and 3 smoothing runs each time (about 25 s, the smoothing runs compiling JAX
-afresh for each new mesh size); ``--hypothesis-profile=long`` (or ``DMTJAX_HYPOTHESIS=long``)
-for 2000 and 66 new ones, about 12 minutes.
+extractions and 3 smoothing runs (2 explicit) each time, the smoothing runs compiling JAX
+afresh for each new mesh size; ``--hypothesis-profile=long`` (or ``DMTJAX_HYPOTHESIS=long``)
+for 2000 and 52 new ones.
 """
 
 import numpy as np
@@ -26,6 +26,9 @@ from test_topology import winding_numbers
 import dmtjax
 
 EXAMPLES = settings().max_examples  # from the loaded profile
+# Smoothing runs, each compiling JAX for its mesh size: one besides the two explicit ones by
+# default, 50 in the long profile.
+SMOOTHING = 1 if EXAMPLES <= 100 else EXAMPLES // 40
 SEEDS = st.integers(0, 2**32 - 1)
 
 
@@ -228,7 +231,7 @@ def _pocket():
     return v
 
 
-@settings(max_examples=max(2, EXAMPLES // 40), deadline=None,
+@settings(max_examples=SMOOTHING, deadline=None,
           suppress_health_check=[HealthCheck.too_slow])
 @given(case=volume_case(small=True) | points_case(small=True))
 @example(case=_volume(np.random.default_rng(0).random((4, 4, 4)), t_in=0.5, t_out=0.3))
