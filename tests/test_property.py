@@ -14,7 +14,7 @@ library's own verification:
 Examples per run: the hypothesis profile (``tests/conftest.py``): by default the same 100
 extractions and 3 smoothing runs (2 explicit) each time, the smoothing runs compiling JAX
 afresh for each new mesh size; ``--hypothesis-profile=long`` (or ``DMTJAX_HYPOTHESIS=long``)
-for 2000 and 52 new ones.
+for 2000 and 50 new ones (about 5 minutes).
 """
 
 import numpy as np
