@@ -82,7 +82,6 @@ class _Clock:
 
 
 _clock = _Clock()
-_TIME = True
 
 
 def iterate(solver, problem, x0, *, max_steps: int, record_every: int, tol, diagnostics,
@@ -100,18 +99,17 @@ def iterate(solver, problem, x0, *, max_steps: int, record_every: int, tol, diag
     _clock.start, _clock.callback = None, callback
     try:
         x, hist, k, done, r = _run(solver, problem, x0, int(max_steps), int(record_every),
-                                   None if tol is None else float(tol), diagnostics,
-                                   not traced and _TIME)
+                                   None if tol is None else float(tol), diagnostics, traced)
     finally:
         _clock.callback = None
-    r = int(r) if tol is not None else len(record_steps(max_steps, record_every))
+    r = int(r)
     hist = {key: v[:r] for key, v in hist.items()}
-    stop = "converged" if (tol is not None and bool(done)) else "max_steps"
+    stop = "converged" if bool(done) else "max_steps"
     return x, hist, int(k), stop
 
 
 @eqx.filter_jit
-def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, clock):
+def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced):
     state = solver.init(problem, x0)
     # The loop carries the state's arrays; the rest (optimistix' closure-converted
     # operators) is fixed, as in optimistix' own loop. The carry must keep its types: take
@@ -135,7 +133,7 @@ def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, clock):
         x = jax.lax.optimization_barrier(solver.positions(problem, state))
         values = diagnostics(problem, x, state)
         values = {"step": jnp.asarray(k, jnp.int32), **values}
-        if clock:  # ordered: records reach the host in step order
+        if not traced:  # ordered: records reach the host in step order
             values["time"] = io_callback(_clock.now, jax.ShapeDtypeStruct((), jnp.float32),
                                          values, ordered=True)
         else:
@@ -146,8 +144,9 @@ def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, clock):
         return jax.lax.fori_loop(0, m, one_step, dynamic)
 
     state = dynamic  # from here on, "state" is the carried arrays
-    first = record(state, 0)
-    if tol is None:  # a fixed number of steps: scan over chunks (reverse-differentiable)
+    if traced and tol is None:
+        # Under differentiation, a fixed number of steps: scan over chunks of static
+        # length (reverse-differentiable; a while loop is not).
         n_full, rest = divmod(max_steps, record_every)
 
         def chunk(carry, _):
@@ -155,6 +154,7 @@ def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, clock):
             state = steps(state, record_every)
             return (state, k + record_every), record(state, k + record_every)
 
+        first = record(state, 0)
         (state, k), hist = jax.lax.scan(chunk, (state, 0), None, length=n_full)
         hist = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, hist)
         if rest:
@@ -164,25 +164,27 @@ def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, clock):
         return positions(state), hist, jnp.asarray(max_steps), jnp.asarray(False), \
             len(hist["step"])
 
+    # One while loop whose body is traced once (the record at step 0 is its first pass,
+    # with no steps): half the program to compile of a loop with a record before it.
     n_rec = len(record_steps(max_steps, record_every))
-    hist = jax.tree.map(lambda v: jnp.zeros((n_rec,), v.dtype).at[0].set(v), first)
+    hist = jax.tree.map(lambda v: jnp.zeros((n_rec,), v.dtype),
+                        jax.eval_shape(record, state, jnp.asarray(0)))
 
     def cond(carry):
-        _, k, done, _, _ = carry
-        return (k < max_steps) & ~done
+        _, _, done, r, _ = carry
+        return (r < n_rec) & ~done
 
     def body(carry):
         state, k, _, r, hist = carry
-        m = jnp.minimum(record_every, max_steps - k)
+        m = jnp.where(r == 0, 0, jnp.minimum(record_every, max_steps - k))
         state = steps(state, m)
         values = record(state, k + m)
         hist = jax.tree.map(lambda h, v: h.at[r].set(v), hist, values)
         done = solver.terminate(problem, eqx.combine(state, static), values, tol)
         return state, k + m, done, r + 1, hist
 
-    done0 = solver.terminate(problem, eqx.combine(state, static), first, tol)
     state, k, done, r, hist = jax.lax.while_loop(
-        cond, body, (state, jnp.asarray(0), done0, jnp.asarray(1), hist))
+        cond, body, (state, jnp.asarray(0), jnp.asarray(False), jnp.asarray(0), hist))
     return positions(state), hist, k, done, r
 
 
