@@ -26,8 +26,9 @@ def _ring_links(mesh: DualMesh):
     return np.flatnonzero(has), nxt[has], ring[has]
 
 
-def _bary(x: np.ndarray, corners: np.ndarray) -> np.ndarray:
-    """Barycentric coordinates ``(n, d+1)`` of ``x`` ``(n, d)`` in ``(n, d+1, d)``."""
+def barycentric_np(x: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """Barycentric coordinates ``(n, d+1)`` of ``x`` ``(n, d)`` in ``(n, d+1, d)``, in NumPy
+    (the host-side checks; :func:`dmtjax.barycentric` is the JAX one)."""
     t = np.swapaxes(corners[:, 1:] - corners[:, :1], 1, 2)
     lam = np.linalg.solve(t, (x - corners[:, 0])[..., None])[..., 0]
     return np.concatenate([1 - lam.sum(axis=1, keepdims=True), lam], axis=1)
@@ -46,7 +47,7 @@ def edge_points(mesh: DualMesh, x: np.ndarray | None = None) -> np.ndarray:
     s = np.asarray(mesh.simplices, np.float64)[e[:, 0]]
     j = np.argmax(np.asarray(mesh.neighbors)[e[:, 0]] == e[:, 1:2], axis=1)
     a, b = x[e[:, 0]], x[e[:, 1]]
-    la, lb = _bary(a, s), _bary(b, s)
+    la, lb = barycentric_np(a, s), barycentric_np(b, s)
     ja, jb = la[np.arange(len(e)), j], lb[np.arange(len(e)), j]  # >= 0 and <= 0 ideally
     den = ja - jb
     w = np.where(den > 1e-300, ja / np.where(den > 1e-300, den, 1.0), 0.5)

@@ -8,7 +8,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from ._mesh import DualMesh
-from ._surface import _bary, _ring_links, surface
+from ._surface import _ring_links, barycentric_np, surface
 
 
 def boundary_edges(mesh: DualMesh) -> Int[np.ndarray, "b 2"]:
@@ -68,7 +68,8 @@ def vertices_in_simplices(mesh: DualMesh, tol: float = 0.0) -> Bool[np.ndarray, 
     """Whether each vertex lies in its simplex: every barycentric coordinate >= -tol."""
     if mesh.n_vertices == 0:
         return np.zeros(0, bool)
-    lam = _bary(np.asarray(mesh.positions, np.float64), np.asarray(mesh.simplices, np.float64))
+    lam = barycentric_np(np.asarray(mesh.positions, np.float64),
+                         np.asarray(mesh.simplices, np.float64))
     return lam.min(axis=1) >= -tol
 
 

@@ -10,7 +10,8 @@ volume of nibabel's EPI example, loaded as a researcher would (float32, as
 - ``extract_volume`` + ``relax(mesh, 100)``: the first call on a mesh, preparation and
   compilation included;
 - a second ``relax(mesh, 100)`` on the same mesh (prepared and compiled already);
-- ``optimize(mesh, "energy", solver="sor", max_steps=100)``, its history recorded;
+- ``optimize(mesh, "energy", solver="sor", max_steps=100)``, its history recorded, twice
+  (the first call prepares its own tables and compiles);
 - VTK's ``vtkSurfaceNets3D`` with 100 smoothing iterations on the same labels (the volume
   thresholded at the same value, conversion to VTK included);
 - the compiled loop alone (100 Jacobi steps on the prepared tables, nothing recorded, as
@@ -81,21 +82,20 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a crop of the template")
     args = ap.parse_args()
-    rows = []
     for name, vol, spacing, t_in in scans(args.quick):
         t_vtk, n_vtk = vtk_surface_nets(vol, spacing, t_in)
         t_ext, mesh = timed(lambda: dmtjax.extract_volume(vol, t_in=t_in, spacing=spacing))
         t_rel1, res = timed(lambda: dmtjax.relax(mesh, 100))
         t_rel2, _ = timed(lambda: dmtjax.relax(mesh, 100))
-        t_sor, sor = timed(lambda: dmtjax.optimize(mesh, "energy", solver="sor",
-                                                   max_steps=100))
+        def sor_run():
+            return dmtjax.optimize(mesh, "energy", solver="sor", max_steps=100)
+        t_sor1, sor = timed(sor_run)  # first call: its own tables and compilation
+        t_sor, sor = timed(sor_run)
         with x64_for(mesh.positions):  # the loop in the dtype relax computed in
             run = kernel(mesh, 100)
             x = jax.numpy.asarray(mesh.positions)
             jax.block_until_ready(run(x))
             t_kernel, _ = timed(lambda: run(x))
-        rows.append((name, vol.shape, mesh.n_vertices, n_vtk, str(res.mesh.positions.dtype),
-                     t_vtk, t_ext, t_rel1, t_rel2, t_sor, sor.steps, t_kernel))
         print(f"{name}: {vol.shape} voxels, {mesh.n_vertices} DMT vertices "
               f"({mesh.n_vertices / n_vtk:.1f}x VTK's {n_vtk}), {res.mesh.positions.dtype}",
               flush=True)
@@ -106,7 +106,9 @@ def main():
               f"({t_ext:.2f} + {t_rel2:.2f})   {(t_ext + t_rel2) / t_vtk:5.1f}x VTK")
         print(f"  second relax(mesh, 100) / compiled loop {t_rel2:8.2f} s / {t_kernel:.2f} s:"
               f" {t_kernel / t_rel2:.0%} of the loop's rate")
-        print(f"  optimize(sor, 100 steps) / relax        {t_sor:8.2f} s / {t_rel2:.2f} s: "
+        print(f"  optimize(sor, 100 steps) / relax, first {t_sor1:8.2f} s / {t_rel1:.2f} s: "
+              f"{t_sor1 / t_rel1:.2f}x")
+        print(f"  optimize(sor, 100 steps) / relax, again {t_sor:8.2f} s / {t_rel2:.2f} s: "
               f"{t_sor / t_rel2:.2f}x ({sor.steps} steps, {len(sor.history['step'])} records)",
               flush=True)
 
