@@ -267,7 +267,9 @@ def _neighbor_differences(x, nb):
 
 # Summed over the (n, d+1) neighbour table, each edge twice, rather than over the edge
 # list; the gradient is given as a gather too (2 sum_j (x_i - x_j), the table being
-# symmetric), where autodiff would scatter-add: 2.5x faster on CPU.
+# symmetric), where autodiff would scatter-add: 2.5x faster on CPU. The value alone
+# measured fastest over the (n, d+1, d) table, the value with the gradient one
+# coordinate column at a time (1.7x faster than over the table).
 @jax.custom_jvp
 def _energy(x, nb):
     d = _neighbor_differences(x, nb)
@@ -277,12 +279,10 @@ def _energy(x, nb):
 @_energy.defjvp
 def _energy_jvp(primals, tangents):
     x, nb = primals
-    # A reduction over the table, not a sum of d+1 gathers: XLA fuses such a sum into
-    # its consumers (the projection) and recomputes it at every use there (20x slower).
-    grad = -2 * _neighbor_differences(x, nb).sum(axis=1)
-    return _energy(x, nb), jnp.vdot(grad, tangents[0])
-
-
+    cols = _neighbor_columns(x, nb)
+    value = 0.5 * jnp.sum(sum(v * v for diff in cols for v in diff))
+    grad = -2 * jnp.stack([sum(diff[c] for diff in cols) for c in range(x.shape[1])], axis=1)
+    return value, jnp.vdot(grad, tangents[0])
 
 
 # --------------------------------------------------------------------------------------
