@@ -70,8 +70,8 @@ def _walk_rings(start, advance, open_start, n_entries: int, key):
     Entries are integers; ``advance(u)`` gives the entries after entries ``u`` (negative
     where a ring ends). A walk stops where it ends or comes back to its start. Walks that
     end are kept only from ``open_start`` (marks meant for closed rings may also lie on
-    open ones). Rings are sorted by ``key(start entries)``, which must differ between
-    rings. Returns the entries ring after ring, the ring offsets and whether each ring is
+    open ones). Rings are sorted by ``key(start entries)``, then by start entry; only open
+    rings may share a key (an edge whose star given simplices break up). Returns the entries ring after ring, the ring offsets and whether each ring is
     closed.
     """
     steps = []  # (ring, entry) at each rank
@@ -93,8 +93,11 @@ def _walk_rings(start, advance, open_start, n_entries: int, key):
     if size[ring].sum() != n_entries:
         raise ValueError(_NON_CONFORMING)
     k = key(start[ring])
-    order = np.argsort(k)
-    if np.any(k[order[1:]] == k[order[:-1]]):  # two rings about one edge
+    order = np.lexsort((start[ring], k))
+    # Two rings about one edge: only open ones, where missing simplices (given ones with an
+    # unknown corner) break up the edge's star; never a closed one.
+    twice = np.flatnonzero(k[order[1:]] == k[order[:-1]])
+    if np.any(closed[ring[order[twice]]] | closed[ring[order[twice + 1]]]):
         raise ValueError(_NON_CONFORMING)
     ring = ring[order]
     offsets = np.r_[0, np.cumsum(size[ring])]

@@ -12,9 +12,9 @@ from ._mesh import DualMesh
 from ._segment import check_thresholds, segment
 from ._tessellate import (
     delaunay,
+    hole_fill,
     kuhn,
     kuhn_active,
-    lattice_weights,
     neighbors_from_simplices,
     orient,
     orientations,
@@ -26,13 +26,19 @@ def _finite(name: str, a: np.ndarray) -> None:
         raise ValueError(f"{name} contain NaN or inf")
 
 
+def _out_dtype(a: np.ndarray):
+    """The mesh's float dtype: float32 for float32 (or float16) input, else float64."""
+    return np.float32 if a.dtype in (np.float16, np.float32) else np.float64
+
+
 def _active(labels: np.ndarray) -> np.ndarray:
-    """Which simplices (rows of corner labels) have both an inside and an outside corner."""
-    s = labels.sum(axis=1)
-    return (s > 0) & (s < labels.shape[1])
+    """Which simplices (rows of corner labels) have an inside and an outside corner and no
+    unknown one."""
+    return (labels.min(axis=1) == 0) & (labels.max(axis=1) == 1)
 
 
-def _mesh_of(points, labels, densities, simplices, neighbors, corners, ids=None) -> DualMesh:
+def _mesh_of(points, labels, densities, simplices, neighbors, corners, dtype, ids=None
+             ) -> DualMesh:
     """Keep the active simplices of a full tessellation and build their dual mesh.
 
     ``ids`` are the simplices' indices to report (default: their row in ``simplices``).
@@ -42,20 +48,20 @@ def _mesh_of(points, labels, densities, simplices, neighbors, corners, ids=None)
     local[act] = np.arange(len(act))
     s = simplices[act]
     ids = act if ids is None else ids[act]
-    return build(points[s], s, labels[s], densities[s], local[neighbors[act]], ids, corners[s])
+    return build(points[s].astype(dtype), s, labels[s], densities[s], local[neighbors[act]],
+                 ids, corners[s])
 
 
 def _cells(labels: np.ndarray):
-    """Per lattice cell: whether some corner is inside, all are, and some is unknown."""
-    any_in, all_in, unknown = labels == 1, labels == 1, labels < 0
+    """Per lattice cell: whether some corner is inside, and whether all are."""
+    any_in, all_in = labels == 1, labels == 1
     d = labels.ndim
     for ax in range(d):
         lo = tuple(slice(None, -1) if a == ax else slice(None) for a in range(d))
         hi = tuple(slice(1, None) if a == ax else slice(None) for a in range(d))
         any_in = any_in[lo] | any_in[hi]
         all_in = all_in[lo] & all_in[hi]
-        unknown = unknown[lo] | unknown[hi]
-    return any_in, all_in, unknown
+    return any_in, all_in
 
 
 def _mixed_cells(labels: np.ndarray) -> np.ndarray:
@@ -88,7 +94,12 @@ def extract(
     are dropped, which leaves the surface open around them.
 
     Where the surface reaches the convex hull of the points (or the boundary of the given
-    mesh) its rings stay open: see :func:`dmtjax.boundary_edges`.
+    mesh) its rings stay open: see :func:`dmtjax.boundary_edges`; there, and where given
+    simplices with an unknown corner break up an edge's star, an edge may have several
+    open rings.
+
+    The mesh's floats (positions, simplices, densities) are float32 when ``points`` are
+    float32 (or float16), float64 otherwise; the tessellation is computed in float64.
 
     Args:
         points: ``(N, 2)`` or ``(N, 3)`` finite coordinates.
@@ -104,7 +115,9 @@ def extract(
         ``simplices``).
     """
     t_in, t_out, t_max = check_thresholds(t_in, t_out, t_max)
-    points = np.asarray(points, dtype=np.float64)
+    points = np.asarray(points)
+    dtype = _out_dtype(points)
+    points = points.astype(np.float64)
     densities = np.asarray(densities)
     if points.ndim != 2 or points.shape[1] not in (2, 3):
         raise ValueError(f"points must have shape (N, 2) or (N, 3), got {points.shape}")
@@ -114,9 +127,9 @@ def extract(
                          f"{densities.shape}")
     _finite("points", points)
     labels = segment(densities, t_in, t_out, t_max)
-    densities = densities.astype(np.float64)
+    densities = densities.astype(dtype)
     if simplices is not None:
-        return _extract_given(points, labels, densities, simplices)
+        return _extract_given(points, labels, densities, simplices, dtype)
 
     valid = np.flatnonzero(labels >= 0)
     uniq, first, inverse = np.unique(points[valid], axis=0, return_index=True,
@@ -136,12 +149,12 @@ def extract(
                          + ("collinear" if d == 2 else "coplanar"))
     lab = labels[keep]
     if lab.min() == lab.max():
-        return empty_mesh(d)
+        return empty_mesh(d, dtype)
     simp, nb = delaunay(p)
-    return _mesh_of(p, lab, densities[keep], simp, nb, keep)
+    return _mesh_of(p, lab, densities[keep], simp, nb, keep, dtype)
 
 
-def _extract_given(points, labels, densities, simplices) -> DualMesh:
+def _extract_given(points, labels, densities, simplices, dtype) -> DualMesh:
     n, d = points.shape
     s = np.asarray(simplices)
     if s.ndim != 2 or s.shape[1] != d + 1 or not np.issubdtype(s.dtype, np.integer):
@@ -159,7 +172,7 @@ def _extract_given(points, labels, densities, simplices) -> DualMesh:
     s, det, ids = s[known], det[known], ids[known]
     nb = neighbors_from_simplices(s)
     s, nb = orient(s.copy(), nb, det)
-    return _mesh_of(points, labels, densities, s, nb, np.arange(n), ids)
+    return _mesh_of(points, labels, densities, s, nb, np.arange(n), dtype, ids)
 
 
 def _per_axis(name: str, v, d: int) -> np.ndarray:
@@ -189,11 +202,19 @@ def extract_volume(
     Delaunay tessellation of the lattice. Only the cells with both labels are built, so
     the cost follows the surface, not the volume.
 
-    Unknown voxels (``t_out < d < t_in``) leave holes in the lattice: the cells with an
-    unknown corner are filled with exactly the tessellation that removing the unknown
-    points from the (Delaunay, Kuhn) lattice tessellation leaves, computed locally from
-    the valid corners of those cells (see ``_volume_with_unknowns``); the cost follows
-    the holes and the surface.
+    Unknown voxels (``t_out < d < t_in``) leave holes in the lattice, filled with exactly
+    the tessellation that removing the unknown points from the (Delaunay, Kuhn) lattice
+    tessellation leaves, computed from the valid points of the unknown points' star alone
+    (see ``_tessellate.hole_fill``): the cost follows the holes and the surface, the holes
+    costing far more per point (Qhull).
+
+    The mesh's floats (positions, simplices, densities) are float32 when ``volume`` is
+    float32 (or float16), float64 otherwise (integer volumes included). Positions are
+    computed as ``origin + index * spacing`` in float64 and then rounded, so each is
+    within half a unit in the last place of its dtype; a volume whose coordinates would
+    round by more than 1e-3 of the smallest spacing (an origin far from 0, such as 1e16,
+    or ~1e4 spacings in float32) is refused with a ValueError rather than given flat
+    simplices. Labels and the tessellation come from lattice indices, exactly.
 
     Args:
         volume: ``(n0, n1)`` or ``(n0, n1, n2)`` finite densities.
@@ -218,10 +239,16 @@ def extract_volume(
     if vol.ndim not in (2, 3):
         raise ValueError(f"volume must be a 2D or 3D array, got shape {vol.shape}")
     d = vol.ndim
+    dtype = _out_dtype(vol)
     spacing = _per_axis("spacing", spacing, d)
     origin = _per_axis("origin", origin, d)
     if np.any(spacing <= 0):
         raise ValueError(f"spacing must be positive, got {spacing}")
+    far = np.abs(origin) + (np.array(vol.shape) + 1) * spacing  # padding included
+    if np.finfo(dtype).eps * far.max() > 1e-3 * spacing.min():
+        raise ValueError(f"origin {origin} is too far from 0 for {np.dtype(dtype).name} "
+                         "coordinates at this spacing (they would round by more than 1e-3 "
+                         "of it): pass origin=0 and translate the mesh afterwards")
     labels = segment(vol, t_in, t_out, t_max)
     fill = 0.0  # the density of padding (when pad)
     if pad:
@@ -234,94 +261,60 @@ def extract_volume(
         raise ValueError(f"volume too small: shape {vol.shape} has fewer than 2 points on "
                          "an axis (use pad=True)")
     if (labels == 1).all() or not (labels == 1).any():
-        return empty_mesh(d)
+        return empty_mesh(d, dtype)
     if (labels < 0).any():
-        dens = vol.astype(np.float64)
-        if pad:
-            dens = np.pad(dens, 1, constant_values=fill)
-        corners = np.arange(vol.size, dtype=np.int64).reshape(vol.shape)
-        if pad:
-            corners = np.pad(corners, 1, constant_values=-1)
-        return _volume_with_unknowns(labels, dens, corners, spacing, origin)
+        return _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype)
 
     ids, perm, corner, lab, nb, cell_coords = kuhn_active(labels, _mixed_cells(labels))
     del labels
-    xyz, pts, dens, inputs = _corner_data(corner, cell_coords, shape, vol, pad, fill,
-                                          spacing, origin)
+    # Per corner of the cells first: its lattice coordinates (K * 2^d, d).
+    bits = np.indices((2,) * d).reshape(d, -1).T
+    idx = (cell_coords[:, None, :] + bits).reshape(-1, d)
+    xyz, dens, inputs = _point_data(idx, vol, pad, fill, spacing, origin, dtype)
+    pts = np.ravel_multi_index(idx.T, shape)
+    del idx
+    # (np.take is much faster than fancy indexing for rows.)
+    xyz, pts, dens, inputs = (np.take(a, corner, axis=0) for a in (xyz, pts, dens, inputs))
     del corner
     return build(xyz, pts, lab, dens, nb, ids, inputs, kuhn_perm=perm if d == 3 else None)
 
 
-def _corner_data(corner, cell_coords, shape, vol, pad, fill, spacing, origin):
-    """Position, lattice index, density and input index (-1: padding) of each simplex
-    corner, given as ``corner`` = 2^d * cell + corner of the cell (see ``kuhn_active``)."""
-    d = len(shape)
-    # First per corner of the cells: axis a's lattice coordinates idx[a], (K, 2^d).
-    bits = np.indices((2,) * d).reshape(d, -1)
-    idx = [cell_coords[:, a, None] + bits[a] for a in range(d)]
-    xyz = np.stack([origin[a] + idx[a] * spacing[a] for a in range(d)], axis=-1).reshape(-1, d)
-    pts = np.ravel_multi_index(idx, shape).ravel()
-    vidx = [i - 1 for i in idx] if pad else idx
-    valid = np.logical_and.reduce([(i >= 0) & (i < n) for i, n in zip(vidx, vol.shape)]).ravel()
-    inputs = np.ravel_multi_index(vidx, vol.shape, mode="clip").ravel()
-    dens = np.ravel(vol)[inputs].astype(np.float64)  # a copy of vol only if not contiguous
+def _point_data(idx, vol, pad, fill, spacing, origin, dtype):
+    """Position, density and input index (-1: padding) of lattice points ``(..., d)``.
+
+    Positions are ``origin + idx * spacing`` in float64, then rounded to ``dtype``."""
+    shape = np.array(vol.shape)
+    vidx = idx - 1 if pad else idx
+    valid = np.all((vidx >= 0) & (vidx < shape), axis=-1)
+    inputs = np.ravel_multi_index(np.moveaxis(vidx, -1, 0), vol.shape, mode="clip")
+    dens = np.ravel(vol)[inputs].astype(dtype)  # a copy of vol only if not contiguous
     dens[~valid] = fill
     inputs[~valid] = -1
-    # (np.take is much faster than fancy indexing for rows.)
-    return np.take(xyz, corner, axis=0), pts[corner], dens[corner], inputs[corner]
+    return (origin + idx * spacing).astype(dtype), dens, inputs
 
 
-def _volume_with_unknowns(labels, dens, corners, spacing, origin) -> DualMesh:
-    """Kuhn cells where all corners are valid; the holes left by unknown points filled
-    with the tessellation that removing those points from the lattice leaves.
-
-    The Kuhn tessellation is the Delaunay tessellation of the lattice compressed along its
-    main diagonal (here by 0.8, which breaks all of the lattice's co-spherical ties the
-    Kuhn way). Removing points from a Delaunay (or regular) tessellation changes it only
-    inside their stars, which lie in the cells with an unknown corner (the holes H). Every
-    simplex of the new tessellation inside H has its corners among the valid corners of H,
-    so it is also a simplex of the Delaunay tessellation of those corners alone: we take
-    that local tessellation and keep its simplices whose centroid lies in H.
-    """
+def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> DualMesh:
+    """The active Kuhn simplices without an unknown corner, and those that fill the holes
+    left by the unknown points (``_tessellate.hole_fill``)."""
     d = labels.ndim
     shape = labels.shape
-    any_in, all_in, unknown = _cells(labels)
-    hole_cells = np.argwhere(unknown)
-    # Kuhn simplices of the active cells that are not holes.
-    ids, coords, nb_ids = kuhn(np.argwhere(any_in & ~all_in & ~unknown), shape)
+    any_in, all_in = _cells(labels)
+    ids, coords, _ = kuhn(np.argwhere(any_in & ~all_in), shape)
+    del any_in, all_in
     flat = np.ravel_multi_index(np.moveaxis(coords, -1, 0), shape)
     act = _active(labels.ravel()[flat])
-    kept = [flat[act]]
-    kept_ids = [ids[act]]
-    # The valid corners of the holes, tessellated alone in the compressed frame.
-    offs = np.indices((2,) * d).reshape(d, -1).T
-    pts = np.unique((hole_cells[:, None, :] + offs[None]).reshape(-1, d), axis=0)
-    pflat = np.ravel_multi_index(pts.T, shape)
-    valid = labels.ravel()[pflat] >= 0
-    pts, pflat = pts[valid], pflat[valid]
-    if len(pts) > d:
-        diag = np.ones(d) / np.sqrt(d)
-        simp, _ = delaunay(pts - 0.2 * np.outer(pts @ diag, diag), lattice_weights(pflat),
-                           strict=False)
-        centroid_cell = np.floor(pts[simp].mean(axis=1)).astype(np.int64)
-        in_hole = unknown[tuple(np.minimum(centroid_cell, np.array(shape) - 2).T)]
-        if np.any(np.abs(orientations(pts[simp[in_hole]].astype(np.float64))) < 1e-6):
-            raise ValueError("degenerate geometry: a flat simplex in a hole of unknown voxels")
-        local = pflat[simp[in_hole]]
-        act = _active(labels.ravel()[local])
-        kept.append(local[act])
-        # Hole simplices are numbered after all the lattice's Kuhn simplices.
-        n_kuhn = int(np.prod(np.array(shape) - 1)) * math.factorial(d)
-        kept_ids.append(n_kuhn + np.flatnonzero(in_hole)[act])
-    s = np.concatenate(kept)
-    sim_ids = np.concatenate(kept_ids)
+    fill_s = hole_fill(labels)
+    fill_act = np.flatnonzero(_active(labels.ravel()[fill_s]))
+    # Hole simplices are numbered after all the lattice's Kuhn simplices, in row order.
+    n_kuhn = int(np.prod(np.array(shape) - 1)) * math.factorial(d)
+    s = np.concatenate([flat[act], fill_s[fill_act]])
+    sim_ids = np.concatenate([ids[act], n_kuhn + fill_act])
+    del flat, coords, ids, fill_s
     if len(s) == 0:
-        return empty_mesh(d)
-    grid_pts = np.stack(np.unravel_index(s, shape), axis=-1)
-    det = orientations(grid_pts.astype(np.float64))
-    nb = neighbors_from_simplices(s)
-    s, nb = orient(s.copy(), nb, det)
+        return empty_mesh(d, dtype)
     idx = np.stack(np.unravel_index(s, shape), axis=-1)
-    flat_l = labels.ravel()
-    return build(origin + idx * spacing, s, flat_l[s], dens.ravel()[s], nb, sim_ids,
-                 corners.ravel()[s])
+    nb = neighbors_from_simplices(s)
+    s, nb = orient(s.copy(), nb, orientations(idx.astype(np.float64)))
+    idx = np.stack(np.unravel_index(s, shape), axis=-1)
+    xyz, dens, inputs = _point_data(idx, vol, pad, fill, spacing, origin, dtype)
+    return build(xyz, s, labels.ravel()[s], dens, nb, sim_ids, inputs)

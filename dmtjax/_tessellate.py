@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 
@@ -257,3 +259,76 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     corner = (cell * 2**d)[:, None] + np.take(in_cube, perm, axis=0)
     lab = np.take(lab.reshape(-1, d + 1), sel, axis=0)
     return cells[cell] * nperm + perm, perm, corner, lab, neighbors, coords
+
+
+# --- Holes of unknown points in a lattice ---------------------------------------------
+# The Kuhn tessellation is the Delaunay tessellation of the lattice compressed along its
+# main diagonal (by 0.8 here), with all co-spherical ties broken the Kuhn way; the tiny
+# ``lattice_weights`` break the ties that removing points creates.
+_SQUEEZE = 0.8
+
+
+def _compressed(p: np.ndarray) -> np.ndarray:
+    d = p.shape[1]
+    diag = np.ones(d) / np.sqrt(d)
+    return p - (1 - _SQUEEZE) * np.outer(p @ diag, diag)
+
+
+def _kuhn_neighbours(mask: np.ndarray) -> np.ndarray:
+    """Point mask of the points joined by a Kuhn edge (an offset in {0, 1}^d, either way)
+    to a point of ``mask``, and of ``mask`` itself: the vertices of the mask's star."""
+    out = mask.copy()
+    for off in itertools.product((0, 1), repeat=mask.ndim):
+        for sgn in (1, -1):
+            o = [sgn * x for x in off]
+            src = tuple(slice(max(-a, 0), n - max(a, 0)) for a, n in zip(o, mask.shape))
+            dst = tuple(slice(max(a, 0), n - max(-a, 0)) for a, n in zip(o, mask.shape))
+            out[dst] |= mask[src]
+    return out
+
+
+def _in_star(x: np.ndarray, unknown: np.ndarray) -> np.ndarray:
+    """Whether each point ``x`` (lattice coordinates) lies in a Kuhn simplex with a corner
+    in ``unknown``: the simplex of x's cell that holds x follows the axes in the order of
+    x's fractional parts, largest first."""
+    d = x.shape[1]
+    cell = np.minimum(np.floor(x).astype(np.int64), np.array(unknown.shape) - 2)
+    order = np.argsort(-(x - cell), axis=1, kind="stable")
+    corner = cell.copy()
+    hit = unknown[tuple(corner.T)]
+    for i in range(d):
+        corner[np.arange(len(x)), order[:, i]] += 1
+        hit |= unknown[tuple(corner.T)]
+    return hit
+
+
+def hole_fill(labels: np.ndarray) -> np.ndarray:
+    """The simplices that fill the holes left in the Kuhn tessellation of a lattice by its
+    unknown points (labels -1): exactly the simplices of the tessellation of the valid
+    points (Kuhn's, with ``lattice_weights`` for the new ties) that lie in the star of an
+    unknown point (the Kuhn simplices with an unknown corner).
+
+    Why it is exact. Removing points from a Delaunay (regular) tessellation changes only
+    the simplices in their star S; every other Kuhn simplex with valid corners stays. A new
+    simplex lies in S, its corners are valid vertices Q of S's simplices, and its
+    orthosphere (the weighted circumsphere) is empty of all valid points, so it is also a
+    simplex of the tessellation of Q alone. Conversely a simplex of that tessellation with
+    its centroid in S lies in the hull of the valid points, where the new simplices tile S,
+    so it is one of them. The tessellation of Q is Qhull's (``delaunay``), its cost about
+    70 us per point of Q on these nearly co-spherical lattice points. When Q spans no
+    volume (``pad=False`` with unknown points on the volume's last slices) S holds no
+    simplex of the tessellation.
+
+    Returns:
+        ``(m, d+1)`` flat C-order point indices, each row sorted, rows sorted.
+    """
+    d = labels.ndim
+    unknown = labels < 0
+    pts = np.argwhere(_kuhn_neighbours(unknown) & ~unknown)
+    if len(pts) <= d or np.linalg.matrix_rank(pts - pts[0]) < d:
+        return np.zeros((0, d + 1), np.int64)
+    flat = np.ravel_multi_index(pts.T, labels.shape)
+    simp, _ = delaunay(_compressed(pts.astype(np.float64)), lattice_weights(flat),
+                       strict=False)
+    s = np.sort(flat[simp[_in_star(pts[simp].mean(1), unknown)]], axis=1)
+    return s[np.lexsort(s.T[::-1])]

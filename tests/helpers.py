@@ -90,3 +90,34 @@ def epi():
     img = nib.load(path)
     return np.asarray(img.dataobj)[..., 0].astype(float), np.array(img.header.get_zooms()[:3],
                                                                    float)
+
+
+def global_lattice_tessellation(labels):
+    """The active simplices of a segmented lattice the way dmtjax first built them: Kuhn
+    simplices of the cells without an unknown corner, and for the hole cells (those with
+    one) the tessellation of all of their valid corners at once (compressed along the
+    diagonal, lattice weights), its simplices with a centroid in a hole cell. Returns a
+    set of sorted tuples of flat point indices."""
+    from dmtjax._tessellate import _compressed, delaunay, kuhn, lattice_weights
+
+    d = labels.ndim
+    cube = list(itertools.product((0, 1), repeat=d))
+    ncell = tuple(n - 1 for n in labels.shape)
+    holes = np.zeros(ncell, bool)
+    for off in cube:
+        holes |= labels[tuple(slice(o, o + n) for o, n in zip(off, ncell))] < 0
+    _, coords, _ = kuhn(np.argwhere(~holes), labels.shape)
+    rows = [np.ravel_multi_index(np.moveaxis(coords, -1, 0), labels.shape)]
+    corners = np.zeros(labels.shape, bool)
+    for off in cube:
+        corners[tuple(slice(o, o + n) for o, n in zip(off, ncell))] |= holes
+    pts = np.argwhere(corners & (labels >= 0))
+    if len(pts) > d and np.linalg.matrix_rank(pts - pts[0]) == d:
+        flat = np.ravel_multi_index(pts.T, labels.shape)
+        simp, _ = delaunay(_compressed(pts.astype(float)), lattice_weights(flat), strict=False)
+        cell = np.minimum(np.floor(pts[simp].mean(1)).astype(int), np.array(ncell) - 1)
+        rows.append(flat[simp[holes[tuple(cell.T)]]])
+    s = np.concatenate(rows)
+    lab = labels.ravel()[s]
+    s = s[(lab.min(1) == 0) & (lab.max(1) == 1)]
+    return set(map(tuple, np.sort(s, axis=1)))
