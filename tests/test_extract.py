@@ -1,8 +1,12 @@
+import itertools
+import math
+
 import numpy as np
 import pytest
 from helpers import ball, epi, grid, naive_kuhn_active, torus
 
 import dmtjax
+from dmtjax._tessellate import orientations
 
 
 def check_closed_surface(mesh, points, labels, volume=None, chi=2, ncomp=1):
@@ -228,3 +232,183 @@ def test_real_scan_epi_brain():
     assert mesh.n_vertices > 50_000
     assert dmtjax.is_closed(mesh) and dmtjax.is_manifold(mesh)
     assert dmtjax.point_inclusion(mesh, grid(vol.shape) * zooms, labels) == (0, 0)
+
+
+def _random_band(rng, shape):
+    """A smooth random field with a band of unknowns around 0 and a box of them, which
+    touch each other and the volume's border."""
+    from scipy import ndimage
+
+    f = ndimage.gaussian_filter(rng.standard_normal(shape), 1.5)
+    f /= f.std()
+    f[tuple(slice(a, a + 5) for a in rng.integers(0, np.array(shape) - 4))] = 0
+    return f
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_hole_fill_equals_the_global_construction(d):
+    """The fill from the unknown points' star equals the first, global construction (all
+    valid corners of all hole cells at once), simplex for simplex; both pad settings, an
+    unknown corner of the volume in every other trial."""
+    from helpers import global_lattice_tessellation
+
+    rng = np.random.default_rng(d)
+    shape = (40, 37) if d == 2 else (14, 13, 12)
+    for trial in range(4):
+        f = _random_band(rng, shape)
+        th = rng.uniform(0.05, 0.5)
+        if trial % 2:
+            f[(0,) * d] = 0
+        for pad in (False, True):
+            m = dmtjax.extract_volume(f, t_in=th, t_out=-th, pad=pad)
+            labels = dmtjax.segment(f, th, -th)
+            labels = np.pad(labels, 1) if pad else labels
+            idx = np.rint(np.asarray(m.simplices)).astype(int) + pad  # lattice indices
+            flat = np.ravel_multi_index(np.moveaxis(idx, -1, 0), labels.shape)
+            ours = set(map(tuple, np.sort(flat, axis=1)))
+            assert len(ours) == m.n_vertices > 100
+            assert ours == global_lattice_tessellation(labels)
+
+
+def _small_lattice_tessellation(d, pad, unknown_bits):
+    """The Kuhn simplices without an unknown corner and the hole fill of a 2x2x2 volume or
+    3x3 image (padded or not) with these unknown points: flat point indices."""
+    from dmtjax._tessellate import hole_fill, kuhn
+
+    n = 2 if d == 3 else 3
+    shape = (n + 2 * pad,) * d
+    unknown = np.zeros(shape, bool)
+    unknown[(slice(pad, pad + n),) * d] = np.reshape(unknown_bits, (n,) * d)
+    _, coords, _ = kuhn(np.argwhere(np.ones(np.array(shape) - 1)), shape)
+    kuhn_s = np.ravel_multi_index(np.moveaxis(coords, -1, 0), shape)
+    labels = np.where(unknown, -1, 0).astype(np.int8)
+    return np.concatenate([kuhn_s[~unknown.ravel()[kuhn_s].any(1)], hole_fill(labels)]), \
+        unknown
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("pad", [False, True])
+def test_every_unknown_pattern_tessellates_exactly(d, pad):
+    """Every pattern of unknown points on a 2x2x2 volume and a 3x3 image (which fixes the
+    tessellation of all its labellings): the Kuhn simplices without an unknown corner and
+    the hole fill form the regular triangulation of the valid points. Checked
+    independently: every simplex has an orthosphere empty of the other valid points, and
+    the volumes add up to the valid points' hull (scipy; 0 where they are flat)."""
+    from scipy.spatial import ConvexHull
+
+    from dmtjax._tessellate import _compressed, lattice_weights
+
+    n = 2 if d == 3 else 3
+    pts = grid((n + 2 * pad,) * d)
+    z = _compressed(pts)
+    w = lattice_weights(np.arange(len(pts)))
+    for bits in itertools.product((False, True), repeat=n**d):
+        s, unknown = _small_lattice_tessellation(d, pad, bits)
+        valid = np.flatnonzero(~unknown.ravel())
+        det = orientations(pts[s])
+        assert np.all(np.abs(det) > 0.5)  # lattice simplices: d! volume >= 1
+        full = len(valid) > d and np.linalg.matrix_rank(pts[valid] - pts[valid[0]]) == d
+        hull = ConvexHull(pts[valid]).volume if full else 0.0
+        assert np.isclose(np.abs(det).sum() / math.factorial(d), hull)
+        zc, wc = z[s], w[s]
+        a = 2 * (zc[:, 1:] - zc[:, :1])
+        b = (zc[:, 1:] ** 2).sum(-1) - (zc[:, :1] ** 2).sum(-1) - wc[:, 1:] + wc[:, :1]
+        c = np.linalg.solve(a, b[..., None])[..., 0]
+        r2 = ((zc[:, 0] - c) ** 2).sum(-1) - wc[:, 0]
+        power = ((z[valid][None] - c[:, None]) ** 2).sum(-1) - w[valid] - r2[:, None]
+        corner = (s[:, :, None] == valid).any(1)
+        assert np.all(power[~corner] > 1e-9)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("pad", [False, True])
+def test_small_labellings_extract_their_active_simplices(d, pad):
+    """About 500 labellings of a 2x2x2 volume and a 3x3 image (each extraction costs ~2 ms,
+    all 52,488 of them ~100 s): extract_volume gives the active simplices of the
+    tessellation above, as a valid mesh (pad=True: closed)."""
+    n, step = (2, 13) if d == 3 else (3, 41)
+    shape = (n + 2 * pad,) * d
+    tess = {}
+    for lab in itertools.islice(itertools.product((-1, 0, 1), repeat=n**d), 5, None, step):
+        lab = np.reshape(lab, (n,) * d)  # labels -1, 0, 1 as densities 0, -1, 1
+        m = dmtjax.extract_volume(np.choose(lab + 1, [0.0, -1.0, 1.0]), t_in=0.5, t_out=-0.5,
+                                  pad=pad)
+        bits = tuple(lab.ravel() < 0)
+        s, _ = tess.setdefault(bits, _small_lattice_tessellation(d, pad, bits))
+        padded = np.pad(lab, int(pad))
+        ls = padded.ravel()[s]
+        ref = set(map(tuple, np.sort(s[(ls.min(1) == 0) & (ls.max(1) == 1)], 1)))
+        idx = np.rint(np.asarray(m.simplices)).astype(int) + pad
+        ours = np.ravel_multi_index(np.moveaxis(idx, -1, 0), shape).reshape(-1, d + 1)
+        assert set(map(tuple, np.sort(ours, 1))) == ref
+        if pad:
+            assert m.ring_closed.all()
+
+
+def test_unknown_slice_on_the_unpadded_edge():
+    """The issue's failing case, and a ball touching the volume's last slice, that slice
+    unknown: the valid points are the volume without it, tessellated by Kuhn."""
+    m = dmtjax.extract_volume(np.array([[[1.0, -1], [-1, -1]], [[0, 0], [0, 0]]]), t_in=0.5,
+                              t_out=-0.5, pad=False)
+    assert m.n_vertices == 0  # the valid points are flat: no simplex at all
+    dens, _ = ball(12, radius=0.45)
+    dens = dens[:9]
+    assert (dens[-1] > 0).any()
+    t_in, t_out = 0.0, -0.2
+    dens[-1] = -0.1
+    m = dmtjax.extract_volume(dens, t_in=t_in, t_out=t_out, pad=False)
+    ref = dmtjax.extract_volume(dens[:-1], t_in=t_in, t_out=t_out, pad=False)
+    assert set(map(tuple, np.sort(m.corners, 1))) == set(map(tuple, np.sort(ref.corners, 1)))
+    assert m.n_vertices == ref.n_vertices > 0 and not dmtjax.is_closed(m)
+
+
+def test_given_simplices_with_unknown_corners_leave_open_rings():
+    """The fuzzing pass' minimal case: 6 tetrahedra about one edge, two non-adjacent ring
+    points unknown, which cuts the edge's ring in two open ones."""
+    th = np.arange(6) * np.pi / 3
+    p = np.r_[[[0, 0, -1.0], [0, 0, 1.0]], np.c_[np.cos(th), np.sin(th), np.zeros(6)]]
+    dens = np.array([1.0, -1, 0, -1, -1, 0, -1, -1])
+    t = np.array([[0, 1, 2 + i, 2 + (i + 1) % 6] for i in range(6)])
+    known = dmtjax.extract(p, np.where(dens == 0, -1, dens), t_in=0.5, t_out=-0.5, simplices=t)
+    assert known.n_vertices == 6 and known.ring_closed.sum() == 1  # the edge's ring
+    m = dmtjax.extract(p, dens, t_in=0.5, t_out=-0.5, simplices=t)
+    np.testing.assert_array_equal(m.simplex_ids, [1, 4])  # those without ring points 2, 5
+    assert not m.ring_closed.any() and not dmtjax.is_closed(m)
+    ends = m.ring_edge[m.ring_offsets[:-1]]
+    edge = np.asarray(m.corners)[m.ring_vertices[m.ring_offsets[:-1]][:, None], ends]
+    assert (edge == [0, 1]).all(1).sum() == 2  # two open rings about edge 0-1
+    from scipy.spatial import Delaunay
+
+    for seed in range(5):  # random data: 26 of 40 seeds failed before
+        rng = np.random.default_rng(seed)
+        q = rng.random((300, 3))
+        m = dmtjax.extract(q, rng.uniform(-1, 1, 300), t_in=0.3, t_out=-0.3,
+                           simplices=Delaunay(q).simplices)
+        assert m.n_vertices > 0 and not dmtjax.is_closed(m)
+
+
+def test_far_origin_is_refused_not_flattened():
+    dens, _ = ball(10)
+    with pytest.raises(ValueError, match="origin"):
+        dmtjax.extract_volume(dens, t_in=0.0, origin=1e16)
+    with pytest.raises(ValueError, match="origin"):
+        dmtjax.extract_volume(dens.astype(np.float32), t_in=0.0, origin=1e5)
+    ref = dmtjax.extract_volume(dens, t_in=0.0)
+    m = dmtjax.extract_volume(dens, t_in=0.0, origin=1e9)
+    np.testing.assert_allclose(m.positions - 1e9, ref.positions, atol=1e-6)
+    assert orientations(np.asarray(m.simplices) - 1e9).min() > 0.5
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_mesh_dtype_follows_the_input(dtype):
+    dens, _ = ball(12)
+    dens = dens.astype(dtype)
+    pts = grid(dens.shape).astype(dtype)
+    meshes = [dmtjax.extract_volume(dens, t_in=0.0), dmtjax.extract_volume(
+        dens, t_in=0.05, t_out=-0.05), dmtjax.extract(pts, dens.ravel(), t_in=0.0),
+        dmtjax.extract_volume(dens, t_in=5.0)]  # the last one empty
+    for m in meshes:
+        for f in ("positions", "simplices", "densities"):
+            assert getattr(m, f).dtype == dtype, f
+    ref = dmtjax.extract_volume(dens.astype(np.float64), t_in=0.0)
+    np.testing.assert_allclose(meshes[0].positions, ref.positions, rtol=1e-6)
