@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 
+import numba
 import numpy as np
 
 from ._mesh import DualMesh
@@ -71,8 +72,8 @@ def _walk_rings(start, advance, open_start, n_entries: int, key):
     where a ring ends). A walk stops where it ends or comes back to its start. Walks that
     end are kept only from ``open_start`` (marks meant for closed rings may also lie on
     open ones). Rings are sorted by ``key(start entries)``, then by start entry; only open
-    rings may share a key (an edge whose star given simplices break up). Returns the entries ring after ring, the ring offsets and whether each ring is
-    closed.
+    rings may share a key (an edge whose star given simplices break up). Returns the
+    entries ring after ring, the ring offsets and whether each ring is closed.
     """
     steps = []  # (ring, entry) at each rank
     cur, live = start, np.arange(len(start))
@@ -150,6 +151,69 @@ def _kuhn_ring_tables():
     return next_code.ravel(), first
 
 
+# The Kuhn ring walk is a pointer chase, sequential within each ring. In NumPy it took one
+# pass of gathers over all live rings per ring rank (about 45% of a brain's extraction at
+# a single threshold); compiled (numba, a dependency for this), it is one pass over the
+# entries, twice: once to size the rings, once to write them in their sorted order.
+@numba.njit(cache=True, nogil=True)
+def _kuhn_walk_sizes(labels, nb, perm, next_code, first, tet_edges, corners, open_ends):
+    """Every ring start (16 t + code, see ``_rings_3d``): where a closed ring starts (its
+    first simplex) or, when ``open_ends``, an open one does (no predecessor). Returns the
+    starts, their rings' sizes, ``keep`` (1 closed, 2 open ring from its open start, 0 a
+    walk to drop: a closed-ring mark on an open ring) and a status (1: not conforming)."""
+    n = labels.shape[0]
+    starts = np.empty(6 * n, np.int64)
+    is_open = np.zeros(6 * n, np.bool_)
+    m = 0
+    n_entries = 0
+    for t in range(n):
+        for e in range(6):
+            i, j = tet_edges[e, 0], tet_edges[e, 1]
+            if labels[t, i] == labels[t, j]:
+                continue
+            n_entries += 1
+            code = 2 * e + (1 if labels[t, i] == 0 else 0)
+            other = 6 - corners[0, code] - corners[1, code] - corners[2, code]
+            o = open_ends and nb[t, other] < 0
+            if first[perm[t], e] or o:
+                starts[m] = 16 * t + code
+                is_open[m] = o
+                m += 1
+    size = np.zeros(m, np.int64)
+    keep = np.zeros(m, np.int8)
+    for r in range(m):
+        u = starts[r]
+        k = 0
+        while True:
+            k += 1
+            if k > n_entries:
+                return starts[:m], size, keep, 1
+            t, code = u >> 4, u & 15
+            nt = nb[t, corners[2, code]]
+            if nt < 0:
+                keep[r] = 2 if is_open[r] else 0
+                break
+            u = 16 * nt + next_code[12 * perm[t] + code]
+            if u == starts[r]:
+                keep[r] = 1
+                break
+        size[r] = k
+    return starts[:m], size, keep, 0
+
+
+@numba.njit(cache=True, nogil=True)
+def _kuhn_walk(starts, offsets, nb, perm, next_code, corners, n_entries):
+    """The entries of each ring, walked from its start, written at its offset."""
+    out = np.empty(n_entries, np.int64)
+    for r in range(len(starts)):
+        u = starts[r]
+        for k in range(offsets[r], offsets[r + 1]):
+            out[k] = u
+            t, code = u >> 4, u & 15
+            u = 16 * nb[t, corners[2, code]] + next_code[12 * perm[t] + code]
+    return out
+
+
 def _edges(nb: np.ndarray) -> np.ndarray:
     """Dual edges (i, j), i < j, sorted: row i's neighbours j, each row sorted."""
     n, k = nb.shape
@@ -191,28 +255,23 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
         return point_ids[t * 4 + a[code]] * span + point_ids[t * 4 + b[code]]
 
     if kuhn_perm is not None:
-        # Kuhn tables give each entry's successor, and where a closed ring starts (at the
-        # first of its simplices); an open ring starts where its predecessor, across the
-        # facet opposite the corner other than a, b and c, is missing.
         next_code, first = _kuhn_ring_tables()
-        nb16 = 16 * nb.ravel().astype(np.int64)  # next simplex t' as 16 t' (negative: none)
-        facet = _CORNERS[2] - np.arange(12) // 4  # (u >> 2) + facet[code] = 4 t + c
-        perm12 = 12 * kuhn_perm
-
-        def advance(u):
-            code = u & 15
-            nt = np.take(nb16, (u >> 2) + np.take(facet, code))
-            return nt + np.take(next_code, np.take(perm12, u >> 4) + code)
-
-        start = entries(is_entry & np.take(first, kuhn_perm, axis=0))
-        open_start = np.zeros(len(start), bool)
-        if open_ends:
-            u = entries(is_entry)
-            t, code = unpack(u)
-            u = u[nb.ravel()[t * 4 + 6 - a[code] - b[code] - c[code]] < 0]
-            start = np.union1d(start, u)
-            open_start = np.isin(start, u)
-        ring_u, offsets, closed = _walk_rings(start, advance, open_start, n_entries, key)
+        start, size, keep, status = _kuhn_walk_sizes(
+            labels, nb, kuhn_perm.astype(np.int64), next_code, first, _TET_EDGES, _CORNERS,
+            open_ends)
+        if status:
+            raise ValueError(_NON_CONFORMING)
+        ring = np.flatnonzero(keep)
+        start, size, closed = start[ring], size[ring], keep[ring] == 1
+        k = key(start)
+        order = np.lexsort((start, k))
+        twice = np.flatnonzero(k[order[1:]] == k[order[:-1]])
+        if size.sum() != n_entries or np.any(closed[order[twice]] | closed[order[twice + 1]]):
+            raise ValueError(_NON_CONFORMING)
+        start, size, closed = start[order], size[order], closed[order]
+        offsets = np.r_[0, np.cumsum(size)].astype(np.int32)
+        ring_u = _kuhn_walk(start, offsets, nb, kuhn_perm.astype(np.int64), next_code,
+                            _CORNERS, n_entries)
     else:
         # The successor: the next simplex's entry with the same edge end points.
         u = entries(is_entry)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 from jaxtyping import Float, Int
 
@@ -267,16 +268,43 @@ def extract_volume(
 
     ids, perm, corner, lab, nb, cell_coords = kuhn_active(labels, _mixed_cells(labels))
     del labels
-    # Per corner of the cells first: its lattice coordinates (K * 2^d, d).
-    bits = np.indices((2,) * d).reshape(d, -1).T
-    idx = (cell_coords[:, None, :] + bits).reshape(-1, d)
-    xyz, dens, inputs = _point_data(idx, vol, pad, fill, spacing, origin, dtype)
-    pts = np.ravel_multi_index(idx.T, shape)
-    del idx
-    # (np.take is much faster than fancy indexing for rows.)
-    xyz, pts, dens, inputs = (np.take(a, corner, axis=0) for a in (xyz, pts, dens, inputs))
+    xyz, pts, dens, inputs = _kuhn_corner_data(
+        corner, cell_coords, np.array(shape), np.ravel(vol), np.array(vol.shape), int(pad),
+        fill, origin, spacing, np.dtype(dtype).type(0))
     del corner
     return build(xyz, pts, lab, dens, nb, ids, inputs, kuhn_perm=perm if d == 3 else None)
+
+
+# One gather per simplex corner; in NumPy the same took a dozen passes over the corners
+# (a fifth of a brain's single-threshold extraction), so it is compiled (numba).
+@numba.njit(cache=True, nogil=True)
+def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_shape, pad, fill, origin,
+                      spacing, zero):
+    """Position, lattice index, density and input index (-1: padding) of each simplex
+    corner, given as ``corner`` = 2^d * cell + b, corner b of the cell (see ``kuhn_active``:
+    b's binary digits, most significant first, are its offsets along the axes). Positions
+    are ``origin + index * spacing`` in float64, then rounded to ``zero``'s dtype."""
+    n, k = corner.shape
+    d = cell_coords.shape[1]
+    xyz = np.empty((n, k, d), type(zero))
+    pts = np.empty((n, k), np.int64)
+    dens = np.empty((n, k), type(zero))
+    inputs = np.empty((n, k), np.int64)
+    for t in range(n):
+        for j in range(k):
+            c, b = corner[t, j] >> d, corner[t, j] & (2**d - 1)
+            flat, vflat, valid = 0, 0, True
+            for a in range(d):
+                i = cell_coords[c, a] + ((b >> (d - 1 - a)) & 1)
+                xyz[t, j, a] = origin[a] + i * spacing[a]
+                flat = flat * shape[a] + i
+                vi = i - pad
+                valid = valid and 0 <= vi < vol_shape[a]
+                vflat = vflat * vol_shape[a] + vi
+            pts[t, j] = flat
+            inputs[t, j] = vflat if valid else -1
+            dens[t, j] = vol[vflat] if valid else fill
+    return xyz, pts, dens, inputs
 
 
 def _point_data(idx, vol, pad, fill, spacing, origin, dtype):
