@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import functools
 import itertools
-import math
 
+import numba
 import numpy as np
-from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 
@@ -221,22 +220,11 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     """
     d, shape = labels.ndim, np.array(labels.shape)
     offsets, nb_cell, nb_perm = _kuhn_tables(d)
-    nperm, k = len(offsets), len(cells)
+    k = len(cells)
     stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
     cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
     in_cube = offsets @ 2 ** np.arange(d - 1, -1, -1)  # (d!, d+1) corners' b
     coords = np.stack(np.unravel_index(cells, shape - 1), axis=-1)
-    lab = np.take(labels.ravel()[(coords @ stride)[:, None] + cube_off], in_cube, axis=1)
-    s = lab[..., 0] + lab[..., 1]
-    for i in range(2, d + 1):
-        s += lab[..., i]
-    act = ((s > 0) & (s < d + 1)).ravel()  # (K * d!,)
-    sel = np.flatnonzero(act)
-    cell = sel // nperm
-    perm = sel - cell * nperm
-    # (cell, perm) -> index among the active simplices; the d! trailing -1 are read for a
-    # neighbour not listed (cell index -1).
-    local = np.r_[np.cumsum(act) - 1, np.full(nperm, -1)]
     # Each cell's face neighbour in direction 2a (+e_a) and 2a+1 (-e_a) as an index into
     # cells, -1 where it is not listed; direction 2d is the cell itself.
     cstride = np.r_[np.cumprod(shape[:0:-1] - 1)[::-1], 1]
@@ -253,12 +241,51 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
             ncell[:, 2 * a + (sign < 0)] = np.where(ok, pos, -1)
     nz = nb_cell != 0
     direction = np.where(nz.any(-1), 2 * np.argmax(nz, -1) + (nb_cell.sum(-1) < 0), 2 * d)
-    # (np.take is much faster than fancy indexing for rows.)
-    across = np.take(nperm * ncell, direction, axis=1) + nb_perm  # (K, d!, d+1)
-    neighbors = local[np.take(across.reshape(-1, d + 1), sel, axis=0)]
-    corner = (cell * 2**d)[:, None] + np.take(in_cube, perm, axis=0)
-    lab = np.take(lab.reshape(-1, d + 1), sel, axis=0)
-    return cells[cell] * nperm + perm, perm, corner, lab, neighbors, coords
+    ids, perm, corner, lab, neighbors = _kuhn_active_kernel(
+        labels.ravel(), coords @ stride, cells, cube_off, in_cube, direction, nb_perm, ncell)
+    return ids, perm, corner, lab, neighbors, coords
+
+
+# The per-simplex work of kuhn_active, compiled (numba): in NumPy it took a dozen
+# gathers over all d! simplices of every cell (a quarter of a brain's extraction).
+@numba.njit(cache=True, nogil=True)
+def _kuhn_active_kernel(labels, base, cells, cube_off, in_cube, direction, nb_perm, ncell):
+    k, nperm, m = len(cells), in_cube.shape[0], in_cube.shape[1]
+    nc = len(cube_off)
+    local = np.empty(k * nperm, np.int64)  # (cell, perm) -> index among the active ones
+    cl = np.empty(nc, np.int8)
+    n = 0
+    for i in range(k):
+        for b in range(nc):
+            cl[b] = labels[base[i] + cube_off[b]]
+        for p in range(nperm):
+            s = 0
+            for j in range(m):
+                s += cl[in_cube[p, j]]
+            if 0 < s < m:
+                local[i * nperm + p] = n
+                n += 1
+            else:
+                local[i * nperm + p] = -1
+    ids = np.empty(n, np.int64)
+    perm = np.empty(n, np.int64)
+    corner = np.empty((n, m), np.int64)
+    lab = np.empty((n, m), np.int8)
+    neighbors = np.empty((n, m), np.int64)
+    for i in range(k):
+        for p in range(nperm):
+            t = local[i * nperm + p]
+            if t < 0:
+                continue
+            ids[t] = cells[i] * nperm + p
+            perm[t] = p
+            for j in range(m):
+                b = in_cube[p, j]
+                corner[t, j] = i * nc + b
+                lab[t, j] = labels[base[i] + cube_off[b]]
+                c = ncell[i, direction[p, j]]
+                neighbors[t, j] = local[c * nperm + nb_perm[p, j]] if c >= 0 else -1
+    return ids, perm, corner, lab, neighbors
 
 
 # --- Holes of unknown points in a lattice ---------------------------------------------

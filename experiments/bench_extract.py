@@ -1,27 +1,32 @@
-"""Benchmark: extract_volume beside skimage's marching_cubes, extract beside scipy's Delaunay.
+"""Benchmark: extract_volume beside skimage's marching_cubes on the same volumes, extract
+beside scipy's Delaunay.
 
-Run: python experiments/bench_extract.py [--quick]
-Prints seconds, the ratio to the peer measured in the same run, and the peak memory that
-extract_volume allocates beyond its input (tracemalloc, which sees NumPy's buffers).
+Run: python experiments/bench_extract.py [--quick] [--big]
+
+Volumes: balls (64^3 to 256^3; ``--big`` adds 512^3, with and without an unknown band), the
+MNI152 T1 template inside nilearn's wheel (white matter) and the first volume of nibabel's
+EPI example. Each case runs in its own process, which times extract_volume and
+marching_cubes on the same volume (least of a few runs) and measures extract_volume's peak
+memory: the process' peak resident size during one extraction less its size before it
+(NumPy's and numba's buffers alike), per input voxel and per dual vertex. Ratios are
+extract / marching cubes within that process, so both see the same load.
+
+Thresholds. The template is scaled to [0, 1]; its grey- and white-matter peaks lie near
+0.65 and 0.86 and the valley between them near 0.78, so white matter is ``t_in=0.78``
+alone, or the band ``t_out=0.74``, ``t_in=0.82`` (324k unknown voxels). The EPI brain is
+400-1100 over a background near 0: ``t_in=250`` alone, or ``t_out=200``, ``t_in=300``.
+marching_cubes runs at the single threshold, or the band's middle.
 """
 
 import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
 import time
-import tracemalloc
 
 import numpy as np
-from scipy.spatial import Delaunay
-
-import dmtjax
-
-
-def best_of(fn, repeat):
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return min(times), out
 
 
 def ball(n):
@@ -29,26 +34,100 @@ def ball(n):
     return 1 - np.sqrt(((g - (n - 1) / 2) ** 2).sum(0)) / (0.4 * n)
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="small sizes only")
-    args = ap.parse_args()
+def volume(name):
+    if name.startswith("ball"):
+        return ball(int(name[4:]))
+    if name == "mni152":
+        from nilearn.datasets import load_mni152_template
+
+        return np.asarray(load_mni152_template().get_fdata())
+    import nibabel
+    from nibabel.testing import data_path
+
+    img = nibabel.load(os.path.join(data_path, "example4d.nii.gz"))
+    return np.asarray(img.dataobj)[..., 0].astype(np.float64)
+
+
+# name: (volume, t_in, t_out, repeats)
+CASES = {
+    "ball64": ("ball64", 0.0, None, 3),
+    "ball128": ("ball128", 0.0, None, 3),
+    "ball256": ("ball256", 0.0, None, 2),
+    "ball512": ("ball512", 0.0, None, 1),
+    "ball512 band": ("ball512", 0.001, -0.001, 1),
+    "MNI152 WM": ("mni152", 0.78, None, 3),
+    "MNI152 WM band": ("mni152", 0.82, 0.74, 1),
+    "EPI": ("epi", 250.0, None, 3),
+    "EPI band": ("epi", 300.0, 200.0, 1),
+}
+
+
+def rss() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def run_case(name):
+    """One case, in this process: a JSON line with the times, counts and memory."""
     from skimage.measure import marching_cubes
 
-    sizes = [64, 128] if args.quick else [64, 128, 256]
-    print(f"{'volume':>8} {'dual verts':>10} {'extract s':>10} {'mc s':>8} {'ratio':>6} "
-          f"{'peak MiB':>9} {'input MiB':>9}")
-    for n in sizes:
-        vol = ball(n)
-        rep = 3 if n <= 128 else 2
-        t_dmt, mesh = best_of(lambda: dmtjax.extract_volume(vol, t_in=0.0), rep)
-        t_mc, _ = best_of(lambda: marching_cubes(vol, 0.0, method="lewiner"), rep)
-        tracemalloc.start()
-        dmtjax.extract_volume(vol, t_in=0.0)
-        peak = tracemalloc.get_traced_memory()[1] / 2**20
-        tracemalloc.stop()
-        print(f"{n:>7}^3 {mesh.n_vertices:>10} {t_dmt:>10.3f} {t_mc:>8.3f} "
-              f"{t_dmt / t_mc:>6.2f} {peak:>9.1f} {vol.nbytes / 2**20:>9.1f}")
+    import dmtjax
+
+    vol_name, t_in, t_out, repeat = CASES[name]
+    vol = volume(vol_name)
+    dmtjax.extract_volume(ball(8), t_in=0.0)  # loads numba's compiled kernels
+    before = rss()
+    t = time.perf_counter()
+    mesh = dmtjax.extract_volume(vol, t_in=t_in, t_out=t_out)
+    times = [time.perf_counter() - t]
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - before
+    n_vertices = mesh.n_vertices
+    del mesh
+    for _ in range(repeat - 1):
+        t = time.perf_counter()
+        dmtjax.extract_volume(vol, t_in=t_in, t_out=t_out)
+        times.append(time.perf_counter() - t)
+    level = t_in if t_out is None else (t_in + t_out) / 2
+    mc = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        marching_cubes(vol, level)
+        mc.append(time.perf_counter() - t)
+    labels = dmtjax.segment(vol, t_in, t_out)
+    print(json.dumps({"case": name, "shape": vol.shape, "dtype": str(vol.dtype),
+                      "unknown": int((labels < 0).sum()), "vertices": n_vertices,
+                      "extract_s": min(times), "mc_s": min(mc), "peak_bytes": peak,
+                      "voxels": int(vol.size)}))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="small balls and the EPI only")
+    ap.add_argument("--big", action="store_true", help="add the 512^3 ball, with and "
+                    "without a band (~10 GiB peak, minutes)")
+    ap.add_argument("--case", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.case:
+        return run_case(args.case)
+    names = ["ball64", "ball128", "EPI", "EPI band"] if args.quick else \
+        ["ball64", "ball128", "ball256", "MNI152 WM", "MNI152 WM band", "EPI", "EPI band"]
+    if args.big:
+        names += ["ball512", "ball512 band"]
+    print(f"{'case':>15} {'shape':>15} {'unknown':>8} {'dual verts':>10} {'extract s':>9} "
+          f"{'mc s':>6} {'ratio':>6} {'peak MiB':>8} {'B/voxel':>7} {'B/vertex':>8}")
+    for name in names:
+        out = subprocess.run([sys.executable, __file__, "--case", name], check=True,
+                             capture_output=True, text=True).stdout
+        r = json.loads(out.strip().splitlines()[-1])
+        shape = "x".join(map(str, r["shape"]))
+        print(f"{name:>15} {shape:>15} {r['unknown']:>8} {r['vertices']:>10} "
+              f"{r['extract_s']:>9.2f} {r['mc_s']:>6.2f} {r['extract_s'] / r['mc_s']:>6.2f} "
+              f"{r['peak_bytes'] / 2**20:>8.0f} {r['peak_bytes'] / r['voxels']:>7.1f} "
+              f"{r['peak_bytes'] / max(r['vertices'], 1):>8.0f}", flush=True)
+
+    from scipy.spatial import Delaunay
+
+    import dmtjax
 
     counts = [10**4, 10**5] if args.quick else [10**4, 10**5, 10**6]
     print(f"\n{'points':>8} {'dual verts':>10} {'extract s':>10} {'Delaunay s':>10} {'ratio':>6}")
@@ -56,8 +135,12 @@ def main():
     for n in counts:
         pts = rng.random((n, 3))
         dens = 0.35 - np.linalg.norm(pts - 0.5, axis=1)
-        t_dmt, mesh = best_of(lambda: dmtjax.extract(pts, dens, t_in=0.0), 1)
-        t_del, _ = best_of(lambda: Delaunay(pts), 1)
+        t = time.perf_counter()
+        mesh = dmtjax.extract(pts, dens, t_in=0.0)
+        t_dmt = time.perf_counter() - t
+        t = time.perf_counter()
+        Delaunay(pts)
+        t_del = time.perf_counter() - t
         print(f"{n:>8} {mesh.n_vertices:>10} {t_dmt:>10.3f} {t_del:>10.3f} {t_dmt / t_del:>6.2f}")
 
 
