@@ -214,16 +214,54 @@ def _kuhn_walk(starts, offsets, nb, perm, next_code, corners, n_entries):
     return out
 
 
-def _edges(nb: np.ndarray) -> np.ndarray:
-    """Dual edges (i, j), i < j, sorted: row i's neighbours j, each row sorted."""
-    n, k = nb.shape
-    big = np.iinfo(np.int32).max
-    row_j = np.where(nb > np.arange(n, dtype=np.int32)[:, None], nb, big)
-    for i, j in [(0, 1), (1, 2), (0, 1)] if k == 3 else [(0, 1), (2, 3), (0, 2), (1, 3), (1, 2)]:
-        row_j[:, i], row_j[:, j] = np.minimum(row_j[:, i], row_j[:, j]), \
-            np.maximum(row_j[:, i], row_j[:, j])  # a sorting network for the rows
-    f = np.flatnonzero(row_j < big)
-    return np.stack([(f // k).astype(np.int32), row_j.ravel()[f]], axis=1)
+# The per-vertex passes of build, compiled (numba): a dozen NumPy passes over (n, d+1)
+# arrays before (a third of build on a brain).
+@numba.njit(cache=True, nogil=True)
+def _facets_edges_centroids(coords, labels, neighbors):
+    """The neighbours across active facets (a facet is active when the corners other than
+    its own carry both labels; -1 elsewhere), whether some active facet has none, the dual
+    edges (i, j), i < j, sorted, and the centroids (summed corner by corner, as NumPy's
+    mean does)."""
+    n, k, d = coords.shape
+    nb = np.empty((n, k), np.int32)
+    open_ends = False
+    m = 0
+    for t in range(n):
+        s = 0
+        for j in range(k):
+            s += labels[t, j]
+        for j in range(k):
+            r = s - labels[t, j]
+            nb[t, j] = neighbors[t, j] if 0 < r < d else -1
+            if 0 < r < d and neighbors[t, j] < 0:
+                open_ends = True
+            if nb[t, j] > t:
+                m += 1
+    edges = np.empty((m, 2), np.int32)
+    row = np.empty(k, np.int32)
+    e = 0
+    for t in range(n):
+        c = 0
+        for j in range(k):
+            v = nb[t, j]
+            if v > t:  # insertion into the sorted row
+                i = c
+                while i > 0 and row[i - 1] > v:
+                    row[i] = row[i - 1]
+                    i -= 1
+                row[i] = v
+                c += 1
+        for i in range(c):
+            edges[e, 0], edges[e, 1] = t, row[i]
+            e += 1
+    positions = np.empty((n, d), coords.dtype)
+    for t in range(n):
+        for a in range(d):
+            x = coords[t, 0, a] + coords[t, 1, a]
+            for j in range(2, k):
+                x += coords[t, j, a]
+            positions[t, a] = x / k
+    return nb, open_ends, edges, positions
 
 
 def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
@@ -264,7 +302,7 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
         ring = np.flatnonzero(keep)
         start, size, closed = start[ring], size[ring], keep[ring] == 1
         k = key(start)
-        order = np.lexsort((start, k))
+        order = np.argsort(k, kind="stable")  # then by start, as the starts are sorted
         twice = np.flatnonzero(k[order[1:]] == k[order[:-1]])
         if size.sum() != n_entries or np.any(closed[order[twice]] | closed[order[twice + 1]]):
             raise ValueError(_NON_CONFORMING)
@@ -339,26 +377,11 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
     if n == 0:
         return empty_mesh(d, coords.dtype)
     labels = labels.astype(np.int8, copy=False)
-    # Facet j is active when the corners other than j carry both labels.
-    lsum = labels[:, 0] + labels[:, 1]
-    for i in range(2, k):
-        lsum += labels[:, i]
-    lsum = lsum[:, None] - labels
-    active = (lsum > 0) & (lsum < d)
-    del lsum
-    nb = np.where(active, neighbors, -1).astype(np.int32)
-    open_ends = bool(np.any(active & (nb < 0)))
-    del active
-    edges = _edges(nb)
+    nb, open_ends, edges, positions = _facets_edges_centroids(coords, labels, neighbors)
     if d == 3:
         rings = _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends)
     else:
         rings = _rings_2d(labels, nb)
-    # The centroids, summed in the order np.mean uses (and cheaper than it).
-    positions = coords[:, 0] + coords[:, 1]
-    for i in range(2, k):
-        positions += coords[:, i]
-    positions /= k
     return DualMesh(
         positions=positions,
         simplices=coords,

@@ -269,21 +269,31 @@ def extract_volume(
     ids, perm, corner, lab, nb, cell_coords = kuhn_active(labels, _mixed_cells(labels))
     del labels
     xyz, pts, dens, inputs = _kuhn_corner_data(
-        corner, cell_coords, np.array(shape), np.ravel(vol), np.array(vol.shape), int(pad),
-        fill, origin, spacing, np.dtype(dtype).type(0))
+        corner, cell_coords, np.array(shape), *_in_memory_order(vol), np.array(vol.shape),
+        int(pad), fill, origin, spacing, np.dtype(dtype).type(0))
     del corner
     return build(xyz, pts, lab, dens, nb, ids, inputs, kuhn_perm=perm if d == 3 else None)
+
+
+def _in_memory_order(vol: np.ndarray):
+    """The volume's elements in memory order (no copy when it is C or Fortran contiguous,
+    as NIfTI volumes often are) and its strides in elements."""
+    if not (vol.flags.c_contiguous or vol.flags.f_contiguous):
+        vol = np.ascontiguousarray(vol)
+    return vol.ravel(order="K"), np.array(vol.strides) // vol.itemsize
 
 
 # One gather per simplex corner; in NumPy the same took a dozen passes over the corners
 # (a fifth of a brain's single-threshold extraction), so it is compiled (numba).
 @numba.njit(cache=True, nogil=True)
-def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_shape, pad, fill, origin,
-                      spacing, zero):
+def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, pad, fill,
+                      origin, spacing, zero):
     """Position, lattice index, density and input index (-1: padding) of each simplex
     corner, given as ``corner`` = 2^d * cell + b, corner b of the cell (see ``kuhn_active``:
-    b's binary digits, most significant first, are its offsets along the axes). Positions
-    are ``origin + index * spacing`` in float64, then rounded to ``zero``'s dtype."""
+    b's binary digits, most significant first, are its offsets along the axes). ``vol``
+    is the volume's data in memory order, ``vol_strides`` its strides in elements.
+    Positions are ``origin + index * spacing`` in float64, then rounded to ``zero``'s
+    dtype."""
     n, k = corner.shape
     d = cell_coords.shape[1]
     xyz = np.empty((n, k, d), type(zero))
@@ -293,7 +303,7 @@ def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_shape, pad, fill, ori
     for t in range(n):
         for j in range(k):
             c, b = corner[t, j] >> d, corner[t, j] & (2**d - 1)
-            flat, vflat, valid = 0, 0, True
+            flat, vflat, at, valid = 0, 0, 0, True
             for a in range(d):
                 i = cell_coords[c, a] + ((b >> (d - 1 - a)) & 1)
                 xyz[t, j, a] = origin[a] + i * spacing[a]
@@ -301,9 +311,10 @@ def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_shape, pad, fill, ori
                 vi = i - pad
                 valid = valid and 0 <= vi < vol_shape[a]
                 vflat = vflat * vol_shape[a] + vi
+                at += vi * vol_strides[a]
             pts[t, j] = flat
             inputs[t, j] = vflat if valid else -1
-            dens[t, j] = vol[vflat] if valid else fill
+            dens[t, j] = vol[at] if valid else fill
     return xyz, pts, dens, inputs
 
 
@@ -315,7 +326,8 @@ def _point_data(idx, vol, pad, fill, spacing, origin, dtype):
     vidx = idx - 1 if pad else idx
     valid = np.all((vidx >= 0) & (vidx < shape), axis=-1)
     inputs = np.ravel_multi_index(np.moveaxis(vidx, -1, 0), vol.shape, mode="clip")
-    dens = np.ravel(vol)[inputs].astype(dtype)  # a copy of vol only if not contiguous
+    data, strides = _in_memory_order(vol)
+    dens = data[np.where(valid, vidx @ strides, 0)].astype(dtype)
     dens[~valid] = fill
     inputs[~valid] = -1
     return (origin + idx * spacing).astype(dtype), dens, inputs

@@ -7,9 +7,10 @@ Volumes: balls (64^3 to 256^3; ``--big`` adds 512^3, with and without an unknown
 MNI152 T1 template inside nilearn's wheel (white matter) and the first volume of nibabel's
 EPI example. Each case runs in its own process, which times extract_volume and
 marching_cubes on the same volume (least of a few runs) and measures extract_volume's peak
-memory: the process' peak resident size during one extraction less its size before it
-(NumPy's and numba's buffers alike), per input voxel and per dual vertex. Ratios are
-extract / marching cubes within that process, so both see the same load.
+memory: the process' peak resident size during one extraction (Linux' VmHWM, reset just
+before it) less its size before it (NumPy's and numba's buffers alike), per input voxel
+and per dual vertex. Ratios are extract / marching cubes within that process, so both
+see the same load.
 
 Thresholds. The template is scaled to [0, 1]; its grey- and white-matter peaks lie near
 0.65 and 0.86 and the valley between them near 0.78, so white matter is ``t_in=0.78``
@@ -21,7 +22,6 @@ marching_cubes runs at the single threshold, or the band's middle.
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -62,9 +62,11 @@ CASES = {
 }
 
 
-def rss() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+def status(field: str) -> int:
+    """A size from /proc/self/status, in bytes (VmRSS: now, VmHWM: the peak)."""
+    with open("/proc/self/status") as f:
+        line = next(x for x in f if x.startswith(field + ":"))
+    return int(line.split()[1]) * 1024
 
 
 def run_case(name):
@@ -76,11 +78,13 @@ def run_case(name):
     vol_name, t_in, t_out, repeat = CASES[name]
     vol = volume(vol_name)
     dmtjax.extract_volume(ball(8), t_in=0.0)  # loads numba's compiled kernels
-    before = rss()
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # resets the peak (VmHWM) to the present size
+    before = status("VmRSS")
     t = time.perf_counter()
     mesh = dmtjax.extract_volume(vol, t_in=t_in, t_out=t_out)
     times = [time.perf_counter() - t]
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - before
+    peak = status("VmHWM") - before
     n_vertices = mesh.n_vertices
     del mesh
     for _ in range(repeat - 1):
