@@ -156,11 +156,13 @@ def _kuhn_ring_tables():
 # a single threshold); compiled (numba, a dependency for this), it is one pass over the
 # entries, twice: once to size the rings, once to write them in their sorted order.
 @numba.njit(cache=True, nogil=True)
-def _kuhn_walk_sizes(labels, nb, perm, next_code, first, tet_edges, corners, open_ends):
+def _kuhn_walk_sizes(labels, nb, perm, point_ids, span, next_code, first, tet_edges,
+                     corners, open_ends):
     """Every ring start (16 t + code, see ``_rings_3d``): where a closed ring starts (its
     first simplex) or, when ``open_ends``, an open one does (no predecessor). Returns the
     starts, their rings' sizes, ``keep`` (1 closed, 2 open ring from its open start, 0 a
-    walk to drop: a closed-ring mark on an open ring) and a status (1: not conforming)."""
+    walk to drop: a closed-ring mark on an open ring), their keys (the edge's point ids,
+    inside * span + outside), the number of entries and a status (1: not conforming)."""
     n = labels.shape[0]
     starts = np.empty(6 * n, np.int64)
     is_open = np.zeros(6 * n, np.bool_)
@@ -181,13 +183,16 @@ def _kuhn_walk_sizes(labels, nb, perm, next_code, first, tet_edges, corners, ope
                 m += 1
     size = np.zeros(m, np.int64)
     keep = np.zeros(m, np.int8)
+    key = np.empty(m, np.int64)
     for r in range(m):
         u = starts[r]
+        t, code = u >> 4, u & 15
+        key[r] = point_ids[t, corners[0, code]] * span + point_ids[t, corners[1, code]]
         k = 0
         while True:
             k += 1
             if k > n_entries:
-                return starts[:m], size, keep, 1
+                return starts[:m], size, keep, key, n_entries, 1
             t, code = u >> 4, u & 15
             nt = nb[t, corners[2, code]]
             if nt < 0:
@@ -198,20 +203,25 @@ def _kuhn_walk_sizes(labels, nb, perm, next_code, first, tet_edges, corners, ope
                 keep[r] = 1
                 break
         size[r] = k
-    return starts[:m], size, keep, 0
+    return starts[:m], size, keep, key, n_entries, 0
 
 
 @numba.njit(cache=True, nogil=True)
 def _kuhn_walk(starts, offsets, nb, perm, next_code, corners, n_entries):
-    """The entries of each ring, walked from its start, written at its offset."""
-    out = np.empty(n_entries, np.int64)
+    """Each ring walked from its start and written at its offset: per entry its simplex,
+    the corner across whose facet the ring goes on, and the edge's (inside, outside)
+    corners."""
+    tet = np.empty(n_entries, np.int32)
+    nxt = np.empty(n_entries, np.int8)
+    edge = np.empty((n_entries, 2), np.int8)
     for r in range(len(starts)):
         u = starts[r]
         for k in range(offsets[r], offsets[r + 1]):
-            out[k] = u
             t, code = u >> 4, u & 15
+            tet[k], nxt[k] = t, corners[2, code]
+            edge[k, 0], edge[k, 1] = corners[0, code], corners[1, code]
             u = 16 * nb[t, corners[2, code]] + next_code[12 * perm[t] + code]
-    return out
+    return tet, nxt, edge
 
 
 # The per-vertex passes of build, compiled (numba): a dozen NumPy passes over (n, d+1)
@@ -273,9 +283,6 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
     # One ring entry per (simplex t, edge) whose edge joins an inside and an outside
     # corner, written u = 16 t + code with code = 2 edge + (whether the edge's first
     # corner is the outside one); _CORNERS[:, code] are its corners (a, b, c).
-    li = np.take(labels, _TET_EDGES[:, 0], axis=1)
-    is_entry = li != np.take(labels, _TET_EDGES[:, 1], axis=1)
-    n_entries = int(is_entry.sum())
     a, b, c = _CORNERS
     point_ids = point_ids.ravel()
     span = int(point_ids.max()) + 1
@@ -283,36 +290,34 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
     def unpack(u):
         return u >> 4, u & 15
 
-    def entries(mask):  # the entries u where mask (n, 6) holds, in (t, edge) order
-        f = np.flatnonzero(mask)
-        t = f // 6
-        return 16 * t + 2 * (f - 6 * t) + (li.ravel()[f] == 0)
-
     def key(u):  # sorts rings by their edge's point ids (inside, outside)
         t, code = unpack(u)
         return point_ids[t * 4 + a[code]] * span + point_ids[t * 4 + b[code]]
 
     if kuhn_perm is not None:
         next_code, first = _kuhn_ring_tables()
-        start, size, keep, status = _kuhn_walk_sizes(
-            labels, nb, kuhn_perm.astype(np.int64), next_code, first, _TET_EDGES, _CORNERS,
-            open_ends)
+        start, size, keep, k, n_entries, status = _kuhn_walk_sizes(
+            labels, nb, kuhn_perm.astype(np.int64), point_ids.reshape(n, 4), span, next_code,
+            first, _TET_EDGES, _CORNERS, open_ends)
         if status:
             raise ValueError(_NON_CONFORMING)
         ring = np.flatnonzero(keep)
-        start, size, closed = start[ring], size[ring], keep[ring] == 1
-        k = key(start)
+        start, size, closed, k = start[ring], size[ring], keep[ring] == 1, k[ring]
         order = np.argsort(k, kind="stable")  # then by start, as the starts are sorted
         twice = np.flatnonzero(k[order[1:]] == k[order[:-1]])
         if size.sum() != n_entries or np.any(closed[order[twice]] | closed[order[twice + 1]]):
             raise ValueError(_NON_CONFORMING)
         start, size, closed = start[order], size[order], closed[order]
         offsets = np.r_[0, np.cumsum(size)].astype(np.int32)
-        ring_u = _kuhn_walk(start, offsets, nb, kuhn_perm.astype(np.int64), next_code,
-                            _CORNERS, n_entries)
+        return *_kuhn_walk(start, offsets, nb, kuhn_perm.astype(np.int64), next_code,
+                           _CORNERS, n_entries), offsets, closed
     else:
+        li = np.take(labels, _TET_EDGES[:, 0], axis=1)
+        is_entry = li != np.take(labels, _TET_EDGES[:, 1], axis=1)
+        n_entries = int(is_entry.sum())
         # The successor: the next simplex's entry with the same edge end points.
-        u = entries(is_entry)
+        f = np.flatnonzero(is_entry)  # the entries in (t, edge) order
+        u = 16 * (f // 6) + 2 * (f % 6) + (li.ravel()[f] == 0)
         t, code = unpack(u)
         nt = nb.ravel()[t * 4 + c[code]].astype(np.int64)
         pa, pb = point_ids[t * 4 + a[code]], point_ids[t * 4 + b[code]]
@@ -329,11 +334,9 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
         start = np.flatnonzero(~has_pred | ((m == rows) & ~end))
         ring, offsets, closed = _walk_rings(start, lambda e: nxt[e], ~has_pred[start],
                                             n_entries, lambda e: key(u[e]))
-        ring_u = u[ring]
-    t = np.right_shift(ring_u, 4, out=np.empty(len(ring_u), np.int32), casting="unsafe")
-    code = ring_u & 15
-    return t, np.take(c, code), np.stack([np.take(a, code), np.take(b, code)], axis=1), \
-        offsets, closed
+        t, code = unpack(u[ring])
+        return t.astype(np.int32), np.take(c, code), \
+            np.stack([np.take(a, code), np.take(b, code)], axis=1), offsets, closed
 
 
 def _rings_2d(labels, nb):

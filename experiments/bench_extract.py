@@ -5,9 +5,10 @@ Run: python experiments/bench_extract.py [--quick] [--big]
 
 Volumes: balls (64^3 to 256^3; ``--big`` adds 512^3, with and without an unknown band), the
 MNI152 T1 template inside nilearn's wheel (white matter) and the first volume of nibabel's
-EPI example. Each case runs in its own process, which times extract_volume and
-marching_cubes on the same volume (least of a few runs) and measures extract_volume's peak
-memory: the process' peak resident size during one extraction (Linux' VmHWM, reset just
+EPI example, both loaded in float32 as ``get_fdata(dtype=np.float32)`` gives them (the
+mesh is float32 too; marching_cubes gets the same arrays). Each case runs in its own
+process, which times extract_volume and marching_cubes on the same volume (least of a few
+runs) and measures extract_volume's peak memory: the process' peak resident size during one extraction (Linux' VmHWM, reset just
 before it) less its size before it (NumPy's and numba's buffers alike), per input voxel
 and per dual vertex. Ratios are extract / marching cubes within that process, so both
 see the same load.
@@ -40,12 +41,12 @@ def volume(name):
     if name == "mni152":
         from nilearn.datasets import load_mni152_template
 
-        return np.asarray(load_mni152_template().get_fdata())
+        return np.asarray(load_mni152_template().get_fdata(dtype=np.float32))
     import nibabel
     from nibabel.testing import data_path
 
     img = nibabel.load(os.path.join(data_path, "example4d.nii.gz"))
-    return np.asarray(img.dataobj)[..., 0].astype(np.float64)
+    return img.get_fdata(dtype=np.float32)[..., 0]
 
 
 # name: (volume, t_in, t_out, repeats)
