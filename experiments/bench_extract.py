@@ -8,10 +8,10 @@ MNI152 T1 template inside nilearn's wheel (white matter) and the first volume of
 EPI example, both loaded in float32 as ``get_fdata(dtype=np.float32)`` gives them (the
 mesh is float32 too; marching_cubes gets the same arrays). Each case runs in its own
 process, which times extract_volume and marching_cubes on the same volume (least of a few
-runs) and measures extract_volume's peak memory: the process' peak resident size during one extraction (Linux' VmHWM, reset just
-before it) less its size before it (NumPy's and numba's buffers alike), per input voxel
-and per dual vertex. Ratios are extract / marching cubes within that process, so both
-see the same load.
+runs) and measures extract_volume's peak memory: the process' peak resident size during
+one extraction (Linux' VmHWM, reset just before it) less its size before it (NumPy's and
+numba's buffers alike), per input voxel and per dual vertex. Ratios are extract /
+marching cubes within that process, so both see the same load.
 
 Thresholds. The template is scaled to [0, 1]; its grey- and white-matter peaks lie near
 0.65 and 0.86 and the valley between them near 0.78, so white matter is ``t_in=0.78``
