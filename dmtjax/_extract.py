@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import numba
 import numpy as np
 from jaxtyping import Float, Int
 
+from ._affine import check_affine, mapped
 from ._dual import build, empty_mesh
 from ._mesh import DualMesh
 from ._segment import check_thresholds, segment
@@ -176,6 +178,15 @@ def _extract_given(points, labels, densities, simplices, dtype) -> DualMesh:
     return _mesh_of(points, labels, densities, s, nb, np.arange(n), dtype, ids)
 
 
+def _check_rounding(far, step, dtype, what: str) -> None:
+    """Refuse coordinates (up to ``far`` per axis) that ``dtype`` would round by more than
+    1e-3 of the smallest lattice step."""
+    if np.finfo(dtype).eps * far.max() > 1e-3 * step.min():
+        raise ValueError(f"{what} is too far from 0 for {np.dtype(dtype).name} coordinates "
+                         "at this spacing (they would round by more than 1e-3 of it): "
+                         "extract at origin 0 and translate the mesh afterwards")
+
+
 def _per_axis(name: str, v, d: int) -> np.ndarray:
     a = np.broadcast_to(np.asarray(v, dtype=np.float64), (d,)) if np.ndim(v) == 0 else \
         np.asarray(v, dtype=np.float64)
@@ -193,6 +204,7 @@ def extract_volume(
     t_max: float | None = None,
     spacing: float | tuple[float, ...] = 1.0,
     origin: float | tuple[float, ...] = 0.0,
+    affine: Float[np.ndarray, "d+1 d+1"] | None = None,
     pad: bool = True,
 ) -> DualMesh:
     """The dual mesh of a 2D image or 3D volume.
@@ -211,11 +223,11 @@ def extract_volume(
 
     The mesh's floats (positions, simplices, densities) are float32 when ``volume`` is
     float32 (or float16), float64 otherwise (integer volumes included). Positions are
-    computed as ``origin + index * spacing`` in float64 and then rounded, so each is
-    within half a unit in the last place of its dtype; a volume whose coordinates would
-    round by more than 1e-3 of the smallest spacing (an origin far from 0, such as 1e16,
-    or ~1e4 spacings in float32) is refused with a ValueError rather than given flat
-    simplices. Labels and the tessellation come from lattice indices, exactly.
+    computed as ``origin + index * spacing`` (or through ``affine``) in float64 and then
+    rounded, so each is within half a unit in the last place of its dtype; a volume whose
+    coordinates would round by more than 1e-3 of the smallest spacing (an origin far from
+    0, such as 1e16, or ~1e4 spacings in float32) is refused with a ValueError rather than
+    given flat simplices. Labels and the tessellation come from lattice indices, exactly.
 
     Args:
         volume: ``(n0, n1)`` or ``(n0, n1, n2)`` finite densities.
@@ -224,6 +236,12 @@ def extract_volume(
         t_max: the upper threshold (``None``: none).
         spacing: positive grid spacing, a number or one per axis.
         origin: coordinates of index 0, a number or one per axis.
+        affine: instead of ``spacing`` and ``origin``, a ``(d+1, d+1)`` voxel-to-world
+            matrix ``[[L, t], [0, 1]]`` (as NIfTI's, or :func:`dmtjax.io.load_volume`'s
+            with ``return_affine=True``): index ``(i, j, k)`` is the point
+            ``L (i, j, k) + t``. The mesh is the voxel-space mesh with every coordinate
+            mapped; under a map with ``det L < 0`` (a flip) its simplices are reordered
+            so that the surface still faces outwards.
         pad: surround the volume by one layer of outside points, which closes the surface
             where the object touches the volume's edge. Padding points have ``corners``
             -1 and a density labelled outside.
@@ -241,15 +259,22 @@ def extract_volume(
         raise ValueError(f"volume must be a 2D or 3D array, got shape {vol.shape}")
     d = vol.ndim
     dtype = _out_dtype(vol)
+    n = np.array(vol.shape) + 1  # padding included
+    if affine is not None:
+        if np.any(np.asarray(spacing) != 1.0) or np.any(np.asarray(origin) != 0.0):
+            raise ValueError("give either affine or spacing/origin, not both")
+        a = check_affine(affine, d)
+        lin = a[:d, :d]
+        _check_rounding(np.abs(a[:d, d]) + np.abs(lin) @ n, np.linalg.norm(lin, axis=0),
+                        dtype, "affine's translation")
+        m = mapped(extract_volume(vol, t_in=t_in, t_out=t_out, t_max=t_max, pad=pad), a)
+        return eqx.tree_at(lambda m: (m.positions, m.simplices), m,
+                           (m.positions.astype(dtype), m.simplices.astype(dtype)))
     spacing = _per_axis("spacing", spacing, d)
     origin = _per_axis("origin", origin, d)
     if np.any(spacing <= 0):
         raise ValueError(f"spacing must be positive, got {spacing}")
-    far = np.abs(origin) + (np.array(vol.shape) + 1) * spacing  # padding included
-    if np.finfo(dtype).eps * far.max() > 1e-3 * spacing.min():
-        raise ValueError(f"origin {origin} is too far from 0 for {np.dtype(dtype).name} "
-                         "coordinates at this spacing (they would round by more than 1e-3 "
-                         "of it): pass origin=0 and translate the mesh afterwards")
+    _check_rounding(np.abs(origin) + n * spacing, spacing, dtype, f"origin {origin}")
     labels = segment(vol, t_in, t_out, t_max)
     fill = 0.0  # the density of padding (when pad)
     if pad:

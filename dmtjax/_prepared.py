@@ -47,6 +47,13 @@ def _where_max(a, b):
     return jnp.where(a > b, a, b)
 
 
+def _least(values: list) -> Array:
+    out = values[0]
+    for v in values[1:]:
+        out = _where_min(v, out)
+    return out
+
+
 class Prepared(eqx.Module):
     """Any simplices, for :func:`project_prepared`; build it with :func:`prepare`.
 
@@ -70,6 +77,13 @@ class Prepared(eqx.Module):
     def take(self, idx) -> Prepared:
         """The same for the points ``idx`` only."""
         return jax.tree.map(lambda a: a[idx], self)
+
+    def min_dot(self, g: Float[Array, "n d"]) -> Float[Array, " n"]:
+        """Per point, the least ``g[i] . v`` over the corners v of its shrunk simplex."""
+        d = self.dim
+        base = sum(g[:, c] * self.c0[c] for c in range(d))
+        rel = [sum(g[:, c] * self.rel[a * d + c] for c in range(d)) for a in range(d)]
+        return base + _least([jnp.zeros_like(base)] + rel)
 
     def project(self, x: Float[Array, "n d"]) -> Float[Array, "n d"]:
         d, k = self.dim, self.dim + 1
@@ -143,6 +157,14 @@ class Orthoscheme(eqx.Module):
     def take(self, idx) -> Orthoscheme:
         return jax.tree.map(lambda a: a[idx], self)
 
+    def min_dot(self, g: Float[Array, "n d"]) -> Float[Array, " n"]:
+        """Per point, the least ``g[i] . v`` over the corners v of its shrunk simplex."""
+        d = self.dim
+        dots = [sum(g[:, c] * self.v0[c] for c in range(d))]
+        for k in range(d):  # the path's corners: v0 plus the first k + 1 steps
+            dots.append(dots[-1] + sum(g[:, c] * self.steps[k * d + c] for c in range(d)))
+        return _least(dots)
+
     def project(self, x: Float[Array, "n d"]) -> Float[Array, "n d"]:
         d, u, inv = self.dim, self.steps, self.inv_sums
         r = [x[:, c] - self.v0[c] for c in range(d)]
@@ -199,6 +221,12 @@ class Split(eqx.Module):
             out = out.at[idx].set(p.project(x[idx]))
         return out
 
+    def min_dot(self, g):
+        out = jnp.zeros(g.shape[0], g.dtype)
+        for idx, p in zip(self.index, self.parts):
+            out = out.at[idx].set(p.min_dot(g[idx]))
+        return out
+
 
 def _split(parts, part):
     """The :class:`Split` of ``parts`` (the points with ``part == i`` in parts[i], in
@@ -207,30 +235,48 @@ def _split(parts, part):
     for p, r in zip(parts, rows):
         if len(r) == len(part):
             return p
-    return Split(tuple(parts), tuple(jnp.asarray(r, jnp.int32) for r in rows))
+    return Split(tuple(parts), tuple(r.astype(np.int32) for r in rows))
 
 
 def orthoscheme_paths(simplices: np.ndarray) -> np.ndarray:
     """Per simplex a corner order ``(d+1,)`` along which it is an orthoscheme (the steps
-    between consecutive corners mutually orthogonal, to rounding of the input), or -1s."""
+    between consecutive corners mutually orthogonal, to rounding of the input), or -1s.
+
+    Every path's steps are edges of the simplex, so the edges' lengths and the dot products
+    of pairs of edges are computed once, coordinate by coordinate on contiguous ``(n,)``
+    rows, and each of the 12 paths (3D) is three comparisons of those."""
     s = np.asarray(simplices)
     n, k, d = s.shape
     eps = np.finfo(s.dtype).eps if s.dtype.kind == "f" else np.finfo(float).eps
-    s = s.astype(np.float64)
-    scale = np.abs(s).max(axis=(1, 2))
-    found = np.full((n, k), -1)
-    for path in itertools.permutations(range(k)):
-        if path[0] > path[-1]:
-            continue  # a path and its reverse are the same orthoscheme
-        u = [s[:, path[i + 1]] - s[:, path[i]] for i in range(d)]
-        norm = [np.sqrt((ui * ui).sum(axis=1)) for ui in u]
-        ok = found[:, 0] < 0
-        for i, j in itertools.combinations(range(d), 2):
-            # Rounding of coordinates of size `scale` moves a dot product by about this.
-            tol = 16 * eps * scale * (norm[i] + norm[j])
-            ok &= np.abs((u[i] * u[j]).sum(axis=1)) <= tol
-        found[ok] = path
+    t = np.ascontiguousarray(s.transpose(1, 2, 0), dtype=np.float64)  # (k, d, n)
+    scale = np.abs(t).max(axis=(0, 1)) * (16 * eps)
+    edge = {p: t[p[1]] - t[p[0]] for p in itertools.combinations(range(k), 2)}
+    norm = {p: np.sqrt(np.einsum("dn,dn->n", e, e)) for p, e in edge.items()}
+    tol, dots = {}, {}
+    choice = np.full(n, -1)
+    paths = [p for p in itertools.permutations(range(k)) if p[0] < p[-1]]  # not reversed
+    for i, path in enumerate(paths):
+        steps = [tuple(sorted(path[j:j + 2])) for j in range(d)]
+        ok = choice < 0
+        for a, b in itertools.combinations(steps, 2):
+            if (a, b) not in dots:
+                dots[a, b] = np.abs(np.einsum("dn,dn->n", edge[a], edge[b]))
+                # Rounding of coordinates of size `scale` moves a dot product by about
+                # this.
+                tol[a, b] = scale * (norm[a] + norm[b])
+            ok &= dots[a, b] <= tol[a, b]
+        choice[ok] = i
+    found = np.asarray(paths)[choice]
+    found[choice < 0] = -1
     return found
+
+
+def shrink(s: Float[Array, "n d+1 d"], margin) -> Float[Array, "n d+1 d"]:
+    """The simplices shrunk about their centroids by ``1 - (d+1) margin``: a point's
+    barycentric coordinates are all ``>= margin`` exactly when those in the shrunk simplex
+    are ``>= 0``. NumPy in, NumPy out; JAX arrays (or tracers) in, JAX out."""
+    g = s.mean(axis=1, keepdims=True)
+    return g + (1.0 - s.shape[1] * margin) * (s - g)
 
 
 def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None):
@@ -240,34 +286,37 @@ def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None)
     :class:`Split`. Traced ``simplices`` (under differentiation with respect to them) all
     get :class:`Prepared`: its formula stays exact when corners move, the orthoscheme's
     does not. ``dtype`` defaults to that of ``simplices``.
+
+    Concrete simplices are prepared in NumPy, in float64, and the result holds NumPy
+    arrays of ``dtype`` (a jitted call moves them to the device; :func:`dmtjax.prepare`
+    does so once): done eagerly in JAX, each of its dozens of small operations compiled
+    on its own, several seconds for a large mesh. Traced ones are prepared in JAX.
     """
-    paths = None
-    if not isinstance(simplices, jax.core.Tracer):
-        paths = orthoscheme_paths(np.asarray(simplices))
-    s = jnp.asarray(simplices, dtype)
-    n, k, d = s.shape
-    g = s.mean(axis=1, keepdims=True)
-    s = g + (1.0 - k * margin) * (s - g)  # lam >= margin  <=>  shrunk lam >= 0
-    if paths is None or n == 0:
-        return _general(s)
+    if isinstance(simplices, jax.core.Tracer):
+        return _general(shrink(jnp.asarray(simplices, dtype), margin), jnp)
+    s = np.asarray(simplices)
+    dtype = np.dtype(dtype or (s.dtype if s.dtype.kind == "f" else np.float64))
+    paths = orthoscheme_paths(s)
+    s = shrink(s.astype(np.float64), margin)
+    if len(s) == 0:
+        return _cast(_general(s, np), dtype)
     part = (paths[:, 0] < 0).astype(np.int64)
-    parts = []
-    for i, rows in enumerate((np.flatnonzero(part == 0), np.flatnonzero(part == 1))):
-        sub = s[rows]
-        if i == 0:
-            sub = jnp.take_along_axis(sub, jnp.asarray(paths[rows])[:, :, None], axis=1)
-            parts.append(_orthoscheme(sub))
-        else:
-            parts.append(_general(sub))
-    return _split(parts, part)
+    rows = [np.flatnonzero(part == i) for i in (0, 1)]
+    ortho = np.take_along_axis(s[rows[0]], paths[rows[0]][:, :, None], axis=1)
+    return _cast(_split([_orthoscheme(ortho), _general(s[rows[1]], np)], part), dtype)
 
 
-def _general(s) -> Prepared:
+def _cast(p, dtype):
+    """``p`` with its floating arrays in ``dtype``."""
+    return jax.tree.map(lambda a: a.astype(dtype) if a.dtype.kind == "f" else a, p)
+
+
+def _general(s, xp) -> Prepared:
     d = s.shape[-1]
     c0 = s[:, 0]
     e = s[:, 1:] - c0[:, None]  # (n, d, d) rows are edge vectors
-    inv = jnp.linalg.inv(jnp.swapaxes(e, 1, 2))  # lam[1:] = inv @ (x - c0)
-    return Prepared(tuple(c0[:, i] for i in range(d)),
+    inv = xp.linalg.inv(xp.swapaxes(e, 1, 2)) if len(s) else xp.zeros_like(e)
+    return Prepared(tuple(c0[:, i] for i in range(d)),  # lam[1:] = inv @ (x - c0)
                     tuple(e[:, r, c] for r in range(d) for c in range(d)),
                     tuple(inv[:, r, c] for r in range(d) for c in range(d)), d)
 

@@ -41,8 +41,9 @@ def convergence(histories: Mapping[str, Mapping], x: str = "step", ax=None, log:
     Args:
         histories: run name -> history (criterion name -> per-step values, as
             the ``history`` of a :class:`dmtjax.Result`).
-        x: ``"step"`` (the index into the history) or ``"time"`` (the history's ``time``
-            key, in seconds; every run needs it).
+        x: ``"step"`` (the history's ``step`` key, the recorded steps; the index into
+            the history where there is none) or ``"time"`` (the history's ``time`` key,
+            in seconds; every run needs it).
         ax: the Axes to draw into (default: a new figure).
         log: a logarithmic value axis (needs positive values).
         key: the criterion to plot; may be left out when the runs share only one
@@ -55,7 +56,7 @@ def convergence(histories: Mapping[str, Mapping], x: str = "step", ax=None, log:
         raise ValueError(f"x must be 'step' or 'time', got {x!r}")
     if not histories:
         raise ValueError("histories is empty: nothing to plot")
-    shared = set.intersection(*(set(h) for h in histories.values())) - {"time"}
+    shared = set.intersection(*(set(h) for h in histories.values())) - {"time", "step"}
     if key is None:
         if len(shared) != 1:
             raise ValueError(f"the runs share the criteria {sorted(shared)}: pass key= to "
@@ -73,7 +74,7 @@ def convergence(histories: Mapping[str, Mapping], x: str = "step", ax=None, log:
             if t.shape != y.shape:
                 raise ValueError(f"run {name!r}: 'time' has {len(t)} values, {key!r} {len(y)}")
         else:
-            t = np.arange(len(y))
+            t = np.asarray(h["step"]).reshape(-1) if "step" in h else np.arange(len(y))
         if log and not np.all(y[np.isfinite(y)] > 0):
             raise ValueError(f"run {name!r}: {key!r} has values <= 0; a log axis needs "
                              "positive values (pass log=False)")
@@ -173,8 +174,9 @@ def mesh_3d(mesh: DualMesh, ax=None, *, kind: str = "fan", color="#8fb3d9", titl
             unit: str | None = None):
     """A shaded render of a 3D mesh's surface (one Poly3DCollection), equal axes.
 
-    Faces are lit by their normals (the surface is oriented outwards) from a fixed
-    direction. ``kind`` as in :func:`dmtjax.surface`.
+    Faces are lit by their normals (the surface is oriented outwards) from the camera's
+    direction at the time of drawing (``ax.elev``, ``ax.azim``), slightly raised. ``kind``
+    as in :func:`dmtjax.surface`.
     """
     import matplotlib.colors
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
@@ -187,7 +189,10 @@ def mesh_3d(mesh: DualMesh, ax=None, *, kind: str = "fan", color="#8fb3d9", titl
         p = pts[tri]
         n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-        light = np.array([0.4, 0.3, 0.85]) / np.linalg.norm([0.4, 0.3, 0.85])
+        # lit from the camera (and a little from above), so no face the viewer sees is black
+        el, az = np.radians(ax.elev), np.radians(ax.azim)
+        eye = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        light = (eye + [0, 0, 0.5]) / np.linalg.norm(eye + [0, 0, 0.5])
         shade = 0.35 + 0.65 * np.clip(n @ light, 0, 1)
         base = np.array(matplotlib.colors.to_rgb(color))
         ax.add_collection3d(Poly3DCollection(p, facecolors=shade[:, None] * base,
@@ -288,6 +293,57 @@ def slice(volume, mesh: DualMesh, axis: int, index: int, ax=None, *, spacing=1.0
            title=f"{_AXES[axis]} = {value:g}" + (f" {unit}" if unit else ""))
     return ax
 
+
+def preview(mesh: DualMesh, volume=None, affine=None, *, title: str | None = None):
+    """A picture to check a result without a mesh viewer; returns the Figure.
+
+    3D: a shaded render (:func:`mesh_3d`) and, with ``volume``, three orthogonal slices
+    through the middle of the surface (:func:`slice`), drawn in voxel indices ``i, j, k``
+    with the surface mapped back there by the inverse of ``affine``. 2D: the curves on the
+    image, both in the mesh's coordinates (the image's pixels drawn through ``affine``).
+
+    Args:
+        mesh: the mesh, in the coordinates ``affine`` maps voxel indices to.
+        volume: the densities it was extracted from (``None``: the render or curves only).
+        affine: ``(d+1, d+1)`` voxel-to-world matrix (``None``: the identity).
+        title: the figure's title.
+    """
+    import matplotlib.pyplot as plt
+
+    from ._affine import check_affine, mapped
+
+    d = mesh.dim
+    a = np.eye(d + 1) if affine is None else check_affine(affine, d)
+    if volume is not None and np.ndim(volume) != d:
+        raise ValueError(f"volume must be {d}D like the mesh, got shape {np.shape(volume)}")
+    if d == 2:
+        fig, ax = plt.subplots(figsize=(6, 5))
+        if volume is not None:
+            img = np.asarray(volume, np.float64)
+            corners = np.indices(np.add(img.shape, 1)).astype(float) - 0.5
+            xy = np.einsum("ab,bij->aij", a[:2, :2], corners) + a[:2, 2, None, None]
+            im = ax.pcolormesh(xy[0], xy[1], img, cmap="gray", shading="flat")
+            fig.colorbar(im, ax=ax, label="density", shrink=0.8)
+        curves_2d(mesh, ax, kind="conforming", color="C3", lw=1.4)
+    else:
+        n = 1 if volume is None else 4
+        fig = plt.figure(figsize=(4.2 * n, 4.2))
+        mesh_3d(mesh, fig.add_subplot(1, n, 1, projection="3d"), title="surface")
+        if volume is not None:
+            vol = np.asarray(volume, np.float64)
+            vmesh = mapped(mesh, np.linalg.inv(a))
+            pts = vmesh.surface()[0]
+            middle = np.rint((pts.min(axis=0) + pts.max(axis=0)) / 2).astype(int)
+            for axis in range(3):
+                index = int(np.clip(middle[axis], 0, vol.shape[axis] - 1))
+                ax = slice(vol, vmesh, axis, index, fig.add_subplot(1, n, 2 + axis))
+                u, v = (k for k in range(3) if k != axis)
+                ax.set(xlabel=f"{'ijk'[u]} (voxels)", ylabel=f"{'ijk'[v]} (voxels)",
+                       title=f"slice {'ijk'[axis]} = {index}")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
 
 
 def save_png(fig, path, dpi: int = 100):

@@ -393,6 +393,9 @@ def test_far_origin_is_refused_not_flattened():
         dmtjax.extract_volume(dens, t_in=0.0, origin=1e16)
     with pytest.raises(ValueError, match="origin"):
         dmtjax.extract_volume(dens.astype(np.float32), t_in=0.0, origin=1e5)
+    with pytest.raises(ValueError, match="translation"):
+        dmtjax.extract_volume(dens, t_in=0.0, affine=np.r_[np.c_[np.eye(3), [1e16, 0, 0]],
+                                                            [[0, 0, 0, 1]]])
     ref = dmtjax.extract_volume(dens, t_in=0.0)
     m = dmtjax.extract_volume(dens, t_in=0.0, origin=1e9)
     np.testing.assert_allclose(m.positions - 1e9, ref.positions, atol=1e-6)
@@ -406,6 +409,7 @@ def test_mesh_dtype_follows_the_input(dtype):
     pts = grid(dens.shape).astype(dtype)
     meshes = [dmtjax.extract_volume(dens, t_in=0.0), dmtjax.extract_volume(
         dens, t_in=0.05, t_out=-0.05), dmtjax.extract(pts, dens.ravel(), t_in=0.0),
+        dmtjax.extract_volume(dens, t_in=0.0, affine=np.diag([2.0, -1, 1, 1])),
         dmtjax.extract_volume(dens, t_in=5.0)]  # the last one empty
     for m in meshes:
         for f in ("positions", "simplices", "densities"):
