@@ -257,6 +257,8 @@ def extract_volume(
     vol = np.asarray(volume)
     if vol.ndim not in (2, 3):
         raise ValueError(f"volume must be a 2D or 3D array, got shape {vol.shape}")
+    if vol.size == 0:
+        raise ValueError(f"volume is empty: shape {vol.shape}")
     d = vol.ndim
     dtype = _out_dtype(vol)
     n = np.array(vol.shape) + 1  # padding included

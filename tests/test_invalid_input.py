@@ -119,8 +119,6 @@ def test_thresholds_must_be_real():
         dmtjax.extract_volume(np.zeros((4, 4)), t_in=0.5, t_max=True)
 
 
-@pytest.mark.xfail(strict=True, reason="extract_volume takes vol.min() of an empty volume "
-                   "(dmtjax/_extract.py, the extraction issue)")
 def test_empty_volume():
     with pytest.raises(ValueError, match="empty"):
         dmtjax.extract_volume(np.zeros((0, 4)), t_in=0.5)
