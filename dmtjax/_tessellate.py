@@ -341,8 +341,9 @@ def hole_fill(labels: np.ndarray) -> np.ndarray:
     orthosphere (the weighted circumsphere) is empty of all valid points, so it is also a
     simplex of the tessellation of Q alone. Conversely a simplex of that tessellation with
     its centroid in S lies in the hull of the valid points, where the new simplices tile S,
-    so it is one of them. The tessellation of Q is Qhull's (``delaunay``), its cost about
-    70 us per point of Q on these nearly co-spherical lattice points. When Q spans no
+    so it is one of them. The tessellation of Q is Qhull's (``delaunay``): 50-70 us per
+    point of Q on the 2-core development machine, as much as for random points, which
+    bounds the cost of an unknown band (see docs/api/extraction.md). When Q spans no
     volume (``pad=False`` with unknown points on the volume's last slices) S holds no
     simplex of the tessellation.
 
