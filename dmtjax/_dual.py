@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 
+import numba
 import numpy as np
 
 from ._mesh import DualMesh
@@ -70,9 +71,9 @@ def _walk_rings(start, advance, open_start, n_entries: int, key):
     Entries are integers; ``advance(u)`` gives the entries after entries ``u`` (negative
     where a ring ends). A walk stops where it ends or comes back to its start. Walks that
     end are kept only from ``open_start`` (marks meant for closed rings may also lie on
-    open ones). Rings are sorted by ``key(start entries)``, which must differ between
-    rings. Returns the entries ring after ring, the ring offsets and whether each ring is
-    closed.
+    open ones). Rings are sorted by ``key(start entries)``, then by start entry; only open
+    rings may share a key (an edge whose star given simplices break up). Returns the
+    entries ring after ring, the ring offsets and whether each ring is closed.
     """
     steps = []  # (ring, entry) at each rank
     cur, live = start, np.arange(len(start))
@@ -93,8 +94,11 @@ def _walk_rings(start, advance, open_start, n_entries: int, key):
     if size[ring].sum() != n_entries:
         raise ValueError(_NON_CONFORMING)
     k = key(start[ring])
-    order = np.argsort(k)
-    if np.any(k[order[1:]] == k[order[:-1]]):  # two rings about one edge
+    order = np.lexsort((start[ring], k))
+    # Two rings about one edge: only open ones, where missing simplices (given ones with an
+    # unknown corner) break up the edge's star; never a closed one.
+    twice = np.flatnonzero(k[order[1:]] == k[order[:-1]])
+    if np.any(closed[ring[order[twice]]] | closed[ring[order[twice + 1]]]):
         raise ValueError(_NON_CONFORMING)
     ring = ring[order]
     offsets = np.r_[0, np.cumsum(size[ring])]
@@ -147,16 +151,127 @@ def _kuhn_ring_tables():
     return next_code.ravel(), first
 
 
-def _edges(nb: np.ndarray) -> np.ndarray:
-    """Dual edges (i, j), i < j, sorted: row i's neighbours j, each row sorted."""
-    n, k = nb.shape
-    big = np.iinfo(np.int32).max
-    row_j = np.where(nb > np.arange(n, dtype=np.int32)[:, None], nb, big)
-    for i, j in [(0, 1), (1, 2), (0, 1)] if k == 3 else [(0, 1), (2, 3), (0, 2), (1, 3), (1, 2)]:
-        row_j[:, i], row_j[:, j] = np.minimum(row_j[:, i], row_j[:, j]), \
-            np.maximum(row_j[:, i], row_j[:, j])  # a sorting network for the rows
-    f = np.flatnonzero(row_j < big)
-    return np.stack([(f // k).astype(np.int32), row_j.ravel()[f]], axis=1)
+# The Kuhn ring walk is a pointer chase, sequential within each ring. In NumPy it took one
+# pass of gathers over all live rings per ring rank (about 45% of a brain's extraction at
+# a single threshold); compiled (numba, a dependency for this), it is one pass over the
+# entries, twice: once to size the rings, once to write them in their sorted order.
+@numba.njit(cache=True, nogil=True)
+def _kuhn_walk_sizes(labels, nb, perm, point_ids, span, next_code, first, tet_edges,
+                     corners, open_ends):
+    """Every ring start (16 t + code, see ``_rings_3d``): where a closed ring starts (its
+    first simplex) or, when ``open_ends``, an open one does (no predecessor). Returns the
+    starts, their rings' sizes, ``keep`` (1 closed, 2 open ring from its open start, 0 a
+    walk to drop: a closed-ring mark on an open ring), their keys (the edge's point ids,
+    inside * span + outside), the number of entries and a status (1: not conforming)."""
+    n = labels.shape[0]
+    starts = np.empty(6 * n, np.int64)
+    is_open = np.zeros(6 * n, np.bool_)
+    m = 0
+    n_entries = 0
+    for t in range(n):
+        for e in range(6):
+            i, j = tet_edges[e, 0], tet_edges[e, 1]
+            if labels[t, i] == labels[t, j]:
+                continue
+            n_entries += 1
+            code = 2 * e + (1 if labels[t, i] == 0 else 0)
+            other = 6 - corners[0, code] - corners[1, code] - corners[2, code]
+            o = open_ends and nb[t, other] < 0
+            if first[perm[t], e] or o:
+                starts[m] = 16 * t + code
+                is_open[m] = o
+                m += 1
+    size = np.zeros(m, np.int64)
+    keep = np.zeros(m, np.int8)
+    key = np.empty(m, np.int64)
+    for r in range(m):
+        u = starts[r]
+        t, code = u >> 4, u & 15
+        key[r] = point_ids[t, corners[0, code]] * span + point_ids[t, corners[1, code]]
+        k = 0
+        while True:
+            k += 1
+            if k > n_entries:
+                return starts[:m], size, keep, key, n_entries, 1
+            t, code = u >> 4, u & 15
+            nt = nb[t, corners[2, code]]
+            if nt < 0:
+                keep[r] = 2 if is_open[r] else 0
+                break
+            u = 16 * nt + next_code[12 * perm[t] + code]
+            if u == starts[r]:
+                keep[r] = 1
+                break
+        size[r] = k
+    return starts[:m], size, keep, key, n_entries, 0
+
+
+@numba.njit(cache=True, nogil=True)
+def _kuhn_walk(starts, offsets, nb, perm, next_code, corners, n_entries):
+    """Each ring walked from its start and written at its offset: per entry its simplex,
+    the corner across whose facet the ring goes on, and the edge's (inside, outside)
+    corners."""
+    tet = np.empty(n_entries, np.int32)
+    nxt = np.empty(n_entries, np.int8)
+    edge = np.empty((n_entries, 2), np.int8)
+    for r in range(len(starts)):
+        u = starts[r]
+        for k in range(offsets[r], offsets[r + 1]):
+            t, code = u >> 4, u & 15
+            tet[k], nxt[k] = t, corners[2, code]
+            edge[k, 0], edge[k, 1] = corners[0, code], corners[1, code]
+            u = 16 * nb[t, corners[2, code]] + next_code[12 * perm[t] + code]
+    return tet, nxt, edge
+
+
+# The per-vertex passes of build, compiled (numba): a dozen NumPy passes over (n, d+1)
+# arrays before (a third of build on a brain).
+@numba.njit(cache=True, nogil=True)
+def _facets_edges_centroids(coords, labels, neighbors):
+    """The neighbours across active facets (a facet is active when the corners other than
+    its own carry both labels; -1 elsewhere), whether some active facet has none, the dual
+    edges (i, j), i < j, sorted, and the centroids (summed corner by corner, as NumPy's
+    mean does)."""
+    n, k, d = coords.shape
+    nb = np.empty((n, k), np.int32)
+    open_ends = False
+    m = 0
+    for t in range(n):
+        s = 0
+        for j in range(k):
+            s += labels[t, j]
+        for j in range(k):
+            r = s - labels[t, j]
+            nb[t, j] = neighbors[t, j] if 0 < r < d else -1
+            if 0 < r < d and neighbors[t, j] < 0:
+                open_ends = True
+            if nb[t, j] > t:
+                m += 1
+    edges = np.empty((m, 2), np.int32)
+    row = np.empty(k, np.int32)
+    e = 0
+    for t in range(n):
+        c = 0
+        for j in range(k):
+            v = nb[t, j]
+            if v > t:  # insertion into the sorted row
+                i = c
+                while i > 0 and row[i - 1] > v:
+                    row[i] = row[i - 1]
+                    i -= 1
+                row[i] = v
+                c += 1
+        for i in range(c):
+            edges[e, 0], edges[e, 1] = t, row[i]
+            e += 1
+    positions = np.empty((n, d), coords.dtype)
+    for t in range(n):
+        for a in range(d):
+            x = coords[t, 0, a] + coords[t, 1, a]
+            for j in range(2, k):
+                x += coords[t, j, a]
+            positions[t, a] = x / k
+    return nb, open_ends, edges, positions
 
 
 def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
@@ -168,9 +283,6 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
     # One ring entry per (simplex t, edge) whose edge joins an inside and an outside
     # corner, written u = 16 t + code with code = 2 edge + (whether the edge's first
     # corner is the outside one); _CORNERS[:, code] are its corners (a, b, c).
-    li = np.take(labels, _TET_EDGES[:, 0], axis=1)
-    is_entry = li != np.take(labels, _TET_EDGES[:, 1], axis=1)
-    n_entries = int(is_entry.sum())
     a, b, c = _CORNERS
     point_ids = point_ids.ravel()
     span = int(point_ids.max()) + 1
@@ -178,41 +290,34 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
     def unpack(u):
         return u >> 4, u & 15
 
-    def entries(mask):  # the entries u where mask (n, 6) holds, in (t, edge) order
-        f = np.flatnonzero(mask)
-        t = f // 6
-        return 16 * t + 2 * (f - 6 * t) + (li.ravel()[f] == 0)
-
     def key(u):  # sorts rings by their edge's point ids (inside, outside)
         t, code = unpack(u)
         return point_ids[t * 4 + a[code]] * span + point_ids[t * 4 + b[code]]
 
     if kuhn_perm is not None:
-        # Kuhn tables give each entry's successor, and where a closed ring starts (at the
-        # first of its simplices); an open ring starts where its predecessor, across the
-        # facet opposite the corner other than a, b and c, is missing.
         next_code, first = _kuhn_ring_tables()
-        nb16 = 16 * nb.ravel().astype(np.int64)  # next simplex t' as 16 t' (negative: none)
-        facet = _CORNERS[2] - np.arange(12) // 4  # (u >> 2) + facet[code] = 4 t + c
-        perm12 = 12 * kuhn_perm
-
-        def advance(u):
-            code = u & 15
-            nt = np.take(nb16, (u >> 2) + np.take(facet, code))
-            return nt + np.take(next_code, np.take(perm12, u >> 4) + code)
-
-        start = entries(is_entry & np.take(first, kuhn_perm, axis=0))
-        open_start = np.zeros(len(start), bool)
-        if open_ends:
-            u = entries(is_entry)
-            t, code = unpack(u)
-            u = u[nb.ravel()[t * 4 + 6 - a[code] - b[code] - c[code]] < 0]
-            start = np.union1d(start, u)
-            open_start = np.isin(start, u)
-        ring_u, offsets, closed = _walk_rings(start, advance, open_start, n_entries, key)
+        start, size, keep, k, n_entries, status = _kuhn_walk_sizes(
+            labels, nb, kuhn_perm.astype(np.int64), point_ids.reshape(n, 4), span, next_code,
+            first, _TET_EDGES, _CORNERS, open_ends)
+        if status:
+            raise ValueError(_NON_CONFORMING)
+        ring = np.flatnonzero(keep)
+        start, size, closed, k = start[ring], size[ring], keep[ring] == 1, k[ring]
+        order = np.argsort(k, kind="stable")  # then by start, as the starts are sorted
+        twice = np.flatnonzero(k[order[1:]] == k[order[:-1]])
+        if size.sum() != n_entries or np.any(closed[order[twice]] | closed[order[twice + 1]]):
+            raise ValueError(_NON_CONFORMING)
+        start, size, closed = start[order], size[order], closed[order]
+        offsets = np.r_[0, np.cumsum(size)].astype(np.int32)
+        return *_kuhn_walk(start, offsets, nb, kuhn_perm.astype(np.int64), next_code,
+                           _CORNERS, n_entries), offsets, closed
     else:
+        li = np.take(labels, _TET_EDGES[:, 0], axis=1)
+        is_entry = li != np.take(labels, _TET_EDGES[:, 1], axis=1)
+        n_entries = int(is_entry.sum())
         # The successor: the next simplex's entry with the same edge end points.
-        u = entries(is_entry)
+        f = np.flatnonzero(is_entry)  # the entries in (t, edge) order
+        u = 16 * (f // 6) + 2 * (f % 6) + (li.ravel()[f] == 0)
         t, code = unpack(u)
         nt = nb.ravel()[t * 4 + c[code]].astype(np.int64)
         pa, pb = point_ids[t * 4 + a[code]], point_ids[t * 4 + b[code]]
@@ -229,11 +334,9 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
         start = np.flatnonzero(~has_pred | ((m == rows) & ~end))
         ring, offsets, closed = _walk_rings(start, lambda e: nxt[e], ~has_pred[start],
                                             n_entries, lambda e: key(u[e]))
-        ring_u = u[ring]
-    t = np.right_shift(ring_u, 4, out=np.empty(len(ring_u), np.int32), casting="unsafe")
-    code = ring_u & 15
-    return t, np.take(c, code), np.stack([np.take(a, code), np.take(b, code)], axis=1), \
-        offsets, closed
+        t, code = unpack(u[ring])
+        return t.astype(np.int32), np.take(c, code), \
+            np.stack([np.take(a, code), np.take(b, code)], axis=1), offsets, closed
 
 
 def _rings_2d(labels, nb):
@@ -277,26 +380,11 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
     if n == 0:
         return empty_mesh(d, coords.dtype)
     labels = labels.astype(np.int8, copy=False)
-    # Facet j is active when the corners other than j carry both labels.
-    lsum = labels[:, 0] + labels[:, 1]
-    for i in range(2, k):
-        lsum += labels[:, i]
-    lsum = lsum[:, None] - labels
-    active = (lsum > 0) & (lsum < d)
-    del lsum
-    nb = np.where(active, neighbors, -1).astype(np.int32)
-    open_ends = bool(np.any(active & (nb < 0)))
-    del active
-    edges = _edges(nb)
+    nb, open_ends, edges, positions = _facets_edges_centroids(coords, labels, neighbors)
     if d == 3:
         rings = _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends)
     else:
         rings = _rings_2d(labels, nb)
-    # The centroids, summed in the order np.mean uses (and cheaper than it).
-    positions = coords[:, 0] + coords[:, 1]
-    for i in range(2, k):
-        positions += coords[:, i]
-    positions /= k
     return DualMesh(
         positions=positions,
         simplices=coords,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import itertools
 
+import numba
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
@@ -219,22 +220,11 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     """
     d, shape = labels.ndim, np.array(labels.shape)
     offsets, nb_cell, nb_perm = _kuhn_tables(d)
-    nperm, k = len(offsets), len(cells)
+    k = len(cells)
     stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
     cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
     in_cube = offsets @ 2 ** np.arange(d - 1, -1, -1)  # (d!, d+1) corners' b
     coords = np.stack(np.unravel_index(cells, shape - 1), axis=-1)
-    lab = np.take(labels.ravel()[(coords @ stride)[:, None] + cube_off], in_cube, axis=1)
-    s = lab[..., 0] + lab[..., 1]
-    for i in range(2, d + 1):
-        s += lab[..., i]
-    act = ((s > 0) & (s < d + 1)).ravel()  # (K * d!,)
-    sel = np.flatnonzero(act)
-    cell = sel // nperm
-    perm = sel - cell * nperm
-    # (cell, perm) -> index among the active simplices; the d! trailing -1 are read for a
-    # neighbour not listed (cell index -1).
-    local = np.r_[np.cumsum(act) - 1, np.full(nperm, -1)]
     # Each cell's face neighbour in direction 2a (+e_a) and 2a+1 (-e_a) as an index into
     # cells, -1 where it is not listed; direction 2d is the cell itself.
     cstride = np.r_[np.cumprod(shape[:0:-1] - 1)[::-1], 1]
@@ -251,9 +241,122 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
             ncell[:, 2 * a + (sign < 0)] = np.where(ok, pos, -1)
     nz = nb_cell != 0
     direction = np.where(nz.any(-1), 2 * np.argmax(nz, -1) + (nb_cell.sum(-1) < 0), 2 * d)
-    # (np.take is much faster than fancy indexing for rows.)
-    across = np.take(nperm * ncell, direction, axis=1) + nb_perm  # (K, d!, d+1)
-    neighbors = local[np.take(across.reshape(-1, d + 1), sel, axis=0)]
-    corner = (cell * 2**d)[:, None] + np.take(in_cube, perm, axis=0)
-    lab = np.take(lab.reshape(-1, d + 1), sel, axis=0)
-    return cells[cell] * nperm + perm, perm, corner, lab, neighbors, coords
+    ids, perm, corner, lab, neighbors = _kuhn_active_kernel(
+        labels.ravel(), coords @ stride, cells, cube_off, in_cube, direction, nb_perm, ncell)
+    return ids, perm, corner, lab, neighbors, coords
+
+
+# The per-simplex work of kuhn_active, compiled (numba): in NumPy it took a dozen
+# gathers over all d! simplices of every cell (a quarter of a brain's extraction).
+@numba.njit(cache=True, nogil=True)
+def _kuhn_active_kernel(labels, base, cells, cube_off, in_cube, direction, nb_perm, ncell):
+    k, nperm, m = len(cells), in_cube.shape[0], in_cube.shape[1]
+    nc = len(cube_off)
+    local = np.empty(k * nperm, np.int64)  # (cell, perm) -> index among the active ones
+    cl = np.empty(nc, np.int8)
+    n = 0
+    for i in range(k):
+        for b in range(nc):
+            cl[b] = labels[base[i] + cube_off[b]]
+        for p in range(nperm):
+            s = 0
+            for j in range(m):
+                s += cl[in_cube[p, j]]
+            if 0 < s < m:
+                local[i * nperm + p] = n
+                n += 1
+            else:
+                local[i * nperm + p] = -1
+    ids = np.empty(n, np.int64)
+    perm = np.empty(n, np.int64)
+    corner = np.empty((n, m), np.int64)
+    lab = np.empty((n, m), np.int8)
+    neighbors = np.empty((n, m), np.int64)
+    for i in range(k):
+        for p in range(nperm):
+            t = local[i * nperm + p]
+            if t < 0:
+                continue
+            ids[t] = cells[i] * nperm + p
+            perm[t] = p
+            for j in range(m):
+                b = in_cube[p, j]
+                corner[t, j] = i * nc + b
+                lab[t, j] = labels[base[i] + cube_off[b]]
+                c = ncell[i, direction[p, j]]
+                neighbors[t, j] = local[c * nperm + nb_perm[p, j]] if c >= 0 else -1
+    return ids, perm, corner, lab, neighbors
+
+
+# --- Holes of unknown points in a lattice ---------------------------------------------
+# The Kuhn tessellation is the Delaunay tessellation of the lattice compressed along its
+# main diagonal (by 0.8 here), with all co-spherical ties broken the Kuhn way; the tiny
+# ``lattice_weights`` break the ties that removing points creates.
+_SQUEEZE = 0.8
+
+
+def _compressed(p: np.ndarray) -> np.ndarray:
+    d = p.shape[1]
+    diag = np.ones(d) / np.sqrt(d)
+    return p - (1 - _SQUEEZE) * np.outer(p @ diag, diag)
+
+
+def _kuhn_neighbours(mask: np.ndarray) -> np.ndarray:
+    """Point mask of the points joined by a Kuhn edge (an offset in {0, 1}^d, either way)
+    to a point of ``mask``, and of ``mask`` itself: the vertices of the mask's star."""
+    out = mask.copy()
+    for off in itertools.product((0, 1), repeat=mask.ndim):
+        for sgn in (1, -1):
+            o = [sgn * x for x in off]
+            src = tuple(slice(max(-a, 0), n - max(a, 0)) for a, n in zip(o, mask.shape))
+            dst = tuple(slice(max(a, 0), n - max(-a, 0)) for a, n in zip(o, mask.shape))
+            out[dst] |= mask[src]
+    return out
+
+
+def _in_star(x: np.ndarray, unknown: np.ndarray) -> np.ndarray:
+    """Whether each point ``x`` (lattice coordinates) lies in a Kuhn simplex with a corner
+    in ``unknown``: the simplex of x's cell that holds x follows the axes in the order of
+    x's fractional parts, largest first."""
+    d = x.shape[1]
+    cell = np.minimum(np.floor(x).astype(np.int64), np.array(unknown.shape) - 2)
+    order = np.argsort(-(x - cell), axis=1, kind="stable")
+    corner = cell.copy()
+    hit = unknown[tuple(corner.T)]
+    for i in range(d):
+        corner[np.arange(len(x)), order[:, i]] += 1
+        hit |= unknown[tuple(corner.T)]
+    return hit
+
+
+def hole_fill(labels: np.ndarray) -> np.ndarray:
+    """The simplices that fill the holes left in the Kuhn tessellation of a lattice by its
+    unknown points (labels -1): exactly the simplices of the tessellation of the valid
+    points (Kuhn's, with ``lattice_weights`` for the new ties) that lie in the star of an
+    unknown point (the Kuhn simplices with an unknown corner).
+
+    Why it is exact. Removing points from a Delaunay (regular) tessellation changes only
+    the simplices in their star S; every other Kuhn simplex with valid corners stays. A new
+    simplex lies in S, its corners are valid vertices Q of S's simplices, and its
+    orthosphere (the weighted circumsphere) is empty of all valid points, so it is also a
+    simplex of the tessellation of Q alone. Conversely a simplex of that tessellation with
+    its centroid in S lies in the hull of the valid points, where the new simplices tile S,
+    so it is one of them. The tessellation of Q is Qhull's (``delaunay``): 50-70 us per
+    point of Q on the 2-core development machine, as much as for random points, which
+    bounds the cost of an unknown band (see docs/api/extraction.md). When Q spans no
+    volume (``pad=False`` with unknown points on the volume's last slices) S holds no
+    simplex of the tessellation.
+
+    Returns:
+        ``(m, d+1)`` flat C-order point indices, each row sorted, rows sorted.
+    """
+    d = labels.ndim
+    unknown = labels < 0
+    pts = np.argwhere(_kuhn_neighbours(unknown) & ~unknown)
+    if len(pts) <= d or np.linalg.matrix_rank(pts - pts[0]) < d:
+        return np.zeros((0, d + 1), np.int64)
+    flat = np.ravel_multi_index(pts.T, labels.shape)
+    simp, _ = delaunay(_compressed(pts.astype(np.float64)), lattice_weights(flat),
+                       strict=False)
+    s = np.sort(flat[simp[_in_star(pts[simp].mean(1), unknown)]], axis=1)
+    return s[np.lexsort(s.T[::-1])]
