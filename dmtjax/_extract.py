@@ -166,7 +166,10 @@ def _extract_given(points, labels, densities, simplices, dtype) -> DualMesh:
     if s.size and (s.min() < 0 or s.max() >= n):
         raise ValueError(f"simplices index points out of range [0, {n})")
     s = s.astype(np.int64)
-    det = orientations(points[s])
+    c = points.mean(axis=0) if n else 0.0
+    spread = np.abs(points - c).max() if n else 1.0
+    # In coordinates normalised by the points' extent: no overflow or underflow at any scale.
+    det = orientations((points - c)[s] / (spread if spread > 0 else 1.0))
     scale = np.abs(det).max() if len(det) else 1.0
     if np.any(np.abs(det) <= 1e-12 * scale):
         raise ValueError("degenerate geometry: some simplices have zero volume")

@@ -88,7 +88,7 @@ def delaunay(points: np.ndarray, weights: np.ndarray | None = None, strict: bool
     local = np.full(len(lower), -1, np.int64)
     local[lower] = np.arange(lower.sum())
     neighbors = local[hull.neighbors[lower]]
-    det = orientations(points[simplices])
+    det = orientations(u[simplices])  # normalised: no overflow or underflow at any scale
     rel = np.abs(det) / np.median(np.abs(det))
     thin = rel <= 1e-4  # peeled where exposed on the hull
     while True:

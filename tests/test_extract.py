@@ -416,3 +416,22 @@ def test_mesh_dtype_follows_the_input(dtype):
             assert getattr(m, f).dtype == dtype, f
     ref = dmtjax.extract_volume(dens.astype(np.float64), t_in=0.0)
     np.testing.assert_allclose(meshes[0].positions, ref.positions, rtol=1e-6)
+
+
+@pytest.mark.parametrize("scale", [1e120, 1e-110])
+def test_extreme_scales_give_the_same_mesh(scale):
+    # Orientation tests in coordinates normalised by the points' extent: no overflow at
+    # 1e120 and no "not a conforming simplicial complex" at 1e-110.
+    rng = np.random.default_rng(0)
+    p = rng.random((60, 3))
+    d = 0.3 - np.linalg.norm(p - 0.5, axis=1)
+    ref = dmtjax.extract(p, d, t_in=0.0)
+    m = dmtjax.extract(p * scale, d, t_in=0.0)
+    np.testing.assert_array_equal(m.simplex_ids, ref.simplex_ids)
+    np.testing.assert_allclose(np.asarray(m.positions) / scale, ref.positions, rtol=1e-12)
+    from scipy.spatial import Delaunay
+
+    tets = Delaunay(p).simplices  # given simplices: the same check of their volumes
+    given = dmtjax.extract(p * scale, d, t_in=0.0, simplices=tets)
+    assert given.n_vertices == dmtjax.extract(p, d, t_in=0.0, simplices=tets).n_vertices
+    assert dmtjax.point_inclusion(m, p * scale, dmtjax.segment(d, 0.0)) == (0, 0)
