@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import equinox as eqx
@@ -169,9 +170,14 @@ def _extract_given(points, labels, densities, simplices, dtype) -> DualMesh:
     c = points.mean(axis=0) if n else 0.0
     spread = np.abs(points - c).max() if n else 1.0
     # In coordinates normalised by the points' extent: no overflow or underflow at any scale.
-    det = orientations((points - c)[s] / (spread if spread > 0 else 1.0))
+    u = (points - c) / (spread if spread > 0 else 1.0)
+    det = orientations(u[s])
     scale = np.abs(det).max() if len(det) else 1.0
-    if np.any(np.abs(det) <= 1e-12 * scale):
+    # Flat: tiny against the largest simplex, or against its own longest edge (cubed).
+    longest = np.zeros(len(s))
+    for i, j in itertools.combinations(range(d + 1), 2):
+        longest = np.maximum(longest, np.linalg.norm(u[s[:, i]] - u[s[:, j]], axis=1))
+    if np.any((np.abs(det) <= 1e-12 * scale) | (np.abs(det) <= 1e-12 * longest ** d)):
         raise ValueError("degenerate geometry: some simplices have zero volume")
     ids = np.arange(len(s))
     known = np.all(labels[s] >= 0, axis=1)

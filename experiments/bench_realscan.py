@@ -44,11 +44,12 @@ def scans(quick: bool):
     vol = mni.get_fdata(dtype=np.float32)
     if quick:
         vol = vol[40:120, 50:150, 40:120]
-    # White matter is the brightest tissue of this T1 template (intensities in [0, 1]).
-    yield "MNI152 T1, white matter", vol, mni.header.get_zooms()[:3], 0.41
+    # White matter is the brightest tissue of this T1 template (intensities in [0, 1]); the
+    # valley between the grey- and white-matter peaks is near 0.78 (as bench_extract.py).
+    yield "MNI152 T1, white matter", vol, mni.header.get_zooms()[:3], 0.78
     epi = nib.load(os.path.join(data_path, "example4d.nii.gz"))
     yield ("EPI example, volume 0", epi.dataobj[..., 0].astype(np.float32),
-           epi.header.get_zooms()[:3], 300.0)
+           epi.header.get_zooms()[:3], 250.0)  # the brain, 400-1100, over a background near 0
 
 
 def vtk_surface_nets(vol, spacing, t_in, iterations=100):
