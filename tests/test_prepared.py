@@ -132,6 +132,10 @@ def test_kind_per_simplex_and_split():
     shrunk = g + (1 - 4 * 0.01) * (s - g)
     np.testing.assert_allclose(np.sort(np.asarray(p.corners()), axis=1), np.sort(shrunk, axis=1),
                                atol=1e-12)
+    # The least g . v over the corners (the Frank-Wolfe gap's), against the corners in NumPy.
+    grad = rng.standard_normal((len(s), 3))
+    np.testing.assert_allclose(np.asarray(p.min_dot(jnp.asarray(grad))),
+                               np.einsum("nd,nkd->nk", grad, shrunk).min(axis=1), atol=1e-12)
     # A subset (as Gauss-Seidel takes by colour class) projects as the whole does.
     rows = np.flatnonzero(rng.random(len(s)) < 0.3)
     np.testing.assert_allclose(np.asarray(p.take(rows).project(jnp.asarray(x[rows]))), ref[rows],
