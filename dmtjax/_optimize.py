@@ -142,6 +142,9 @@ def optimize(
     if tol is not None and not float(tol) >= 0:
         raise ValueError(f"tol must be a non-negative number or None, got {tol}")
     every = auto_record_every(int(max_steps)) if record_every is None else record_every
+    # A recorded criterion that is the objective is the objective's record, not a second
+    # evaluation.
+    terms = tuple((r, t) for r, t in terms if r != name)
     args = (solver, int(max_steps), tol, margin, terms, every, callback)
     base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
     if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((fn, base))):
