@@ -103,7 +103,10 @@ class SOR(AbstractSolver):
 
     ``relaxation=None`` (default) chooses omega online: mu = 1 - ``quotient_scale`` * q,
     with q the smallest Rayleigh quotient ``(d^T H d) / (d^T D d)`` of the steps d taken
-    so far (H the energy's Hessian, D its diagonal), estimated every other step. Once the
+    so far (H the energy's Hessian, D its diagonal), estimated every other step for the
+    first 24 steps and every 8th after (on the EPI scan with an unknown band, 109 sweeps
+    against 106 estimating every other step throughout, with 22 estimates per 100 steps
+    instead of 50). Once the
     active constraints settle, the steps move free coordinates only, so q is at least the
     smallest eigenvalue of ``D^-1 H`` there; but a step mixes several slow modes, and q
     came out about 2x that eigenvalue (64³ ball: 0.018 against 0.0096 from a sparse
