@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import threading
+import weakref
 
 import jax
 import jax.numpy as jnp
@@ -75,7 +76,9 @@ class PreparedMesh:
                 if isinstance(a, jax.Array) or _is_traced(a):
                     return a.astype(self.dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
                 a = np.asarray(a)
-                return jnp.asarray(a, self.dtype if a.dtype.kind == "f" else None)
+                # A copy: on the CPU an alias would keep the mesh's own array alive, and
+                # with it the cache entry (see prepare).
+                return jnp.array(a, self.dtype if a.dtype.kind == "f" else None, copy=True)
             return jax.tree.map(conv, self.mesh)
         return self._part("mesh", build)
 
@@ -122,8 +125,9 @@ def prepare(mesh: DualMesh | PreparedMesh, margin: float = MARGIN) -> PreparedMe
     :func:`dmtjax.relax` and :func:`dmtjax.optimize` call this themselves, so a second
     smoothing call on the same mesh (or on a mesh that shares its arrays, such as a
     result's ``.mesh`` or ``mesh.with_positions(x)``) pays no preparation: the last
-    ``CACHE_SIZE`` (4) prepared meshes are kept, keyed by the identity of the mesh's
-    topology and simplex arrays, the margin and the dtype of the positions. Call it
+    ``CACHE_SIZE`` (4) prepared meshes are kept while their meshes live, keyed by the
+    identity of the mesh's topology and simplex arrays, the margin and the dtype of the
+    positions. Call it
     yourself to hold a preparation beyond that, or to pay for it at a time of your choice.
     Meshes whose simplices are traced (under ``jax.grad`` with respect to the input points)
     are prepared afresh every time.
@@ -153,14 +157,22 @@ def prepare(mesh: DualMesh | PreparedMesh, margin: float = MARGIN) -> PreparedMe
     with _cache_lock:
         hit = _cache.get(key)
         # The arrays must still be the ones the key names (ids are reused after a free).
-        if hit is not None and all(a is b for a, b in zip(hit[0], fixed)):
+        if hit is not None and all(ref() is a for ref, a in zip(hit[0], fixed)):
             _cache.move_to_end(key)
             prepared = PreparedMesh(mesh, margin, dtype)
             # Shared parts; this mesh's positions.
-            prepared._parts, prepared._lock = hit[1]._parts, hit[1]._lock
+            prepared._parts, prepared._lock = hit[1], hit[2]
             return prepared
         prepared = PreparedMesh(mesh, margin, dtype)
-        _cache[key] = (fixed, prepared)
+        # Weak references: an entry goes when its mesh's arrays do (or when four newer
+        # ones came), so the cache never keeps a mesh alive.
+        _cache[key] = ([weakref.ref(a) for a in fixed], prepared._parts, prepared._lock)
+        weakref.finalize(mesh.simplices, _forget, key)
         while len(_cache) > CACHE_SIZE:
             _cache.popitem(last=False)
         return prepared
+
+
+def _forget(key) -> None:
+    with _cache_lock:
+        _cache.pop(key, None)

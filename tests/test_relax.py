@@ -216,3 +216,16 @@ def test_real_scan_after_relaxation():
     assert np.asarray(res.history["energy"])[-1] < np.asarray(res.history["energy"])[0]
     labels = dmtjax.segment(vol.ravel(), 300.0, 200.0)
     assert dmtjax.point_inclusion(res.mesh, grid(vol.shape) * zooms, labels) == (0, 0)
+
+
+def test_the_cache_keeps_no_mesh_alive():
+    import gc
+
+    import dmtjax._problem as problem
+
+    mesh = dmtjax.extract_volume(ball(6)[0], t_in=0.0)
+    res = dmtjax.relax(mesh, 2, record=())
+    key = next(k for k, v in problem._cache.items() if v[0][0]() is mesh.simplices)
+    del mesh, res
+    gc.collect()
+    assert key not in problem._cache
