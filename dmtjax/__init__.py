@@ -29,6 +29,7 @@ _EXPORTS = {
     "Result": "._loop",
     "PreparedMesh": "._problem",
     "prepare": "._problem",
+    "shard": "._shard",
     "relax": "._relax",
     "optimize": "._optimize",
     "criteria": ".criteria",
@@ -61,15 +62,16 @@ if TYPE_CHECKING:
     from . import solvers as solvers
     from ._extract import extract as extract
     from ._extract import extract_volume as extract_volume
+    from ._loop import Result as Result
     from ._mesh import DualMesh as DualMesh
     from ._optimize import optimize as optimize
-    from ._project import barycentric as barycentric
-    from ._project import project as project
-    from ._loop import Result as Result
     from ._problem import PreparedMesh as PreparedMesh
     from ._problem import prepare as prepare
+    from ._project import barycentric as barycentric
+    from ._project import project as project
     from ._relax import relax as relax
     from ._segment import segment as segment
+    from ._shard import shard as shard
     from ._surface import edge_points as edge_points
     from ._surface import surface as surface
     from ._topology import boundary_edges as boundary_edges

@@ -14,6 +14,7 @@ from ._loop import Result, auto_record_every, iterate, record_steps
 from ._mesh import DualMesh
 from ._prepared import prepare as prepare_projection
 from ._problem import MARGIN, PreparedMesh, prepare
+from ._shard import ShardedMesh, run_sharded
 from ._solver import BFGS, FISTA, PGD, SOR, AbstractSolver, Problem, Relax
 from ._x64 import x64_for
 
@@ -157,6 +158,10 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
     if isinstance(record_every, bool) or int(record_every) != record_every \
             or record_every < 1:
         raise ValueError(f"record_every must be a positive integer, got {record_every}")
+    base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
+    if isinstance(base, ShardedMesh):  # the same spine on the layout's devices
+        return run_sharded(base, margin, lambda m: run(
+            m, fn, solver, max_steps, tol, margin, terms, record_every, callback))
     prep = prepare(mesh, margin)
     mesh = prep.mesh
     with x64_for(mesh.positions):

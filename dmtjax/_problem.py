@@ -55,6 +55,10 @@ class PreparedMesh:
         self.mesh, self.margin, self.dtype = mesh, margin, jnp.dtype(dtype)
         self._parts: dict = {}
         self._lock = threading.RLock()
+        #: Applied to every part as it is built (``dmtjax.shard``: onto the devices).
+        self.place = None
+        #: The colouring of the dual graph, if not :func:`dmtjax._sweep.colouring`'s.
+        self.colour = None
 
     def __repr__(self) -> str:
         return (f"PreparedMesh({self.mesh.n_vertices} vertices, d={self.mesh.dim}, "
@@ -63,7 +67,8 @@ class PreparedMesh:
     def _part(self, key, build):
         with self._lock:
             if key not in self._parts:
-                self._parts[key] = build()
+                part = build()
+                self._parts[key] = part if self.place is None else self.place(part)
             return self._parts[key]
 
     def device_mesh(self) -> DualMesh:
@@ -88,7 +93,7 @@ class PreparedMesh:
         """The fixed arrays of one relaxation step (see :func:`dmtjax._sweep.topology`)."""
         return self._part(("tables", schedule, projection), lambda: topology(
             self.mesh, schedule, projection, self.margin, self.dtype,
-            self.projection() if projection == "exact" else None))
+            self.projection() if projection == "exact" else None, self.colour))
 
     def scale(self) -> float:
         """The mean edge length of the simplices (the unit of the stationarity residual)."""

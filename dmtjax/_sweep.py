@@ -72,7 +72,7 @@ def _two_colouring(nb: Int[np.ndarray, "n k"]) -> Int[np.ndarray, " n"] | None:
 
 
 def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: float, dtype,
-             prepared=None) -> dict:
+             prepared=None, colour=None) -> dict:
     """The fixed arrays one relaxation step needs, as JAX arrays (passed to jit as inputs,
     not baked in as constants). ``prepared`` (from :func:`dmtjax._prepared.prepare`) is
     used for the exact projection instead of preparing it anew.
@@ -86,7 +86,8 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
     index; ``inverse``: mesh index -> class order). A class then reads and writes slices,
     not scattered rows (1.2x faster than scattering into mesh order). ``"classes"`` holds
     per class its neighbour table (in class order) and its simplices' data, ``"table"``
-    the whole neighbour table in class order."""
+    the whole neighbour table in class order. ``colour`` (default :func:`colouring`) is the
+    colouring to use (:func:`dmtjax.shard` passes the user-order mesh's, renumbered)."""
     nb, cnt = padded_neighbors(mesh)
     n = nb.shape[0]
     if projection == "exact" and prepared is None:
@@ -108,7 +109,7 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
 
     if schedule == "jacobi":
         return arrays(..., nb)
-    colour = colouring(mesh)
+    colour = colouring(mesh) if colour is None else np.asarray(colour)
     order = np.argsort(colour, kind="stable")
     inverse = np.empty(n + 1, np.int64)
     inverse[order], inverse[n] = np.arange(n), n

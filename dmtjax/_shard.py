@@ -1,0 +1,228 @@
+"""shard: a mesh laid out across devices, vertices in spatially coherent blocks.
+
+The partition is a block split of the Morton (Z-order) curve through the vertices'
+simplex centroids: device ``k`` of ``D`` holds the ``k``-th of ``D`` equal runs of that
+order, so a device's vertices form a compact region of space and only edges near the
+region's boundary cross devices (``experiments/bench_shard.py`` measures how many).
+
+Smoothing a sharded mesh runs the one-device spine (:func:`dmtjax._optimize.run`) on an
+*internal* copy of the mesh: the vertices renumbered in that order, padded with
+``pad`` isolated vertices to a multiple of ``D`` rows, every per-vertex array (and every
+table the solvers build from them) laid out with ``NamedSharding`` over a 1-D device mesh
+on the vertex axis. XLA's SPMD partitioner turns the compiled loop into one program per
+device and inserts the communication that the neighbour gathers need. Positions go into
+that order on the way in and back to the user's order on the way out, so the user sees
+vertex ``i`` at row ``i`` throughout.
+
+Padding vertices have no neighbours, no edges and no rings, and a simplex whose corners
+are all outside (a copy of the last real vertex's simplex): they do not move, and add
+nothing to any criterion.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from ._mesh import DualMesh
+from ._x64 import x64_for
+
+AXIS = "vertices"
+
+
+def morton_order(points: np.ndarray) -> np.ndarray:
+    """The permutation that sorts ``(n, d)`` points along the Morton (Z-order) curve of
+    their bounding box (``21`` bits per axis in 3D, ``31`` in 2D), ties in input order."""
+    n, d = points.shape
+    if n == 0:
+        return np.zeros(0, np.int64)
+    bits = 63 // d
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    q = ((points - lo) / np.where(hi > lo, hi - lo, 1) * (2**bits - 1)).astype(np.uint64)
+    code = np.zeros(n, np.uint64)
+    for b in range(bits):  # bit b of axis a goes to bit d*b + a of the code
+        for a in range(d):
+            code |= ((q[:, a] >> np.uint64(b)) & np.uint64(1)) << np.uint64(d * b + a)
+    return np.argsort(code, kind="stable")
+
+
+class Layout:
+    """How a sharded mesh lies on its devices (compared and hashed by identity).
+
+    Attributes:
+        devices: the 1-D ``jax.sharding.Mesh`` (axis ``"vertices"``).
+        order: ``(n,)`` internal row -> user vertex index (the Morton order).
+        inverse: ``(n,)`` user vertex index -> internal row.
+        pad: the number of padding rows after the ``n`` real ones.
+        internal: the mesh in internal order, padded, its arrays on the devices.
+        simplices: the user-order simplices it was built from.
+    """
+
+    def __init__(self, devices, order, pad, simplices):
+        self.devices, self.order, self.pad = devices, order, pad
+        self.simplices = simplices  # the user's: a mesh with others is not laid out here
+        self.internal = None
+        self.inverse = np.empty_like(order)
+        self.inverse[order] = np.arange(len(order))
+        self.rows = NamedSharding(devices, P(AXIS))
+        self.replicated = NamedSharding(devices, P())
+
+    @property
+    def n_devices(self) -> int:
+        return int(self.devices.size)
+
+    def sharding(self, shape) -> NamedSharding:
+        """Rows split over the devices when their count divides evenly, else replicated."""
+        if len(shape) and shape[0] and shape[0] % self.n_devices == 0:
+            return self.rows
+        return self.replicated
+
+    def place(self, tree):
+        """Every JAX array of ``tree`` laid out by :meth:`sharding` (traced ones
+        constrained to it)."""
+        def put(a):
+            if isinstance(a, jax.core.Tracer):
+                return jax.lax.with_sharding_constraint(a, self.sharding(a.shape))
+            if isinstance(a, (jax.Array, np.ndarray)):
+                return jax.device_put(a, self.sharding(a.shape))
+            return a
+        return jax.tree.map(put, tree)
+
+    def colour(self, mesh: DualMesh) -> np.ndarray:
+        """The colouring of the one-device run (of ``mesh``, in user order), in internal
+        order; padding rows colour 0. Within a class the order of updates does not
+        matter, so Gauss-Seidel then gives the one-device answer."""
+        if getattr(self, "_colour", None) is None:
+            from ._sweep import colouring
+
+            self._colour = np.r_[colouring(mesh)[self.order], np.zeros(self.pad, np.int64)]
+        return self._colour
+
+    def owner(self) -> np.ndarray:
+        """``(n,)`` the device (0 to D-1) that holds each user vertex."""
+        rows = (len(self.order) + self.pad) // self.n_devices
+        return self.inverse // rows
+
+    def to_internal(self, x):
+        """User-order ``(n, d)`` positions -> internal order, padded, on the devices."""
+        xi = jnp.asarray(x)[jnp.asarray(self.order)]
+        fill = jnp.asarray(self.internal.positions)[len(self.order):].astype(xi.dtype)
+        return self.place(jnp.concatenate([xi, fill]))
+
+    def to_user(self, x):
+        """Internal ``(n + pad, d)`` positions -> user order ``(n, d)``."""
+        return self.place(x[jnp.asarray(self.inverse)])
+
+
+class ShardedMesh(DualMesh):
+    """A :class:`DualMesh` laid out across devices by :func:`dmtjax.shard`: the same
+    vertices in the same order, plus its :class:`Layout`. Smoothing it runs on the
+    layout's devices and returns a ``ShardedMesh``."""
+
+    layout: Layout = eqx.field(static=True)
+
+
+def _internal(mesh: DualMesh, order: np.ndarray, pad: int) -> DualMesh:
+    """``mesh`` renumbered so that internal row ``r`` is vertex ``order[r]``, with ``pad``
+    isolated, all-outside vertices appended (NumPy arrays)."""
+    n = len(order)
+    inverse = np.empty(n, np.int64)
+    inverse[order] = np.arange(n)
+
+    def rows(a, fill=None):
+        a = np.asarray(a)[order]
+        tail = np.repeat(a[-1:], pad, axis=0) if fill is None else np.full(
+            (pad, *a.shape[1:]), fill, a.dtype)
+        return np.concatenate([a, tail])
+
+    nb = np.asarray(mesh.neighbors)
+    nb = np.where(nb >= 0, inverse[np.maximum(nb, 0)], -1).astype(nb.dtype)
+    edges = np.sort(inverse[np.asarray(mesh.edges)], axis=1).astype(np.asarray(mesh.edges).dtype)
+    edges = edges[np.lexsort((edges[:, 1], edges[:, 0]))] if len(edges) else edges
+    simplices = rows(mesh.simplices)
+    positions = np.asarray(mesh.positions)
+    positions = np.concatenate([positions[order], simplices[n:].mean(axis=1)
+                                .astype(positions.dtype)])
+    labels = rows(mesh.labels)
+    labels[n:] = 0
+    densities = rows(mesh.densities)
+    densities[n:] = 0
+    return DualMesh(
+        positions=positions, simplices=simplices,
+        neighbors=np.concatenate([nb[order], np.full((pad, nb.shape[1]), -1, nb.dtype)]),
+        edges=edges, labels=labels, densities=densities, corners=rows(mesh.corners, -1),
+        simplex_ids=rows(mesh.simplex_ids, -1), ring_offsets=np.asarray(mesh.ring_offsets),
+        ring_vertices=inverse[np.asarray(mesh.ring_vertices)].astype(
+            np.asarray(mesh.ring_vertices).dtype),
+        ring_next=np.asarray(mesh.ring_next), ring_edge=np.asarray(mesh.ring_edge),
+        ring_closed=np.asarray(mesh.ring_closed))
+
+
+def shard(mesh: DualMesh, devices=None) -> ShardedMesh:
+    """``mesh`` laid out across ``devices``, for smoothing on all of them at once.
+
+    The vertices are split into ``D = len(devices)`` blocks of equal size along the
+    Morton curve through their simplices' centroids (spatially coherent: few dual edges
+    cross blocks). :func:`dmtjax.relax` and :func:`dmtjax.optimize` given the result run
+    on the devices, with every per-vertex array of the problem split by rows
+    (``NamedSharding`` over a 1-D device mesh, axis ``"vertices"``), and give the same
+    positions as on one device up to the summation order of reductions.
+
+    The order the user sees does not change: ``shard(mesh).positions[i]``, and
+    ``relax(shard(mesh), k).mesh.positions[i]``, are vertex ``i``. The renumbering and
+    the padding of the vertex count to a multiple of ``D`` are internal (see
+    ``ShardedMesh.layout``). User-order positions are split by rows when ``D`` divides
+    the vertex count, else replicated on the devices; the mesh's other user-order arrays
+    stay as they are (on the host for an extracted mesh).
+
+    Args:
+        mesh: a :class:`DualMesh` (or a ``ShardedMesh``, laid out afresh).
+        devices: the devices, default ``jax.devices()`` (every device of every process
+            after ``jax.distributed.initialize``).
+
+    Returns:
+        a :class:`ShardedMesh`. A mesh derived from it by ``with_positions`` stays
+        sharded; after ``with_points`` (moved simplices) smoothing falls back to the
+        one-device layout.
+    """
+    if not isinstance(mesh, DualMesh):
+        raise ValueError(f"expected a DualMesh, got {type(mesh).__name__}")
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices must name at least one device")
+    base = DualMesh(**{f: getattr(mesh, f) for f in DualMesh.__dataclass_fields__})
+    n = base.n_vertices
+    order = morton_order(np.asarray(base.simplices).mean(axis=1)) if n else np.zeros(0, int)
+    pad = -n % len(devices) if n else len(devices)
+    devmesh = jax.sharding.Mesh(np.array(devices), (AXIS,))
+    with x64_for(base.positions):
+        layout = Layout(devmesh, order, pad, base.simplices)
+        internal = _internal(base, order, pad) if n else base
+        layout.internal = layout.place(internal) if n else internal
+        positions = jax.device_put(base.positions, layout.sharding(np.shape(base.positions)))
+    fields = {f: getattr(base, f) for f in DualMesh.__dataclass_fields__}
+    return ShardedMesh(**{**fields, "positions": positions}, layout=layout)
+
+
+def run_sharded(mesh: ShardedMesh, margin, run):
+    """``run(prepared)`` (the spine, see :func:`dmtjax._optimize.run`) on the layout's
+    internal mesh from ``mesh``'s positions; the result back in ``mesh``'s order."""
+    from ._loop import Result
+    from ._problem import prepare
+
+    layout = mesh.layout
+    if mesh.n_vertices == 0 or mesh.simplices is not layout.simplices:
+        return run(DualMesh(**{f: getattr(mesh, f) for f in DualMesh.__dataclass_fields__}))
+    with x64_for(mesh.positions):
+        inner = layout.internal.with_positions(layout.to_internal(mesh.positions))
+        prep = prepare(inner, margin)
+        prep.place = layout.place  # every table built for it goes onto the devices
+        prep.colour = layout.colour(mesh)  # Gauss-Seidel in the one-device class order
+        res = run(prep)
+        x = layout.to_user(res.mesh.positions)
+    return Result(mesh.with_positions(x), res.history, res.steps, res.stop)
+

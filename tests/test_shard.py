@@ -1,0 +1,134 @@
+"""dmtjax.shard on 4 simulated CPU devices, against the same runs on one device.
+
+JAX fixes its device count when it starts, so the sharded runs happen in one child
+process (``XLA_FLAGS=--xla_force_host_platform_device_count=4``, float64). The child
+prints what it measured as JSON; the tests here check it. The one-device runs in the child
+(``jax.devices()[:1]`` implicitly: plain meshes are not sharded) are the references.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+CHILD = r"""
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from helpers import ball
+import dmtjax
+
+rho, _ = ball(12)
+mesh = dmtjax.extract_volume(rho, t_in=0.0)
+sm = dmtjax.shard(mesh)
+lay = sm.layout
+out = {"devices": len(jax.devices()), "n": mesh.n_vertices, "pad": lay.pad,
+       "owner_counts": np.bincount(lay.owner(), minlength=4).tolist(),
+       "internal_shards": [s.data.shape[0] for s in lay.internal.neighbors.addressable_shards],
+       "internal_devices": len(lay.internal.positions.sharding.device_set),
+       "positions_equal": bool(np.array_equal(np.asarray(sm.positions), mesh.positions))}
+
+def diff(a, b):
+    return float(np.max(np.abs(np.asarray(a.mesh.positions) - np.asarray(b.mesh.positions))))
+
+runs = {
+    "jacobi": lambda m: dmtjax.relax(m, 15, record=()),
+    "gauss-seidel": lambda m: dmtjax.relax(m, 15, schedule="gauss-seidel", record=()),
+    "sor": lambda m: dmtjax.optimize(m, "energy", solver="sor", max_steps=25, tol=0.0,
+                                     record=()),
+    "fista": lambda m: dmtjax.optimize(m, "energy", solver="fista", max_steps=25, tol=0.0,
+                                       record=()),
+}
+for name, f in runs.items():
+    one, many = f(mesh), f(sm)
+    out[name] = {"diff": diff(one, many), "moved": float(np.max(np.abs(
+                     np.asarray(one.mesh.positions) - mesh.positions))),
+                 "steps": [one.steps, many.steps],
+                 "devices": len(many.mesh.positions.sharding.device_set),
+                 "sharded_type": type(many.mesh).__name__}
+    if "objective" in one.history:
+        out[name]["objective"] = [float(one.history["objective"][-1]),
+                                  float(many.history["objective"][-1])]
+
+# The internal mesh on its own (plain, one device): padding rows stay where they are.
+inner = dmtjax.relax(jax.device_get(lay.internal), 15, record=())
+x = np.asarray(inner.mesh.positions)
+ref = np.asarray(runs["jacobi"](mesh).mesh.positions)
+out["padding_moved"] = float(np.max(np.abs(x[mesh.n_vertices:] - np.asarray(
+    lay.internal.positions)[mesh.n_vertices:]))) if lay.pad else 0.0
+out["internal_vs_user"] = float(np.max(np.abs(x[:mesh.n_vertices] - ref[lay.order])))
+
+# Gradients through relax with respect to the start positions.
+w = np.random.default_rng(0).normal(size=mesh.positions.shape)
+def loss(m):
+    return lambda x0: jnp.sum(w * dmtjax.relax(m.with_positions(x0), 5, record=()).mesh.positions)
+g1 = jax.grad(loss(mesh))(jnp.asarray(mesh.positions))
+g4 = jax.grad(loss(sm))(jnp.asarray(mesh.positions))
+out["grad"] = {"diff": float(jnp.max(jnp.abs(g1 - g4))), "norm": float(jnp.max(jnp.abs(g1)))}
+print("RESULT" + json.dumps(out))
+"""
+
+
+@pytest.fixture(scope="module")
+def child():
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+           "JAX_PLATFORMS": "cpu"}
+    tests = str(Path(__file__).parent)
+    r = subprocess.run([sys.executable, "-c", CHILD, tests], capture_output=True, text=True,
+                       env=env, timeout=300, cwd=str(Path(__file__).parent.parent))
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")]
+    assert r.returncode == 0 and lines, r.stderr[-4000:]
+    return json.loads(lines[-1][len("RESULT"):])
+
+
+def test_layout(child):
+    """4 devices, no device with more than 30% of the vertices, the internal arrays split
+    by rows, the user's order unchanged."""
+    assert child["devices"] == 4
+    assert sum(child["owner_counts"]) == child["n"]
+    assert max(child["owner_counts"]) <= 0.3 * child["n"]
+    assert child["internal_shards"] == [(child["n"] + child["pad"]) // 4] * 4
+    assert child["internal_devices"] == 4
+    assert (child["n"] + child["pad"]) % 4 == 0
+    assert child["positions_equal"]
+
+
+@pytest.mark.parametrize("name", ["jacobi", "gauss-seidel"])
+def test_relax_equal_to_one_device(child, name):
+    """float64 to 1e-10, on positions that moved (the comparison is not vacuous)."""
+    r = child[name]
+    assert r["moved"] > 0.05
+    assert r["diff"] <= 1e-10
+    assert r["devices"] == 4 and r["sharded_type"] == "ShardedMesh"
+
+
+@pytest.mark.parametrize("name", ["sor", "fista"])
+def test_optimize_equal_to_one_device(child, name):
+    """The same number of steps, positions to 1e-8 (reductions may sum in another order)."""
+    r = child[name]
+    assert r["steps"][0] == r["steps"][1] == 25
+    assert r["moved"] > 0.05
+    assert r["diff"] <= 1e-8
+    a, b = r["objective"]
+    assert abs(a - b) <= 1e-10 * abs(a)
+    assert r["devices"] == 4
+
+
+def test_padding_stays_and_internal_order(child):
+    """The padded internal mesh, relaxed on its own: padding rows do not move, and real
+    rows are the one-device result renumbered by the layout's order."""
+    assert child["pad"] > 0  # the mesh was chosen so that padding is exercised
+    assert child["padding_moved"] == 0.0
+    assert child["internal_vs_user"] <= 1e-10
+
+
+def test_gradient_through_sharded_relax(child):
+    g = child["grad"]
+    assert g["norm"] > 0.1
+    assert g["diff"] <= 1e-10
