@@ -1,0 +1,143 @@
+"""Benchmark: dmtjax.shard on 4 and 8 simulated CPU devices.
+
+Run: python experiments/bench_shard.py [--quick]
+It sets ``XLA_FLAGS=--xla_force_host_platform_device_count=8`` itself (before importing
+JAX) and dumps the compiled programs to a temporary folder to read their communication.
+
+For balls with about 1e5 and 1e6 dual vertices (float32), and 4 and 8 devices:
+
+- ``crossing``: the fraction of dual edges whose ends lie on different devices (the
+  partition's quality; the bar is <= 5% at 1e6 on 4 devices);
+- ``halo``: per device, the distinct vertices of other devices adjacent to its own (max
+  over devices, and its ratio to the device's own vertices): what an explicit halo
+  exchange would move per step;
+- ``moved``: what the compiled Jacobi loop actually moves per step and device, read from
+  XLA's optimised program (the result size of every all-gather, collective-permute and
+  all-to-all in it; every one of them is in the step). XLA's SPMD partitioner cannot know
+  that the neighbour gather reads mostly local rows, so it all-gathers the positions;
+- ``ms/step``: ``relax(mesh, k, record=())`` (compiled, second call) per step, against one
+  device in the same run. On a 2-core machine the simulated devices share two cores:
+  not a speed-up figure, the communication volume is.
+"""
+
+import argparse
+import gc
+import glob
+import os
+import re
+import tempfile
+import time
+
+DUMP = tempfile.mkdtemp(prefix="bench_shard_hlo_")
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform"
+                           f"_device_count=8 --xla_dump_to={DUMP} --xla_dump_hlo_as_text"
+                           " --xla_dump_hlo_module_re=.*_run.*")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+import dmtjax  # noqa: E402
+from dmtjax import _problem  # noqa: E402
+
+COLLECTIVE = re.compile(r"= (\w+)\[([\d,]*)\][^ ]* (all-gather|collective-permute|all-to-all)"
+                        r"(?:-start)?\(")
+BYTES = {"f32": 4, "f64": 8, "s32": 4, "s64": 8, "pred": 1, "u32": 4}
+
+
+def ball(n):
+    g = np.indices((n, n, n), dtype=np.float32)
+    return 1 - np.sqrt(((g - (n - 1) / 2) ** 2).sum(0)) / (0.4 * n)
+
+
+def partition_stats(mesh, layout):
+    """Crossing fraction, the largest halo, and the largest halo over own vertices."""
+    owner = layout.owner()
+    e = np.asarray(mesh.edges)
+    cross = owner[e[:, 0]] != owner[e[:, 1]]
+    halos, own = [], np.bincount(owner, minlength=layout.n_devices)
+    for k in range(layout.n_devices):
+        out = cross & ((owner[e[:, 0]] == k) | (owner[e[:, 1]] == k))
+        far = np.where(owner[e[out, 0]] == k, e[out, 1], e[out, 0])
+        halos.append(len(np.unique(far)))
+    k = int(np.argmax(halos))
+    return float(cross.mean()), halos[k], halos[k] / own[k]
+
+
+def programs():
+    return set(glob.glob(f"{DUMP}/*_run*after_optimizations.txt"))
+
+
+def program_stats(before):
+    """For the newest compiled ``_run`` program not in ``before``: the bytes that its
+    collectives produce per device, and XLA's buffer total per device (temporaries,
+    arguments and outputs of the loop)."""
+    path = sorted(programs() - before)[-1]
+    moved = 0
+    for dtype, shape, _ in COLLECTIVE.findall(open(path).read()):
+        moved += BYTES.get(dtype, 4) * int(np.prod([int(s) for s in shape.split(",") if s]))
+    report = open(path.replace(".txt", "-memory-usage-report.txt")).read()
+    return moved, int(re.search(r"Total bytes: (\d+)", report).group(1))
+
+
+def resident(device) -> int:
+    """Bytes of the live JAX arrays on ``device`` (the prepared problem, meshes, results),
+    each buffer once (a sharded array's shards are live arrays too)."""
+    buffers = {(s.data.unsafe_buffer_pointer(), s.data.nbytes) for a in jax.live_arrays()
+               for s in a.addressable_shards if s.device == device}
+    return sum(size for _, size in buffers)
+
+
+def per_step(mesh, steps):
+    dmtjax.relax(mesh, steps, record=())  # compile (and prepare)
+    t = time.perf_counter()
+    r = dmtjax.relax(mesh, steps, record=())
+    jax.block_until_ready(r.mesh.positions)
+    return (time.perf_counter() - t) / steps, r
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="tiny sizes (a smoke test)")
+    args = ap.parse_args()
+    sizes = [24, 40] if args.quick else [86, 268]  # about 1e5 and 1e6 vertices
+    steps = 5 if args.quick else 20
+    print(f"{len(jax.devices())} simulated devices, {os.cpu_count()} cores, float32, "
+          f"{steps} Jacobi steps")
+    print(f"{'vertices':>9} {'D':>2} {'max share':>9} {'crossing':>8} {'halo':>6} "
+          f"{'halo/own':>8} {'moved/step':>10} {'B/vertex':>8} {'loop B/v':>8} "
+          f"{'ms/step':>8} {'max diff':>9}")
+    dev0 = jax.devices()[0]
+    for n in sizes:
+        mesh = dmtjax.extract_volume(ball(n), t_in=0.0)
+        mesh = mesh.with_positions(np.asarray(mesh.positions, np.float32))
+        _problem._cache.clear()  # the last size's prepared meshes
+        gc.collect()
+        nv, seen, before = mesh.n_vertices, programs(), resident(dev0)
+        t1, r1 = per_step(mesh, steps)
+        _, loop = program_stats(seen)
+        held = (resident(dev0) - before) / nv
+        print(f"{nv:>9} {1:>2} {1:>9.3f} {0:>8.4f} {0:>6} {0:>8.4f} {0:>8.2f}Mi "
+              f"{held:>8.0f} {loop / nv:>8.0f} {t1 * 1e3:>8.1f}", flush=True)
+        for d in (4, 8):
+            seen, before = programs(), resident(dev0)
+            sm = dmtjax.shard(mesh, jax.devices()[:d])
+            cross, halo, ratio = partition_stats(mesh, sm.layout)
+            share = np.bincount(sm.layout.owner()).max() / nv
+            td, rd = per_step(sm, steps)
+            moved, loop = program_stats(seen)
+            diff = float(np.max(np.abs(np.asarray(rd.mesh.positions)
+                                       - np.asarray(r1.mesh.positions))))
+            # Per vertex that the device owns (n / D).
+            held = (resident(dev0) - before) * d / nv
+            print(f"{nv:>9} {d:>2} {share:>9.3f} {cross:>8.4f} {halo:>6} {ratio:>8.4f} "
+                  f"{moved / 2**20:>8.2f}Mi {held:>8.0f} {loop * d / nv:>8.0f} "
+                  f"{td * 1e3:>8.1f} {diff:>9.2e}", flush=True)
+            del sm, rd
+    print("moved: bytes the collectives of the compiled loop produce per device and step (a "
+          "halo exchange would move halo x 3 x 4 bytes); B/vertex: bytes of the live arrays "
+          "on device 0 (the prepared problem, its result) per vertex it owns (n / D); loop "
+          f"B/v: XLA's buffers of the compiled loop per device, per owned vertex. HLO in {DUMP}")
+
+
+if __name__ == "__main__":
+    main()
