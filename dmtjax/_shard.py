@@ -21,6 +21,8 @@ nothing to any criterion.
 
 from __future__ import annotations
 
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -208,21 +210,42 @@ def shard(mesh: DualMesh, devices=None) -> ShardedMesh:
     return ShardedMesh(**{**fields, "positions": positions}, layout=layout)
 
 
-def run_sharded(mesh: ShardedMesh, margin, run):
-    """``run(prepared)`` (the spine, see :func:`dmtjax._optimize.run`) on the layout's
-    internal mesh from ``mesh``'s positions; the result back in ``mesh``'s order."""
+class Trimmed(eqx.Module):
+    """A criterion on the first ``n`` rows of the internal mesh: the padding rows take no
+    part (criteria that are means over the vertices, such as ``vector``, divide by
+    ``n``), and their gradient is zero."""
+
+    fn: Any
+    n: int = eqx.field(static=True)
+
+    def __call__(self, x, mesh):
+        rows = ("positions", "simplices", "neighbors", "labels", "densities", "corners",
+                "simplex_ids")
+        trimmed = eqx.tree_at(lambda m: [getattr(m, f) for f in rows], mesh,
+                              [getattr(mesh, f)[:self.n] for f in rows])
+        return self.fn(x[:self.n], trimmed)
+
+
+def run_sharded(mesh: ShardedMesh, margin, fn, terms, run):
+    """``run(prepared, fn, terms)`` (the spine, see :func:`dmtjax._optimize.run`) on the
+    layout's internal mesh from ``mesh``'s positions, the criteria on its real rows; the
+    result back in ``mesh``'s order."""
     from ._loop import Result
     from ._problem import prepare
 
     layout = mesh.layout
     if mesh.n_vertices == 0 or mesh.simplices is not layout.simplices:
-        return run(DualMesh(**{f: getattr(mesh, f) for f in DualMesh.__dataclass_fields__}))
+        return run(DualMesh(**{f: getattr(mesh, f) for f in DualMesh.__dataclass_fields__}),
+                   fn, terms)
+    if layout.pad:
+        n = mesh.n_vertices
+        fn = None if fn is None else Trimmed(fn, n)
+        terms = tuple((name, Trimmed(f, n)) for name, f in terms)
     with x64_for(mesh.positions):
         inner = layout.internal.with_positions(layout.to_internal(mesh.positions))
         prep = prepare(inner, margin)
         prep.place = layout.place  # every table built for it goes onto the devices
         prep.colour = layout.colour(mesh)  # Gauss-Seidel in the one-device class order
-        res = run(prep)
+        res = run(prep, fn, terms)
         x = layout.to_user(res.mesh.positions)
     return Result(mesh.with_positions(x), res.history, res.steps, res.stop)
-

@@ -38,7 +38,7 @@ def diff(a, b):
     return float(np.max(np.abs(np.asarray(a.mesh.positions) - np.asarray(b.mesh.positions))))
 
 runs = {
-    "jacobi": lambda m: dmtjax.relax(m, 15, record=()),
+    "jacobi": lambda m: dmtjax.relax(m, 15, record=("vector",)),
     "gauss-seidel": lambda m: dmtjax.relax(m, 15, schedule="gauss-seidel", record=()),
     "sor": lambda m: dmtjax.optimize(m, "energy", solver="sor", max_steps=25, tol=0.0,
                                      record=()),
@@ -52,6 +52,9 @@ for name, f in runs.items():
                  "steps": [one.steps, many.steps],
                  "devices": len(many.mesh.positions.sharding.device_set),
                  "sharded_type": type(many.mesh).__name__}
+    if "vector" in one.history:  # a mean over the vertices: the padding must not count
+        out[name]["vector"] = [np.asarray(one.history["vector"]).tolist(),
+                               np.asarray(many.history["vector"]).tolist()]
     if "objective" in one.history:
         out[name]["objective"] = [float(one.history["objective"][-1]),
                                   float(many.history["objective"][-1])]
@@ -106,6 +109,8 @@ def test_relax_equal_to_one_device(child, name):
     assert r["moved"] > 0.05
     assert r["diff"] <= 1e-10
     assert r["devices"] == 4 and r["sharded_type"] == "ShardedMesh"
+    if "vector" in r:  # the recorded criterion, a mean over the real vertices
+        assert r["vector"][1] == pytest.approx(r["vector"][0], rel=1e-12, abs=0)
 
 
 @pytest.mark.parametrize("name", ["sor", "fista"])
