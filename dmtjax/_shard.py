@@ -60,7 +60,8 @@ class Layout:
         order: ``(n,)`` internal row -> user vertex index (the Morton order).
         inverse: ``(n,)`` user vertex index -> internal row.
         pad: the number of padding rows after the ``n`` real ones.
-        internal: the mesh in internal order, padded, its arrays on the devices.
+        internal: the mesh in internal order, padded (NumPy arrays: the prepared problem
+            built from it puts its own arrays on the devices).
         simplices: the user-order simplices it was built from.
     """
 
@@ -89,8 +90,13 @@ class Layout:
         def put(a):
             if isinstance(a, jax.core.Tracer):
                 return jax.lax.with_sharding_constraint(a, self.sharding(a.shape))
+            if isinstance(a, jax.Array) and a.sharding == self.sharding(a.shape):
+                return a
             if isinstance(a, (jax.Array, np.ndarray)):
-                return jax.device_put(a, self.sharding(a.shape))
+                # From the host: with several processes a sharding spans devices this
+                # process cannot address, and only host data can be put there.
+                single = isinstance(a, jax.Array) and len(a.sharding.device_set) == 1
+                return jax.device_put(np.asarray(a) if single else a, self.sharding(a.shape))
             return a
         return jax.tree.map(put, tree)
 
@@ -112,7 +118,7 @@ class Layout:
     def to_internal(self, x):
         """User-order ``(n, d)`` positions -> internal order, padded, on the devices."""
         xi = jnp.asarray(x)[jnp.asarray(self.order)]
-        fill = jnp.asarray(self.internal.positions)[len(self.order):].astype(xi.dtype)
+        fill = jnp.asarray(self.internal.positions[len(self.order):], xi.dtype)
         return self.place(jnp.concatenate([xi, fill]))
 
     def to_user(self, x):
@@ -203,8 +209,7 @@ def shard(mesh: DualMesh, devices=None) -> ShardedMesh:
     devmesh = jax.sharding.Mesh(np.array(devices), (AXIS,))
     with x64_for(base.positions):
         layout = Layout(devmesh, order, pad, base.simplices)
-        internal = _internal(base, order, pad) if n else base
-        layout.internal = layout.place(internal) if n else internal
+        layout.internal = _internal(base, order, pad) if n else base
         positions = jax.device_put(base.positions, layout.sharding(np.shape(base.positions)))
     fields = {f: getattr(base, f) for f in DualMesh.__dataclass_fields__}
     return ShardedMesh(**{**fields, "positions": positions}, layout=layout)

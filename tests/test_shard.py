@@ -30,8 +30,6 @@ sm = dmtjax.shard(mesh)
 lay = sm.layout
 out = {"devices": len(jax.devices()), "n": mesh.n_vertices, "pad": lay.pad,
        "owner_counts": np.bincount(lay.owner(), minlength=4).tolist(),
-       "internal_shards": [s.data.shape[0] for s in lay.internal.neighbors.addressable_shards],
-       "internal_devices": len(lay.internal.positions.sharding.device_set),
        "positions_equal": bool(np.array_equal(np.asarray(sm.positions), mesh.positions))}
 
 def diff(a, b):
@@ -59,8 +57,14 @@ for name, f in runs.items():
         out[name]["objective"] = [float(one.history["objective"][-1]),
                                   float(many.history["objective"][-1])]
 
+# What the sharded runs put on the devices: the prepared internal mesh.
+placed = dmtjax.prepare(lay.internal).device_mesh()
+out["internal_shards"] = [s.data.shape[0] for s in placed.neighbors.addressable_shards]
+out["internal_devices"] = len(placed.simplices.sharding.device_set)
+
 # The internal mesh on its own (plain, one device): padding rows stay where they are.
-inner = dmtjax.relax(jax.device_get(lay.internal), 15, record=())
+inner = dmtjax.relax(lay.internal.with_positions(lay.internal.positions.copy()), 15,
+                     record=())
 x = np.asarray(inner.mesh.positions)
 ref = np.asarray(runs["jacobi"](mesh).mesh.positions)
 out["padding_moved"] = float(np.max(np.abs(x[mesh.n_vertices:] - np.asarray(
