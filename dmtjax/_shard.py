@@ -94,9 +94,10 @@ class Layout:
                 return a
             if isinstance(a, (jax.Array, np.ndarray)):
                 # From the host: with several processes a sharding spans devices this
-                # process cannot address, and only host data can be put there.
+                # process cannot address, and only host data can be put there. A copy:
+                # on the CPU np.asarray is a view that would keep the buffer alive.
                 single = isinstance(a, jax.Array) and len(a.sharding.device_set) == 1
-                return jax.device_put(np.asarray(a) if single else a, self.sharding(a.shape))
+                return jax.device_put(np.array(a) if single else a, self.sharding(a.shape))
             return a
         return jax.tree.map(put, tree)
 
