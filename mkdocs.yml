@@ -17,6 +17,7 @@ nav:
   - How to choose: how-to-choose.md
   - Criteria: criteria.md
   - Projection: projection.md
+  - Large meshes: scale.md
   - Reproduction: reproduction.md
   - Gallery: gallery.md
   - API:
