@@ -74,6 +74,10 @@ class Layout:
         self.rows = NamedSharding(devices, P(AXIS))
         self.replicated = NamedSharding(devices, P())
 
+    def __repr__(self) -> str:
+        return (f"Layout({len(self.order)} vertices + {self.pad} padding rows on "
+                f"{self.n_devices} devices)")
+
     @property
     def n_devices(self) -> int:
         return int(self.devices.size)
