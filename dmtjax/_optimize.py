@@ -160,8 +160,8 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
         raise ValueError(f"record_every must be a positive integer, got {record_every}")
     base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
     if isinstance(base, ShardedMesh):  # the same spine on the layout's devices
-        return run_sharded(base, margin, fn, terms, lambda m, f, t: run(
-            m, f, solver, max_steps, tol, margin, t, record_every, callback))
+        return run_sharded(base, margin, fn, terms, solver, lambda m, f, t, s: run(
+            m, f, s, max_steps, tol, margin, t, record_every, callback))
     prep = prepare(mesh, margin)
     mesh = prep.mesh
     with x64_for(mesh.positions):

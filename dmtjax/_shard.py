@@ -31,6 +31,10 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from ._mesh import DualMesh
+from ._prepared import Split
+from ._solver import AbstractSolver, Relax
+from ._solver._relax import _RelaxState
+from ._sweep import move
 from ._x64 import x64_for
 
 AXIS = "vertices"
@@ -114,6 +118,34 @@ class Layout:
 
             self._colour = np.r_[colouring(mesh)[self.order], np.zeros(self.pad, np.int64)]
         return self._colour
+
+    def halo(self, nb: np.ndarray):
+        """The explicit halo exchange of a neighbour table ``nb`` (internal order, ``N``
+        for none), built once: ``send`` ``(D, D, H)``, per device ``j`` and destination
+        ``k`` the local rows of ``j`` that ``k`` reads (padded with 0), and ``local``
+        ``(N, d+1)``, the table in each device's local indices into ``[own rows;
+        received (D * H, from device j at j * H); zero row]``; both on the devices."""
+        if getattr(self, "_halo", None) is None:
+            d, rows = self.n_devices, nb.shape[0] // self.n_devices
+            me = np.arange(nb.shape[0])[:, None] // rows
+            src = np.minimum(nb, nb.shape[0] - 1) // rows
+            far = (nb < nb.shape[0]) & (src != me)
+            local = np.where(nb < nb.shape[0], nb - me * rows, 0)
+            need = {}
+            for k in range(d):
+                blk = slice(k * rows, (k + 1) * rows)
+                for j in range(d):
+                    hit = far[blk] & (src[blk] == j)
+                    need[j, k] = rows_jk = np.unique(nb[blk][hit])
+                    local[blk][hit] = np.searchsorted(rows_jk, nb[blk][hit])  # then + base
+            h = max(1, max(len(v) for v in need.values()))
+            send = np.zeros((d, d, h), np.int32)
+            for (j, k), rows_jk in need.items():
+                send[j, k, :len(rows_jk)] = rows_jk - j * rows
+            local = np.where(far, rows + src * h + local, local)
+            local = np.where(nb < nb.shape[0], local, rows + d * h).astype(np.int32)
+            self._halo = self.place(send), self.place(local)
+        return self._halo
 
     def owner(self) -> np.ndarray:
         """``(n,)`` the device (0 to D-1) that holds each user vertex."""
@@ -220,6 +252,57 @@ def shard(mesh: DualMesh, devices=None) -> ShardedMesh:
     return ShardedMesh(**{**fields, "positions": positions}, layout=layout)
 
 
+class HaloJacobi(AbstractSolver):
+    """:class:`dmtjax.solvers.Relax` with the Jacobi schedule on a sharded layout, its
+    neighbour gather in ``shard_map``: each step, one ``all_to_all`` brings every device
+    the rows of others that its vertices read (the halo), instead of the all-gather of
+    every position that XLA's SPMD partitioner inserts (``experiments/bench_shard.py``:
+    45 KiB against 11 MiB a step at 10^6 vertices on 4 devices). The same arithmetic in
+    the same order as on one device."""
+
+    relaxation: float = eqx.field(static=True)
+    projection: str = eqx.field(static=True)
+    devices: Any = eqx.field(static=True)  # the layout's jax.sharding.Mesh
+    send: Any  # (D, D, H) from Layout.halo
+    local: Any  # (N, d+1) from Layout.halo
+
+    def tables(self):
+        return (("jacobi", self.projection),)
+
+    def init(self, problem, x0):
+        return _RelaxState(x0, jnp.asarray(self.relaxation, x0.dtype))
+
+    def step(self, problem, state):
+        topo = problem.tables["jacobi", self.projection]
+        proj = topo["prepared"] if self.projection == "exact" else topo["simplices"]
+
+        def local(x, send, nb, inv_cnt, has, proj):
+            recv = jax.lax.all_to_all(x[send[0]], AXIS, 0, 0, tiled=True)
+            full = jnp.concatenate([x, recv.reshape(-1, x.shape[1]), jnp.zeros_like(x[:1])])
+            key = "prepared" if self.projection == "exact" else "simplices"
+            return move(x, full, {"nb": nb, "inv_cnt": inv_cnt, "has": has, key: proj},
+                        self.projection, self.relaxation)
+
+        x = jax.shard_map(local, mesh=self.devices, in_specs=P(AXIS), out_specs=P(AXIS))(
+            state.x, self.send, self.local, topo["inv_cnt"], topo["has"], proj)
+        return _RelaxState(x, state.step_size)
+
+
+def _halo_solver(solver, layout: Layout, prep):
+    """``solver`` as a :class:`HaloJacobi` where that applies: Jacobi relaxation on
+    several devices, with projection data that are row by row (not a
+    :class:`dmtjax._prepared.Split`, whose parts index rows globally)."""
+    if not (isinstance(solver, Relax) and solver.schedule == "jacobi"
+            and layout.n_devices > 1):
+        return solver
+    topo = prep.tables("jacobi", solver.projection)
+    if solver.projection == "exact" and isinstance(topo["prepared"], Split):
+        return solver
+    send, local = layout.halo(np.asarray(topo["nb"]))
+    return HaloJacobi(float(solver.relaxation), solver.projection, layout.devices, send,
+                      local)
+
+
 class Trimmed(eqx.Module):
     """A criterion on the first ``n`` rows of the internal mesh: the padding rows take no
     part (criteria that are means over the vertices, such as ``vector``, divide by
@@ -236,17 +319,17 @@ class Trimmed(eqx.Module):
         return self.fn(x[:self.n], trimmed)
 
 
-def run_sharded(mesh: ShardedMesh, margin, fn, terms, run):
-    """``run(prepared, fn, terms)`` (the spine, see :func:`dmtjax._optimize.run`) on the
-    layout's internal mesh from ``mesh``'s positions, the criteria on its real rows; the
-    result back in ``mesh``'s order."""
+def run_sharded(mesh: ShardedMesh, margin, fn, terms, solver, run):
+    """``run(prepared, fn, terms, solver)`` (the spine, see :func:`dmtjax._optimize.run`)
+    on the layout's internal mesh from ``mesh``'s positions, the criteria on its real rows,
+    Jacobi relaxation by :class:`HaloJacobi`; the result back in ``mesh``'s order."""
     from ._loop import Result
     from ._problem import prepare
 
     layout = mesh.layout
     if mesh.n_vertices == 0 or mesh.simplices is not layout.simplices:
         return run(DualMesh(**{f: getattr(mesh, f) for f in DualMesh.__dataclass_fields__}),
-                   fn, terms)
+                   fn, terms, solver)
     if layout.pad:
         n = mesh.n_vertices
         fn = None if fn is None else Trimmed(fn, n)
@@ -256,6 +339,6 @@ def run_sharded(mesh: ShardedMesh, margin, fn, terms, run):
         prep = prepare(inner, margin)
         prep.place = layout.place  # every table built for it goes onto the devices
         prep.colour = layout.colour(mesh)  # Gauss-Seidel in the one-device class order
-        res = run(prep, fn, terms)
+        res = run(prep, fn, terms, _halo_solver(solver, layout, prep))
         x = layout.to_user(res.mesh.positions)
     return Result(mesh.with_positions(x), res.history, res.steps, res.stop)

@@ -145,6 +145,18 @@ def neighbour_sum(x_padded, nb):
     return sum(t[:, k] for k in range(t.shape[1]))
 
 
+def move(x, full, topo, projection: str, relaxation):
+    """New positions of the rows of ``topo`` (now at ``x``; ``full``: the positions its
+    neighbour table indexes, with the zero row): centroid, relaxation, projection."""
+    c = neighbour_sum(full, topo["nb"]) * topo["inv_cnt"]
+    if not (isinstance(relaxation, float) and relaxation == 1.0):
+        c = x + relaxation * (c - x)
+    target = jnp.where(topo["has"], c, x)
+    if projection == "exact":
+        return project_prepared(target, topo["prepared"])
+    return project(target, topo["simplices"], method=projection)
+
+
 def step_fn(schedule: str, projection: str, relaxation, ordered: bool = False):
     """The map ``(x, topology) -> x'`` of one relaxation iteration (pure, jit-able); the
     margin is in the topology's (shrunk) simplices.
@@ -153,34 +165,27 @@ def step_fn(schedule: str, projection: str, relaxation, ordered: bool = False):
     For Gauss-Seidel with ``ordered=True``, ``x`` is in the topology's class order
     (cheaper: no renumbering per step); otherwise in mesh order."""
 
-    def move(x, full, topo):
-        """New positions of the rows of ``topo`` (now at ``x``; all rows: ``full``)."""
-        c = neighbour_sum(full, topo["nb"]) * topo["inv_cnt"]
-        if not (isinstance(relaxation, float) and relaxation == 1.0):
-            c = x + relaxation * (c - x)
-        target = jnp.where(topo["has"], c, x)
-        if projection == "exact":
-            return project_prepared(target, topo["prepared"])
-        return project(target, topo["simplices"], method=projection)
+    def update(x, full, topo):
+        return move(x, full, topo, projection, relaxation)
 
     def sweep(x, topo):
         """One Gauss-Seidel sweep in class order: each class from the current positions."""
         if len(topo["classes"]) == 2:  # red-black: each half from the other half alone
             red, black = topo["classes"]
             k = red["nb"].shape[0]
-            a = move(x[:k], padded(x[k:]), red)
-            return jnp.concatenate([a, move(x[k:], padded(a), black)])
+            a = update(x[:k], padded(x[k:]), red)
+            return jnp.concatenate([a, update(x[k:], padded(a), black)])
         parts, start = [], 0
         for cls in topo["classes"]:
             parts.append(x[start:start + cls["nb"].shape[0]])
             start += cls["nb"].shape[0]
         for i, cls in enumerate(topo["classes"]):
-            parts[i] = move(parts[i], padded(jnp.concatenate(parts)), cls)
+            parts[i] = update(parts[i], padded(jnp.concatenate(parts)), cls)
         return jnp.concatenate(parts)
 
     def step(x, topo):
         if schedule == "jacobi":
-            return move(x, padded(x), topo)
+            return update(x, padded(x), topo)
         if ordered:
             return sweep(x, topo)
         return sweep(x[topo["order"]], topo)[topo["inverse"]]

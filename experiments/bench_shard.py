@@ -13,16 +13,16 @@ For balls with about 1e5 and 1e6 dual vertices (float32), and 4 and 8 devices:
   exchange would move per step;
 - ``moved``: what the compiled Jacobi loop actually moves per step and device, read from
   XLA's optimised program (the result size of every all-gather, collective-permute and
-  all-to-all in it; every one of them is in the step). XLA's SPMD partitioner cannot know
-  that the neighbour gather reads mostly local rows, so it all-gathers the positions;
+  all-to-all in it). Jacobi relaxation on a sharded mesh exchanges halos explicitly
+  (``dmtjax._shard.HaloJacobi``: one ``all_to_all`` of the boundary rows per step); the
+  other solvers leave the gathers to XLA's SPMD partitioner, which cannot know that the
+  neighbour gather reads mostly local rows and all-gathers the positions: the
+  Gauss-Seidel line below each row shows that volume;
+- ``B/vertex`` and ``loop B/v``: memory per vertex the device owns (see the footer);
 - ``ms/step``: ``relax(mesh, k, record=())`` (compiled, second call) per step, against one
   device in the same run. On a 2-core machine the simulated devices share two cores:
   not a speed-up figure, the communication volume is.
 
-Beside each sharded row, a prototype of what an explicit halo exchange would move: the
-same Jacobi step in ``shard_map`` with one ``all_to_all`` of the boundary rows per step
-(``halo_run``; not in the library), its bytes read from its compiled program the same way,
-and its positions against the one-device run.
 """
 
 import argparse
@@ -94,75 +94,14 @@ def resident(device) -> int:
     return sum(size for _, size in buffers)
 
 
-def halo_tables(layout, nb):
-    """For an explicit halo exchange on ``layout``: per device ``j`` and destination
-    ``k`` the local rows of ``j`` that ``k`` reads (``(D, D, H)``, padded with 0), and the
-    neighbour table ``nb`` (internal order, ``N`` for none) in local indices into
-    ``[own rows; received (D * H); zero row]``."""
-    d, rows = layout.n_devices, nb.shape[0] // layout.n_devices
-    owner = np.minimum(nb, nb.shape[0] - 1) // rows
-    me = np.arange(nb.shape[0])[:, None] // rows
-    far = (nb < nb.shape[0]) & (owner != me)
-    need = [[np.unique(nb[k * rows:(k + 1) * rows][far[k * rows:(k + 1) * rows]
-                          & (owner[k * rows:(k + 1) * rows] == j)]) for k in range(d)]
-            for j in range(d)]
-    h = max(1, max(len(need[j][k]) for j in range(d) for k in range(d)))
-    send = np.zeros((d, d, h), np.int32)
-    local = np.where(nb < nb.shape[0], nb - me * rows, rows + d * h).astype(np.int32)
-    for j in range(d):
-        for k in range(d):
-            send[j, k, :len(need[j][k])] = need[j][k] - j * rows
-            block = slice(k * rows, (k + 1) * rows)
-            hit = far[block] & (owner[block] == j)
-            local[block][hit] = rows + j * h + np.searchsorted(need[j][k], nb[block][hit])
-    return send, local, h
+def maxdiff(a, b):
+    return float(np.max(np.abs(np.asarray(a.mesh.positions) - np.asarray(b.mesh.positions))))
 
 
-def halo_run(sm, steps):
-    """Jacobi relaxation with an explicit halo exchange (``shard_map``, one ``all_to_all``
-    of the boundary rows per step): a prototype, for the communication it needs. Returns
-    (seconds per step, user-order positions, halo rows H per device pair), or None when
-    the projection is not one block of orthoschemes."""
-    import jax.numpy as jnp
-    from jax.sharding import PartitionSpec as P
-
-    from dmtjax._prepared import Orthoscheme, project_prepared
-    from dmtjax._sweep import neighbour_sum
-
-    layout = sm.layout
-    topo = dmtjax.prepare(layout.internal).tables("jacobi", "exact")
-    if not isinstance(topo["prepared"], Orthoscheme):
-        return None
-    send, local, h = halo_tables(layout, np.asarray(topo["nb"]))
-    send, local = layout.place(send), layout.place(local)
-    d = layout.n_devices
-
-    def step(x, send, nb, inv_cnt, has, prepared):
-        recv = jax.lax.all_to_all(x[send[0]], "vertices", 0, 0, tiled=True)
-        full = jnp.concatenate([x, recv.reshape(-1, x.shape[1]), jnp.zeros_like(x[:1])])
-        c = neighbour_sum(full, nb) * inv_cnt
-        return project_prepared(jnp.where(has, c, x), prepared)
-
-    spec = P("vertices")
-    mapped = jax.shard_map(step, mesh=layout.devices, in_specs=spec, out_specs=spec)
-
-    @jax.jit
-    def run(x, *args):
-        return jax.lax.fori_loop(0, steps, lambda _, x: mapped(x, *args), x)
-
-    args = (send, local, topo["inv_cnt"], topo["has"], topo["prepared"])
-    x0 = layout.to_internal(jnp.asarray(sm.positions, np.float32))
-    jax.block_until_ready(run(x0, *args))
+def per_step(mesh, steps, schedule="jacobi"):
+    dmtjax.relax(mesh, steps, schedule=schedule, record=())  # compile (and prepare)
     t = time.perf_counter()
-    x = jax.block_until_ready(run(x0, *args))
-    del d
-    return (time.perf_counter() - t) / steps, np.asarray(layout.to_user(x)), h
-
-
-def per_step(mesh, steps):
-    dmtjax.relax(mesh, steps, record=())  # compile (and prepare)
-    t = time.perf_counter()
-    r = dmtjax.relax(mesh, steps, record=())
+    r = dmtjax.relax(mesh, steps, schedule=schedule, record=())
     jax.block_until_ready(r.mesh.positions)
     return (time.perf_counter() - t) / steps, r
 
@@ -188,8 +127,9 @@ def main():
         t1, r1 = per_step(mesh, steps)
         _, loop = program_stats(seen)
         held = (resident(dev0) - before) / nv
-        print(f"{nv:>9} {1:>2} {1:>9.3f} {0:>8.4f} {0:>6} {0:>8.4f} {0:>8.2f}Mi "
+        print(f"{nv:>9} {1:>2} {1:>9.3f} {0:>8.4f} {0:>6} {0:>8.4f} {0:>7.1f}KiB "
               f"{held:>8.0f} {loop / nv:>8.0f} {t1 * 1e3:>8.1f}", flush=True)
+        t1g, r1g = per_step(mesh, steps, "gauss-seidel")
         for d in (4, 8):
             seen, before = programs(), resident(dev0)
             sm = dmtjax.shard(mesh, jax.devices()[:d])
@@ -197,25 +137,19 @@ def main():
             share = np.bincount(sm.layout.owner()).max() / nv
             td, rd = per_step(sm, steps)
             moved, loop = program_stats(seen)
-            diff = float(np.max(np.abs(np.asarray(rd.mesh.positions)
-                                       - np.asarray(r1.mesh.positions))))
-            seen_halo = programs()
-            halo_res = halo_run(sm, steps)
-            # Per vertex that the device owns (n / D).
-            held = (resident(dev0) - before) * d / nv
+            held = (resident(dev0) - before) * d / nv  # per vertex it owns (n / D)
             print(f"{nv:>9} {d:>2} {share:>9.3f} {cross:>8.4f} {halo:>6} {ratio:>8.4f} "
-                  f"{moved / 2**20:>8.2f}Mi {held:>8.0f} {loop * d / nv:>8.0f} "
-                  f"{td * 1e3:>8.1f} {diff:>9.2e}", flush=True)
-            if halo_res is not None:
-                th, xh, h = halo_res
-                moved_h, _ = program_stats(seen_halo)
-                print(f"{'':>9} {d:>2} halo exchange (shard_map prototype): H = {h} rows per "
-                      f"device pair, moved/step {moved_h / 2**10:.1f} KiB, {th * 1e3:.1f} "
-                      f"ms/step, max diff {np.max(np.abs(xh - np.asarray(r1.mesh.positions))):.2e}",
-                      flush=True)
+                  f"{moved / 2**10:>7.1f}KiB {held:>8.0f} {loop * d / nv:>8.0f} "
+                  f"{td * 1e3:>8.1f} {maxdiff(rd, r1):>9.2e}", flush=True)
+            seen = programs()
+            tg, rg = per_step(sm, steps, "gauss-seidel")
+            moved_g, _ = program_stats(seen)
+            print(f"{'':>9} {d:>2} gauss-seidel (SPMD all-gathers): moved/step "
+                  f"{moved_g / 2**20:.2f} MiB, {tg * 1e3:.1f} ms/step (one device "
+                  f"{t1g * 1e3:.1f}), max diff {maxdiff(rg, r1g):.2e}", flush=True)
             del sm, rd
-    print("moved: bytes the collectives of the compiled loop produce per device and step (a "
-          "halo exchange would move halo x 3 x 4 bytes); B/vertex: bytes of the live arrays "
+    print("moved: bytes the collectives of the compiled loop produce per device and step; "
+          "B/vertex: bytes of the live arrays "
           "on device 0 (the prepared problem, its result) per vertex it owns (n / D); loop "
           f"B/v: XLA's buffers of the compiled loop per device, per owned vertex. HLO in {DUMP}")
 

@@ -43,6 +43,7 @@ runs = {
     "fista": lambda m: dmtjax.optimize(m, "energy", solver="fista", max_steps=25, tol=0.0,
                                        record=()),
 }
+out["halo_before"] = getattr(lay, "_halo", None) is not None
 for name, f in runs.items():
     one, many = f(mesh), f(sm)
     out[name] = {"diff": diff(one, many), "moved": float(np.max(np.abs(
@@ -50,6 +51,8 @@ for name, f in runs.items():
                  "steps": [one.steps, many.steps],
                  "devices": len(many.mesh.positions.sharding.device_set),
                  "sharded_type": type(many.mesh).__name__}
+    # Jacobi runs by the explicit halo exchange (HaloJacobi), built on first use.
+    out[name]["halo"] = getattr(lay, "_halo", None) is not None
     if "vector" in one.history:  # a mean over the vertices: the padding must not count
         out[name]["vector"] = [np.asarray(one.history["vector"]).tolist(),
                                np.asarray(many.history["vector"]).tolist()]
@@ -113,6 +116,8 @@ def test_relax_equal_to_one_device(child, name):
     assert r["moved"] > 0.05
     assert r["diff"] <= 1e-10
     assert r["devices"] == 4 and r["sharded_type"] == "ShardedMesh"
+    if name == "jacobi":  # by the explicit halo exchange, built for this run
+        assert r["halo"] and not child["halo_before"]
     if "vector" in r:  # the recorded criterion, a mean over the real vertices
         assert r["vector"][1] == pytest.approx(r["vector"][0], rel=1e-12, abs=0)
 
