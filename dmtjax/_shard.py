@@ -10,7 +10,9 @@ Smoothing a sharded mesh runs the one-device spine (:func:`dmtjax._optimize.run`
 ``pad`` isolated vertices to a multiple of ``D`` rows, every per-vertex array (and every
 table the solvers build from them) laid out with ``NamedSharding`` over a 1-D device mesh
 on the vertex axis. XLA's SPMD partitioner turns the compiled loop into one program per
-device and inserts the communication that the neighbour gathers need. Positions go into
+device and inserts the communication that the neighbour gathers need, an all-gather of
+the positions, except for Jacobi relaxation: :class:`HaloJacobi` runs its step in
+``shard_map`` and exchanges only each device's boundary rows. Positions go into
 that order on the way in and back to the user's order on the way out, so the user sees
 vertex ``i`` at row ``i`` throughout.
 
