@@ -36,7 +36,7 @@ from ._mesh import DualMesh
 from ._prepared import Split
 from ._solver import AbstractSolver, Relax
 from ._solver._relax import _RelaxState
-from ._sweep import move
+from ._sweep import move, padded_neighbors
 from ._x64 import x64_for
 
 AXIS = "vertices"
@@ -300,7 +300,7 @@ def _halo_solver(solver, layout: Layout, prep):
     topo = prep.tables("jacobi", solver.projection)
     if solver.projection == "exact" and isinstance(topo["prepared"], Split):
         return solver
-    send, local = layout.halo(np.asarray(topo["nb"]))
+    send, local = layout.halo(padded_neighbors(layout.internal)[0])  # topo["nb"], on the host
     return HaloJacobi(float(solver.relaxation), solver.projection, layout.devices, send,
                       local)
 
