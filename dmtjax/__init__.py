@@ -29,6 +29,7 @@ _EXPORTS = {
     "Result": "._loop",
     "PreparedMesh": "._problem",
     "prepare": "._problem",
+    "shard": "._shard",
     "relax": "._relax",
     "optimize": "._optimize",
     "criteria": ".criteria",
@@ -70,6 +71,7 @@ if TYPE_CHECKING:
     from ._project import project as project
     from ._relax import relax as relax
     from ._segment import segment as segment
+    from ._shard import shard as shard
     from ._surface import edge_points as edge_points
     from ._surface import surface as surface
     from ._topology import boundary_edges as boundary_edges

@@ -57,6 +57,10 @@ class PreparedMesh:
         self.mesh, self.margin, self.dtype = mesh, margin, jnp.dtype(dtype)
         self._parts: dict = {}
         self._lock = threading.RLock()
+        #: Applied to every part as it is built (``dmtjax.shard``: onto the devices).
+        self.place = None
+        #: The colouring of the dual graph, if not :func:`dmtjax._sweep.colouring`'s.
+        self.colour = None
 
     def __repr__(self) -> str:
         return (f"PreparedMesh({self.mesh.n_vertices} vertices, d={self.mesh.dim}, "
@@ -65,7 +69,9 @@ class PreparedMesh:
     def _part(self, key, build):
         with self._lock, x64_for(np.zeros(0, self.dtype)):
             if key not in self._parts:
-                self._parts[key] = build()
+                part = build()
+                host = key == "host projection"  # NumPy: the placed parts derive from it
+                self._parts[key] = part if self.place is None or host else self.place(part)
             return self._parts[key]
 
     def device_mesh(self) -> DualMesh:
@@ -99,7 +105,7 @@ class PreparedMesh:
         def build():
             exact = projection == "exact"
             topo = topology(self.mesh, schedule, projection, self.margin, self.dtype,
-                            self._host_projection() if exact else None)
+                            self._host_projection() if exact else None, self.colour)
             if exact and schedule == "jacobi":  # the whole projection: the device copy
                 topo["prepared"] = self.projection()
             return jax.tree.map(jnp.asarray, topo)

@@ -73,12 +73,13 @@ def _two_colouring(nb: Int[np.ndarray, "n k"]) -> Int[np.ndarray, " n"] | None:
 
 
 def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: float, dtype,
-             prepared=None) -> dict:
+             prepared=None, colour=None) -> dict:
     """The fixed arrays one relaxation step needs, as NumPy arrays (JAX ones where the
     simplices are traced), to pass to jit as inputs, not bake in as constants
     (:func:`dmtjax.prepare` moves them to the device once). ``prepared`` (from
     :func:`dmtjax._prepared.prepare`) is used for the exact projection instead of
-    preparing it anew.
+    preparing it anew. ``colour`` replaces :func:`colouring`'s classes (``dmtjax.shard``
+    keeps the one-device colouring).
 
     Neighbour indices point into the positions with one zero row appended (index ``n``
     for "no neighbour"), so that the gather needs no bounds test or mask: XLA:CPU
@@ -89,7 +90,8 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
     index; ``inverse``: mesh index -> class order). A class then reads and writes slices,
     not scattered rows (1.2x faster than scattering into mesh order). ``"classes"`` holds
     per class its neighbour table (in class order) and its simplices' data, ``"table"``
-    the whole neighbour table in class order."""
+    the whole neighbour table in class order. ``colour`` (default :func:`colouring`) is the
+    colouring to use (:func:`dmtjax.shard` passes the user-order mesh's, renumbered)."""
     nb, cnt = padded_neighbors(mesh)
     n = nb.shape[0]
     if projection == "exact" and prepared is None:
@@ -114,7 +116,7 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
 
     if schedule == "jacobi":
         return arrays(..., nb)
-    colour = colouring(mesh)
+    colour = colouring(mesh) if colour is None else np.asarray(colour)
     order = np.argsort(colour, kind="stable")
     inverse = np.empty(n + 1, np.int64)
     inverse[order], inverse[n] = np.arange(n), n
@@ -150,6 +152,18 @@ def neighbour_sum(x_padded, nb):
     return sum(t[:, k] for k in range(t.shape[1]))
 
 
+def move(x, full, topo, projection: str, relaxation):
+    """New positions of the rows of ``topo`` (now at ``x``; ``full``: the positions its
+    neighbour table indexes, with the zero row): centroid, relaxation, projection."""
+    c = neighbour_sum(full, topo["nb"]) * topo["inv_cnt"]
+    if not (isinstance(relaxation, float) and relaxation == 1.0):
+        c = x + relaxation * (c - x)
+    target = jnp.where(topo["has"], c, x)
+    if projection == "exact":
+        return project_prepared(target, topo["prepared"])
+    return project(target, topo["simplices"], method=projection)
+
+
 def step_fn(schedule: str, projection: str, relaxation, ordered: bool = False):
     """The map ``(x, topology) -> x'`` of one relaxation iteration (pure, jit-able); the
     margin is in the topology's (shrunk) simplices.
@@ -158,34 +172,27 @@ def step_fn(schedule: str, projection: str, relaxation, ordered: bool = False):
     For Gauss-Seidel with ``ordered=True``, ``x`` is in the topology's class order
     (cheaper: no renumbering per step); otherwise in mesh order."""
 
-    def move(x, full, topo):
-        """New positions of the rows of ``topo`` (now at ``x``; all rows: ``full``)."""
-        c = neighbour_sum(full, topo["nb"]) * topo["inv_cnt"]
-        if not (isinstance(relaxation, float) and relaxation == 1.0):
-            c = x + relaxation * (c - x)
-        target = jnp.where(topo["has"], c, x)
-        if projection == "exact":
-            return project_prepared(target, topo["prepared"])
-        return project(target, topo["simplices"], method=projection)
+    def update(x, full, topo):
+        return move(x, full, topo, projection, relaxation)
 
     def sweep(x, topo):
         """One Gauss-Seidel sweep in class order: each class from the current positions."""
         if len(topo["classes"]) == 2:  # red-black: each half from the other half alone
             red, black = topo["classes"]
             k = red["nb"].shape[0]
-            a = move(x[:k], padded(x[k:]), red)
-            return jnp.concatenate([a, move(x[k:], padded(a), black)])
+            a = update(x[:k], padded(x[k:]), red)
+            return jnp.concatenate([a, update(x[k:], padded(a), black)])
         parts, start = [], 0
         for cls in topo["classes"]:
             parts.append(x[start:start + cls["nb"].shape[0]])
             start += cls["nb"].shape[0]
         for i, cls in enumerate(topo["classes"]):
-            parts[i] = move(parts[i], padded(jnp.concatenate(parts)), cls)
+            parts[i] = update(parts[i], padded(jnp.concatenate(parts)), cls)
         return jnp.concatenate(parts)
 
     def step(x, topo):
         if schedule == "jacobi":
-            return move(x, padded(x), topo)
+            return update(x, padded(x), topo)
         if ordered:
             return sweep(x, topo)
         return sweep(x[topo["order"]], topo)[topo["inverse"]]
