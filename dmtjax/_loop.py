@@ -27,7 +27,9 @@ from ._mesh import DualMesh
 class Result(eqx.Module):
     """What a smoothing run (:func:`dmtjax.relax`, :func:`dmtjax.optimize`) returns.
 
-    All arrays are JAX arrays, in the dtype the run computed in (that of the positions).
+    All arrays are JAX arrays, in the dtype the run computed in (that of the positions):
+    float64 results stay float64 (take ``np.asarray`` of them, or enable JAX's x64, before
+    computing with them in JAX, which would otherwise truncate them to float32).
 
     Fields:
         mesh: the smoothed :class:`DualMesh`.

@@ -51,7 +51,7 @@ def main():
         for name, solver in runs.items():
             res = dmtjax.optimize(mesh, "energy", solver=solver, max_steps=args.steps, tol=0.0,
                                   record=(), record_every=1)
-            hist[name] = res.history
+            hist[name] = {k: np.asarray(v) for k, v in res.history.items()}  # float64
         e_star = min(h["energy"].min() for h in hist.values())
         print(f"\nball {n}^3: {mesh.n_vertices} vertices, E* = {e_star:.10g} "
               f"(best of all runs, {args.steps} steps each)")
