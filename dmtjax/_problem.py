@@ -122,7 +122,8 @@ class PreparedMesh:
 
 
 _cache: collections.OrderedDict = collections.OrderedDict()
-_cache_lock = threading.Lock()
+# Re-entrant: a garbage collection inside prepare can run _forget in the same thread.
+_cache_lock = threading.RLock()
 
 
 def prepare(mesh: DualMesh | PreparedMesh, margin: float = MARGIN) -> PreparedMesh:
