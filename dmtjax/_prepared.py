@@ -282,8 +282,9 @@ def shrink(s: Float[Array, "n d+1 d"], margin) -> Float[Array, "n d+1 d"]:
     """The simplices shrunk about their centroids by ``1 - (d+1) margin``: a point's
     barycentric coordinates are all ``>= margin`` exactly when those in the shrunk simplex
     are ``>= 0``. NumPy in, NumPy out; JAX arrays (or tracers) in, JAX out."""
-    g = s.mean(axis=1, keepdims=True)
-    return g + (1.0 - s.shape[1] * margin) * (s - g)
+    k = s.shape[1]
+    g = (sum(s[:, i] for i in range(k)) / k)[:, None]  # slices: 3x faster than a mean
+    return g + (1.0 - k * margin) * (s - g)
 
 
 def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None):
@@ -294,17 +295,17 @@ def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None)
     get :class:`Prepared`: its formula stays exact when corners move, the orthoscheme's
     does not. ``dtype`` defaults to that of ``simplices``.
 
-    Concrete simplices are prepared in NumPy, in float64, and the result holds NumPy
-    arrays of ``dtype`` (a jitted call moves them to the device; :func:`dmtjax.prepare`
-    does so once): done eagerly in JAX, each of its dozens of small operations compiled
-    on its own, several seconds for a large mesh. Traced ones are prepared in JAX.
+    Concrete simplices are prepared in NumPy, in ``dtype``, and the result holds NumPy
+    arrays (a jitted call moves them to the device; :func:`dmtjax.prepare` does so once):
+    done eagerly in JAX, each of its dozens of small operations compiled on its own, it
+    took several seconds for a large mesh. Traced ones are prepared in JAX.
     """
     if isinstance(simplices, jax.core.Tracer):
         return _general(shrink(jnp.asarray(simplices, dtype), margin), jnp)
     s = np.asarray(simplices)
     dtype = np.dtype(dtype or (s.dtype if s.dtype.kind == "f" else np.float64))
     paths = orthoscheme_paths(s)
-    s = shrink(s.astype(np.float64), margin)
+    s = shrink(s.astype(dtype, copy=False), margin)
     if len(s) == 0:
         return _cast(_general(s, np), dtype)
     part = (paths[:, 0] < 0).astype(np.int64)
