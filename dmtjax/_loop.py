@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
 
 import equinox as eqx
 import jax
@@ -188,7 +187,3 @@ def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced)
     state, k, done, r, hist = jax.lax.while_loop(
         cond, body, (state, jnp.asarray(0), jnp.asarray(False), jnp.asarray(0), hist))
     return positions(state), hist, k, done, r
-
-
-def no_diagnostics(problem, x, state) -> dict[str, Any]:
-    return {}
