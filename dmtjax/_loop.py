@@ -3,9 +3,9 @@
 :func:`dmtjax.relax` and :func:`dmtjax.optimize` both end here. The loop is compiled once
 per solver, mesh size, dtype and recorded criteria (the mesh's arrays are inputs, not
 constants), and runs on the device: ``record_every`` solver steps (an inner loop), then the
-diagnostics of the history and the stopping test, until the test or ``max_steps`` ends it.
-With no stopping test (``relax``) it is a ``lax.scan`` (differentiable: gradients flow
-through the unrolled steps); with one, a ``lax.while_loop``.
+diagnostics of the history and the stopping test, until the test or ``max_steps`` ends it:
+one ``lax.while_loop``. Under differentiation with no stopping test (``relax`` in
+``jax.grad``) it is a ``lax.scan`` instead: gradients flow through the unrolled steps.
 """
 
 from __future__ import annotations
