@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import criteria
+from . import _host, criteria
 from ._loop import Result, auto_record_every, iterate, record_steps
 from ._mesh import DualMesh
 from ._prepared import prepare as prepare_projection
@@ -68,8 +68,22 @@ class Diagnostics(eqx.Module):
     objective: bool = eqx.field(static=True)
 
     def __call__(self, problem: Problem, x, state) -> dict:
-        out = {name: fn(x, problem.mesh) for name, fn in self.terms}
+        energy = problem.criterion if self.objective and _host_term(problem.criterion) \
+            == "energy" else None
+        host = {}
+        if problem.host is not None and (energy is not None or any(
+                _host_term(fn) for _, fn in self.terms)):  # one pass on the CPU
+            values = _host.records(problem.host, x, None if energy is None else energy.weight)
+            host = dict(zip(("energy", "vector", "residual", "gap"), values))
+        out = {name: fn.weight * host[_host_term(fn)] if _host_term(fn) in host
+               else fn(x, problem.mesh) for name, fn in self.terms}
         if not self.objective:
+            return out
+        if energy is not None and host:
+            out["objective"] = energy.weight * host["energy"]
+            out["residual"] = host["residual"] / problem.scale
+            out["gap"] = host["gap"]
+            out["step_size"] = jnp.asarray(state.step_size, x.dtype)
             return out
         f, g = problem.value_and_grad(x)
         out["objective"] = f
@@ -80,6 +94,14 @@ class Diagnostics(eqx.Module):
         out["gap"] = jnp.sum(gx - problem.prepared.min_dot(g))
         out["step_size"] = jnp.asarray(state.step_size, x.dtype)
         return out
+
+
+def _host_term(fn) -> str | None:
+    """``"energy"`` or ``"vector"`` where ``fn`` is that criterion (times a weight), which
+    :func:`dmtjax._host.records` computes; else None."""
+    if isinstance(fn, criteria.Term) and not fn.kwargs:
+        return {criteria.energy: "energy", criteria.vector: "vector"}.get(fn.fn)
+    return None
 
 
 def optimize(
@@ -179,9 +201,11 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
             # static, so that a new weight does not recompile.
             fn = jax.tree.map(lambda v: jnp.asarray(v, dtype) if isinstance(v, float) else v,
                               fn)
+        traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves((fn, jmesh)))
         problem = Problem(fn, jmesh, prep.projection(),
                           {key: prep.tables(*key) for key in solver.tables()},
-                          jnp.asarray(prep.scale(), dtype))
+                          jnp.asarray(prep.scale() if fn is not None else 1.0, dtype),
+                          None if traced else prep.host())
         x0 = jnp.asarray(mesh.positions, dtype)
         if fn is not None:
             x0 = _project(problem, x0)

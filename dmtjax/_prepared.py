@@ -35,6 +35,7 @@ import itertools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numba
 import numpy as np
 from jaxtyping import Array, Float
 
@@ -295,28 +296,117 @@ def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None)
     get :class:`Prepared`: its formula stays exact when corners move, the orthoscheme's
     does not. ``dtype`` defaults to that of ``simplices``.
 
-    Concrete simplices are prepared in NumPy, in ``dtype``, and the result holds NumPy
+    Concrete simplices are prepared on the host, in ``dtype``, and the result holds NumPy
     arrays (a jitted call moves them to the device; :func:`dmtjax.prepare` does so once):
     done eagerly in JAX, each of its dozens of small operations compiled on its own, it
-    took several seconds for a large mesh. Traced ones are prepared in JAX.
+    took several seconds for a large mesh. The orthoschemes in one compiled pass
+    (:func:`_orthoscheme_rows`), which gives what :func:`orthoscheme_paths`, :func:`shrink`
+    and :func:`_orthoscheme` give in NumPy (tested), 10x faster at a million simplices.
+    Traced ones are prepared in JAX.
     """
     if isinstance(simplices, jax.core.Tracer):
         return _general(shrink(jnp.asarray(simplices, dtype), margin), jnp)
     s = np.asarray(simplices)
     dtype = np.dtype(dtype or (s.dtype if s.dtype.kind == "f" else np.float64))
-    paths = orthoscheme_paths(s)
-    s = shrink(s.astype(dtype, copy=False), margin)
-    if len(s) == 0:
-        return _cast(_general(s, np), dtype)
-    part = (paths[:, 0] < 0).astype(np.int64)
+    n, k, d = s.shape
+    if n == 0:
+        return _cast(_general(shrink(s.astype(dtype), margin), np), dtype)
+    eps = np.finfo(s.dtype if s.dtype.kind == "f" else np.float64).eps
+    sd = s.astype(dtype, copy=False)
+    packed = np.empty((n, d + d * d + d * (d + 1) // 2), dtype)
+    choice = _orthoscheme_rows(s, sd, dtype.type(1.0 - k * margin), eps, _paths(k), packed)
+    part = (choice < 0).astype(np.int64)
     rows = [np.flatnonzero(part == i) for i in (0, 1)]
-    ortho = np.take_along_axis(s[rows[0]], paths[rows[0]][:, :, None], axis=1)
-    return _cast(_split([_orthoscheme(ortho), _general(s[rows[1]], np)], part), dtype)
+    ortho = _packed_orthoscheme(packed if len(rows[0]) == n else packed[rows[0]], d)
+    return _cast(_split([ortho, _general(shrink(sd[rows[1]], margin), np)], part), dtype)
+
+
+def _paths(k: int) -> np.ndarray:
+    """The corner orders that :func:`orthoscheme_paths` tries, in its order."""
+    return np.array([p for p in itertools.permutations(range(k)) if p[0] < p[-1]])
+
+
+@numba.njit(cache=True, nogil=True)
+def _orthoscheme_rows(s, sd, factor, eps, paths, out):
+    """Per simplex: the index in ``paths`` of its first orthogonal path as
+    :func:`orthoscheme_paths` finds it (float64, from ``s``), or -1; for each found, its
+    packed :class:`Orthoscheme` row in ``out`` from ``sd`` (``s`` in the target dtype),
+    shrunk by ``factor`` about its centroid as :func:`shrink` does, in that dtype."""
+    n, k, d = s.shape
+    choice = np.full(n, -1, np.int64)
+    e = np.zeros((k, k, d))
+    nrm = np.zeros((k, k))
+    c = np.empty((k, d), sd.dtype)
+    g = np.empty(d, sd.dtype)
+    w = np.empty(d, sd.dtype)
+    for i in range(n):
+        scale = 0.0
+        for a in range(k):
+            for j in range(d):
+                scale = max(scale, abs(np.float64(s[i, a, j])))
+        scale *= 16 * eps
+        for a in range(k):
+            for b in range(a + 1, k):
+                q = 0.0
+                for j in range(d):
+                    e[a, b, j] = np.float64(s[i, b, j]) - np.float64(s[i, a, j])
+                    q += e[a, b, j] * e[a, b, j]
+                nrm[a, b] = np.sqrt(q)
+        for p in range(paths.shape[0]):
+            ok = True
+            for x in range(d):
+                a0, a1 = min(paths[p, x], paths[p, x + 1]), max(paths[p, x], paths[p, x + 1])
+                for y in range(x + 1, d):
+                    b0 = min(paths[p, y], paths[p, y + 1])
+                    b1 = max(paths[p, y], paths[p, y + 1])
+                    dot = 0.0
+                    for j in range(d):
+                        dot += e[a0, a1, j] * e[b0, b1, j]
+                    ok &= abs(dot) <= scale * (nrm[a0, a1] + nrm[b0, b1])
+            if ok:
+                choice[i] = p
+                break
+        if choice[i] < 0:
+            continue
+        for j in range(d):
+            g[j] = sd[i, 0, j]
+            for a in range(1, k):
+                g[j] += sd[i, a, j]
+            g[j] /= k
+            for a in range(k):
+                c[a, j] = g[j] + factor * (sd[i, a, j] - g[j])
+        path = paths[choice[i]]
+        for j in range(d):
+            out[i, j] = c[path[0], j]
+        for x in range(d):
+            w[x] = 0
+            for j in range(d):
+                u = c[path[x + 1], j] - c[path[x], j]
+                out[i, d + x * d + j] = u
+                w[x] += u * u
+        col = d + d * d
+        for a in range(d):
+            for b in range(a, d):
+                t = w[a]
+                for x in range(a + 1, b + 1):
+                    t += w[x]
+                out[i, col] = 1 / t
+                col += 1
+    return choice
+
+
+def _packed_orthoscheme(packed: np.ndarray, d: int) -> Orthoscheme:
+    """The :class:`Orthoscheme` whose fields are the columns of ``packed`` (views: the
+    CPU pass of :mod:`dmtjax._host` reads the rows whole)."""
+    cols = [packed[:, j] for j in range(packed.shape[1])]
+    keys = [(a, b) for a in range(d) for b in range(a, d)]
+    return Orthoscheme(tuple(cols[:d]), tuple(cols[d:d + d * d]),
+                       dict(zip(keys, cols[d + d * d:])), d)
 
 
 def _cast(p, dtype):
     """``p`` with its floating arrays in ``dtype``."""
-    return jax.tree.map(lambda a: a.astype(dtype) if a.dtype.kind == "f" else a, p)
+    return jax.tree.map(lambda a: a.astype(dtype, copy=False) if a.dtype.kind == "f" else a, p)
 
 
 def _general(s, xp) -> Prepared:

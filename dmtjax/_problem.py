@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import collections
 import threading
+import types
 import weakref
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _host
 from ._mesh import DualMesh
 from ._prepared import prepare as prepare_projection
-from ._sweep import topology
+from ._sweep import class_order, padded_neighbors, topology
 from ._x64 import x64_for
 
 #: Default margin: every barycentric coordinate stays >= 1e-3. With margin 0 relaxation
@@ -70,7 +72,8 @@ class PreparedMesh:
         with self._lock, x64_for(np.zeros(0, self.dtype)):
             if key not in self._parts:
                 part = build()
-                host = key == "host projection"  # NumPy: the placed parts derive from it
+                # NumPy, or for the host: the placed parts derive from it
+                host = key in ("host projection", "host")
                 self._parts[key] = part if self.place is None or host else self.place(part)
             return self._parts[key]
 
@@ -110,6 +113,28 @@ class PreparedMesh:
                 topo["prepared"] = self.projection()
             return jax.tree.map(jnp.asarray, topo)
         return self._part(("tables", schedule, projection), build)
+
+    def host(self):
+        """The key of this mesh's tables for the CPU pass of :mod:`dmtjax._host` (relaxation
+        and records compiled with numba), or None where that pass does not apply."""
+        def build():
+            proj = self._host_projection()
+            if not _host.eligible(self.mesh, proj) or self.place is not None:
+                return None
+            nb, cnt = padded_neighbors(self.mesh)
+            inv_cnt = (1.0 / np.maximum(cnt, 1)).astype(self.dtype)  # as _sweep.topology
+
+            # Only the neighbours, not the mesh: the tables must not keep the mesh alive
+            # (the cache lets a preparation go with its mesh).
+            graph, colour = types.SimpleNamespace(neighbors=self.mesh.neighbors), self.colour
+
+            def classes():
+                order, _, table, bounds = class_order(graph, colour)
+                return order, table, bounds
+            tables = _host.Tables(nb, inv_cnt, proj, classes)
+            return _host.register(tables), tables  # the tables live with this part
+        part = self._part("host", build)
+        return None if part is None else part[0]
 
     def scale(self) -> float:
         """The mean edge length of the simplices (the unit of the stationarity residual)."""

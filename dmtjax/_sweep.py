@@ -116,13 +116,8 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
 
     if schedule == "jacobi":
         return arrays(..., nb)
-    colour = colouring(mesh) if colour is None else np.asarray(colour)
-    order = np.argsort(colour, kind="stable")
-    inverse = np.empty(n + 1, np.int64)
-    inverse[order], inverse[n] = np.arange(n), n
-    table = inverse[nb[order]]
-    ends = np.cumsum(np.bincount(colour))
-    starts = np.r_[0, ends[:-1]]
+    order, inverse, table, bounds = class_order(mesh, colour)
+    starts, ends = bounds[:-1], bounds[1:]
     local = table.copy()
     if len(ends) == 2:
         # Two classes: each class's neighbours all lie in the other one, and its table
@@ -135,7 +130,20 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
             "table": table.astype(np.int32),
             "deg": cnt[order].astype(dtype)[:, None],
             "order": order.astype(np.int32),
-            "inverse": inverse[:n].astype(np.int32)}
+            "inverse": inverse.astype(np.int32)}
+
+
+def class_order(mesh: DualMesh, colour=None):
+    """The Gauss-Seidel class order (see :func:`topology`): ``order`` (class order -> mesh
+    index), ``inverse`` (mesh index -> class order), the neighbour table in class order
+    (``n`` for none), and the class bounds (class ``c`` the rows ``bounds[c]:bounds[c+1]``)."""
+    nb, _ = padded_neighbors(mesh)
+    n = nb.shape[0]
+    colour = colouring(mesh) if colour is None else np.asarray(colour)
+    order = np.argsort(colour, kind="stable")
+    inverse = np.empty(n + 1, np.int64)
+    inverse[order], inverse[n] = np.arange(n), n
+    return order, inverse[:n], inverse[nb[order]], np.r_[0, np.cumsum(np.bincount(colour))]
 
 
 def padded(x):

@@ -2,10 +2,11 @@
 
 Run: python experiments/bench_relax.py [--quick]
 For balls on growing lattices (about 1e4, 1e5, 1e6 dual vertices) prints vertex updates per
-second of dmtjax's jitted Jacobi iterations (the compiled loop ``relax`` runs, nothing
-recorded: ``kernel``) in float32 and float64, beside two plain vectorised NumPy versions of the same
-iteration measured in the same run: ``numpy`` projects by enumerating faces (any simplex),
-``numpy-ortho`` with the orthoscheme formula dmtjax itself uses on these meshes (see
+second of dmtjax's Jacobi iterations as ``relax`` runs them, nothing recorded (``kernel``:
+on the CPU the compiled pass of ``dmtjax/_host.py``), in float32 and float64, and of the
+XLA step map it replaces there (``f32 XLA``, the path of other devices), beside two plain
+vectorised NumPy versions of the same iteration measured in the same run: ``numpy``
+projects by enumerating faces (any simplex), ``numpy-ortho`` with the orthoscheme formula dmtjax itself uses on these meshes (see
 ``dmtjax/_prepared.py``), so that the ratio to it measures the implementation alone. Beside
 them VTK's vtkSurfaceNets3D (100 smoothing iterations on the same ball volume) when vtk is
 installed.
@@ -20,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import dmtjax
+from dmtjax import _host
 from dmtjax._prepared import orthoscheme_paths
 from dmtjax._sweep import step_fn
 
@@ -80,24 +82,33 @@ def numpy_ortho_step(x, nb, inv_cnt, v0, u):
     return np.where(inside[:, None], c, out)
 
 
-def kernel(mesh, iterations):
-    """The compiled loop alone: ``iterations`` Jacobi steps (``relax``'s step map) in one
-    ``fori_loop`` on prepared tables, nothing recorded; returns ``run(x) -> x``."""
-    topo = dmtjax.prepare(mesh).tables("jacobi")
+def kernel(mesh, iterations, host=True):
+    """The compiled loop alone: ``iterations`` Jacobi steps as ``relax`` takes them (the
+    CPU pass of ``dmtjax._host`` where it applies; ``host=False``: the XLA step map) on
+    prepared tables, nothing recorded; returns ``run(x) -> x``."""
+    prep = dmtjax.prepare(mesh)
+    key = prep.host() if host else None
+    if key is not None:
+        loop = jax.jit(lambda x, k: _host.relax_steps(k, x, iterations, 1.0, "jacobi", False))
+        return lambda x: loop(x, key)
+    topo = prep.tables("jacobi")
     step = step_fn("jacobi", "exact", 1.0)
     loop = jax.jit(lambda x, t: jax.lax.fori_loop(0, iterations, lambda _, y: step(y, t), x))
     return lambda x: loop(x, topo)
 
 
-def rate(mesh, dtype, iterations):
-    """Vertex updates per second of the compiled loop (the second, timed run)."""
+def rate(mesh, dtype, iterations, host=True):
+    """Vertex updates per second of the compiled loop (after a first, untimed run)."""
     mesh = mesh.with_positions(np.asarray(mesh.positions, dtype))
-    run = kernel(mesh, iterations)
+    run = kernel(mesh, iterations, host)
     x = jnp.asarray(mesh.positions)
     jax.block_until_ready(run(x))
-    t = time.perf_counter()
-    jax.block_until_ready(run(x))
-    return mesh.n_vertices * iterations / (time.perf_counter() - t)
+    best = np.inf
+    for _ in range(3):  # the least of three timed runs
+        t = time.perf_counter()
+        jax.block_until_ready(run(x))
+        best = min(best, time.perf_counter() - t)
+    return mesh.n_vertices * iterations / best
 
 
 def timed(fn, *args):
@@ -117,7 +128,7 @@ def main():
     except ImportError:
         have_vtk = False
     sizes = [32, 88] if args.quick else [32, 88, 270]
-    print(f"{'lattice':>8} {'vertices':>9} {'f32 upd/s':>10} {'f64 upd/s':>10} "
+    print(f"{'lattice':>8} {'vertices':>9} {'f32 upd/s':>10} {'f32 XLA':>10} {'f64 upd/s':>10} "
           f"{'numpy upd/s':>11} {'f32/numpy':>9} {'numpy-ortho':>11} {'f32/ortho':>9}"
           + (f" {'vtk upd/s':>10}" if have_vtk else ""))
     for n in sizes:
@@ -128,6 +139,7 @@ def main():
         for name, dtype, x64 in (("f32", jnp.float32, False), ("f64", jnp.float64, True)):
             with jax.enable_x64(x64):
                 rates[name] = rate(mesh, dtype, 10 if n > 200 else 50)
+        rates["xla"] = rate(mesh, jnp.float32, 10 if n > 200 else 50, host=False)
         nb, cnt = np.where(mesh.neighbors >= 0, mesh.neighbors, nv), (mesh.neighbors >= 0).sum(1)
         g = np.asarray(mesh.simplices).mean(1, keepdims=True)
         s = g + (1 - 4e-3) * (np.asarray(mesh.simplices) - g)
@@ -139,7 +151,8 @@ def main():
         t, ortho = timed(numpy_ortho_step, x, nb, inv, path[:, 0], np.diff(path, axis=1))
         rates["ortho"] = nv / t
         assert np.abs(general - ortho).max() < 1e-9  # the two NumPy versions agree
-        line = (f"{n:>7}^3 {nv:>9} {rates['f32']:>10.3g} {rates['f64']:>10.3g} "
+        line = (f"{n:>7}^3 {nv:>9} {rates['f32']:>10.3g} {rates['xla']:>10.3g} "
+                f"{rates['f64']:>10.3g} "
                 f"{rates['numpy']:>11.3g} {rates['f32'] / rates['numpy']:>9.1f} "
                 f"{rates['ortho']:>11.3g} {rates['f32'] / rates['ortho']:>9.1f}")
         if have_vtk:

@@ -1,3 +1,4 @@
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -161,3 +162,27 @@ def test_orthoscheme_gradient_and_traced_simplices():
     h = 1e-6
     fd = (f(h) - f(-h)) / (2 * h)
     np.testing.assert_allclose(float(jax.grad(f)(0.0)), float(fd), rtol=1e-5)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_compiled_preparation_is_the_numpy_one(d, dtype):
+    # _orthoscheme_rows against orthoscheme_paths + shrink + _orthoscheme, bit for bit:
+    # random orthoschemes, lattice simplices (anisotropic) and general simplices, mixed.
+    from dmtjax._prepared import _orthoscheme, orthoscheme_paths, shrink
+
+    rng = np.random.default_rng(7 + d)
+    lattice = kuhn_simplices((3,) * d, np.array([0.7, 1.3, 2.0][:d]))
+    other = rng.standard_normal((50, d + 1, d))
+    s = np.concatenate([orthoschemes(rng, 100, d), lattice, other])[rng.permutation(
+        100 + len(lattice) + 50)]
+    p = prepare(s, 0.01, dtype)
+    paths = orthoscheme_paths(s)
+    found = paths[:, 0] >= 0
+    assert found.sum() >= 100 + len(lattice) and type(p).__name__ == "Split"
+    np.testing.assert_array_equal(np.sort(np.asarray(p.index[0])), np.flatnonzero(found))
+    shrunk = shrink(s.astype(dtype), 0.01)[found]
+    ref = _orthoscheme(np.take_along_axis(shrunk, paths[found][:, :, None], axis=1))
+    for got, want in zip(jax.tree.leaves(p.parts[0]), jax.tree.leaves(ref)):
+        assert got.dtype == dtype
+        np.testing.assert_array_equal(got, want)

@@ -18,13 +18,15 @@ class Problem(eqx.Module):
     """Minimise ``criterion(x, mesh)`` over positions with every vertex in its (shrunk)
     simplex. ``prepared`` holds the projection (:func:`dmtjax._prepared.prepare`),
     ``tables`` the relaxation's neighbour tables by ``(schedule, projection)`` (those the
-    solver's :meth:`AbstractSolver.tables` names), ``scale`` the mean simplex edge."""
+    solver's :meth:`AbstractSolver.tables` names), ``scale`` the mean simplex edge, ``host``
+    the key of the mesh's tables for the CPU pass of :mod:`dmtjax._host` (None: not used)."""
 
     criterion: Any  # (x, mesh) -> scalar, e.g. a dmtjax.criteria.Term; None for relax
     mesh: DualMesh
     prepared: Any  # from dmtjax._prepared.prepare
     tables: dict = eqx.field(default_factory=dict)
     scale: Any = 1.0
+    host: Any = None
 
     def value(self, x: Float[Array, "n d"]) -> Float[Array, ""]:
         return self.criterion(x, self.mesh)
@@ -46,6 +48,8 @@ class AbstractSolver(eqx.Module):
 
     - ``state = init(problem, x0)``: pure (traced inside the loop's compiled function);
     - ``state = step(problem, state)``: one step, pure; the state's types never change;
+    - ``state = steps(problem, state, m)``: ``m`` (traced) steps; by default a loop of
+      ``step`` (the relaxations run them on the host CPU where ``problem.host`` says so);
     - ``positions(problem, state)``: the current feasible positions, in mesh order
       (default ``state.x``);
     - ``terminate(problem, state, values, tol)``: whether to stop, from the recorded
@@ -59,6 +63,16 @@ class AbstractSolver(eqx.Module):
 
     @abc.abstractmethod
     def step(self, problem: Problem, state: Any) -> Any: ...
+
+    def steps(self, problem: Problem, state: Any, m) -> Any:
+        # The loop carries the state's arrays; the rest (optimistix' closure-converted
+        # operators) is fixed, as in optimistix' own loop.
+        dynamic, static = eqx.partition(state, eqx.is_array)
+
+        def body(_, dynamic):
+            new = self.step(problem, eqx.combine(dynamic, static))
+            return eqx.partition(new, eqx.is_array)[0]
+        return eqx.combine(jax.lax.fori_loop(0, m, body, dynamic), static)
 
     def positions(self, problem: Problem, state: Any) -> Float[Array, "n d"]:
         return state.x

@@ -9,6 +9,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .. import _host
 from .._sweep import neighbour_sum, padded, step_fn
 from ._base import AbstractSolver
 
@@ -72,6 +73,13 @@ class Relax(AbstractSolver):
     def step(self, problem, state):
         step = step_fn(self.schedule, self.projection, float(self.relaxation), ordered=True)
         return _RelaxState(step(state.x, self._topo(problem)), state.step_size)
+
+    def steps(self, problem, state, m):
+        if problem.host is None or self.projection != "exact":
+            return super().steps(problem, state, m)
+        x = _host.relax_steps(problem.host, state.x, m, self.relaxation, self.schedule,
+                              over=self.relaxation != 1.0)
+        return _RelaxState(x, state.step_size)
 
     def positions(self, problem, state):
         if self.schedule == "jacobi":
@@ -148,6 +156,11 @@ class SOR(AbstractSolver):
 
     def positions(self, problem, state):
         return state.xc[problem.tables["gauss-seidel", "exact"]["inverse"]]
+
+    def steps(self, problem, state, m):
+        if problem.host is None:
+            return super().steps(problem, state, m)
+        return _SORState(*_host.sor_steps(problem.host, state, m, self))
 
     def step(self, problem, state):
         omega, quotient = state.step_size, state.quotient

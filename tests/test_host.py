@@ -1,0 +1,72 @@
+"""The CPU pass (dmtjax._host) against the XLA path it replaces: the same positions bit for
+bit (Jacobi, Gauss-Seidel), the same SOR run to rounding, the same records."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import ball
+
+import dmtjax
+from dmtjax import _host
+from dmtjax._x64 import x64_for
+
+
+def _runs(dtype, monkeypatch, run):
+    """``run(mesh)`` on the host pass and on the XLA path, each on its own new mesh (the
+    preparation is cached per mesh)."""
+    dens, _ = ball(7)
+    out = []
+    for host in (True, False):
+        mesh = dmtjax.extract_volume(dens.astype(dtype), t_in=0.0)
+        with monkeypatch.context() as m:
+            if not host:
+                m.setattr(_host, "eligible", lambda *a: False)
+            with x64_for(mesh.positions):
+                prep = dmtjax.prepare(mesh)
+                assert (prep.host() is not None) == host
+                out.append(run(prep))
+    return out
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_relaxation_is_bit_identical(dtype, monkeypatch):
+    def run(prep):
+        return [dmtjax.relax(prep, 13, schedule=s, record_every=5)
+                for s in ("jacobi", "gauss-seidel")]
+    for a, b in zip(*_runs(dtype, monkeypatch, run)):
+        assert a.mesh.positions.dtype == dtype
+        np.testing.assert_array_equal(a.mesh.positions, b.mesh.positions)
+        np.testing.assert_array_equal(a.history["step"], [0, 5, 10, 13])
+        tol = 1e-13 if dtype == np.float64 else 1e-5  # float64 sums against dtype sums
+        for k in ("vector", "energy"):
+            np.testing.assert_allclose(a.history[k], b.history[k], rtol=tol)
+
+
+def test_sor_and_its_records_agree(monkeypatch):
+    def run(prep):
+        return dmtjax.optimize(prep, "energy", solver="sor", max_steps=40, tol=0.0,
+                               record_every=8)
+    a, b = _runs(np.float64, monkeypatch, run)
+    assert a.steps == b.steps == 40
+    # The quotient's sums run in another order, so omega differs in its last bits.
+    np.testing.assert_allclose(a.mesh.positions, b.mesh.positions, atol=1e-12)
+    np.testing.assert_allclose(a.history["step_size"], b.history["step_size"], rtol=1e-12)
+    assert a.history["step_size"][-1] > 1.2  # over-relaxed: the estimate ran
+    for k in ("objective", "energy", "vector"):
+        np.testing.assert_allclose(a.history[k], b.history[k], rtol=1e-12)
+    # The residual and the gap fall to rounding level: compare them on their scale.
+    for k in ("residual", "gap"):
+        h, r = np.asarray(a.history[k]), np.asarray(b.history[k])
+        np.testing.assert_allclose(h, r, atol=1e-9 * np.abs(r).max())
+        assert h[-1] < 1e-3 * h[0]
+
+
+def test_the_pass_applies_where_it_can():
+    dens, _ = ball(6)
+    assert dmtjax.prepare(dmtjax.extract_volume(dens, t_in=0.0)).host() is not None
+    band = dmtjax.extract_volume(dens, t_in=0.1, t_out=-0.1)  # hole fills: not orthoschemes
+    assert dmtjax.prepare(band).host() is None
+    flat = dmtjax.extract_volume(ball(8, d=2)[0], t_in=0.0)  # 2D stays on XLA
+    assert dmtjax.prepare(flat).host() is None
+    res = dmtjax.relax(band, 3, record=())
+    assert jnp.isfinite(res.mesh.positions).all()
