@@ -114,21 +114,21 @@ def _sweep(src, dst, nb, inv_cnt, ortho, omega, over, one, zero, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
-def _quotient_sums(d, nb, deg, lo, hi):
-    """Over rows ``lo:hi``: ``(sum deg d.d, sum d.(neighbour sum of d), 0, 0)`` in float64
-    (``SOR._quotient``)."""
-    n = d.shape[0]
+def _quotient_sums(x, prev, nb, deg, lo, hi):
+    """Over rows ``lo:hi``, for the step ``d = x - prev``: ``(sum deg d.d, sum d.(neighbour
+    sum of d), 0, 0)`` in float64 (``SOR._quotient``)."""
+    n = x.shape[0]
     dd = dnd = 0.0
     for i in range(lo, hi):
         s0 = s1 = s2 = 0.0
         for k in range(nb.shape[1]):
             j = nb[i, k]
             if j < n:
-                s0 += d[j, 0]
-                s1 += d[j, 1]
-                s2 += d[j, 2]
-        d0, d1, d2 = np.float64(d[i, 0]), np.float64(d[i, 1]), np.float64(d[i, 2])
-        dd += deg[i] * (d0 * d0 + d1 * d1 + d2 * d2)
+                s0 += x[j, 0] - prev[j, 0]
+                s1 += x[j, 1] - prev[j, 1]
+                s2 += x[j, 2] - prev[j, 2]
+        d0, d1, d2 = x[i, 0] - prev[i, 0], x[i, 1] - prev[i, 1], x[i, 2] - prev[i, 2]
+        dd += deg[i] * (np.float64(d0) * d0 + np.float64(d1) * d1 + np.float64(d2) * d2)
         dnd += d0 * s0 + d1 * s1 + d2 * s2
     return dd, dnd, 0.0, 0.0
 
@@ -307,7 +307,7 @@ def _sor_host(key, xc, prev, quotient, omega, count, m, estimate, scale, most):
     for _ in range(int(m)):
         if estimate:
             if _due(count, estimate):
-                dd, dnd, _, _ = _sums(_in_parallel(_quotient_sums, 0, len(xc), xc - prev, nb,
+                dd, dnd, _, _ = _sums(_in_parallel(_quotient_sums, 0, len(xc), xc, prev, nb,
                                                    deg))
                 if dd > 0:
                     quotient = min(quotient, dtype((dd - dnd) / dd))

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numba
 import numpy as np
-import scipy.sparse
-import scipy.sparse.csgraph
 from jaxtyping import Int
 
 from ._mesh import DualMesh
@@ -61,15 +60,38 @@ def colouring(mesh: DualMesh) -> Int[np.ndarray, " n"]:
 def _two_colouring(nb: Int[np.ndarray, "n k"]) -> Int[np.ndarray, " n"] | None:
     """The parity of each vertex's graph distance to its component's first vertex, or
     None if some edge joins two vertices of equal parity (the graph is not bipartite)."""
+    side, ok = _bfs_parity(nb)
+    return side if ok else None
+
+
+# A breadth-first search, compiled (numba): scipy's csgraph (components, then distances
+# from every component's first vertex) took 1.5 s at 1.5M vertices, this 0.05 s.
+@numba.njit(cache=True, nogil=True)
+def _bfs_parity(nb):
+    """Breadth-first from each lowest-numbered unvisited vertex over ``nb`` (``n``: none);
+    the parities, and whether every edge joins two parities."""
     n = nb.shape[0]
-    rows, cols = np.nonzero(nb < n)
-    graph = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, nb[rows, cols])), (n, n))
-    _, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
-    roots = np.unique(label, return_index=True)[1]
-    dist = scipy.sparse.csgraph.dijkstra(graph, directed=False, indices=roots,
-                                         unweighted=True, min_only=True)
-    side = dist.astype(np.int64) % 2
-    return None if np.any(side[rows] == side[nb[rows, cols]]) else side
+    side = np.full(n, -1, np.int64)
+    queue = np.empty(n, np.int64)
+    ok = True
+    for root in range(n):
+        if side[root] >= 0:
+            continue
+        side[root] = 0
+        queue[0], head, tail = root, 0, 1
+        while head < tail:
+            i = queue[head]
+            head += 1
+            for k in range(nb.shape[1]):
+                j = nb[i, k]
+                if j < n:
+                    if side[j] < 0:
+                        side[j] = 1 - side[i]
+                        queue[tail] = j
+                        tail += 1
+                    elif side[j] == side[i]:
+                        ok = False
+    return side, ok
 
 
 def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: float, dtype,
