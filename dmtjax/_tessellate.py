@@ -14,6 +14,8 @@ import numba
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from ._fill import MAX_EXTENT, insertion_order, regular_tetrahedra
+
 
 def orientations(coords: np.ndarray) -> np.ndarray:
     """Signed volume (times d!) of simplices given as ``(t, d+1, d)`` corner coordinates."""
@@ -329,7 +331,7 @@ def _in_star(x: np.ndarray, unknown: np.ndarray) -> np.ndarray:
     return hit
 
 
-def hole_fill(labels: np.ndarray) -> np.ndarray:
+def hole_fill(labels: np.ndarray, qhull: bool = False) -> np.ndarray:
     """The simplices that fill the holes left in the Kuhn tessellation of a lattice by its
     unknown points (labels -1): exactly the simplices of the tessellation of the valid
     points (Kuhn's, with ``lattice_weights`` for the new ties) that lie in the star of an
@@ -341,11 +343,15 @@ def hole_fill(labels: np.ndarray) -> np.ndarray:
     orthosphere (the weighted circumsphere) is empty of all valid points, so it is also a
     simplex of the tessellation of Q alone. Conversely a simplex of that tessellation with
     its centroid in S lies in the hull of the valid points, where the new simplices tile S,
-    so it is one of them. The tessellation of Q is Qhull's (``delaunay``): 50-70 us per
-    point of Q on the 2-core development machine, as much as for random points, which
-    bounds the cost of an unknown band (see docs/api/extraction.md). When Q spans no
-    volume (``pad=False`` with unknown points on the volume's last slices) S holds no
-    simplex of the tessellation.
+    so it is one of them. When Q spans no volume (``pad=False`` with unknown points on the
+    volume's last slices) S holds no simplex of the tessellation.
+
+    The tessellation of Q is, in 3D, ``_fill.regular_tetrahedra``: compiled, with exact
+    predicates in lattice coordinates. In 2D (images are small), for lattices of 1024
+    points or more along an axis (beyond its exact integer range), and with ``qhull``, it
+    is Qhull's lifted hull (``delaunay``), the reference the compiled one is tested
+    against: 50-70 us per point of Q on the 2-core development machine, as much as for
+    random points.
 
     Returns:
         ``(m, d+1)`` flat C-order point indices, each row sorted, rows sorted.
@@ -356,7 +362,12 @@ def hole_fill(labels: np.ndarray) -> np.ndarray:
     if len(pts) <= d or np.linalg.matrix_rank(pts - pts[0]) < d:
         return np.zeros((0, d + 1), np.int64)
     flat = np.ravel_multi_index(pts.T, labels.shape)
-    simp, _ = delaunay(_compressed(pts.astype(np.float64)), lattice_weights(flat),
-                       strict=False)
+    w = lattice_weights(flat)
+    rel = pts - pts.min(axis=0)
+    if d == 3 and not qhull and rel.max() < MAX_EXTENT:
+        order = insertion_order(rel)
+        simp = order[regular_tetrahedra(rel[order], w[order])]
+    else:
+        simp, _ = delaunay(_compressed(pts.astype(np.float64)), w, strict=False)
     s = np.sort(flat[simp[_in_star(pts[simp].mean(1), unknown)]], axis=1)
     return s[np.lexsort(s.T[::-1])]

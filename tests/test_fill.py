@@ -1,0 +1,64 @@
+"""The compiled regular triangulation of lattice points (the 3D hole fill) against Qhull's
+lifted hull of the same points and weights (``_tessellate.delaunay``), as sets."""
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+import dmtjax
+from dmtjax._fill import _exact_sign, insertion_order, regular_tetrahedra
+from dmtjax._tessellate import _compressed, delaunay, hole_fill, lattice_weights, orientations
+
+
+def _as_set(s):
+    return set(map(tuple, np.sort(s, axis=1)))
+
+
+@pytest.mark.parametrize("case", ["dense", "sparse", "shell", "full"])
+def test_regular_tetrahedra_equal_qhull(case):
+    """Lattice subsets, tie-ridden (the full lattice: every cell's 8 corners co-spherical)
+    or not, in the lattice order and in the insertion order."""
+    rng = np.random.default_rng(7)
+    g = np.indices((14, 15, 13))
+    r = np.sqrt(((g - 6.5) ** 2).sum(0))
+    mask = {"dense": rng.random(r.shape) < 0.9, "sparse": rng.random(r.shape) < 0.15,
+            "shell": (r > 4) & (r < 6.2), "full": np.ones(r.shape, bool)}[case]
+    pts = np.argwhere(mask)
+    w = lattice_weights(np.ravel_multi_index(pts.T, mask.shape))
+    ref, _ = delaunay(_compressed(pts.astype(float)), w, strict=False)
+    ours = regular_tetrahedra(pts, w)
+    assert orientations(pts[ours].astype(float)).min() > 0.5  # positive, never flat
+    assert _as_set(ours) == _as_set(ref)
+    order = insertion_order(pts)
+    assert _as_set(order[regular_tetrahedra(pts[order], w[order])]) == _as_set(ref)
+
+
+def test_exact_sign_of_sums_that_cancel():
+    assert _exact_sign(np.array([1e20, 1.0, -1e20])) == 1
+    assert _exact_sign(np.array([1e-30, -1e20, 3.0, 1e20, -3.0])) == 1
+    assert _exact_sign(np.array([0.1, 0.2, -0.3])) == np.sign(
+        sum(map(__import__("fractions").Fraction, (0.1, 0.2, -0.3))))
+    assert _exact_sign(np.array([2.0, -1.0, -1.0])) == 0
+
+
+def _band(rng, shape):
+    """A smooth random field, a box of zeros (unknown for every band) and a random band
+    width: holes that touch each other and the volume's border."""
+    f = ndimage.gaussian_filter(rng.standard_normal(shape), 1.5)
+    f /= f.std()
+    f[tuple(slice(a, a + 5) for a in rng.integers(0, np.array(shape) - 4))] = 0
+    return f, rng.uniform(0.05, 0.5)
+
+
+@pytest.mark.parametrize("pad", [False, True])
+def test_hole_fill_equals_the_qhull_construction(pad):
+    rng = np.random.default_rng(11)
+    for trial in range(5):
+        f, th = _band(rng, (14, 13, 12))
+        if trial == 4:  # a large hole: a whole region unknown
+            f[2:11, 1:12, :] = 0
+        labels = dmtjax.segment(f, th, -th)
+        labels = np.pad(labels, 1) if pad else labels
+        ours = hole_fill(labels)
+        assert len(ours) > 100
+        np.testing.assert_array_equal(ours, hole_fill(labels, qhull=True))
