@@ -17,7 +17,6 @@ from ._segment import check_thresholds, segment
 from ._tessellate import (
     delaunay,
     hole_fill,
-    kuhn,
     kuhn_active,
     neighbors_from_simplices,
     orient,
@@ -321,6 +320,22 @@ def _in_memory_order(vol: np.ndarray):
 
 # One gather per simplex corner; in NumPy the same took a dozen passes over the corners
 # (a fifth of a brain's single-threshold extraction), so it is compiled (numba).
+@numba.njit(cache=True, nogil=True, inline="always")
+def _put_point(t, j, idx, xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill, origin,
+               spacing):
+    """Corner j of simplex t is lattice point ``idx``: its position, density and input
+    index (-1: padding)."""
+    vflat, at, valid = 0, 0, True
+    for a in range(len(idx)):
+        xyz[t, j, a] = origin[a] + idx[a] * spacing[a]
+        vi = idx[a] - pad
+        valid = valid and 0 <= vi < vol_shape[a]
+        vflat = vflat * vol_shape[a] + vi
+        at += vi * vol_strides[a]
+    inputs[t, j] = vflat if valid else -1
+    dens[t, j] = vol[at] if valid else fill
+
+
 @numba.njit(cache=True, nogil=True)
 def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, pad, fill,
                       origin, spacing, zero):
@@ -336,61 +351,69 @@ def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, p
     pts = np.empty((n, k), np.int64)
     dens = np.empty((n, k), type(zero))
     inputs = np.empty((n, k), np.int64)
+    idx = np.empty(d, np.int64)
     for t in range(n):
         for j in range(k):
             c, b = corner[t, j] >> d, corner[t, j] & (2**d - 1)
-            flat, vflat, at, valid = 0, 0, 0, True
+            flat = 0
             for a in range(d):
-                i = cell_coords[c, a] + ((b >> (d - 1 - a)) & 1)
-                xyz[t, j, a] = origin[a] + i * spacing[a]
-                flat = flat * shape[a] + i
-                vi = i - pad
-                valid = valid and 0 <= vi < vol_shape[a]
-                vflat = vflat * vol_shape[a] + vi
-                at += vi * vol_strides[a]
+                idx[a] = cell_coords[c, a] + ((b >> (d - 1 - a)) & 1)
+                flat = flat * shape[a] + idx[a]
             pts[t, j] = flat
-            inputs[t, j] = vflat if valid else -1
-            dens[t, j] = vol[at] if valid else fill
+            _put_point(t, j, idx, xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill,
+                       origin, spacing)
     return xyz, pts, dens, inputs
 
 
-def _point_data(idx, vol, pad, fill, spacing, origin, dtype):
-    """Position, density and input index (-1: padding) of lattice points ``(..., d)``.
-
-    Positions are ``origin + idx * spacing`` in float64, then rounded to ``dtype``."""
-    shape = np.array(vol.shape)
-    vidx = idx - 1 if pad else idx
-    valid = np.all((vidx >= 0) & (vidx < shape), axis=-1)
-    inputs = np.ravel_multi_index(np.moveaxis(vidx, -1, 0), vol.shape, mode="clip")
-    data, strides = _in_memory_order(vol)
-    dens = data[np.where(valid, vidx @ strides, 0)].astype(dtype)
-    dens[~valid] = fill
-    inputs[~valid] = -1
-    return (origin + idx * spacing).astype(dtype), dens, inputs
+@numba.njit(cache=True, nogil=True)
+def _flat_point_data(pts, shape, vol, vol_strides, vol_shape, pad, fill, origin, spacing,
+                     zero):
+    """``_kuhn_corner_data`` of simplices given as flat lattice point indices ``pts``:
+    each corner's position, density and input index."""
+    n, k = pts.shape
+    d = len(shape)
+    xyz = np.empty((n, k, d), type(zero))
+    dens = np.empty((n, k), type(zero))
+    inputs = np.empty((n, k), np.int64)
+    idx = np.empty(d, np.int64)
+    for t in range(n):
+        for j in range(k):
+            f = pts[t, j]
+            for a in range(d - 1, -1, -1):
+                idx[a] = f % shape[a]
+                f //= shape[a]
+            _put_point(t, j, idx, xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill,
+                       origin, spacing)
+    return xyz, dens, inputs
 
 
 def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> DualMesh:
     """The active Kuhn simplices without an unknown corner, and those that fill the holes
     left by the unknown points (``_tessellate.hole_fill``)."""
     d = labels.ndim
-    shape = labels.shape
+    shape = np.array(labels.shape)
     any_in, all_in = _cells(labels)
-    ids, coords, _ = kuhn(np.argwhere(any_in & ~all_in), shape)
+    # kuhn_active keeps the simplices whose labels sum to 1..d: unknown points as 64 never.
+    ids, _, corner, _, _, coords = kuhn_active(np.where(labels < 0, 64, labels).astype(np.int8),
+                                               np.flatnonzero(any_in & ~all_in))
     del any_in, all_in
-    flat = np.ravel_multi_index(np.moveaxis(coords, -1, 0), shape)
-    act = _active(labels.ravel()[flat])
+    stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
+    cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
+    kuhn_s = (coords @ stride)[corner >> d] + cube_off[corner & (2**d - 1)]
+    del corner, coords
     fill_s = hole_fill(labels)
     fill_act = np.flatnonzero(_active(labels.ravel()[fill_s]))
-    # Hole simplices are numbered after all the lattice's Kuhn simplices, in row order.
-    n_kuhn = int(np.prod(np.array(shape) - 1)) * math.factorial(d)
-    s = np.concatenate([flat[act], fill_s[fill_act]])
-    sim_ids = np.concatenate([ids[act], n_kuhn + fill_act])
-    del flat, coords, ids, fill_s
-    if len(s) == 0:
+    fill_s = fill_s[fill_act]
+    if len(kuhn_s) + len(fill_s) == 0:
         return empty_mesh(d, dtype)
-    idx = np.stack(np.unravel_index(s, shape), axis=-1)
-    nb = neighbors_from_simplices(s)
-    s, nb = orient(s.copy(), nb, orientations(idx.astype(np.float64)))
-    idx = np.stack(np.unravel_index(s, shape), axis=-1)
-    xyz, dens, inputs = _point_data(idx, vol, pad, fill, spacing, origin, dtype)
+    # Hole simplices are numbered after all the lattice's Kuhn simplices, in row order.
+    sim_ids = np.concatenate([ids, int(np.prod(shape - 1)) * math.factorial(d) + fill_act])
+    # Kuhn simplices come positively ordered, the hole's rows sorted.
+    det = np.r_[np.ones(len(kuhn_s)), orientations(
+        np.stack(np.unravel_index(fill_s, labels.shape), axis=-1).astype(np.float64))]
+    s = np.concatenate([kuhn_s, fill_s])
+    del kuhn_s, fill_s, ids
+    s, nb = orient(s, neighbors_from_simplices(s), det)
+    xyz, dens, inputs = _flat_point_data(s, shape, *_in_memory_order(vol), np.array(vol.shape),
+                                         int(pad), fill, origin, spacing, np.dtype(dtype).type(0))
     return build(xyz, s, labels.ravel()[s], dens, nb, sim_ids, inputs)

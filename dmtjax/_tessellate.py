@@ -117,20 +117,62 @@ def neighbors_from_simplices(simplices: np.ndarray) -> np.ndarray:
 
     Raises ValueError when a facet is shared by more than two simplices.
     """
-    t, k = simplices.shape
-    facets = np.sort(
-        np.stack([np.delete(simplices, j, axis=1) for j in range(k)], axis=1), axis=2
-    ).reshape(t * k, k - 1)
-    order = np.lexsort(facets.T[::-1])
-    f = facets[order]
-    same = np.all(f[1:] == f[:-1], axis=1)
-    if np.any(same[1:] & same[:-1]):
+    s = np.ascontiguousarray(simplices, dtype=np.int64)
+    if s.size == 0:
+        return np.full(s.shape, -1, np.int64)
+    nb, ok = _facet_join(s, int(s.max()) + 1)
+    if not ok:
         raise ValueError("simplices do not form a manifold complex: a facet is in 3 or more")
-    nb = np.full(t * k, -1, np.int64)
-    i = np.nonzero(same)[0]
-    nb[order[i]] = order[i + 1] // k
-    nb[order[i + 1]] = order[i] // k
-    return nb.reshape(t, k)
+    return nb
+
+
+# Compiled (numba): a lexicographic sort of all facets took a second on a brain's band.
+@numba.njit(cache=True, nogil=True)
+def _facet_join(s, n_points):
+    """The simplices' neighbours across facets: the facets bucketed by their smallest point
+    (a counting sort), then matched within each bucket by their other points. Also whether
+    no facet is in 3 simplices."""
+    t, k = s.shape
+    m = t * k
+    start = np.zeros(n_points + 1, np.int64)
+    rest = np.empty((m, k - 1), np.int64)  # each facet's points, sorted
+    for f in range(m):
+        i, j = f // k, f % k
+        c = 0
+        for q in range(k):
+            if q != j:
+                v = s[i, q]
+                r = c
+                while r > 0 and rest[f, r - 1] > v:
+                    rest[f, r] = rest[f, r - 1]
+                    r -= 1
+                rest[f, r] = v
+                c += 1
+        start[rest[f, 0] + 1] += 1
+    for a in range(n_points):
+        start[a + 1] += start[a]
+    at = start[:-1].copy()
+    entry = np.empty(m, np.int64)
+    key = np.empty((m, k - 2), np.int64)  # the bucketed facets' points after the smallest
+    for f in range(m):
+        e = at[rest[f, 0]]
+        at[rest[f, 0]] += 1
+        entry[e] = f
+        for c in range(k - 2):
+            key[e, c] = rest[f, c + 1]
+    nb = np.full(m, -1, np.int64)
+    for a in range(n_points):
+        for x in range(start[a], start[a + 1]):
+            for y in range(x + 1, start[a + 1]):
+                same = True
+                for c in range(k - 2):
+                    same &= key[x, c] == key[y, c]
+                if same:
+                    fx, fy = entry[x], entry[y]
+                    if nb[fx] >= 0 or nb[fy] >= 0:
+                        return nb.reshape(t, k), False
+                    nb[fx], nb[fy] = fy // k, fx // k
+    return nb.reshape(t, k), True
 
 
 # --- Kuhn (Freudenthal) cells ---------------------------------------------------------
@@ -316,19 +358,54 @@ def _kuhn_neighbours(mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def _in_star(x: np.ndarray, unknown: np.ndarray) -> np.ndarray:
-    """Whether each point ``x`` (lattice coordinates) lies in a Kuhn simplex with a corner
-    in ``unknown``: the simplex of x's cell that holds x follows the axes in the order of
-    x's fractional parts, largest first."""
-    d = x.shape[1]
-    cell = np.minimum(np.floor(x).astype(np.int64), np.array(unknown.shape) - 2)
-    order = np.argsort(-(x - cell), axis=1, kind="stable")
-    corner = cell.copy()
-    hit = unknown[tuple(corner.T)]
-    for i in range(d):
-        corner[np.arange(len(x)), order[:, i]] += 1
-        hit |= unknown[tuple(corner.T)]
-    return hit
+# Compiled (numba): as NumPy, the centroids and the walk through each centroid's cell took
+# a dozen gathers over all simplices of the triangulation (a second on a brain's band).
+@numba.njit(cache=True, nogil=True)
+def _in_star(simp, pts, flat, unknown, shape):
+    """The simplices (rows of indices into lattice points ``pts``) whose centroid lies in
+    a Kuhn simplex with a corner in ``unknown`` (flat, C order over ``shape``), as rows of
+    ``flat`` point indices, each row sorted. The Kuhn simplex of the centroid's cell that
+    holds it follows the axes in the order of its fractional parts, largest first (the
+    lower axis first among equal ones)."""
+    m, k = simp.shape
+    d = pts.shape[1]
+    total = np.empty(d, np.int64)
+    keep = np.zeros(m, np.bool_)
+    for t in range(m):
+        at = 0
+        for a in range(d):
+            total[a] = 0
+            for j in range(k):
+                total[a] += pts[simp[t, j], a]
+            cell = min(total[a] // k, shape[a] - 2)
+            total[a] -= k * cell  # k times the fractional part
+            at = at * shape[a] + cell
+        hit = unknown[at]
+        for _ in range(d):
+            best = -1
+            for a in range(d):
+                if total[a] >= 0 and (best < 0 or total[a] > total[best]):
+                    best = a
+            total[best] = -1  # used
+            stride = 1
+            for a in range(best + 1, d):
+                stride *= shape[a]
+            at += stride
+            hit |= unknown[at]
+        keep[t] = hit
+    out = np.empty((keep.sum(), k), np.int64)
+    r = 0
+    for t in range(m):
+        if keep[t]:
+            for j in range(k):  # insertion sort of the row
+                v = flat[simp[t, j]]
+                i = j
+                while i > 0 and out[r, i - 1] > v:
+                    out[r, i] = out[r, i - 1]
+                    i -= 1
+                out[r, i] = v
+            r += 1
+    return out
 
 
 def hole_fill(labels: np.ndarray, qhull: bool = False) -> np.ndarray:
@@ -369,5 +446,7 @@ def hole_fill(labels: np.ndarray, qhull: bool = False) -> np.ndarray:
         simp = order[regular_tetrahedra(rel[order], w[order])]
     else:
         simp, _ = delaunay(_compressed(pts.astype(np.float64)), w, strict=False)
-    s = np.sort(flat[simp[_in_star(pts[simp].mean(1), unknown)]], axis=1)
-    return s[np.lexsort(s.T[::-1])]
+    s = _in_star(simp, pts, flat, unknown.ravel(), np.array(labels.shape))
+    n = labels.size  # rows in order: two keys below n^2 (< 2^63) each
+    return s[np.lexsort((s[:, -2] * n + s[:, -1], s[:, 0] * n + s[:, 1]) if d == 3 else
+                        (s[:, 2], s[:, 1], s[:, 0]))]
