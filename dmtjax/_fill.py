@@ -208,10 +208,10 @@ def regular_tetrahedra(P, W):
     i3 = i2 + 1
     while _orient(P, 0, 1, i2, i3) == 0:
         i3 += 1
-    cap = 8 * n + 64
-    V = np.full((cap, 4), -1, np.int64)
-    N = np.full((cap, 4), -1, np.int64)
-    first = np.array([0, 1, i2, i3])
+    cap = 7 * n + 64  # about 6.5 tetrahedra per point, grown when needed
+    V = np.full((cap, 4), -1, np.int32)
+    N = np.full((cap, 4), -1, np.int32)
+    first = np.array([0, 1, i2, i3], np.int32)
     if _orient(P, 0, 1, i2, i3) < 0:
         first[2], first[3] = i3, i2
     V[0] = first
@@ -228,7 +228,7 @@ def regular_tetrahedra(P, W):
     n_tets = 5
     free = np.empty(cap, np.int64)
     n_free = 0
-    mark = np.zeros(cap, np.int64)
+    mark = np.zeros(cap, np.int32)
     conf = np.zeros(cap, np.bool_)
     cav = np.empty(64, np.int64)
     bf = np.empty((64, 2), np.int64)
