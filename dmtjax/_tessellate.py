@@ -264,30 +264,43 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     """
     d, shape = labels.ndim, np.array(labels.shape)
     offsets, nb_cell, nb_perm = _kuhn_tables(d)
-    k = len(cells)
     stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
     cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
     in_cube = offsets @ 2 ** np.arange(d - 1, -1, -1)  # (d!, d+1) corners' b
     coords = np.stack(np.unravel_index(cells, shape - 1), axis=-1)
-    # Each cell's face neighbour in direction 2a (+e_a) and 2a+1 (-e_a) as an index into
-    # cells, -1 where it is not listed; direction 2d is the cell itself.
     cstride = np.r_[np.cumprod(shape[:0:-1] - 1)[::-1], 1]
-    ncell = np.full((k, 2 * d + 1), -1, np.int64)
-    ncell[:, 2 * d] = np.arange(k)
-    for a in range(d):
-        for sign in (1, -1):
-            q = cells + sign * cstride[a]
-            # Along the last axis the neighbour, if listed, is the next (previous) cell.
-            pos = np.clip(np.arange(k) + sign if a == d - 1 else np.searchsorted(cells, q), 0,
-                          k - 1)
-            ok = (cells[pos] == q) & (coords[:, a] + sign >= 0) & \
-                (coords[:, a] + sign < shape[a] - 1)
-            ncell[:, 2 * a + (sign < 0)] = np.where(ok, pos, -1)
+    ncell = _cell_neighbours(cells, coords, cstride, shape - 1)
     nz = nb_cell != 0
     direction = np.where(nz.any(-1), 2 * np.argmax(nz, -1) + (nb_cell.sum(-1) < 0), 2 * d)
     ids, perm, corner, lab, neighbors = _kuhn_active_kernel(
         labels.ravel(), coords @ stride, cells, cube_off, in_cube, direction, nb_perm, ncell)
     return ids, perm, corner, lab, neighbors, coords
+
+
+# Compiled (numba): a sorted search per direction took a tenth of a brain's extraction.
+@numba.njit(cache=True, nogil=True)
+def _cell_neighbours(cells, coords, cstride, cell_shape):
+    """Each cell's face neighbour in direction 2a (+e_a) and 2a+1 (-e_a) as an index into
+    the sorted ``cells``, -1 where it is not listed; direction 2d is the cell itself. The
+    neighbours' indices grow with the cells', so one pointer per direction finds them."""
+    k, d = coords.shape
+    ncell = np.full((k, 2 * d + 1), -1, np.int64)
+    for a in range(d):
+        for side in range(2):
+            step = -cstride[a] if side else cstride[a]
+            j = 0
+            for i in range(k):
+                c = coords[i, a] + (-1 if side else 1)
+                if c < 0 or c >= cell_shape[a]:
+                    continue
+                q = cells[i] + step
+                while j < k - 1 and cells[j] < q:
+                    j += 1
+                if cells[j] == q:
+                    ncell[i, 2 * a + side] = j
+    for i in range(k):
+        ncell[i, 2 * d] = i
+    return ncell
 
 
 # The per-simplex work of kuhn_active, compiled (numba): in NumPy it took a dozen

@@ -8,10 +8,10 @@ MNI152 T1 template inside nilearn's wheel (white matter) and the first volume of
 EPI example, both loaded in float32 as ``get_fdata(dtype=np.float32)`` gives them (the
 mesh is float32 too; marching_cubes gets the same arrays). Each case runs in its own
 process, which times extract_volume and marching_cubes on the same volume (least of a few
-runs) and measures extract_volume's peak memory: the process' peak resident size during
-one extraction (Linux' VmHWM, reset just before it) less its size before it (NumPy's and
-numba's buffers alike), per input voxel and per dual vertex. Ratios are extract /
-marching cubes within that process, so both see the same load.
+runs, the two interleaved) and measures extract_volume's peak memory: the process' peak
+resident size during one extraction (Linux' VmHWM, reset just before it) less its size
+before it (NumPy's and numba's buffers alike), per input voxel and per dual vertex.
+Ratios are extract / marching cubes within that process, so both see the same load.
 
 Thresholds. The template is scaled to [0, 1]; its grey- and white-matter peaks lie near
 0.65 and 0.86 and the valley between them near 0.78, so white matter is ``t_in=0.78``
@@ -51,15 +51,15 @@ def volume(name):
 
 # name: (volume, t_in, t_out, repeats)
 CASES = {
-    "ball64": ("ball64", 0.0, None, 3),
-    "ball128": ("ball128", 0.0, None, 3),
-    "ball256": ("ball256", 0.0, None, 2),
+    "ball64": ("ball64", 0.0, None, 5),
+    "ball128": ("ball128", 0.0, None, 5),
+    "ball256": ("ball256", 0.0, None, 3),
     "ball512": ("ball512", 0.0, None, 1),
     "ball512 band": ("ball512", 0.001, -0.001, 1),
-    "MNI152 WM": ("mni152", 0.78, None, 3),
-    "MNI152 WM band": ("mni152", 0.82, 0.74, 1),
-    "EPI": ("epi", 250.0, None, 3),
-    "EPI band": ("epi", 300.0, 200.0, 1),
+    "MNI152 WM": ("mni152", 0.78, None, 5),
+    "MNI152 WM band": ("mni152", 0.82, 0.74, 3),
+    "EPI": ("epi", 250.0, None, 5),
+    "EPI band": ("epi", 300.0, 200.0, 5),
 }
 
 
@@ -79,6 +79,7 @@ def run_case(name):
     vol_name, t_in, t_out, repeat = CASES[name]
     vol = volume(vol_name)
     dmtjax.extract_volume(ball(8), t_in=0.0)  # loads numba's compiled kernels
+    dmtjax.extract_volume(ball(8), t_in=0.1, t_out=-0.1)  # and the unknown band's
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")  # resets the peak (VmHWM) to the present size
     before = status("VmRSS")
@@ -88,16 +89,16 @@ def run_case(name):
     peak = status("VmHWM") - before
     n_vertices = mesh.n_vertices
     del mesh
-    for _ in range(repeat - 1):
-        t = time.perf_counter()
-        dmtjax.extract_volume(vol, t_in=t_in, t_out=t_out)
-        times.append(time.perf_counter() - t)
     level = t_in if t_out is None else (t_in + t_out) / 2
     mc = []
-    for _ in range(repeat):
+    for i in range(repeat):  # interleaved, so that both see the same load
         t = time.perf_counter()
         marching_cubes(vol, level)
         mc.append(time.perf_counter() - t)
+        if i < repeat - 1:
+            t = time.perf_counter()
+            dmtjax.extract_volume(vol, t_in=t_in, t_out=t_out)
+            times.append(time.perf_counter() - t)
     labels = dmtjax.segment(vol, t_in, t_out)
     print(json.dumps({"case": name, "shape": vol.shape, "dtype": str(vol.dtype),
                       "unknown": int((labels < 0).sum()), "vertices": n_vertices,
