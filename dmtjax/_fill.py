@@ -61,7 +61,7 @@ def _det3(ax, ay, az, bx, by, bz, cx, cy, cz):
     return ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, _nrt=False)
 def _orient(P, a, b, c, d):
     """det(b - a, c - a, d - a) of lattice points: exact."""
     return _det3(P[b, 0] - P[a, 0], P[b, 1] - P[a, 1], P[b, 2] - P[a, 2],
@@ -83,24 +83,28 @@ def _split(a):
     return hi, a - hi
 
 
-@numba.njit(cache=True, nogil=True)
-def _exact_sign(terms):
-    """The sign of the exact sum of some doubles (Shewchuk's grow-expansion: the
-    components stay non-overlapping, increasing; the sum's sign is the largest's)."""
-    e = np.zeros(2 * len(terms))
+# The predicates and the insertion loop run without numba's reference counting (_nrt):
+# they allocate nothing, and each array passed to a helper otherwise costs two atomic
+# operations (half of the triangulation's time).
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def _exact_sign(s, m):
+    """The sign of the exact sum of doubles ``s[:m]``, ``s[m:2m]`` scratch (Shewchuk's
+    grow-expansion, in place: the components stay non-overlapping and increasing, and the
+    sum's sign is the largest's)."""
     k = 0
-    for q in terms:
+    for i in range(m):
+        q = s[i]
         h = 0
         for j in range(k):
-            q, err = _two_sum(q, e[j])
+            q, err = _two_sum(q, s[m + j])
             if err != 0.0:
-                e[h] = err
+                s[m + h] = err
                 h += 1
-        e[h] = q
+        s[m + h] = q
         k = h + 1
     for j in range(k - 1, -1, -1):
-        if e[j] != 0.0:
-            return 1 if e[j] > 0 else -1
+        if s[m + j] != 0.0:
+            return 1 if s[m + j] > 0 else -1
     return 0
 
 
@@ -112,10 +116,10 @@ def _relative(P, v, e):
     return x, y, z, 75 * (x * x + y * y + z * z) - 9 * s * s
 
 
-@numba.njit(cache=True, nogil=True)
-def _power(P, W, V, t, e):
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def _power(P, W, V, t, e, s):
     """Sign of the power test of point e against finite tetrahedron t (negative: e is in
-    conflict, its lift below the plane through t's lifted corners)."""
+    conflict, its lift below the plane through t's lifted corners); ``s`` (24,) scratch."""
     ax, ay, az, al = _relative(P, V[t, 0], e)
     bx, by, bz, bl = _relative(P, V[t, 1], e)
     cx, cy, cz, cl = _relative(P, V[t, 2], e)
@@ -136,27 +140,25 @@ def _power(P, W, V, t, e):
         bound += abs(k[i] * w[i])
     if abs(df) > 1e-14 * bound:  # float64's error is below 1e-15 of the bound
         return 1 if df > 0 else -1
-    terms = np.empty(12)
-    terms[0] = float(d_int)
-    terms[1] = float(d_int - np.int64(terms[0]))
+    s[0] = float(d_int)
+    s[1] = float(d_int - np.int64(s[0]))
     for i in range(5):
         p = k[i] * w[i]
         kh, kl = _split(k[i])
         wh, wl = _split(w[i])
-        terms[2 + 2 * i] = p
-        terms[3 + 2 * i] = kl * wl - (((p - kh * wh) - kl * wh) - kh * wl)
-    return _exact_sign(terms)
+        s[2 + 2 * i] = p
+        s[3 + 2 * i] = kl * wl - (((p - kh * wh) - kl * wh) - kh * wl)
+    return _exact_sign(s, 12)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, _nrt=False)
 def _orient_with(P, V, t, j, p):
     """Orientation of tetrahedron t with its corner j replaced by point p."""
-    v = V[t]
-    return _orient(P, p if j == 0 else v[0], p if j == 1 else v[1], p if j == 2 else v[2],
-                   p if j == 3 else v[3])
+    return _orient(P, p if j == 0 else V[t, 0], p if j == 1 else V[t, 1],
+                   p if j == 2 else V[t, 2], p if j == 3 else V[t, 3])
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, _nrt=False)
 def _infinite_at(V, t, inf):
     for i in range(4):
         if V[t, i] == inf:
@@ -164,39 +166,65 @@ def _infinite_at(V, t, inf):
     return -1
 
 
-@numba.njit(cache=True, nogil=True)
-def _conflict(P, W, V, N, t, p, inf):
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def _conflict(P, W, V, N, t, p, inf, s):
     k = _infinite_at(V, t, inf)
     if k < 0:
-        return _power(P, W, V, t, p) < 0
+        return _power(P, W, V, t, p, s) < 0
     o = _orient_with(P, V, t, k, p)
     if o != 0:
         return o > 0
-    return _power(P, W, V, N[t, k], p) < 0
+    return _power(P, W, V, N[t, k], p, s) < 0
 
 
-@numba.njit(cache=True, nogil=True)
-def _grow(a, n):
-    b = np.empty(n, a.dtype)
+def _grown(a: np.ndarray, n: int) -> np.ndarray:
+    """``a`` with room for ``n`` rows, the new ones -1."""
+    b = np.full((n,) + a.shape[1:], -1, a.dtype)
     b[:len(a)] = a
     return b
 
 
-@numba.njit(cache=True, nogil=True)
-def _grow2(a, n):
-    b = np.full((n, a.shape[1]), -1, a.dtype)
-    b[:len(a)] = a
-    return b
-
-
-@numba.njit(cache=True, nogil=True)
-def regular_tetrahedra(P, W):
+def regular_tetrahedra(P: np.ndarray, W: np.ndarray) -> np.ndarray:
     """The finite tetrahedra ``(m, 4)`` (point indices, positively ordered) of the regular
-    triangulation of lattice points ``P`` ``(n, 3)`` (int64, distinct, spanning 3D,
-    coordinates in [0, MAX_EXTENT)) with weights ``W`` (below 1e-3), inserted in order."""
+    triangulation of lattice points ``P`` ``(n, 3)`` (distinct, spanning 3D, coordinates
+    in [0, MAX_EXTENT), any integer dtype) with weights ``W`` (below 1e-3), inserted in
+    order."""
     n = len(P)
-    inf = n
-    # The first tetrahedron: points 0, 1, the first off their line, the first off their plane.
+    first = _first_tetrahedron(P)
+    # The tetrahedra (corners, then neighbours: one cache line, as the walk and the
+    # conflict search wait on memory), a stamp per tetrahedron, free slots, and buffers
+    # for one insertion; about 6.5 tetrahedra per point.
+    T = np.full((7 * n + 64, 8), -1, np.int32)
+    state = np.zeros(len(T), np.int64)
+    free = np.zeros(len(T), np.int32)
+    cav, bf = np.zeros(64, np.int64), np.zeros((64, 2), np.int64)
+    hkey, hval = np.full((256, 2), -1, np.int64), np.zeros((256, 2), np.int64)
+    used = np.zeros(256, np.int64)
+    scratch = np.zeros(24)  # the exact power test's
+    counts = np.array([_start(T, first, n), 0, 0, 0, 2])  # tetrahedra, free, hint, stamp, p
+    # Compiled loops that never reallocate (in numba a reallocated array costs an atomic
+    # reference count at every use, half the time): the inner one stops where an array is
+    # full and resumes once it has grown.
+    while True:
+        full = _insert(P, W, T, state, free, cav, bf, hkey, hval, used, counts, first,
+                       scratch)
+        if full == 0:
+            return _finite(T, counts[0], n)
+        if full == 1:
+            T, state, free = _grown(T, 2 * len(T)), _grown(state, 2 * len(T)), \
+                _grown(free, 2 * len(T))
+        elif full == 2:
+            cav, bf = _grown(cav, 2 * len(cav)), _grown(bf, 2 * len(bf))
+        else:
+            size = 2 * len(hkey)
+            hkey, hval = np.full((size, 2), -1, np.int64), np.zeros((size, 2), np.int64)
+            used = np.zeros(size, np.int64)
+
+
+@numba.njit(cache=True, nogil=True)
+def _first_tetrahedron(P):
+    """Points 0, 1, the first off their line and the first off their plane, positively
+    ordered."""
     i2 = 2
     while True:
         cx = (P[1, 1] - P[0, 1]) * (P[i2, 2] - P[0, 2]) - (P[1, 2] - P[0, 2]) * (P[i2, 1] - P[0, 1])
@@ -208,52 +236,68 @@ def regular_tetrahedra(P, W):
     i3 = i2 + 1
     while _orient(P, 0, 1, i2, i3) == 0:
         i3 += 1
-    cap = 7 * n + 64  # about 6.5 tetrahedra per point, grown when needed
-    V = np.full((cap, 4), -1, np.int32)
-    N = np.full((cap, 4), -1, np.int32)
-    first = np.array([0, 1, i2, i3], np.int32)
     if _orient(P, 0, 1, i2, i3) < 0:
-        first[2], first[3] = i3, i2
-    V[0] = first
+        return np.array([0, 1, i3, i2], np.int32)
+    return np.array([0, 1, i2, i3], np.int32)
+
+
+@numba.njit(cache=True, nogil=True)
+def _start(T, first, inf):
+    """The first tetrahedron and the 4 infinite ones on its facets in ``T``; returns 5."""
+    T[0, :4] = first
     for j in range(4):  # corner j replaced by the infinite vertex, two others swapped
-        V[1 + j] = first
-        V[1 + j, j] = inf
+        T[1 + j, :4] = first
+        T[1 + j, j] = inf
         a, b = (j + 1) % 4, (j + 2) % 4
-        V[1 + j, a], V[1 + j, b] = V[1 + j, b], V[1 + j, a]
-    for s in range(5):  # neighbours: the one other tetrahedron without corner V[s, i]
+        T[1 + j, a], T[1 + j, b] = T[1 + j, b], T[1 + j, a]
+    for s in range(5):  # neighbours: the one other tetrahedron without corner T[s, i]
         for i in range(4):
             for o in range(5):
-                if o != s and not (V[o] == V[s, i]).any():
-                    N[s, i] = o
-    n_tets = 5
-    free = np.empty(cap, np.int64)
-    n_free = 0
-    mark = np.zeros(cap, np.int32)
-    conf = np.zeros(cap, np.bool_)
-    cav = np.empty(64, np.int64)
-    bf = np.empty((64, 2), np.int64)
-    hsize = 256
-    hkey = np.full((hsize, 2), -1, np.int64)
-    hval = np.empty((hsize, 2), np.int64)
-    used = np.empty(hsize, np.int64)
-    hint = 0
-    rng = np.uint64(88172645463325252)
-    for p in range(2, n):
-        if p == i2 or p == i3:
+                if o != s and not (T[o, :4] == T[s, i]).any():
+                    T[s, 4 + i] = o
+    return 5
+
+
+@numba.njit(cache=True, nogil=True)
+def _finite(T, n_tets, inf):
+    """The live tetrahedra without the infinite vertex."""
+    m = 0
+    for t in range(n_tets):
+        m += T[t, 0] >= 0 and _infinite_at(T, t, inf) < 0
+    out = np.empty((m, 4), np.int64)
+    m = 0
+    for t in range(n_tets):
+        if T[t, 0] >= 0 and _infinite_at(T, t, inf) < 0:
+            out[m] = T[t, :4]
+            m += 1
+    return out
+
+
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def _insert(P, W, T, state, free, cav, bf, hkey, hval, used, counts, first, scratch):
+    """Insert points ``counts[4]`` on (but the first tetrahedron's); returns 0 when all
+    are, else which array is full (1 the tetrahedra, 2 the cavity, 3 the edge table) with
+    ``counts`` where to resume."""
+    n, inf = len(P), len(P)
+    V, N = T[:, :4], T[:, 4:]
+    n_tets, n_free, hint, stamp, p = counts[0], counts[1], counts[2], counts[3], counts[4]
+    hsize = len(hkey)
+    while p < n:
+        if p == first[2] or p == first[3]:
+            p += 1
             continue
-        # Locate: walk towards p through faces it lies strictly beyond.
+        stamp += 1
+        # Locate: walk towards p through faces it lies strictly beyond (the walk ends
+        # whichever face it tries first).
         t = hint
         k = _infinite_at(V, t, inf)
         if k >= 0:
             t = N[t, k]
+        steps = 0
         while True:
-            rng ^= rng << np.uint64(13)
-            rng ^= rng >> np.uint64(7)
-            rng ^= rng << np.uint64(17)
-            r = int(rng & np.uint64(3))
             nxt = -1
             for jj in range(4):
-                j = (r + jj) & 3
+                j = (steps + jj) & 3
                 if _orient_with(P, V, t, j, p) < 0:
                     nxt = N[t, j]
                     break
@@ -261,38 +305,40 @@ def regular_tetrahedra(P, W):
                 t = t if nxt < 0 else nxt
                 break
             t = nxt
+            steps += 1
         # The conflict region (breadth first) and its boundary facets.
-        mark[t] = p + 1
-        conf[t] = True
+        state[t] = 2 * stamp + 1
         cav[0] = t
         nc, nb = 1, 0
         i = 0
-        while i < nc:
+        full = 0
+        while i < nc and full == 0:
             t = cav[i]
             i += 1
             for j in range(4):
                 o = N[t, j]
-                if mark[o] != p + 1:
-                    mark[o] = p + 1
-                    conf[o] = _conflict(P, W, V, N, o, p, inf)
-                    if conf[o]:
+                if state[o] >> 1 != stamp:
+                    state[o] = 2 * stamp + _conflict(P, W, V, N, o, p, inf, scratch)
+                    if state[o] & 1:
                         if nc == len(cav):
-                            cav = _grow(cav, 2 * nc)
+                            full = 2
+                            break
                         cav[nc] = o
                         nc += 1
                         continue
-                if not conf[o]:
+                if not state[o] & 1:
                     if nb == len(bf):
-                        bf = _grow2(bf, 2 * nb)
+                        full = 2
+                        break
                     bf[nb, 0], bf[nb, 1] = t, j
                     nb += 1
+        if full == 0 and 4 * nb > hsize:
+            full = 3
+        if full == 0 and n_tets + nb - n_free > len(T):
+            full = 1
+        if full:
+            break
         # Star the boundary from p; new faces through p meet across their edge opposite p.
-        if 4 * nb > hsize:
-            while hsize < 4 * nb:
-                hsize *= 2
-            hkey = np.full((hsize, 2), -1, np.int64)
-            hval = np.empty((hsize, 2), np.int64)
-            used = np.empty(hsize, np.int64)
         n_used = 0
         for f in range(nb):
             t, j = bf[f, 0], bf[f, 1]
@@ -300,20 +346,16 @@ def regular_tetrahedra(P, W):
                 n_free -= 1
                 nt = free[n_free]
             else:
-                if n_tets == len(V):
-                    V, N = _grow2(V, 2 * n_tets), _grow2(N, 2 * n_tets)
-                    mark, conf = _grow(mark, 2 * n_tets), _grow(conf, 2 * n_tets)
-                    free = _grow(free, 2 * n_tets)
                 nt = n_tets
                 n_tets += 1
-            V[nt] = V[t]
-            V[nt, j] = p
+            for i in range(4):  # element by element: a row view costs a reference count
+                V[nt, i] = p if i == j else V[t, i]
             o = N[t, j]
             N[nt, j] = o
             for jj in range(4):
                 if N[o, jj] == t:
                     N[o, jj] = nt
-            mark[nt] = 0
+            state[nt] = 0
             for i in range(4):
                 if i == j:
                     continue
@@ -344,15 +386,6 @@ def regular_tetrahedra(P, W):
             V[cav[c], 0] = -1
             free[n_free] = cav[c]
             n_free += 1
-    m = 0
-    keep = np.zeros(n_tets, np.bool_)
-    for t in range(n_tets):
-        keep[t] = V[t, 0] >= 0 and _infinite_at(V, t, inf) < 0
-        m += keep[t]
-    out = np.empty((m, 4), np.int64)
-    m = 0
-    for t in range(n_tets):
-        if keep[t]:
-            out[m] = V[t]
-            m += 1
-    return out
+        p += 1
+    counts[0], counts[1], counts[2], counts[3], counts[4] = n_tets, n_free, hint, stamp, p
+    return full if p < n else 0

@@ -456,7 +456,7 @@ def hole_fill(labels: np.ndarray, qhull: bool = False) -> np.ndarray:
     rel = pts - pts.min(axis=0)
     if d == 3 and not qhull and rel.max() < MAX_EXTENT:
         order = insertion_order(rel)
-        simp = order[regular_tetrahedra(rel[order], w[order])]
+        simp = order[regular_tetrahedra(rel[order].astype(np.int16), w[order])]
     else:
         simp, _ = delaunay(_compressed(pts.astype(np.float64)), w, strict=False)
     s = _in_star(simp, pts, flat, unknown.ravel(), np.array(labels.shape))

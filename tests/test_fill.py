@@ -34,11 +34,12 @@ def test_regular_tetrahedra_equal_qhull(case):
 
 
 def test_exact_sign_of_sums_that_cancel():
-    assert _exact_sign(np.array([1e20, 1.0, -1e20])) == 1
-    assert _exact_sign(np.array([1e-30, -1e20, 3.0, 1e20, -3.0])) == 1
-    assert _exact_sign(np.array([0.1, 0.2, -0.3])) == np.sign(
-        sum(map(__import__("fractions").Fraction, (0.1, 0.2, -0.3))))
-    assert _exact_sign(np.array([2.0, -1.0, -1.0])) == 0
+    from fractions import Fraction
+
+    for terms in ([1e20, 1.0, -1e20], [1e-30, -1e20, 3.0, 1e20, -3.0], [0.1, 0.2, -0.3],
+                  [2.0, -1.0, -1.0], [-1e-300, 1e300, -1e300]):
+        scratch = np.r_[terms, np.zeros(len(terms))]
+        assert _exact_sign(scratch, len(terms)) == np.sign(sum(map(Fraction, terms)))
 
 
 def _band(rng, shape):
