@@ -77,6 +77,19 @@ def _mixed_cells(labels: np.ndarray) -> np.ndarray:
     return np.flatnonzero(count - 1 < 2**labels.ndim - 1)  # neither 0 (wraps) nor all
 
 
+def _check_spans(p: np.ndarray) -> None:
+    """Refuse valid (not unknown, distinct) points ``(n, d)`` that span no d-dimensional
+    region: there is no simplex to tessellate them with."""
+    n, d = p.shape
+    if n < d + 1:
+        raise ValueError(f"too few points: {n} valid (not unknown, distinct) points, need at "
+                         f"least {d + 1} in {d}D")
+    sv = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
+    if sv[-1] <= 1e-12 * sv[0]:
+        raise ValueError("degenerate geometry: all valid (not unknown) points are "
+                         + ("collinear" if d == 2 else "coplanar"))
+
+
 def extract(
     points: Float[np.ndarray, "N d"],
     densities: Float[np.ndarray, " N"],
@@ -142,14 +155,8 @@ def extract(
     if np.any(lab != lab[first][inverse]):
         raise ValueError("duplicate points with different labels")
     keep = valid[first]
-    if len(keep) < d + 1:
-        raise ValueError(f"too few points: {len(keep)} valid (not unknown, distinct) points, "
-                         f"need at least {d + 1} in {d}D")
     p = points[keep]
-    sv = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
-    if sv[-1] <= 1e-12 * sv[0]:
-        raise ValueError("degenerate geometry: all points are "
-                         + ("collinear" if d == 2 else "coplanar"))
+    _check_spans(p)
     lab = labels[keep]
     if lab.min() == lab.max():
         return empty_mesh(d, dtype)
@@ -226,8 +233,9 @@ def extract_volume(
     Unknown voxels (``t_out < d < t_in``) leave holes in the lattice, filled with exactly
     the tessellation that removing the unknown points from the (Delaunay, Kuhn) lattice
     tessellation leaves, computed from the valid points of the unknown points' star alone
-    (see ``_tessellate.hole_fill``): the cost follows the holes and the surface, the holes
-    costing far more per point (Qhull).
+    (see ``_tessellate.hole_fill``): the cost follows the holes and the surface. Where
+    unknown voxels leave fewer than d+1 valid points, or only flat ones (possible with
+    ``pad=False``), there is nothing to tessellate: ValueError, as from :func:`extract`.
 
     The mesh's floats (positions, simplices, densities) are float32 when ``volume`` is
     float32 (or float16), float64 otherwise (integer volumes included). Positions are
@@ -296,9 +304,12 @@ def extract_volume(
     if min(shape) < 2:
         raise ValueError(f"volume too small: shape {vol.shape} has fewer than 2 points on "
                          "an axis (use pad=True)")
+    unknown = (labels < 0).any()
+    if unknown and not pad:  # unknown voxels may leave a flat set of valid ones
+        _check_spans(np.argwhere(labels >= 0).astype(np.float64))
     if (labels == 1).all() or not (labels == 1).any():
         return empty_mesh(d, dtype)
-    if (labels < 0).any():
+    if unknown:
         return _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype)
 
     ids, perm, corner, lab, nb, cell_coords = kuhn_active(labels, _mixed_cells(labels))

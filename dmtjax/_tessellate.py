@@ -360,14 +360,15 @@ def _compressed(p: np.ndarray) -> np.ndarray:
 
 def _kuhn_neighbours(mask: np.ndarray) -> np.ndarray:
     """Point mask of the points joined by a Kuhn edge (an offset in {0, 1}^d, either way)
-    to a point of ``mask``, and of ``mask`` itself: the vertices of the mask's star."""
+    to a point of ``mask``, and of ``mask`` itself: the vertices of the mask's star. Built
+    from the mask's points (a band's are a few percent of the lattice's)."""
     out = mask.copy()
+    idx = np.argwhere(mask)
     for off in itertools.product((0, 1), repeat=mask.ndim):
         for sgn in (1, -1):
-            o = [sgn * x for x in off]
-            src = tuple(slice(max(-a, 0), n - max(a, 0)) for a, n in zip(o, mask.shape))
-            dst = tuple(slice(max(a, 0), n - max(-a, 0)) for a, n in zip(o, mask.shape))
-            out[dst] |= mask[src]
+            q = idx + sgn * np.array(off)
+            q = q[np.all((q >= 0) & (q < mask.shape), axis=1)]
+            out[tuple(q.T)] = True
     return out
 
 

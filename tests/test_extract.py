@@ -325,14 +325,20 @@ def test_every_unknown_pattern_tessellates_exactly(d, pad):
 def test_small_labellings_extract_their_active_simplices(d, pad):
     """About 500 labellings of a 2x2x2 volume and a 3x3 image (each extraction costs ~2 ms,
     all 52,488 of them ~100 s): extract_volume gives the active simplices of the
-    tessellation above, as a valid mesh (pad=True: closed)."""
+    tessellation above, as a valid mesh (pad=True: closed); unpadded, a ValueError where
+    the valid points span no volume."""
     n, step = (2, 13) if d == 3 else (3, 41)
     shape = (n + 2 * pad,) * d
     tess = {}
     for lab in itertools.islice(itertools.product((-1, 0, 1), repeat=n**d), 5, None, step):
         lab = np.reshape(lab, (n,) * d)  # labels -1, 0, 1 as densities 0, -1, 1
-        m = dmtjax.extract_volume(np.choose(lab + 1, [0.0, -1.0, 1.0]), t_in=0.5, t_out=-0.5,
-                                  pad=pad)
+        dens = np.choose(lab + 1, [0.0, -1.0, 1.0])
+        valid = np.argwhere(lab >= 0)
+        if not pad and (len(valid) <= d or np.linalg.matrix_rank(valid - valid[0]) < d):
+            with pytest.raises(ValueError, match="too few|collinear|coplanar"):
+                dmtjax.extract_volume(dens, t_in=0.5, t_out=-0.5, pad=pad)
+            continue
+        m = dmtjax.extract_volume(dens, t_in=0.5, t_out=-0.5, pad=pad)
         bits = tuple(lab.ravel() < 0)
         s, _ = tess.setdefault(bits, _small_lattice_tessellation(d, pad, bits))
         padded = np.pad(lab, int(pad))
@@ -348,9 +354,9 @@ def test_small_labellings_extract_their_active_simplices(d, pad):
 def test_unknown_slice_on_the_unpadded_edge():
     """The issue's failing case, and a ball touching the volume's last slice, that slice
     unknown: the valid points are the volume without it, tessellated by Kuhn."""
-    m = dmtjax.extract_volume(np.array([[[1.0, -1], [-1, -1]], [[0, 0], [0, 0]]]), t_in=0.5,
+    with pytest.raises(ValueError, match="coplanar"):  # the valid points are flat
+        dmtjax.extract_volume(np.array([[[1.0, -1], [-1, -1]], [[0, 0], [0, 0]]]), t_in=0.5,
                               t_out=-0.5, pad=False)
-    assert m.n_vertices == 0  # the valid points are flat: no simplex at all
     dens, _ = ball(12, radius=0.45)
     dens = dens[:9]
     assert (dens[-1] > 0).any()
@@ -360,6 +366,22 @@ def test_unknown_slice_on_the_unpadded_edge():
     ref = dmtjax.extract_volume(dens[:-1], t_in=t_in, t_out=t_out, pad=False)
     assert set(map(tuple, np.sort(m.corners, 1))) == set(map(tuple, np.sort(ref.corners, 1)))
     assert m.n_vertices == ref.n_vertices > 0 and not dmtjax.is_closed(m)
+
+
+@pytest.mark.parametrize("lab, msg", [
+    ([[[1, 0], [0, -1]], [[-1, -1], [-1, -1]]], "too few points: 3 valid"),
+    ([[[-1, -1], [0, 1]], [[0, 1], [-1, -1]]], "coplanar"),
+    ([[-1, -1, -1], [0, 1, 0]], "collinear"),
+])
+def test_unknowns_that_leave_nothing_to_tessellate(lab, msg):
+    """Issue #15's leftover: where unknown voxels leave too few or flat valid ones,
+    extract_volume (unpadded) raises as extract does on the same lattice points."""
+    dens = np.choose(np.array(lab) + 1, [0.0, -1.0, 1.0])  # labels -1, 0, 1
+    for f in (lambda: dmtjax.extract_volume(dens, t_in=0.5, t_out=-0.5, pad=False),
+              lambda: dmtjax.extract(grid(dens.shape), dens.ravel(), t_in=0.5, t_out=-0.5)):
+        with pytest.raises(ValueError, match=msg):
+            f()
+    assert dmtjax.extract_volume(dens, t_in=0.5, t_out=-0.5).n_vertices > 0  # padded
 
 
 def test_given_simplices_with_unknown_corners_leave_open_rings():
