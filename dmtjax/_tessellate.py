@@ -126,6 +126,15 @@ def neighbors_from_simplices(simplices: np.ndarray) -> np.ndarray:
     return nb
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _insert_sorted(a, r, c, v):
+    """Insert v into the sorted ``a[r, :c]`` (with room at ``a[r, c]``)."""
+    while c > 0 and a[r, c - 1] > v:
+        a[r, c] = a[r, c - 1]
+        c -= 1
+    a[r, c] = v
+
+
 # Compiled (numba): a lexicographic sort of all facets took a second on a brain's band.
 @numba.njit(cache=True, nogil=True)
 def _facet_join(s, n_points):
@@ -141,12 +150,7 @@ def _facet_join(s, n_points):
         c = 0
         for q in range(k):
             if q != j:
-                v = s[i, q]
-                r = c
-                while r > 0 and rest[f, r - 1] > v:
-                    rest[f, r] = rest[f, r - 1]
-                    r -= 1
-                rest[f, r] = v
+                _insert_sorted(rest, f, c, s[i, q])
                 c += 1
         start[rest[f, 0] + 1] += 1
     for a in range(n_points):
@@ -411,13 +415,8 @@ def _in_star(simp, pts, flat, unknown, shape):
     r = 0
     for t in range(m):
         if keep[t]:
-            for j in range(k):  # insertion sort of the row
-                v = flat[simp[t, j]]
-                i = j
-                while i > 0 and out[r, i - 1] > v:
-                    out[r, i] = out[r, i - 1]
-                    i -= 1
-                out[r, i] = v
+            for j in range(k):
+                _insert_sorted(out, r, j, flat[simp[t, j]])
             r += 1
     return out
 
