@@ -436,12 +436,13 @@ def hole_fill(labels: np.ndarray, qhull: bool = False) -> np.ndarray:
     so it is one of them. When Q spans no volume (``pad=False`` with unknown points on the
     volume's last slices) S holds no simplex of the tessellation.
 
-    The tessellation of Q is, in 3D, ``_fill.regular_tetrahedra``: compiled, with exact
-    predicates in lattice coordinates. In 2D (images are small), for lattices of 1024
-    points or more along an axis (beyond its exact integer range), and with ``qhull``, it
-    is Qhull's lifted hull (``delaunay``), the reference the compiled one is tested
-    against: 50-70 us per point of Q on the 2-core development machine, as much as for
-    random points.
+    The tessellation of Q is, in 3D, ``_fill.regular_tetrahedra``: an incremental regular
+    triangulation, compiled, with exact predicates in lattice coordinates, the same lift
+    and the same weights; about 6-8 us per point of Q on the 2-core development machine
+    under load. In 2D (images are small), where Q spans 1024 points or more along an axis
+    (beyond the exact predicates' integer range), and with ``qhull``, it is Qhull's lifted
+    hull (``delaunay``), the reference the compiled one is tested against
+    (``tests/test_fill.py``): 50-70 us per point of Q, as much as for random points.
 
     Returns:
         ``(m, d+1)`` flat C-order point indices, each row sorted, rows sorted.
