@@ -77,17 +77,45 @@ def _mixed_cells(labels: np.ndarray) -> np.ndarray:
     return np.flatnonzero(count - 1 < 2**labels.ndim - 1)  # neither 0 (wraps) nor all
 
 
-def _check_spans(p: np.ndarray) -> None:
-    """Refuse valid (not unknown, distinct) points ``(n, d)`` that span no d-dimensional
-    region: there is no simplex to tessellate them with."""
-    n, d = p.shape
+def _check_spans(n: int, d: int, flat: bool) -> None:
+    """Refuse n valid (not unknown, distinct) points in d dimensions that span no
+    d-dimensional region (too few, or ``flat``): no simplex can tessellate them."""
     if n < d + 1:
         raise ValueError(f"too few points: {n} valid (not unknown, distinct) points, need at "
                          f"least {d + 1} in {d}D")
-    sv = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
-    if sv[-1] <= 1e-12 * sv[0]:
+    if flat:
         raise ValueError("degenerate geometry: all valid (not unknown) points are "
                          + ("collinear" if d == 2 else "coplanar"))
+
+
+def _points_flat(p: np.ndarray) -> bool:
+    """Whether scattered points ``(n, d)``, n > d, lie on one hyperplane (to 1e-12)."""
+    sv = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
+    return bool(sv[-1] <= 1e-12 * sv[0])
+
+
+def _lattice_flat(mask: np.ndarray) -> bool:
+    """Whether the points of a lattice mask lie on one hyperplane: whether their scatter
+    matrix ``n sum(p p^T) - sum(p) sum(p)^T`` is singular, in exact integers, from the
+    mask's projections onto its axes and pairs of axes (a list of a volume's points would
+    take GiBs)."""
+    d = mask.ndim
+    idx = [np.arange(k, dtype=np.int64) for k in mask.shape]
+
+    def counts(*axes):  # points per row of the given (increasing) axes
+        return mask.sum(axis=tuple(a for a in range(d) if a not in axes), dtype=np.int64)
+
+    n = int(mask.sum())
+    s1 = [int(counts(a) @ idx[a]) for a in range(d)]
+    s2 = [[int(counts(a) @ idx[a] ** 2) if a == b else
+           int(idx[min(a, b)] @ counts(min(a, b), max(a, b)) @ idx[max(a, b)])
+           for b in range(d)] for a in range(d)]
+    m = [[n * s2[a][b] - s1[a] * s1[b] for b in range(d)] for a in range(d)]  # Python ints
+    if d == 2:
+        return m[0][0] * m[1][1] - m[0][1] * m[1][0] == 0
+    return m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) \
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0]) \
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]) == 0
 
 
 def extract(
@@ -156,7 +184,7 @@ def extract(
         raise ValueError("duplicate points with different labels")
     keep = valid[first]
     p = points[keep]
-    _check_spans(p)
+    _check_spans(len(p), d, len(p) > d and _points_flat(p))
     lab = labels[keep]
     if lab.min() == lab.max():
         return empty_mesh(d, dtype)
@@ -306,7 +334,10 @@ def extract_volume(
                          "an axis (use pad=True)")
     unknown = (labels < 0).any()
     if unknown and not pad:  # unknown voxels may leave a flat set of valid ones
-        _check_spans(np.argwhere(labels >= 0).astype(np.float64))
+        valid = labels >= 0
+        n_valid = int(valid.sum())
+        _check_spans(n_valid, d, n_valid > d and _lattice_flat(valid))
+        del valid
     if (labels == 1).all() or not (labels == 1).any():
         return empty_mesh(d, dtype)
     if unknown:
