@@ -17,7 +17,6 @@ from ._segment import check_thresholds, segment
 from ._tessellate import (
     delaunay,
     hole_fill,
-    kuhn,
     kuhn_active,
     neighbors_from_simplices,
     orient,
@@ -76,6 +75,47 @@ def _mixed_cells(labels: np.ndarray) -> np.ndarray:
         hi = tuple(slice(1, None) if a == ax else slice(None) for a in range(labels.ndim))
         count = count[lo] + count[hi]
     return np.flatnonzero(count - 1 < 2**labels.ndim - 1)  # neither 0 (wraps) nor all
+
+
+def _check_spans(n: int, d: int, flat: bool) -> None:
+    """Refuse n valid (not unknown, distinct) points in d dimensions that span no
+    d-dimensional region (too few, or ``flat``): no simplex can tessellate them."""
+    if n < d + 1:
+        raise ValueError(f"too few points: {n} valid (not unknown, distinct) points, need at "
+                         f"least {d + 1} in {d}D")
+    if flat:
+        raise ValueError("degenerate geometry: all valid (not unknown) points are "
+                         + ("collinear" if d == 2 else "coplanar"))
+
+
+def _points_flat(p: np.ndarray) -> bool:
+    """Whether scattered points ``(n, d)``, n > d, lie on one hyperplane (to 1e-12)."""
+    sv = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
+    return bool(sv[-1] <= 1e-12 * sv[0])
+
+
+def _lattice_flat(mask: np.ndarray) -> bool:
+    """Whether the points of a lattice mask lie on one hyperplane: whether their scatter
+    matrix ``n sum(p p^T) - sum(p) sum(p)^T`` is singular, in exact integers, from the
+    mask's projections onto its axes and pairs of axes (a list of a volume's points would
+    take GiBs)."""
+    d = mask.ndim
+    idx = [np.arange(k, dtype=np.int64) for k in mask.shape]
+
+    def counts(*axes):  # points per row of the given (increasing) axes
+        return mask.sum(axis=tuple(a for a in range(d) if a not in axes), dtype=np.int64)
+
+    n = int(mask.sum())
+    s1 = [int(counts(a) @ idx[a]) for a in range(d)]
+    s2 = [[int(counts(a) @ idx[a] ** 2) if a == b else
+           int(idx[min(a, b)] @ counts(min(a, b), max(a, b)) @ idx[max(a, b)])
+           for b in range(d)] for a in range(d)]
+    m = [[n * s2[a][b] - s1[a] * s1[b] for b in range(d)] for a in range(d)]  # Python ints
+    if d == 2:
+        return m[0][0] * m[1][1] - m[0][1] * m[1][0] == 0
+    return m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) \
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0]) \
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]) == 0
 
 
 def extract(
@@ -143,14 +183,8 @@ def extract(
     if np.any(lab != lab[first][inverse]):
         raise ValueError("duplicate points with different labels")
     keep = valid[first]
-    if len(keep) < d + 1:
-        raise ValueError(f"too few points: {len(keep)} valid (not unknown, distinct) points, "
-                         f"need at least {d + 1} in {d}D")
     p = points[keep]
-    sv = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
-    if sv[-1] <= 1e-12 * sv[0]:
-        raise ValueError("degenerate geometry: all points are "
-                         + ("collinear" if d == 2 else "coplanar"))
+    _check_spans(len(p), d, len(p) > d and _points_flat(p))
     lab = labels[keep]
     if lab.min() == lab.max():
         return empty_mesh(d, dtype)
@@ -227,8 +261,9 @@ def extract_volume(
     Unknown voxels (``t_out < d < t_in``) leave holes in the lattice, filled with exactly
     the tessellation that removing the unknown points from the (Delaunay, Kuhn) lattice
     tessellation leaves, computed from the valid points of the unknown points' star alone
-    (see ``_tessellate.hole_fill``): the cost follows the holes and the surface, the holes
-    costing far more per point (Qhull).
+    (see ``_tessellate.hole_fill``): the cost follows the holes and the surface. Where
+    unknown voxels leave fewer than d+1 valid points, or only flat ones (possible with
+    ``pad=False``), there is nothing to tessellate: ValueError, as from :func:`extract`.
 
     The mesh's floats (positions, simplices, densities) are float32 when ``volume`` is
     float32 (or float16), float64 otherwise (integer volumes included). Positions are
@@ -297,9 +332,15 @@ def extract_volume(
     if min(shape) < 2:
         raise ValueError(f"volume too small: shape {vol.shape} has fewer than 2 points on "
                          "an axis (use pad=True)")
+    unknown = (labels < 0).any()
+    if unknown and not pad:  # unknown voxels may leave a flat set of valid ones
+        valid = labels >= 0
+        n_valid = int(valid.sum())
+        _check_spans(n_valid, d, n_valid > d and _lattice_flat(valid))
+        del valid
     if (labels == 1).all() or not (labels == 1).any():
         return empty_mesh(d, dtype)
-    if (labels < 0).any():
+    if unknown:
         return _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype)
 
     ids, perm, corner, lab, nb, cell_coords = kuhn_active(labels, _mixed_cells(labels))
@@ -321,6 +362,22 @@ def _in_memory_order(vol: np.ndarray):
 
 # One gather per simplex corner; in NumPy the same took a dozen passes over the corners
 # (a fifth of a brain's single-threshold extraction), so it is compiled (numba).
+@numba.njit(cache=True, nogil=True, inline="always")
+def _put_point(t, j, idx, xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill, origin,
+               spacing):
+    """Corner j of simplex t is lattice point ``idx``: its position, density and input
+    index (-1: padding)."""
+    vflat, at, valid = 0, 0, True
+    for a in range(len(idx)):
+        xyz[t, j, a] = origin[a] + idx[a] * spacing[a]
+        vi = idx[a] - pad
+        valid = valid and 0 <= vi < vol_shape[a]
+        vflat = vflat * vol_shape[a] + vi
+        at += vi * vol_strides[a]
+    inputs[t, j] = vflat if valid else -1
+    dens[t, j] = vol[at] if valid else fill
+
+
 @numba.njit(cache=True, nogil=True)
 def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, pad, fill,
                       origin, spacing, zero):
@@ -336,61 +393,69 @@ def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, p
     pts = np.empty((n, k), np.int64)
     dens = np.empty((n, k), type(zero))
     inputs = np.empty((n, k), np.int64)
+    idx = np.empty(d, np.int64)
     for t in range(n):
         for j in range(k):
             c, b = corner[t, j] >> d, corner[t, j] & (2**d - 1)
-            flat, vflat, at, valid = 0, 0, 0, True
+            flat = 0
             for a in range(d):
-                i = cell_coords[c, a] + ((b >> (d - 1 - a)) & 1)
-                xyz[t, j, a] = origin[a] + i * spacing[a]
-                flat = flat * shape[a] + i
-                vi = i - pad
-                valid = valid and 0 <= vi < vol_shape[a]
-                vflat = vflat * vol_shape[a] + vi
-                at += vi * vol_strides[a]
+                idx[a] = cell_coords[c, a] + ((b >> (d - 1 - a)) & 1)
+                flat = flat * shape[a] + idx[a]
             pts[t, j] = flat
-            inputs[t, j] = vflat if valid else -1
-            dens[t, j] = vol[at] if valid else fill
+            _put_point(t, j, idx, xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill,
+                       origin, spacing)
     return xyz, pts, dens, inputs
 
 
-def _point_data(idx, vol, pad, fill, spacing, origin, dtype):
-    """Position, density and input index (-1: padding) of lattice points ``(..., d)``.
-
-    Positions are ``origin + idx * spacing`` in float64, then rounded to ``dtype``."""
-    shape = np.array(vol.shape)
-    vidx = idx - 1 if pad else idx
-    valid = np.all((vidx >= 0) & (vidx < shape), axis=-1)
-    inputs = np.ravel_multi_index(np.moveaxis(vidx, -1, 0), vol.shape, mode="clip")
-    data, strides = _in_memory_order(vol)
-    dens = data[np.where(valid, vidx @ strides, 0)].astype(dtype)
-    dens[~valid] = fill
-    inputs[~valid] = -1
-    return (origin + idx * spacing).astype(dtype), dens, inputs
+@numba.njit(cache=True, nogil=True)
+def _flat_point_data(pts, shape, vol, vol_strides, vol_shape, pad, fill, origin, spacing,
+                     zero):
+    """``_kuhn_corner_data`` of simplices given as flat lattice point indices ``pts``:
+    each corner's position, density and input index."""
+    n, k = pts.shape
+    d = len(shape)
+    xyz = np.empty((n, k, d), type(zero))
+    dens = np.empty((n, k), type(zero))
+    inputs = np.empty((n, k), np.int64)
+    idx = np.empty(d, np.int64)
+    for t in range(n):
+        for j in range(k):
+            f = pts[t, j]
+            for a in range(d - 1, -1, -1):
+                idx[a] = f % shape[a]
+                f //= shape[a]
+            _put_point(t, j, idx, xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill,
+                       origin, spacing)
+    return xyz, dens, inputs
 
 
 def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> DualMesh:
     """The active Kuhn simplices without an unknown corner, and those that fill the holes
     left by the unknown points (``_tessellate.hole_fill``)."""
     d = labels.ndim
-    shape = labels.shape
+    shape = np.array(labels.shape)
     any_in, all_in = _cells(labels)
-    ids, coords, _ = kuhn(np.argwhere(any_in & ~all_in), shape)
+    # kuhn_active keeps the simplices whose labels sum to 1..d: unknown points as 64 never.
+    ids, _, corner, _, _, coords = kuhn_active(np.where(labels < 0, 64, labels).astype(np.int8),
+                                               np.flatnonzero(any_in & ~all_in))
     del any_in, all_in
-    flat = np.ravel_multi_index(np.moveaxis(coords, -1, 0), shape)
-    act = _active(labels.ravel()[flat])
+    stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
+    cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
+    kuhn_s = (coords @ stride)[corner >> d] + cube_off[corner & (2**d - 1)]
+    del corner, coords
     fill_s = hole_fill(labels)
     fill_act = np.flatnonzero(_active(labels.ravel()[fill_s]))
-    # Hole simplices are numbered after all the lattice's Kuhn simplices, in row order.
-    n_kuhn = int(np.prod(np.array(shape) - 1)) * math.factorial(d)
-    s = np.concatenate([flat[act], fill_s[fill_act]])
-    sim_ids = np.concatenate([ids[act], n_kuhn + fill_act])
-    del flat, coords, ids, fill_s
-    if len(s) == 0:
+    fill_s = fill_s[fill_act]
+    if len(kuhn_s) + len(fill_s) == 0:
         return empty_mesh(d, dtype)
-    idx = np.stack(np.unravel_index(s, shape), axis=-1)
-    nb = neighbors_from_simplices(s)
-    s, nb = orient(s.copy(), nb, orientations(idx.astype(np.float64)))
-    idx = np.stack(np.unravel_index(s, shape), axis=-1)
-    xyz, dens, inputs = _point_data(idx, vol, pad, fill, spacing, origin, dtype)
+    # Hole simplices are numbered after all the lattice's Kuhn simplices, in row order.
+    sim_ids = np.concatenate([ids, int(np.prod(shape - 1)) * math.factorial(d) + fill_act])
+    # Kuhn simplices come positively ordered, the hole's rows sorted.
+    det = np.r_[np.ones(len(kuhn_s)), orientations(
+        np.stack(np.unravel_index(fill_s, labels.shape), axis=-1).astype(np.float64))]
+    s = np.concatenate([kuhn_s, fill_s])
+    del kuhn_s, fill_s, ids
+    s, nb = orient(s, neighbors_from_simplices(s), det)
+    xyz, dens, inputs = _flat_point_data(s, shape, *_in_memory_order(vol), np.array(vol.shape),
+                                         int(pad), fill, origin, spacing, np.dtype(dtype).type(0))
     return build(xyz, s, labels.ravel()[s], dens, nb, sim_ids, inputs)

@@ -14,6 +14,8 @@ import numba
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from ._fill import MAX_EXTENT, insertion_order, regular_tetrahedra
+
 
 def orientations(coords: np.ndarray) -> np.ndarray:
     """Signed volume (times d!) of simplices given as ``(t, d+1, d)`` corner coordinates."""
@@ -115,20 +117,66 @@ def neighbors_from_simplices(simplices: np.ndarray) -> np.ndarray:
 
     Raises ValueError when a facet is shared by more than two simplices.
     """
-    t, k = simplices.shape
-    facets = np.sort(
-        np.stack([np.delete(simplices, j, axis=1) for j in range(k)], axis=1), axis=2
-    ).reshape(t * k, k - 1)
-    order = np.lexsort(facets.T[::-1])
-    f = facets[order]
-    same = np.all(f[1:] == f[:-1], axis=1)
-    if np.any(same[1:] & same[:-1]):
+    s = np.ascontiguousarray(simplices, dtype=np.int64)
+    if s.size == 0:
+        return np.full(s.shape, -1, np.int64)
+    nb, ok = _facet_join(s, int(s.max()) + 1)
+    if not ok:
         raise ValueError("simplices do not form a manifold complex: a facet is in 3 or more")
-    nb = np.full(t * k, -1, np.int64)
-    i = np.nonzero(same)[0]
-    nb[order[i]] = order[i + 1] // k
-    nb[order[i + 1]] = order[i] // k
-    return nb.reshape(t, k)
+    return nb
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _insert_sorted(a, r, c, v):
+    """Insert v into the sorted ``a[r, :c]`` (with room at ``a[r, c]``)."""
+    while c > 0 and a[r, c - 1] > v:
+        a[r, c] = a[r, c - 1]
+        c -= 1
+    a[r, c] = v
+
+
+# Compiled (numba): a lexicographic sort of all facets took a second on a brain's band.
+@numba.njit(cache=True, nogil=True)
+def _facet_join(s, n_points):
+    """The simplices' neighbours across facets: the facets bucketed by their smallest point
+    (a counting sort), then matched within each bucket by their other points. Also whether
+    no facet is in 3 simplices."""
+    t, k = s.shape
+    m = t * k
+    start = np.zeros(n_points + 1, np.int64)
+    rest = np.empty((m, k - 1), np.int64)  # each facet's points, sorted
+    for f in range(m):
+        i, j = f // k, f % k
+        c = 0
+        for q in range(k):
+            if q != j:
+                _insert_sorted(rest, f, c, s[i, q])
+                c += 1
+        start[rest[f, 0] + 1] += 1
+    for a in range(n_points):
+        start[a + 1] += start[a]
+    at = start[:-1].copy()
+    entry = np.empty(m, np.int64)
+    key = np.empty((m, k - 2), np.int64)  # the bucketed facets' points after the smallest
+    for f in range(m):
+        e = at[rest[f, 0]]
+        at[rest[f, 0]] += 1
+        entry[e] = f
+        for c in range(k - 2):
+            key[e, c] = rest[f, c + 1]
+    nb = np.full(m, -1, np.int64)
+    for a in range(n_points):
+        for x in range(start[a], start[a + 1]):
+            for y in range(x + 1, start[a + 1]):
+                same = True
+                for c in range(k - 2):
+                    same &= key[x, c] == key[y, c]
+                if same:
+                    fx, fy = entry[x], entry[y]
+                    if nb[fx] >= 0 or nb[fy] >= 0:
+                        return nb.reshape(t, k), False
+                    nb[fx], nb[fy] = fy // k, fx // k
+    return nb.reshape(t, k), True
 
 
 # --- Kuhn (Freudenthal) cells ---------------------------------------------------------
@@ -220,30 +268,43 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     """
     d, shape = labels.ndim, np.array(labels.shape)
     offsets, nb_cell, nb_perm = _kuhn_tables(d)
-    k = len(cells)
     stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
     cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
     in_cube = offsets @ 2 ** np.arange(d - 1, -1, -1)  # (d!, d+1) corners' b
     coords = np.stack(np.unravel_index(cells, shape - 1), axis=-1)
-    # Each cell's face neighbour in direction 2a (+e_a) and 2a+1 (-e_a) as an index into
-    # cells, -1 where it is not listed; direction 2d is the cell itself.
     cstride = np.r_[np.cumprod(shape[:0:-1] - 1)[::-1], 1]
-    ncell = np.full((k, 2 * d + 1), -1, np.int64)
-    ncell[:, 2 * d] = np.arange(k)
-    for a in range(d):
-        for sign in (1, -1):
-            q = cells + sign * cstride[a]
-            # Along the last axis the neighbour, if listed, is the next (previous) cell.
-            pos = np.clip(np.arange(k) + sign if a == d - 1 else np.searchsorted(cells, q), 0,
-                          k - 1)
-            ok = (cells[pos] == q) & (coords[:, a] + sign >= 0) & \
-                (coords[:, a] + sign < shape[a] - 1)
-            ncell[:, 2 * a + (sign < 0)] = np.where(ok, pos, -1)
+    ncell = _cell_neighbours(cells, coords, cstride, shape - 1)
     nz = nb_cell != 0
     direction = np.where(nz.any(-1), 2 * np.argmax(nz, -1) + (nb_cell.sum(-1) < 0), 2 * d)
     ids, perm, corner, lab, neighbors = _kuhn_active_kernel(
         labels.ravel(), coords @ stride, cells, cube_off, in_cube, direction, nb_perm, ncell)
     return ids, perm, corner, lab, neighbors, coords
+
+
+# Compiled (numba): a sorted search per direction took a tenth of a brain's extraction.
+@numba.njit(cache=True, nogil=True)
+def _cell_neighbours(cells, coords, cstride, cell_shape):
+    """Each cell's face neighbour in direction 2a (+e_a) and 2a+1 (-e_a) as an index into
+    the sorted ``cells``, -1 where it is not listed; direction 2d is the cell itself. The
+    neighbours' indices grow with the cells', so one pointer per direction finds them."""
+    k, d = coords.shape
+    ncell = np.full((k, 2 * d + 1), -1, np.int64)
+    for a in range(d):
+        for side in range(2):
+            step = -cstride[a] if side else cstride[a]
+            j = 0
+            for i in range(k):
+                c = coords[i, a] + (-1 if side else 1)
+                if c < 0 or c >= cell_shape[a]:
+                    continue
+                q = cells[i] + step
+                while j < k - 1 and cells[j] < q:
+                    j += 1
+                if cells[j] == q:
+                    ncell[i, 2 * a + side] = j
+    for i in range(k):
+        ncell[i, 2 * d] = i
+    return ncell
 
 
 # The per-simplex work of kuhn_active, compiled (numba): in NumPy it took a dozen
@@ -303,33 +364,64 @@ def _compressed(p: np.ndarray) -> np.ndarray:
 
 def _kuhn_neighbours(mask: np.ndarray) -> np.ndarray:
     """Point mask of the points joined by a Kuhn edge (an offset in {0, 1}^d, either way)
-    to a point of ``mask``, and of ``mask`` itself: the vertices of the mask's star."""
+    to a point of ``mask``, and of ``mask`` itself: the vertices of the mask's star. Built
+    from the mask's points (a band's are a few percent of the lattice's)."""
     out = mask.copy()
+    idx = np.argwhere(mask)
     for off in itertools.product((0, 1), repeat=mask.ndim):
         for sgn in (1, -1):
-            o = [sgn * x for x in off]
-            src = tuple(slice(max(-a, 0), n - max(a, 0)) for a, n in zip(o, mask.shape))
-            dst = tuple(slice(max(a, 0), n - max(-a, 0)) for a, n in zip(o, mask.shape))
-            out[dst] |= mask[src]
+            q = idx + sgn * np.array(off)
+            q = q[np.all((q >= 0) & (q < mask.shape), axis=1)]
+            out[tuple(q.T)] = True
     return out
 
 
-def _in_star(x: np.ndarray, unknown: np.ndarray) -> np.ndarray:
-    """Whether each point ``x`` (lattice coordinates) lies in a Kuhn simplex with a corner
-    in ``unknown``: the simplex of x's cell that holds x follows the axes in the order of
-    x's fractional parts, largest first."""
-    d = x.shape[1]
-    cell = np.minimum(np.floor(x).astype(np.int64), np.array(unknown.shape) - 2)
-    order = np.argsort(-(x - cell), axis=1, kind="stable")
-    corner = cell.copy()
-    hit = unknown[tuple(corner.T)]
-    for i in range(d):
-        corner[np.arange(len(x)), order[:, i]] += 1
-        hit |= unknown[tuple(corner.T)]
-    return hit
+# Compiled (numba): as NumPy, the centroids and the walk through each centroid's cell took
+# a dozen gathers over all simplices of the triangulation (a second on a brain's band).
+@numba.njit(cache=True, nogil=True)
+def _in_star(simp, pts, flat, unknown, shape):
+    """The simplices (rows of indices into lattice points ``pts``) whose centroid lies in
+    a Kuhn simplex with a corner in ``unknown`` (flat, C order over ``shape``), as rows of
+    ``flat`` point indices, each row sorted. The Kuhn simplex of the centroid's cell that
+    holds it follows the axes in the order of its fractional parts, largest first (the
+    lower axis first among equal ones)."""
+    m, k = simp.shape
+    d = pts.shape[1]
+    total = np.empty(d, np.int64)
+    keep = np.zeros(m, np.bool_)
+    for t in range(m):
+        at = 0
+        for a in range(d):
+            total[a] = 0
+            for j in range(k):
+                total[a] += pts[simp[t, j], a]
+            cell = min(total[a] // k, shape[a] - 2)
+            total[a] -= k * cell  # k times the fractional part
+            at = at * shape[a] + cell
+        hit = unknown[at]
+        for _ in range(d):
+            best = -1
+            for a in range(d):
+                if total[a] >= 0 and (best < 0 or total[a] > total[best]):
+                    best = a
+            total[best] = -1  # used
+            stride = 1
+            for a in range(best + 1, d):
+                stride *= shape[a]
+            at += stride
+            hit |= unknown[at]
+        keep[t] = hit
+    out = np.empty((keep.sum(), k), np.int64)
+    r = 0
+    for t in range(m):
+        if keep[t]:
+            for j in range(k):
+                _insert_sorted(out, r, j, flat[simp[t, j]])
+            r += 1
+    return out
 
 
-def hole_fill(labels: np.ndarray) -> np.ndarray:
+def hole_fill(labels: np.ndarray, qhull: bool = False) -> np.ndarray:
     """The simplices that fill the holes left in the Kuhn tessellation of a lattice by its
     unknown points (labels -1): exactly the simplices of the tessellation of the valid
     points (Kuhn's, with ``lattice_weights`` for the new ties) that lie in the star of an
@@ -341,11 +433,16 @@ def hole_fill(labels: np.ndarray) -> np.ndarray:
     orthosphere (the weighted circumsphere) is empty of all valid points, so it is also a
     simplex of the tessellation of Q alone. Conversely a simplex of that tessellation with
     its centroid in S lies in the hull of the valid points, where the new simplices tile S,
-    so it is one of them. The tessellation of Q is Qhull's (``delaunay``): 50-70 us per
-    point of Q on the 2-core development machine, as much as for random points, which
-    bounds the cost of an unknown band (see docs/api/extraction.md). When Q spans no
-    volume (``pad=False`` with unknown points on the volume's last slices) S holds no
-    simplex of the tessellation.
+    so it is one of them. When Q spans no volume (``pad=False`` with unknown points on the
+    volume's last slices) S holds no simplex of the tessellation.
+
+    The tessellation of Q is, in 3D, ``_fill.regular_tetrahedra``: an incremental regular
+    triangulation, compiled, with exact predicates in lattice coordinates, the same lift
+    and the same weights; about 6-8 us per point of Q on the 2-core development machine
+    under load. In 2D (images are small), where Q spans 1024 points or more along an axis
+    (beyond the exact predicates' integer range), and with ``qhull``, it is Qhull's lifted
+    hull (``delaunay``), the reference the compiled one is tested against
+    (``tests/test_fill.py``): 50-70 us per point of Q, as much as for random points.
 
     Returns:
         ``(m, d+1)`` flat C-order point indices, each row sorted, rows sorted.
@@ -356,7 +453,14 @@ def hole_fill(labels: np.ndarray) -> np.ndarray:
     if len(pts) <= d or np.linalg.matrix_rank(pts - pts[0]) < d:
         return np.zeros((0, d + 1), np.int64)
     flat = np.ravel_multi_index(pts.T, labels.shape)
-    simp, _ = delaunay(_compressed(pts.astype(np.float64)), lattice_weights(flat),
-                       strict=False)
-    s = np.sort(flat[simp[_in_star(pts[simp].mean(1), unknown)]], axis=1)
-    return s[np.lexsort(s.T[::-1])]
+    w = lattice_weights(flat)
+    rel = pts - pts.min(axis=0)
+    if d == 3 and not qhull and rel.max() < MAX_EXTENT:
+        order = insertion_order(rel)
+        simp = order[regular_tetrahedra(rel[order].astype(np.int16), w[order])]
+    else:
+        simp, _ = delaunay(_compressed(pts.astype(np.float64)), w, strict=False)
+    s = _in_star(simp, pts, flat, unknown.ravel(), np.array(labels.shape))
+    n = labels.size  # rows in order: two keys below n^2 (< 2^63) each
+    return s[np.lexsort((s[:, -2] * n + s[:, -1], s[:, 0] * n + s[:, 1]) if d == 3 else
+                        (s[:, 2], s[:, 1], s[:, 0]))]

@@ -1,0 +1,391 @@
+"""The regular triangulation of lattice points in 3D, compiled (numba): the hole fill's.
+
+Qhull's lifted hull costs ~50 us per point even on lattice points, which bound an unknown
+band's extraction at hundreds of times marching cubes' cost. This is an incremental
+(Bowyer-Watson) regular triangulation with exact predicates, in lattice coordinates:
+
+- Points are integer lattice points ``p``, tessellated in the metric of the lattice
+  compressed along its diagonal by 0.8 (``_tessellate._compressed``, where Kuhn's
+  tessellation is Delaunay). There ``|q|^2 = |p|^2 - 0.36 (sum p)^2 / 3``, so
+  ``75 |q|^2 = 75 |p|^2 - 9 (sum p)^2`` is an integer, and the lift of a point with
+  weight ``w`` is ``75 (|q|^2 - w)``: an integer less ``75 w``. The compression has a
+  positive determinant, so orientations are those of the lattice points.
+- The power test of a point ``e`` against a positively ordered tetrahedron is the sign of
+  ``D = sum_i C_i (I_i - 75 (w_i - w_e))`` over its corners, ``I_i`` the integer part of
+  the lift relative to ``e`` and ``C_i`` integer cofactors (``e`` conflicts with it when
+  ``D < 0``). The integer part ``sum_i C_i I_i`` is exact in int64 for coordinates below
+  1024 (each term below 1170 * 1023^5 < 1.4e18); the weights' part is computed in float64
+  with an error bound, and where that cannot decide the sign, exactly (expansion
+  arithmetic: Dekker's products and Shewchuk's sums). Orientations are exact integers.
+- No point is ever hidden: a lattice point inside a tetrahedron of other lattice points
+  lies below its lifted plane by at least 75 * 0.64 (the smallest eigenvalue of the
+  metric, times the squared distance to the nearest corner, 1 at least), while the
+  weights move lifts by less than 0.075. So a located tetrahedron is always in conflict.
+- The hull: an infinite vertex, CGAL's way. An infinite tetrahedron (a hull facet and the
+  infinite vertex) conflicts with a point strictly beyond its facet, or on its plane and
+  in conflict with the finite tetrahedron across it (the orthosphere's power there is the
+  facet's orthocircle's). A power test that is exactly 0 (weights that cancel exactly)
+  counts as no conflict.
+
+Points are located by a visibility walk from the last new tetrahedron, which ends in a
+regular triangulation (the in-front relation is acyclic); the result does not depend on
+the walk nor on the insertion order, since the regular triangulation is unique when no
+power test is 0.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+# Coordinates (relative to the points' lowest corner) below this keep the integer part of
+# the power test within int64; hole_fill uses Qhull beyond.
+MAX_EXTENT = 1024
+
+
+def insertion_order(p: np.ndarray) -> np.ndarray:
+    """A biased randomised insertion order (BRIO, Amenta, Choi & Rote 2003) of lattice
+    points ``(n, 3)`` in [0, MAX_EXTENT): rounds of geometrically growing size, the last
+    half of the points, each along a Morton curve. Raster order would sweep a front of
+    long tetrahedra (cavities of ~200 against ~19); a fixed seed keeps it reproducible."""
+    code = np.zeros(len(p), np.int64)
+    for b in range(MAX_EXTENT.bit_length() - 1):
+        for a in range(3):
+            code |= ((p[:, a] >> b) & 1) << (3 * b + 2 - a)
+    heads = np.random.default_rng(0).geometric(0.5, len(p))  # round: earlier when larger
+    return np.lexsort((code, -heads))
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _det3(ax, ay, az, bx, by, bz, cx, cy, cz):
+    return ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
+
+
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def _orient(P, a, b, c, d):
+    """det(b - a, c - a, d - a) of lattice points: exact."""
+    return _det3(P[b, 0] - P[a, 0], P[b, 1] - P[a, 1], P[b, 2] - P[a, 2],
+                 P[c, 0] - P[a, 0], P[c, 1] - P[a, 1], P[c, 2] - P[a, 2],
+                 P[d, 0] - P[a, 0], P[d, 1] - P[a, 1], P[d, 2] - P[a, 2])
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _two_sum(a, b):
+    s = a + b
+    bv = s - a
+    return s, (a - (s - bv)) + (b - bv)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _split(a):
+    c = 134217729.0 * a  # 2^27 + 1
+    hi = c - (c - a)
+    return hi, a - hi
+
+
+# The predicates and the insertion loop run without numba's reference counting (_nrt):
+# they allocate nothing, and each array passed to a helper otherwise costs two atomic
+# operations (half of the triangulation's time).
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def _exact_sign(s, m):
+    """The sign of the exact sum of doubles ``s[:m]``, ``s[m:2m]`` scratch (Shewchuk's
+    grow-expansion, in place: the components stay non-overlapping and increasing, and the
+    sum's sign is the largest's)."""
+    k = 0
+    for i in range(m):
+        q = s[i]
+        h = 0
+        for j in range(k):
+            q, err = _two_sum(q, s[m + j])
+            if err != 0.0:
+                s[m + h] = err
+                h += 1
+        s[m + h] = q
+        k = h + 1
+    for j in range(k - 1, -1, -1):
+        if s[m + j] != 0.0:
+            return 1 if s[m + j] > 0 else -1
+    return 0
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _relative(P, v, e):
+    """Point v relative to point e, and the integer part of its lift (75 |q|^2)."""
+    x, y, z = P[v, 0] - P[e, 0], P[v, 1] - P[e, 1], P[v, 2] - P[e, 2]
+    s = x + y + z
+    return x, y, z, 75 * (x * x + y * y + z * z) - 9 * s * s
+
+
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def _power(P, W, V, t, e, s):
+    """Sign of the power test of point e against finite tetrahedron t (negative: e is in
+    conflict, its lift below the plane through t's lifted corners); ``s`` (24,) scratch."""
+    ax, ay, az, al = _relative(P, V[t, 0], e)
+    bx, by, bz, bl = _relative(P, V[t, 1], e)
+    cx, cy, cz, cl = _relative(P, V[t, 2], e)
+    dx, dy, dz, dl = _relative(P, V[t, 3], e)
+    # Cofactors of the lift column in the rows (x_i, lift_i): (-1)^(i + 3) minor_i.
+    c0 = -_det3(bx, by, bz, cx, cy, cz, dx, dy, dz)
+    c1 = _det3(ax, ay, az, cx, cy, cz, dx, dy, dz)
+    c2 = -_det3(ax, ay, az, bx, by, bz, dx, dy, dz)
+    c3 = _det3(ax, ay, az, bx, by, bz, cx, cy, cz)
+    d_int = c0 * al + c1 * bl + c2 * cl + c3 * dl
+    # D = d_int - 75 sum_i c_i w_i + 75 (sum_i c_i) w_e; the products k w, k integers.
+    k = (-75.0 * c0, -75.0 * c1, -75.0 * c2, -75.0 * c3, 75.0 * (c0 + c1 + c2 + c3))
+    w = (W[V[t, 0]], W[V[t, 1]], W[V[t, 2]], W[V[t, 3]], W[e])
+    df = float(d_int)
+    bound = abs(df)
+    for i in range(5):
+        df += k[i] * w[i]
+        bound += abs(k[i] * w[i])
+    if abs(df) > 1e-14 * bound:  # float64's error is below 1e-15 of the bound
+        return 1 if df > 0 else -1
+    s[0] = float(d_int)
+    s[1] = float(d_int - np.int64(s[0]))
+    for i in range(5):
+        p = k[i] * w[i]
+        kh, kl = _split(k[i])
+        wh, wl = _split(w[i])
+        s[2 + 2 * i] = p
+        s[3 + 2 * i] = kl * wl - (((p - kh * wh) - kl * wh) - kh * wl)
+    return _exact_sign(s, 12)
+
+
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def _orient_with(P, V, t, j, p):
+    """Orientation of tetrahedron t with its corner j replaced by point p."""
+    return _orient(P, p if j == 0 else V[t, 0], p if j == 1 else V[t, 1],
+                   p if j == 2 else V[t, 2], p if j == 3 else V[t, 3])
+
+
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def _infinite_at(V, t, inf):
+    for i in range(4):
+        if V[t, i] == inf:
+            return i
+    return -1
+
+
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def _conflict(P, W, V, N, t, p, inf, s):
+    k = _infinite_at(V, t, inf)
+    if k < 0:
+        return _power(P, W, V, t, p, s) < 0
+    o = _orient_with(P, V, t, k, p)
+    if o != 0:
+        return o > 0
+    return _power(P, W, V, N[t, k], p, s) < 0
+
+
+def _grown(a: np.ndarray, n: int) -> np.ndarray:
+    """``a`` with room for ``n`` rows, the new ones -1."""
+    b = np.full((n,) + a.shape[1:], -1, a.dtype)
+    b[:len(a)] = a
+    return b
+
+
+def regular_tetrahedra(P: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """The finite tetrahedra ``(m, 4)`` (point indices, positively ordered) of the regular
+    triangulation of lattice points ``P`` ``(n, 3)`` (distinct, spanning 3D, coordinates
+    in [0, MAX_EXTENT), any integer dtype) with weights ``W`` (below 1e-3), inserted in
+    order."""
+    n = len(P)
+    first = _first_tetrahedron(P)
+    # The tetrahedra (corners, then neighbours: one cache line, as the walk and the
+    # conflict search wait on memory), a stamp per tetrahedron, free slots, and buffers
+    # for one insertion; about 6.5 tetrahedra per point.
+    T = np.full((7 * n + 64, 8), -1, np.int32)
+    state = np.zeros(len(T), np.int64)
+    free = np.zeros(len(T), np.int32)
+    cav, bf = np.zeros(64, np.int64), np.zeros((64, 2), np.int64)
+    hkey, hval = np.full((256, 2), -1, np.int64), np.zeros((256, 2), np.int64)
+    used = np.zeros(256, np.int64)
+    scratch = np.zeros(24)  # the exact power test's
+    counts = np.array([_start(T, first, n), 0, 0, 0, 2])  # tetrahedra, free, hint, stamp, p
+    # Compiled loops that never reallocate (in numba a reallocated array costs an atomic
+    # reference count at every use, half the time): the inner one stops where an array is
+    # full and resumes once it has grown.
+    while True:
+        full = _insert(P, W, T, state, free, cav, bf, hkey, hval, used, counts, first,
+                       scratch)
+        if full == 0:
+            return _finite(T, counts[0], n)
+        if full == 1:
+            T, state, free = _grown(T, 2 * len(T)), _grown(state, 2 * len(T)), \
+                _grown(free, 2 * len(T))
+        elif full == 2:
+            cav, bf = _grown(cav, 2 * len(cav)), _grown(bf, 2 * len(bf))
+        else:
+            size = 2 * len(hkey)
+            hkey, hval = np.full((size, 2), -1, np.int64), np.zeros((size, 2), np.int64)
+            used = np.zeros(size, np.int64)
+
+
+@numba.njit(cache=True, nogil=True)
+def _first_tetrahedron(P):
+    """Points 0, 1, the first off their line and the first off their plane, positively
+    ordered."""
+    i2 = 2
+    while True:
+        cx = (P[1, 1] - P[0, 1]) * (P[i2, 2] - P[0, 2]) - (P[1, 2] - P[0, 2]) * (P[i2, 1] - P[0, 1])
+        cy = (P[1, 2] - P[0, 2]) * (P[i2, 0] - P[0, 0]) - (P[1, 0] - P[0, 0]) * (P[i2, 2] - P[0, 2])
+        cz = (P[1, 0] - P[0, 0]) * (P[i2, 1] - P[0, 1]) - (P[1, 1] - P[0, 1]) * (P[i2, 0] - P[0, 0])
+        if cx != 0 or cy != 0 or cz != 0:
+            break
+        i2 += 1
+    i3 = i2 + 1
+    while _orient(P, 0, 1, i2, i3) == 0:
+        i3 += 1
+    if _orient(P, 0, 1, i2, i3) < 0:
+        return np.array([0, 1, i3, i2], np.int32)
+    return np.array([0, 1, i2, i3], np.int32)
+
+
+@numba.njit(cache=True, nogil=True)
+def _start(T, first, inf):
+    """The first tetrahedron and the 4 infinite ones on its facets in ``T``; returns 5."""
+    T[0, :4] = first
+    for j in range(4):  # corner j replaced by the infinite vertex, two others swapped
+        T[1 + j, :4] = first
+        T[1 + j, j] = inf
+        a, b = (j + 1) % 4, (j + 2) % 4
+        T[1 + j, a], T[1 + j, b] = T[1 + j, b], T[1 + j, a]
+    for s in range(5):  # neighbours: the one other tetrahedron without corner T[s, i]
+        for i in range(4):
+            for o in range(5):
+                if o != s and not (T[o, :4] == T[s, i]).any():
+                    T[s, 4 + i] = o
+    return 5
+
+
+@numba.njit(cache=True, nogil=True)
+def _finite(T, n_tets, inf):
+    """The live tetrahedra without the infinite vertex."""
+    m = 0
+    for t in range(n_tets):
+        m += T[t, 0] >= 0 and _infinite_at(T, t, inf) < 0
+    out = np.empty((m, 4), np.int64)
+    m = 0
+    for t in range(n_tets):
+        if T[t, 0] >= 0 and _infinite_at(T, t, inf) < 0:
+            out[m] = T[t, :4]
+            m += 1
+    return out
+
+
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def _insert(P, W, T, state, free, cav, bf, hkey, hval, used, counts, first, scratch):
+    """Insert points ``counts[4]`` on (but the first tetrahedron's); returns 0 when all
+    are, else which array is full (1 the tetrahedra, 2 the cavity, 3 the edge table) with
+    ``counts`` where to resume."""
+    n, inf = len(P), len(P)
+    V, N = T[:, :4], T[:, 4:]
+    n_tets, n_free, hint, stamp, p = counts[0], counts[1], counts[2], counts[3], counts[4]
+    hsize = len(hkey)
+    while p < n:
+        if p == first[2] or p == first[3]:
+            p += 1
+            continue
+        stamp += 1
+        # Locate: walk towards p through faces it lies strictly beyond (the walk ends
+        # whichever face it tries first).
+        t = hint
+        k = _infinite_at(V, t, inf)
+        if k >= 0:
+            t = N[t, k]
+        steps = 0
+        while True:
+            nxt = -1
+            for jj in range(4):
+                j = (steps + jj) & 3
+                if _orient_with(P, V, t, j, p) < 0:
+                    nxt = N[t, j]
+                    break
+            if nxt < 0 or _infinite_at(V, nxt, inf) >= 0:
+                t = t if nxt < 0 else nxt
+                break
+            t = nxt
+            steps += 1
+        # The conflict region (breadth first) and its boundary facets.
+        state[t] = 2 * stamp + 1
+        cav[0] = t
+        nc, nb = 1, 0
+        i = 0
+        full = 0
+        while i < nc and full == 0:
+            t = cav[i]
+            i += 1
+            for j in range(4):
+                o = N[t, j]
+                if state[o] >> 1 != stamp:
+                    state[o] = 2 * stamp + _conflict(P, W, V, N, o, p, inf, scratch)
+                    if state[o] & 1:
+                        if nc == len(cav):
+                            full = 2
+                            break
+                        cav[nc] = o
+                        nc += 1
+                        continue
+                if not state[o] & 1:
+                    if nb == len(bf):
+                        full = 2
+                        break
+                    bf[nb, 0], bf[nb, 1] = t, j
+                    nb += 1
+        if full == 0 and 4 * nb > hsize:
+            full = 3
+        if full == 0 and n_tets + nb - n_free > len(T):
+            full = 1
+        if full:
+            break
+        # Star the boundary from p; new faces through p meet across their edge opposite p.
+        n_used = 0
+        for f in range(nb):
+            t, j = bf[f, 0], bf[f, 1]
+            if n_free:
+                n_free -= 1
+                nt = free[n_free]
+            else:
+                nt = n_tets
+                n_tets += 1
+            for i in range(4):  # element by element: a row view costs a reference count
+                V[nt, i] = p if i == j else V[t, i]
+            o = N[t, j]
+            N[nt, j] = o
+            for jj in range(4):
+                if N[o, jj] == t:
+                    N[o, jj] = nt
+            state[nt] = 0
+            for i in range(4):
+                if i == j:
+                    continue
+                a, b = -1, -1
+                for q in range(4):
+                    if q != i and q != j:
+                        if a < 0:
+                            a = V[nt, q]
+                        else:
+                            b = V[nt, q]
+                a, b = min(a, b), max(a, b)
+                h = ((a * 73856093) ^ (b * 19349663)) & (hsize - 1)
+                while hkey[h, 0] >= 0 and not (hkey[h, 0] == a and hkey[h, 1] == b):
+                    h = (h + 1) & (hsize - 1)
+                if hkey[h, 0] < 0:
+                    hkey[h, 0], hkey[h, 1] = a, b
+                    hval[h, 0], hval[h, 1] = nt, i
+                    used[n_used] = h
+                    n_used += 1
+                else:
+                    N[nt, i] = hval[h, 0]
+                    N[hval[h, 0], hval[h, 1]] = nt
+                    hkey[h, 1] = -2  # matched: each edge is in exactly two new faces
+            hint = nt
+        for u in range(n_used):
+            hkey[used[u], 0] = -1
+        for c in range(nc):
+            V[cav[c], 0] = -1
+            free[n_free] = cav[c]
+            n_free += 1
+        p += 1
+    counts[0], counts[1], counts[2], counts[3], counts[4] = n_tets, n_free, hint, stamp, p
+    return full if p < n else 0
