@@ -204,10 +204,13 @@ def _sums(parts):
 class Tables:
     """What the host pass needs of one prepared mesh: neighbours (``n`` for none), the
     reciprocal counts, the packed orthoschemes; in mesh order and, for Gauss-Seidel, in
-    class order (``order``, class ``c`` the rows ``bounds[c]:bounds[c + 1]``)."""
+    class order (``order``, class ``c`` the rows ``bounds[c]:bounds[c + 1]``); the count
+    of real vertices (those of a mesh padded to a size class, ``dmtjax._bucket``, have
+    ``simplex_ids < 0``: isolated, they add nothing to the sums)."""
 
-    def __init__(self, nb, inv_cnt, ortho: Orthoscheme, classes):
+    def __init__(self, nb, inv_cnt, ortho: Orthoscheme, classes, n_real: int):
         self.nb, self.inv_cnt, self.ortho = nb.astype(np.int32), inv_cnt, _pack(ortho)
+        self.n_real = n_real  # the vertex count the vector criterion divides by
         self._classes = classes  # () -> (order, table, bounds), from _sweep.class_order
         self._class_order = None
         self._lock = threading.Lock()
@@ -338,7 +341,7 @@ def _records_host(key, x, weight, objective):
     x = np.asarray(x)
     e, v, r, g = _sums(_in_parallel(_records, 0, len(x), x, t.nb, t.ortho, float(weight),
                                     bool(objective), x.dtype.type(1), x.dtype.type(0)))
-    return tuple(np.asarray(a, x.dtype) for a in (e, v / len(x), r, g))
+    return tuple(np.asarray(a, x.dtype) for a in (e, v / max(t.n_real, 1), r, g))
 
 
 def records(key, x, weight=None):

@@ -131,7 +131,8 @@ class PreparedMesh:
             def classes():
                 order, _, table, bounds = class_order(graph, colour)
                 return order, table, bounds
-            tables = _host.Tables(nb, inv_cnt, proj, classes)
+            real = int((np.asarray(self.mesh.simplex_ids) >= 0).sum())
+            tables = _host.Tables(nb, inv_cnt, proj, classes, real)
             return _host.register(tables), tables  # the tables live with this part
         part = self._part("host", build)
         return None if part is None else part[0]
