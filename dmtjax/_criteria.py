@@ -130,6 +130,7 @@ def _fan_triangles(
     segment ``(a, b)``, ``c`` the vertex mean of its ring (zero for a missing closing
     segment); also the ring ids, ``a``, ``b`` and the mask from :func:`_ring_segments`."""
     ring, a, b, active = _ring_segments(mesh)
+    active = active & _real(mesh)[a]  # padding ring slots point at a padding vertex
     xa = positions[a]
     ones = jnp.ones_like(xa[:, :1])
     n_rings = mesh.ring_offsets.shape[0] - 1
@@ -141,6 +142,20 @@ def _fan_triangles(
 
 def _zero(positions: Array) -> Float[Array, ""]:
     return jnp.zeros((), positions.dtype)
+
+
+def _real(mesh: DualMesh) -> Bool[Array, " n"]:
+    """The real vertices: those with ``simplex_ids >= 0``. Padding vertices (``-1``: the
+    size classes of :mod:`dmtjax._bucket`, the device blocks of :func:`dmtjax.shard`)
+    take no part in any criterion; on a mesh without padding this is all true, and
+    masking with it changes no value."""
+    return jnp.asarray(mesh.simplex_ids) >= 0
+
+
+def _n_real(mesh: DualMesh, dtype) -> Array:
+    """The number of real vertices (see :func:`_real`), traced: means divide by it, not by
+    the (static) row count, so that a padded mesh compiles once per size class."""
+    return jnp.sum(_real(mesh)).astype(dtype)
 
 
 # --------------------------------------------------------------------------------------
@@ -180,7 +195,8 @@ def angle(positions: Float[Array, "n 2"], mesh: DualMesh) -> Float[Array, ""]:
         return _zero(positions)
     cross, dot, two, ok = _corners_2d(positions, mesh)
     phi = jnp.arctan2(jnp.abs(cross), jnp.where(ok, dot, -1))  # pi where not ok
-    return jnp.sum(jnp.where(two, jnp.degrees(phi), 0)) / n
+    real = _real(mesh)
+    return jnp.sum(jnp.where(two & real, jnp.degrees(phi), 0)) / _n_real(mesh, phi.dtype)
 
 
 @_float64_in_float64_out
@@ -222,7 +238,8 @@ def vector(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
         total = [t + v * inv for t, v in zip(total, diff)]
     sq = sum(t * t for t in total) / jnp.maximum(deg, 1) ** 2  # |mean|^2
     norm = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1)), 0)  # zero gradient at 0
-    return jnp.sum(jnp.where(deg >= 2, norm, 0)) / n
+    # Padding vertices have no neighbours (deg 0): only the count needs them left out.
+    return jnp.sum(jnp.where(deg >= 2, norm, 0)) / _n_real(mesh, norm.dtype)
 
 
 @_float64_in_float64_out
@@ -312,7 +329,7 @@ def area(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     """
     if positions.shape[-1] == 2:
         i, j = _edges(mesh)
-        return jnp.sum(_safe_norm(positions[j] - positions[i]))
+        return jnp.sum(jnp.where(_real(mesh)[i], _safe_norm(positions[j] - positions[i]), 0))
     if mesh.ring_vertices.shape[0] == 0:
         return _zero(positions)
     tri = _fan_triangles(positions, mesh)[0]
@@ -346,7 +363,7 @@ def laplacian(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""
     )
     deg = sums[:, -1:]
     lap = positions - sums[:, :-1] / jnp.maximum(deg, 1)
-    return jnp.sum(jnp.where(deg > 0, lap * lap, 0))
+    return jnp.sum(jnp.where((deg > 0) & _real(mesh)[:, None], lap * lap, 0))
 
 
 @_float64_in_float64_out
@@ -396,7 +413,7 @@ def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     if positions.shape[-1] == 2:
         cross, dot, _, ok = _corners_2d(positions, mesh)
         theta = jnp.arctan2(cross, jnp.where(ok, -dot, 1))  # 0 where not ok
-        return jnp.sum(jnp.where(ok, theta * theta, 0))
+        return jnp.sum(jnp.where(ok & _real(mesh), theta * theta, 0))
     if mesh.ring_vertices.shape[0] < 2:
         return _zero(positions)
     tri, ring, a, b, active = _fan_triangles(positions, mesh)
@@ -488,7 +505,7 @@ def data(positions: Float[Array, "n d"], mesh: DualMesh, t_iso: ArrayLike) -> Fl
         Scalar >= 0, dtype of ``positions``.
     """
     d = positions - iso_points(mesh, t_iso).astype(positions.dtype)
-    return jnp.sum(d * d)
+    return jnp.sum(jnp.where(_real(mesh)[:, None], d * d, 0))
 
 
 # --------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _bucket as bucket
 from . import criteria
 from ._loop import Result, auto_record_every, iterate, record_steps
 from ._mesh import DualMesh
@@ -148,7 +149,7 @@ def optimize(
     terms = tuple((r, t) for r, t in terms if r != name)
     args = (solver, int(max_steps), tol, margin, terms, every, callback)
     base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
-    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((fn, base))):
+    if _is_traced((fn, base)):
         return _implicit(fn, mesh, name, *args)
     res = run(mesh, fn, *args)
     return Result(res.mesh, {**res.history, name: res.history["objective"]}, res.steps,
@@ -173,6 +174,14 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
             tol = 1e-10 if dtype == jnp.float64 else 1e-5
         if mesh.n_vertices == 0:
             return _empty(mesh, fn, max_steps, record_every, terms)
+        # Bucketing (dmtjax._bucket): the run on a copy padded to size classes, so that
+        # meshes of nearby sizes share one compiled loop; the user sees the real rows.
+        n = mesh.n_vertices
+        if not _is_traced((mesh, fn)) and bucket.applies(mesh, fn, terms, solver):
+            prep = bucket.bucketed(prep)
+            x0 = _concat(mesh.positions, np.asarray(prep.mesh.positions)[n:], dtype)
+        else:
+            x0 = jnp.asarray(mesh.positions, dtype)
         jmesh = prep.device_mesh()
         if fn is not None:
             # Python numbers in the criterion (weights, t_iso) become arrays: traced, not
@@ -182,14 +191,27 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
         problem = Problem(fn, jmesh, prep.projection(),
                           {key: prep.tables(*key) for key in solver.tables()},
                           jnp.asarray(prep.scale(), dtype))
-        x0 = jnp.asarray(mesh.positions, dtype)
         if fn is not None:
             x0 = _project(problem, x0)
         x, hist, k, stop = iterate(solver, problem, x0, max_steps=max_steps,
                                    record_every=int(record_every), tol=tol,
                                    diagnostics=Diagnostics(terms, fn is not None),
                                    callback=callback)
+        if x.shape[0] != n:
+            x = x[:n]
     return Result(mesh.with_positions(x), hist, k, stop)
+
+
+def _is_traced(tree) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
+
+
+def _concat(x, tail, dtype):
+    """``x`` with the rows ``tail`` appended, in ``dtype`` (in NumPy when ``x`` is NumPy:
+    no compilation per shape)."""
+    if isinstance(x, jax.Array):
+        return jnp.concatenate([x.astype(dtype), jnp.asarray(tail, dtype)])
+    return jnp.asarray(np.concatenate([np.asarray(x, dtype), np.asarray(tail, dtype)]))
 
 
 @eqx.filter_jit

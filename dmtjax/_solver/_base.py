@@ -39,6 +39,15 @@ class Problem(eqx.Module):
         """Corners of the shrunk simplices (the feasible set of each vertex)."""
         return self.prepared.corners()
 
+    def mean_edge(self) -> Float[Array, ""]:
+        """The mean length of the shrunk simplices' edges from their corner 0, over the
+        real vertices (``simplex_ids >= 0``: not the padding of :mod:`dmtjax._bucket`)."""
+        c = self.corners()
+        lengths = jnp.linalg.norm(c[:, 1:] - c[:, :1], axis=-1)
+        real = jnp.asarray(self.mesh.simplex_ids) >= 0
+        count = jnp.sum(real).astype(lengths.dtype) * lengths.shape[1]
+        return jnp.sum(jnp.where(real[:, None], lengths, 0)) / count
+
 
 class AbstractSolver(eqx.Module):
     """A smoothing solver, run by the compiled loop of :func:`dmtjax.optimize` and

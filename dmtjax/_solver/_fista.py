@@ -80,8 +80,7 @@ class FISTA(AbstractSolver):
             v = grad / metric
             hv = jax.jvp(jax.grad(problem.value), (x0,), (v,))[1]
             curv = jnp.vdot(v, hv) / jnp.vdot(v, metric * v)
-            c = problem.corners()
-            h = jnp.mean(jnp.linalg.norm(c[:, 1:] - c[:, :1], axis=-1))
+            h = problem.mean_edge()
             fallback = jnp.max(jnp.abs(v)) / h
             lip = jnp.where(curv > 0, curv, jnp.where(fallback > 0, fallback, 1.0))
         lip = jnp.asarray(lip, x0.dtype)

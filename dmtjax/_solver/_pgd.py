@@ -94,8 +94,7 @@ class PGD(AbstractSolver):
     def init(self, problem, x0):
         step_init = self.step_init
         if step_init is None:
-            c = problem.corners()
-            h = jnp.mean(jnp.linalg.norm(c[:, 1:] - c[:, :1], axis=-1))
+            h = problem.mean_edge()
             g = jnp.max(jnp.abs(problem.value_and_grad(x0)[1]))
             step_init = jnp.where(g > 0, h / jnp.where(g > 0, g, 1), 1.0)
         step_init = jnp.asarray(step_init, x0.dtype)
