@@ -14,6 +14,11 @@ The thesis' criteria (chapter 4) are measurements: ``angle`` (larger is smoother
 ``data`` are energies for optimisation (smaller is better). ``Term``/``Energy`` combine
 them into weighted sums; ``get`` looks them up by name.
 
+Padding: vertices with ``simplex_ids < 0`` (the internal padding of size classes,
+:mod:`dmtjax._bucket`) take no part in any criterion, and means (``angle``, ``vector``)
+divide by the number of the others, so a padded mesh has the unpadded values (to the
+rounding of a longer sum) and zero gradient at its padding.
+
 Degenerate input: two vertices may coincide (both projected onto the same point of a
 shared facet), which gives zero-length edges. Every normalisation and norm here is
 guarded with a double ``where``, so values and gradients stay finite there; the

@@ -49,7 +49,10 @@ class DualMesh(eqx.Module):
         densities: ``(n, d+1)`` corner densities (padding gets a value labelled outside).
         corners: ``(n, d+1)`` int64 input-point index of each corner (for volumes the flat
             C-order index into the input array; -1 for padding).
-        simplex_ids: ``(n,)`` int64 index of each vertex's simplex in the tessellation.
+        simplex_ids: ``(n,)`` int64 index of each vertex's simplex in the tessellation;
+            ``-1`` marks a padding vertex of an internal copy (size classes,
+            :mod:`dmtjax._bucket`; device blocks, :func:`dmtjax.shard`), which every
+            criterion leaves out.
         ring_offsets, ring_vertices, ring_next, ring_edge, ring_closed: the rings above.
     """
 

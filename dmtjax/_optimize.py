@@ -99,6 +99,10 @@ def optimize(
 
     The solver runs in one compiled loop on the device (see :mod:`dmtjax._loop`): the
     stopping test and the history are evaluated inside it, every ``record_every`` steps.
+    For the library's criteria and the solvers ``fista``, ``pgd`` and ``bfgs`` the loop
+    runs on the mesh padded to a size class (:mod:`dmtjax._bucket`), so that meshes of
+    nearby sizes compile once; the result is that of the unpadded run (to the rounding
+    of sums).
 
     Args:
         mesh: the dual mesh, or a :func:`dmtjax.prepare`-d one; its positions are the
@@ -158,7 +162,13 @@ def optimize(
 
 def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback) -> Result:
     """The spine: prepare (cached), then the compiled loop of :func:`dmtjax._loop.iterate`.
-    ``fn`` None: no objective and no stopping test (``relax``)."""
+    ``fn`` None: no objective and no stopping test (``relax``).
+
+    Where :func:`dmtjax._bucket.applies` (Jacobi relaxation and the gradient solvers with
+    the library's criteria, on concrete meshes of up to 2^20 vertices), the loop runs on
+    the mesh padded to size classes (:func:`dmtjax._bucket.bucketed`, built once and kept
+    with the preparation), so that meshes of nearby sizes share one compilation; the
+    result has the real rows only."""
     if isinstance(record_every, bool) or int(record_every) != record_every \
             or record_every < 1:
         raise ValueError(f"record_every must be a positive integer, got {record_every}")

@@ -33,6 +33,9 @@ def relax(
 
     This is :func:`dmtjax.optimize` with the solver ``Relax(schedule, relaxation,
     projection)`` and no stopping test: exactly ``iterations`` steps, in one compiled loop.
+    With the Jacobi schedule the loop runs on the mesh padded to a size class
+    (:mod:`dmtjax._bucket`): meshes of nearby sizes share one compilation, and the
+    positions are those of the unpadded run, bit for bit.
 
     Args:
         mesh: the dual mesh (its positions are the start), or a

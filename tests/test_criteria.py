@@ -579,3 +579,32 @@ def test_bending_3d_matches_brute_force():
               for p in rings_of.values() if len(p) == 2)
     assert max(len(p) for p in rings_of.values()) == 2
     assert float(criteria.bending(jnp.asarray(x), mesh)) == pytest.approx(ref, rel=1e-12)
+
+
+def test_padding_changes_no_criterion():
+    """Every criterion on a mesh padded to its size classes (dmtjax._bucket) has the
+    unpadded value (to the rounding of a longer sum) and gradient, and zero gradient at
+    the padding vertices."""
+    import dmtjax
+    from dmtjax import _bucket
+
+    rng = np.random.default_rng(0)
+    for d in (2, 3):
+        pts = rng.random((30, d))
+        mesh = dmtjax.extract(pts, rng.random(30), t_in=0.5)
+        mesh = mesh.with_positions(np.asarray(mesh.simplices).mean(1)
+                                   + 0.01 * rng.standard_normal((mesh.n_vertices, d)))
+        source, _ = _bucket.layout(dmtjax.prepare(mesh)._host_projection(),
+                                   mesh.n_vertices)
+        padded = _bucket.padded_mesh(mesh, source)
+        assert padded.n_vertices > mesh.n_vertices and (padded.simplex_ids < 0).any()
+        n = mesh.n_vertices
+        for name in criteria.names():
+            if name == "angle" and d == 3:
+                continue
+            t = criteria.get(name, **({"t_iso": 0.5} if name == "data" else {}))
+            want, gw = jax.value_and_grad(t)(jnp.asarray(mesh.positions), mesh)
+            got, gp = jax.value_and_grad(t)(jnp.asarray(padded.positions), padded)
+            np.testing.assert_allclose(got, want, rtol=1e-13, err_msg=name)
+            np.testing.assert_allclose(gp[:n], gw, rtol=1e-12, atol=1e-14, err_msg=name)
+            np.testing.assert_array_equal(gp[n:], 0, err_msg=name)

@@ -182,3 +182,136 @@ def test_sor(ball10):
         s.SOR(relaxation=2.0)
     with pytest.raises(ValueError, match="quotient_scale"):
         s.SOR(quotient_scale=0.0)
+
+
+# --------------------------------------------------------------------------------------
+# Shape bucketing (dmtjax._bucket): padded runs compile once per size class and give the
+# unpadded answer.
+
+
+def _unbucketed(monkeypatch):
+    from dmtjax import _bucket
+
+    monkeypatch.setattr(_bucket, "LIMIT", 0)
+
+
+def _signature(mesh):
+    """What the compiled loop's shapes depend on: the padded shapes of ``mesh``."""
+    from dmtjax import _bucket
+
+    source, proj = _bucket.layout(dmtjax.prepare(mesh)._host_projection(), mesh.n_vertices)
+    padded = _bucket.padded_mesh(mesh, source)
+    return (padded.n_vertices, len(padded.edges), len(padded.ring_vertices), padded.n_rings,
+            jax.tree.structure(proj), tuple(a.shape for a in jax.tree.leaves(proj)))
+
+
+@pytest.fixture(scope="module")
+def same_class():
+    """Three meshes of different sizes whose padded shapes are all the same."""
+    groups = {}
+    for seed in range(40):
+        v = np.random.default_rng(seed).random((4, 4, 4))
+        mesh = dmtjax.extract_volume(v, t_in=0.5)
+        group = groups.setdefault(_signature(mesh), {})
+        group.setdefault(mesh.n_vertices, mesh)
+        if len(group) == 3:
+            return list(group.values())
+    raise AssertionError("no three sizes in one class")
+
+
+def _count_loop_traces(monkeypatch):
+    """A counter of the traces (so compilations) of the smoothing loop."""
+    import equinox as eqx
+
+    from dmtjax import _loop
+
+    count = [0]
+    inner = _loop._run.__wrapped__
+
+    def counted(*args):
+        count[0] += 1
+        return inner(*args)
+
+    monkeypatch.setattr(_loop, "_run", eqx.filter_jit(counted))
+    return count
+
+
+def test_one_compile_per_size_class(same_class, monkeypatch):
+    assert len({m.n_vertices for m in same_class}) == 3
+    count = _count_loop_traces(monkeypatch)
+    for mesh in same_class:
+        res = dmtjax.relax(mesh, 3, record=())
+        assert res.mesh.n_vertices == mesh.n_vertices  # the user sees the real vertices
+        dmtjax.optimize(mesh, "energy", max_steps=3, record=())
+    assert count[0] == 2  # one relax loop, one FISTA loop
+    # Not vacuous: unpadded, each size compiles its own loop.
+    _unbucketed(monkeypatch)
+    for mesh in same_class:
+        dmtjax.relax(mesh, 3, record=())
+    assert count[0] == 5
+
+
+def _bucket_cases():
+    rng = np.random.default_rng(3)
+    points = rng.random((40, 3))
+    split = dmtjax.extract(points, rng.random(40), t_in=0.5)  # scattered: a Split
+    dens, _ = ball(9, d=2)
+    return {"3d-points": split, "2d-lattice": dmtjax.extract_volume(dens, t_in=0.0)}
+
+
+@pytest.mark.parametrize("case", ["3d-points", "2d-lattice"])
+def test_bucketed_runs_equal_unpadded(case, monkeypatch):
+    """Positions, every history entry, steps and stop agree with the unpadded run: bit for
+    bit for relaxation (per-vertex arithmetic), to rounding elsewhere (sums over a longer
+    array, in another association)."""
+    mesh = _bucket_cases()[case]
+    names = ("energy", "vector", "area", "laplacian", "bending") + (
+        ("angle",) if mesh.dim == 2 else ())
+    from dmtjax import criteria
+
+    runs = {
+        "relax": lambda: dmtjax.relax(mesh, 6, record=names, record_every=2),
+        "fista": lambda: dmtjax.optimize(mesh, "energy", max_steps=300, tol=1e-7,
+                                         record=names, record_every=5),
+    }
+    if mesh.dim == 3:  # the other solvers and criteria, without records
+        runs["bfgs"] = lambda: dmtjax.optimize(mesh, "energy", solver="bfgs", max_steps=4,
+                                               record=())
+        runs["pgd"] = lambda: dmtjax.optimize(
+            mesh, criteria.term("laplacian") + 0.1 * criteria.term("data", t_iso=0.5),
+            solver="pgd", max_steps=4, record=())
+        runs["thesis"] = lambda: dmtjax.relax(mesh, 4, projection="thesis", record=())
+    padded = {k: f() for k, f in runs.items()}
+    _unbucketed(monkeypatch)
+    for key, f in runs.items():
+        want, got = f(), padded[key]
+        assert (got.steps, got.stop) == (want.steps, want.stop), key
+        assert got.mesh.positions.shape == want.mesh.positions.shape
+        if key == "relax":
+            np.testing.assert_array_equal(got.mesh.positions, want.mesh.positions)
+        else:
+            np.testing.assert_allclose(got.mesh.positions, want.mesh.positions, rtol=0,
+                                       atol=1e-11, err_msg=key)
+        assert got.history.keys() == want.history.keys()
+        for name in want.history:
+            if name != "time":
+                np.testing.assert_allclose(got.history[name], want.history[name],
+                                           rtol=1e-10, atol=1e-13, err_msg=f"{key} {name}")
+    assert padded["fista"].stop == "converged"
+
+
+def test_unbucketed_cases(ball10):
+    """Gauss-Seidel, SOR and arbitrary callables run unpadded (their result is unchanged;
+    a callable would see the padding)."""
+    from dmtjax import _bucket
+    from dmtjax._solver import SOR, Relax
+
+    mesh = ball10[1]
+    assert _bucket.applies(mesh, None, (), Relax(schedule="jacobi"))
+    assert not _bucket.applies(mesh, None, (), Relax())
+    assert not _bucket.applies(mesh, None, (), SOR())
+    assert not _bucket.applies(mesh, lambda x, m: jnp.sum(x), (), dmtjax.solvers.FISTA())
+    assert _bucket.applies(mesh, 2.0 * dmtjax.criteria.term("energy"), (),
+                           dmtjax.solvers.FISTA())
+    assert [_bucket.size_class(n) for n in (0, 16, 17, 4096, 4097, 5000, 1 << 20)] == \
+        [16, 16, 32, 4096, 4352, 5120, 1 << 20]
