@@ -47,7 +47,7 @@ import numpy as np
 
 #: Up to this many, the next power of two (at least MIN).
 SMALL = 4096
-MIN = 16
+MIN = 64
 #: Above SMALL, classes keep this many significant bits (1/2^(BITS-1) apart).
 BITS = 5
 #: Above this many vertices, no bucketing.
@@ -150,8 +150,17 @@ def padded_mesh(mesh, source: np.ndarray):
     m = np.asarray(mesh.edges).reshape(-1, 2).shape[0]
     offsets = np.asarray(mesh.ring_offsets)
     k, p = int(offsets[-1]) if len(offsets) else 0, len(offsets) - 1
-    slots = size_class(k)
-    rings = size_class(p + 1) if slots > k else size_class(p)
+    edges, slots, rings = size_class(m), size_class(k), size_class(p + 1)
+    if big <= SMALL:
+        # Small meshes: the other dimensions follow from the vertex class alone, by the
+        # bounds every dual mesh meets (at most d+1 neighbours a vertex; in 2D each vertex
+        # in one ring, in 3D in at most 4, one per active edge of its tetrahedron), so
+        # that they add no classes of their own; the memory is small at this size.
+        d = mesh.dim
+        bound = (big * (d + 1) // 2, big if d == 2 else 4 * big)
+        edges = bound[0] if m <= bound[0] else edges
+        if k < bound[1] and p < bound[1]:
+            slots = rings = bound[1]
     simplices = rows(mesh.simplices)
     dtype = np.asarray(mesh.positions).dtype
     positions = np.concatenate([np.asarray(mesh.positions),
@@ -164,7 +173,7 @@ def padded_mesh(mesh, source: np.ndarray):
 
     return DualMesh(
         positions=positions, simplices=simplices, neighbors=rows(mesh.neighbors, -1),
-        edges=_rows(np.asarray(mesh.edges).reshape(-1, 2), size_class(m), last),
+        edges=_rows(np.asarray(mesh.edges).reshape(-1, 2), edges, last),
         labels=rows(mesh.labels), densities=rows(mesh.densities),
         corners=rows(mesh.corners, -1), simplex_ids=rows(mesh.simplex_ids, -1),
         ring_offsets=ring_offsets, ring_vertices=ring_rows(mesh.ring_vertices, last),

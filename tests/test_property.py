@@ -12,9 +12,11 @@ library's own verification:
   -1 when it is inside (the surface then bounds outside pockets).
 
 Examples per run: the hypothesis profile (``tests/conftest.py``): by default the same 100
-extractions and 3 smoothing runs (2 explicit) each time, the smoothing runs compiling JAX
-afresh for each new mesh size; ``--hypothesis-profile=long`` (or ``DMTJAX_HYPOTHESIS=long``)
-for 2000 and 50 new ones (about 5 minutes).
+extractions and 20 smoothing runs (2 of them explicit) each time, within a minute;
+``--hypothesis-profile=long`` (or ``DMTJAX_HYPOTHESIS=long``) for 2000 and 250 new ones.
+Smoothing pads each mesh to a size class (``dmtjax._bucket``), so the runs compile once
+per class, dimension, dtype and kind of projection (about a dozen classes by default),
+not once per mesh.
 """
 
 import numpy as np
@@ -26,9 +28,9 @@ from test_topology import winding_numbers
 import dmtjax
 
 EXAMPLES = settings().max_examples  # from the loaded profile
-# Smoothing runs, each compiling JAX for its mesh size: one besides the two explicit ones by
-# default, 50 in the long profile.
-SMOOTHING = 1 if EXAMPLES <= 100 else EXAMPLES // 40
+# Smoothing runs (compiled once per size class, see the docstring): 18 besides the two
+# explicit ones by default, 250 in the long profile.
+SMOOTHING = 18 if EXAMPLES <= 100 else EXAMPLES // 8
 SEEDS = st.integers(0, 2**32 - 1)
 
 
