@@ -12,29 +12,38 @@ ring), and each part of a :class:`dmtjax._prepared.Split` projection.
 
 The padding takes no part in anything computed:
 
-- padding vertices copy the last real vertex's simplex and sit at its centroid, have no
+- padding vertices copy the simplex of the last real vertex (of each part of a
+  :class:`Split`, so that every part keeps its kind) and sit at its centroid, have no
   neighbours and ``simplex_ids == -1``; the criteria (:mod:`dmtjax.criteria`) leave out
   every vertex with ``simplex_ids < 0`` and divide their means by the number of real
   vertices (a traced count, so that it does not recompile), so their gradient there is 0
   and the vertices never move;
 - padding edges join the last padding vertex to itself; padding ring slots form one open
   ring of the last padding vertex, followed by empty rings; both only touch the padding;
-- padding rows of a projection part repeat that part's last row (the same vertex, the same
-  data: the same value written twice).
+- the projection is the unpadded mesh's own (the padding does not change which simplices
+  are orthoschemes), with rows for the padding vertices copied from their sources.
 
 What a user sees: nothing. ``Result.mesh`` has the user's ``n`` rows, and the history,
-step count and stop reason are those of the unpadded run: positions agree bit for bit
-wherever the arithmetic is per vertex (relaxation, projections), and sums over the
-vertices (criteria, the Frank-Wolfe gap, the solvers' dot products) may differ in their
-last bits, because a longer array is summed in another association (XLA vectorises
-reductions); the tests hold them to a relative 1e-12 in float64.
+step count and stop reason are those of the unpadded run. Positions after Jacobi
+relaxation with the exact projection agree bit for bit (the arithmetic is per vertex).
+Sums over the vertices (the criteria, the Frank-Wolfe gap, the solvers' dot products and
+line searches) may differ in their last bits, because XLA sums a longer array in another
+association, and so may the positions of the gradient solvers and of the thesis
+projection (XLA vectorises its loops differently at another length): measured in float64
+on small meshes, histories within a relative 5e-14 and positions within 1e-15 (FISTA, PGD)
+to 1.3e-12 (BFGS, whose quasi-Newton updates amplify rounding) of the unpadded run; the
+tests allow 1e-10 and 1e-11.
 
 Size classes (:func:`size_class`): up to ``SMALL`` (4096) the next power of two, at least
-16: small meshes, whose steps cost well under a millisecond, share few classes (a fuzz
-suite of meshes of 1 to 500 vertices compiles for 6 vertex classes), at up to twice the
-memory and time per step. Above, ``BITS`` (5) significant bits: classes 1/16 apart
-(3.1% more memory and time on average, 6.25% at most). Above ``LIMIT`` (2^20 vertices)
-there is no bucketing: such a run spends far longer than its compilation stepping.
+``MIN`` (64): small meshes, whose steps cost well under a millisecond, share few classes,
+at up to twice the memory and time per step (at most a few hundred kB); their edges, ring
+slots and rings are sized from the vertex class alone, by bounds every dual mesh meets, so
+that they add no classes of their own (a fuzz suite of meshes of 1 to 600 vertices
+compiles for 11 signatures in 84 runs: the vertex class, the dimension, the dtype and the
+kind of projection). Above, ``BITS`` (5) significant bits, each dimension on its own:
+classes 1/16 apart (about 3% more memory and time per step on average, 6.25% at most).
+Above ``LIMIT`` (2^20 vertices) there is no bucketing: such a run spends far longer
+stepping than compiling, and its padding would cost tens of MB.
 Bucketing applies to Jacobi relaxation (``relax``'s default) and to the gradient solvers
 (FISTA, PGD, BFGS) with the library's own criteria; Gauss-Seidel and SOR (their colour
 classes have sizes of their own), criteria given as arbitrary callables (which would see
@@ -56,7 +65,8 @@ LIMIT = 1 << 20
 
 def size_class(n: int) -> int:
     """The size an array dimension of ``n`` is padded to: ``n`` rounded up to the next
-    power of two (at least 16) up to 4096, and to ``BITS`` significant bits above."""
+    power of two (at least ``MIN``, 64) up to ``SMALL`` (4096), and to ``BITS`` (5)
+    significant bits above."""
     n = int(n)
     if n <= MIN:
         return MIN

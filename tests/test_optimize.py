@@ -313,5 +313,5 @@ def test_unbucketed_cases(ball10):
     assert not _bucket.applies(mesh, lambda x, m: jnp.sum(x), (), dmtjax.solvers.FISTA())
     assert _bucket.applies(mesh, 2.0 * dmtjax.criteria.term("energy"), (),
                            dmtjax.solvers.FISTA())
-    assert [_bucket.size_class(n) for n in (0, 16, 17, 4096, 4097, 5000, 1 << 20)] == \
-        [16, 16, 32, 4096, 4352, 5120, 1 << 20]
+    assert [_bucket.size_class(n) for n in (0, 64, 65, 4096, 4097, 5000, 1 << 20)] == \
+        [64, 64, 128, 4096, 4352, 5120, 1 << 20]
