@@ -80,12 +80,14 @@ def applies(mesh, fn, terms, solver) -> bool:
     """Whether a run of ``solver`` on ``mesh`` with objective ``fn`` (None for relax) and
     recorded ``terms`` runs bucketed (see the module docstring)."""
     from . import _criteria as criteria
-    from ._solver import Relax
+    from ._solver import BFGS, FISTA, PGD, Relax
 
     n = mesh.n_vertices
     if not 0 < n <= LIMIT:
         return False
-    if any(s != "jacobi" for s, _ in solver.tables()):
+    # These solvers only: others (SOR, Gauss-Seidel, the sharded HaloJacobi, a user's
+    # subclass) may hold tables of their own sizes.
+    if type(solver) not in (Relax, FISTA, PGD, BFGS):
         return False
     if isinstance(solver, Relax) and solver.schedule != "jacobi":
         return False

@@ -187,7 +187,9 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
         # Bucketing (dmtjax._bucket): the run on a copy padded to size classes, so that
         # meshes of nearby sizes share one compiled loop; the user sees the real rows.
         n = mesh.n_vertices
-        if not _is_traced((mesh, fn)) and bucket.applies(mesh, fn, terms, solver):
+        # (Not for a preparation laid out by dmtjax.shard: place or colour are its own.)
+        plain = prep.place is None and prep.colour is None
+        if plain and not _is_traced((mesh, fn)) and bucket.applies(mesh, fn, terms, solver):
             prep = bucket.bucketed(prep)
             x0 = _concat(mesh.positions, np.asarray(prep.mesh.positions)[n:], dtype)
         else:
