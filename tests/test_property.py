@@ -13,7 +13,7 @@ library's own verification:
 
 Examples per run: the hypothesis profile (``tests/conftest.py``): by default the same 100
 extractions and 20 smoothing runs (2 of them explicit) each time, within a minute;
-``--hypothesis-profile=long`` (or ``DMTJAX_HYPOTHESIS=long``) for 2000 and 250 new ones.
+``--hypothesis-profile=long`` (or ``DMTJAX_HYPOTHESIS=long``) for 2000 and 1000 new ones.
 Smoothing pads each mesh to a size class (``dmtjax._bucket``), so the runs compile once
 per class, dimension, dtype and kind of projection (about a dozen classes by default),
 not once per mesh.
@@ -29,8 +29,8 @@ import dmtjax
 
 EXAMPLES = settings().max_examples  # from the loaded profile
 # Smoothing runs (compiled once per size class, see the docstring): 18 besides the two
-# explicit ones by default, 250 in the long profile.
-SMOOTHING = 18 if EXAMPLES <= 100 else EXAMPLES // 8
+# explicit ones by default, 1000 in the long profile.
+SMOOTHING = 18 if EXAMPLES <= 100 else EXAMPLES // 2
 SEEDS = st.integers(0, 2**32 - 1)
 
 
