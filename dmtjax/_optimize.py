@@ -14,7 +14,7 @@ from . import criteria
 from ._loop import Result, auto_record_every, iterate, record_steps
 from ._mesh import DualMesh
 from ._prepared import prepare as prepare_projection
-from ._problem import MARGIN, PreparedMesh, prepare
+from ._problem import MARGIN, PreparedMesh, _is_traced, prepare
 from ._shard import ShardedMesh, run_sharded
 from ._solver import BFGS, FISTA, PGD, SOR, AbstractSolver, Problem, Relax
 from ._x64 import x64_for
@@ -212,10 +212,6 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
         if x.shape[0] != n:
             x = x[:n]
     return Result(mesh.with_positions(x), hist, k, stop)
-
-
-def _is_traced(tree) -> bool:
-    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
 
 
 def _concat(x, tail, dtype):
