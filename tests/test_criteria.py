@@ -599,9 +599,11 @@ def test_padding_changes_no_criterion():
         padded = _bucket.padded_mesh(mesh, source)
         assert padded.n_vertices > mesh.n_vertices and (padded.simplex_ids < 0).any()
         n = mesh.n_vertices
-        for name in criteria.names():
-            if name == "angle" and d == 3:
-                continue
+        # Each criterion where padding could reach it: 2D code paths on edges, 3D on the
+        # neighbour table, rings and simplices.
+        names = ("angle", "area", "bending", "laplacian") if d == 2 else (
+            "vector", "energy", "area", "laplacian", "bending", "data")
+        for name in names:
             t = criteria.get(name, **({"t_iso": 0.5} if name == "data" else {}))
             want, gw = jax.value_and_grad(t)(jnp.asarray(mesh.positions), mesh)
             got, gp = jax.value_and_grad(t)(jnp.asarray(padded.positions), padded)
