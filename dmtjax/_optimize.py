@@ -9,11 +9,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _bucket as bucket
 from . import _host, criteria
 from ._loop import Result, auto_record_every, iterate, record_steps
 from ._mesh import DualMesh
 from ._prepared import prepare as prepare_projection
-from ._problem import MARGIN, PreparedMesh, prepare
+from ._problem import MARGIN, PreparedMesh, _is_traced, prepare
 from ._shard import ShardedMesh, run_sharded
 from ._solver import BFGS, FISTA, PGD, SOR, AbstractSolver, Problem, Relax
 from ._x64 import x64_for
@@ -120,6 +121,10 @@ def optimize(
 
     The solver runs in one compiled loop on the device (see :mod:`dmtjax._loop`): the
     stopping test and the history are evaluated inside it, every ``record_every`` steps.
+    For the library's criteria and the solvers ``fista``, ``pgd`` and ``bfgs`` the loop
+    runs on the mesh padded to a size class (:mod:`dmtjax._bucket`), so that meshes of
+    nearby sizes compile once; the result is that of the unpadded run (to the rounding
+    of sums).
 
     Args:
         mesh: the dual mesh, or a :func:`dmtjax.prepare`-d one; its positions are the
@@ -170,7 +175,7 @@ def optimize(
     terms = tuple((r, t) for r, t in terms if r != name)
     args = (solver, int(max_steps), tol, margin, terms, every, callback)
     base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
-    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((fn, base))):
+    if _is_traced((fn, base)):
         return _implicit(fn, mesh, name, *args)
     res = run(mesh, fn, *args)
     return Result(res.mesh, {**res.history, name: res.history["objective"]}, res.steps,
@@ -179,7 +184,13 @@ def optimize(
 
 def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback) -> Result:
     """The spine: prepare (cached), then the compiled loop of :func:`dmtjax._loop.iterate`.
-    ``fn`` None: no objective and no stopping test (``relax``)."""
+    ``fn`` None: no objective and no stopping test (``relax``).
+
+    Where :func:`dmtjax._bucket.applies` (Jacobi relaxation and the gradient solvers with
+    the library's criteria, on concrete meshes of up to 2^20 vertices), the loop runs on
+    the mesh padded to size classes (:func:`dmtjax._bucket.bucketed`, built once and kept
+    with the preparation), so that meshes of nearby sizes share one compilation; the
+    result has the real rows only."""
     if isinstance(record_every, bool) or int(record_every) != record_every \
             or record_every < 1:
         raise ValueError(f"record_every must be a positive integer, got {record_every}")
@@ -195,25 +206,43 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
             tol = 1e-10 if dtype == jnp.float64 else 1e-5
         if mesh.n_vertices == 0:
             return _empty(mesh, fn, max_steps, record_every, terms)
+        # Bucketing (dmtjax._bucket): the run on a copy padded to size classes, so that
+        # meshes of nearby sizes share one compiled loop; the user sees the real rows.
+        n = mesh.n_vertices
+        # (Not for a preparation laid out by dmtjax.shard: place or colour are its own.)
+        plain = prep.place is None and prep.colour is None
+        if plain and not _is_traced((mesh, fn)) and bucket.applies(mesh, fn, terms, solver):
+            prep = bucket.bucketed(prep)
+            x0 = _concat(mesh.positions, np.asarray(prep.mesh.positions)[n:], dtype)
+        else:
+            x0 = jnp.asarray(mesh.positions, dtype)
         jmesh = prep.device_mesh()
         if fn is not None:
             # Python numbers in the criterion (weights, t_iso) become arrays: traced, not
             # static, so that a new weight does not recompile.
             fn = jax.tree.map(lambda v: jnp.asarray(v, dtype) if isinstance(v, float) else v,
                               fn)
-        traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves((fn, jmesh)))
         problem = Problem(fn, jmesh, prep.projection(),
                           {key: prep.tables(*key) for key in solver.tables()},
                           jnp.asarray(prep.scale() if fn is not None else 1.0, dtype),
-                          None if traced else prep.host())
-        x0 = jnp.asarray(mesh.positions, dtype)
+                          None if _is_traced((fn, jmesh)) else prep.host())
         if fn is not None:
             x0 = _project(problem, x0)
         x, hist, k, stop = iterate(solver, problem, x0, max_steps=max_steps,
                                    record_every=int(record_every), tol=tol,
                                    diagnostics=Diagnostics(terms, fn is not None),
                                    callback=callback)
+        if x.shape[0] != n:
+            x = x[:n]
     return Result(mesh.with_positions(x), hist, k, stop)
+
+
+def _concat(x, tail, dtype):
+    """``x`` with the rows ``tail`` appended, in ``dtype`` (in NumPy when ``x`` is NumPy:
+    no compilation per shape)."""
+    if isinstance(x, jax.Array):
+        return jnp.concatenate([x.astype(dtype), jnp.asarray(tail, dtype)])
+    return jnp.asarray(np.concatenate([np.asarray(x, dtype), np.asarray(tail, dtype)]))
 
 
 @eqx.filter_jit
