@@ -9,13 +9,15 @@ volume of nibabel's EPI example, loaded as a researcher would (float32, as
 
 - ``extract_volume`` + ``relax(mesh, 100)``: the first call on a mesh, preparation and
   compilation included;
-- a second ``relax(mesh, 100)`` on the same mesh (prepared and compiled already);
+- a second ``relax(mesh, 100)`` on the same mesh (prepared and compiled already; the
+  least of three calls, as for every repeated call here);
 - ``optimize(mesh, "energy", solver="sor", max_steps=100)``, its history recorded, twice
   (the first call prepares its own tables and compiles);
 - VTK's ``vtkSurfaceNets3D`` with 100 smoothing iterations on the same labels (the volume
   thresholded at the same value, conversion to VTK included);
 - the compiled loop alone (100 Jacobi steps on the prepared tables, nothing recorded, as
-  ``bench_relax.py`` measures it): the second figure, not the user's.
+  ``bench_relax.py`` measures it: on the CPU the compiled pass of ``dmtjax/_host.py``):
+  the second figure, not the user's.
 
 It prints the seconds and the ratios: end to end against VTK, the second ``relax`` against
 the compiled loop (its rate as a fraction of the loop's), and ``optimize(sor)`` against
@@ -72,11 +74,16 @@ def vtk_surface_nets(vol, spacing, t_in, iterations=100):
     return time.perf_counter() - t, nets.GetOutput().GetNumberOfPoints()
 
 
-def timed(fn):
-    t = time.perf_counter()
-    out = fn()
-    jax.block_until_ready(getattr(out, "mesh", out))
-    return time.perf_counter() - t, out
+def timed(fn, repeat=1):
+    """Seconds of ``fn()`` (the least of ``repeat`` calls: this machine is shared) and its
+    result."""
+    best = np.inf
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        jax.block_until_ready(getattr(out, "mesh", out))
+        best = min(best, time.perf_counter() - t)
+    return best, out
 
 
 def main():
@@ -87,16 +94,16 @@ def main():
         t_vtk, n_vtk = vtk_surface_nets(vol, spacing, t_in)
         t_ext, mesh = timed(lambda: dmtjax.extract_volume(vol, t_in=t_in, spacing=spacing))
         t_rel1, res = timed(lambda: dmtjax.relax(mesh, 100))
-        t_rel2, _ = timed(lambda: dmtjax.relax(mesh, 100))
+        t_rel2, _ = timed(lambda: dmtjax.relax(mesh, 100), repeat=3)
         def sor_run():
             return dmtjax.optimize(mesh, "energy", solver="sor", max_steps=100)
         t_sor1, sor = timed(sor_run)  # first call: its own tables and compilation
-        t_sor, sor = timed(sor_run)
+        t_sor, sor = timed(sor_run, repeat=3)
         with x64_for(mesh.positions):  # the loop in the dtype relax computed in
             run = kernel(mesh, 100)
             x = jax.numpy.asarray(mesh.positions)
             jax.block_until_ready(run(x))
-            t_kernel, _ = timed(lambda: run(x))
+            t_kernel, _ = timed(lambda: run(x), repeat=3)
         print(f"{name}: {vol.shape} voxels, {mesh.n_vertices} DMT vertices "
               f"({mesh.n_vertices / n_vtk:.1f}x VTK's {n_vtk}), {res.mesh.positions.dtype}",
               flush=True)
