@@ -225,7 +225,7 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
         problem = Problem(fn, jmesh, prep.projection(),
                           {key: prep.tables(*key) for key in solver.tables()},
                           jnp.asarray(prep.scale() if fn is not None else 1.0, dtype),
-                          None if _is_traced((fn, jmesh)) else prep.host())
+                          None if _is_traced((fn, mesh, x0)) else prep.host())
         if fn is not None:
             x0 = _project(problem, x0)
         x, hist, k, stop = iterate(solver, problem, x0, max_steps=max_steps,

@@ -265,16 +265,16 @@ def test_bucketed_runs_equal_unpadded(case, monkeypatch):
     bit for relaxation (per-vertex arithmetic), to rounding elsewhere (sums over a longer
     array, in another association)."""
     mesh = _bucket_cases()[case]
-    names = ("energy", "vector", "area", "laplacian", "bending") + (
-        ("angle",) if mesh.dim == 2 else ())
+    # Every criterion's padding is tested on its own (test_padding_changes_no_criterion);
+    # here those on the neighbour table and on the rings, and in 2D the angle.
+    names = ("energy", "area") + (("vector", "angle") if mesh.dim == 2 else ())
     from dmtjax import criteria
 
-    runs = {
-        "relax": lambda: dmtjax.relax(mesh, 6, record=names, record_every=2),
-        "fista": lambda: dmtjax.optimize(mesh, "energy", max_steps=300, tol=1e-7,
-                                         record=names, record_every=5),
-    }
-    if mesh.dim == 3:  # the other solvers and criteria, without records
+    runs = {"relax": lambda: dmtjax.relax(mesh, 6, record=names, record_every=2)}
+    if mesh.dim == 2:  # FISTA to convergence: 2D compiles faster
+        runs["fista"] = lambda: dmtjax.optimize(mesh, "energy", max_steps=300, tol=1e-7,
+                                                record=names, record_every=5)
+    else:  # the other solvers and criteria, without records
         runs["bfgs"] = lambda: dmtjax.optimize(mesh, "energy", solver="bfgs", max_steps=4,
                                                record=())
         runs["pgd"] = lambda: dmtjax.optimize(
@@ -297,7 +297,7 @@ def test_bucketed_runs_equal_unpadded(case, monkeypatch):
             if name != "time":
                 np.testing.assert_allclose(got.history[name], want.history[name],
                                            rtol=1e-10, atol=1e-13, err_msg=f"{key} {name}")
-    assert padded["fista"].stop == "converged"
+    assert "fista" not in padded or padded["fista"].stop == "converged"
 
 
 def test_unbucketed_cases(ball10):
