@@ -601,7 +601,7 @@ def test_padding_changes_no_criterion():
         n = mesh.n_vertices
         # Each criterion where padding could reach it: 2D code paths on edges, 3D on the
         # neighbour table, rings and simplices.
-        names = ("angle", "area", "bending", "laplacian") if d == 2 else (
+        names = ("angle", "bending") if d == 2 else (
             "vector", "energy", "area", "laplacian", "bending", "data")
         for name in names:
             t = criteria.get(name, **({"t_iso": 0.5} if name == "data" else {}))

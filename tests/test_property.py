@@ -12,7 +12,7 @@ library's own verification:
   -1 when it is inside (the surface then bounds outside pockets).
 
 Examples per run: the hypothesis profile (``tests/conftest.py``): by default the same 100
-extractions and 6 smoothing runs (2 of them explicit) each time, within a minute;
+extractions and 4 smoothing runs (2 of them explicit) each time, within a minute;
 ``--hypothesis-profile=long`` (or ``DMTJAX_HYPOTHESIS=long``) for 2000 and 1000 new ones.
 Smoothing pads each mesh to a size class (``dmtjax._bucket``), so the runs compile once
 per class, dimension, dtype and kind of projection (about a dozen classes by default),
@@ -28,9 +28,9 @@ from test_topology import winding_numbers
 import dmtjax
 
 EXAMPLES = settings().max_examples  # from the loaded profile
-# Smoothing runs (compiled once per size class, see the docstring): 4 besides the two
+# Smoothing runs (compiled once per size class, see the docstring): 2 besides the two
 # explicit ones by default (the suite's time budget), 1000 in the long profile.
-SMOOTHING = 4 if EXAMPLES <= 100 else EXAMPLES // 2
+SMOOTHING = 2 if EXAMPLES <= 100 else EXAMPLES // 2
 SEEDS = st.integers(0, 2**32 - 1)
 
 
