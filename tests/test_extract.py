@@ -323,11 +323,16 @@ def test_every_unknown_pattern_tessellates_exactly(d, pad):
 @pytest.mark.parametrize("d", [2, 3])
 @pytest.mark.parametrize("pad", [False, True])
 def test_small_labellings_extract_their_active_simplices(d, pad):
-    """About 500 labellings of a 2x2x2 volume and a 3x3 image (each extraction costs ~2 ms,
-    all 52,488 of them ~100 s): extract_volume gives the active simplices of the
+    """About 500 labellings of a 2x2x2 volume and a 3x3 image by default, every one of them
+    (52,488, ~100 s) in the long hypothesis profile (``--hypothesis-profile=long`` or
+    ``DMTJAX_HYPOTHESIS=long``): extract_volume gives the active simplices of the
     tessellation above, as a valid mesh (pad=True: closed); unpadded, a ValueError where
     the valid points span no volume."""
+    from hypothesis import settings
+
     n, step = (2, 13) if d == 3 else (3, 41)
+    if settings().max_examples > 100:  # the long profile
+        step = 1
     shape = (n + 2 * pad,) * d
     tess = {}
     for lab in itertools.islice(itertools.product((-1, 0, 1), repeat=n**d), 5, None, step):
