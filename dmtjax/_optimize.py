@@ -71,28 +71,27 @@ class Diagnostics(eqx.Module):
     def __call__(self, problem: Problem, x, state) -> dict:
         energy = problem.criterion if self.objective and _host_term(problem.criterion) \
             == "energy" else None
+        kinds = {name: _host_term(fn) for name, fn in self.terms}
         host = {}
-        if problem.host is not None and (energy is not None or any(
-                _host_term(fn) for _, fn in self.terms)):  # one pass on the CPU
+        if problem.host is not None and (energy is not None or any(kinds.values())):
             values = _host.records(problem.host, x, None if energy is None else energy.weight)
-            host = dict(zip(("energy", "vector", "residual", "gap"), values))
-        out = {name: fn.weight * host[_host_term(fn)] if _host_term(fn) in host
-               else fn(x, problem.mesh) for name, fn in self.terms}
+            host = dict(zip(("energy", "vector", "residual", "gap"), values))  # one pass
+        out = {name: jnp.asarray(fn.weight).astype(x.dtype) * host[kinds[name]]
+               if kinds[name] in host else fn(x, problem.mesh) for name, fn in self.terms}
         if not self.objective:
             return out
         if energy is not None and host:
             out["objective"] = energy.weight * host["energy"]
             out["residual"] = host["residual"] / problem.scale
             out["gap"] = host["gap"]
-            out["step_size"] = jnp.asarray(state.step_size, x.dtype)
-            return out
-        f, g = problem.value_and_grad(x)
-        out["objective"] = f
-        out["residual"] = jnp.max(jnp.abs(x - problem.project(x - g))) / problem.scale
-        # Frank-Wolfe gap: sum_i max over corners v of g_i . (x_i - v) >= f(x) - f*
-        # (convex f); coordinate by coordinate (no (n, d+1, d) array of corners).
-        gx = sum(g[:, c] * x[:, c] for c in range(x.shape[1]))
-        out["gap"] = jnp.sum(gx - problem.prepared.min_dot(g))
+        else:
+            f, g = problem.value_and_grad(x)
+            out["objective"] = f
+            out["residual"] = jnp.max(jnp.abs(x - problem.project(x - g))) / problem.scale
+            # Frank-Wolfe gap: sum_i max over corners v of g_i . (x_i - v) >= f(x) - f*
+            # (convex f); coordinate by coordinate (no (n, d+1, d) array of corners).
+            gx = sum(g[:, c] * x[:, c] for c in range(x.shape[1]))
+            out["gap"] = jnp.sum(gx - problem.prepared.min_dot(g))
         out["step_size"] = jnp.asarray(state.step_size, x.dtype)
         return out
 
