@@ -1,5 +1,5 @@
-"""The relaxation and its records on the CPU in one compiled pass (numba): the fast path of
-the CPU backend for 3D meshes whose simplices are all orthoschemes (every
+"""The relaxation and its records on the CPU, compiled with numba: the fast path of the CPU
+backend for 3D meshes whose simplices are all orthoschemes (every
 :func:`dmtjax.extract_volume` mesh without an unknown band).
 
 Why a second implementation of the step. XLA:CPU compiles the JAX step (``_sweep.move``
@@ -9,28 +9,25 @@ through materialised intermediates and a structure-of-arrays layout did not chan
 (measured). At 1.5M vertices (MNI152 white matter, float32) this pass took a third of the
 CPU time of the XLA step, and the records (``vector``, ``energy``) a fifth.
 
-It still runs inside the one compiled loop of :mod:`dmtjax._loop`: the steps between two
-records are one ``jax.pure_callback`` (a callback per step measured 13 ms of copies at 1.5M
-vertices), and so is each record. The arithmetic is the JAX step's, in the same order, so
-that Jacobi and Gauss-Seidel positions are bit for bit those of the XLA path (tested); the
-records sum in float64 (the XLA path sums in the positions' dtype, so they agree to its
-rounding). The XLA path stays for everything else: other devices, 2D, other simplices,
-differentiation, and other criteria.
-
-The tables are kept in a registry under an integer key that the compiled loop receives as
-an ordinary (traced) input, so that a new mesh of the same size reuses the compiled loop.
+Where it applies, :func:`dmtjax._loop.iterate_host` runs the spine's loop around it (the
+same records, stopping test and history as the compiled loop), with the state in NumPy in
+place: nothing is compiled by XLA, nothing is copied between steps. (Run inside the compiled
+loop as callbacks, it cost a second of compilation on every first call and 3-13 ms of
+copies per callback.) The arithmetic is the JAX step's, in the same order, so that Jacobi
+and Gauss-Seidel positions are bit for bit those of the XLA path (tested); the records sum
+in float64 (the XLA path sums in the positions' dtype, so they agree to its rounding). The
+XLA path stays for everything else: other devices, 2D, other simplices, differentiation,
+other solvers and objectives.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
-import itertools
 import os
 import threading
-import weakref
+import types
 
 import jax
-import jax.numpy as jnp
 import numba
 import numpy as np
 
@@ -84,52 +81,65 @@ def _project(t0, t1, t2, o, one, zero):
             o[2] + (z0 * o[5] + z1 * o[8] + z2 * o[11]))
 
 
+@numba.njit(inline="always")
+def _move(src, i, nb, inv_cnt, ortho, omega, over, one, zero):
+    """Row ``i``'s new position: its neighbours' centroid in ``src`` (``nb`` >= n: none),
+    moved ``omega`` of the way from its ``src`` position if ``over``, into its simplex."""
+    n = src.shape[0]
+    x0, x1, x2 = src[i, 0], src[i, 1], src[i, 2]
+    s0 = s1 = s2 = zero
+    has = False
+    for k in range(nb.shape[1]):
+        j = nb[i, k]
+        if j < n:
+            s0 += src[j, 0]
+            s1 += src[j, 1]
+            s2 += src[j, 2]
+            has = True
+    if not has:
+        return _project(x0, x1, x2, ortho[i], one, zero)
+    w = inv_cnt[i]
+    t0, t1, t2 = s0 * w, s1 * w, s2 * w
+    if over:
+        t0, t1, t2 = x0 + omega * (t0 - x0), x1 + omega * (t1 - x1), x2 + omega * (t2 - x2)
+    return _project(t0, t1, t2, ortho[i], one, zero)
+
+
 @numba.njit(cache=True, nogil=True)
 def _sweep(src, dst, nb, inv_cnt, ortho, omega, over, one, zero, lo, hi):
-    """Rows ``lo:hi`` of ``dst``: each row's neighbours' centroid in ``src`` (``nb`` >= n:
-    none), moved ``omega`` of the way from the row's ``src`` position if ``over``, into
-    its simplex. ``src is dst`` is a Gauss-Seidel class (no two rows of it neighbours).
-    ``omega``, ``one``, ``zero``: scalars of the positions' dtype."""
-    n = src.shape[0]
+    """Rows ``lo:hi`` of ``dst`` moved (:func:`_move`). ``src is dst`` is a Gauss-Seidel
+    class (no two rows of it neighbours). ``omega``, ``one``, ``zero``: scalars of the
+    positions' dtype."""
     for i in range(lo, hi):
-        x0, x1, x2 = src[i, 0], src[i, 1], src[i, 2]
-        s0 = s1 = s2 = zero
-        has = False
-        for k in range(nb.shape[1]):
-            j = nb[i, k]
-            if j < n:
-                s0 += src[j, 0]
-                s1 += src[j, 1]
-                s2 += src[j, 2]
-                has = True
-        if has:
-            w = inv_cnt[i]
-            t0, t1, t2 = s0 * w, s1 * w, s2 * w
-            if over:
-                t0, t1, t2 = x0 + omega * (t0 - x0), x1 + omega * (t1 - x1), \
-                    x2 + omega * (t2 - x2)
-        else:
-            t0, t1, t2 = x0, x1, x2
-        dst[i, 0], dst[i, 1], dst[i, 2] = _project(t0, t1, t2, ortho[i], one, zero)
+        dst[i, 0], dst[i, 1], dst[i, 2] = _move(src, i, nb, inv_cnt, ortho, omega, over,
+                                                one, zero)
+    return 0.0, 0.0, 0.0, 0.0
 
 
 @numba.njit(cache=True, nogil=True)
-def _quotient_sums(x, prev, nb, deg, lo, hi):
-    """Over rows ``lo:hi``, for the step ``d = x - prev``: ``(sum deg d.d, sum d.(neighbour
-    sum of d), 0, 0)`` in float64 (``SOR._quotient``)."""
-    n = x.shape[0]
+def _sweep_estimate(x, old, start, nb, deg, inv_cnt, ortho, omega, one, zero, lo, hi):
+    """:func:`_sweep` of the rows ``lo:hi`` of a class that starts at row ``start``, in
+    place and over-relaxed, with the Rayleigh quotient's sums of this step ``d``
+    (``SOR._quotient``) in float64: ``deg d.d`` over the rows, and ``2 d_i.d_j`` for each
+    neighbour ``j`` in an earlier class (every edge counts once, from its later end: the
+    sum of ``d.(neighbour sum of d)`` once all classes are swept). ``old`` keeps each
+    row's position before the step."""
     dd = dnd = 0.0
     for i in range(lo, hi):
-        s0 = s1 = s2 = 0.0
+        a0, a1, a2 = x[i, 0], x[i, 1], x[i, 2]
+        old[i, 0], old[i, 1], old[i, 2] = a0, a1, a2
+        b0, b1, b2 = _move(x, i, nb, inv_cnt, ortho, omega, True, one, zero)
+        x[i, 0], x[i, 1], x[i, 2] = b0, b1, b2
+        d0, d1, d2 = b0 - a0, b1 - a1, b2 - a2
+        dd += deg[i] * (np.float64(d0) * d0 + np.float64(d1) * d1 + np.float64(d2) * d2)
+        s0 = s1 = s2 = zero
         for k in range(nb.shape[1]):
             j = nb[i, k]
-            if j < n:
-                s0 += x[j, 0] - prev[j, 0]
-                s1 += x[j, 1] - prev[j, 1]
-                s2 += x[j, 2] - prev[j, 2]
-        d0, d1, d2 = x[i, 0] - prev[i, 0], x[i, 1] - prev[i, 1], x[i, 2] - prev[i, 2]
-        dd += deg[i] * (np.float64(d0) * d0 + np.float64(d1) * d1 + np.float64(d2) * d2)
-        dnd += d0 * s0 + d1 * s1 + d2 * s2
+            if j < start:
+                s0 += x[j, 0] - old[j, 0]
+                s1 += x[j, 1] - old[j, 1]
+                s2 += x[j, 2] - old[j, 2]
+        dnd += 2 * (d0 * s0 + d1 * s1 + d2 * s2)
     return dd, dnd, 0.0, 0.0
 
 
@@ -196,46 +206,37 @@ def _in_parallel(fn, lo, hi, *args):
 
 
 def _sums(parts):
-    """The partial results of :func:`_records` or :func:`_quotient_sums` combined."""
+    """The partial results of :func:`_records` or :func:`_sweep_estimate` combined."""
     e, v, r, g = zip(*parts)
     return sum(e), sum(v), max(r), sum(g)
 
 
 class Tables:
     """What the host pass needs of one prepared mesh: neighbours (``n`` for none), the
-    reciprocal counts, the packed orthoschemes; in mesh order and, for Gauss-Seidel, in
-    class order (``order``, class ``c`` the rows ``bounds[c]:bounds[c + 1]``); the count
-    of real vertices (those of a mesh padded to a size class, ``dmtjax._bucket``, have
-    ``simplex_ids < 0``: isolated, they add nothing to the sums)."""
+    reciprocal counts, the packed orthoschemes, in mesh order and (for Gauss-Seidel, built
+    on first use) in class order; the count of real vertices (those of a mesh padded to a
+    size class, ``dmtjax._bucket``, have ``simplex_ids < 0``: isolated, they add nothing
+    to the sums)."""
 
     def __init__(self, nb, inv_cnt, ortho: Orthoscheme, classes, n_real: int):
         self.nb, self.inv_cnt, self.ortho = nb.astype(np.int32), inv_cnt, _pack(ortho)
         self.n_real = n_real  # the vertex count the vector criterion divides by
-        self._classes = classes  # () -> (order, table, bounds), from _sweep.class_order
+        self._classes = classes  # () -> (order, inverse, table, bounds): _sweep.class_order
         self._class_order = None
         self._lock = threading.Lock()
 
-    def class_order(self):
-        """``(nb, inv_cnt, ortho, bounds, deg)`` in class order."""
+    def class_order(self) -> types.SimpleNamespace:
+        """The tables in class order (class ``c`` the rows ``bounds[c]:bounds[c + 1]``):
+        ``order`` (class order -> mesh index), ``inverse``, ``nb``, ``inv_cnt``,
+        ``ortho``, ``bounds`` and ``deg`` (the neighbour counts, float64)."""
         with self._lock:
             if self._class_order is None:
-                order, table, bounds = self._classes()
-                deg = (table < len(order)).sum(axis=1).astype(np.float64)
-                self._class_order = (table.astype(np.int32), self.inv_cnt[order],
-                                     np.ascontiguousarray(self.ortho[order]), bounds, deg)
+                order, inverse, table, bounds = self._classes()
+                self._class_order = types.SimpleNamespace(
+                    order=order, inverse=inverse, nb=table.astype(np.int32),
+                    inv_cnt=self.inv_cnt[order], ortho=np.ascontiguousarray(self.ortho[order]),
+                    bounds=bounds, deg=(table < len(order)).sum(axis=1).astype(np.float64))
             return self._class_order
-
-
-# Weak: an entry goes with its tables (held by the mesh's preparation).
-_registry: weakref.WeakValueDictionary[int, Tables] = weakref.WeakValueDictionary()
-_keys = itertools.count(1)
-
-
-def register(tables: Tables) -> jax.Array:
-    """The key of ``tables`` to pass to the compiled loop, valid while they live."""
-    key = next(_keys)
-    _registry[key] = tables
-    return jnp.asarray(key, jnp.int32)
 
 
 def eligible(mesh, projection) -> bool:
@@ -244,109 +245,111 @@ def eligible(mesh, projection) -> bool:
             and jax.default_backend() == "cpu" and mesh.n_vertices > 0)
 
 
-def _call(fn, out, *args):
-    """``jax.pure_callback(fn, out, *args)`` with float64 arrays passed both ways as pairs
-    of uint32: JAX puts a callback's arguments on the CPU again in XLA's thread, where a
-    float64 becomes float32 unless x64 is on globally (``jax.enable_x64`` is per thread)."""
-    args = [jnp.asarray(a) for a in args]
-    wide = [a.dtype == jnp.float64 for a in args]
-    outs = out if isinstance(out, tuple) else (out,)
-    owide = [o.dtype == jnp.float64 for o in outs]
-
-    def host(*a):
-        a = [np.asarray(v).view(np.float64)[..., 0] if w else np.asarray(v)
-             for v, w in zip(a, wide)]
-        r = fn(*a)
-        return tuple(np.ascontiguousarray(v).view(np.uint32).reshape(np.shape(v) + (2,))
-                     if w else v for v, w in zip(r if isinstance(r, tuple) else (r,), owide))
-
-    res = jax.pure_callback(
-        host, tuple(jax.ShapeDtypeStruct(o.shape + (2,), jnp.uint32) if w else o
-                    for o, w in zip(outs, owide)),
-        *[jax.lax.bitcast_convert_type(a, jnp.uint32) if w else a for a, w in zip(args, wide)],
-        vmap_method="sequential")
-    res = [jax.lax.bitcast_convert_type(v, jnp.float64) if w else v for v, w in zip(res, owide)]
-    return tuple(res) if isinstance(out, tuple) else res[0]
+@numba.njit(cache=True, nogil=True)
+def _project_rows(x, ortho, one, zero, lo, hi):
+    for i in range(lo, hi):
+        x[i, 0], x[i, 1], x[i, 2] = _project(x[i, 0], x[i, 1], x[i, 2], ortho[i], one, zero)
+    return 0.0, 0.0, 0.0, 0.0
 
 
-# The callbacks are module-level functions, all their settings operands: the compiled loop
-# then holds the same callback whatever the trace.
-def _relax_host(key, x, m, omega, gauss_seidel, over):
-    t = _registry[int(key)]
-    a = np.array(x)  # writable, C order
-    one, zero, omega, over = a.dtype.type(1), a.dtype.type(0), a.dtype.type(omega), bool(over)
-    if not gauss_seidel:
-        b = np.empty_like(a)
-        for _ in range(int(m)):
-            _in_parallel(_sweep, 0, len(a), a, b, t.nb, t.inv_cnt, t.ortho, omega, over, one,
-                         zero)
-            a, b = b, a
-        return a
-    nb, inv_cnt, ortho, bounds, _ = t.class_order()
-    for _ in range(int(m)):
-        for lo, hi in zip(bounds[:-1], bounds[1:]):
-            _in_parallel(_sweep, lo, hi, a, a, nb, inv_cnt, ortho, omega, over, one, zero)
-    return a
+def project(tables: Tables, x: np.ndarray) -> np.ndarray:
+    """``(n, 3)`` positions (mesh order) projected into the shrunk simplices: a copy."""
+    x = np.array(x, order="C")
+    _in_parallel(_project_rows, 0, len(x), x, tables.ortho, x.dtype.type(1), x.dtype.type(0))
+    return x
 
 
-def relax_steps(key, x, m, omega, schedule: str, over: bool):
-    """``m`` (traced) relaxation steps of ``x`` (Jacobi: mesh order; Gauss-Seidel: class
-    order) with factor ``omega``, on the host."""
-    return _call(_relax_host, jax.ShapeDtypeStruct(x.shape, x.dtype), key, x, m,
-                 jnp.asarray(omega, x.dtype), schedule != "jacobi", over)
+class Pass:
+    """A solver's run on the host, one state in place: positions ``x`` in the pass' row
+    order, the tables in that order (``nb``, ``inv_cnt``, ``ortho``), ``step_size``.
+    Subclasses take ``steps(m)``."""
+
+    def __init__(self, tables: Tables, x0: np.ndarray, class_order: bool, step_size):
+        self.n_real = tables.n_real
+        if class_order:
+            c = tables.class_order()
+            self.nb, self.inv_cnt, self.ortho, self.classes = c.nb, c.inv_cnt, c.ortho, c
+            self.x = np.ascontiguousarray(x0[c.order])
+        else:
+            self.nb, self.inv_cnt, self.ortho, self.classes = \
+                tables.nb, tables.inv_cnt, tables.ortho, None
+            self.x = np.array(x0, order="C")
+        self.one, self.zero = self.x.dtype.type(1), self.x.dtype.type(0)
+        self.step_size = self.x.dtype.type(step_size)
+
+    def positions(self) -> np.ndarray:
+        """The positions in mesh order."""
+        return self.x if self.classes is None else self.x[self.classes.inverse]
+
+    def records(self, weight=None) -> tuple:
+        """``(energy, vector, residual max, gap)`` at the positions, summed in float64
+        (in the pass' row order); the last two of ``weight * energy`` (None: 0)."""
+        e, v, r, g = _sums(_in_parallel(
+            _records, 0, len(self.x), self.x, self.nb, self.ortho,
+            1.0 if weight is None else float(weight), weight is not None, self.one, self.zero))
+        return e, v / max(self.n_real, 1), r, g
+
+    def _sweep(self, omega, over: bool):
+        """One step: Jacobi (all rows from the last positions) without classes, else one
+        class after the other in place."""
+        if self.classes is None:
+            out = np.empty_like(self.x)
+            _in_parallel(_sweep, 0, len(self.x), self.x, out, self.nb, self.inv_cnt,
+                         self.ortho, omega, over, self.one, self.zero)
+            self.x = out
+            return
+        b = self.classes.bounds
+        for lo, hi in zip(b[:-1], b[1:]):
+            _in_parallel(_sweep, lo, hi, self.x, self.x, self.nb, self.inv_cnt, self.ortho,
+                         omega, over, self.one, self.zero)
+
+
+class Relaxation(Pass):
+    """:class:`dmtjax.solvers.Relax` (exact projection) on the host."""
+
+    def __init__(self, tables: Tables, x0, schedule: str, relaxation: float):
+        super().__init__(tables, x0, schedule != "jacobi", relaxation)
+        self.over = relaxation != 1.0
+
+    def steps(self, m: int) -> None:
+        for _ in range(m):
+            self._sweep(self.step_size, self.over)
 
 
 def _due(count, estimate):  # as SOR.step
     return estimate and count % 2 == 1 and (count < 24 or count % 8 == 1)
 
 
-def _sor_host(key, xc, prev, quotient, omega, count, m, estimate, scale, most):
-    nb, inv_cnt, ortho, bounds, deg = _registry[int(key)].class_order()
-    xc, prev = np.array(xc), np.array(prev)
-    dtype = xc.dtype.type
-    one, zero, scale, most = dtype(1), dtype(0), dtype(scale), dtype(most)
-    quotient, omega, count, estimate = dtype(quotient), dtype(omega), int(count), bool(estimate)
-    last = count + int(m)
-    for _ in range(int(m)):
-        if estimate:
-            if _due(count, estimate):
-                dd, dnd, _, _ = _sums(_in_parallel(_quotient_sums, 0, len(xc), xc, prev, nb,
-                                                   deg))
+class SuccessiveOverRelaxation(Pass):
+    """:class:`dmtjax.solvers.SOR` on the host: its ``step``, omega's estimate included.
+    The Rayleigh quotient of a step is summed while the step is taken
+    (:func:`_sweep_estimate`, in float64) rather than in a pass of its own after it."""
+
+    def __init__(self, tables: Tables, x0, solver):
+        omega = 1.0 if solver.relaxation is None else solver.relaxation
+        super().__init__(tables, x0, True, omega)
+        self.estimate = solver.relaxation is None
+        self.scale = self.x.dtype.type(solver.quotient_scale)
+        self.most = self.x.dtype.type(solver.max_relaxation)
+        self.quotient, self.count = self.x.dtype.type(np.inf), 0
+        self.old = np.empty_like(self.x) if self.estimate else None
+
+    def steps(self, m: int) -> None:
+        dtype, one = self.x.dtype.type, self.one
+        for _ in range(m):
+            if self.estimate:
+                q = min(max(self.scale * self.quotient, self.zero), one)
+                omega = dtype(2) / (one + np.sqrt(q * (dtype(2) - q)))
+                self.step_size = min(max(omega, one), self.most)
+            if not _due(self.count + 1, self.estimate):
+                self._sweep(self.step_size, True)
+            else:  # the next step's estimate is this step's quotient
+                c, sums = self.classes, []
+                for lo, hi in zip(c.bounds[:-1], c.bounds[1:]):
+                    sums += _in_parallel(_sweep_estimate, lo, hi, self.x, self.old, lo,
+                                         self.nb, c.deg, self.inv_cnt, self.ortho,
+                                         self.step_size, one, self.zero)
+                dd, dnd, _, _ = _sums(sums)
                 if dd > 0:
-                    quotient = min(quotient, dtype((dd - dnd) / dd))
-            q = min(max(scale * quotient, zero), one)
-            omega = min(max(dtype(2) / (one + np.sqrt(q * (dtype(2) - q))), one), most)
-        if count + 1 == last or _due(count + 1, estimate):  # the next estimate needs it
-            prev[...] = xc
-        for lo, hi in zip(bounds[:-1], bounds[1:]):
-            _in_parallel(_sweep, lo, hi, xc, xc, nb, inv_cnt, ortho, omega, True, one, zero)
-        count += 1
-    return xc, prev, np.asarray(quotient, xc.dtype), np.asarray(omega, xc.dtype), \
-        np.asarray(count, np.int32)
-
-
-def sor_steps(key, state, m, solver):
-    """``m`` steps of :class:`dmtjax.solvers.SOR` (its ``step``, estimate included) on the
-    host; ``state`` its ``_SORState``."""
-    xc = state.xc
-    out = (jax.ShapeDtypeStruct(xc.shape, xc.dtype),) * 2 + (
-        jax.ShapeDtypeStruct((), xc.dtype),) * 2 + (jax.ShapeDtypeStruct((), jnp.int32),)
-    return _call(_sor_host, out, key, xc, state.xc_prev, state.quotient, state.step_size,
-                 state.count, m, solver.relaxation is None, solver.quotient_scale,
-                 solver.max_relaxation)
-
-
-def _records_host(key, x, weight, objective):
-    t = _registry[int(key)]
-    x = np.asarray(x)
-    e, v, r, g = _sums(_in_parallel(_records, 0, len(x), x, t.nb, t.ortho, float(weight),
-                                    bool(objective), x.dtype.type(1), x.dtype.type(0)))
-    return tuple(np.asarray(a, x.dtype) for a in (e, v / max(t.n_real, 1), r, g))
-
-
-def records(key, x, weight=None):
-    """``(energy, vector, residual max, gap)`` at ``x`` (mesh order) as float64-summed
-    values in ``x``'s dtype; the last two of ``weight * energy`` (None: not computed, 0)."""
-    w = jnp.asarray(1.0 if weight is None else weight, x.dtype)
-    return _call(_records_host, (jax.ShapeDtypeStruct((), x.dtype),) * 4, key, x, w,
-                 weight is not None)
+                    self.quotient = min(self.quotient, dtype((dd - dnd) / dd))
+            self.count += 1

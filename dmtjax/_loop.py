@@ -6,6 +6,8 @@ constants), and runs on the device: ``record_every`` solver steps (an inner loop
 diagnostics of the history and the stopping test, until the test or ``max_steps`` ends it:
 one ``lax.while_loop``. Under differentiation with no stopping test (``relax`` in
 ``jax.grad``) it is a ``lax.scan`` instead: gradients flow through the unrolled steps.
+Where a solver has a compiled pass on the CPU (:mod:`dmtjax._host`), :func:`iterate_host`
+runs the same loop on the host instead.
 """
 
 from __future__ import annotations
@@ -107,6 +109,32 @@ def iterate(solver, problem, x0, *, max_steps: int, record_every: int, tol, diag
     hist = {key: v[:r] for key, v in hist.items()}
     stop = "converged" if bool(done) else "max_steps"
     return x, hist, int(k), stop
+
+
+def iterate_host(run, values, *, max_steps: int, record_every: int, terminate,
+                 callback=None) -> tuple[np.ndarray, dict, int, str]:
+    """:func:`iterate`'s loop on the host, for a solver's CPU pass ``run``
+    (:class:`dmtjax._host.Pass`: steps compiled with numba, the state in NumPy in place):
+    the same records at the same steps, the same stopping test and history, in a Python
+    loop around the compiled steps; nothing is compiled by XLA. ``values(run) -> dict`` of
+    the recorded scalars; ``terminate(values)`` whether to stop. Returns positions (mesh
+    order) and history in NumPy, steps, stop."""
+    _clock.start, _clock.callback = None, callback
+    rows, k, done = [], 0, False
+    try:
+        for at in record_steps(max_steps, record_every):
+            run.steps(int(at - k))
+            k = int(at)
+            row = {"step": np.int32(k), **values(run)}
+            row["time"] = _clock.now(row)
+            rows.append(row)
+            if terminate(row):
+                done = True
+                break
+    finally:
+        _clock.callback = None
+    hist = {key: np.array([r[key] for r in rows]) for key in rows[0]}
+    return run.positions(), hist, k, "converged" if done else "max_steps"
 
 
 @eqx.filter_jit

@@ -11,7 +11,7 @@ import numpy as np
 
 from . import _bucket as bucket
 from . import _host, criteria
-from ._loop import Result, auto_record_every, iterate, record_steps
+from ._loop import Result, auto_record_every, iterate, iterate_host, record_steps
 from ._mesh import DualMesh
 from ._prepared import prepare as prepare_projection
 from ._problem import MARGIN, PreparedMesh, _is_traced, prepare
@@ -69,31 +69,41 @@ class Diagnostics(eqx.Module):
     objective: bool = eqx.field(static=True)
 
     def __call__(self, problem: Problem, x, state) -> dict:
-        energy = problem.criterion if self.objective and _host_term(problem.criterion) \
-            == "energy" else None
-        kinds = {name: _host_term(fn) for name, fn in self.terms}
-        host = {}
-        if problem.host is not None and (energy is not None or any(kinds.values())):
-            values = _host.records(problem.host, x, None if energy is None else energy.weight)
-            host = dict(zip(("energy", "vector", "residual", "gap"), values))  # one pass
-        out = {name: jnp.asarray(fn.weight).astype(x.dtype) * host[kinds[name]]
-               if kinds[name] in host else fn(x, problem.mesh) for name, fn in self.terms}
+        out = {name: fn(x, problem.mesh) for name, fn in self.terms}
         if not self.objective:
             return out
-        if energy is not None and host:
-            out["objective"] = energy.weight * host["energy"]
-            out["residual"] = host["residual"] / problem.scale
-            out["gap"] = host["gap"]
-        else:
-            f, g = problem.value_and_grad(x)
-            out["objective"] = f
-            out["residual"] = jnp.max(jnp.abs(x - problem.project(x - g))) / problem.scale
-            # Frank-Wolfe gap: sum_i max over corners v of g_i . (x_i - v) >= f(x) - f*
-            # (convex f); coordinate by coordinate (no (n, d+1, d) array of corners).
-            gx = sum(g[:, c] * x[:, c] for c in range(x.shape[1]))
-            out["gap"] = jnp.sum(gx - problem.prepared.min_dot(g))
+        f, g = problem.value_and_grad(x)
+        out["objective"] = f
+        out["residual"] = jnp.max(jnp.abs(x - problem.project(x - g))) / problem.scale
+        # Frank-Wolfe gap: sum_i max over corners v of g_i . (x_i - v) >= f(x) - f*
+        # (convex f); coordinate by coordinate (no (n, d+1, d) array of corners).
+        gx = sum(g[:, c] * x[:, c] for c in range(x.shape[1]))
+        out["gap"] = jnp.sum(gx - problem.prepared.min_dot(g))
         out["step_size"] = jnp.asarray(state.step_size, x.dtype)
         return out
+
+    def on_host(self, run, weight, scale, device_mesh) -> dict:
+        """The same values from a CPU pass ``run`` (:class:`dmtjax._host.Pass`), its
+        objective ``weight`` times the energy (None: no objective): ``energy`` and
+        ``vector`` from one compiled pass, other criteria from the compiled JAX criterion
+        on ``device_mesh()``."""
+        e, v, r, g = run.records(weight)
+        host = {"energy": e, "vector": v}
+        dtype = run.x.dtype.type
+        out = {}
+        for name, fn in self.terms:
+            kind = _host_term(fn)
+            out[name] = dtype(float(fn.weight) * host[kind]) if kind else \
+                dtype(_criterion_value(fn, jnp.asarray(run.positions()), device_mesh()))
+        if self.objective:
+            out.update(objective=dtype(weight * e), residual=dtype(r / scale), gap=dtype(g),
+                       step_size=run.step_size)
+        return out
+
+
+@eqx.filter_jit
+def _criterion_value(fn, x, mesh):
+    return fn(x, mesh)
 
 
 def _host_term(fn) -> str | None:
@@ -185,6 +195,11 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
     """The spine: prepare (cached), then the compiled loop of :func:`dmtjax._loop.iterate`.
     ``fn`` None: no objective and no stopping test (``relax``).
 
+    On the CPU, where the solver has a compiled pass (:meth:`AbstractSolver.on_host`: the
+    relaxation with the exact projection, SOR) for the mesh (3D, all orthoschemes) and the
+    objective, if any, is the energy, the same loop runs on the host around it
+    (:func:`_on_host`): no XLA compilation, no copies between steps.
+
     Where :func:`dmtjax._bucket.applies` (Jacobi relaxation and the gradient solvers with
     the library's criteria, on concrete meshes of up to 2^20 vertices), the loop runs on
     the mesh padded to size classes (:func:`dmtjax._bucket.bucketed`, built once and kept
@@ -205,6 +220,9 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
             tol = 1e-10 if dtype == jnp.float64 else 1e-5
         if mesh.n_vertices == 0:
             return _empty(mesh, fn, max_steps, record_every, terms)
+        hosted = _on_host(prep, fn, solver, max_steps, tol, terms, record_every, callback)
+        if hosted is not None:
+            return hosted
         # Bucketing (dmtjax._bucket): the run on a copy padded to size classes, so that
         # meshes of nearby sizes share one compiled loop; the user sees the real rows.
         n = mesh.n_vertices
@@ -223,8 +241,7 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
                               fn)
         problem = Problem(fn, jmesh, prep.projection(),
                           {key: prep.tables(*key) for key in solver.tables()},
-                          jnp.asarray(prep.scale() if fn is not None else 1.0, dtype),
-                          None if _is_traced((fn, mesh, x0)) else prep.host())
+                          jnp.asarray(prep.scale() if fn is not None else 1.0, dtype))
         if fn is not None:
             x0 = _project(problem, x0)
         x, hist, k, stop = iterate(solver, problem, x0, max_steps=max_steps,
@@ -234,6 +251,28 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
         if x.shape[0] != n:
             x = x[:n]
     return Result(mesh.with_positions(x), hist, k, stop)
+
+
+def _on_host(prep, fn, solver, max_steps, tol, terms, record_every, callback):
+    """The run on the CPU pass of :mod:`dmtjax._host` (:func:`dmtjax._loop.iterate_host`)
+    where the mesh has its tables, the solver a pass and the objective (if any) is the
+    energy, nothing traced; else None."""
+    if _is_traced((fn, prep.mesh)) or (fn is not None and _host_term(fn) != "energy"):
+        return None
+    tables = prep.host()
+    x0 = np.asarray(prep.mesh.positions, prep.dtype)
+    if tables is None or (run := solver.on_host(
+            tables, x0 if fn is None else _host.project(tables, x0))) is None:
+        return None
+    weight = None if fn is None else float(fn.weight)
+    scale = prep.scale() if fn is not None else 1.0
+    diagnostics = Diagnostics(terms, fn is not None)
+    x, hist, k, stop = iterate_host(
+        run, lambda r: diagnostics.on_host(r, weight, scale, prep.device_mesh),
+        max_steps=max_steps, record_every=int(record_every), callback=callback,
+        terminate=lambda values: bool(solver.terminate(None, run, values, tol)))
+    return Result(prep.mesh.with_positions(jnp.asarray(x)),
+                  {key: jnp.asarray(v) for key, v in hist.items()}, k, stop)
 
 
 def _concat(x, tail, dtype):

@@ -114,28 +114,21 @@ class PreparedMesh:
             return jax.tree.map(jnp.asarray, topo)
         return self._part(("tables", schedule, projection), build)
 
-    def host(self):
-        """The key of this mesh's tables for the CPU pass of :mod:`dmtjax._host` (relaxation
-        and records compiled with numba), or None where that pass does not apply."""
+    def host(self) -> _host.Tables | None:
+        """This mesh's tables for the CPU pass of :mod:`dmtjax._host` (relaxation and
+        records compiled with numba), or None where that pass does not apply."""
         def build():
             proj = self._host_projection()
             if not _host.eligible(self.mesh, proj) or self.place is not None:
                 return None
             nb, cnt = padded_neighbors(self.mesh)
             inv_cnt = (1.0 / np.maximum(cnt, 1)).astype(self.dtype)  # as _sweep.topology
-
-            # Only the neighbours, not the mesh: the tables must not keep the mesh alive
-            # (the cache lets a preparation go with its mesh).
+            # Only the neighbours, not the mesh: the cache lets a preparation go with its
+            # mesh, which its parts must then not keep alive.
             graph, colour = types.SimpleNamespace(neighbors=self.mesh.neighbors), self.colour
-
-            def classes():
-                order, _, table, bounds = class_order(graph, colour)
-                return order, table, bounds
             real = int((np.asarray(self.mesh.simplex_ids) >= 0).sum())
-            tables = _host.Tables(nb, inv_cnt, proj, classes, real)
-            return _host.register(tables), tables  # the tables live with this part
-        part = self._part("host", build)
-        return None if part is None else part[0]
+            return _host.Tables(nb, inv_cnt, proj, lambda: class_order(graph, colour), real)
+        return self._part("host", build)
 
     def scale(self) -> float:
         """The mean edge length of the simplices (the unit of the stationarity residual)."""

@@ -7,17 +7,21 @@ On the MNI152 T1 template that nilearn ships (white matter, a single threshold) 
 volume of nibabel's EPI example, loaded as a researcher would (float32, as
 ``img.get_fdata(dtype=np.float32)``; spacing from the header), it times with the defaults:
 
-- ``extract_volume`` + ``relax(mesh, 100)``: the first call on a mesh, preparation and
-  compilation included;
+- ``extract_volume`` + ``relax(mesh, 100)``: the first call on a mesh, preparation (and
+  compilation, where there is any) included;
 - a second ``relax(mesh, 100)`` on the same mesh (prepared and compiled already; the
   least of three calls, as for every repeated call here);
 - ``optimize(mesh, "energy", solver="sor", max_steps=100)``, its history recorded, twice
   (the first call prepares its own tables and compiles);
 - VTK's ``vtkSurfaceNets3D`` with 100 smoothing iterations on the same labels (the volume
-  thresholded at the same value, conversion to VTK included);
+  thresholded at the same value, conversion to VTK included; the least of three runs);
 - the compiled loop alone (100 Jacobi steps on the prepared tables, nothing recorded, as
   ``bench_relax.py`` measures it: on the CPU the compiled pass of ``dmtjax/_host.py``):
   the second figure, not the user's.
+
+Both libraries are imported before any timing (``import vtk`` took 0.3-0.9 s here, dmtjax's
+modules as much; an earlier version counted VTK's import in its first run). The first
+calls do include numba loading dmtjax's compiled kernels from its cache.
 
 It prints the seconds and the ratios: end to end against VTK, the second ``relax`` against
 the compiled loop (its rate as a fraction of the loop's), and ``optimize(sor)`` against
@@ -55,9 +59,13 @@ def scans(quick: bool):
 
 
 def vtk_surface_nets(vol, spacing, t_in, iterations=100):
-    """Seconds for VTK's SurfaceNets3D with ``iterations`` smoothing steps, and its
-    vertex count."""
-    import vtk
+    """Seconds for VTK's SurfaceNets3D with ``iterations`` smoothing steps (the least of
+    three runs; VTK compiles nothing, so each run is a first run), and its vertex count."""
+    return min(_vtk_run(vol, spacing, t_in, iterations) for _ in range(3))
+
+
+def _vtk_run(vol, spacing, t_in, iterations):
+    import vtk  # imported before any timing (main)
     from vtk.util.numpy_support import numpy_to_vtk
 
     t = time.perf_counter()
@@ -90,6 +98,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a crop of the template")
     args = ap.parse_args()
+    # Imports outside the timings, for both (once per process: about a second each here).
+    import vtk  # noqa: F401
+    dmtjax.relax, dmtjax.optimize, dmtjax.extract_volume  # noqa: B018 (lazy submodules)
     for name, vol, spacing, t_in in scans(args.quick):
         t_vtk, n_vtk = vtk_surface_nets(vol, spacing, t_in)
         t_ext, mesh = timed(lambda: dmtjax.extract_volume(vol, t_in=t_in, spacing=spacing))

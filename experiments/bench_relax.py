@@ -7,8 +7,8 @@ on the CPU the compiled pass of ``dmtjax/_host.py``), in float32 and float64, an
 XLA step map it replaces there (``f32 XLA``, the path of other devices), beside two plain
 vectorised NumPy versions of the same iteration measured in the same run: ``numpy``
 projects by enumerating faces (any simplex), ``numpy-ortho`` with the orthoscheme formula
-dmtjax itself uses on these meshes (see ``dmtjax/_prepared.py``), so that the ratio to it measures the implementation alone. Beside
-them VTK's vtkSurfaceNets3D (100 smoothing iterations on the same ball volume) when vtk is
+dmtjax itself uses on these meshes (see ``dmtjax/_prepared.py``), so that the ratio to it
+measures the implementation alone. Beside them VTK's vtkSurfaceNets3D (100 smoothing iterations on the same ball volume) when vtk is
 installed.
 """
 
@@ -87,10 +87,13 @@ def kernel(mesh, iterations, host=True):
     CPU pass of ``dmtjax._host`` where it applies; ``host=False``: the XLA step map) on
     prepared tables, nothing recorded; returns ``run(x) -> x``."""
     prep = dmtjax.prepare(mesh)
-    key = prep.host() if host else None
-    if key is not None:
-        loop = jax.jit(lambda x, k: _host.relax_steps(k, x, iterations, 1.0, "jacobi", False))
-        return lambda x: loop(x, key)
+    tables = prep.host() if host else None
+    if tables is not None:
+        def run(x):
+            p = _host.Relaxation(tables, np.asarray(x), "jacobi", 1.0)
+            p.steps(iterations)
+            return p.x
+        return run
     topo = prep.tables("jacobi")
     step = step_fn("jacobi", "exact", 1.0)
     loop = jax.jit(lambda x, t: jax.lax.fori_loop(0, iterations, lambda _, y: step(y, t), x))

@@ -61,6 +61,21 @@ def test_sor_and_its_records_agree(monkeypatch):
         assert h[-1] < 1e-3 * h[0]
 
 
+def test_the_pass_compiles_no_loop(monkeypatch):
+    from test_optimize import _count_loop_traces
+
+    count = _count_loop_traces(monkeypatch)
+    mesh = dmtjax.extract_volume(ball(6)[0], t_in=0.0)
+    seen = []
+    res = dmtjax.relax(mesh, 7, record_every=3, callback=lambda k, v: seen.append(k))
+    sor = dmtjax.optimize(mesh, "energy", solver="sor", max_steps=5, tol=0.0)
+    assert count[0] == 0
+    assert seen == [0, 3, 6, 7] and res.history["step"].tolist() == seen
+    assert res.history["time"].dtype == jnp.float32 and res.history["step"].dtype == jnp.int32
+    assert sor.steps == 5 and sor.stop == "max_steps"
+    assert sor.history["energy"][-1] < sor.history["energy"][0]
+
+
 def test_the_pass_applies_where_it_can():
     dens, _ = ball(6)
     assert dmtjax.prepare(dmtjax.extract_volume(dens, t_in=0.0)).host() is not None

@@ -237,7 +237,12 @@ def _count_loop_traces(monkeypatch):
 
 
 def test_one_compile_per_size_class(same_class, monkeypatch):
+    from dmtjax import _host
+
     assert len({m.n_vertices for m in same_class}) == 3
+    # The compiled loop: on the CPU, relax takes the host pass on these meshes (nothing
+    # to compile, see test_host.py).
+    monkeypatch.setattr(_host, "eligible", lambda *a: False)
     count = _count_loop_traces(monkeypatch)
     for mesh in same_class:
         res = dmtjax.relax(mesh, 3, record=())

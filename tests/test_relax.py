@@ -175,9 +175,8 @@ def test_preparation_is_reused_and_progress_reported(ball8):
     np.testing.assert_allclose([e for _, e in seen], first.history["energy"], rtol=1e-6)
     # The result's mesh shares the arrays: the same preparation, not a new one.
     prep = dmtjax.prepare(first.mesh)
-    # (Jacobi runs on the copy padded to a size class, kept with the preparation.)
-    assert prep._parts is dmtjax.prepare(mesh)._parts and ("tables", "jacobi", "exact") in \
-        prep._parts["bucket"]._parts
+    # (On the CPU the run takes the host pass, whose tables are kept with the preparation.)
+    assert prep._parts is dmtjax.prepare(mesh)._parts and prep._parts["host"] is not None
     again = dmtjax.relax(dmtjax.prepare(mesh), 4, record=())  # accepted as a mesh
     np.testing.assert_array_equal(again.mesh.positions, first.mesh.positions)
     assert dmtjax.prepare(mesh, margin=0.0)._parts is not prep._parts

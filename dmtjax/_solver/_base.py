@@ -8,6 +8,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from .._mesh import DualMesh
@@ -18,15 +19,13 @@ class Problem(eqx.Module):
     """Minimise ``criterion(x, mesh)`` over positions with every vertex in its (shrunk)
     simplex. ``prepared`` holds the projection (:func:`dmtjax._prepared.prepare`),
     ``tables`` the relaxation's neighbour tables by ``(schedule, projection)`` (those the
-    solver's :meth:`AbstractSolver.tables` names), ``scale`` the mean simplex edge, ``host``
-    the key of the mesh's tables for the CPU pass of :mod:`dmtjax._host` (None: not used)."""
+    solver's :meth:`AbstractSolver.tables` names), ``scale`` the mean simplex edge."""
 
     criterion: Any  # (x, mesh) -> scalar, e.g. a dmtjax.criteria.Term; None for relax
     mesh: DualMesh
     prepared: Any  # from dmtjax._prepared.prepare
     tables: dict = eqx.field(default_factory=dict)
     scale: Any = 1.0
-    host: Any = None
 
     def value(self, x: Float[Array, "n d"]) -> Float[Array, ""]:
         return self.criterion(x, self.mesh)
@@ -58,11 +57,12 @@ class AbstractSolver(eqx.Module):
     - ``state = init(problem, x0)``: pure (traced inside the loop's compiled function);
     - ``state = step(problem, state)``: one step, pure; the state's types never change;
     - ``state = steps(problem, state, m)``: ``m`` (traced) steps; by default a loop of
-      ``step`` (the relaxations run them on the host CPU where ``problem.host`` says so);
+      ``step``;
     - ``positions(problem, state)``: the current feasible positions, in mesh order
       (default ``state.x``);
     - ``terminate(problem, state, values, tol)``: whether to stop, from the recorded
-      ``values`` (default: the stationarity residual ``<= tol``).
+      ``values`` (default: the stationarity residual ``<= tol``);
+    - ``on_host(tables, x0)``: its pass on the CPU, or None (see :meth:`on_host`).
 
     Every state has ``step_size``. Fields are validated at construction (``ValueError``).
     """
@@ -90,6 +90,13 @@ class AbstractSolver(eqx.Module):
         if tol is None or "residual" not in values:
             return jnp.asarray(False)
         return values["residual"] <= tol
+
+    def on_host(self, tables, x0: np.ndarray):
+        """The solver's pass on the CPU (:class:`dmtjax._host.Pass`, compiled with numba)
+        from ``x0`` ``(n, 3)`` on a mesh's host ``tables``, which
+        :func:`dmtjax._loop.iterate_host` runs; None (the default): the solver has none,
+        and runs in the compiled loop."""
+        return None
 
     def tables(self) -> tuple[tuple[str, str], ...]:
         """The ``(schedule, projection)`` neighbour tables the solver reads from the

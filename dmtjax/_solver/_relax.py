@@ -74,12 +74,10 @@ class Relax(AbstractSolver):
         step = step_fn(self.schedule, self.projection, float(self.relaxation), ordered=True)
         return _RelaxState(step(state.x, self._topo(problem)), state.step_size)
 
-    def steps(self, problem, state, m):
-        if problem.host is None or self.projection != "exact":
-            return super().steps(problem, state, m)
-        x = _host.relax_steps(problem.host, state.x, m, self.relaxation, self.schedule,
-                              over=self.relaxation != 1.0)
-        return _RelaxState(x, state.step_size)
+    def on_host(self, tables, x0):
+        if self.projection != "exact":
+            return None
+        return _host.Relaxation(tables, x0, self.schedule, self.relaxation)
 
     def positions(self, problem, state):
         if self.schedule == "jacobi":
@@ -157,10 +155,8 @@ class SOR(AbstractSolver):
     def positions(self, problem, state):
         return state.xc[problem.tables["gauss-seidel", "exact"]["inverse"]]
 
-    def steps(self, problem, state, m):
-        if problem.host is None:
-            return super().steps(problem, state, m)
-        return _SORState(*_host.sor_steps(problem.host, state, m, self))
+    def on_host(self, tables, x0):
+        return _host.SuccessiveOverRelaxation(tables, x0, self)
 
     def step(self, problem, state):
         omega, quotient = state.step_size, state.quotient
