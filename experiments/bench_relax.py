@@ -8,8 +8,8 @@ XLA step map it replaces there (``f32 XLA``, the path of other devices), beside 
 vectorised NumPy versions of the same iteration measured in the same run: ``numpy``
 projects by enumerating faces (any simplex), ``numpy-ortho`` with the orthoscheme formula
 dmtjax itself uses on these meshes (see ``dmtjax/_prepared.py``), so that the ratio to it
-measures the implementation alone. Beside them VTK's vtkSurfaceNets3D (100 smoothing iterations on the same ball volume) when vtk is
-installed.
+measures the implementation alone. Beside them VTK's vtkSurfaceNets3D (100 smoothing
+iterations on the same ball volume) when vtk is installed.
 """
 
 import argparse
