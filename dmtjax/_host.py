@@ -22,8 +22,6 @@ other solvers and objectives.
 
 from __future__ import annotations
 
-import concurrent.futures
-import os
 import threading
 import types
 
@@ -32,6 +30,7 @@ import numba
 import numpy as np
 
 from ._prepared import Orthoscheme
+from ._threads import in_parallel as _in_parallel
 
 # Orthoscheme rows packed per vertex (one 18-number row: v0, the steps, the reciprocal sums
 # in this order of (j, k)), so that a vertex's data is one cache line or two.
@@ -182,27 +181,6 @@ def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
                 low = min(low, dot)
             gap += g0 * x0 + g1 * x1 + g2 * x2 - low
     return energy, vec, res, gap
-
-
-# Rows per task: a fixed split (not one per thread), so that the sums above come out the
-# same on every machine. Fewer rows than _PARALLEL run in the calling thread: waking the
-# pool's threads cost more than it saved at 1e5 rows on a loaded 2-core machine.
-_ROWS = 1 << 16
-_PARALLEL = 1 << 18
-_pool = None
-
-
-def _in_parallel(fn, lo, hi, *args):
-    """``fn(*args, a, b)`` over ``[lo, hi)`` in pieces of ``_ROWS`` rows, on a thread pool
-    for large ranges (the kernels release the GIL); their results in order."""
-    global _pool
-    bounds = list(range(lo, hi, _ROWS)) + [hi]
-    pieces = list(zip(bounds[:-1], bounds[1:])) or [(lo, hi)]
-    if hi - lo < _PARALLEL or (os.cpu_count() or 1) == 1:
-        return [fn(*args, a, b) for a, b in pieces]
-    if _pool is None:
-        _pool = concurrent.futures.ThreadPoolExecutor(os.cpu_count())
-    return list(_pool.map(lambda ab: fn(*args, *ab), pieces))
 
 
 def _sums(parts):

@@ -14,7 +14,7 @@ from . import _host, criteria
 from ._loop import Result, auto_record_every, iterate, iterate_host, record_steps
 from ._mesh import DualMesh
 from ._prepared import prepare as prepare_projection
-from ._problem import MARGIN, PreparedMesh, _is_traced, prepare
+from ._problem import MARGIN, PreparedMesh, _is_traced, prepare, to_device
 from ._shard import ShardedMesh, run_sharded
 from ._solver import BFGS, FISTA, PGD, SOR, AbstractSolver, Problem, Relax
 from ._x64 import x64_for
@@ -232,7 +232,8 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
             prep = bucket.bucketed(prep)
             x0 = _concat(mesh.positions, np.asarray(prep.mesh.positions)[n:], dtype)
         else:
-            x0 = jnp.asarray(mesh.positions, dtype)
+            x0 = to_device(np.asarray(mesh.positions, dtype)) \
+                if isinstance(mesh.positions, np.ndarray) else jnp.asarray(mesh.positions, dtype)
         jmesh = prep.device_mesh()
         if fn is not None:
             # Python numbers in the criterion (weights, t_iso) become arrays: traced, not
@@ -270,9 +271,10 @@ def _on_host(prep, fn, solver, max_steps, tol, terms, record_every, callback):
     x, hist, k, stop = iterate_host(
         run, lambda r: diagnostics.on_host(r, weight, scale, prep.device_mesh),
         max_steps=max_steps, record_every=int(record_every), callback=callback,
-        terminate=lambda values: bool(solver.terminate(None, run, values, tol)))
-    return Result(prep.mesh.with_positions(jnp.asarray(x)),
-                  {key: jnp.asarray(v) for key, v in hist.items()}, k, stop)
+        terminate=lambda values: tol is not None and bool(solver.terminate(None, run, values,
+                                                                            tol)))
+    return Result(prep.mesh.with_positions(to_device(x)),
+                  {key: to_device(v) for key, v in hist.items()}, k, stop)
 
 
 def _concat(x, tail, dtype):
@@ -280,7 +282,7 @@ def _concat(x, tail, dtype):
     no compilation per shape)."""
     if isinstance(x, jax.Array):
         return jnp.concatenate([x.astype(dtype), jnp.asarray(tail, dtype)])
-    return jnp.asarray(np.concatenate([np.asarray(x, dtype), np.asarray(tail, dtype)]))
+    return to_device(np.concatenate([np.asarray(x, dtype), np.asarray(tail, dtype)]))
 
 
 @eqx.filter_jit

@@ -39,6 +39,8 @@ import numba
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._threads import in_parallel
+
 
 def _where_min(a, b):
     return jnp.where(a < b, a, b)  # not jnp.minimum: NaN-aware min/max is slow on CPU
@@ -314,7 +316,9 @@ def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None)
     eps = np.finfo(s.dtype if s.dtype.kind == "f" else np.float64).eps
     sd = s.astype(dtype, copy=False)
     packed = np.empty((n, d + d * d + d * (d + 1) // 2), dtype)
-    choice = _orthoscheme_rows(s, sd, dtype.type(1.0 - k * margin), eps, _paths(k), packed)
+    choice = np.empty(n, np.int64)
+    in_parallel(_orthoscheme_rows, 0, n, s, sd, dtype.type(1.0 - k * margin), eps, _paths(k),
+                packed, choice)
     part = (choice < 0).astype(np.int64)
     rows = [np.flatnonzero(part == i) for i in (0, 1)]
     ortho = _packed_orthoscheme(packed if len(rows[0]) == n else packed[rows[0]], d)
@@ -327,19 +331,19 @@ def _paths(k: int) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _orthoscheme_rows(s, sd, factor, eps, paths, out):
-    """Per simplex: the index in ``paths`` of its first orthogonal path as
-    :func:`orthoscheme_paths` finds it (float64, from ``s``), or -1; for each found, its
-    packed :class:`Orthoscheme` row in ``out`` from ``sd`` (``s`` in the target dtype),
+def _orthoscheme_rows(s, sd, factor, eps, paths, out, choice, lo, hi):
+    """Per simplex ``lo:hi``: in ``choice``, the index in ``paths`` of its first orthogonal
+    path as :func:`orthoscheme_paths` finds it (float64, from ``s``), or -1; for each found,
+    its packed :class:`Orthoscheme` row in ``out`` from ``sd`` (``s`` in the target dtype),
     shrunk by ``factor`` about its centroid as :func:`shrink` does, in that dtype."""
     n, k, d = s.shape
-    choice = np.full(n, -1, np.int64)
     e = np.zeros((k, k, d))
     nrm = np.zeros((k, k))
     c = np.empty((k, d), sd.dtype)
     g = np.empty(d, sd.dtype)
     w = np.empty(d, sd.dtype)
-    for i in range(n):
+    for i in range(lo, hi):
+        choice[i] = -1
         scale = 0.0
         for a in range(k):
             for j in range(d):
@@ -392,7 +396,6 @@ def _orthoscheme_rows(s, sd, factor, eps, paths, out):
                     t += w[x]
                 out[i, col] = 1 / t
                 col += 1
-    return choice
 
 
 def _packed_orthoscheme(packed: np.ndarray, d: int) -> Orthoscheme:

@@ -38,6 +38,12 @@ def check_margin(margin, d: int) -> float:
     return m
 
 
+def to_device(a):
+    """``a`` as a JAX array: NumPy arrays by ``jax.device_put`` (``jnp.asarray`` compiles a
+    copy for every new shape and dtype, a tenth of a second for a mesh's dozen arrays)."""
+    return jax.device_put(a) if isinstance(a, np.ndarray) else jnp.asarray(a)
+
+
 def _is_traced(tree) -> bool:
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
 
@@ -87,7 +93,7 @@ class PreparedMesh:
                 a = np.asarray(a)
                 # A copy: on the CPU an alias would keep the mesh's own array alive, and
                 # with it the cache entry (see prepare).
-                return jnp.array(a, self.dtype if a.dtype.kind == "f" else None, copy=True)
+                return jax.device_put(np.array(a, self.dtype if a.dtype.kind == "f" else None))
             return jax.tree.map(conv, self.mesh)
         return self._part("mesh", build)
 
@@ -99,7 +105,7 @@ class PreparedMesh:
 
     def projection(self):
         """The exact projection into the simplices shrunk by ``margin``, on the device."""
-        return self._part("projection", lambda: jax.tree.map(jnp.asarray,
+        return self._part("projection", lambda: jax.tree.map(to_device,
                                                              self._host_projection()))
 
     def tables(self, schedule: str, projection: str = "exact") -> dict:
@@ -111,7 +117,7 @@ class PreparedMesh:
                             self._host_projection() if exact else None, self.colour)
             if exact and schedule == "jacobi":  # the whole projection: the device copy
                 topo["prepared"] = self.projection()
-            return jax.tree.map(jnp.asarray, topo)
+            return jax.tree.map(to_device, topo)
         return self._part(("tables", schedule, projection), build)
 
     def host(self) -> _host.Tables | None:
