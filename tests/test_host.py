@@ -30,15 +30,18 @@ def _runs(dtype, monkeypatch, run):
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 def test_relaxation_is_bit_identical(dtype, monkeypatch):
-    def run(prep):
-        return [dmtjax.relax(prep, 13, schedule=s, record_every=5)
+    def run(prep):  # "area": a criterion the host pass hands to JAX
+        return [dmtjax.relax(prep, 13, schedule=s, record_every=5,
+                             record=("vector", "energy", "area")[:3 if s == "jacobi" else 2])
                 for s in ("jacobi", "gauss-seidel")]
     for a, b in zip(*_runs(dtype, monkeypatch, run)):
         assert a.mesh.positions.dtype == dtype
         np.testing.assert_array_equal(a.mesh.positions, b.mesh.positions)
         np.testing.assert_array_equal(a.history["step"], [0, 5, 10, 13])
+        assert a.history.keys() == b.history.keys()
         tol = 1e-13 if dtype == np.float64 else 1e-5  # float64 sums against dtype sums
-        for k in ("vector", "energy"):
+        for k in set(a.history) - {"step", "time"}:
+            assert a.history[k].dtype == dtype
             np.testing.assert_allclose(a.history[k], b.history[k], rtol=tol)
 
 
