@@ -271,10 +271,12 @@ class Pass:
         """One step: Jacobi (all rows from the last positions) without classes, else one
         class after the other in place."""
         if self.classes is None:
-            out = np.empty_like(self.x)
+            # Two buffers in turn: a new array per step would be new pages to fault in.
+            out = getattr(self, "_spare", None)
+            out = np.empty_like(self.x) if out is None else out
             _in_parallel(_sweep, 0, len(self.x), self.x, out, self.nb, self.inv_cnt,
                          self.ortho, omega, over, self.one, self.zero)
-            self.x = out
+            self.x, self._spare = out, self.x
             return
         b = self.classes.bounds
         for lo, hi in zip(b[:-1], b[1:]):
