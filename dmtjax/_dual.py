@@ -47,79 +47,76 @@ def empty_mesh(d: int, dtype=np.float64) -> DualMesh:
     )
 
 
-def _chain_minima(nxt: np.ndarray):
-    """For each entry, the smallest entry reached from it by following ``nxt`` (-1 ends a
-    chain; a closed cycle is all reached) and whether its chain ends.
+# The rings are pointer chases, sequential within each ring; compiled (numba, a dependency
+# for this), each is a pass or two over the entries (in NumPy, pointer doubling and a pass
+# of gathers per ring rank took a fifth of a brain's band extraction).
+@numba.njit(cache=True, nogil=True)
+def _chains(nxt):
+    """The rings of a successor map: ``nxt[i]`` is the entry after entry i (-1: its ring
+    ends there). A ring starts at its entry without predecessor (an open ring), else at its
+    smallest entry (a closed one). Returns the starts (increasing), their rings' sizes,
+    whether each ring is closed, its smallest entry, and a status (1: an entry is two
+    entries' successor, or a walk is caught in a cycle)."""
+    n = len(nxt)
+    has_pred = np.zeros(n, np.bool_)
+    size = np.zeros(n, np.int64)  # per start entry
+    low = np.empty(n, np.int64)
+    no = np.zeros(0, np.int64)
+    for i in range(n):
+        j = nxt[i]
+        if j >= 0:
+            if has_pred[j]:
+                return no, no, np.zeros(0, np.bool_), no, 1
+            has_pred[j] = True
+    seen = np.zeros(n, np.bool_)
+    for closed in (False, True):  # open rings first: the rest are cycles
+        for i in range(n):
+            if seen[i] or has_pred[i] != closed:
+                continue
+            j, k, lo = i, 0, i
+            while True:
+                seen[j] = True
+                k += 1
+                lo = min(lo, j)
+                j = nxt[j]
+                if j < 0 or j == i:
+                    break
+                if k > n:  # pragma: no cover - not without an entry of two predecessors
+                    return no, no, np.zeros(0, np.bool_), no, 1
+            size[i], low[i] = k, lo
+    start = np.flatnonzero(size)
+    return start, size[start], has_pred[start], low[start], 0
 
-    Pointer doubling: after round r, ``m[i]`` is the minimum and ``end[i]`` whether the
-    chain ends within the 2^r entries from i on. Once a round changes neither, no later
-    round does (each entry already has the minimum and end of the window after it).
-    """
-    idx = np.arange(len(nxt), dtype=nxt.dtype)
-    jump = np.where(nxt >= 0, nxt, idx)
-    m, end = idx, nxt < 0
-    while True:
-        m2, end2 = np.minimum(m, m[jump]), end | end[jump]
-        if np.array_equal(m2, m) and np.array_equal(end2, end):
-            return m, end
-        m, end, jump = m2, end2, jump[jump]
+
+@numba.njit(cache=True, nogil=True)
+def _write_rings(start, offsets, nxt, u, corners):
+    """Each ring walked from its start and written at its offset: per entry (``u`` = 16
+    simplex + code) its simplex, the corner across whose facet the ring goes on and the
+    edge's (inside, outside) corners, ``corners[2, code]`` and ``corners[:2, code]``."""
+    n_entries = offsets[-1]
+    tet = np.empty(n_entries, np.int32)
+    nx = np.empty(n_entries, np.int8)
+    edge = np.empty((n_entries, 2), np.int8)
+    for r in range(len(start)):
+        e = start[r]
+        for k in range(offsets[r], offsets[r + 1]):
+            t, code = u[e] >> 4, u[e] & 15
+            tet[k], nx[k] = t, corners[2, code]
+            edge[k, 0], edge[k, 1] = corners[0, code], corners[1, code]
+            e = nxt[e]
+    return tet, nx, edge
 
 
-def _walk_rings(start, advance, open_start, n_entries: int, key):
-    """Walk the rings from their start entries.
-
-    Entries are integers; ``advance(u)`` gives the entries after entries ``u`` (negative
-    where a ring ends). A walk stops where it ends or comes back to its start. Walks that
-    end are kept only from ``open_start`` (marks meant for closed rings may also lie on
-    open ones). Rings are sorted by ``key(start entries)``, then by start entry; only open
-    rings may share a key (an edge whose star given simplices break up). Returns the
-    entries ring after ring, the ring offsets and whether each ring is closed.
-    """
-    steps = []  # (ring, entry) at each rank
-    cur, live = start, np.arange(len(start))
-    closed = np.zeros(len(start), bool)
-    size = np.zeros(len(start), np.int64)
-    while len(cur):
-        if len(steps) > n_entries:  # a walk caught in a cycle that misses its start
-            raise ValueError(_NON_CONFORMING)
-        steps.append((live, cur))
-        cur = advance(cur)
-        back = cur == start[live]
-        keep = (cur >= 0) & ~back
-        if not keep.all():
-            closed[live[back]] = True
-            size[live[~keep]] = len(steps)
-            cur, live = cur[keep], live[keep]
-    ring = np.flatnonzero(closed | open_start)
-    if size[ring].sum() != n_entries:
+def _sorted_rings(start, size, closed, key, n_entries: int):
+    """The rings (given by increasing ``start``) sorted by ``key``, then by start; only
+    open rings may share a key (an edge whose star missing simplices, given ones with an
+    unknown corner, break up). Returns the starts, offsets and closed in that order."""
+    order = np.argsort(key, kind="stable")
+    twice = np.flatnonzero(key[order[1:]] == key[order[:-1]])
+    if size.sum() != n_entries or np.any(closed[order[twice]] | closed[order[twice + 1]]):
         raise ValueError(_NON_CONFORMING)
-    k = key(start[ring])
-    order = np.lexsort((start[ring], k))
-    # Two rings about one edge: only open ones, where missing simplices (given ones with an
-    # unknown corner) break up the edge's star; never a closed one.
-    twice = np.flatnonzero(k[order[1:]] == k[order[:-1]])
-    if np.any(closed[ring[order[twice]]] | closed[ring[order[twice + 1]]]):
-        raise ValueError(_NON_CONFORMING)
-    ring = ring[order]
-    offsets = np.r_[0, np.cumsum(size[ring])]
-    at = np.full(len(start), -1, np.int64)  # each ring's offset in the output
-    at[ring] = offsets[:-1]
-    out = np.empty(n_entries, start.dtype)
-    for r, (live, cur) in enumerate(steps):
-        pos = at[live]
-        if len(ring) < len(start):
-            pos, cur = pos[pos >= 0], cur[pos >= 0]
-        out[pos + r] = cur
-    return out, offsets.astype(np.int32), closed[ring]
-
-
-def _has_pred(nxt: np.ndarray) -> np.ndarray:
-    """Whether each entry is some entry's ``nxt``; raises if one is two entries'."""
-    has_pred = np.zeros(len(nxt) + 1, bool)
-    has_pred[nxt] = True  # nxt = -1 marks the spare last slot
-    if has_pred[:-1].sum() != (nxt >= 0).sum():
-        raise ValueError(_NON_CONFORMING)
-    return has_pred[:-1]
+    start, size, closed = start[order], size[order], closed[order]
+    return start, np.r_[0, np.cumsum(size)].astype(np.int32), closed
 
 
 @functools.cache
@@ -274,73 +271,97 @@ def _facets_edges_centroids(coords, labels, neighbors):
     return nb, open_ends, edges, positions
 
 
+@numba.njit(cache=True, nogil=True)
+def _tet_successors(labels, nb, point_ids, tet_edges, corners, slot):
+    """The ring entries of tetrahedra, in (simplex, edge) order, as ``u`` = 16 t + code
+    (see ``_rings_3d``), and each one's successor ``nxt``: the entry of the same edge (the
+    same two point ids) in the simplex across facet ``corners[2, code]``, -1 where there is
+    none. Also a status (1: that simplex lacks the edge, or has it without an entry)."""
+    n = labels.shape[0]
+    first = np.empty(n, np.int64)  # each simplex's first entry
+    m = 0
+    for t in range(n):
+        first[t] = m
+        for e in range(6):
+            m += labels[t, tet_edges[e, 0]] != labels[t, tet_edges[e, 1]]
+    u = np.empty(m, np.int64)
+    nxt = np.empty(m, np.int64)
+    r = 0
+    for t in range(n):
+        for e in range(6):
+            i = tet_edges[e, 0]
+            if labels[t, i] == labels[t, tet_edges[e, 1]]:
+                continue
+            code = 2 * e + (labels[t, i] == 0)
+            u[r] = 16 * t + code
+            nxt[r] = -1
+            nt = nb[t, corners[2, code]]
+            if nt >= 0:
+                pa, pb = point_ids[t, corners[0, code]], point_ids[t, corners[1, code]]
+                qa, qb = -1, -1
+                for q in range(4):
+                    if qa < 0 and point_ids[nt, q] == pa:
+                        qa = q
+                    if qb < 0 and point_ids[nt, q] == pb:
+                        qb = q
+                if qa < 0 or qb < 0 or labels[nt, qa] == labels[nt, qb]:
+                    return u, nxt, 1
+                nxt[r] = first[nt]  # plus nt's entries before edge (qa, qb)
+                for f in range(slot[qa, qb]):
+                    nxt[r] += labels[nt, tet_edges[f, 0]] != labels[nt, tet_edges[f, 1]]
+            r += 1
+    return u, nxt, 0
+
+
 def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
     """The rings of tetrahedra: (vertices, next corner, edge corners, offsets, closed).
 
-    ``open_ends``: whether some active facet has no neighbour (so rings may be open).
+    Rings are sorted by their edge's point ids (inside, outside), then by their start
+    entry, which is the entry without predecessor for an open ring and the smallest for a
+    closed one. ``open_ends``: whether some active facet has no neighbour (so rings may be
+    open).
     """
-    n = len(labels)
     # One ring entry per (simplex t, edge) whose edge joins an inside and an outside
     # corner, written u = 16 t + code with code = 2 edge + (whether the edge's first
-    # corner is the outside one); _CORNERS[:, code] are its corners (a, b, c).
-    a, b, c = _CORNERS
-    point_ids = point_ids.ravel()
+    # corner is the outside one); _CORNERS[:, code] are its corners (a, b, c): the ring
+    # goes on across the facet opposite c.
     span = int(point_ids.max()) + 1
-
-    def unpack(u):
-        return u >> 4, u & 15
-
-    def key(u):  # sorts rings by their edge's point ids (inside, outside)
-        t, code = unpack(u)
-        return point_ids[t * 4 + a[code]] * span + point_ids[t * 4 + b[code]]
-
     if kuhn_perm is not None:
+        perm = kuhn_perm.astype(np.int64)
         next_code, first = _kuhn_ring_tables()
-        start, size, keep, k, n_entries, status = _kuhn_walk_sizes(
-            labels, nb, kuhn_perm.astype(np.int64), point_ids.reshape(n, 4), span, next_code,
-            first, _TET_EDGES, _CORNERS, open_ends)
+        start, size, keep, key, n_entries, status = _kuhn_walk_sizes(
+            labels, nb, perm, point_ids, span, next_code, first, _TET_EDGES, _CORNERS,
+            open_ends)
         if status:
             raise ValueError(_NON_CONFORMING)
         ring = np.flatnonzero(keep)
-        start, size, closed, k = start[ring], size[ring], keep[ring] == 1, k[ring]
-        order = np.argsort(k, kind="stable")  # then by start, as the starts are sorted
-        twice = np.flatnonzero(k[order[1:]] == k[order[:-1]])
-        if size.sum() != n_entries or np.any(closed[order[twice]] | closed[order[twice + 1]]):
-            raise ValueError(_NON_CONFORMING)
-        start, size, closed = start[order], size[order], closed[order]
-        offsets = np.r_[0, np.cumsum(size)].astype(np.int32)
-        return *_kuhn_walk(start, offsets, nb, kuhn_perm.astype(np.int64), next_code,
-                           _CORNERS, n_entries), offsets, closed
-    else:
-        li = np.take(labels, _TET_EDGES[:, 0], axis=1)
-        is_entry = li != np.take(labels, _TET_EDGES[:, 1], axis=1)
-        n_entries = int(is_entry.sum())
-        # The successor: the next simplex's entry with the same edge end points.
-        f = np.flatnonzero(is_entry)  # the entries in (t, edge) order
-        u = 16 * (f // 6) + 2 * (f % 6) + (li.ravel()[f] == 0)
-        t, code = unpack(u)
-        nt = nb.ravel()[t * 4 + c[code]].astype(np.int64)
-        pa, pb = point_ids[t * 4 + a[code]], point_ids[t * 4 + b[code]]
-        q = np.take(point_ids.reshape(n, 4), np.maximum(nt, 0), axis=0)  # its corners
-        qa, qb = np.argmax(q == pa[:, None], axis=1), np.argmax(q == pb[:, None], axis=1)
-        rows = np.arange(len(u))
-        if np.any((nt >= 0) & ((q[rows, qa] != pa) | (q[rows, qb] != pb))):
-            raise ValueError(_NON_CONFORMING)
-        entry_of = np.cumsum(is_entry) - 1  # (simplex, edge) -> entry
-        nxt = np.where(nt >= 0, entry_of[nt * 6 + _SLOT[qa, qb]], -1)  # nt = -1 wraps
-        # A ring starts at its entry without predecessor, else at its first entry.
-        has_pred = _has_pred(nxt)
-        m, end = _chain_minima(nxt)
-        start = np.flatnonzero(~has_pred | ((m == rows) & ~end))
-        ring, offsets, closed = _walk_rings(start, lambda e: nxt[e], ~has_pred[start],
-                                            n_entries, lambda e: key(u[e]))
-        t, code = unpack(u[ring])
-        return t.astype(np.int32), np.take(c, code), \
-            np.stack([np.take(a, code), np.take(b, code)], axis=1), offsets, closed
+        start, offsets, closed = _sorted_rings(start[ring], size[ring], keep[ring] == 1,
+                                               key[ring], n_entries)
+        return *_kuhn_walk(start, offsets, nb, perm, next_code, _CORNERS, n_entries), \
+            offsets, closed
+    u, nxt, status = _tet_successors(labels, nb, point_ids, _TET_EDGES, _CORNERS, _SLOT)
+    if status:
+        raise ValueError(_NON_CONFORMING)
+    start, size, closed, _, status = _chains(nxt)
+    if status:
+        raise ValueError(_NON_CONFORMING)
+    t, code = u[start] >> 4, u[start] & 15
+    key = point_ids[t, _CORNERS[0, code]] * span + point_ids[t, _CORNERS[1, code]]
+    start, offsets, closed = _sorted_rings(start, size, closed, key, len(u))
+    return *_write_rings(start, offsets, nxt, u, _CORNERS), offsets, closed
+
+
+# _CORNERS_2D[:, j]: corners (a, b, c) of a triangle's curve entry that leaves across the
+# edge opposite corner c = j, from inside corner a = j+2 to outside corner b = j+1.
+_CORNERS_2D = np.array([[2, 0, 1], [1, 2, 0], [0, 1, 2]], np.int8)
 
 
 def _rings_2d(labels, nb):
-    """The curves of triangles: (vertices, next corner, edge corners, offsets, closed)."""
+    """The curves of triangles: (vertices, next corner, edge corners, offsets, closed).
+
+    Curves are sorted by their smallest vertex; one starts at its vertex without
+    predecessor, else (closed) at its smallest.
+    """
     n = len(labels)
     # The curve leaves through the counter-clockwise edge (j+1 -> j+2) that goes from an
     # outside to an inside corner; that keeps the inside on its left.
@@ -348,16 +369,12 @@ def _rings_2d(labels, nb):
     exits = (labels[:, (j + 1) % 3] == 0) & (labels[:, (j + 2) % 3] == 1)
     nxt_corner = np.argmax(exits, axis=1)
     nxt = nb[np.arange(n), nxt_corner].astype(np.int64)
-    # Curves are sorted by their smallest vertex; one starts at its vertex without
-    # predecessor, else (closed) at its smallest.
-    has_pred = _has_pred(nxt)
-    m, end = _chain_minima(nxt)
-    start = np.flatnonzero(~has_pred | ((m == np.arange(n)) & ~end))
-    t, offsets, closed = _walk_rings(start, lambda e: nxt[e], ~has_pred[start], n,
-                                     lambda e: m[e])
-    ring_next = nxt_corner[t].astype(np.int8)
-    ring_edge = np.stack([(ring_next + 2) % 3, (ring_next + 1) % 3], axis=1)
-    return t.astype(np.int32), ring_next, ring_edge, offsets, closed
+    start, size, closed, low, status = _chains(nxt)
+    if status:
+        raise ValueError(_NON_CONFORMING)
+    start, offsets, closed = _sorted_rings(start, size, closed, low, n)
+    return *_write_rings(start, offsets, nxt, 16 * np.arange(n) + nxt_corner, _CORNERS_2D), \
+        offsets, closed
 
 
 def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
