@@ -407,26 +407,74 @@ def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, p
     return xyz, pts, dens, inputs
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _det(x, d):
+    """The determinant of the rows ``x[1:] - x[0]`` of ``(d+1, d)`` integers, exactly."""
+    for j in range(1, d + 1):
+        x[j] -= x[0]
+    if d == 2:
+        return x[1, 0] * x[2, 1] - x[1, 1] * x[2, 0]
+    return x[1, 0] * (x[2, 1] * x[3, 2] - x[2, 2] * x[3, 1]) \
+        - x[1, 1] * (x[2, 0] * x[3, 2] - x[2, 2] * x[3, 0]) \
+        + x[1, 2] * (x[2, 0] * x[3, 1] - x[2, 1] * x[3, 0])
+
+
+# Compiled (numba): in NumPy the activity test, a float determinant per simplex, the
+# reordering and the corners' data took a dozen passes over the holes' simplices (a
+# fifth of a brain's band extraction, hole fill aside).
 @numba.njit(cache=True, nogil=True)
-def _flat_point_data(pts, shape, vol, vol_strides, vol_shape, pad, fill, origin, spacing,
-                     zero):
-    """``_kuhn_corner_data`` of simplices given as flat lattice point indices ``pts``:
-    each corner's position, density and input index."""
-    n, k = pts.shape
-    d = len(shape)
+def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad, fill,
+                    origin, spacing, zero):
+    """The simplices of a band, as flat C-order point indices into a lattice of ``shape``
+    with point ``labels`` (flat): the Kuhn simplices ``kuhn`` ``(nk, d+1)``, positively
+    ordered, then the active ones (an inside and an outside corner, no unknown one) of
+    the holes' ``rows`` ``(m, d+1)``, positively ordered (the last two corners swapped
+    where the determinant of their lattice coordinates, exact in integers, is negative).
+
+    Returns the active rows' indices, the n simplices ``(n, d+1)``, their corners' labels,
+    whether each facet is active (the corners other than its own carry both labels), and
+    each corner's position, density and input index (see ``_kuhn_corner_data``).
+    """
+    nk, m, k = len(kuhn), len(rows), kuhn.shape[1]
+    d = k - 1
+    keep = np.empty(m, np.int64)
+    n = 0
+    for t in range(m):
+        lo, hi = 1, 0
+        for j in range(k):
+            lo, hi = min(lo, labels[rows[t, j]]), max(hi, labels[rows[t, j]])
+        if lo == 0 and hi == 1:
+            keep[n] = t
+            n += 1
+    n += nk
+    s = np.empty((n, k), np.int64)
+    lab = np.empty((n, k), np.int8)
+    facets = np.empty((n, k), np.bool_)
     xyz = np.empty((n, k, d), type(zero))
     dens = np.empty((n, k), type(zero))
     inputs = np.empty((n, k), np.int64)
-    idx = np.empty(d, np.int64)
+    x = np.empty((k, d), np.int64)
     for t in range(n):
         for j in range(k):
-            f = pts[t, j]
+            f = s[t, j] = kuhn[t, j] if t < nk else rows[keep[t - nk], j]
             for a in range(d - 1, -1, -1):
-                idx[a] = f % shape[a]
+                x[j, a] = f % shape[a]
                 f //= shape[a]
-            _put_point(t, j, idx, xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill,
+            _put_point(t, j, x[j], xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill,
                        origin, spacing)
-    return xyz, dens, inputs
+        if t >= nk and _det(x, d) < 0:
+            s[t, d - 1], s[t, d] = s[t, d], s[t, d - 1]
+            dens[t, d - 1], dens[t, d] = dens[t, d], dens[t, d - 1]
+            inputs[t, d - 1], inputs[t, d] = inputs[t, d], inputs[t, d - 1]
+            for a in range(d):
+                xyz[t, d - 1, a], xyz[t, d, a] = xyz[t, d, a], xyz[t, d - 1, a]
+        c = 0
+        for j in range(k):
+            lab[t, j] = labels[s[t, j]]
+            c += lab[t, j]
+        for j in range(k):
+            facets[t, j] = 0 < c - lab[t, j] < d
+    return keep[:n - nk], s, lab, facets, xyz, dens, inputs
 
 
 def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> DualMesh:
@@ -436,26 +484,25 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
     shape = np.array(labels.shape)
     any_in, all_in = _cells(labels)
     # kuhn_active keeps the simplices whose labels sum to 1..d: unknown points as 64 never.
-    ids, _, corner, _, _, coords = kuhn_active(np.where(labels < 0, 64, labels).astype(np.int8),
-                                               np.flatnonzero(any_in & ~all_in))
+    ids, _, corner, _, kuhn_nb, coords = kuhn_active(
+        np.where(labels < 0, 64, labels).astype(np.int8), np.flatnonzero(any_in & ~all_in))
     del any_in, all_in
     stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
     cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
-    kuhn_s = (coords @ stride)[corner >> d] + cube_off[corner & (2**d - 1)]
+    kuhn_s = (coords @ stride)[corner >> d] + cube_off[corner & (2**d - 1)]  # positive
     del corner, coords
-    fill_s = hole_fill(labels)
-    fill_act = np.flatnonzero(_active(labels.ravel()[fill_s]))
-    fill_s = fill_s[fill_act]
-    if len(kuhn_s) + len(fill_s) == 0:
+    fill_act, s, lab, facets, xyz, dens, inputs = _band_simplices(
+        kuhn_s, hole_fill(labels), labels.ravel(), shape, *_in_memory_order(vol),
+        np.array(vol.shape), int(pad), fill, origin, spacing, np.dtype(dtype).type(0))
+    if len(s) == 0:
         return empty_mesh(d, dtype)
     # Hole simplices are numbered after all the lattice's Kuhn simplices, in row order.
     sim_ids = np.concatenate([ids, int(np.prod(shape - 1)) * math.factorial(d) + fill_act])
-    # Kuhn simplices come positively ordered, the hole's rows sorted.
-    det = np.r_[np.ones(len(kuhn_s)), orientations(
-        np.stack(np.unravel_index(fill_s, labels.shape), axis=-1).astype(np.float64))]
-    s = np.concatenate([kuhn_s, fill_s])
-    del kuhn_s, fill_s, ids
-    s, nb = orient(s, neighbors_from_simplices(s), det)
-    xyz, dens, inputs = _flat_point_data(s, shape, *_in_memory_order(vol), np.array(vol.shape),
-                                         int(pad), fill, origin, spacing, np.dtype(dtype).type(0))
-    return build(xyz, s, labels.ravel()[s], dens, nb, sim_ids, inputs)
+    # The Kuhn simplices' neighbours are known across their active facets, but where that
+    # neighbour has an unknown corner (-1): there, and on the holes' simplices, the active
+    # facets are matched.
+    nk = len(kuhn_s)
+    facets[:nk] &= kuhn_nb < 0
+    nb = neighbors_from_simplices(s, facets)
+    nb[:nk] = np.where(facets[:nk], nb[:nk], kuhn_nb)
+    return build(xyz, s, lab, dens, nb, sim_ids, inputs)

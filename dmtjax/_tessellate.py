@@ -112,15 +112,19 @@ def delaunay(points: np.ndarray, weights: np.ndarray | None = None, strict: bool
     return orient(simplices, neighbors, det)
 
 
-def neighbors_from_simplices(simplices: np.ndarray) -> np.ndarray:
+def neighbors_from_simplices(simplices: np.ndarray, want: np.ndarray | None = None
+                             ) -> np.ndarray:
     """``neighbors[t, j]`` of a simplicial complex given only as ``(t, d+1)`` point indices.
 
-    Raises ValueError when a facet is shared by more than two simplices.
+    ``want``: optional ``(t, d+1)`` bool, the facets to match (default all); the others,
+    and those of the complex' boundary, get -1. Raises ValueError when a facet is shared by
+    more than two simplices (among the wanted facets).
     """
     s = np.ascontiguousarray(simplices, dtype=np.int64)
     if s.size == 0:
         return np.full(s.shape, -1, np.int64)
-    nb, ok = _facet_join(s, int(s.max()) + 1)
+    nb, ok = _facet_join(s, np.ones(s.shape, bool) if want is None else want,
+                         int(s.max()) + 1)
     if not ok:
         raise ValueError("simplices do not form a manifold complex: a facet is in 3 or more")
     return nb
@@ -135,48 +139,57 @@ def _insert_sorted(a, r, c, v):
     a[r, c] = v
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _facet(s, i, j, out):
+    """The points of simplex i's facet j (all but corner j), sorted, into ``out[0]``."""
+    c = 0
+    for q in range(s.shape[1]):
+        if q != j:
+            _insert_sorted(out, 0, c, s[i, q])
+            c += 1
+
+
 # Compiled (numba): a lexicographic sort of all facets took a second on a brain's band.
 @numba.njit(cache=True, nogil=True)
-def _facet_join(s, n_points):
-    """The simplices' neighbours across facets: the facets bucketed by their smallest point
-    (a counting sort), then matched within each bucket by their other points. Also whether
-    no facet is in 3 simplices."""
+def _facet_join(s, want, n_points):
+    """The simplices' neighbours across the ``want`` facets (-1 elsewhere): those facets
+    bucketed by their smallest point (a counting sort), then matched within each bucket
+    by their other points. Also whether no facet is in 3 simplices."""
     t, k = s.shape
-    m = t * k
-    start = np.zeros(n_points + 1, np.int64)
-    rest = np.empty((m, k - 1), np.int64)  # each facet's points, sorted
-    for f in range(m):
-        i, j = f // k, f % k
-        c = 0
-        for q in range(k):
-            if q != j:
-                _insert_sorted(rest, f, c, s[i, q])
-                c += 1
-        start[rest[f, 0] + 1] += 1
-    for a in range(n_points):
-        start[a + 1] += start[a]
-    at = start[:-1].copy()
-    entry = np.empty(m, np.int64)
-    key = np.empty((m, k - 2), np.int64)  # the bucketed facets' points after the smallest
-    for f in range(m):
-        e = at[rest[f, 0]]
-        at[rest[f, 0]] += 1
-        entry[e] = f
-        for c in range(k - 2):
-            key[e, c] = rest[f, c + 1]
-    nb = np.full(m, -1, np.int64)
-    for a in range(n_points):
-        for x in range(start[a], start[a + 1]):
-            for y in range(x + 1, start[a + 1]):
+    nb = np.full((t, k), -1, np.int64)
+    end = np.zeros(n_points, np.int64)  # per point: the end of its bucket
+    f = np.empty((1, k - 1), np.int64)
+    m = 0
+    for i in range(t):
+        for j in range(k):
+            if want[i, j]:
+                _facet(s, i, j, f)
+                end[f[0, 0]] += 1
+                m += 1
+    for a in range(1, n_points):
+        end[a] += end[a - 1]
+    entry = np.empty(m, np.int64)  # the facets (k i + j) bucket by bucket
+    key = np.empty((m, k - 2), np.int64)  # their points after the smallest
+    for i in range(t - 1, -1, -1):  # filling each bucket from its end
+        for j in range(k - 1, -1, -1):
+            if want[i, j]:
+                _facet(s, i, j, f)
+                end[f[0, 0]] -= 1
+                e = end[f[0, 0]]
+                entry[e] = k * i + j
+                key[e] = f[0, 1:]
+    for a in range(n_points):  # end[a] is now the start of bucket a
+        for x in range(end[a], end[a + 1] if a + 1 < n_points else m):
+            for y in range(x + 1, end[a + 1] if a + 1 < n_points else m):
                 same = True
                 for c in range(k - 2):
                     same &= key[x, c] == key[y, c]
                 if same:
-                    fx, fy = entry[x], entry[y]
-                    if nb[fx] >= 0 or nb[fy] >= 0:
-                        return nb.reshape(t, k), False
-                    nb[fx], nb[fy] = fy // k, fx // k
-    return nb.reshape(t, k), True
+                    ix, jx, iy, jy = entry[x] // k, entry[x] % k, entry[y] // k, entry[y] % k
+                    if nb[ix, jx] >= 0 or nb[iy, jy] >= 0:
+                        return nb, False
+                    nb[ix, jx], nb[iy, jy] = iy, ix
+    return nb, True
 
 
 # --- Kuhn (Freudenthal) cells ---------------------------------------------------------
