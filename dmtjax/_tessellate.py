@@ -116,9 +116,9 @@ def neighbors_from_simplices(simplices: np.ndarray, want: np.ndarray | None = No
                              ) -> np.ndarray:
     """``neighbors[t, j]`` of a simplicial complex given only as ``(t, d+1)`` point indices.
 
-    ``want``: optional ``(t, d+1)`` bool, the facets to match (default all); the others,
-    and those of the complex' boundary, get -1. Raises ValueError when a facet is shared by
-    more than two simplices (among the wanted facets).
+    ``want``: optional ``(t, d+1)`` bool, the facets to match with one another (default
+    all); the others, and those on the complex' boundary, get -1. Raises ValueError when a
+    facet is shared by more than two simplices (among the wanted facets).
     """
     s = np.ascontiguousarray(simplices, dtype=np.int64)
     if s.size == 0:

@@ -61,6 +61,14 @@ def test_neighbors_are_mutual_and_share_facets():
     pts = np.random.default_rng(6).random((500, 3))
     simp, nb = delaunay(pts)
     np.testing.assert_array_equal(nb, neighbors_from_simplices(simp))
+    want = np.random.default_rng(7).random(simp.shape) < 0.8  # only some facets matched
+    t, j = np.nonzero(nb >= 0)
+    back = np.argmax(nb[nb[t, j]] == t[:, None], axis=1)  # the same facet from nb's side
+    both = np.zeros_like(want)
+    both[t, j] = want[t, j] & want[nb[t, j], back]
+    np.testing.assert_array_equal(np.where(both, nb, -1), neighbors_from_simplices(simp, want))
+    with pytest.raises(ValueError, match="3 or more"):
+        neighbors_from_simplices(np.r_[simp, simp[:1]])
     t, j = np.nonzero(nb >= 0)
     for ti, ji in zip(t[:200], j[:200]):
         other = nb[ti, ji]
