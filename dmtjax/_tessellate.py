@@ -123,6 +123,8 @@ def neighbors_from_simplices(simplices: np.ndarray, want: np.ndarray | None = No
     s = np.ascontiguousarray(simplices, dtype=np.int64)
     if s.size == 0:
         return np.full(s.shape, -1, np.int64)
+    if s.min() < 0 or s.max() >= 2**31:
+        raise ValueError("simplices' point indices must lie in [0, 2^31)")
     nb, ok = _facet_join(s, np.ones(s.shape, bool) if want is None else want,
                          int(s.max()) + 1)
     if not ok:
@@ -154,7 +156,8 @@ def _facet(s, i, j, out):
 def _facet_join(s, want, n_points):
     """The simplices' neighbours across the ``want`` facets (-1 elsewhere): those facets
     bucketed by their smallest point (a counting sort), then matched within each bucket
-    by their other points. Also whether no facet is in 3 simplices."""
+    by their other points (``n_points`` < 2^31: two fit in one int64). Also whether no
+    facet is in 3 simplices."""
     t, k = s.shape
     nb = np.full((t, k), -1, np.int64)
     end = np.zeros(n_points, np.int64)  # per point: the end of its bucket
@@ -169,7 +172,7 @@ def _facet_join(s, want, n_points):
     for a in range(1, n_points):
         end[a] += end[a - 1]
     entry = np.empty(m, np.int64)  # the facets (k i + j) bucket by bucket
-    key = np.empty((m, k - 2), np.int64)  # their points after the smallest
+    key = np.empty(m, np.int64)  # their other points, as one number
     for i in range(t - 1, -1, -1):  # filling each bucket from its end
         for j in range(k - 1, -1, -1):
             if want[i, j]:
@@ -177,17 +180,20 @@ def _facet_join(s, want, n_points):
                 end[f[0, 0]] -= 1
                 e = end[f[0, 0]]
                 entry[e] = k * i + j
-                key[e] = f[0, 1:]
+                key[e] = f[0, 1] if k == 3 else f[0, 1] * n_points + f[0, 2]
+    paired = np.zeros(m, np.bool_)  # to an earlier facet of its bucket
     for a in range(n_points):  # end[a] is now the start of bucket a
-        for x in range(end[a], end[a + 1] if a + 1 < n_points else m):
-            for y in range(x + 1, end[a + 1] if a + 1 < n_points else m):
-                same = True
-                for c in range(k - 2):
-                    same &= key[x, c] == key[y, c]
-                if same:
-                    ix, jx, iy, jy = entry[x] // k, entry[x] % k, entry[y] // k, entry[y] % k
-                    if nb[ix, jx] >= 0 or nb[iy, jy] >= 0:
+        stop = end[a + 1] if a + 1 < n_points else m
+        for x in range(end[a], stop):
+            if paired[x]:
+                continue
+            found = False
+            for y in range(x + 1, stop):
+                if key[x] == key[y]:
+                    if found:
                         return nb, False
+                    found = paired[y] = True
+                    ix, jx, iy, jy = entry[x] // k, entry[x] % k, entry[y] // k, entry[y] % k
                     nb[ix, jx], nb[iy, jy] = iy, ix
     return nb, True
 
