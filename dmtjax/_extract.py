@@ -483,9 +483,10 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
     d = labels.ndim
     shape = np.array(labels.shape)
     any_in, all_in = _cells(labels)
-    # kuhn_active keeps the simplices whose labels sum to 1..d: unknown points as 64 never.
-    ids, _, corner, _, kuhn_nb, coords = kuhn_active(
-        np.where(labels < 0, 64, labels).astype(np.int8), np.flatnonzero(any_in & ~all_in))
+    # kuhn_active keeps the simplices whose labels sum to 1..d: never with an unknown point
+    # as 65 (-1 & 65, as 0 & 65 = 0 and 1 & 65 = 1).
+    ids, _, corner, _, kuhn_nb, coords = kuhn_active(labels & np.int8(65),
+                                                     np.flatnonzero(any_in & ~all_in))
     del any_in, all_in
     stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
     cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
