@@ -328,6 +328,9 @@ def extract_volume(
         fill = min(float(low), float(np.nextafter(t_in, -np.inf)))
         labels = np.pad(labels, 1, constant_values=0)
         origin = origin - spacing
+    # C order, as the flat point indices below are: no copy for each flat view (a NIfTI
+    # volume, so its labels, is often in Fortran order).
+    labels = np.ascontiguousarray(labels)
     shape = labels.shape
     if min(shape) < 2:
         raise ValueError(f"volume too small: shape {vol.shape} has fewer than 2 points on "
