@@ -414,7 +414,8 @@ def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, p
 def _det(x, d):
     """The determinant of the rows ``x[1:] - x[0]`` of ``(d+1, d)`` integers, exactly."""
     for j in range(1, d + 1):
-        x[j] -= x[0]
+        for a in range(d):
+            x[j, a] -= x[0, a]
     if d == 2:
         return x[1, 0] * x[2, 1] - x[1, 1] * x[2, 0]
     return x[1, 0] * (x[2, 1] * x[3, 2] - x[2, 2] * x[3, 1]) \
