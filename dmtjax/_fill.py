@@ -177,6 +177,59 @@ def _conflict(P, W, V, N, t, p, inf, s):
     return _power(P, W, V, N[t, k], p, s) < 0
 
 
+# The orthoball's certificate (the block fill's, ``_tessellate._block_fill``). In lattice
+# coordinates the metric is M = I - 0.12 J (J all ones: 75 |q|^2 = 75 |p|^2 - 9 (sum p)^2),
+# with M^-1 = I + 0.1875 J, whose diagonal 1.1875 gives an ellipsoid's extent per axis.
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def conflict_ball(P, W, V, t):
+    """A box that holds every lattice point that could conflict with tetrahedron ``V[t]``
+    (corner indices into points ``P`` ``(n, 3)``, weights ``W`` in [0, 1e-3)): its centre
+    ``(x, y, z)`` and half-width ``h``; such points lie strictly within ``h`` of the
+    centre along each axis.
+
+    With corner ``o`` at the origin and the other corners' edges ``e_i`` (integer rows of
+    ``A``), the orthocentre ``c`` solves ``2 A M c = b``, ``b_i = e_i.M e_i - (w_i - w_o)``,
+    and a point ``q`` conflicts when ``|q - c|_M^2 - w_q < |c|_M^2 - w_o``: only inside the
+    ball ``|q - c|_M^2 < R^2 = |c|_M^2 + 1e-3``, whose extent along an axis is
+    ``R sqrt(1.1875)``. ``y = M c = A^-1 b / 2`` from integer cross products and
+    determinant; float64 rounds ``y`` and the extent by a few 1e-16 of the sum of the
+    terms' magnitudes ``Y`` (``b`` is rounded, the rest exact or nearly), and ``h`` adds
+    a margin of 1e-9 (1 + Y + R)."""
+    o = V[t, 0]
+    ax, ay, az = _edge(P, V[t, 1], o)
+    bx, by, bz = _edge(P, V[t, 2], o)
+    cx, cy, cz = _edge(P, V[t, 3], o)
+    ba, bb, bc = (_half_b(ax, ay, az, W[V[t, 1]] - W[o]), _half_b(bx, by, bz, W[V[t, 2]] - W[o]),
+                  _half_b(cx, cy, cz, W[V[t, 3]] - W[o]))
+    # A^-1's columns: the cross products of rows (b, c), (c, a), (a, b), over det A.
+    ux, uy, uz = by * cz - bz * cy, bz * cx - bx * cz, bx * cy - by * cx
+    vx, vy, vz = cy * az - cz * ay, cz * ax - cx * az, cx * ay - cy * ax
+    wx, wy, wz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    det = 2.0 * (ax * ux + ay * uy + az * uz)
+    yx = (ux * ba + vx * bb + wx * bc) / det
+    yy = (uy * ba + vy * bb + wy * bc) / det
+    yz = (uz * ba + vz * bb + wz * bc) / det
+    mag = max(abs(ux * ba) + abs(vx * bb) + abs(wx * bc), abs(uy * ba) + abs(vy * bb)
+              + abs(wy * bc), abs(uz * ba) + abs(vz * bb) + abs(wz * bc)) / abs(det)
+    shift = 0.1875 * (yx + yy + yz)  # c = M^-1 y = y + 0.1875 (sum y)
+    ext = np.sqrt(((yx + shift) * yx + (yy + shift) * yy + (yz + shift) * yz + 1e-3) * 1.1875)
+    return (P[o, 0] + yx + shift, P[o, 1] + yy + shift, P[o, 2] + yz + shift,
+            ext + 1e-9 * (1.0 + mag + ext))
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _edge(P, v, o):
+    return (np.int64(P[v, 0]) - P[o, 0], np.int64(P[v, 1]) - P[o, 1],
+            np.int64(P[v, 2]) - P[o, 2])
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _half_b(x, y, z, dw):
+    """``b_i = e_i.M e_i - (w_i - w_o)`` of edge ``e_i = (x, y, z)``."""
+    s = x + y + z
+    return (25 * (x * x + y * y + z * z) - 3 * s * s) / 25.0 - dw
+
+
 def _grown(a: np.ndarray, n: int) -> np.ndarray:
     """``a`` with room for ``n`` rows, the new ones -1."""
     b = np.full((n,) + a.shape[1:], -1, a.dtype)
@@ -186,39 +239,76 @@ def _grown(a: np.ndarray, n: int) -> np.ndarray:
 
 def regular_tetrahedra(P: np.ndarray, W: np.ndarray) -> np.ndarray:
     """The finite tetrahedra ``(m, 4)`` (point indices, positively ordered) of the regular
-    triangulation of lattice points ``P`` ``(n, 3)`` (distinct, spanning 3D, coordinates
-    in [0, MAX_EXTENT), any integer dtype) with weights ``W`` (below 1e-3), inserted in
-    order."""
-    n = len(P)
-    first = _first_tetrahedron(P)
-    # The tetrahedra (corners, then neighbours: one cache line, as the walk and the
-    # conflict search wait on memory), a stamp per tetrahedron, free slots, and buffers
-    # for one insertion; about 6.5 tetrahedra per point.
-    T = np.full((7 * n + 64, 8), -1, np.int32)
-    state = np.zeros(len(T), np.int64)
-    free = np.zeros(len(T), np.int32)
-    cav, bf = np.zeros(64, np.int64), np.zeros((64, 2), np.int64)
-    hkey, hval = np.full((256, 2), -1, np.int64), np.zeros((256, 2), np.int64)
-    used = np.zeros(256, np.int64)
-    scratch = np.zeros(24)  # the exact power test's
-    counts = np.array([_start(T, first, n), 0, 0, 0, 2])  # tetrahedra, free, hint, stamp, p
-    # Compiled loops that never reallocate (in numba a reallocated array costs an atomic
-    # reference count at every use, half the time): the inner one stops where an array is
-    # full and resumes once it has grown.
-    while True:
-        full = _insert(P, W, T, state, free, cav, bf, hkey, hval, used, counts, first,
-                       scratch)
-        if full == 0:
-            return _finite(T, counts[0], n)
-        if full == 1:
-            T, state, free = _grown(T, 2 * len(T)), _grown(state, 2 * len(T)), \
-                _grown(free, 2 * len(T))
-        elif full == 2:
-            cav, bf = _grown(cav, 2 * len(cav)), _grown(bf, 2 * len(bf))
-        else:
-            size = 2 * len(hkey)
-            hkey, hval = np.full((size, 2), -1, np.int64), np.zeros((size, 2), np.int64)
-            used = np.zeros(size, np.int64)
+    triangulation of lattice points ``P`` ``(n, 3)`` (distinct, spanning 3D and less than
+    MAX_EXTENT along each axis, any integer dtype) with weights ``W`` (below 1e-3),
+    inserted in order."""
+    return Triangulation(P, W).tetrahedra()
+
+
+class Triangulation:
+    """The regular triangulation of lattice points (as ``regular_tetrahedra``'s), which
+    takes more points (``insert``): the result is the triangulation of all of them."""
+
+    def __init__(self, P: np.ndarray, W: np.ndarray):
+        n = len(P)
+        self.P, self.W = P, W
+        self._first = _first_tetrahedron(P)
+        # The tetrahedra (corners, then neighbours: one cache line, as the walk and the
+        # conflict search wait on memory), a stamp per tetrahedron, free slots, and
+        # buffers for one insertion; about 6.5 tetrahedra per point.
+        self._T = np.full((7 * n + 64, 8), -1, np.int32)
+        self._state = np.zeros(len(self._T), np.int64)
+        self._free = np.zeros(len(self._T), np.int32)
+        self._cav, self._bf = np.zeros(64, np.int64), np.zeros((64, 2), np.int64)
+        self._hkey, self._hval = np.full((256, 2), -1, np.int64), np.zeros((256, 2), np.int64)
+        self._used = np.zeros(256, np.int64)
+        self._scratch = np.zeros(24)  # the exact power test's
+        # Tetrahedra, free slots, hint, stamp, next point.
+        self._counts = np.array([_start(self._T, self._first, n), 0, 0, 0, 2])
+        self._run()
+
+    def insert(self, P: np.ndarray, W: np.ndarray) -> None:
+        """Insert more points ``(k, 3)`` (distinct from those in, all together spanning
+        less than MAX_EXTENT along each axis), in order, with their weights ``(k,)``."""
+        n = len(self.P)
+        self.P, self.W = np.concatenate([self.P, P]), np.concatenate([self.W, W])
+        _renumbered(self._T, self._counts[0], n, len(self.P))  # the infinite vertex
+        self._counts[4] = n
+        self._run()
+
+    def tetrahedra(self) -> np.ndarray:
+        """The finite tetrahedra ``(m, 4)``, positively ordered."""
+        return _finite(self._T, self._counts[0], len(self.P))
+
+    def _run(self) -> None:
+        # Compiled loops that never reallocate (in numba a reallocated array costs an
+        # atomic reference count at every use, half the time): the inner one stops where
+        # an array is full and resumes once it has grown.
+        while full := _insert(self.P, self.W, self._T, self._state, self._free, self._cav,
+                              self._bf, self._hkey, self._hval, self._used, self._counts,
+                              self._first, self._scratch):
+            if full == 1:
+                size = 2 * len(self._T)
+                self._T, self._state, self._free = (_grown(self._T, size),
+                                                    _grown(self._state, size),
+                                                    _grown(self._free, size))
+            elif full == 2:
+                self._cav, self._bf = (_grown(self._cav, 2 * len(self._cav)),
+                                       _grown(self._bf, 2 * len(self._bf)))
+            else:
+                size = 2 * len(self._hkey)
+                self._hkey = np.full((size, 2), -1, np.int64)
+                self._hval = np.zeros((size, 2), np.int64)
+                self._used = np.zeros(size, np.int64)
+
+
+@numba.njit(cache=True, nogil=True)
+def _renumbered(T, n_tets, old, new):
+    """Vertex ``old`` of the tetrahedra ``T[:n_tets]`` renamed ``new``."""
+    for t in range(n_tets):
+        for i in range(4):
+            if T[t, i] == old:
+                T[t, i] = new
 
 
 @numba.njit(cache=True, nogil=True)

@@ -7,14 +7,23 @@ facet opposite corner ``j`` (-1 on the boundary).
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import itertools
+import os
 
 import numba
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from ._fill import MAX_EXTENT, insertion_order, regular_tetrahedra
+from ._fill import (
+    MAX_EXTENT,
+    Triangulation,
+    _orient,
+    conflict_ball,
+    insertion_order,
+    regular_tetrahedra,
+)
 
 
 def orientations(coords: np.ndarray) -> np.ndarray:
@@ -376,41 +385,51 @@ def _kuhn_neighbours(mask: np.ndarray) -> np.ndarray:
     return out
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _centroid_in_star(total, k, unknown, shape):
+    """Whether the centroid ``total / k`` (``total`` ``(d,)`` integer sums of corner
+    coordinates, overwritten) lies in a Kuhn simplex with a corner in ``unknown`` (flat, C
+    order over ``shape``). The Kuhn simplex of the centroid's cell that holds it follows
+    the axes in the order of its fractional parts, largest first (the lower axis first
+    among equal ones)."""
+    d = len(total)
+    at = 0
+    for a in range(d):
+        cell = min(total[a] // k, shape[a] - 2)
+        total[a] -= k * cell  # k times the fractional part
+        at = at * shape[a] + cell
+    hit = unknown[at]
+    for _ in range(d):
+        best = -1
+        for a in range(d):
+            if total[a] >= 0 and (best < 0 or total[a] > total[best]):
+                best = a
+        total[best] = -1  # used
+        stride = 1
+        for a in range(best + 1, d):
+            stride *= shape[a]
+        at += stride
+        hit |= unknown[at]
+    return hit
+
+
 # Compiled (numba): as NumPy, the centroids and the walk through each centroid's cell took
 # a dozen gathers over all simplices of the triangulation (a second on a brain's band).
 @numba.njit(cache=True, nogil=True)
 def _in_star(simp, pts, flat, unknown, shape):
     """The simplices (rows of indices into lattice points ``pts``) whose centroid lies in
-    a Kuhn simplex with a corner in ``unknown`` (flat, C order over ``shape``), as rows of
-    ``flat`` point indices, each row sorted. The Kuhn simplex of the centroid's cell that
-    holds it follows the axes in the order of its fractional parts, largest first (the
-    lower axis first among equal ones)."""
+    a Kuhn simplex with a corner in ``unknown`` (``_centroid_in_star``), as rows of
+    ``flat`` point indices, each row sorted."""
     m, k = simp.shape
     d = pts.shape[1]
     total = np.empty(d, np.int64)
     keep = np.zeros(m, np.bool_)
     for t in range(m):
-        at = 0
         for a in range(d):
             total[a] = 0
             for j in range(k):
                 total[a] += pts[simp[t, j], a]
-            cell = min(total[a] // k, shape[a] - 2)
-            total[a] -= k * cell  # k times the fractional part
-            at = at * shape[a] + cell
-        hit = unknown[at]
-        for _ in range(d):
-            best = -1
-            for a in range(d):
-                if total[a] >= 0 and (best < 0 or total[a] > total[best]):
-                    best = a
-            total[best] = -1  # used
-            stride = 1
-            for a in range(best + 1, d):
-                stride *= shape[a]
-            at += stride
-            hit |= unknown[at]
-        keep[t] = hit
+        keep[t] = _centroid_in_star(total, k, unknown, shape)
     out = np.empty((keep.sum(), k), np.int64)
     r = 0
     for t in range(m):
@@ -421,7 +440,222 @@ def _in_star(simp, pts, flat, unknown, shape):
     return out
 
 
-def hole_fill(labels: np.ndarray, qhull: bool = False) -> np.ndarray:
+# --- The 3D fill in certified blocks ----------------------------------------------------
+
+@numba.njit(cache=True, nogil=True)
+def _star_points(unknown, shape):
+    """Flat mask of Q: the valid points joined by a Kuhn edge (an offset in {0, 1}^3,
+    either way) to a point of ``unknown`` (flat, C order over the 3D ``shape``)."""
+    n0, n1, n2 = shape[0], shape[1], shape[2]
+    q = np.zeros(n0 * n1 * n2, np.bool_)
+    for i in range(n0):
+        for j in range(n1):
+            for k in range(n2):
+                if not unknown[(i * n1 + j) * n2 + k]:
+                    continue
+                for off in range(1, 8):
+                    for sgn in (1, -1):
+                        a, b, c = (i + sgn * (off >> 2), j + sgn * ((off >> 1) & 1),
+                                   k + sgn * (off & 1))
+                        if 0 <= a < n0 and 0 <= b < n1 and 0 <= c < n2:
+                            f = (a * n1 + b) * n2 + c
+                            q[f] = not unknown[f]
+    return q
+
+
+@numba.njit(cache=True, nogil=True)
+def _box_points(q, shape, low, high, old_low, old_high):
+    """The points of the flat mask ``q`` in the box ``[low, high)`` but not in the box
+    ``[old_low, old_high)``: coordinates ``(n, 3)`` int16, and flat indices ``(n,)``."""
+    pts, flat = np.empty((0, 3), np.int16), np.empty(0, np.int64)
+    n = 0
+    for rep in range(2):  # count, then fill
+        for i in range(low[0], high[0]):
+            for j in range(low[1], high[1]):
+                f = (i * shape[1] + j) * shape[2]
+                old = old_low[0] <= i < old_high[0] and old_low[1] <= j < old_high[1]
+                for k in range(low[2], high[2]):
+                    if q[f + k] and not (old and old_low[2] <= k < old_high[2]):
+                        if rep:
+                            pts[n, 0], pts[n, 1], pts[n, 2] = i, j, k
+                            flat[n] = f + k
+                        n += 1
+        if rep == 0:
+            pts = np.empty((n, 3), np.int16)
+            flat = np.empty(n, np.int64)
+            n = 0
+    return pts, flat
+
+
+@numba.njit(cache=True, nogil=True)
+def _star_volume(unknown, shape, masks, lo, hi):
+    """The count of Kuhn simplices with an unknown corner among the cells ``[lo, hi)``
+    (clipped to the lattice's cells): S's volume there, 1/6 each. ``masks`` ``(6,)``: each
+    Kuhn simplex's corners as bits ``4x + 2y + z`` of the cell's corner offsets."""
+    n1, n2 = shape[1], shape[2]
+    count = 0
+    for i in range(lo[0], min(hi[0], shape[0] - 1)):
+        for j in range(lo[1], min(hi[1], shape[1] - 1)):
+            for k in range(lo[2], min(hi[2], shape[2] - 1)):
+                f = (i * n1 + j) * n2 + k
+                bits = 0
+                for b in range(8):
+                    bits |= unknown[f + (b >> 2) * n1 * n2 + ((b >> 1) & 1) * n2 + (b & 1)] << b
+                if bits:
+                    for m in masks:
+                        count += (bits & m) != 0
+    return count
+
+
+@numba.njit(cache=True, nogil=True)
+def _block_kept(tets, P, W, flat, lo, hi, low, high, unknown, shape):
+    """Of a block's triangulation ``tets`` ``(m, 4)`` (positively ordered indices into
+    lattice points ``P``, with weights ``W`` and flat indices ``flat``): those with their
+    centroid in the block ``[lo, hi)`` and in the star, as rows of flat indices, each
+    sorted, and their volume (6 times, an integer). Also how far ``(2, 3)`` the box
+    ``[low, high)`` (clipped to the lattice) must grow below and above along each axis to
+    certify every tetrahedron with its centroid in the star that meets the closed block
+    (its bounding box does): all zeros when it certifies them."""
+    m = len(tets)
+    total = np.empty(3, np.int64)
+    keep = np.zeros(m, np.bool_)
+    grow = np.zeros((2, 3), np.int64)
+    volume = 0
+    for t in range(m):
+        inside, near = True, True
+        for a in range(3):
+            total[a], least, most = 0, 1 << 30, -1
+            for j in range(4):
+                x = P[tets[t, j], a]
+                total[a] += x
+                least, most = min(least, x), max(most, x)
+            inside &= 4 * lo[a] <= total[a] < 4 * hi[a]
+            near &= least <= hi[a] and most >= lo[a]
+        if not near or not _centroid_in_star(total, 4, unknown, shape):
+            continue
+        ball = conflict_ball(P, W, tets, t)
+        for a in range(3):
+            # A point of Q outside the box has a coordinate below low or at least high,
+            # except beyond the lattice's border; the ball's are in (x - h, x + h).
+            x = ball[a]
+            if low[a] > 0:
+                grow[0, a] = max(grow[0, a], low[a] - np.int64(np.floor(x - ball[3])))
+            if high[a] < shape[a]:
+                grow[1, a] = max(grow[1, a], np.int64(np.floor(x + ball[3])) + 1 - high[a])
+        keep[t] = inside
+        volume += inside * _orient(P, tets[t, 0], tets[t, 1], tets[t, 2], tets[t, 3])
+    out = np.empty((keep.sum(), 4), np.int64)
+    r = 0
+    for t in range(m):
+        if keep[t]:
+            for j in range(4):
+                _insert_sorted(out, r, j, flat[tets[t, j]])
+            r += 1
+    return out, volume, grow
+
+
+_pool = None
+
+
+def _block_fill(unknown: np.ndarray, block: int, margin: int):
+    """The 3D fill (``hole_fill``'s) assembled from blocks of about ``block`` cells a
+    side, on two threads; None where it cannot vouch for the result (the caller then
+    builds the global one).
+
+    Soundness. The blocks ``B = [lo, hi)`` tile the lattice's cells (half-open: each point
+    of space in exactly one). Block B triangulates ``Q_B``, the points of Q in a box
+    around B (first B dilated by ``margin``, clipped to the lattice), and keeps the
+    tetrahedra with their centroid in B and in the star S (``_block_kept``). It certifies
+    each with ``_fill.conflict_ball``: every point of Q that could conflict with it lies in
+    the box, hence in ``Q_B``, where none does; so it is a tetrahedron of the regular
+    triangulation of all of Q, with its centroid in S: one of the global fill's. Where one
+    is not certified (or ``Q_B`` spans no volume) the box grows on the sides that its ball
+    crosses (by a margin more, at most doubling), the new points are inserted into the
+    same triangulation (``_fill.Triangulation``: the result does not depend on the order),
+    and the block is checked again; the box that is the whole lattice needs no
+    certificate. The tetrahedra with their centroid in S that only meet the closed block
+    are certified too, which grows the box where a block's triangulation is not yet the
+    global one along its border.
+
+    Completeness, by volume. The kept tetrahedra are distinct tetrahedra of the global
+    fill (each kept by the one block that holds its centroid), so their interiors are
+    disjoint. When no unknown point lies on the lattice's border, every border point is
+    valid, S lies in the valid points' hull and the global fill tiles S exactly. Then the
+    kept tetrahedra are all of it when their volumes (integer determinants) add up to S's,
+    1/6 per Kuhn simplex with an unknown corner (``_star_volume``); otherwise (or with
+    unknown points on the border) this returns None. A global tetrahedron ``t`` with its
+    centroid in B has its corners in ``Q_B`` when its corners are in the box, and then is
+    in ``Q_B``'s triangulation (removing points keeps an empty orthoball empty); its
+    centroid lies in some tetrahedron of that triangulation, which is ``t`` itself when
+    certified (two tetrahedra of the global triangulation with overlapping interiors are
+    equal). So a tetrahedron can be missing only where one around its centroid is neither
+    kept nor certified: one with its centroid outside S reaching into it (seen on 4^3
+    blocks cutting a large hole), where the volumes tell.
+
+    Returns:
+        ``(m, 4)`` flat point indices, each row sorted (rows in no particular order).
+    """
+    shape = np.array(unknown.shape)
+    if unknown[0].any() or unknown[-1].any() or unknown[:, 0].any() or unknown[:, -1].any() \
+            or unknown[:, :, 0].any() or unknown[:, :, -1].any() or shape.max() >= 1 << 15:
+        return None  # (coordinates are int16)
+    flat_unknown = unknown.ravel()
+    q = _star_points(flat_unknown, shape)
+    masks = (1 << (_kuhn_tables(3)[0] @ np.array([4, 2, 1]))).sum(1)
+    # The blocks tile the cells, about ``block`` of them a side, evenly.
+    cuts = [np.linspace(0, n - 1, max(1, round((n - 1) / block)) + 1).astype(np.int64)
+            for n in shape]
+    blocks = [tuple(np.array(b) for b in zip(*lo_hi))  # (lo, hi)
+              for lo_hi in itertools.product(*[list(zip(c[:-1], c[1:])) for c in cuts])]
+    # Those with an unknown point in reach, the most first (the pool balances its threads).
+    load = np.array([unknown[tuple(slice(max(a - 1, 0), b + 2) for a, b in zip(lo, hi))].sum()
+                     for lo, hi in blocks])
+    busy = [blocks[i] for i in np.argsort(-load, kind="stable") if load[i]]
+
+    def one(lo_hi):
+        lo, hi = lo_hi
+        low, high = np.maximum(lo - margin, 0), np.minimum(hi + margin, shape)
+        tri, flat, old = None, None, (low, low)
+        while True:
+            if (high - low >= MAX_EXTENT).any():
+                return None
+            pts, more = _box_points(q, shape, low, high, *old)
+            order = insertion_order(pts - low)
+            pts, more = pts[order], more[order]
+            if tri is not None:
+                tri.insert(pts, lattice_weights(more))
+                flat = np.concatenate([flat, more])
+            elif len(pts) > 3 and np.linalg.matrix_rank(pts - pts[0]) == 3:
+                tri, flat = Triangulation(pts, lattice_weights(more)), more
+            if tri is not None:
+                rows, vol, grow = _block_kept(tri.tetrahedra(), tri.P, tri.W, flat, lo, hi,
+                                              low, high, flat_unknown, shape)
+                if not grow.any():
+                    return rows, vol, _star_volume(flat_unknown, shape, masks, lo, hi)
+            elif (low == 0).all() and (high == shape).all():
+                return np.zeros((0, 4), np.int64), 0, _star_volume(flat_unknown, shape, masks,
+                                                                   lo, hi)
+            else:
+                grow, old = np.full((2, 3), margin), (low, low)  # the points span no volume
+            # Grown where some ball reaches out, by a margin more (new points move the
+            # box's own long tetrahedra, so at most doubling its reach), the new points in.
+            if tri is not None:
+                old = (low, high)
+            step = np.minimum(grow + margin, np.maximum([lo - low, high - hi], margin))
+            low = np.maximum(low - np.where(grow[0] > 0, step[0], 0), 0)
+            high = np.minimum(high + np.where(grow[1] > 0, step[1], 0), shape)
+
+    global _pool
+    if _pool is None:
+        _pool = concurrent.futures.ThreadPoolExecutor(min(2, os.cpu_count() or 1))
+    parts = list(_pool.map(one, busy))
+    if any(p is None for p in parts) or sum(p[1] for p in parts) != sum(p[2] for p in parts):
+        return None
+    return np.concatenate([p[0] for p in parts] + [np.zeros((0, 4), np.int64)])
+
+
+def hole_fill(labels: np.ndarray, qhull: bool = False, *, _block: int = 150, _margin: int = 8
+              ) -> np.ndarray:
     """The simplices that fill the holes left in the Kuhn tessellation of a lattice by its
     unknown points (labels -1): exactly the simplices of the tessellation of the valid
     points (Kuhn's, with ``lattice_weights`` for the new ties) that lie in the star of an
@@ -444,11 +678,21 @@ def hole_fill(labels: np.ndarray, qhull: bool = False) -> np.ndarray:
     hull (``delaunay``), the reference the compiled one is tested against
     (``tests/test_fill.py``): 50-70 us per point of Q, as much as for random points.
 
+    In 3D the compiled fill is assembled from certified blocks of about ``_block`` cells a
+    side (``_block_fill``, two threads; margin ``_margin`` to start with), which falls
+    back on the single global triangulation (``_block=0``, the blocks' test reference)
+    where it cannot vouch for its result: unknown points on the lattice's border, or a
+    block triangulation that misses a global tetrahedron.
+
     Returns:
         ``(m, d+1)`` flat C-order point indices, each row sorted, rows sorted.
     """
     d = labels.ndim
     unknown = labels < 0
+    if d == 3 and not qhull and _block:
+        s = _block_fill(unknown, _block, _margin)
+        if s is not None:
+            return _sorted_rows(s, labels.size)
     pts = np.argwhere(_kuhn_neighbours(unknown) & ~unknown)
     if len(pts) <= d or np.linalg.matrix_rank(pts - pts[0]) < d:
         return np.zeros((0, d + 1), np.int64)
@@ -460,7 +704,12 @@ def hole_fill(labels: np.ndarray, qhull: bool = False) -> np.ndarray:
         simp = order[regular_tetrahedra(rel[order].astype(np.int16), w[order])]
     else:
         simp, _ = delaunay(_compressed(pts.astype(np.float64)), w, strict=False)
-    s = _in_star(simp, pts, flat, unknown.ravel(), np.array(labels.shape))
-    n = labels.size  # rows in order: two keys below n^2 (< 2^63) each
-    return s[np.lexsort((s[:, -2] * n + s[:, -1], s[:, 0] * n + s[:, 1]) if d == 3 else
-                        (s[:, 2], s[:, 1], s[:, 0]))]
+    return _sorted_rows(_in_star(simp, pts, flat, unknown.ravel(), np.array(labels.shape)),
+                        labels.size)
+
+
+def _sorted_rows(s: np.ndarray, n: int) -> np.ndarray:
+    """Rows ``(m, d+1)`` of point indices below ``n`` in lexicographic order."""
+    if s.shape[1] == 3:
+        return s[np.lexsort((s[:, 2], s[:, 1], s[:, 0]))]
+    return s[np.lexsort((s[:, 2] * n + s[:, 3], s[:, 0] * n + s[:, 1]))]  # keys below n^2
