@@ -6,7 +6,7 @@ import pytest
 from scipy import ndimage
 
 import dmtjax
-from dmtjax._fill import _exact_sign, insertion_order, regular_tetrahedra
+from dmtjax._fill import Triangulation, _exact_sign, insertion_order, regular_tetrahedra
 from dmtjax._tessellate import _compressed, delaunay, hole_fill, lattice_weights, orientations
 
 
@@ -63,3 +63,39 @@ def test_hole_fill_equals_the_qhull_construction(pad):
         ours = hole_fill(labels)
         assert len(ours) > 100
         np.testing.assert_array_equal(ours, hole_fill(labels, qhull=True))
+
+
+def test_triangulation_takes_more_points():
+    """Points inserted in two batches give the triangulation of all of them."""
+    rng = np.random.default_rng(3)
+    pts = np.argwhere(rng.random((9, 10, 8)) < 0.4)
+    w = lattice_weights(np.ravel_multi_index(pts.T, (9, 10, 8)))
+    first = pts[:, 0] < 5
+    tri = Triangulation(pts[first], w[first])
+    tri.insert(pts[~first], w[~first])
+    both = np.r_[np.flatnonzero(first), np.flatnonzero(~first)]
+    assert _as_set(both[tri.tetrahedra()]) == _as_set(regular_tetrahedra(pts, w))
+
+
+def test_block_fill_equals_the_global_construction(monkeypatch):
+    """The fill from certified blocks equals the single global triangulation's, on blocks
+    small enough that their borders cut the holes and the boxes grow (counted), holes that
+    touch each other and the volume's border, and one hole larger than the blocks."""
+    import dmtjax._tessellate as tess
+
+    grown = []
+    insert = Triangulation.insert
+    monkeypatch.setattr(Triangulation, "insert",
+                        lambda self, p, w: (grown.append(len(p)), insert(self, p, w)))
+    rng = np.random.default_rng(5)
+    for trial in range(3):
+        f, th = _band(rng, (18, 17, 16))
+        if trial == 2:
+            f[2:14, 3:13, 1:15] = 0
+        labels = np.pad(dmtjax.segment(f, th, -th), 1)
+        ref = hole_fill(labels, _block=0)
+        for block, margin in ((4, 1), (7, 2)):
+            ours = tess._block_fill(labels < 0, block, margin)
+            if trial < 2 or ours is not None:  # the large hole may fall back on the global
+                np.testing.assert_array_equal(tess._sorted_rows(ours, labels.size), ref)
+    assert len(grown) > 10
