@@ -709,7 +709,30 @@ def hole_fill(labels: np.ndarray, qhull: bool = False, *, _block: int = 150, _ma
 
 
 def _sorted_rows(s: np.ndarray, n: int) -> np.ndarray:
-    """Rows ``(m, d+1)`` of point indices below ``n`` in lexicographic order."""
+    """Distinct rows ``(m, d+1)`` of point indices below ``n`` in lexicographic order."""
     if s.shape[1] == 3:
         return s[np.lexsort((s[:, 2], s[:, 1], s[:, 0]))]
-    return s[np.lexsort((s[:, 2] * n + s[:, 3], s[:, 0] * n + s[:, 1]))]  # keys below n^2
+    # By the first two columns (a key below n^2 < 2^63), then by the last two among equal
+    # keys: a fifth of lexsort's time (two stable sorts) on a brain's band.
+    key = s[:, 0] * n + s[:, 1]
+    order = np.argsort(key)
+    _sorted_runs(order, key, s[:, 2] * n + s[:, 3])
+    return s[order]
+
+
+@numba.njit(cache=True, nogil=True)
+def _sorted_runs(order, key, tie):
+    """Each run of ``order`` with equal ``key`` sorted by ``tie`` (insertion sort: the
+    runs are short)."""
+    start = 0
+    for i in range(1, len(order) + 1):
+        if i < len(order) and key[order[i]] == key[order[start]]:
+            continue
+        for j in range(start + 1, i):
+            o = order[j]
+            k = j
+            while k > start and tie[order[k - 1]] > tie[o]:
+                order[k] = order[k - 1]
+                k -= 1
+            order[k] = o
+        start = i
