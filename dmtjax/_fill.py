@@ -48,12 +48,22 @@ def insertion_order(p: np.ndarray) -> np.ndarray:
     points ``(n, 3)`` in [0, MAX_EXTENT): rounds of geometrically growing size, the last
     half of the points, each along a Morton curve. Raster order would sweep a front of
     long tetrahedra (cavities of ~200 against ~19); a fixed seed keeps it reproducible."""
-    code = np.zeros(len(p), np.int64)
-    for b in range(MAX_EXTENT.bit_length() - 1):
-        for a in range(3):
-            code |= ((p[:, a] >> b) & 1) << (3 * b + 2 - a)
     heads = np.random.default_rng(0).geometric(0.5, len(p))  # round: earlier when larger
-    return np.lexsort((code, -heads))
+    return np.argsort(_brio_keys(p, heads, MAX_EXTENT.bit_length() - 1), kind="stable")
+
+
+@numba.njit(cache=True, nogil=True)
+def _brio_keys(p, heads, bits):
+    """Each point's round (from the largest ``heads``, below 2^32) and Morton code (3
+    ``bits`` bits), in one int64."""
+    keys = np.empty(len(p), np.int64)
+    for i in range(len(p)):
+        code = 0
+        for b in range(bits):
+            for a in range(3):
+                code |= ((np.int64(p[i, a]) >> b) & 1) << (3 * b + 2 - a)
+        keys[i] = ((np.int64(1 << 32) - heads[i]) << (3 * bits)) | code
+    return keys
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
