@@ -592,6 +592,14 @@ def _block_fill(unknown: np.ndarray, block: int, margin: int):
     kept nor certified: one with its centroid outside S reaching into it (seen on 4^3
     blocks cutting a large hole), where the volumes tell.
 
+    Cost: the global fill's, less the glue, plus the points in the margins. On the MNI152
+    white-matter band (487k points of Q; the defaults give two blocks, 256k and 299k
+    points, no box grown) 3.5 s of CPU time as the global fill's, in 2.1 s against 3.6 s
+    where the second core is free; on 4^3-32^3 blocks the margins' points (up to 4x)
+    cost more than two threads gain, and per point a small triangulation is barely
+    faster (4.8 against 5.8 us). The global fill's tetrahedra reach up to 10 lattice units
+    beyond their centroid there (99.9% within 6.5), hence the default margin of 8.
+
     Returns:
         ``(m, 4)`` flat point indices, each row sorted (rows in no particular order).
     """
