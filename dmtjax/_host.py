@@ -192,13 +192,10 @@ def _sums(parts):
 class Tables:
     """What the host pass needs of one prepared mesh: neighbours (``n`` for none), the
     reciprocal counts, the packed orthoschemes, in mesh order and (for Gauss-Seidel, built
-    on first use) in class order; the count of real vertices (those of a mesh padded to a
-    size class, ``dmtjax._bucket``, have ``simplex_ids < 0``: isolated, they add nothing
-    to the sums)."""
+    on first use) in class order."""
 
-    def __init__(self, nb, inv_cnt, ortho: Orthoscheme, classes, n_real: int):
+    def __init__(self, nb, inv_cnt, ortho: Orthoscheme, classes):
         self.nb, self.inv_cnt, self.ortho = nb.astype(np.int32), inv_cnt, _pack(ortho)
-        self.n_real = n_real  # the vertex count the vector criterion divides by
         self._classes = classes  # () -> (order, inverse, table, bounds): _sweep.class_order
         self._class_order = None
         self._lock = threading.Lock()
@@ -243,7 +240,6 @@ class Pass:
     Subclasses take ``steps(m)``."""
 
     def __init__(self, tables: Tables, x0: np.ndarray, class_order: bool, step_size):
-        self.n_real = tables.n_real
         if class_order:
             c = tables.class_order()
             self.nb, self.inv_cnt, self.ortho, self.classes = c.nb, c.inv_cnt, c.ortho, c
@@ -265,7 +261,7 @@ class Pass:
         e, v, r, g = _sums(_in_parallel(
             _records, 0, len(self.x), self.x, self.nb, self.ortho,
             1.0 if weight is None else float(weight), weight is not None, self.one, self.zero))
-        return e, v / max(self.n_real, 1), r, g
+        return e, v / max(len(self.x), 1), r, g
 
     def _sweep(self, omega, over: bool):
         """One step: Jacobi (all rows from the last positions) without classes, else one

@@ -148,6 +148,10 @@ def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced)
                            lambda a: isinstance(a, jax.ShapeDtypeStruct))
     dynamic = jax.tree.map(lambda a, s: jnp.asarray(a, s.dtype), dynamic, out)
 
+    def one_step(_, dynamic):
+        new, _ = eqx.partition(solver.step(problem, eqx.combine(dynamic, static)), eqx.is_array)
+        return new
+
     def positions(dynamic):
         return solver.positions(problem, eqx.combine(dynamic, static))
 
@@ -166,8 +170,7 @@ def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced)
         return values
 
     def steps(dynamic, m):
-        new = solver.steps(problem, eqx.combine(dynamic, static), m)
-        return eqx.partition(new, eqx.is_array)[0]
+        return jax.lax.fori_loop(0, m, one_step, dynamic)
 
     state = dynamic  # from here on, "state" is the carried arrays
     if traced and tol is None:

@@ -108,7 +108,7 @@ def _criterion_value(fn, x, mesh):
 
 def _host_term(fn) -> str | None:
     """``"energy"`` or ``"vector"`` where ``fn`` is that criterion (times a weight), which
-    :func:`dmtjax._host.records` computes; else None."""
+    :meth:`dmtjax._host.Pass.records` computes; else None."""
     if isinstance(fn, criteria.Term) and not fn.kwargs:
         return {criteria.energy: "energy", criteria.vector: "vector"}.get(fn.fn)
     return None

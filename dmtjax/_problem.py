@@ -132,8 +132,7 @@ class PreparedMesh:
             # Only the neighbours, not the mesh: the cache lets a preparation go with its
             # mesh, which its parts must then not keep alive.
             graph, colour = types.SimpleNamespace(neighbors=self.mesh.neighbors), self.colour
-            real = int((np.asarray(self.mesh.simplex_ids) >= 0).sum())
-            return _host.Tables(nb, inv_cnt, proj, lambda: class_order(graph, colour), real)
+            return _host.Tables(nb, inv_cnt, proj, lambda: class_order(graph, colour))
         return self._part("host", build)
 
     def scale(self) -> float:

@@ -56,8 +56,6 @@ class AbstractSolver(eqx.Module):
 
     - ``state = init(problem, x0)``: pure (traced inside the loop's compiled function);
     - ``state = step(problem, state)``: one step, pure; the state's types never change;
-    - ``state = steps(problem, state, m)``: ``m`` (traced) steps; by default a loop of
-      ``step``;
     - ``positions(problem, state)``: the current feasible positions, in mesh order
       (default ``state.x``);
     - ``terminate(problem, state, values, tol)``: whether to stop, from the recorded
@@ -72,16 +70,6 @@ class AbstractSolver(eqx.Module):
 
     @abc.abstractmethod
     def step(self, problem: Problem, state: Any) -> Any: ...
-
-    def steps(self, problem: Problem, state: Any, m) -> Any:
-        # The loop carries the state's arrays; the rest (optimistix' closure-converted
-        # operators) is fixed, as in optimistix' own loop.
-        dynamic, static = eqx.partition(state, eqx.is_array)
-
-        def body(_, dynamic):
-            new = self.step(problem, eqx.combine(dynamic, static))
-            return eqx.partition(new, eqx.is_array)[0]
-        return eqx.combine(jax.lax.fori_loop(0, m, body, dynamic), static)
 
     def positions(self, problem: Problem, state: Any) -> Float[Array, "n d"]:
         return state.x
