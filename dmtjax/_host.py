@@ -31,6 +31,7 @@ import numpy as np
 
 from ._prepared import Orthoscheme
 from ._threads import in_parallel as _in_parallel
+from ._threads import pieces
 
 # Orthoscheme rows packed per vertex (one 18-number row: v0, the steps, the reciprocal sums
 # in this order of (j, k)), so that a vertex's data is one cache line or two.
@@ -49,17 +50,19 @@ def _pack(o: Orthoscheme) -> np.ndarray:
 
 
 @numba.njit(inline="always")
-def _project(t0, t1, t2, o, one, zero):
-    """``Orthoscheme.project`` of one point (``o`` its packed row; ``one``, ``zero`` in
-    its dtype), the same operations in the same order."""
-    r0, r1, r2 = t0 - o[0], t1 - o[1], t2 - o[2]
-    p0 = r0 * o[3] + r1 * o[4] + r2 * o[5]
-    p1 = r0 * o[6] + r1 * o[7] + r2 * o[8]
-    p2 = r0 * o[9] + r1 * o[10] + r2 * o[11]
-    m00, m11, m22 = p0 * o[12], p1 * o[15], p2 * o[17]
+def _project(t0, t1, t2, o, i, one, zero):
+    """``Orthoscheme.project`` of one point (``o[i]`` its packed row; ``one``, ``zero`` in
+    its dtype), the same operations in the same order. (Rows are indexed, not sliced: a
+    row view costs two atomic reference counts on the shared array, which threads then
+    contend for.)"""
+    r0, r1, r2 = t0 - o[i, 0], t1 - o[i, 1], t2 - o[i, 2]
+    p0 = r0 * o[i, 3] + r1 * o[i, 4] + r2 * o[i, 5]
+    p1 = r0 * o[i, 6] + r1 * o[i, 7] + r2 * o[i, 8]
+    p2 = r0 * o[i, 9] + r1 * o[i, 10] + r2 * o[i, 11]
+    m00, m11, m22 = p0 * o[i, 12], p1 * o[i, 15], p2 * o[i, 17]
     if m00 <= one and m22 >= zero and m00 >= m11 and m11 >= m22:
         return t0, t1, t2
-    m01, m02, m12 = (p0 + p1) * o[13], (p0 + p1 + p2) * o[14], (p1 + p2) * o[16]
+    m01, m02, m12 = (p0 + p1) * o[i, 13], (p0 + p1 + p2) * o[i, 14], (p1 + p2) * o[i, 16]
     # z_i = min over j <= i of max over k >= i of mean(j..k), clipped to [0, 1]; a
     # comparison picks as _prepared._where_max / _where_min do.
     h = m00 if m00 > m01 else m01
@@ -75,9 +78,9 @@ def _project(t0, t1, t2, o, one, zero):
     z1 = z1 if z1 > zero else zero
     z2 = z2 if z2 < one else one
     z2 = z2 if z2 > zero else zero
-    return (o[0] + (z0 * o[3] + z1 * o[6] + z2 * o[9]),
-            o[1] + (z0 * o[4] + z1 * o[7] + z2 * o[10]),
-            o[2] + (z0 * o[5] + z1 * o[8] + z2 * o[11]))
+    return (o[i, 0] + (z0 * o[i, 3] + z1 * o[i, 6] + z2 * o[i, 9]),
+            o[i, 1] + (z0 * o[i, 4] + z1 * o[i, 7] + z2 * o[i, 10]),
+            o[i, 2] + (z0 * o[i, 5] + z1 * o[i, 8] + z2 * o[i, 11]))
 
 
 @numba.njit(inline="always")
@@ -96,12 +99,12 @@ def _move(src, i, nb, inv_cnt, ortho, omega, over, one, zero):
             s2 += src[j, 2]
             has = True
     if not has:
-        return _project(x0, x1, x2, ortho[i], one, zero)
+        return _project(x0, x1, x2, ortho, i, one, zero)
     w = inv_cnt[i]
     t0, t1, t2 = s0 * w, s1 * w, s2 * w
     if over:
         t0, t1, t2 = x0 + omega * (t0 - x0), x1 + omega * (t1 - x1), x2 + omega * (t2 - x2)
-    return _project(t0, t1, t2, ortho[i], one, zero)
+    return _project(t0, t1, t2, ortho, i, one, zero)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -116,13 +119,14 @@ def _sweep(src, dst, nb, inv_cnt, ortho, omega, over, one, zero, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
-def _sweep_estimate(x, old, start, nb, deg, inv_cnt, ortho, omega, one, zero, lo, hi):
-    """:func:`_sweep` of the rows ``lo:hi`` of a class that starts at row ``start``, in
+def _sweep_estimate(x, old, cls, c, nb, deg, inv_cnt, ortho, omega, one, zero, lo, hi):
+    """:func:`_sweep` of the rows ``lo:hi`` of class ``c`` (``cls``: each row's), in
     place and over-relaxed, with the Rayleigh quotient's sums of this step ``d``
     (``SOR._quotient``) in float64: ``deg d.d`` over the rows, and ``2 d_i.d_j`` for each
     neighbour ``j`` in an earlier class (every edge counts once, from its later end: the
     sum of ``d.(neighbour sum of d)`` once all classes are swept). ``old`` keeps each
     row's position before the step."""
+    n = x.shape[0]
     dd = dnd = 0.0
     for i in range(lo, hi):
         a0, a1, a2 = x[i, 0], x[i, 1], x[i, 2]
@@ -134,7 +138,7 @@ def _sweep_estimate(x, old, start, nb, deg, inv_cnt, ortho, omega, one, zero, lo
         s0 = s1 = s2 = zero
         for k in range(nb.shape[1]):
             j = nb[i, k]
-            if j < start:
+            if j < n and cls[j] < c:
                 s0 += x[j, 0] - old[j, 0]
                 s1 += x[j, 1] - old[j, 1]
                 s2 += x[j, 2] - old[j, 2]
@@ -168,16 +172,16 @@ def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
         if deg >= 2:
             vec += np.sqrt(t0 * t0 + t1 * t1 + t2 * t2) / deg
         if objective:
-            o = ortho[i]
             g0, g1, g2 = g0 * weight, g1 * weight, g2 * weight
             y[0], y[1], y[2] = x0 - g0, x1 - g1, x2 - g2
-            p0, p1, p2 = _project(y[0], y[1], y[2], o, one, zero)
+            p0, p1, p2 = _project(y[0], y[1], y[2], ortho, i, one, zero)
             res = max(res, abs(x0 - p0), abs(x1 - p1), abs(x2 - p2))
             # g . (x - v) at the corner v minimising g . v: the path's partial sums.
-            dot = g0 * o[0] + g1 * o[1] + g2 * o[2]
+            dot = g0 * ortho[i, 0] + g1 * ortho[i, 1] + g2 * ortho[i, 2]
             low = dot
             for k in range(3):
-                dot += g0 * o[3 + 3 * k] + g1 * o[4 + 3 * k] + g2 * o[5 + 3 * k]
+                dot += (g0 * ortho[i, 3 + 3 * k] + g1 * ortho[i, 4 + 3 * k]
+                        + g2 * ortho[i, 5 + 3 * k])
                 low = min(low, dot)
             gap += g0 * x0 + g1 * x1 + g2 * x2 - low
     return energy, vec, res, gap
@@ -194,23 +198,40 @@ class Tables:
     reciprocal counts, the packed orthoschemes, in mesh order and (for Gauss-Seidel, built
     on first use) in class order."""
 
-    def __init__(self, nb, inv_cnt, ortho: Orthoscheme, classes):
+    def __init__(self, nb, inv_cnt, ortho: Orthoscheme, colour):
         self.nb, self.inv_cnt, self.ortho = nb.astype(np.int32), inv_cnt, _pack(ortho)
-        self._classes = classes  # () -> (order, inverse, table, bounds): _sweep.class_order
+        self._colour = colour  # () -> the colouring (_sweep.colouring's)
         self._class_order = None
         self._lock = threading.Lock()
 
     def class_order(self) -> types.SimpleNamespace:
-        """The tables in class order (class ``c`` the rows ``bounds[c]:bounds[c + 1]``):
-        ``order`` (class order -> mesh index), ``inverse``, ``nb``, ``inv_cnt``,
-        ``ortho``, ``bounds`` and ``deg`` (the neighbour counts, float64)."""
+        """The tables in class order: ``order`` (class order -> mesh index), ``inverse``,
+        ``nb``, ``inv_cnt``, ``ortho``, ``cls`` (each row's class, int32), ``ranges`` (per
+        class its row ranges ``(m, 2)``) and ``deg`` (the neighbour counts, float64).
+
+        The order is by tiles of ``pieces`` rows of the mesh, and by class within a tile:
+        a class is a range per tile. Class after class over the whole mesh, a sweep read
+        the other classes' positions from far away: 1.5x the time of a Jacobi step on the
+        EPI (1e5 vertices), against 1.1x this way. (Any order within a class gives the
+        same Gauss-Seidel step: no two of its rows are neighbours.)"""
         with self._lock:
             if self._class_order is None:
-                order, inverse, table, bounds = self._classes()
+                colour = np.asarray(self._colour(), np.int64)
+                n, k = len(colour), int(colour.max()) + 1
+                tiles = pieces(0, n)
+                key = np.repeat(np.arange(len(tiles)), tiles[:, 1] - tiles[:, 0]) * k + colour
+                order = np.argsort(key, kind="stable")
+                ends = np.cumsum(np.bincount(key, minlength=len(tiles) * k))
+                ranges = np.stack([np.r_[0, ends[:-1]], ends], axis=1).reshape(-1, k, 2)
+                inverse = np.empty(n + 1, np.int64)
+                inverse[order], inverse[n] = np.arange(n), n
+                table = inverse[self.nb[order]]
                 self._class_order = types.SimpleNamespace(
-                    order=order, inverse=inverse, nb=table.astype(np.int32),
+                    order=order, inverse=inverse[:n], nb=table.astype(np.int32),
                     inv_cnt=self.inv_cnt[order], ortho=np.ascontiguousarray(self.ortho[order]),
-                    bounds=bounds, deg=(table < len(order)).sum(axis=1).astype(np.float64))
+                    cls=colour[order].astype(np.int32),
+                    ranges=[r[r[:, 1] > r[:, 0]] for r in ranges.transpose(1, 0, 2)],
+                    deg=(table < n).sum(axis=1).astype(np.float64))
             return self._class_order
 
 
@@ -223,14 +244,15 @@ def eligible(mesh, projection) -> bool:
 @numba.njit(cache=True, nogil=True)
 def _project_rows(x, ortho, one, zero, lo, hi):
     for i in range(lo, hi):
-        x[i, 0], x[i, 1], x[i, 2] = _project(x[i, 0], x[i, 1], x[i, 2], ortho[i], one, zero)
+        x[i, 0], x[i, 1], x[i, 2] = _project(x[i, 0], x[i, 1], x[i, 2], ortho, i, one, zero)
     return 0.0, 0.0, 0.0, 0.0
 
 
 def project(tables: Tables, x: np.ndarray) -> np.ndarray:
     """``(n, 3)`` positions (mesh order) projected into the shrunk simplices: a copy."""
     x = np.array(x, order="C")
-    _in_parallel(_project_rows, 0, len(x), x, tables.ortho, x.dtype.type(1), x.dtype.type(0))
+    _in_parallel(_project_rows, pieces(0, len(x)), x, tables.ortho, x.dtype.type(1),
+                 x.dtype.type(0))
     return x
 
 
@@ -249,6 +271,7 @@ class Pass:
                 tables.nb, tables.inv_cnt, tables.ortho, None
             self.x = np.array(x0, order="C")
         self.one, self.zero = self.x.dtype.type(1), self.x.dtype.type(0)
+        self.rows = pieces(0, len(self.x))
         self.step_size = self.x.dtype.type(step_size)
 
     def positions(self) -> np.ndarray:
@@ -259,8 +282,8 @@ class Pass:
         """``(energy, vector, residual max, gap)`` at the positions, summed in float64
         (in the pass' row order); the last two of ``weight * energy`` (None: 0)."""
         e, v, r, g = _sums(_in_parallel(
-            _records, 0, len(self.x), self.x, self.nb, self.ortho,
-            1.0 if weight is None else float(weight), weight is not None, self.one, self.zero))
+            _records, self.rows, self.x, self.nb, self.ortho,
+            1.0 if weight is None else float(weight), weight is not None, self.one, self.zero,))
         return e, v / max(len(self.x), 1), r, g
 
     def _sweep(self, omega, over: bool):
@@ -270,13 +293,12 @@ class Pass:
             # Two buffers in turn: a new array per step would be new pages to fault in.
             out = getattr(self, "_spare", None)
             out = np.empty_like(self.x) if out is None else out
-            _in_parallel(_sweep, 0, len(self.x), self.x, out, self.nb, self.inv_cnt,
+            _in_parallel(_sweep, self.rows, self.x, out, self.nb, self.inv_cnt,
                          self.ortho, omega, over, self.one, self.zero)
             self.x, self._spare = out, self.x
             return
-        b = self.classes.bounds
-        for lo, hi in zip(b[:-1], b[1:]):
-            _in_parallel(_sweep, lo, hi, self.x, self.x, self.nb, self.inv_cnt, self.ortho,
+        for ranges in self.classes.ranges:
+            _in_parallel(_sweep, ranges, self.x, self.x, self.nb, self.inv_cnt, self.ortho,
                          omega, over, self.one, self.zero)
 
 
@@ -321,8 +343,8 @@ class SuccessiveOverRelaxation(Pass):
                 self._sweep(self.step_size, True)
             else:  # the next step's estimate is this step's quotient
                 c, sums = self.classes, []
-                for lo, hi in zip(c.bounds[:-1], c.bounds[1:]):
-                    sums += _in_parallel(_sweep_estimate, lo, hi, self.x, self.old, lo,
+                for k, ranges in enumerate(c.ranges):
+                    sums += _in_parallel(_sweep_estimate, ranges, self.x, self.old, c.cls, k,
                                          self.nb, c.deg, self.inv_cnt, self.ortho,
                                          self.step_size, one, self.zero)
                 dd, dnd, _, _ = _sums(sums)

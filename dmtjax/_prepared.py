@@ -39,7 +39,7 @@ import numba
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._threads import in_parallel
+from ._threads import in_parallel, pieces
 
 
 def _where_min(a, b):
@@ -317,8 +317,8 @@ def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None)
     sd = s.astype(dtype, copy=False)
     packed = np.empty((n, d + d * d + d * (d + 1) // 2), dtype)
     choice = np.empty(n, np.int64)
-    in_parallel(_orthoscheme_rows, 0, n, s, sd, dtype.type(1.0 - k * margin), eps, _paths(k),
-                packed, choice)
+    in_parallel(_orthoscheme_rows, pieces(0, n), s, sd, dtype.type(1.0 - k * margin), eps,
+                _paths(k), packed, choice)
     part = (choice < 0).astype(np.int64)
     rows = [np.flatnonzero(part == i) for i in (0, 1)]
     ortho = _packed_orthoscheme(packed if len(rows[0]) == n else packed[rows[0]], d)

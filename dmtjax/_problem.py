@@ -14,7 +14,7 @@ import numpy as np
 from . import _host
 from ._mesh import DualMesh
 from ._prepared import prepare as prepare_projection
-from ._sweep import class_order, padded_neighbors, topology
+from ._sweep import colouring, padded_neighbors, topology
 from ._x64 import x64_for
 
 #: Default margin: every barycentric coordinate stays >= 1e-3. With margin 0 relaxation
@@ -132,7 +132,8 @@ class PreparedMesh:
             # Only the neighbours, not the mesh: the cache lets a preparation go with its
             # mesh, which its parts must then not keep alive.
             graph, colour = types.SimpleNamespace(neighbors=self.mesh.neighbors), self.colour
-            return _host.Tables(nb, inv_cnt, proj, lambda: class_order(graph, colour))
+            return _host.Tables(nb, inv_cnt, proj,
+                                lambda: colouring(graph) if colour is None else colour)
         return self._part("host", build)
 
     def scale(self) -> float:

@@ -1,29 +1,72 @@
-"""Compiled kernels (numba, ``nogil``) over row ranges, on a thread pool."""
+"""Compiled kernels (numba, ``nogil``) over row ranges, on all cores.
+
+A kernel ``fn(*args, a, b)`` works on rows ``a:b`` (and returns partial sums, or
+nothing). :func:`in_parallel` runs it over given row ranges, fixed ones
+(:func:`pieces`, of ``ROWS`` rows) where it sums, so that sums over them come out the same
+on every machine.
+
+The calling thread takes ranges itself, one after the other, and so do the pool's threads
+once they are awake: no range waits for a thread. (Waking a sleeping pool thread took
+about 0.5 ms on the 2-core development VM, half a relaxation step on 1e5 rows; handing
+the pool fixed shares, the second core saved nothing there. numba's OpenMP layer, whose
+threads spin between calls, did halve that step on an idle machine, but was 5-10x slower
+than one thread whenever other processes kept the cores busy.)
+"""
 
 from __future__ import annotations
 
 import concurrent.futures
+import itertools
 import os
 import threading
 
-# Rows per task: a fixed split (not one per thread), so that sums over the pieces come out
-# the same on every machine. Fewer rows than PARALLEL run in the calling thread: waking the
-# pool's threads cost more than it saved at 1e5 rows on a loaded 2-core machine.
-ROWS = 1 << 16
-PARALLEL = 1 << 18
+import numpy as np
+
+ROWS = 1 << 13
 _pool = None
 _lock = threading.Lock()
 
 
-def in_parallel(fn, lo: int, hi: int, *args) -> list:
-    """``fn(*args, a, b)`` over ``[lo, hi)`` in pieces of ``ROWS`` rows, on a thread pool
-    for large ranges (the kernels release the GIL); their results in order."""
+def pieces(lo: int, hi: int) -> np.ndarray:
+    """``[lo, hi)`` as ranges ``(m, 2)`` of ``ROWS`` rows (the last shorter)."""
+    a = np.arange(lo, hi, ROWS) if hi > lo else np.array([lo])
+    return np.stack([a, np.minimum(a + ROWS, hi)], axis=1)
+
+
+def in_parallel(fn, ranges: np.ndarray, *args) -> list:
+    """``fn(*args, a, b)`` over the row ranges ``ranges`` ``(m, 2)``, on all cores; the
+    results in the ranges' order."""
     global _pool
-    bounds = list(range(lo, hi, ROWS)) + [hi]
-    pieces = list(zip(bounds[:-1], bounds[1:])) or [(lo, hi)]
-    if hi - lo < PARALLEL or (os.cpu_count() or 1) == 1:
-        return [fn(*args, a, b) for a, b in pieces]
+    ranges = ranges.tolist()
+    helpers = min(len(ranges), os.cpu_count() or 1) - 1
+    if helpers < 1:
+        return [fn(*args, a, b) for a, b in ranges]
     with _lock:
         if _pool is None:
-            _pool = concurrent.futures.ThreadPoolExecutor(os.cpu_count())
-    return list(_pool.map(lambda ab: fn(*args, *ab), pieces))
+            _pool = concurrent.futures.ThreadPoolExecutor(os.cpu_count() - 1)
+    out = [None] * len(ranges)
+    take = itertools.count().__next__  # atomic: it runs under the GIL
+    done = threading.Condition()
+    state = {"mine": 0, "theirs": 0, "error": None}
+
+    def work(helper: bool):
+        while (p := take()) < len(ranges):
+            try:
+                out[p] = fn(*args, *ranges[p])
+            except BaseException as e:  # re-raised in the calling thread
+                state["error"] = e
+            if not helper:
+                state["mine"] += 1
+                continue
+            with done:
+                state["theirs"] += 1
+                done.notify()
+
+    for _ in range(helpers):
+        _pool.submit(work, True)
+    work(False)
+    with done:  # for the ranges that the helpers took; not for those still asleep
+        done.wait_for(lambda: state["mine"] + state["theirs"] == len(ranges))
+    if state["error"] is not None:
+        raise state["error"]
+    return out

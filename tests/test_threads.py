@@ -1,0 +1,40 @@
+"""The row ranges and the thread pool of dmtjax._threads: every range once, results in
+order, errors raised in the calling thread."""
+
+import threading
+
+import numpy as np
+import pytest
+
+from dmtjax import _threads
+
+
+def test_pieces_tile_the_range():
+    for lo, hi in [(0, 1), (3, 3), (0, _threads.ROWS), (5, 3 * _threads.ROWS + 7)]:
+        p = _threads.pieces(lo, hi)
+        assert p[0, 0] == lo and p[-1, 1] == hi
+        assert (p[1:, 0] == p[:-1, 1]).all() and (np.diff(p, axis=1) <= _threads.ROWS).all()
+
+
+def test_each_range_once_results_in_order():
+    seen, lock = [], threading.Lock()
+
+    def fn(scale, a, b):
+        with lock:
+            seen.append(a)
+        return scale * a, b
+
+    ranges = _threads.pieces(0, 40 * _threads.ROWS + 3)
+    out = _threads.in_parallel(fn, ranges, 2)
+    assert out == [(2 * a, b) for a, b in ranges.tolist()]
+    assert sorted(seen) == ranges[:, 0].tolist()
+
+
+def test_an_error_in_a_range_is_raised():
+    def fn(a, b):
+        if a == 3 * _threads.ROWS:
+            raise ValueError("range 3")
+        return a
+
+    with pytest.raises(ValueError, match="range 3"):
+        _threads.in_parallel(fn, _threads.pieces(0, 10 * _threads.ROWS))
