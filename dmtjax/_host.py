@@ -150,13 +150,15 @@ def _sweep_estimate(x, old, cls, c, nb, deg, inv_cnt, ortho, omega, one, zero, l
 def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
     """Over rows ``lo:hi``, float64 sums of the energy and the vector criterion (times the
     vertex count) and, with ``objective`` (the energy times ``weight``), the stationarity
-    residual's max and the Frank-Wolfe gap (see ``_optimize.Diagnostics``)."""
+    residual's max and the Frank-Wolfe gap (see ``_optimize.Diagnostics``). Each row's
+    terms are computed in the positions' dtype, as the XLA path computes them (in float32,
+    0.7x the time of float64 arithmetic), and summed in float64."""
     n = x.shape[0]
-    energy = vec = res = gap = 0.0
-    y = np.empty(3, x.dtype)  # x - g in the positions' dtype, as the XLA path projects it
+    energy = vec = gap = 0.0
+    res = zero
     for i in range(lo, hi):
-        x0, x1, x2 = np.float64(x[i, 0]), np.float64(x[i, 1]), np.float64(x[i, 2])
-        t0 = t1 = t2 = g0 = g1 = g2 = 0.0
+        x0, x1, x2 = x[i, 0], x[i, 1], x[i, 2]
+        t0 = t1 = t2 = g0 = g1 = g2 = e = zero
         deg = 0
         for k in range(nb.shape[1]):
             j = nb[i, k]
@@ -164,17 +166,18 @@ def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
                 deg += 1
                 v0, v1, v2 = x[j, 0] - x0, x[j, 1] - x1, x[j, 2] - x2
                 sq = v0 * v0 + v1 * v1 + v2 * v2
-                energy += 0.5 * sq
-                g0, g1, g2 = g0 - 2 * v0, g1 - 2 * v1, g2 - 2 * v2
+                e += sq
+                if objective:  # (a test the compiler takes out of the loops)
+                    g0, g1, g2 = g0 - 2 * v0, g1 - 2 * v1, g2 - 2 * v2
                 if sq > 0:
-                    inv = 1 / np.sqrt(sq)
+                    inv = one / np.sqrt(sq)
                     t0, t1, t2 = t0 + v0 * inv, t1 + v1 * inv, t2 + v2 * inv
+        energy += 0.5 * np.float64(e)
         if deg >= 2:
-            vec += np.sqrt(t0 * t0 + t1 * t1 + t2 * t2) / deg
+            vec += np.sqrt(np.float64(t0 * t0 + t1 * t1 + t2 * t2)) / deg
         if objective:
             g0, g1, g2 = g0 * weight, g1 * weight, g2 * weight
-            y[0], y[1], y[2] = x0 - g0, x1 - g1, x2 - g2
-            p0, p1, p2 = _project(y[0], y[1], y[2], ortho, i, one, zero)
+            p0, p1, p2 = _project(x0 - g0, x1 - g1, x2 - g2, ortho, i, one, zero)
             res = max(res, abs(x0 - p0), abs(x1 - p1), abs(x2 - p2))
             # g . (x - v) at the corner v minimising g . v: the path's partial sums.
             dot = g0 * ortho[i, 0] + g1 * ortho[i, 1] + g2 * ortho[i, 2]
@@ -183,8 +186,8 @@ def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
                 dot += (g0 * ortho[i, 3 + 3 * k] + g1 * ortho[i, 4 + 3 * k]
                         + g2 * ortho[i, 5 + 3 * k])
                 low = min(low, dot)
-            gap += g0 * x0 + g1 * x1 + g2 * x2 - low
-    return energy, vec, res, gap
+            gap += np.float64(g0 * x0 + g1 * x1 + g2 * x2 - low)
+    return energy, vec, np.float64(res), gap
 
 
 def _sums(parts):
@@ -283,7 +286,8 @@ class Pass:
         (in the pass' row order); the last two of ``weight * energy`` (None: 0)."""
         e, v, r, g = _sums(_in_parallel(
             _records, self.rows, self.x, self.nb, self.ortho,
-            1.0 if weight is None else float(weight), weight is not None, self.one, self.zero,))
+            self.x.dtype.type(1.0 if weight is None else weight), weight is not None,
+            self.one, self.zero))
         return e, v / max(len(self.x), 1), r, g
 
     def _sweep(self, omega, over: bool):
