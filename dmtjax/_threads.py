@@ -6,11 +6,12 @@ nothing). :func:`in_parallel` runs it over given row ranges, fixed ones
 on every machine.
 
 The calling thread takes ranges itself, one after the other, and so do the pool's threads
-once they are awake: no range waits for a thread. (Waking a sleeping pool thread took
-about 0.5 ms on the 2-core development VM, half a relaxation step on 1e5 rows; handing
-the pool fixed shares, the second core saved nothing there. numba's OpenMP layer, whose
-threads spin between calls, did halve that step on an idle machine, but was 5-10x slower
-than one thread whenever other processes kept the cores busy.)
+once they are awake: no range waits for a thread. Fewer than ``PARALLEL`` rows run in
+the calling thread alone: waking a sleeping pool thread took about 0.5 ms on the 2-core
+development VM, half a relaxation step on 1e5 rows, and the second core saved nothing
+there. (numba's OpenMP layer, whose threads spin between calls, did halve that step on
+an idle machine, but was 5-10x slower than one thread whenever other processes kept the
+cores busy.)
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import threading
 import numpy as np
 
 ROWS = 1 << 13
+PARALLEL = 1 << 18  # fewer rows run in the calling thread alone (see the module)
 _pool = None
 _lock = threading.Lock()
 
@@ -37,9 +39,10 @@ def in_parallel(fn, ranges: np.ndarray, *args) -> list:
     """``fn(*args, a, b)`` over the row ranges ``ranges`` ``(m, 2)``, on all cores; the
     results in the ranges' order."""
     global _pool
+    rows = int((ranges[:, 1] - ranges[:, 0]).sum())
     ranges = ranges.tolist()
     helpers = min(len(ranges), os.cpu_count() or 1) - 1
-    if helpers < 1:
+    if helpers < 1 or rows < PARALLEL:
         return [fn(*args, a, b) for a, b in ranges]
     with _lock:
         if _pool is None:

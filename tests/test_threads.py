@@ -24,7 +24,7 @@ def test_each_range_once_results_in_order():
             seen.append(a)
         return scale * a, b
 
-    ranges = _threads.pieces(0, 40 * _threads.ROWS + 3)
+    ranges = _threads.pieces(0, max(40 * _threads.ROWS, _threads.PARALLEL) + 3)
     out = _threads.in_parallel(fn, ranges, 2)
     assert out == [(2 * a, b) for a, b in ranges.tolist()]
     assert sorted(seen) == ranges[:, 0].tolist()
@@ -37,4 +37,4 @@ def test_an_error_in_a_range_is_raised():
         return a
 
     with pytest.raises(ValueError, match="range 3"):
-        _threads.in_parallel(fn, _threads.pieces(0, 10 * _threads.ROWS))
+        _threads.in_parallel(fn, _threads.pieces(0, max(10 * _threads.ROWS, _threads.PARALLEL)))
