@@ -33,8 +33,9 @@ from ._prepared import Orthoscheme
 from ._threads import in_parallel as _in_parallel
 from ._threads import pieces
 
-# Orthoscheme rows packed per vertex (one 18-number row: v0, the steps, the reciprocal sums
-# in this order of (j, k)), so that a vertex's data is one cache line or two.
+# Orthoscheme rows packed per vertex (18 numbers: v0, the steps, the reciprocal sums in
+# this order of (j, k)), then split (``_compact``): ``v0`` per vertex, and the other 15
+# numbers as a row of a table of the distinct ones, with each vertex's row index.
 _SUMS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
@@ -49,20 +50,83 @@ def _pack(o: Orthoscheme) -> np.ndarray:
     return np.ascontiguousarray(np.stack(cols, axis=1))
 
 
+def _compact(packed: np.ndarray) -> tuple:
+    """The packed rows ``(n, 18)`` as ``(v0 (n, 3), code (n,) int32, table (m, 15))``, the
+    table's rows the distinct ones in order of first appearance.
+
+    Why. On a lattice the steps and their sums take a few values only (74 distinct rows
+    among MNI152's 1.5M vertices, 236 on the EPI: the float rounding of corner
+    differences), and the table stays in cache. At 1.5M vertices the packed rows were
+    half the bytes a relaxation step reads from memory, and the step took 0.75x the time
+    this way (single thread); the arithmetic and its values are the same."""
+    rest = packed[:, 3:]  # a view: its rows are read once, here
+    code, first = _distinct_rows(rest.view(np.uint32 if rest.itemsize == 4 else np.uint64))
+    return np.ascontiguousarray(packed[:, :3]), code, np.ascontiguousarray(rest[first])
+
+
+@numba.njit(cache=True, nogil=True)
+def _distinct_rows(b):
+    """Each row's index among the distinct rows of ``b`` ``(n, w)`` (unsigned integers:
+    the bits of the numbers), in order of first appearance, and the first row of each (a
+    hash table, grown as the distinct rows come: few of them stay in cache)."""
+    n, w = b.shape
+    code = np.empty(n, np.int32)
+    first = np.empty(n, np.int64)
+    hashes = np.empty(n, np.uint64)
+    slots = np.full(1024, -1, np.int64)
+    m = 0
+    for i in range(n):
+        h = np.uint64(0)
+        for k in range(w):
+            h = (h ^ np.uint64(b[i, k])) * np.uint64(0x9E3779B97F4A7C15)
+        h ^= h >> np.uint64(29)
+        mask = np.uint64(len(slots) - 1)
+        s = h & mask
+        while True:
+            r = slots[s]
+            if r < 0:
+                break
+            if hashes[r] == h:
+                f = first[r]
+                same = True
+                for k in range(w):
+                    same &= b[f, k] == b[i, k]
+                if same:
+                    break
+            s = (s + np.uint64(1)) & mask
+        if r >= 0:
+            code[i] = r
+            continue
+        code[i], first[m], hashes[m] = m, i, h
+        slots[s] = m
+        m += 1
+        if 2 * m > len(slots):  # rehash into twice the slots
+            slots = np.full(2 * len(slots), -1, np.int64)
+            mask = np.uint64(len(slots) - 1)
+            for r in range(m):
+                s = hashes[r] & mask
+                while slots[s] >= 0:
+                    s = (s + np.uint64(1)) & mask
+                slots[s] = r
+    return code, first[:m]
+
+
 @numba.njit(inline="always")
-def _project(t0, t1, t2, o, i, one, zero):
-    """``Orthoscheme.project`` of one point (``o[i]`` its packed row; ``one``, ``zero`` in
-    its dtype), the same operations in the same order. (Rows are indexed, not sliced: a
-    row view costs two atomic reference counts on the shared array, which threads then
+def _project(t0, t1, t2, v, code, o, i, one, zero):
+    """``Orthoscheme.project`` of one point, that of row ``i`` of the orthoschemes ``(v,
+    code, o)`` (:func:`_compact`; ``one``, ``zero`` in their dtype), the same operations in
+    the same order. (Arrays are indexed, not sliced nor unpacked from a tuple, in the
+    loops: each view or unpacking costs atomic reference counts, which threads then
     contend for.)"""
-    r0, r1, r2 = t0 - o[i, 0], t1 - o[i, 1], t2 - o[i, 2]
-    p0 = r0 * o[i, 3] + r1 * o[i, 4] + r2 * o[i, 5]
-    p1 = r0 * o[i, 6] + r1 * o[i, 7] + r2 * o[i, 8]
-    p2 = r0 * o[i, 9] + r1 * o[i, 10] + r2 * o[i, 11]
-    m00, m11, m22 = p0 * o[i, 12], p1 * o[i, 15], p2 * o[i, 17]
+    c = code[i]
+    r0, r1, r2 = t0 - v[i, 0], t1 - v[i, 1], t2 - v[i, 2]
+    p0 = r0 * o[c, 0] + r1 * o[c, 1] + r2 * o[c, 2]
+    p1 = r0 * o[c, 3] + r1 * o[c, 4] + r2 * o[c, 5]
+    p2 = r0 * o[c, 6] + r1 * o[c, 7] + r2 * o[c, 8]
+    m00, m11, m22 = p0 * o[c, 9], p1 * o[c, 12], p2 * o[c, 14]
     if m00 <= one and m22 >= zero and m00 >= m11 and m11 >= m22:
         return t0, t1, t2
-    m01, m02, m12 = (p0 + p1) * o[i, 13], (p0 + p1 + p2) * o[i, 14], (p1 + p2) * o[i, 16]
+    m01, m02, m12 = (p0 + p1) * o[c, 10], (p0 + p1 + p2) * o[c, 11], (p1 + p2) * o[c, 13]
     # z_i = min over j <= i of max over k >= i of mean(j..k), clipped to [0, 1]; a
     # comparison picks as _prepared._where_max / _where_min do.
     h = m00 if m00 > m01 else m01
@@ -78,13 +142,13 @@ def _project(t0, t1, t2, o, i, one, zero):
     z1 = z1 if z1 > zero else zero
     z2 = z2 if z2 < one else one
     z2 = z2 if z2 > zero else zero
-    return (o[i, 0] + (z0 * o[i, 3] + z1 * o[i, 6] + z2 * o[i, 9]),
-            o[i, 1] + (z0 * o[i, 4] + z1 * o[i, 7] + z2 * o[i, 10]),
-            o[i, 2] + (z0 * o[i, 5] + z1 * o[i, 8] + z2 * o[i, 11]))
+    return (v[i, 0] + (z0 * o[c, 0] + z1 * o[c, 3] + z2 * o[c, 6]),
+            v[i, 1] + (z0 * o[c, 1] + z1 * o[c, 4] + z2 * o[c, 7]),
+            v[i, 2] + (z0 * o[c, 2] + z1 * o[c, 5] + z2 * o[c, 8]))
 
 
 @numba.njit(inline="always")
-def _move(src, i, nb, inv_cnt, ortho, omega, over, one, zero):
+def _move(src, i, nb, inv_cnt, v, code, o, omega, over, one, zero):
     """Row ``i``'s new position: its neighbours' centroid in ``src`` (``nb`` >= n: none),
     moved ``omega`` of the way from its ``src`` position if ``over``, into its simplex."""
     n = src.shape[0]
@@ -98,13 +162,16 @@ def _move(src, i, nb, inv_cnt, ortho, omega, over, one, zero):
             s1 += src[j, 1]
             s2 += src[j, 2]
             has = True
-    if not has:
-        return _project(x0, x1, x2, ortho, i, one, zero)
-    w = inv_cnt[i]
-    t0, t1, t2 = s0 * w, s1 * w, s2 * w
-    if over:
-        t0, t1, t2 = x0 + omega * (t0 - x0), x1 + omega * (t1 - x1), x2 + omega * (t2 - x2)
-    return _project(t0, t1, t2, ortho, i, one, zero)
+    # One projection, whichever the target: with two inlined copies of it the step took
+    # 4x the time.
+    if has:
+        w = inv_cnt[i]
+        t0, t1, t2 = s0 * w, s1 * w, s2 * w
+        if over:
+            t0, t1, t2 = x0 + omega * (t0 - x0), x1 + omega * (t1 - x1), x2 + omega * (t2 - x2)
+    else:
+        t0, t1, t2 = x0, x1, x2
+    return _project(t0, t1, t2, v, code, o, i, one, zero)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -112,8 +179,9 @@ def _sweep(src, dst, nb, inv_cnt, ortho, omega, over, one, zero, lo, hi):
     """Rows ``lo:hi`` of ``dst`` moved (:func:`_move`). ``src is dst`` is a Gauss-Seidel
     class (no two rows of it neighbours). ``omega``, ``one``, ``zero``: scalars of the
     positions' dtype."""
+    v, code, o = ortho
     for i in range(lo, hi):
-        dst[i, 0], dst[i, 1], dst[i, 2] = _move(src, i, nb, inv_cnt, ortho, omega, over,
+        dst[i, 0], dst[i, 1], dst[i, 2] = _move(src, i, nb, inv_cnt, v, code, o, omega, over,
                                                 one, zero)
     return 0.0, 0.0, 0.0, 0.0
 
@@ -128,10 +196,11 @@ def _sweep_estimate(x, old, cls, c, nb, deg, inv_cnt, ortho, omega, one, zero, l
     row's position before the step."""
     n = x.shape[0]
     dd = dnd = 0.0
+    v, code, o = ortho
     for i in range(lo, hi):
         a0, a1, a2 = x[i, 0], x[i, 1], x[i, 2]
         old[i, 0], old[i, 1], old[i, 2] = a0, a1, a2
-        b0, b1, b2 = _move(x, i, nb, inv_cnt, ortho, omega, True, one, zero)
+        b0, b1, b2 = _move(x, i, nb, inv_cnt, v, code, o, omega, True, one, zero)
         x[i, 0], x[i, 1], x[i, 2] = b0, b1, b2
         d0, d1, d2 = b0 - a0, b1 - a1, b2 - a2
         dd += deg[i] * (np.float64(d0) * d0 + np.float64(d1) * d1 + np.float64(d2) * d2)
@@ -156,6 +225,7 @@ def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
     n = x.shape[0]
     energy = vec = gap = 0.0
     res = zero
+    v, code, o = ortho
     for i in range(lo, hi):
         x0, x1, x2 = x[i, 0], x[i, 1], x[i, 2]
         t0 = t1 = t2 = g0 = g1 = g2 = e = zero
@@ -177,14 +247,14 @@ def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
             vec += np.sqrt(np.float64(t0 * t0 + t1 * t1 + t2 * t2)) / deg
         if objective:
             g0, g1, g2 = g0 * weight, g1 * weight, g2 * weight
-            p0, p1, p2 = _project(x0 - g0, x1 - g1, x2 - g2, ortho, i, one, zero)
+            p0, p1, p2 = _project(x0 - g0, x1 - g1, x2 - g2, v, code, o, i, one, zero)
             res = max(res, abs(x0 - p0), abs(x1 - p1), abs(x2 - p2))
             # g . (x - v) at the corner v minimising g . v: the path's partial sums.
-            dot = g0 * ortho[i, 0] + g1 * ortho[i, 1] + g2 * ortho[i, 2]
+            c = code[i]
+            dot = g0 * v[i, 0] + g1 * v[i, 1] + g2 * v[i, 2]
             low = dot
             for k in range(3):
-                dot += (g0 * ortho[i, 3 + 3 * k] + g1 * ortho[i, 4 + 3 * k]
-                        + g2 * ortho[i, 5 + 3 * k])
+                dot += g0 * o[c, 3 * k] + g1 * o[c, 1 + 3 * k] + g2 * o[c, 2 + 3 * k]
                 low = min(low, dot)
             gap += np.float64(g0 * x0 + g1 * x1 + g2 * x2 - low)
     return energy, vec, np.float64(res), gap
@@ -202,7 +272,8 @@ class Tables:
     on first use) in class order."""
 
     def __init__(self, nb, inv_cnt, ortho: Orthoscheme, colour):
-        self.nb, self.inv_cnt, self.ortho = nb.astype(np.int32), inv_cnt, _pack(ortho)
+        self.nb, self.inv_cnt = nb.astype(np.int32), inv_cnt
+        self.ortho = _compact(_pack(ortho))  # (v0, code, table)
         self._colour = colour  # () -> the colouring (_sweep.colouring's)
         self._class_order = None
         self._lock = threading.Lock()
@@ -231,7 +302,8 @@ class Tables:
                 table = inverse[self.nb[order]]
                 self._class_order = types.SimpleNamespace(
                     order=order, inverse=inverse[:n], nb=table.astype(np.int32),
-                    inv_cnt=self.inv_cnt[order], ortho=np.ascontiguousarray(self.ortho[order]),
+                    inv_cnt=self.inv_cnt[order],
+                    ortho=(self.ortho[0][order], self.ortho[1][order], self.ortho[2]),
                     cls=colour[order].astype(np.int32),
                     ranges=[r[r[:, 1] > r[:, 0]] for r in ranges.transpose(1, 0, 2)],
                     deg=(table < n).sum(axis=1).astype(np.float64))
@@ -246,8 +318,10 @@ def eligible(mesh, projection) -> bool:
 
 @numba.njit(cache=True, nogil=True)
 def _project_rows(x, ortho, one, zero, lo, hi):
+    v, code, o = ortho
     for i in range(lo, hi):
-        x[i, 0], x[i, 1], x[i, 2] = _project(x[i, 0], x[i, 1], x[i, 2], ortho, i, one, zero)
+        x[i, 0], x[i, 1], x[i, 2] = _project(x[i, 0], x[i, 1], x[i, 2], v, code, o, i, one,
+                                             zero)
     return 0.0, 0.0, 0.0, 0.0
 
 

@@ -88,3 +88,17 @@ def test_the_pass_applies_where_it_can():
     assert dmtjax.prepare(flat).host() is None
     res = dmtjax.relax(band, 3, record=())
     assert jnp.isfinite(res.mesh.positions).all()
+
+
+def test_compact_rows_against_numpy_unique():
+    """The orthoscheme rows split into v0, a row code and a table of distinct rows: the
+    rows come back exactly, the table has NumPy's distinct rows, first appearances in
+    order."""
+    rng = np.random.default_rng(1)
+    for n, m in [(1, 1), (50, 7), (5000, 3000)]:  # 3000: the hash table grows
+        packed = rng.normal(size=(m, 18)).astype(np.float32)[rng.integers(0, m, n)]
+        v0, code, table = _host._compact(packed)
+        np.testing.assert_array_equal(np.c_[v0, table[code]], packed)
+        u, first = np.unique(packed[:, 3:], axis=0, return_index=True)
+        assert len(table) == len(u)
+        np.testing.assert_array_equal(table, packed[np.sort(first), 3:])
