@@ -16,17 +16,56 @@ cores busy.)
 
 from __future__ import annotations
 
-import concurrent.futures
+import collections
 import itertools
 import os
 import threading
+import time
 
 import numpy as np
 
 ROWS = 1 << 13
-PARALLEL = 1 << 18  # fewer rows run in the calling thread alone (see the module)
+PARALLEL = 1 << 15  # fewer rows run in the calling thread alone
+SPIN = 1e-3  # seconds a helper keeps looking for work (yielding its core) before it sleeps
 _pool = None
 _lock = threading.Lock()
+
+
+class _Helpers:
+    """Threads that run the jobs handed to them. Done with one, a helper looks for the
+    next for ``SPIN`` seconds, yielding its core each time (``time.sleep(0)``), before it
+    sleeps: a relaxation's steps follow each other within microseconds, and waking a
+    sleeping thread took about 0.5 ms here."""
+
+    def __init__(self, n: int):
+        self.jobs = collections.deque()
+        self.ready = threading.Condition()
+        for _ in range(n):
+            threading.Thread(target=self._loop, daemon=True).start()
+
+    def submit(self, job) -> None:
+        self.jobs.append(job)
+        with self.ready:
+            self.ready.notify()
+
+    def _loop(self) -> None:
+        while True:
+            end = time.perf_counter() + SPIN
+            while not self.jobs and time.perf_counter() < end:
+                time.sleep(0)
+            with self.ready:
+                self.ready.wait_for(lambda: self.jobs)
+                job = self.jobs.popleft()
+            job()
+
+
+def _forked() -> None:  # a fork keeps the calling thread only
+    global _pool
+    _pool = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forked)
 
 
 def pieces(lo: int, hi: int) -> np.ndarray:
@@ -46,7 +85,7 @@ def in_parallel(fn, ranges: np.ndarray, *args) -> list:
         return [fn(*args, a, b) for a, b in ranges]
     with _lock:
         if _pool is None:
-            _pool = concurrent.futures.ThreadPoolExecutor(os.cpu_count() - 1)
+            _pool = _Helpers(os.cpu_count() - 1)
     out = [None] * len(ranges)
     take = itertools.count().__next__  # atomic: it runs under the GIL
     done = threading.Condition()
@@ -66,7 +105,7 @@ def in_parallel(fn, ranges: np.ndarray, *args) -> list:
                 done.notify()
 
     for _ in range(helpers):
-        _pool.submit(work, True)
+        _pool.submit(lambda: work(True))
     work(False)
     with done:  # for the ranges that the helpers took; not for those still asleep
         done.wait_for(lambda: state["mine"] + state["theirs"] == len(ranges))

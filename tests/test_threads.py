@@ -1,7 +1,10 @@
 """The row ranges and the thread pool of dmtjax._threads: every range once, results in
 order, errors raised in the calling thread."""
 
+import multiprocessing
+import os
 import threading
+import warnings
 
 import numpy as np
 import pytest
@@ -38,3 +41,26 @@ def test_an_error_in_a_range_is_raised():
 
     with pytest.raises(ValueError, match="range 3"):
         _threads.in_parallel(fn, _threads.pieces(0, max(10 * _threads.ROWS, _threads.PARALLEL)))
+
+
+def _sum_rows(a, b):
+    return float(b - a)
+
+
+def _child(q):
+    fresh = _threads._pool is None  # the parent's helpers are not here
+    q.put((fresh, sum(_threads.in_parallel(_sum_rows, _threads.pieces(0, 2 * _threads.PARALLEL)))))
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="no fork")
+def test_a_forked_process_runs_without_the_parents_helpers():
+    """The helpers' threads do not survive a fork: the child makes its own."""
+    _threads.in_parallel(_sum_rows, _threads.pieces(0, 2 * _threads.PARALLEL))
+    ctx = multiprocessing.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_child, args=(q,))
+    with warnings.catch_warnings():  # JAX warns of fork in a threaded process
+        warnings.simplefilter("ignore")
+        p.start()
+    p.join(60)
+    assert p.exitcode == 0 and q.get(timeout=1) == (True, 2 * _threads.PARALLEL)
