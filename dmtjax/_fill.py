@@ -35,6 +35,8 @@ power test is 0.
 
 from __future__ import annotations
 
+import itertools
+
 import numba
 import numpy as np
 
@@ -161,14 +163,75 @@ def _power(P, W, V, t, e, s):
     return _exact_sign(s, 12)
 
 
-@numba.njit(cache=True, nogil=True, _nrt=False)
+# The power test's form, cached per tetrahedron (``H``'s row, 8 float64: one cache line).
+# With corner o = V[t, 0] at the origin, the other corners a_i (i = 1..3) and the lifts
+# l_i = L(a_i) - 75 (w_i - w_o), L(x) = 75 |x|^2 - 9 (sum x)^2, the test of _power is the
+# determinant of the rows (a_i, l_i) and (e', l_e), e' = e - o: expanded along that row,
+#     D(e) = alpha L(e') + n.e'  +  m.e' - 75 alpha (w_e - w_o),
+# alpha = det(a_1, a_2, a_3) > 0 and c = n + m = -(l.(Y x Z), l.(Z x X), l.(X x Y)) with X,
+# Y, Z the columns (x, y, z) of the a_i: n integer (the L_i's part), m the weights' part.
+# The row: alpha, n (integers below 2^53: |n_k| <= 3 * 2.4e8 * 2.1e6 < 1.6e15, exact in
+# float64), m, and A = 75 max_k sum_i |w_i - w_o| |(cross)_ik| (m's error is below 6u A,
+# u = 2^-53); alpha 0 marks an infinite tetrahedron.
+@numba.njit(cache=True, nogil=True, _nrt=False, inline="always")
+def _cache_form(P, W, V, H, t, inf):
+    """Fill ``H[t]`` from the corners ``V[t]``."""
+    if V[t, 0] == inf or V[t, 1] == inf or V[t, 2] == inf or V[t, 3] == inf:
+        H[t, 0] = 0.0
+        return
+    o = V[t, 0]
+    x1, y1, z1, l1 = _relative(P, V[t, 1], o)
+    x2, y2, z2, l2 = _relative(P, V[t, 2], o)
+    x3, y3, z3, l3 = _relative(P, V[t, 3], o)
+    d1, d2, d3 = W[V[t, 1]] - W[o], W[V[t, 2]] - W[o], W[V[t, 3]] - W[o]
+    u1, u2, u3 = y2 * z3 - z2 * y3, y3 * z1 - z3 * y1, y1 * z2 - z1 * y2  # Y x Z
+    v1, v2, v3 = z2 * x3 - x2 * z3, z3 * x1 - x3 * z1, z1 * x2 - x1 * z2  # Z x X
+    w1, w2, w3 = x2 * y3 - y2 * x3, x3 * y1 - y3 * x1, x1 * y2 - y1 * x2  # X x Y
+    H[t, 0] = float(x1 * u1 + x2 * u2 + x3 * u3)
+    H[t, 1] = float(-(l1 * u1 + l2 * u2 + l3 * u3))
+    H[t, 2] = float(-(l1 * v1 + l2 * v2 + l3 * v3))
+    H[t, 3] = float(-(l1 * w1 + l2 * w2 + l3 * w3))
+    H[t, 4] = 75.0 * (d1 * u1 + d2 * u2 + d3 * u3)
+    H[t, 5] = 75.0 * (d1 * v1 + d2 * v2 + d3 * v3)
+    H[t, 6] = 75.0 * (d1 * w1 + d2 * w2 + d3 * w3)
+    a1, a2, a3 = abs(d1), abs(d2), abs(d3)
+    H[t, 7] = 75.0 * max(a1 * abs(u1) + a2 * abs(u2) + a3 * abs(u3),
+                         a1 * abs(v1) + a2 * abs(v2) + a3 * abs(v3),
+                         a1 * abs(w1) + a2 * abs(w2) + a3 * abs(w3))
+
+
+@numba.njit(cache=True, nogil=True, _nrt=False, inline="always")
+def _power_cached(P, W, V, H, t, e, ex, ey, ez, we, s):
+    """``_power(P, W, V, t, e, s)`` from ``H[t]`` (finite t), e at ``(ex, ey, ez)`` with
+    weight ``we``. Error: D_int is exact (int64: |alpha L| < 5.6e9 * 2.4e8 and
+    |n_k e'_k| < 1.6e15 * 1023, 6e18 in all); float64 rounds it by u |D_int|, m's error
+    adds 6u A |e'|_1, and the float part's evaluation (4 products, 4 sums, w_e - w_o
+    rounded) 6u of its terms' magnitudes, so ``|df - D| < 8u bound`` (plus terms in u^2):
+    below 1e-14 bound, or exactly when that does not decide."""
+    o = V[t, 0]
+    x, y, z = ex - P[o, 0], ey - P[o, 1], ez - P[o, 2]
+    sm = x + y + z
+    alpha = np.int64(H[t, 0])
+    d_int = (alpha * (75 * (x * x + y * y + z * z) - 9 * sm * sm) + np.int64(H[t, 1]) * x
+             + np.int64(H[t, 2]) * y + np.int64(H[t, 3]) * z)
+    mx, my, mz = H[t, 4] * x, H[t, 5] * y, H[t, 6] * z
+    we75 = 75.0 * H[t, 0] * (we - W[o])
+    df = float(d_int) + ((mx + my + mz) - we75)
+    bound = (abs(float(d_int)) + abs(mx) + abs(my) + abs(mz) + abs(we75)
+             + H[t, 7] * (abs(x) + abs(y) + abs(z)))
+    if abs(df) > 1e-14 * bound:
+        return 1 if df > 0 else -1
+    return _power(P, W, V, t, e, s)
+
+
+@numba.njit(cache=True, nogil=True, _nrt=False, inline="always")
 def _orient_with(P, V, t, j, p):
     """Orientation of tetrahedron t with its corner j replaced by point p."""
     return _orient(P, p if j == 0 else V[t, 0], p if j == 1 else V[t, 1],
                    p if j == 2 else V[t, 2], p if j == 3 else V[t, 3])
 
 
-@numba.njit(cache=True, nogil=True, _nrt=False)
+@numba.njit(cache=True, nogil=True, _nrt=False, inline="always")
 def _infinite_at(V, t, inf):
     for i in range(4):
         if V[t, i] == inf:
@@ -176,15 +239,15 @@ def _infinite_at(V, t, inf):
     return -1
 
 
-@numba.njit(cache=True, nogil=True, _nrt=False)
-def _conflict(P, W, V, N, t, p, inf, s):
+@numba.njit(cache=True, nogil=True, _nrt=False, inline="always")
+def _conflict(P, W, V, N, H, t, p, px, py, pz, pw, inf, s):
+    if H[t, 0] != 0.0:
+        return _power_cached(P, W, V, H, t, p, px, py, pz, pw, s) < 0
     k = _infinite_at(V, t, inf)
-    if k < 0:
-        return _power(P, W, V, t, p, s) < 0
     o = _orient_with(P, V, t, k, p)
     if o != 0:
         return o > 0
-    return _power(P, W, V, N[t, k], p, s) < 0
+    return _power_cached(P, W, V, H, N[t, k], p, px, py, pz, pw, s) < 0
 
 
 # The orthoball's certificate (the block fill's, ``_tessellate._block_fill``). In lattice
@@ -240,6 +303,19 @@ def _half_b(x, y, z, dw):
     return (25 * (x * x + y * y + z * z) - 3 * s * s) / 25.0 - dw
 
 
+def _edge_slots() -> np.ndarray:
+    """``[j, i]``: the other two slots (a, b) with (j, a, b, i) an even permutation."""
+    out = np.zeros((4, 4, 2), np.int64)
+    for j, i in itertools.permutations(range(4), 2):
+        a, b = (k for k in range(4) if k not in (i, j))
+        odd = sum(x > y for x, y in itertools.combinations((j, a, b, i), 2)) % 2
+        out[j, i] = (b, a) if odd else (a, b)
+    return out
+
+
+_EDGE = _edge_slots()
+
+
 def _grown(a: np.ndarray, n: int) -> np.ndarray:
     """``a`` with room for ``n`` rows, the new ones -1."""
     b = np.full((n,) + a.shape[1:], -1, a.dtype)
@@ -267,14 +343,15 @@ class Triangulation:
         # conflict search wait on memory), a stamp per tetrahedron, free slots, and
         # buffers for one insertion; about 6.5 tetrahedra per point.
         self._T = np.full((7 * n + 64, 8), -1, np.int32)
+        self._H = np.zeros((len(self._T), 8))  # the power tests' forms (_cache_form)
         self._state = np.zeros(len(self._T), np.int64)
         self._free = np.zeros(len(self._T), np.int32)
         self._cav, self._bf = np.zeros(64, np.int64), np.zeros((64, 2), np.int64)
-        self._hkey, self._hval = np.full((256, 2), -1, np.int64), np.zeros((256, 2), np.int64)
-        self._used = np.zeros(256, np.int64)
+        self._edges = np.zeros((64, 64), np.int64)  # the star's (_insert)
+        self._seen, self._local = np.zeros(n + 1, np.int64), np.zeros(n + 1, np.int64)
         self._scratch = np.zeros(24)  # the exact power test's
         # Tetrahedra, free slots, hint, stamp, next point.
-        self._counts = np.array([_start(self._T, self._first, n), 0, 0, 0, 2])
+        self._counts = np.array([_start(P, W, self._T, self._H, self._first, n), 0, 0, 0, 2])
         self._run()
 
     def insert(self, P: np.ndarray, W: np.ndarray) -> None:
@@ -283,6 +360,8 @@ class Triangulation:
         n = len(self.P)
         self.P, self.W = np.concatenate([self.P, P]), np.concatenate([self.W, W])
         _renumbered(self._T, self._counts[0], n, len(self.P))  # the infinite vertex
+        self._seen = _grown(self._seen, len(self.P) + 1)
+        self._local = np.zeros(len(self.P) + 1, np.int64)
         self._counts[4] = n
         self._run()
 
@@ -294,22 +373,20 @@ class Triangulation:
         # Compiled loops that never reallocate (in numba a reallocated array costs an
         # atomic reference count at every use, half the time): the inner one stops where
         # an array is full and resumes once it has grown.
-        while full := _insert(self.P, self.W, self._T, self._state, self._free, self._cav,
-                              self._bf, self._hkey, self._hval, self._used, self._counts,
+        while full := _insert(self.P, self.W, self._T, self._H, self._state, self._free, self._cav,
+                              self._bf, self._edges, self._seen, self._local, self._counts,
                               self._first, self._scratch):
             if full == 1:
                 size = 2 * len(self._T)
-                self._T, self._state, self._free = (_grown(self._T, size),
-                                                    _grown(self._state, size),
-                                                    _grown(self._free, size))
+                self._T, self._H, self._state, self._free = (
+                    _grown(self._T, size), _grown(self._H, size), _grown(self._state, size),
+                    _grown(self._free, size))
             elif full == 2:
                 self._cav, self._bf = (_grown(self._cav, 2 * len(self._cav)),
                                        _grown(self._bf, 2 * len(self._bf)))
             else:
-                size = 2 * len(self._hkey)
-                self._hkey = np.full((size, 2), -1, np.int64)
-                self._hval = np.zeros((size, 2), np.int64)
-                self._used = np.zeros(size, np.int64)
+                size = 2 * len(self._edges)
+                self._edges = np.zeros((size, size), np.int64)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -342,7 +419,7 @@ def _first_tetrahedron(P):
 
 
 @numba.njit(cache=True, nogil=True)
-def _start(T, first, inf):
+def _start(P, W, T, H, first, inf):
     """The first tetrahedron and the 4 infinite ones on its facets in ``T``; returns 5."""
     T[0, :4] = first
     for j in range(4):  # corner j replaced by the infinite vertex, two others swapped
@@ -355,6 +432,7 @@ def _start(T, first, inf):
             for o in range(5):
                 if o != s and not (T[o, :4] == T[s, i]).any():
                     T[s, 4 + i] = o
+        _cache_form(P, W, T[:, :4], H, s, inf)
     return 5
 
 
@@ -374,19 +452,20 @@ def _finite(T, n_tets, inf):
 
 
 @numba.njit(cache=True, nogil=True, _nrt=False)
-def _insert(P, W, T, state, free, cav, bf, hkey, hval, used, counts, first, scratch):
+def _insert(P, W, T, H, state, free, cav, bf, edges, seen, local, counts, first, scratch):
     """Insert points ``counts[4]`` on (but the first tetrahedron's); returns 0 when all
     are, else which array is full (1 the tetrahedra, 2 the cavity, 3 the edge table) with
     ``counts`` where to resume."""
     n, inf = len(P), len(P)
     V, N = T[:, :4], T[:, 4:]
     n_tets, n_free, hint, stamp, p = counts[0], counts[1], counts[2], counts[3], counts[4]
-    hsize = len(hkey)
+    side = edges.shape[0]
     while p < n:
         if p == first[2] or p == first[3]:
             p += 1
             continue
         stamp += 1
+        px, py, pz, pw = np.int64(P[p, 0]), np.int64(P[p, 1]), np.int64(P[p, 2]), W[p]
         # Locate: walk towards p through faces it lies strictly beyond (the walk ends
         # whichever face it tries first).
         t = hint
@@ -418,7 +497,8 @@ def _insert(P, W, T, state, free, cav, bf, hkey, hval, used, counts, first, scra
             for j in range(4):
                 o = N[t, j]
                 if state[o] >> 1 != stamp:
-                    state[o] = 2 * stamp + _conflict(P, W, V, N, o, p, inf, scratch)
+                    state[o] = 2 * stamp + _conflict(P, W, V, N, H, o, p, px, py, pz, pw, inf,
+                                                           scratch)
                     if state[o] & 1:
                         if nc == len(cav):
                             full = 2
@@ -432,14 +512,18 @@ def _insert(P, W, T, state, free, cav, bf, hkey, hval, used, counts, first, scra
                         break
                     bf[nb, 0], bf[nb, 1] = t, j
                     nb += 1
-        if full == 0 and 4 * nb > hsize:
+        if full == 0 and nb // 2 + 2 > side:  # the boundary's vertices (a sphere's)
             full = 3
         if full == 0 and n_tets + nb - n_free > len(T):
             full = 1
         if full:
             break
-        # Star the boundary from p; new faces through p meet across their edge opposite p.
-        n_used = 0
+        # Star the boundary from p. A new tetrahedron's face through p opposite its corner
+        # i meets the new one across the boundary edge (a, b) it holds, which the other
+        # holds reversed: ordered (by _EDGE) as a positive tetrahedron's slots (j, a, b, i),
+        # j p's slot. ``edges`` of the boundary's vertices (numbered as they come) holds
+        # the face of each ordered edge.
+        nv = 0
         for f in range(nb):
             t, j = bf[f, 0], bf[f, 1]
             if n_free:
@@ -449,7 +533,13 @@ def _insert(P, W, T, state, free, cav, bf, hkey, hval, used, counts, first, scra
                 nt = n_tets
                 n_tets += 1
             for i in range(4):  # element by element: a row view costs a reference count
-                V[nt, i] = p if i == j else V[t, i]
+                v = V[t, i]
+                V[nt, i] = p if i == j else v
+                if i != j and seen[v] != stamp:
+                    seen[v] = stamp
+                    local[v] = nv
+                    nv += 1
+            _cache_form(P, W, V, H, nt, inf)
             o = N[t, j]
             N[nt, j] = o
             for jj in range(4):
@@ -457,31 +547,16 @@ def _insert(P, W, T, state, free, cav, bf, hkey, hval, used, counts, first, scra
                     N[o, jj] = nt
             state[nt] = 0
             for i in range(4):
-                if i == j:
-                    continue
-                a, b = -1, -1
-                for q in range(4):
-                    if q != i and q != j:
-                        if a < 0:
-                            a = V[nt, q]
-                        else:
-                            b = V[nt, q]
-                a, b = min(a, b), max(a, b)
-                h = ((a * 73856093) ^ (b * 19349663)) & (hsize - 1)
-                while hkey[h, 0] >= 0 and not (hkey[h, 0] == a and hkey[h, 1] == b):
-                    h = (h + 1) & (hsize - 1)
-                if hkey[h, 0] < 0:
-                    hkey[h, 0], hkey[h, 1] = a, b
-                    hval[h, 0], hval[h, 1] = nt, i
-                    used[n_used] = h
-                    n_used += 1
-                else:
-                    N[nt, i] = hval[h, 0]
-                    N[hval[h, 0], hval[h, 1]] = nt
-                    hkey[h, 1] = -2  # matched: each edge is in exactly two new faces
-            hint = nt
-        for u in range(n_used):
-            hkey[used[u], 0] = -1
+                if i != j:
+                    edges[local[V[nt, _EDGE[j, i, 0]]], local[V[nt, _EDGE[j, i, 1]]]] = 4 * nt + i
+            bf[f, 0] = nt
+        for f in range(nb):
+            nt, j = bf[f, 0], bf[f, 1]
+            for i in range(4):
+                if i != j:
+                    a, b = local[V[nt, _EDGE[j, i, 0]]], local[V[nt, _EDGE[j, i, 1]]]
+                    N[nt, i] = edges[b, a] >> 2
+        hint = nt
         for c in range(nc):
             V[cav[c], 0] = -1
             free[n_free] = cav[c]
