@@ -183,7 +183,14 @@ def _cache_form(P, W, V, H, t, inf):
     x1, y1, z1, l1 = _relative(P, V[t, 1], o)
     x2, y2, z2, l2 = _relative(P, V[t, 2], o)
     x3, y3, z3, l3 = _relative(P, V[t, 3], o)
-    d1, d2, d3 = W[V[t, 1]] - W[o], W[V[t, 2]] - W[o], W[V[t, 3]] - W[o]
+    _form(H, t, x1, y1, z1, l1, W[V[t, 1]] - W[o], x2, y2, z2, l2, W[V[t, 2]] - W[o],
+          x3, y3, z3, l3, W[V[t, 3]] - W[o])
+
+
+@numba.njit(cache=True, nogil=True, _nrt=False, inline="always")
+def _form(H, t, x1, y1, z1, l1, d1, x2, y2, z2, l2, d2, x3, y3, z3, l3, d3):
+    """``H[t]`` from the corners relative to the first, their lifts' integer parts and
+    their weights less the first's."""
     u1, u2, u3 = y2 * z3 - z2 * y3, y3 * z1 - z3 * y1, y1 * z2 - z1 * y2  # Y x Z
     v1, v2, v3 = z2 * x3 - x2 * z3, z3 * x1 - x3 * z1, z1 * x2 - x1 * z2  # Z x X
     w1, w2, w3 = x2 * y3 - y2 * x3, x3 * y1 - y3 * x1, x1 * y2 - y1 * x2  # X x Y
@@ -194,10 +201,9 @@ def _cache_form(P, W, V, H, t, inf):
     H[t, 4] = 75.0 * (d1 * u1 + d2 * u2 + d3 * u3)
     H[t, 5] = 75.0 * (d1 * v1 + d2 * v2 + d3 * v3)
     H[t, 6] = 75.0 * (d1 * w1 + d2 * w2 + d3 * w3)
-    a1, a2, a3 = abs(d1), abs(d2), abs(d3)
-    H[t, 7] = 75.0 * max(a1 * abs(u1) + a2 * abs(u2) + a3 * abs(u3),
-                         a1 * abs(v1) + a2 * abs(v2) + a3 * abs(v3),
-                         a1 * abs(w1) + a2 * abs(w2) + a3 * abs(w3))
+    # sum_i |d_i| |cross_ik| <= max_i |d_i| sum_i |cross_ik|, the largest over k.
+    H[t, 7] = 75.0 * max(abs(d1), abs(d2), abs(d3)) * (
+        abs(u1) + abs(u2) + abs(u3) + abs(v1) + abs(v2) + abs(v3) + abs(w1) + abs(w2) + abs(w3))
 
 
 @numba.njit(cache=True, nogil=True, _nrt=False, inline="always")
@@ -346,8 +352,9 @@ class Triangulation:
         self._H = np.zeros((len(self._T), 8))  # the power tests' forms (_cache_form)
         self._state = np.zeros(len(self._T), np.int64)
         self._free = np.zeros(len(self._T), np.int32)
-        self._cav, self._bf = np.zeros(64, np.int64), np.zeros((64, 2), np.int64)
-        self._edges = np.zeros((64, 64), np.int64)  # the star's (_insert)
+        self._cav, self._bf = np.zeros(64, np.int64), np.zeros((64, 5), np.int64)
+        self._edges, self._rel = np.zeros((64, 64), np.int64), np.zeros((64, 4), np.int64)
+        self._drel = np.zeros(64)  # the star's
         self._seen, self._local = np.zeros(n + 1, np.int64), np.zeros(n + 1, np.int64)
         self._scratch = np.zeros(24)  # the exact power test's
         # Tetrahedra, free slots, hint, stamp, next point.
@@ -374,7 +381,8 @@ class Triangulation:
         # atomic reference count at every use, half the time): the inner one stops where
         # an array is full and resumes once it has grown.
         while full := _insert(self.P, self.W, self._T, self._H, self._state, self._free, self._cav,
-                              self._bf, self._edges, self._seen, self._local, self._counts,
+                              self._bf, self._edges, self._seen, self._local, self._rel,
+                              self._drel, self._counts,
                               self._first, self._scratch):
             if full == 1:
                 size = 2 * len(self._T)
@@ -387,6 +395,7 @@ class Triangulation:
             else:
                 size = 2 * len(self._edges)
                 self._edges = np.zeros((size, size), np.int64)
+                self._rel, self._drel = np.zeros((size, 4), np.int64), np.zeros(size)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -452,7 +461,8 @@ def _finite(T, n_tets, inf):
 
 
 @numba.njit(cache=True, nogil=True, _nrt=False)
-def _insert(P, W, T, H, state, free, cav, bf, edges, seen, local, counts, first, scratch):
+def _insert(P, W, T, H, state, free, cav, bf, edges, seen, local, rel, drel, counts,
+            first, scratch):
     """Insert points ``counts[4]`` on (but the first tetrahedron's); returns 0 when all
     are, else which array is full (1 the tetrahedra, 2 the cavity, 3 the edge table) with
     ``counts`` where to resume."""
@@ -518,11 +528,14 @@ def _insert(P, W, T, H, state, free, cav, bf, edges, seen, local, counts, first,
             full = 1
         if full:
             break
-        # Star the boundary from p. A new tetrahedron's face through p opposite its corner
-        # i meets the new one across the boundary edge (a, b) it holds, which the other
-        # holds reversed: ordered (by _EDGE) as a positive tetrahedron's slots (j, a, b, i),
-        # j p's slot. ``edges`` of the boundary's vertices (numbered as they come) holds
-        # the face of each ordered edge.
+        # Star the boundary from p: on boundary facet (t, j), t's corners with p in slot 0
+        # (slots 0 and j swapped, and the other two: an even permutation). A new
+        # tetrahedron's face opposite its corner i > 0 meets the new one across the
+        # boundary edge it holds, which the other holds reversed: the ordered edges
+        # (V[2], V[3]), (V[3], V[1]), (V[1], V[2]) (slots (0, a, b, i) even). ``edges``
+        # holds the face of each ordered edge, of the boundary's vertices numbered as they
+        # come (``local``), with their coordinates relative to p, lifts and weights less
+        # p's in ``rel`` (for the new forms).
         nv = 0
         for f in range(nb):
             t, j = bf[f, 0], bf[f, 1]
@@ -532,30 +545,42 @@ def _insert(P, W, T, H, state, free, cav, bf, edges, seen, local, counts, first,
             else:
                 nt = n_tets
                 n_tets += 1
-            for i in range(4):  # element by element: a row view costs a reference count
-                v = V[t, i]
-                V[nt, i] = p if i == j else v
-                if i != j and seen[v] != stamp:
+            if j == 0:
+                V[nt, 0], V[nt, 1], V[nt, 2], V[nt, 3] = p, V[t, 1], V[t, 2], V[t, 3]
+            else:
+                k1, k2 = 1 if j != 1 else 2, 3 if j != 3 else 2
+                V[nt, 0], V[nt, j], V[nt, k1], V[nt, k2] = p, V[t, 0], V[t, k2], V[t, k1]
+            finite = True
+            for i in range(1, 4):
+                v = V[nt, i]
+                finite &= v != inf
+                if seen[v] != stamp:
                     seen[v] = stamp
                     local[v] = nv
+                    if v != inf:
+                        x, y, z, lift = _relative(P, v, p)
+                        rel[nv, 0], rel[nv, 1], rel[nv, 2], rel[nv, 3] = x, y, z, lift
+                        drel[nv] = W[v] - pw
                     nv += 1
-            _cache_form(P, W, V, H, nt, inf)
+                bf[f, 1 + i] = local[v]
+            a, b, c = bf[f, 2], bf[f, 3], bf[f, 4]
+            if finite:
+                _form(H, nt, rel[a, 0], rel[a, 1], rel[a, 2], rel[a, 3], drel[a],
+                      rel[b, 0], rel[b, 1], rel[b, 2], rel[b, 3], drel[b],
+                      rel[c, 0], rel[c, 1], rel[c, 2], rel[c, 3], drel[c])
+            else:
+                H[nt, 0] = 0.0
             o = N[t, j]
-            N[nt, j] = o
+            N[nt, 0] = o
             for jj in range(4):
                 if N[o, jj] == t:
                     N[o, jj] = nt
             state[nt] = 0
-            for i in range(4):
-                if i != j:
-                    edges[local[V[nt, _EDGE[j, i, 0]]], local[V[nt, _EDGE[j, i, 1]]]] = 4 * nt + i
+            edges[b, c], edges[c, a], edges[a, b] = 4 * nt + 1, 4 * nt + 2, 4 * nt + 3
             bf[f, 0] = nt
         for f in range(nb):
-            nt, j = bf[f, 0], bf[f, 1]
-            for i in range(4):
-                if i != j:
-                    a, b = local[V[nt, _EDGE[j, i, 0]]], local[V[nt, _EDGE[j, i, 1]]]
-                    N[nt, i] = edges[b, a] >> 2
+            nt, a, b, c = bf[f, 0], bf[f, 2], bf[f, 3], bf[f, 4]
+            N[nt, 1], N[nt, 2], N[nt, 3] = edges[c, b] >> 2, edges[a, c] >> 2, edges[b, a] >> 2
         hint = nt
         for c in range(nc):
             V[cav[c], 0] = -1
