@@ -322,6 +322,16 @@ def _edge_slots() -> np.ndarray:
 _EDGE = _edge_slots()
 
 
+def _aligned(m: int, a: np.ndarray | None = None) -> np.ndarray:
+    """``(m, 8)`` float64 rows aligned on 64 bytes (a cache line each), starting with
+    ``a``'s."""
+    buf = np.zeros(8 * m + 8)
+    buf = buf[(-buf.ctypes.data % 64) // 8:][:8 * m].reshape(m, 8)
+    if a is not None:
+        buf[:len(a)] = a
+    return buf
+
+
 def _grown(a: np.ndarray, n: int) -> np.ndarray:
     """``a`` with room for ``n`` rows, the new ones -1."""
     b = np.full((n,) + a.shape[1:], -1, a.dtype)
@@ -349,7 +359,7 @@ class Triangulation:
         # conflict search wait on memory), a stamp per tetrahedron, free slots, and
         # buffers for one insertion; about 6.5 tetrahedra per point.
         self._T = np.full((7 * n + 64, 8), -1, np.int32)
-        self._H = np.zeros((len(self._T), 8))  # the power tests' forms (_cache_form)
+        self._H = _aligned(len(self._T))  # the power tests' forms (_cache_form)
         self._state = np.zeros(len(self._T), np.int64)
         self._free = np.zeros(len(self._T), np.int32)
         self._cav, self._bf = np.zeros(64, np.int64), np.zeros((64, 5), np.int64)
@@ -387,7 +397,7 @@ class Triangulation:
             if full == 1:
                 size = 2 * len(self._T)
                 self._T, self._H, self._state, self._free = (
-                    _grown(self._T, size), _grown(self._H, size), _grown(self._state, size),
+                    _grown(self._T, size), _aligned(size, self._H), _grown(self._state, size),
                     _grown(self._free, size))
             elif full == 2:
                 self._cav, self._bf = (_grown(self._cav, 2 * len(self._cav)),
