@@ -39,6 +39,9 @@ import itertools
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 # Coordinates (relative to the points' lowest corner) below this keep the integer part of
 # the power test within int64; hole_fill uses Qhull beyond.
@@ -66,6 +69,24 @@ def _brio_keys(p, heads, bits):
                 code |= ((np.int64(p[i, a]) >> b) & 1) << (3 * b + 2 - a)
         keys[i] = ((np.int64(1 << 32) - heads[i]) << (3 * bits)) | code
     return keys
+
+
+@intrinsic
+def _prefetch(typingctx, a, i):
+    """Prefetch row ``i`` of array ``a`` (the conflict search waits on memory)."""
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        zero = context.get_constant(types.intp, 0)
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary,
+                                       [context.cast(builder, args[1], signature.args[1],
+                                                     types.intp)] + [zero] * (aryty.ndim - 1))
+        i8p, i32 = ir.IntType(8).as_pointer(), ir.IntType(32)
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]), "llvm.prefetch")
+        builder.call(fn, [builder.bitcast(ptr, i8p), i32(0), i32(3), i32(1)])
+        return context.get_dummy_value()
+    return types.void(a, i), codegen
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -171,8 +192,10 @@ def _power(P, W, V, t, e, s):
 # alpha = det(a_1, a_2, a_3) > 0 and c = n + m = -(l.(Y x Z), l.(Z x X), l.(X x Y)) with X,
 # Y, Z the columns (x, y, z) of the a_i: n integer (the L_i's part), m the weights' part.
 # The row: alpha, n (integers below 2^53: |n_k| <= 3 * 2.4e8 * 2.1e6 < 1.6e15, exact in
-# float64), m, and A = 75 max_k sum_i |w_i - w_o| |(cross)_ik| (m's error is below 6u A,
-# u = 2^-53); alpha 0 marks an infinite tetrahedron.
+# float64), m, and the insertion's mark (_insert's; alpha 0 marks an infinite tetrahedron).
+# m's rounding error is below 6u 75 sum_i |w_i - w_o| |(cross)_ik| (u = 2^-53), less than
+# 6u 75e-3 * 3 * 2 * 1023^2 < 3.2e-10 for any tetrahedron (cross products of edges below
+# 1024): the test's bound takes that rather than a bound per tetrahedron.
 @numba.njit(cache=True, nogil=True, _nrt=False, inline="always")
 def _cache_form(P, W, V, H, t, inf):
     """Fill ``H[t]`` from the corners ``V[t]``."""
@@ -201,9 +224,6 @@ def _form(H, t, x1, y1, z1, l1, d1, x2, y2, z2, l2, d2, x3, y3, z3, l3, d3):
     H[t, 4] = 75.0 * (d1 * u1 + d2 * u2 + d3 * u3)
     H[t, 5] = 75.0 * (d1 * v1 + d2 * v2 + d3 * v3)
     H[t, 6] = 75.0 * (d1 * w1 + d2 * w2 + d3 * w3)
-    # sum_i |d_i| |cross_ik| <= max_i |d_i| sum_i |cross_ik|, the largest over k.
-    H[t, 7] = 75.0 * max(abs(d1), abs(d2), abs(d3)) * (
-        abs(u1) + abs(u2) + abs(u3) + abs(v1) + abs(v2) + abs(v3) + abs(w1) + abs(w2) + abs(w3))
 
 
 @numba.njit(cache=True, nogil=True, _nrt=False, inline="always")
@@ -211,9 +231,10 @@ def _power_cached(P, W, V, H, t, e, ex, ey, ez, we, s):
     """``_power(P, W, V, t, e, s)`` from ``H[t]`` (finite t), e at ``(ex, ey, ez)`` with
     weight ``we``. Error: D_int is exact (int64: |alpha L| < 5.6e9 * 2.4e8 and
     |n_k e'_k| < 1.6e15 * 1023, 6e18 in all); float64 rounds it by u |D_int|, m's error
-    adds 6u A |e'|_1, and the float part's evaluation (4 products, 4 sums, w_e - w_o
-    rounded) 6u of its terms' magnitudes, so ``|df - D| < 8u bound`` (plus terms in u^2):
-    below 1e-14 bound, or exactly when that does not decide."""
+    adds 3.2e-10 |e'|_1, and the float part's evaluation (4 products, 4 sums, w_e - w_o
+    rounded) 6u of its terms' magnitudes, so ``|df - D| < 8u bound + 3.2e-10 |e'|_1``
+    (plus terms in u^2): below 1e-14 bound + 1e-9 |e'|_1, or exactly when that does not
+    decide (about never: |D| is mostly an integer, else about 75 alpha |w_e - w_o|)."""
     o = V[t, 0]
     x, y, z = ex - P[o, 0], ey - P[o, 1], ez - P[o, 2]
     sm = x + y + z
@@ -223,9 +244,8 @@ def _power_cached(P, W, V, H, t, e, ex, ey, ez, we, s):
     mx, my, mz = H[t, 4] * x, H[t, 5] * y, H[t, 6] * z
     we75 = 75.0 * H[t, 0] * (we - W[o])
     df = float(d_int) + ((mx + my + mz) - we75)
-    bound = (abs(float(d_int)) + abs(mx) + abs(my) + abs(mz) + abs(we75)
-             + H[t, 7] * (abs(x) + abs(y) + abs(z)))
-    if abs(df) > 1e-14 * bound:
+    bound = abs(float(d_int)) + abs(mx) + abs(my) + abs(mz) + abs(we75)
+    if abs(df) > 1e-14 * bound + 1e-9 * (abs(x) + abs(y) + abs(z)):
         return 1 if df > 0 else -1
     return _power(P, W, V, t, e, s)
 
@@ -322,13 +342,13 @@ def _edge_slots() -> np.ndarray:
 _EDGE = _edge_slots()
 
 
-def _aligned(m: int, a: np.ndarray | None = None) -> np.ndarray:
-    """``(m, 8)`` float64 rows aligned on 64 bytes (a cache line each), starting with
+def _aligned(m: int, a: np.ndarray, dtype=np.float64) -> np.ndarray:
+    """``(m, 8)`` rows of ``dtype`` aligned on 64 bytes (in one cache line each), the first
     ``a``'s."""
-    buf = np.zeros(8 * m + 8)
-    buf = buf[(-buf.ctypes.data % 64) // 8:][:8 * m].reshape(m, 8)
-    if a is not None:
-        buf[:len(a)] = a
+    size = np.dtype(dtype).itemsize
+    buf = np.zeros(8 * m + 64 // size, dtype)
+    buf = buf[(-buf.ctypes.data % 64) // size:][:8 * m].reshape(m, 8)
+    buf[:len(a)] = a
     return buf
 
 
@@ -358,9 +378,8 @@ class Triangulation:
         # The tetrahedra (corners, then neighbours: one cache line, as the walk and the
         # conflict search wait on memory), a stamp per tetrahedron, free slots, and
         # buffers for one insertion; about 6.5 tetrahedra per point.
-        self._T = np.full((7 * n + 64, 8), -1, np.int32)
-        self._H = _aligned(len(self._T))  # the power tests' forms (_cache_form)
-        self._state = np.zeros(len(self._T), np.int64)
+        self._T = _aligned(7 * n + 64, np.zeros((0, 8)), np.int32)
+        self._H = _aligned(len(self._T), np.zeros((0, 8)))  # the power tests' forms (_form)
         self._free = np.zeros(len(self._T), np.int32)
         self._cav, self._bf = np.zeros(64, np.int64), np.zeros((64, 5), np.int64)
         self._edges, self._rel = np.zeros((64, 64), np.int64), np.zeros((64, 4), np.int64)
@@ -390,15 +409,14 @@ class Triangulation:
         # Compiled loops that never reallocate (in numba a reallocated array costs an
         # atomic reference count at every use, half the time): the inner one stops where
         # an array is full and resumes once it has grown.
-        while full := _insert(self.P, self.W, self._T, self._H, self._state, self._free, self._cav,
+        while full := _insert(self.P, self.W, self._T, self._H, self._free, self._cav,
                               self._bf, self._edges, self._seen, self._local, self._rel,
                               self._drel, self._counts,
                               self._first, self._scratch):
             if full == 1:
                 size = 2 * len(self._T)
-                self._T, self._H, self._state, self._free = (
-                    _grown(self._T, size), _aligned(size, self._H), _grown(self._state, size),
-                    _grown(self._free, size))
+                self._T, self._H, self._free = (_aligned(size, self._T, np.int32),
+                                                _aligned(size, self._H), _grown(self._free, size))
             elif full == 2:
                 self._cav, self._bf = (_grown(self._cav, 2 * len(self._cav)),
                                        _grown(self._bf, 2 * len(self._bf)))
@@ -471,7 +489,7 @@ def _finite(T, n_tets, inf):
 
 
 @numba.njit(cache=True, nogil=True, _nrt=False)
-def _insert(P, W, T, H, state, free, cav, bf, edges, seen, local, rel, drel, counts,
+def _insert(P, W, T, H, free, cav, bf, edges, seen, local, rel, drel, counts,
             first, scratch):
     """Insert points ``counts[4]`` on (but the first tetrahedron's); returns 0 when all
     are, else which array is full (1 the tetrahedra, 2 the cavity, 3 the edge table) with
@@ -506,8 +524,11 @@ def _insert(P, W, T, H, state, free, cav, bf, edges, seen, local, rel, drel, cou
             t = nxt
             steps += 1
         # The conflict region (breadth first) and its boundary facets.
-        state[t] = 2 * stamp + 1
+        H[t, 7] = 2 * stamp + 1
         cav[0] = t
+        for jj in range(4):
+            _prefetch(H, N[t, jj])
+            _prefetch(V, N[t, jj])
         nc, nb = 1, 0
         i = 0
         full = 0
@@ -516,17 +537,21 @@ def _insert(P, W, T, H, state, free, cav, bf, edges, seen, local, rel, drel, cou
             i += 1
             for j in range(4):
                 o = N[t, j]
-                if state[o] >> 1 != stamp:
-                    state[o] = 2 * stamp + _conflict(P, W, V, N, H, o, p, px, py, pz, pw, inf,
-                                                           scratch)
-                    if state[o] & 1:
+                mark = np.int64(H[o, 7])
+                if mark >> 1 != stamp:
+                    mark = 2 * stamp + _conflict(P, W, V, N, H, o, p, px, py, pz, pw, inf, scratch)
+                    H[o, 7] = mark
+                    if mark & 1:
                         if nc == len(cav):
                             full = 2
                             break
                         cav[nc] = o
                         nc += 1
+                        for jj in range(4):  # what its turn will read
+                            _prefetch(H, N[o, jj])
+                            _prefetch(V, N[o, jj])
                         continue
-                if not state[o] & 1:
+                if not mark & 1:
                     if nb == len(bf):
                         full = 2
                         break
@@ -585,7 +610,7 @@ def _insert(P, W, T, H, state, free, cav, bf, edges, seen, local, rel, drel, cou
             for jj in range(4):
                 if N[o, jj] == t:
                     N[o, jj] = nt
-            state[nt] = 0
+            H[nt, 7] = 0.0
             edges[b, c], edges[c, a], edges[a, b] = 4 * nt + 1, 4 * nt + 2, 4 * nt + 3
             bf[f, 0] = nt
         for f in range(nb):
