@@ -35,8 +35,6 @@ power test is 0.
 
 from __future__ import annotations
 
-import itertools
-
 import numba
 import numpy as np
 from llvmlite import ir
@@ -206,21 +204,24 @@ def _cache_form(P, W, V, H, t, inf):
     x1, y1, z1, l1 = _relative(P, V[t, 1], o)
     x2, y2, z2, l2 = _relative(P, V[t, 2], o)
     x3, y3, z3, l3 = _relative(P, V[t, 3], o)
-    _form(H, t, x1, y1, z1, l1, W[V[t, 1]] - W[o], x2, y2, z2, l2, W[V[t, 2]] - W[o],
-          x3, y3, z3, l3, W[V[t, 3]] - W[o])
+    _form(H, t, float(x1), float(y1), float(z1), float(l1), W[V[t, 1]] - W[o],
+          float(x2), float(y2), float(z2), float(l2), W[V[t, 2]] - W[o],
+          float(x3), float(y3), float(z3), float(l3), W[V[t, 3]] - W[o])
 
 
 @numba.njit(cache=True, nogil=True, _nrt=False, inline="always")
 def _form(H, t, x1, y1, z1, l1, d1, x2, y2, z2, l2, d2, x3, y3, z3, l3, d3):
-    """``H[t]`` from the corners relative to the first, their lifts' integer parts and
-    their weights less the first's."""
+    """``H[t]`` from the corners relative to the first, their lifts' integer parts (all
+    integers, as float64) and their weights less the first's. The integer parts are exact
+    in float64: every product and sum is an integer below 2^53 (cross products below
+    2.1e6, alpha below 6.4e9, n below 1.6e15)."""
     u1, u2, u3 = y2 * z3 - z2 * y3, y3 * z1 - z3 * y1, y1 * z2 - z1 * y2  # Y x Z
     v1, v2, v3 = z2 * x3 - x2 * z3, z3 * x1 - x3 * z1, z1 * x2 - x1 * z2  # Z x X
     w1, w2, w3 = x2 * y3 - y2 * x3, x3 * y1 - y3 * x1, x1 * y2 - y1 * x2  # X x Y
-    H[t, 0] = float(x1 * u1 + x2 * u2 + x3 * u3)
-    H[t, 1] = float(-(l1 * u1 + l2 * u2 + l3 * u3))
-    H[t, 2] = float(-(l1 * v1 + l2 * v2 + l3 * v3))
-    H[t, 3] = float(-(l1 * w1 + l2 * w2 + l3 * w3))
+    H[t, 0] = x1 * u1 + x2 * u2 + x3 * u3
+    H[t, 1] = -(l1 * u1 + l2 * u2 + l3 * u3)
+    H[t, 2] = -(l1 * v1 + l2 * v2 + l3 * v3)
+    H[t, 3] = -(l1 * w1 + l2 * w2 + l3 * w3)
     H[t, 4] = 75.0 * (d1 * u1 + d2 * u2 + d3 * u3)
     H[t, 5] = 75.0 * (d1 * v1 + d2 * v2 + d3 * v3)
     H[t, 6] = 75.0 * (d1 * w1 + d2 * w2 + d3 * w3)
@@ -329,17 +330,9 @@ def _half_b(x, y, z, dw):
     return (25 * (x * x + y * y + z * z) - 3 * s * s) / 25.0 - dw
 
 
-def _edge_slots() -> np.ndarray:
-    """``[j, i]``: the other two slots (a, b) with (j, a, b, i) an even permutation."""
-    out = np.zeros((4, 4, 2), np.int64)
-    for j, i in itertools.permutations(range(4), 2):
-        a, b = (k for k in range(4) if k not in (i, j))
-        odd = sum(x > y for x, y in itertools.combinations((j, a, b, i), 2)) % 2
-        out[j, i] = (b, a) if odd else (a, b)
-    return out
-
-
-_EDGE = _edge_slots()
+# The slots of a boundary tetrahedron's corners in a new one's slots 1-3 (slot 0 the new
+# point, in the slot j given): corner j to slot j and the other two swapped (j > 0).
+_SLOTS = np.array([[0, 1, 2, 3], [0, 0, 3, 2], [0, 3, 0, 1], [0, 2, 1, 0]])
 
 
 def _aligned(m: int, a: np.ndarray, dtype=np.float64) -> np.ndarray:
@@ -382,7 +375,7 @@ class Triangulation:
         self._H = _aligned(len(self._T), np.zeros((0, 8)))  # the power tests' forms (_form)
         self._free = np.zeros(len(self._T), np.int32)
         self._cav, self._bf = np.zeros(64, np.int64), np.zeros((64, 5), np.int64)
-        self._edges, self._rel = np.zeros((64, 64), np.int64), np.zeros((64, 4), np.int64)
+        self._edges, self._rel = np.zeros((64, 64), np.int64), np.zeros((64, 4))
         self._drel = np.zeros(64)  # the star's
         self._seen, self._local = np.zeros(n + 1, np.int64), np.zeros(n + 1, np.int64)
         self._scratch = np.zeros(24)  # the exact power test's
@@ -423,7 +416,7 @@ class Triangulation:
             else:
                 size = 2 * len(self._edges)
                 self._edges = np.zeros((size, size), np.int64)
-                self._rel, self._drel = np.zeros((size, 4), np.int64), np.zeros(size)
+                self._rel, self._drel = np.zeros((size, 4)), np.zeros(size)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -580,21 +573,19 @@ def _insert(P, W, T, H, free, cav, bf, edges, seen, local, rel, drel, counts,
             else:
                 nt = n_tets
                 n_tets += 1
-            if j == 0:
-                V[nt, 0], V[nt, 1], V[nt, 2], V[nt, 3] = p, V[t, 1], V[t, 2], V[t, 3]
-            else:
-                k1, k2 = 1 if j != 1 else 2, 3 if j != 3 else 2
-                V[nt, 0], V[nt, j], V[nt, k1], V[nt, k2] = p, V[t, 0], V[t, k2], V[t, k1]
+            V[nt, 0] = p
             finite = True
             for i in range(1, 4):
-                v = V[nt, i]
+                v = V[t, _SLOTS[j, i]]
+                V[nt, i] = v
                 finite &= v != inf
                 if seen[v] != stamp:
                     seen[v] = stamp
                     local[v] = nv
                     if v != inf:
                         x, y, z, lift = _relative(P, v, p)
-                        rel[nv, 0], rel[nv, 1], rel[nv, 2], rel[nv, 3] = x, y, z, lift
+                        rel[nv, 0], rel[nv, 1], rel[nv, 2], rel[nv, 3] = (
+                            float(x), float(y), float(z), float(lift))
                         drel[nv] = W[v] - pw
                     nv += 1
                 bf[f, 1 + i] = local[v]
@@ -608,14 +599,14 @@ def _insert(P, W, T, H, free, cav, bf, edges, seen, local, rel, drel, counts,
             o = N[t, j]
             N[nt, 0] = o
             for jj in range(4):
-                if N[o, jj] == t:
-                    N[o, jj] = nt
+                x = N[o, jj]
+                N[o, jj] = nt if x == t else x
             H[nt, 7] = 0.0
-            edges[b, c], edges[c, a], edges[a, b] = 4 * nt + 1, 4 * nt + 2, 4 * nt + 3
+            edges[b, c], edges[c, a], edges[a, b] = nt, nt, nt
             bf[f, 0] = nt
         for f in range(nb):
             nt, a, b, c = bf[f, 0], bf[f, 2], bf[f, 3], bf[f, 4]
-            N[nt, 1], N[nt, 2], N[nt, 3] = edges[c, b] >> 2, edges[a, c] >> 2, edges[b, a] >> 2
+            N[nt, 1], N[nt, 2], N[nt, 3] = edges[c, b], edges[a, c], edges[b, a]
         hint = nt
         for c in range(nc):
             V[cav[c], 0] = -1
