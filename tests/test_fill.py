@@ -42,6 +42,28 @@ def test_exact_sign_of_sums_that_cancel():
         assert _exact_sign(scratch, len(terms)) == np.sign(sum(map(Fraction, terms)))
 
 
+def test_cached_power_test_is_the_exact_one():
+    """The power test from a tetrahedron's cached form (its float filter) has the sign of
+    the exact test's, 0 included (a tetrahedron's corners), on the triangulation of half
+    the points against all of them."""
+    from dmtjax._fill import _power, _power_cached
+
+    rng = np.random.default_rng(2)
+    pts = np.argwhere(rng.random((8, 9, 7)) < 0.5).astype(np.int16)
+    w = lattice_weights(np.ravel_multi_index(pts.T, (8, 9, 7)))
+    tri = Triangulation(pts[::2], w[::2])
+    pts, w = np.r_[pts[::2], pts[1::2]], np.r_[w[::2], w[1::2]]
+    V, s = tri._T[:, :4], np.zeros(24)
+    live = np.flatnonzero((V[:tri._counts[0], 0] >= 0) & (tri._H[:tri._counts[0], 0] > 0))
+    signs = set()
+    for t in rng.choice(live, 40, replace=False):
+        for e in range(len(pts)):
+            exact = _power(pts, w, V, t, e, s)
+            signs.add(exact)
+            assert _power_cached(pts, w, V, tri._H, t, e, *map(int, pts[e]), w[e], s) == exact
+    assert signs == {-1, 0, 1}
+
+
 def _band(rng, shape):
     """A smooth random field, a box of zeros (unknown for every band) and a random band
     width: holes that touch each other and the volume's border."""
