@@ -17,6 +17,10 @@ band's extraction at hundreds of times marching cubes' cost. This is an incremen
   1024 (each term below 1170 * 1023^5 < 1.4e18); the weights' part is computed in float64
   with an error bound, and where that cannot decide the sign, exactly (expansion
   arithmetic: Dekker's products and Shewchuk's sums). Orientations are exact integers.
+  The conflict search evaluates the same ``D`` from a form cached per tetrahedron at its
+  creation (``_form``: the cofactors relative to its first corner, their integer and
+  weights' parts), a few operations per test with the same exact integer part and an
+  error bound on the rest (``_power_cached``), the full test where that cannot decide.
 - No point is ever hidden: a lattice point inside a tetrahedron of other lattice points
   lies below its lifted plane by at least 75 * 0.64 (the smallest eigenvalue of the
   metric, times the squared distance to the nearest corner, 1 at least), while the
@@ -31,6 +35,16 @@ Points are located by a visibility walk from the last new tetrahedron, which end
 regular triangulation (the in-front relation is acyclic); the result does not depend on
 the walk nor on the insertion order, since the regular triangulation is unique when no
 power test is 0.
+
+Cost, on the MNI152 white-matter band's blocks (~300k points, one thread): per point a
+walk of 7 steps, 43 conflict tests (20 tetrahedra in conflict) and 26 new tetrahedra
+(the star of a lattice point), never an exact fallback: 2.9-4.2 us per point of CPU
+time on the 2-core development machine, depending on its load (7.6k cycles per point at
+its least), against 4.8-5.2 us (12.4k cycles) for the full power test at every conflict
+test and a hash table linking the new faces, in the same runs. A 3k-point triangulation
+costs 15% less per point. The time goes to the conflict search (half: it waits on the
+rows of the tetrahedra it tests, prefetched as it finds the conflicts) and the star (40%:
+26 rows and forms written, most sensitive to the load), the walk (10%).
 """
 
 from __future__ import annotations
@@ -369,14 +383,16 @@ class Triangulation:
         self.P, self.W = P, W
         self._first = _first_tetrahedron(P)
         # The tetrahedra (corners, then neighbours: one cache line, as the walk and the
-        # conflict search wait on memory), a stamp per tetrahedron, free slots, and
-        # buffers for one insertion; about 6.5 tetrahedra per point.
+        # conflict search wait on memory), their forms and marks (another line: _form,
+        # _insert), free slots, and buffers for one insertion (its cavity, its boundary,
+        # and its star's vertices: seen, numbered, relative to the new point, and edges);
+        # about 6.5 tetrahedra per point.
         self._T = _aligned(7 * n + 64, np.zeros((0, 8)), np.int32)
-        self._H = _aligned(len(self._T), np.zeros((0, 8)))  # the power tests' forms (_form)
+        self._H = _aligned(len(self._T), np.zeros((0, 8)))
         self._free = np.zeros(len(self._T), np.int32)
         self._cav, self._bf = np.zeros(64, np.int64), np.zeros((64, 5), np.int64)
         self._edges, self._rel = np.zeros((64, 64), np.int64), np.zeros((64, 4))
-        self._drel = np.zeros(64)  # the star's
+        self._drel = np.zeros(64)
         self._seen, self._local = np.zeros(n + 1, np.int64), np.zeros(n + 1, np.int64)
         self._scratch = np.zeros(24)  # the exact power test's
         # Tetrahedra, free slots, hint, stamp, next point.
@@ -516,7 +532,9 @@ def _insert(P, W, T, H, free, cav, bf, edges, seen, local, rel, drel, counts,
                 break
             t = nxt
             steps += 1
-        # The conflict region (breadth first) and its boundary facets.
+        # The conflict region (breadth first) and its boundary facets; a tetrahedron's
+        # mark (in its form's row: one cache line) is 2 stamp + 1 in conflict, 2 stamp not
+        # (tested this insertion), and the rows of a conflict's neighbours are prefetched.
         H[t, 7] = 2 * stamp + 1
         cav[0] = t
         for jj in range(4):

@@ -615,11 +615,15 @@ def _block_fill(unknown: np.ndarray, block: int, margin: int):
 
     Cost: the global fill's, less the glue, plus the points in the margins. On the MNI152
     white-matter band (487k points of Q; the defaults give two blocks, 256k and 299k
-    points, no box grown) 3.5 s of CPU time as the global fill's, in 2.1 s against 3.6 s
-    where the second core is free; on 4^3-32^3 blocks the margins' points (up to 4x)
-    cost more than two threads gain, and per point a small triangulation is barely
-    faster (4.8 against 5.8 us). The global fill's tetrahedra reach up to 10 lattice units
-    beyond their centroid there (99.9% within 6.5), hence the default margin of 8.
+    points, no box grown) 2.7 s of CPU time, in 1.6 s where the second core is free (3.1 s
+    where it is not), against 3.7 s and 2.0 s (3.6 s) with the triangulation's full power
+    test at every conflict test, in the same runs; of a block's time the triangulation is
+    three quarters, ``_block_kept`` 13% (a conflict ball per tetrahedron in the star). On 4^3-32^3
+    blocks the margins' points (up to 4x) cost more than two threads gain, and per point a
+    small triangulation is barely faster (15% on 3k points). The global fill's tetrahedra
+    reach up to 10 lattice units beyond their centroid there (99.9% within 6.5), hence the
+    default margin of 8; cuts that share Q's points evenly between the blocks (111 rather
+    than 117 on the brain) made a box grow, which costs more than the balance gains.
 
     Returns:
         ``(m, 4)`` flat point indices, each row sorted (rows in no particular order).
@@ -701,11 +705,12 @@ def hole_fill(labels: np.ndarray, qhull: bool = False, *, _block: int = 150, _ma
 
     The tessellation of Q is, in 3D, ``_fill.regular_tetrahedra``: an incremental regular
     triangulation, compiled, with exact predicates in lattice coordinates, the same lift
-    and the same weights; about 6-8 us per point of Q on the 2-core development machine
-    under load. In 2D (images are small), where Q spans 1024 points or more along an axis
-    (beyond the exact predicates' integer range), and with ``qhull``, it is Qhull's lifted
-    hull (``delaunay``), the reference the compiled one is tested against
-    (``tests/test_fill.py``): 50-70 us per point of Q, as much as for random points.
+    and the same weights; about 3-4 us per point of Q on the 2-core development machine
+    under load (``_fill``'s docstring). In 2D (images are small), where Q spans 1024
+    points or more along an axis (beyond the exact predicates' integer range), and with
+    ``qhull``, it is Qhull's lifted hull (``delaunay``), the reference the compiled one is
+    tested against (``tests/test_fill.py``): 50-70 us per point of Q, as much as for random
+    points.
 
     In 3D the compiled fill is assembled from certified blocks of about ``_block`` cells a
     side (``_block_fill``, two threads; margin ``_margin`` to start with), which falls
