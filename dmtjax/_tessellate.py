@@ -739,29 +739,47 @@ def hole_fill(labels: np.ndarray, qhull: bool = False, *, _block: int = 150, _ma
 
 def _sorted_rows(s: np.ndarray, n: int) -> np.ndarray:
     """Distinct rows ``(m, d+1)`` of point indices below ``n`` in lexicographic order."""
-    if s.shape[1] == 3:
-        return s[np.lexsort((s[:, 2], s[:, 1], s[:, 0]))]
-    # By the first two columns (a key below n^2 < 2^63), then by the last two among equal
-    # keys: a fifth of lexsort's time (two stable sorts) on a brain's band.
-    key = s[:, 0] * n + s[:, 1]
-    order = np.argsort(key)
-    _sorted_runs(order, key, s[:, 2] * n + s[:, 3])
-    return s[order]
+    if len(s) == 0:
+        return s
+    low = int(s[:, 0].min())
+    # (Large arrays are allocated by NumPy, which asks for huge pages: a numba allocation
+    # of the same size takes twice as long to fill the first time.)
+    count = np.zeros(int(s[:, 0].max()) - low + 2, np.int32 if len(s) < 2**31 else np.int64)
+    return _counting_sorted(s, low, count, np.empty_like(s))
 
 
+# Compiled (numba): a counting sort by the first point, then an insertion sort of each
+# run of rows with the same first point (4 rows on average on a brain's band); there
+# 0.07 s for 1.5M rows against 0.15 s for an argsort by the first two points and an
+# insertion sort of the ties.
 @numba.njit(cache=True, nogil=True)
-def _sorted_runs(order, key, tie):
-    """Each run of ``order`` with equal ``key`` sorted by ``tie`` (insertion sort: the
-    runs are short)."""
-    start = 0
-    for i in range(1, len(order) + 1):
-        if i < len(order) and key[order[i]] == key[order[start]]:
+def _counting_sorted(s, low, start, out):
+    """``s``'s rows sorted into ``out``; ``start``: zeros, one more than the first points'
+    range from ``low``."""
+    m, k = s.shape
+    for i in range(m):
+        start[s[i, 0] - low + 1] += 1
+    for a in range(len(start) - 1):
+        start[a + 1] += start[a]
+    for i in range(m):  # now start[a]: where the next row that starts with low + a goes
+        r = start[s[i, 0] - low]
+        start[s[i, 0] - low] = r + 1
+        for j in range(k):
+            out[r, j] = s[i, j]
+    first = 0
+    for i in range(1, m + 1):
+        if i < m and out[i, 0] == out[first, 0]:
             continue
-        for j in range(start + 1, i):
-            o = order[j]
-            k = j
-            while k > start and tie[order[k - 1]] > tie[o]:
-                order[k] = order[k - 1]
-                k -= 1
-            order[k] = o
-        start = i
+        for x in range(first + 1, i):  # insertion sort of the run [first, i)
+            y = x
+            while y > first:
+                c = 1
+                while c < k - 1 and out[y - 1, c] == out[y, c]:
+                    c += 1
+                if out[y - 1, c] < out[y, c]:
+                    break
+                for j in range(1, k):
+                    out[y, j], out[y - 1, j] = out[y - 1, j], out[y, j]
+                y -= 1
+        first = i
+    return out
