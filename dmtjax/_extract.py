@@ -15,6 +15,7 @@ from ._dual import build, empty_mesh
 from ._mesh import DualMesh
 from ._segment import check_thresholds, segment
 from ._tessellate import (
+    _empty,
     delaunay,
     hole_fill,
     kuhn_active,
@@ -22,6 +23,7 @@ from ._tessellate import (
     orient,
     orientations,
 )
+from ._threads import in_parallel
 
 
 def _finite(name: str, a: np.ndarray) -> None:
@@ -350,7 +352,7 @@ def extract_volume(
     del labels
     xyz, pts, dens, inputs = _kuhn_corner_data(
         corner, cell_coords, np.array(shape), *_in_memory_order(vol), np.array(vol.shape),
-        int(pad), fill, origin, spacing, np.dtype(dtype).type(0))
+        int(pad), fill, origin, spacing, dtype)
     del corner
     return build(xyz, pts, lab, dens, nb, ids, inputs, kuhn_perm=perm if d == 3 else None)
 
@@ -382,22 +384,13 @@ def _put_point(t, j, idx, xyz, dens, inputs, vol, vol_strides, vol_shape, pad, f
 
 
 @numba.njit(cache=True, nogil=True)
-def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, pad, fill,
-                      origin, spacing, zero):
-    """Position, lattice index, density and input index (-1: padding) of each simplex
-    corner, given as ``corner`` = 2^d * cell + b, corner b of the cell (see ``kuhn_active``:
-    b's binary digits, most significant first, are its offsets along the axes). ``vol``
-    is the volume's data in memory order, ``vol_strides`` its strides in elements.
-    Positions are ``origin + index * spacing`` in float64, then rounded to ``zero``'s
-    dtype."""
-    n, k = corner.shape
-    d = cell_coords.shape[1]
-    xyz = np.empty((n, k, d), type(zero))
-    pts = np.empty((n, k), np.int64)
-    dens = np.empty((n, k), type(zero))
-    inputs = np.empty((n, k), np.int64)
+def _kuhn_corner_rows(corner, cell_coords, shape, vol, vol_strides, vol_shape, pad, fill,
+                      origin, spacing, out, lo, hi):
+    """Simplices ``[lo, hi)`` of ``_kuhn_corner_data`` into ``out``."""
+    xyz, pts, dens, inputs = out
+    k, d = corner.shape[1], cell_coords.shape[1]
     idx = np.empty(d, np.int64)
-    for t in range(n):
+    for t in range(lo, hi):
         for j in range(k):
             c, b = corner[t, j] >> d, corner[t, j] & (2**d - 1)
             flat = 0
@@ -407,7 +400,22 @@ def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, p
             pts[t, j] = flat
             _put_point(t, j, idx, xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill,
                        origin, spacing)
-    return xyz, pts, dens, inputs
+
+
+def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, pad, fill,
+                      origin, spacing, dtype):
+    """Position, lattice index, density and input index (-1: padding) of each simplex
+    corner, given as ``corner`` = 2^d * cell + b, corner b of the cell (see ``kuhn_active``:
+    b's binary digits, most significant first, are its offsets along the axes). ``vol``
+    is the volume's data in memory order, ``vol_strides`` its strides in elements.
+    Positions are ``origin + index * spacing`` in float64, then rounded to ``dtype``.
+    The simplices are written on the pool's threads (``_threads.in_parallel``)."""
+    (n, k), d = corner.shape, cell_coords.shape[1]
+    out = (_empty((n, k, d), dtype), _empty((n, k), np.int64), _empty((n, k), dtype),
+           _empty((n, k), np.int64))
+    in_parallel(_kuhn_corner_rows, 0, n, corner, cell_coords, shape, vol, vol_strides,
+                vol_shape, pad, fill, origin, spacing, out)
+    return out
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -423,47 +431,50 @@ def _det(x, d):
         + x[1, 2] * (x[2, 0] * x[3, 1] - x[2, 1] * x[3, 0])
 
 
-# Compiled (numba): in NumPy the activity test, a float determinant per simplex, the
-# reordering and the corners' data took a dozen passes over the holes' simplices (a
-# fifth of a brain's band extraction, hole fill aside).
-@numba.njit(cache=True, nogil=True)
-def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad, fill,
-                    origin, spacing, zero):
-    """The simplices of a band, as flat C-order point indices into a lattice of ``shape``
-    with point ``labels`` (flat): the Kuhn simplices ``kuhn`` ``(nk, d+1)``, positively
-    ordered, then the active ones (an inside and an outside corner, no unknown one) of
-    the holes' ``rows`` ``(m, d+1)``, positively ordered (the last two corners swapped
-    where the determinant of their lattice coordinates, exact in integers, is negative).
+@numba.njit(cache=True, nogil=True, inline="always")
+def _divmod(f, n, inv):
+    """``divmod(f, n)`` for ``0 <= f < 2^52``, ``inv = 1.0 / n``: a float product and a
+    correction, several times faster than an integer division."""
+    q = np.int64(f * inv)
+    r = f - q * n
+    if r < 0:
+        q, r = q - 1, r + n
+    elif r >= n:
+        q, r = q + 1, r - n
+    return q, r
 
-    Returns the active rows' indices, the n simplices ``(n, d+1)``, their corners' labels,
-    whether each facet is active (the corners other than its own carry both labels), and
-    each corner's position, density and input index (see ``_kuhn_corner_data``).
-    """
-    nk, m, k = len(kuhn), len(rows), kuhn.shape[1]
-    d = k - 1
-    keep = np.empty(m, np.int64)
+
+@numba.njit(cache=True, nogil=True)
+def _active_rows(rows, labels, keep):
+    """The indices (into ``keep``) of the active ``rows`` (an inside and an outside corner,
+    no unknown one) among the rows of point indices with point ``labels``; their count."""
     n = 0
-    for t in range(m):
+    for t in range(len(rows)):
         lo, hi = 1, 0
-        for j in range(k):
+        for j in range(rows.shape[1]):
             lo, hi = min(lo, labels[rows[t, j]]), max(hi, labels[rows[t, j]])
         if lo == 0 and hi == 1:
             keep[n] = t
             n += 1
-    n += nk
-    s = np.empty((n, k), np.int64)
-    lab = np.empty((n, k), np.int8)
-    facets = np.empty((n, k), np.bool_)
-    xyz = np.empty((n, k, d), type(zero))
-    dens = np.empty((n, k), type(zero))
-    inputs = np.empty((n, k), np.int64)
+    return n
+
+
+# Compiled (numba): in NumPy the activity test, a float determinant per simplex, the
+# reordering and the corners' data took a dozen passes over the holes' simplices (a
+# fifth of a brain's band extraction, hole fill aside).
+@numba.njit(cache=True, nogil=True)
+def _band_rows(kuhn, rows, keep, labels, shape, inv_shape, vol, vol_strides, vol_shape, pad,
+               fill, origin, spacing, out, lo, hi):
+    """Simplices ``[lo, hi)`` of a band (see ``_band_simplices``) into ``out``."""
+    s, lab, facets, xyz, dens, inputs = out
+    nk, k = len(kuhn), kuhn.shape[1]
+    d = k - 1
     x = np.empty((k, d), np.int64)
-    for t in range(n):
+    for t in range(lo, hi):
         for j in range(k):
             f = s[t, j] = kuhn[t, j] if t < nk else rows[keep[t - nk], j]
             for a in range(d - 1, -1, -1):
-                x[j, a] = f % shape[a]
-                f //= shape[a]
+                f, x[j, a] = _divmod(f, shape[a], inv_shape[a])
             _put_point(t, j, x[j], xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill,
                        origin, spacing)
         if t >= nk and _det(x, d) < 0:
@@ -478,7 +489,29 @@ def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad,
             c += lab[t, j]
         for j in range(k):
             facets[t, j] = 0 < c - lab[t, j] < d
-    return keep[:n - nk], s, lab, facets, xyz, dens, inputs
+
+
+def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad, fill, origin,
+                    spacing, dtype):
+    """The simplices of a band, as flat C-order point indices into a lattice of ``shape``
+    with point ``labels`` (flat): the Kuhn simplices ``kuhn`` ``(nk, d+1)``, positively
+    ordered, then the active ones (an inside and an outside corner, no unknown one) of
+    the holes' ``rows`` ``(m, d+1)``, positively ordered (the last two corners swapped
+    where the determinant of their lattice coordinates, exact in integers, is negative).
+
+    Returns the active rows' indices, the n simplices ``(n, d+1)``, their corners' labels,
+    whether each facet is active (the corners other than its own carry both labels), and
+    each corner's position, density and input index (see ``_kuhn_corner_data``). The
+    simplices are independent: on the pool's threads (``_threads.in_parallel``).
+    """
+    keep = _empty(len(rows), np.int64)
+    keep = keep[:_active_rows(rows, labels, keep)]
+    (n, k), d = (len(kuhn) + len(keep), kuhn.shape[1]), kuhn.shape[1] - 1
+    out = (_empty((n, k), np.int64), _empty((n, k), np.int8), _empty((n, k), np.bool_),
+           _empty((n, k, d), dtype), _empty((n, k), dtype), _empty((n, k), np.int64))
+    in_parallel(_band_rows, 0, n, kuhn, rows, keep, labels, shape, 1.0 / shape, vol,
+                vol_strides, vol_shape, pad, fill, origin, spacing, out)
+    return keep, *out
 
 
 def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> DualMesh:
@@ -498,7 +531,7 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
     del corner, coords
     fill_act, s, lab, facets, xyz, dens, inputs = _band_simplices(
         kuhn_s, hole_fill(labels), labels.ravel(), shape, *_in_memory_order(vol),
-        np.array(vol.shape), int(pad), fill, origin, spacing, np.dtype(dtype).type(0))
+        np.array(vol.shape), int(pad), fill, origin, spacing, dtype)
     if len(s) == 0:
         return empty_mesh(d, dtype)
     # Hole simplices are numbered after all the lattice's Kuhn simplices, in row order.

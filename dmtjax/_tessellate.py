@@ -24,6 +24,16 @@ from ._fill import (
     insertion_order,
     regular_tetrahedra,
 )
+from ._threads import in_parallel
+
+
+@numba.njit(cache=True, nogil=True)
+def _empty(shape, dtype):
+    """``np.empty`` from numba's allocator (malloc), for the outputs that kernels fill on
+    the pool's threads (``_threads.in_parallel``). NumPy's own asks for huge pages, which
+    on the development machine (a VM, memory shared with other processes) cost up to
+    0.4 s of system time per extraction in page faults, at random."""
+    return np.empty(shape, dtype)
 
 
 def orientations(coords: np.ndarray) -> np.ndarray:
@@ -306,9 +316,14 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     ncell = _cell_neighbours(cells, coords, cstride, shape - 1)
     nz = nb_cell != 0
     direction = np.where(nz.any(-1), 2 * np.argmax(nz, -1) + (nb_cell.sum(-1) < 0), 2 * d)
-    ids, perm, corner, lab, neighbors = _kuhn_active_kernel(
-        labels.ravel(), coords @ stride, cells, cube_off, in_cube, direction, nb_perm, ncell)
-    return ids, perm, corner, lab, neighbors, coords
+    nperm, m, base = len(offsets), d + 1, coords @ stride
+    local = _empty(len(cells) * nperm, np.int64)
+    n = _kuhn_active_count(labels.ravel(), base, cube_off, in_cube, local)
+    out = (_empty(n, np.int64), _empty(n, np.int64), _empty((n, m), np.int64),
+           _empty((n, m), np.int8), _empty((n, m), np.int64))  # written on the pool's threads
+    in_parallel(_kuhn_active_rows, 0, len(cells), labels.ravel(), base, cells, cube_off,
+                in_cube, direction, nb_perm, ncell, local, out)
+    return *out, coords
 
 
 # Compiled (numba): a sorted search per direction took a tenth of a brain's extraction.
@@ -340,13 +355,14 @@ def _cell_neighbours(cells, coords, cstride, cell_shape):
 # The per-simplex work of kuhn_active, compiled (numba): in NumPy it took a dozen
 # gathers over all d! simplices of every cell (a quarter of a brain's extraction).
 @numba.njit(cache=True, nogil=True)
-def _kuhn_active_kernel(labels, base, cells, cube_off, in_cube, direction, nb_perm, ncell):
-    k, nperm, m = len(cells), in_cube.shape[0], in_cube.shape[1]
+def _kuhn_active_count(labels, base, cube_off, in_cube, local):
+    """Per (cell, permutation): its index among the active simplices, or -1, into
+    ``local``; their count."""
+    nperm, m = in_cube.shape
     nc = len(cube_off)
-    local = np.empty(k * nperm, np.int64)  # (cell, perm) -> index among the active ones
     cl = np.empty(nc, np.int8)
     n = 0
-    for i in range(k):
+    for i in range(len(base)):
         for b in range(nc):
             cl[b] = labels[base[i] + cube_off[b]]
         for p in range(nperm):
@@ -358,12 +374,17 @@ def _kuhn_active_kernel(labels, base, cells, cube_off, in_cube, direction, nb_pe
                 n += 1
             else:
                 local[i * nperm + p] = -1
-    ids = np.empty(n, np.int64)
-    perm = np.empty(n, np.int64)
-    corner = np.empty((n, m), np.int64)
-    lab = np.empty((n, m), np.int8)
-    neighbors = np.empty((n, m), np.int64)
-    for i in range(k):
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def _kuhn_active_rows(labels, base, cells, cube_off, in_cube, direction, nb_perm, ncell,
+                      local, out, lo, hi):
+    """The active simplices of cells ``[lo, hi)`` into ``out``."""
+    ids, perm, corner, lab, neighbors = out
+    nperm, m = in_cube.shape
+    nc = len(cube_off)
+    for i in range(lo, hi):
         for p in range(nperm):
             t = local[i * nperm + p]
             if t < 0:
@@ -376,7 +397,6 @@ def _kuhn_active_kernel(labels, base, cells, cube_off, in_cube, direction, nb_pe
                 lab[t, j] = labels[base[i] + cube_off[b]]
                 c = ncell[i, direction[p, j]]
                 neighbors[t, j] = local[c * nperm + nb_perm[p, j]] if c >= 0 else -1
-    return ids, perm, corner, lab, neighbors
 
 
 # --- Holes of unknown points in a lattice ---------------------------------------------
@@ -742,10 +762,7 @@ def _sorted_rows(s: np.ndarray, n: int) -> np.ndarray:
     if len(s) == 0:
         return s
     low = int(s[:, 0].min())
-    # (Large arrays are allocated by NumPy, which asks for huge pages: a numba allocation
-    # of the same size takes twice as long to fill the first time.)
-    count = np.zeros(int(s[:, 0].max()) - low + 2, np.int32 if len(s) < 2**31 else np.int64)
-    return _counting_sorted(s, low, count, np.empty_like(s))
+    return _counting_sorted(s, low, int(s[:, 0].max()) - low + 1)
 
 
 # Compiled (numba): a counting sort by the first point, then an insertion sort of each
@@ -753,10 +770,12 @@ def _sorted_rows(s: np.ndarray, n: int) -> np.ndarray:
 # 0.07 s for 1.5M rows against 0.15 s for an argsort by the first two points and an
 # insertion sort of the ties.
 @numba.njit(cache=True, nogil=True)
-def _counting_sorted(s, low, start, out):
-    """``s``'s rows sorted into ``out``; ``start``: zeros, one more than the first points'
-    range from ``low``."""
+def _counting_sorted(s, low, span):
+    """``s``'s rows (fewer than 2^31), their first points in ``[low, low + span)``,
+    sorted."""
     m, k = s.shape
+    start = np.zeros(span + 1, np.int32)
+    out = np.empty_like(s)
     for i in range(m):
         start[s[i, 0] - low + 1] += 1
     for a in range(len(start) - 1):
