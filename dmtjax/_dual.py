@@ -8,7 +8,8 @@ import numba
 import numpy as np
 
 from ._mesh import DualMesh
-from ._tessellate import kuhn
+from ._tessellate import _empty, kuhn
+from ._threads import in_parallel
 
 # The 6 edges (i, j) of a tetrahedron with its two other corners (k, l), each row an even
 # permutation of (0, 1, 2, 3): for a positively ordered tetrahedron det(pj-pi, pk-pi, pl-pi)
@@ -59,8 +60,6 @@ def _chains(nxt):
     entries' successor, or a walk is caught in a cycle)."""
     n = len(nxt)
     has_pred = np.zeros(n, np.bool_)
-    size = np.zeros(n, np.int64)  # per start entry
-    low = np.empty(n, np.int64)
     no = np.zeros(0, np.int64)
     for i in range(n):
         j = nxt[i]
@@ -69,7 +68,13 @@ def _chains(nxt):
                 return no, no, np.zeros(0, np.bool_), no, 1
             has_pred[j] = True
     seen = np.zeros(n, np.bool_)
+    # Per ring, in the order found: open rings, then closed ones, each by start (only the
+    # rings' pages of these are touched).
+    found = np.empty((n, 3), np.int64)  # start, size, smallest entry
+    r = 0
     for closed in (False, True):  # open rings first: the rest are cycles
+        if closed:
+            n_open = r
         for i in range(n):
             if seen[i] or has_pred[i] != closed:
                 continue
@@ -83,28 +88,55 @@ def _chains(nxt):
                     break
                 if k > n:  # pragma: no cover - not without an entry of two predecessors
                     return no, no, np.zeros(0, np.bool_), no, 1
-            size[i], low[i] = k, lo
-    start = np.flatnonzero(size)
-    return start, size[start], has_pred[start], low[start], 0
+            found[r, 0], found[r, 1], found[r, 2] = i, k, lo
+            r += 1
+    start, size, low = np.empty(r, np.int64), np.empty(r, np.int64), np.empty(r, np.int64)
+    is_closed = np.empty(r, np.bool_)
+    a, b = 0, n_open  # the two runs merged by start
+    for q in range(r):
+        take_a = b == r or (a < n_open and found[a, 0] < found[b, 0])
+        x = a if take_a else b
+        start[q], size[q], low[q], is_closed[q] = found[x, 0], found[x, 1], found[x, 2], \
+            not take_a
+        if take_a:
+            a += 1
+        else:
+            b += 1
+    return start, size, is_closed, low, 0
 
 
 @numba.njit(cache=True, nogil=True)
-def _write_rings(start, offsets, nxt, u, corners):
-    """Each ring walked from its start and written at its offset: per entry (``u`` = 16
-    simplex + code) its simplex, the corner across whose facet the ring goes on and the
-    edge's (inside, outside) corners, ``corners[2, code]`` and ``corners[:2, code]``."""
-    n_entries = offsets[-1]
-    tet = np.empty(n_entries, np.int32)
-    nx = np.empty(n_entries, np.int8)
-    edge = np.empty((n_entries, 2), np.int8)
+def _ring_keys(u, start, point_ids, corners, span):
+    """Each ring's key: its edge's point ids, inside * span + outside."""
+    key = np.empty(len(start), np.int64)
     for r in range(len(start)):
+        t, code = u[start[r]] >> 4, u[start[r]] & 15
+        key[r] = point_ids[t, corners[0, code]] * span + point_ids[t, corners[1, code]]
+    return key
+
+
+@numba.njit(cache=True, nogil=True)
+def _write_ring_rows(start, offsets, nxt, u, corners, out, lo, hi):
+    """Rings ``[lo, hi)`` of ``_write_rings`` into ``out``."""
+    tet, nx, edge = out
+    for r in range(lo, hi):
         e = start[r]
         for k in range(offsets[r], offsets[r + 1]):
             t, code = u[e] >> 4, u[e] & 15
             tet[k], nx[k] = t, corners[2, code]
             edge[k, 0], edge[k, 1] = corners[0, code], corners[1, code]
             e = nxt[e]
-    return tet, nx, edge
+
+
+def _write_rings(start, offsets, nxt, u, corners):
+    """Each ring walked from its start and written at its offset: per entry (``u`` = 16
+    simplex + code) its simplex, the corner across whose facet the ring goes on and the
+    edge's (inside, outside) corners, ``corners[2, code]`` and ``corners[:2, code]``. The
+    rings are independent: on the pool's threads."""
+    n_entries = int(offsets[-1])
+    out = _empty(n_entries, np.int32), _empty(n_entries, np.int8), _empty((n_entries, 2), np.int8)
+    in_parallel(_write_ring_rows, 0, len(start), start, offsets, nxt, u, corners, out)
+    return out
 
 
 def _sorted_rings(start, size, closed, key, n_entries: int):
@@ -204,50 +236,59 @@ def _kuhn_walk_sizes(labels, nb, perm, point_ids, span, next_code, first, tet_ed
 
 
 @numba.njit(cache=True, nogil=True)
-def _kuhn_walk(starts, offsets, nb, perm, next_code, corners, n_entries):
-    """Each ring walked from its start and written at its offset: per entry its simplex,
-    the corner across whose facet the ring goes on, and the edge's (inside, outside)
-    corners."""
-    tet = np.empty(n_entries, np.int32)
-    nxt = np.empty(n_entries, np.int8)
-    edge = np.empty((n_entries, 2), np.int8)
-    for r in range(len(starts)):
+def _kuhn_walk_rows(starts, offsets, nb, perm, next_code, corners, out, lo, hi):
+    """Rings ``[lo, hi)`` of ``_kuhn_walk`` into ``out``."""
+    tet, nxt, edge = out
+    for r in range(lo, hi):
         u = starts[r]
         for k in range(offsets[r], offsets[r + 1]):
             t, code = u >> 4, u & 15
             tet[k], nxt[k] = t, corners[2, code]
             edge[k, 0], edge[k, 1] = corners[0, code], corners[1, code]
             u = 16 * nb[t, corners[2, code]] + next_code[12 * perm[t] + code]
-    return tet, nxt, edge
+
+
+def _kuhn_walk(starts, offsets, nb, perm, next_code, corners, n_entries):
+    """Each ring walked from its start and written at its offset: per entry its simplex,
+    the corner across whose facet the ring goes on, and the edge's (inside, outside)
+    corners. The rings are independent: on the pool's threads."""
+    out = _empty(n_entries, np.int32), _empty(n_entries, np.int8), _empty((n_entries, 2), np.int8)
+    in_parallel(_kuhn_walk_rows, 0, len(starts), starts, offsets, nb, perm, next_code, corners,
+                out)
+    return out
 
 
 # The per-vertex passes of build, compiled (numba): a dozen NumPy passes over (n, d+1)
-# arrays before (a third of build on a brain).
+# arrays before (a third of build on a brain). Rows are independent: on the pool's threads.
 @numba.njit(cache=True, nogil=True)
-def _facets_edges_centroids(coords, labels, neighbors):
-    """The neighbours across active facets (a facet is active when the corners other than
-    its own carry both labels; -1 elsewhere), whether some active facet has none, the dual
-    edges (i, j), i < j, sorted, and the centroids (summed corner by corner, as NumPy's
-    mean does)."""
-    n, k, d = coords.shape
-    nb = np.empty((n, k), np.int32)
+def _active_facets(labels, neighbors, nb, count, lo, hi):
+    """Rows ``[lo, hi)``: the neighbours across active facets (a facet is active when the
+    corners other than its own carry both labels; -1 elsewhere) into ``nb``, each row's
+    count of them with a larger index into ``count``; whether some active facet has none."""
+    k = labels.shape[1]
     open_ends = False
-    m = 0
-    for t in range(n):
+    for t in range(lo, hi):
         s = 0
         for j in range(k):
             s += labels[t, j]
+        c = 0
         for j in range(k):
             r = s - labels[t, j]
-            nb[t, j] = neighbors[t, j] if 0 < r < d else -1
-            if 0 < r < d and neighbors[t, j] < 0:
+            nb[t, j] = neighbors[t, j] if 0 < r < k - 1 else -1
+            if 0 < r < k - 1 and neighbors[t, j] < 0:
                 open_ends = True
-            if nb[t, j] > t:
-                m += 1
-    edges = np.empty((m, 2), np.int32)
+            c += nb[t, j] > t
+        count[t] = c
+    return open_ends
+
+
+@numba.njit(cache=True, nogil=True)
+def _edges_centroids(coords, nb, offsets, edges, positions, lo, hi):
+    """Rows ``[lo, hi)``: the dual edges (t, u), t < u, sorted, from ``offsets[t]`` on, and
+    the centroids (summed corner by corner, as NumPy's mean does)."""
+    n, k, d = coords.shape
     row = np.empty(k, np.int32)
-    e = 0
-    for t in range(n):
+    for t in range(lo, hi):
         c = 0
         for j in range(k):
             v = nb[t, j]
@@ -258,36 +299,48 @@ def _facets_edges_centroids(coords, labels, neighbors):
                     i -= 1
                 row[i] = v
                 c += 1
+        e = offsets[t]
         for i in range(c):
-            edges[e, 0], edges[e, 1] = t, row[i]
-            e += 1
-    positions = np.empty((n, d), coords.dtype)
-    for t in range(n):
+            edges[e + i, 0], edges[e + i, 1] = t, row[i]
         for a in range(d):
             x = coords[t, 0, a] + coords[t, 1, a]
             for j in range(2, k):
                 x += coords[t, j, a]
             positions[t, a] = x / k
+
+
+def _facets_edges_centroids(coords, labels, neighbors):
+    """The neighbours across active facets (-1 elsewhere), whether some active facet has
+    none, the dual edges (i, j), i < j, sorted, and the centroids."""
+    n, k, d = coords.shape
+    nb, count = _empty((n, k), np.int32), _empty(n, np.int32)
+    open_ends = any(in_parallel(_active_facets, 0, n, labels, neighbors, nb, count))
+    offsets = np.zeros(n + 1, np.int64)
+    np.cumsum(count, out=offsets[1:])
+    edges, positions = _empty((int(offsets[-1]), 2), np.int32), _empty((n, d), coords.dtype)
+    in_parallel(_edges_centroids, 0, n, coords, nb, offsets, edges, positions)
     return nb, open_ends, edges, positions
 
 
 @numba.njit(cache=True, nogil=True)
-def _tet_successors(labels, nb, point_ids, tet_edges, corners, slot):
-    """The ring entries of tetrahedra, in (simplex, edge) order, as ``u`` = 16 t + code
-    (see ``_rings_3d``), and each one's successor ``nxt``: the entry of the same edge (the
-    same two point ids) in the simplex across facet ``corners[2, code]``, -1 where there is
-    none. Also a status (1: that simplex lacks the edge, or has it without an entry)."""
-    n = labels.shape[0]
-    first = np.empty(n, np.int64)  # each simplex's first entry
+def _tet_entries(labels, tet_edges, first):
+    """Each simplex's first ring entry (see ``_tet_successors``) into ``first``; their
+    count."""
     m = 0
-    for t in range(n):
+    for t in range(labels.shape[0]):
         first[t] = m
         for e in range(6):
             m += labels[t, tet_edges[e, 0]] != labels[t, tet_edges[e, 1]]
-    u = np.empty(m, np.int64)
-    nxt = np.empty(m, np.int64)
-    r = 0
-    for t in range(n):
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def _tet_successor_rows(labels, nb, point_ids, tet_edges, corners, slot, first, u, nxt,
+                        lo, hi):
+    """The ring entries of simplices ``[lo, hi)`` and their successors (see
+    ``_tet_successors``) into ``u`` and ``nxt``; a status (1: not conforming)."""
+    for t in range(lo, hi):
+        r = first[t]
         for e in range(6):
             i = tet_edges[e, 0]
             if labels[t, i] == labels[t, tet_edges[e, 1]]:
@@ -305,12 +358,29 @@ def _tet_successors(labels, nb, point_ids, tet_edges, corners, slot):
                     if qb < 0 and point_ids[nt, q] == pb:
                         qb = q
                 if qa < 0 or qb < 0 or labels[nt, qa] == labels[nt, qb]:
-                    return u, nxt, 1
+                    return 1
                 nxt[r] = first[nt]  # plus nt's entries before edge (qa, qb)
                 for f in range(slot[qa, qb]):
                     nxt[r] += labels[nt, tet_edges[f, 0]] != labels[nt, tet_edges[f, 1]]
             r += 1
-    return u, nxt, 0
+    return 0
+
+
+def _tet_successors(labels, nb, point_ids):
+    """The ring entries of tetrahedra, in (simplex, edge) order, as ``u`` = 16 t + code
+    (see ``_rings_3d``), and each one's successor ``nxt``: the entry of the same edge (the
+    same two point ids) in the simplex across facet ``_CORNERS[2, code]``, -1 where there
+    is none; int32 where they fit. Raises ValueError where that simplex lacks the edge, or
+    has it without an entry. Simplices are independent: on the pool's threads."""
+    n = len(labels)
+    first = _empty(n, np.int32 if 6 * n < 2**31 else np.int64)
+    m = _tet_entries(labels, _TET_EDGES, first)
+    u = _empty(m, np.int32 if 16 * n < 2**31 else np.int64)
+    nxt = _empty(m, first.dtype)
+    if any(in_parallel(_tet_successor_rows, 0, n, labels, nb, point_ids, _TET_EDGES, _CORNERS,
+                       _SLOT, first, u, nxt)):
+        raise ValueError(_NON_CONFORMING)
+    return u, nxt
 
 
 def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
@@ -339,14 +409,11 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
                                                key[ring], n_entries)
         return *_kuhn_walk(start, offsets, nb, perm, next_code, _CORNERS, n_entries), \
             offsets, closed
-    u, nxt, status = _tet_successors(labels, nb, point_ids, _TET_EDGES, _CORNERS, _SLOT)
-    if status:
-        raise ValueError(_NON_CONFORMING)
+    u, nxt = _tet_successors(labels, nb, point_ids)
     start, size, closed, _, status = _chains(nxt)
     if status:
         raise ValueError(_NON_CONFORMING)
-    t, code = u[start] >> 4, u[start] & 15
-    key = point_ids[t, _CORNERS[0, code]] * span + point_ids[t, _CORNERS[1, code]]
+    key = _ring_keys(u, start, point_ids, _CORNERS, span)
     start, offsets, closed = _sorted_rings(start, size, closed, key, len(u))
     return *_write_rings(start, offsets, nxt, u, _CORNERS), offsets, closed
 

@@ -142,11 +142,12 @@ def neighbors_from_simplices(simplices: np.ndarray, want: np.ndarray | None = No
     s = np.ascontiguousarray(simplices, dtype=np.int64)
     if s.size == 0:
         return np.full(s.shape, -1, np.int64)
-    if s.min() < 0 or s.max() >= 2**31 or s.size >= 2**31:
+    low, high = int(s.min()), int(s.max())
+    if low < 0 or high >= 2**31 or s.size >= 2**31:
         raise ValueError("simplices must be fewer than 2^31 / (d+1), their point indices in "
                          "[0, 2^31)")
-    nb, ok = _facet_join(s, np.ones(s.shape, bool) if want is None else want,
-                         int(s.max()) + 1)
+    nb, ok = _facet_join(s, np.ones(s.shape, bool) if want is None else want, low,
+                         high - low + 1)
     if not ok:
         raise ValueError("simplices do not form a manifold complex: a facet is in 3 or more")
     return nb
@@ -162,60 +163,104 @@ def _insert_sorted(a, r, c, v):
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _facet(s, i, j, out):
-    """The points of simplex i's facet j (all but corner j), sorted, into ``out[0]``."""
-    c = 0
+def _facet_key(s, i, j, skip, span):
+    """The points of simplex i's facet j (all but corner j) but point ``skip``, in
+    increasing order, as one number (digits in base ``span``)."""
+    x, y = -1, -1
     for q in range(s.shape[1]):
-        if q != j:
-            _insert_sorted(out, 0, c, s[i, q])
-            c += 1
+        p = s[i, q]
+        if q != j and p != skip:
+            if x < 0:
+                x = p
+            elif p < x:
+                x, y = p, x
+            else:
+                y = p
+    return x if y < 0 else x * span + y
 
 
 # Compiled (numba): a lexicographic sort of all facets took a second on a brain's band.
 @numba.njit(cache=True, nogil=True)
-def _facet_join(s, want, n_points):
-    """The simplices' neighbours across the ``want`` facets (-1 elsewhere): those facets
-    bucketed by their smallest point (a counting sort), then matched within each bucket
-    by their other points. ``n_points`` < 2^31 (two fit in one int64) and fewer than 2^31
-    facets (counted in int32: a fifth less time on a brain's band). Also whether no facet
-    is in 3 simplices."""
+def _facet_join(s, want, low, span):
+    """The simplices' neighbours across the ``want`` facets (-1 elsewhere), and whether no
+    facet is in 3 simplices; point indices in ``[low, low + span)``, span < 2^31.
+
+    The facets are bucketed by their smallest point (a counting sort), then matched within
+    each bucket by their other points. A simplex's facets other than the one opposite its
+    smallest point are in that point's bucket: the simplex goes there once for all of
+    them, the facet opposite its smallest point on its own, so that 2 items per simplex
+    are sorted rather than d+1 facets (on a brain's band 0.08 s against 0.16 s).
+    """
     t, k = s.shape
     nb = np.full((t, k), -1, np.int64)
-    end = np.zeros(n_points, np.int32)  # per point: the end of its bucket
-    f = np.empty((1, k - 1), np.int64)
-    m = 0
+    count = np.zeros(span + 1, np.int32)  # per bucket, then where its items start
+    corner = np.empty(t, np.int8)  # per simplex: the corner of its smallest point
     for i in range(t):
+        c = 0
+        for q in range(1, k):
+            if s[i, q] < s[i, c]:
+                c = q
+        corner[i] = c
+        rest = False
         for j in range(k):
-            if want[i, j]:
-                _facet(s, i, j, f)
-                end[f[0, 0]] += 1
-                m += 1
-    for a in range(1, n_points):
-        end[a] += end[a - 1]
-    entry = np.empty(m, np.int32)  # the facets (k i + j) bucket by bucket
-    key = np.empty(m, np.int64)  # their other points, as one number
-    for i in range(t - 1, -1, -1):  # filling each bucket from its end
-        for j in range(k - 1, -1, -1):
-            if want[i, j]:
-                _facet(s, i, j, f)
-                end[f[0, 0]] -= 1
-                e = end[f[0, 0]]
-                entry[e] = k * i + j
-                key[e] = f[0, 1] if k == 3 else f[0, 1] * n_points + f[0, 2]
-    paired = np.zeros(m, np.bool_)  # to an earlier facet of its bucket
-    for a in range(n_points):  # end[a] is now the start of bucket a
-        stop = end[a + 1] if a + 1 < n_points else m
-        for x in range(end[a], stop):
-            if paired[x]:
+            rest |= want[i, j] and j != c
+        if rest:
+            count[s[i, c] - low + 1] += 1
+        if want[i, c]:
+            second = s[i, 1] if c == 0 else s[i, 0]
+            for q in range(k):
+                if q != c:
+                    second = min(second, s[i, q])
+            count[second - low + 1] += 1
+    most = 0  # the largest bucket
+    for b in range(span):
+        most = max(most, count[b + 1])
+        count[b + 1] += count[b]
+    item = np.empty(count[span], np.int64)  # 2 i (the simplex) or 2 i + 1 (its facet)
+    for i in range(t):
+        c = corner[i]
+        rest = False
+        for j in range(k):
+            rest |= want[i, j] and j != c
+        if rest:
+            b = s[i, c] - low
+            item[count[b]] = 2 * i
+            count[b] += 1
+        if want[i, c]:
+            second = s[i, 1] if c == 0 else s[i, 0]
+            for q in range(k):
+                if q != c:
+                    second = min(second, s[i, q])
+            item[count[second - low]] = 2 * i + 1
+            count[second - low] += 1
+    # count[b] is now where bucket b + 1 starts
+    facet = np.empty(k * most, np.int64)  # a bucket's facets (k i + j) and their keys
+    key = np.empty(k * most, np.int64)
+    for b in range(span):
+        n = 0
+        for x in range(count[b - 1] if b else 0, count[b]):
+            i = item[x] >> 1
+            c = corner[i]
+            if item[x] & 1:
+                facet[n], key[n] = k * i + c, _facet_key(s, i, c, b + low, span)
+                n += 1
+                continue
+            for j in range(k):
+                if want[i, j] and j != c:
+                    facet[n], key[n] = k * i + j, _facet_key(s, i, j, b + low, span)
+                    n += 1
+        for x in range(n):
+            if facet[x] < 0:
                 continue
             found = False
-            for y in range(x + 1, stop):
+            for y in range(x + 1, n):
                 if key[x] == key[y]:
                     if found:
                         return nb, False
-                    found = paired[y] = True
-                    ix, jx, iy, jy = entry[x] // k, entry[x] % k, entry[y] // k, entry[y] % k
+                    found = True
+                    ix, jx, iy, jy = facet[x] // k, facet[x] % k, facet[y] // k, facet[y] % k
                     nb[ix, jx], nb[iy, jy] = iy, ix
+                    facet[y] = -1
     return nb, True
 
 
