@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import itertools
 import math
 
@@ -58,15 +59,15 @@ def _mesh_of(points, labels, densities, simplices, neighbors, corners, dtype, id
 
 
 def _cells(labels: np.ndarray):
-    """Per lattice cell: whether some corner is inside, and whether all are."""
-    any_in, all_in = labels == 1, labels == 1
+    """Per lattice cell: whether some corner is inside, and whether some is outside."""
+    any_in, any_out = labels == 1, labels == 0
     d = labels.ndim
     for ax in range(d):
         lo = tuple(slice(None, -1) if a == ax else slice(None) for a in range(d))
         hi = tuple(slice(1, None) if a == ax else slice(None) for a in range(d))
         any_in = any_in[lo] | any_in[hi]
-        all_in = all_in[lo] & all_in[hi]
-    return any_in, all_in
+        any_out = any_out[lo] | any_out[hi]
+    return any_in, any_out
 
 
 def _mixed_cells(labels: np.ndarray) -> np.ndarray:
@@ -499,15 +500,17 @@ def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad,
     the holes' ``rows`` ``(m, d+1)``, positively ordered (the last two corners swapped
     where the determinant of their lattice coordinates, exact in integers, is negative).
 
-    Returns the active rows' indices, the n simplices ``(n, d+1)``, their corners' labels,
-    whether each facet is active (the corners other than its own carry both labels), and
-    each corner's position, density and input index (see ``_kuhn_corner_data``). The
-    simplices are independent: on the pool's threads (``_threads.in_parallel``).
+    Returns the active rows' indices, the n simplices ``(n, d+1)`` (int32 below 2^31
+    lattice points), their corners' labels, whether each facet is active (the corners
+    other than its own carry both labels), and each corner's position, density and input
+    index (see ``_kuhn_corner_data``). The simplices are independent: on the pool's
+    threads (``_threads.in_parallel``).
     """
     keep = _empty(len(rows), np.int64)
     keep = keep[:_active_rows(rows, labels, keep)]
     (n, k), d = (len(kuhn) + len(keep), kuhn.shape[1]), kuhn.shape[1] - 1
-    out = (_empty((n, k), np.int64), _empty((n, k), np.int8), _empty((n, k), np.bool_),
+    ids = np.int32 if np.prod(shape) < 2**31 else np.int64
+    out = (_empty((n, k), ids), _empty((n, k), np.int8), _empty((n, k), np.bool_),
            _empty((n, k, d), dtype), _empty((n, k), dtype), _empty((n, k), np.int64))
     in_parallel(_band_rows, 0, n, kuhn, rows, keep, labels, shape, 1.0 / shape, vol,
                 vol_strides, vol_shape, pad, fill, origin, spacing, out)
@@ -519,18 +522,25 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
     left by the unknown points (``_tessellate.hole_fill``)."""
     d = labels.ndim
     shape = np.array(labels.shape)
-    any_in, all_in = _cells(labels)
+    # The Kuhn simplices while the holes are filled (on a thread of their own: the fill's
+    # threads leave one idle at the end).
+    global _pool
+    if _pool is None:
+        _pool = concurrent.futures.ThreadPoolExecutor(1)
+    rows = _pool.submit(hole_fill, labels)
+    any_in, any_out = _cells(labels)
     # kuhn_active keeps the simplices whose labels sum to 1..d: never with an unknown point
-    # as 65 (-1 & 65, as 0 & 65 = 0 and 1 & 65 = 1).
+    # as 65 (-1 & 65, as 0 & 65 = 0 and 1 & 65 = 1); an active one's cell has an inside
+    # and an outside corner, as has the neighbour across its active facets.
     ids, _, corner, _, kuhn_nb, coords = kuhn_active(labels & np.int8(65),
-                                                     np.flatnonzero(any_in & ~all_in))
-    del any_in, all_in
+                                                     np.flatnonzero(any_in & any_out))
+    del any_in, any_out
     stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
     cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
     kuhn_s = (coords @ stride)[corner >> d] + cube_off[corner & (2**d - 1)]  # positive
     del corner, coords
     fill_act, s, lab, facets, xyz, dens, inputs = _band_simplices(
-        kuhn_s, hole_fill(labels), labels.ravel(), shape, *_in_memory_order(vol),
+        kuhn_s, rows.result(), labels.ravel(), shape, *_in_memory_order(vol),
         np.array(vol.shape), int(pad), fill, origin, spacing, dtype)
     if len(s) == 0:
         return empty_mesh(d, dtype)
@@ -541,6 +551,9 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
     # facets are matched.
     nk = len(kuhn_s)
     facets[:nk] &= kuhn_nb < 0
-    nb = neighbors_from_simplices(s, facets)
+    nb = neighbors_from_simplices(s, facets, labels.size)
     nb[:nk] = np.where(facets[:nk], nb[:nk], kuhn_nb)
     return build(xyz, s, lab, dens, nb, sim_ids, inputs)
+
+
+_pool = None

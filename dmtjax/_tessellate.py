@@ -131,24 +131,29 @@ def delaunay(points: np.ndarray, weights: np.ndarray | None = None, strict: bool
     return orient(simplices, neighbors, det)
 
 
-def neighbors_from_simplices(simplices: np.ndarray, want: np.ndarray | None = None
-                             ) -> np.ndarray:
+def neighbors_from_simplices(simplices: np.ndarray, want: np.ndarray | None = None,
+                             n_points: int | None = None) -> np.ndarray:
     """``neighbors[t, j]`` of a simplicial complex given only as ``(t, d+1)`` point indices.
 
     ``want``: optional ``(t, d+1)`` bool, the facets to match with one another (default
-    all); the others, and those on the complex' boundary, get -1. Raises ValueError when a
-    facet is shared by more than two simplices (among the wanted facets).
+    all); the others, and those on the complex' boundary, get -1. ``n_points``: optional,
+    the point indices are known to lie in ``[0, n_points)`` (so they are not checked).
+    Raises ValueError when a facet is shared by more than two simplices (among the wanted
+    facets).
     """
-    s = np.ascontiguousarray(simplices, dtype=np.int64)
+    s = simplices if n_points is not None else np.ascontiguousarray(simplices, dtype=np.int64)
     if s.size == 0:
-        return np.full(s.shape, -1, np.int64)
-    low, high = int(s.min()), int(s.max())
+        return np.full(s.shape, -1, np.int32)
+    low, high = (0, n_points - 1) if n_points is not None else (int(s.min()), int(s.max()))
     if low < 0 or high >= 2**31 or s.size >= 2**31:
         raise ValueError("simplices must be fewer than 2^31 / (d+1), their point indices in "
                          "[0, 2^31)")
-    nb, ok = _facet_join(s, np.ones(s.shape, bool) if want is None else want, low,
-                         high - low + 1)
-    if not ok:
+    want = np.ones(s.shape, bool) if want is None else want
+    span = high - low + 1
+    nb = np.full(s.shape, -1, np.int32)
+    # The buckets are independent: on the pool's threads.
+    if not all(in_parallel(_facet_match, 0, span, s, want, low, span,
+                           *_facet_buckets(s, want, low, span), nb)):
         raise ValueError("simplices do not form a manifold complex: a facet is in 3 or more")
     return nb
 
@@ -181,64 +186,65 @@ def _facet_key(s, i, j, skip, span):
 
 # Compiled (numba): a lexicographic sort of all facets took a second on a brain's band.
 @numba.njit(cache=True, nogil=True)
-def _facet_join(s, want, low, span):
-    """The simplices' neighbours across the ``want`` facets (-1 elsewhere), and whether no
-    facet is in 3 simplices; point indices in ``[low, low + span)``, span < 2^31.
+def _facet_buckets(s, want, low, span):
+    """The ``want`` facets bucketed by their smallest point (a counting sort), for
+    ``_facet_match``; point indices in ``[low, low + span)``, span < 2^31.
 
-    The facets are bucketed by their smallest point (a counting sort), then matched within
-    each bucket by their other points. A simplex's facets other than the one opposite its
-    smallest point are in that point's bucket: the simplex goes there once for all of
-    them, the facet opposite its smallest point on its own, so that 2 items per simplex
-    are sorted rather than d+1 facets (on a brain's band 0.08 s against 0.16 s).
+    A simplex's facets other than the one opposite its smallest point are in that point's
+    bucket: the simplex goes there once for all of them, the facet opposite its smallest
+    point on its own, so that 2 items per simplex are sorted rather than d+1 facets (on a
+    brain's band the join takes 0.09 s against 0.16 s). Returns each simplex's corner of
+    its smallest point, where each bucket ends, the items (2 i: simplex i, 2 i + 1 its
+    facet) and the largest bucket's size.
     """
     t, k = s.shape
-    nb = np.full((t, k), -1, np.int64)
-    count = np.zeros(span + 1, np.int32)  # per bucket, then where its items start
-    corner = np.empty(t, np.int8)  # per simplex: the corner of its smallest point
-    for i in range(t):
-        c = 0
-        for q in range(1, k):
-            if s[i, q] < s[i, c]:
-                c = q
-        corner[i] = c
-        rest = False
-        for j in range(k):
-            rest |= want[i, j] and j != c
-        if rest:
-            count[s[i, c] - low + 1] += 1
-        if want[i, c]:
-            second = s[i, 1] if c == 0 else s[i, 0]
-            for q in range(k):
-                if q != c:
-                    second = min(second, s[i, q])
-            count[second - low + 1] += 1
-    most = 0  # the largest bucket
-    for b in range(span):
-        most = max(most, count[b + 1])
-        count[b + 1] += count[b]
-    item = np.empty(count[span], np.int64)  # 2 i (the simplex) or 2 i + 1 (its facet)
-    for i in range(t):
-        c = corner[i]
-        rest = False
-        for j in range(k):
-            rest |= want[i, j] and j != c
-        if rest:
-            b = s[i, c] - low
-            item[count[b]] = 2 * i
-            count[b] += 1
-        if want[i, c]:
-            second = s[i, 1] if c == 0 else s[i, 0]
-            for q in range(k):
-                if q != c:
-                    second = min(second, s[i, q])
-            item[count[second - low]] = 2 * i + 1
-            count[second - low] += 1
-    # count[b] is now where bucket b + 1 starts
+    end = np.zeros(span + 1, np.int32)  # per bucket, then where its items end
+    corner = np.empty(t, np.int8)
+    item, most = np.empty(0, np.int64), 0
+    for rep in range(2):  # count, then place
+        for i in range(t):
+            if rep == 0:
+                c = 0
+                for q in range(1, k):
+                    if s[i, q] < s[i, c]:
+                        c = q
+                corner[i] = c
+            c = corner[i]
+            rest = False
+            for j in range(k):
+                rest |= want[i, j] and j != c
+            if rest:
+                b = s[i, c] - low
+                if rep:
+                    item[end[b]] = 2 * i
+                end[b + 1 - rep] += 1
+            if want[i, c]:
+                b = s[i, 1] if c == 0 else s[i, 0]
+                for q in range(k):
+                    if q != c:
+                        b = min(b, s[i, q])
+                b -= low
+                if rep:
+                    item[end[b]] = 2 * i + 1
+                end[b + 1 - rep] += 1
+        if rep == 0:
+            for b in range(span):
+                most = max(most, end[b + 1])
+                end[b + 1] += end[b]  # where bucket b + 1 starts
+            item = np.empty(end[span], np.int64)
+    return corner, end, item, most
+
+
+@numba.njit(cache=True, nogil=True)
+def _facet_match(s, want, low, span, corner, end, item, most, nb, lo, hi):
+    """The neighbours across the facets of buckets ``[lo, hi)`` (see ``_facet_buckets``),
+    matched by their other points, into ``nb``; whether no facet is in 3 simplices."""
+    k = s.shape[1]
     facet = np.empty(k * most, np.int64)  # a bucket's facets (k i + j) and their keys
     key = np.empty(k * most, np.int64)
-    for b in range(span):
+    for b in range(lo, hi):
         n = 0
-        for x in range(count[b - 1] if b else 0, count[b]):
+        for x in range(end[b - 1] if b else 0, end[b]):
             i = item[x] >> 1
             c = corner[i]
             if item[x] & 1:
@@ -256,12 +262,12 @@ def _facet_join(s, want, low, span):
             for y in range(x + 1, n):
                 if key[x] == key[y]:
                     if found:
-                        return nb, False
+                        return False
                     found = True
                     ix, jx, iy, jy = facet[x] // k, facet[x] % k, facet[y] // k, facet[y] % k
                     nb[ix, jx], nb[iy, jy] = iy, ix
                     facet[y] = -1
-    return nb, True
+    return True
 
 
 # --- Kuhn (Freudenthal) cells ---------------------------------------------------------
