@@ -183,18 +183,16 @@ def _kuhn_ring_tables():
 # The Kuhn ring walk is a pointer chase, sequential within each ring. In NumPy it took one
 # pass of gathers over all live rings per ring rank (about 45% of a brain's extraction at
 # a single threshold); compiled (numba, a dependency for this), it is one pass over the
-# entries, twice: once to size the rings, once to write them in their sorted order.
+# entries, twice: once to size the rings, once to write them in their sorted order (the
+# rings on the pool's threads).
 @numba.njit(cache=True, nogil=True)
-def _kuhn_walk_sizes(labels, nb, perm, point_ids, span, next_code, first, tet_edges,
-                     corners, open_ends):
+def _kuhn_ring_starts(labels, nb, perm, first, tet_edges, corners, open_ends):
     """Every ring start (16 t + code, see ``_rings_3d``): where a closed ring starts (its
-    first simplex) or, when ``open_ends``, an open one does (no predecessor). Returns the
-    starts, their rings' sizes, ``keep`` (1 closed, 2 open ring from its open start, 0 a
-    walk to drop: a closed-ring mark on an open ring), their keys (the edge's point ids,
-    inside * span + outside), the number of entries and a status (1: not conforming)."""
+    first simplex) or, when ``open_ends``, an open one does (no predecessor); whether each
+    is an open start, and the number of entries."""
     n = labels.shape[0]
     starts = np.empty(6 * n, np.int64)
-    is_open = np.zeros(6 * n, np.bool_)
+    is_open = np.empty(6 * n, np.bool_)
     m = 0
     n_entries = 0
     for t in range(n):
@@ -210,10 +208,18 @@ def _kuhn_walk_sizes(labels, nb, perm, point_ids, span, next_code, first, tet_ed
                 starts[m] = 16 * t + code
                 is_open[m] = o
                 m += 1
-    size = np.zeros(m, np.int64)
-    keep = np.zeros(m, np.int8)
-    key = np.empty(m, np.int64)
-    for r in range(m):
+    return starts[:m], is_open[:m], n_entries
+
+
+@numba.njit(cache=True, nogil=True)
+def _kuhn_ring_sizes(starts, is_open, nb, perm, point_ids, span, next_code, corners,
+                     n_entries, out, lo, hi):
+    """The rings from starts ``[lo, hi)`` walked: into ``out`` their sizes, ``keep`` (1
+    closed, 2 open ring from its open start, 0 a walk to drop: a closed-ring mark on an
+    open ring) and keys (the edge's point ids, inside * span + outside). Returns a status
+    (1: not conforming)."""
+    size, keep, key = out
+    for r in range(lo, hi):
         u = starts[r]
         t, code = u >> 4, u & 15
         key[r] = point_ids[t, corners[0, code]] * span + point_ids[t, corners[1, code]]
@@ -221,7 +227,7 @@ def _kuhn_walk_sizes(labels, nb, perm, point_ids, span, next_code, first, tet_ed
         while True:
             k += 1
             if k > n_entries:
-                return starts[:m], size, keep, key, n_entries, 1
+                return 1
             t, code = u >> 4, u & 15
             nt = nb[t, corners[2, code]]
             if nt < 0:
@@ -232,7 +238,7 @@ def _kuhn_walk_sizes(labels, nb, perm, point_ids, span, next_code, first, tet_ed
                 keep[r] = 1
                 break
         size[r] = k
-    return starts[:m], size, keep, key, n_entries, 0
+    return 0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -397,12 +403,14 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
     # goes on across the facet opposite c.
     span = int(point_ids.max()) + 1
     if kuhn_perm is not None:
-        perm = kuhn_perm.astype(np.int64)
+        perm = kuhn_perm
         next_code, first = _kuhn_ring_tables()
-        start, size, keep, key, n_entries, status = _kuhn_walk_sizes(
-            labels, nb, perm, point_ids, span, next_code, first, _TET_EDGES, _CORNERS,
-            open_ends)
-        if status:
+        start, is_open, n_entries = _kuhn_ring_starts(labels, nb, perm, first, _TET_EDGES,
+                                                      _CORNERS, open_ends)
+        m = len(start)
+        size, keep, key = out = _empty(m, np.int64), _empty(m, np.int8), _empty(m, np.int64)
+        if any(in_parallel(_kuhn_ring_sizes, 0, m, start, is_open, nb, perm, point_ids, span,
+                           next_code, _CORNERS, n_entries, out)):  # rings on the threads
             raise ValueError(_NON_CONFORMING)
         ring = np.flatnonzero(keep)
         start, offsets, closed = _sorted_rings(start[ring], size[ring], keep[ring] == 1,

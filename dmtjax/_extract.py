@@ -412,7 +412,8 @@ def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, p
     Positions are ``origin + index * spacing`` in float64, then rounded to ``dtype``.
     The simplices are written on the pool's threads (``_threads.in_parallel``)."""
     (n, k), d = corner.shape, cell_coords.shape[1]
-    out = (_empty((n, k, d), dtype), _empty((n, k), np.int64), _empty((n, k), dtype),
+    ids = np.int32 if np.prod(shape) < 2**31 else np.int64
+    out = (_empty((n, k, d), dtype), _empty((n, k), ids), _empty((n, k), dtype),
            _empty((n, k), np.int64))
     in_parallel(_kuhn_corner_rows, 0, n, corner, cell_coords, shape, vol, vol_strides,
                 vol_shape, pad, fill, origin, spacing, out)

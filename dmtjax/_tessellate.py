@@ -370,8 +370,9 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     nperm, m, base = len(offsets), d + 1, coords @ stride
     local = _empty(len(cells) * nperm, np.int64)
     n = _kuhn_active_count(labels.ravel(), base, cube_off, in_cube, local)
-    out = (_empty(n, np.int64), _empty(n, np.int64), _empty((n, m), np.int64),
-           _empty((n, m), np.int8), _empty((n, m), np.int64))  # written on the pool's threads
+    small = np.int32 if len(local) < 2**31 else np.int64  # corners, neighbours
+    out = (_empty(n, np.int64), _empty(n, np.int8), _empty((n, m), small),
+           _empty((n, m), np.int8), _empty((n, m), small))  # written on the pool's threads
     in_parallel(_kuhn_active_rows, 0, len(cells), labels.ravel(), base, cells, cube_off,
                 in_cube, direction, nb_perm, ncell, local, out)
     return *out, coords
