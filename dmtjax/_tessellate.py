@@ -192,8 +192,9 @@ def _facet_buckets(s, want, low, span):
 
     A simplex's facets other than the one opposite its smallest point are in that point's
     bucket: the simplex goes there once for all of them, the facet opposite its smallest
-    point on its own, so that 2 items per simplex are sorted rather than d+1 facets (on a
-    brain's band the join takes 0.09 s against 0.16 s). Returns each simplex's corner of
+    point on its own, so that 2 items per simplex are sorted rather than d+1 facets (on the
+    brain's band, 2.6M facets, the join takes 0.14 s of CPU time against 0.16 s for a sort
+    of the facets). Returns each simplex's corner of
     its smallest point, where each bucket ends, the items (2 i: simplex i, 2 i + 1 its
     facet) and the largest bucket's size.
     """
@@ -350,8 +351,9 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     Returns:
         ``(ids, perm, corner, corner_labels, neighbors, coords)``. For the n active
         simplices, sorted by id: ``ids`` (as in ``kuhn``); ``perm``, their permutation
-        index; ``corner`` ``(n, d+1)``, their corners (ordered as in ``kuhn``) as
-        ``2^d * i + b``, corner b of ``cells[i]`` (b's binary digits, most significant
+        index (int8); ``corner`` ``(n, d+1)`` (int32, as ``neighbors``, for fewer than
+        2^31 cell corners), their corners (ordered as in ``kuhn``) as ``2^d * i + b``,
+        corner b of ``cells[i]`` (b's binary digits, most significant
         first, are its offsets along the axes); ``corner_labels`` ``(n, d+1)``;
         ``neighbors`` ``(n, d+1)``, the index among the n of the simplex across each facet,
         valid where that facet has both labels (elsewhere anything). ``coords``: the cells'
@@ -370,7 +372,7 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     nperm, m, base = len(offsets), d + 1, coords @ stride
     local = _empty(len(cells) * nperm, np.int64)
     n = _kuhn_active_count(labels.ravel(), base, cube_off, in_cube, local)
-    small = np.int32 if len(local) < 2**31 else np.int64  # corners, neighbours
+    small = np.int32 if len(cells) * 2**d < 2**31 else np.int64  # corners, neighbours
     out = (_empty(n, np.int64), _empty(n, np.int8), _empty((n, m), small),
            _empty((n, m), np.int8), _empty((n, m), small))  # written on the pool's threads
     in_parallel(_kuhn_active_rows, 0, len(cells), labels.ravel(), base, cells, cube_off,
@@ -819,8 +821,8 @@ def _sorted_rows(s: np.ndarray, n: int) -> np.ndarray:
 
 # Compiled (numba): a counting sort by the first point, then an insertion sort of each
 # run of rows with the same first point (4 rows on average on a brain's band); there
-# 0.07 s for 1.5M rows against 0.15 s for an argsort by the first two points and an
-# insertion sort of the ties.
+# 0.10 s for 1.5M rows against 0.15 s for an argsort by the first two points and an
+# insertion sort of the ties (on the loaded 2-core development machine).
 @numba.njit(cache=True, nogil=True)
 def _counting_sorted(s, low, span):
     """``s``'s rows (fewer than 2^31), their first points in ``[low, low + span)``,
