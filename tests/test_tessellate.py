@@ -4,6 +4,7 @@ from helpers import grid
 from scipy.spatial import ConvexHull, Delaunay
 
 from dmtjax._tessellate import (
+    _sorted_rows,
     delaunay,
     kuhn,
     kuhn_active,
@@ -124,3 +125,12 @@ def test_kuhn_active_matches_kuhn(d):
     lsum = lab.sum(1, keepdims=True) - lab
     both = (lsum > 0) & (lsum < d)
     np.testing.assert_array_equal(nb[both], ref_local[both])
+
+
+@pytest.mark.parametrize("k", [3, 4])
+def test_sorted_rows_are_lexicographic(k):
+    rng = np.random.default_rng(k)
+    rows = np.unique(np.sort(rng.integers(5, 40, (3000, k)), axis=1), axis=0)
+    shuffled = rows[rng.permutation(len(rows))]
+    np.testing.assert_array_equal(_sorted_rows(shuffled, 40), rows)
+    assert _sorted_rows(rows[:0], 40).shape == (0, k)
