@@ -816,7 +816,9 @@ def _sorted_rows(s: np.ndarray, n: int) -> np.ndarray:
     if len(s) == 0:
         return s
     low = int(s[:, 0].min())
-    return _counting_sorted(s, low, int(s[:, 0].max()) - low + 1)
+    out = _by_first_point(s, low, int(s[:, 0].max()) - low + 1)
+    in_parallel(_sort_runs, 0, len(out), out)  # the runs on the pool's threads
+    return out
 
 
 # Compiled (numba): a counting sort by the first point, then an insertion sort of each
@@ -824,9 +826,9 @@ def _sorted_rows(s: np.ndarray, n: int) -> np.ndarray:
 # 0.10 s for 1.5M rows against 0.15 s for an argsort by the first two points and an
 # insertion sort of the ties (on the loaded 2-core development machine).
 @numba.njit(cache=True, nogil=True)
-def _counting_sorted(s, low, span):
+def _by_first_point(s, low, span):
     """``s``'s rows (fewer than 2^31), their first points in ``[low, low + span)``,
-    sorted."""
+    sorted by their first point (a counting sort)."""
     m, k = s.shape
     start = np.zeros(span + 1, np.int32)
     out = np.empty_like(s)
@@ -839,8 +841,20 @@ def _counting_sorted(s, low, span):
         start[s[i, 0] - low] = r + 1
         for j in range(k):
             out[r, j] = s[i, j]
-    first = 0
-    for i in range(1, m + 1):
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _sort_runs(out, lo, hi):
+    """The runs of rows with the same first point that start in ``[lo, hi)``, each sorted
+    by its other points (insertion sort)."""
+    m, k = out.shape
+    first = lo
+    while first > 0 and first < hi and out[first - 1, 0] == out[first, 0]:
+        first += 1  # a run that started before lo
+    if first >= hi:
+        return
+    for i in range(first + 1, m + 1):
         if i < m and out[i, 0] == out[first, 0]:
             continue
         for x in range(first + 1, i):  # insertion sort of the run [first, i)
@@ -855,4 +869,5 @@ def _counting_sorted(s, low, span):
                     out[y, j], out[y - 1, j] = out[y - 1, j], out[y, j]
                 y -= 1
         first = i
-    return out
+        if first >= hi:
+            break

@@ -128,9 +128,15 @@ def test_kuhn_active_matches_kuhn(d):
 
 
 @pytest.mark.parametrize("k", [3, 4])
-def test_sorted_rows_are_lexicographic(k):
+def test_sorted_rows_are_lexicographic(k, monkeypatch):
+    from dmtjax import _threads
+
     rng = np.random.default_rng(k)
     rows = np.unique(np.sort(rng.integers(5, 40, (3000, k)), axis=1), axis=0)
     shuffled = rows[rng.permutation(len(rows))]
     np.testing.assert_array_equal(_sorted_rows(shuffled, 40), rows)
     assert _sorted_rows(rows[:0], 40).shape == (0, k)
+    # Runs sorted on threads in pieces of 7 rows: runs straddle the pieces.
+    monkeypatch.setattr(_threads, "ROWS", 7)
+    monkeypatch.setattr(_threads, "PARALLEL", 1)
+    np.testing.assert_array_equal(_sorted_rows(shuffled, 40), rows)
