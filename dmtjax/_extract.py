@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import itertools
 import math
 
@@ -15,6 +16,7 @@ from ._dual import build, empty_mesh
 from ._mesh import DualMesh
 from ._segment import check_thresholds, segment
 from ._tessellate import (
+    _empty,
     delaunay,
     hole_fill,
     kuhn_active,
@@ -22,6 +24,7 @@ from ._tessellate import (
     orient,
     orientations,
 )
+from ._threads import in_parallel
 
 
 def _finite(name: str, a: np.ndarray) -> None:
@@ -56,15 +59,15 @@ def _mesh_of(points, labels, densities, simplices, neighbors, corners, dtype, id
 
 
 def _cells(labels: np.ndarray):
-    """Per lattice cell: whether some corner is inside, and whether all are."""
-    any_in, all_in = labels == 1, labels == 1
+    """Per lattice cell: whether some corner is inside, and whether some is outside."""
+    any_in, any_out = labels == 1, labels == 0
     d = labels.ndim
     for ax in range(d):
         lo = tuple(slice(None, -1) if a == ax else slice(None) for a in range(d))
         hi = tuple(slice(1, None) if a == ax else slice(None) for a in range(d))
         any_in = any_in[lo] | any_in[hi]
-        all_in = all_in[lo] & all_in[hi]
-    return any_in, all_in
+        any_out = any_out[lo] | any_out[hi]
+    return any_in, any_out
 
 
 def _mixed_cells(labels: np.ndarray) -> np.ndarray:
@@ -350,7 +353,7 @@ def extract_volume(
     del labels
     xyz, pts, dens, inputs = _kuhn_corner_data(
         corner, cell_coords, np.array(shape), *_in_memory_order(vol), np.array(vol.shape),
-        int(pad), fill, origin, spacing, np.dtype(dtype).type(0))
+        int(pad), fill, origin, spacing, dtype)
     del corner
     return build(xyz, pts, lab, dens, nb, ids, inputs, kuhn_perm=perm if d == 3 else None)
 
@@ -382,22 +385,13 @@ def _put_point(t, j, idx, xyz, dens, inputs, vol, vol_strides, vol_shape, pad, f
 
 
 @numba.njit(cache=True, nogil=True)
-def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, pad, fill,
-                      origin, spacing, zero):
-    """Position, lattice index, density and input index (-1: padding) of each simplex
-    corner, given as ``corner`` = 2^d * cell + b, corner b of the cell (see ``kuhn_active``:
-    b's binary digits, most significant first, are its offsets along the axes). ``vol``
-    is the volume's data in memory order, ``vol_strides`` its strides in elements.
-    Positions are ``origin + index * spacing`` in float64, then rounded to ``zero``'s
-    dtype."""
-    n, k = corner.shape
-    d = cell_coords.shape[1]
-    xyz = np.empty((n, k, d), type(zero))
-    pts = np.empty((n, k), np.int64)
-    dens = np.empty((n, k), type(zero))
-    inputs = np.empty((n, k), np.int64)
+def _kuhn_corner_rows(corner, cell_coords, shape, vol, vol_strides, vol_shape, pad, fill,
+                      origin, spacing, out, lo, hi):
+    """Simplices ``[lo, hi)`` of ``_kuhn_corner_data`` into ``out``."""
+    xyz, pts, dens, inputs = out
+    k, d = corner.shape[1], cell_coords.shape[1]
     idx = np.empty(d, np.int64)
-    for t in range(n):
+    for t in range(lo, hi):
         for j in range(k):
             c, b = corner[t, j] >> d, corner[t, j] & (2**d - 1)
             flat = 0
@@ -407,7 +401,23 @@ def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, p
             pts[t, j] = flat
             _put_point(t, j, idx, xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill,
                        origin, spacing)
-    return xyz, pts, dens, inputs
+
+
+def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, pad, fill,
+                      origin, spacing, dtype):
+    """Position, lattice index, density and input index (-1: padding) of each simplex
+    corner, given as ``corner`` = 2^d * cell + b, corner b of the cell (see ``kuhn_active``:
+    b's binary digits, most significant first, are its offsets along the axes). ``vol``
+    is the volume's data in memory order, ``vol_strides`` its strides in elements.
+    Positions are ``origin + index * spacing`` in float64, then rounded to ``dtype``.
+    The simplices are written on the pool's threads (``_threads.in_parallel``)."""
+    (n, k), d = corner.shape, cell_coords.shape[1]
+    ids = np.int32 if np.prod(shape) < 2**31 else np.int64
+    out = (_empty((n, k, d), dtype), _empty((n, k), ids), _empty((n, k), dtype),
+           _empty((n, k), np.int64))
+    in_parallel(_kuhn_corner_rows, 0, n, corner, cell_coords, shape, vol, vol_strides,
+                vol_shape, pad, fill, origin, spacing, out)
+    return out
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -423,47 +433,50 @@ def _det(x, d):
         + x[1, 2] * (x[2, 0] * x[3, 1] - x[2, 1] * x[3, 0])
 
 
-# Compiled (numba): in NumPy the activity test, a float determinant per simplex, the
-# reordering and the corners' data took a dozen passes over the holes' simplices (a
-# fifth of a brain's band extraction, hole fill aside).
-@numba.njit(cache=True, nogil=True)
-def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad, fill,
-                    origin, spacing, zero):
-    """The simplices of a band, as flat C-order point indices into a lattice of ``shape``
-    with point ``labels`` (flat): the Kuhn simplices ``kuhn`` ``(nk, d+1)``, positively
-    ordered, then the active ones (an inside and an outside corner, no unknown one) of
-    the holes' ``rows`` ``(m, d+1)``, positively ordered (the last two corners swapped
-    where the determinant of their lattice coordinates, exact in integers, is negative).
+@numba.njit(cache=True, nogil=True, inline="always")
+def _divmod(f, n, inv):
+    """``divmod(f, n)`` for ``0 <= f < 2^52``, ``inv = 1.0 / n``: a float product and a
+    correction, several times faster than an integer division."""
+    q = np.int64(f * inv)
+    r = f - q * n
+    if r < 0:
+        q, r = q - 1, r + n
+    elif r >= n:
+        q, r = q + 1, r - n
+    return q, r
 
-    Returns the active rows' indices, the n simplices ``(n, d+1)``, their corners' labels,
-    whether each facet is active (the corners other than its own carry both labels), and
-    each corner's position, density and input index (see ``_kuhn_corner_data``).
-    """
-    nk, m, k = len(kuhn), len(rows), kuhn.shape[1]
-    d = k - 1
-    keep = np.empty(m, np.int64)
+
+@numba.njit(cache=True, nogil=True)
+def _active_rows(rows, labels, keep):
+    """The indices (into ``keep``) of the active ``rows`` (an inside and an outside corner,
+    no unknown one) among the rows of point indices with point ``labels``; their count."""
     n = 0
-    for t in range(m):
+    for t in range(len(rows)):
         lo, hi = 1, 0
-        for j in range(k):
+        for j in range(rows.shape[1]):
             lo, hi = min(lo, labels[rows[t, j]]), max(hi, labels[rows[t, j]])
         if lo == 0 and hi == 1:
             keep[n] = t
             n += 1
-    n += nk
-    s = np.empty((n, k), np.int64)
-    lab = np.empty((n, k), np.int8)
-    facets = np.empty((n, k), np.bool_)
-    xyz = np.empty((n, k, d), type(zero))
-    dens = np.empty((n, k), type(zero))
-    inputs = np.empty((n, k), np.int64)
+    return n
+
+
+# Compiled (numba): in NumPy the activity test, a float determinant per simplex, the
+# reordering and the corners' data took a dozen passes over the holes' simplices (a
+# fifth of a brain's band extraction, hole fill aside).
+@numba.njit(cache=True, nogil=True)
+def _band_rows(kuhn, rows, keep, labels, shape, inv_shape, vol, vol_strides, vol_shape, pad,
+               fill, origin, spacing, out, lo, hi):
+    """Simplices ``[lo, hi)`` of a band (see ``_band_simplices``) into ``out``."""
+    s, lab, facets, xyz, dens, inputs = out
+    nk, k = len(kuhn), kuhn.shape[1]
+    d = k - 1
     x = np.empty((k, d), np.int64)
-    for t in range(n):
+    for t in range(lo, hi):
         for j in range(k):
             f = s[t, j] = kuhn[t, j] if t < nk else rows[keep[t - nk], j]
             for a in range(d - 1, -1, -1):
-                x[j, a] = f % shape[a]
-                f //= shape[a]
+                f, x[j, a] = _divmod(f, shape[a], inv_shape[a])
             _put_point(t, j, x[j], xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill,
                        origin, spacing)
         if t >= nk and _det(x, d) < 0:
@@ -478,7 +491,31 @@ def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad,
             c += lab[t, j]
         for j in range(k):
             facets[t, j] = 0 < c - lab[t, j] < d
-    return keep[:n - nk], s, lab, facets, xyz, dens, inputs
+
+
+def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad, fill, origin,
+                    spacing, dtype):
+    """The simplices of a band, as flat C-order point indices into a lattice of ``shape``
+    with point ``labels`` (flat): the Kuhn simplices ``kuhn`` ``(nk, d+1)``, positively
+    ordered, then the active ones (an inside and an outside corner, no unknown one) of
+    the holes' ``rows`` ``(m, d+1)``, positively ordered (the last two corners swapped
+    where the determinant of their lattice coordinates, exact in integers, is negative).
+
+    Returns the active rows' indices, the n simplices ``(n, d+1)`` (int32 below 2^31
+    lattice points), their corners' labels, whether each facet is active (the corners
+    other than its own carry both labels), and each corner's position, density and input
+    index (see ``_kuhn_corner_data``). The simplices are independent: on the pool's
+    threads (``_threads.in_parallel``).
+    """
+    keep = _empty(len(rows), np.int64)
+    keep = keep[:_active_rows(rows, labels, keep)]
+    (n, k), d = (len(kuhn) + len(keep), kuhn.shape[1]), kuhn.shape[1] - 1
+    ids = np.int32 if np.prod(shape) < 2**31 else np.int64
+    out = (_empty((n, k), ids), _empty((n, k), np.int8), _empty((n, k), np.bool_),
+           _empty((n, k, d), dtype), _empty((n, k), dtype), _empty((n, k), np.int64))
+    in_parallel(_band_rows, 0, n, kuhn, rows, keep, labels, shape, 1.0 / shape, vol,
+                vol_strides, vol_shape, pad, fill, origin, spacing, out)
+    return keep, *out
 
 
 def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> DualMesh:
@@ -486,19 +523,26 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
     left by the unknown points (``_tessellate.hole_fill``)."""
     d = labels.ndim
     shape = np.array(labels.shape)
-    any_in, all_in = _cells(labels)
+    # The Kuhn simplices while the holes are filled (on a thread of their own: the fill's
+    # threads leave one idle at the end).
+    global _pool
+    if _pool is None:
+        _pool = concurrent.futures.ThreadPoolExecutor(1)
+    rows = _pool.submit(hole_fill, labels)
+    any_in, any_out = _cells(labels)
     # kuhn_active keeps the simplices whose labels sum to 1..d: never with an unknown point
-    # as 65 (-1 & 65, as 0 & 65 = 0 and 1 & 65 = 1).
+    # as 65 (-1 & 65, as 0 & 65 = 0 and 1 & 65 = 1); an active one's cell has an inside
+    # and an outside corner, as has the neighbour across its active facets.
     ids, _, corner, _, kuhn_nb, coords = kuhn_active(labels & np.int8(65),
-                                                     np.flatnonzero(any_in & ~all_in))
-    del any_in, all_in
+                                                     np.flatnonzero(any_in & any_out))
+    del any_in, any_out
     stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
     cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
     kuhn_s = (coords @ stride)[corner >> d] + cube_off[corner & (2**d - 1)]  # positive
     del corner, coords
     fill_act, s, lab, facets, xyz, dens, inputs = _band_simplices(
-        kuhn_s, hole_fill(labels), labels.ravel(), shape, *_in_memory_order(vol),
-        np.array(vol.shape), int(pad), fill, origin, spacing, np.dtype(dtype).type(0))
+        kuhn_s, rows.result(), labels.ravel(), shape, *_in_memory_order(vol),
+        np.array(vol.shape), int(pad), fill, origin, spacing, dtype)
     if len(s) == 0:
         return empty_mesh(d, dtype)
     # Hole simplices are numbered after all the lattice's Kuhn simplices, in row order.
@@ -508,6 +552,9 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
     # facets are matched.
     nk = len(kuhn_s)
     facets[:nk] &= kuhn_nb < 0
-    nb = neighbors_from_simplices(s, facets)
+    nb = neighbors_from_simplices(s, facets, labels.size)
     nb[:nk] = np.where(facets[:nk], nb[:nk], kuhn_nb)
     return build(xyz, s, lab, dens, nb, sim_ids, inputs)
+
+
+_pool = None

@@ -24,6 +24,16 @@ from ._fill import (
     insertion_order,
     regular_tetrahedra,
 )
+from ._threads import in_parallel
+
+
+@numba.njit(cache=True, nogil=True)
+def _empty(shape, dtype):
+    """``np.empty`` from numba's allocator (malloc), for the outputs that kernels fill on
+    the pool's threads (``_threads.in_parallel``). NumPy's own asks for huge pages, which
+    on the development machine (a VM, memory shared with other processes) cost up to
+    0.4 s of system time per extraction in page faults, at random."""
+    return np.empty(shape, dtype)
 
 
 def orientations(coords: np.ndarray) -> np.ndarray:
@@ -121,23 +131,29 @@ def delaunay(points: np.ndarray, weights: np.ndarray | None = None, strict: bool
     return orient(simplices, neighbors, det)
 
 
-def neighbors_from_simplices(simplices: np.ndarray, want: np.ndarray | None = None
-                             ) -> np.ndarray:
+def neighbors_from_simplices(simplices: np.ndarray, want: np.ndarray | None = None,
+                             n_points: int | None = None) -> np.ndarray:
     """``neighbors[t, j]`` of a simplicial complex given only as ``(t, d+1)`` point indices.
 
     ``want``: optional ``(t, d+1)`` bool, the facets to match with one another (default
-    all); the others, and those on the complex' boundary, get -1. Raises ValueError when a
-    facet is shared by more than two simplices (among the wanted facets).
+    all); the others, and those on the complex' boundary, get -1. ``n_points``: optional,
+    the point indices are known to lie in ``[0, n_points)`` (so they are not checked).
+    Raises ValueError when a facet is shared by more than two simplices (among the wanted
+    facets).
     """
-    s = np.ascontiguousarray(simplices, dtype=np.int64)
+    s = simplices if n_points is not None else np.ascontiguousarray(simplices, dtype=np.int64)
     if s.size == 0:
-        return np.full(s.shape, -1, np.int64)
-    if s.min() < 0 or s.max() >= 2**31 or s.size >= 2**31:
+        return np.full(s.shape, -1, np.int32)
+    low, high = (0, n_points - 1) if n_points is not None else (int(s.min()), int(s.max()))
+    if low < 0 or high >= 2**31 or s.size >= 2**31:
         raise ValueError("simplices must be fewer than 2^31 / (d+1), their point indices in "
                          "[0, 2^31)")
-    nb, ok = _facet_join(s, np.ones(s.shape, bool) if want is None else want,
-                         int(s.max()) + 1)
-    if not ok:
+    want = np.ones(s.shape, bool) if want is None else want
+    span = high - low + 1
+    nb = np.full(s.shape, -1, np.int32)
+    # The buckets are independent: on the pool's threads.
+    if not all(in_parallel(_facet_match, 0, span, s, want, low, span,
+                           *_facet_buckets(s, want, low, span), nb)):
         raise ValueError("simplices do not form a manifold complex: a facet is in 3 or more")
     return nb
 
@@ -152,61 +168,107 @@ def _insert_sorted(a, r, c, v):
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _facet(s, i, j, out):
-    """The points of simplex i's facet j (all but corner j), sorted, into ``out[0]``."""
-    c = 0
+def _facet_key(s, i, j, skip, span):
+    """The points of simplex i's facet j (all but corner j) but point ``skip``, in
+    increasing order, as one number (digits in base ``span``)."""
+    x, y = -1, -1
     for q in range(s.shape[1]):
-        if q != j:
-            _insert_sorted(out, 0, c, s[i, q])
-            c += 1
+        p = s[i, q]
+        if q != j and p != skip:
+            if x < 0:
+                x = p
+            elif p < x:
+                x, y = p, x
+            else:
+                y = p
+    return x if y < 0 else x * span + y
 
 
 # Compiled (numba): a lexicographic sort of all facets took a second on a brain's band.
 @numba.njit(cache=True, nogil=True)
-def _facet_join(s, want, n_points):
-    """The simplices' neighbours across the ``want`` facets (-1 elsewhere): those facets
-    bucketed by their smallest point (a counting sort), then matched within each bucket
-    by their other points. ``n_points`` < 2^31 (two fit in one int64) and fewer than 2^31
-    facets (counted in int32: a fifth less time on a brain's band). Also whether no facet
-    is in 3 simplices."""
+def _facet_buckets(s, want, low, span):
+    """The ``want`` facets bucketed by their smallest point (a counting sort), for
+    ``_facet_match``; point indices in ``[low, low + span)``, span < 2^31.
+
+    A simplex's facets other than the one opposite its smallest point are in that point's
+    bucket: the simplex goes there once for all of them, the facet opposite its smallest
+    point on its own, so that 2 items per simplex are sorted rather than d+1 facets (on the
+    brain's band, 2.6M facets, the join takes 0.14 s of CPU time against 0.16 s for a sort
+    of the facets). Returns each simplex's corner of
+    its smallest point, where each bucket ends, the items (2 i: simplex i, 2 i + 1 its
+    facet) and the largest bucket's size.
+    """
     t, k = s.shape
-    nb = np.full((t, k), -1, np.int64)
-    end = np.zeros(n_points, np.int32)  # per point: the end of its bucket
-    f = np.empty((1, k - 1), np.int64)
-    m = 0
-    for i in range(t):
-        for j in range(k):
-            if want[i, j]:
-                _facet(s, i, j, f)
-                end[f[0, 0]] += 1
-                m += 1
-    for a in range(1, n_points):
-        end[a] += end[a - 1]
-    entry = np.empty(m, np.int32)  # the facets (k i + j) bucket by bucket
-    key = np.empty(m, np.int64)  # their other points, as one number
-    for i in range(t - 1, -1, -1):  # filling each bucket from its end
-        for j in range(k - 1, -1, -1):
-            if want[i, j]:
-                _facet(s, i, j, f)
-                end[f[0, 0]] -= 1
-                e = end[f[0, 0]]
-                entry[e] = k * i + j
-                key[e] = f[0, 1] if k == 3 else f[0, 1] * n_points + f[0, 2]
-    paired = np.zeros(m, np.bool_)  # to an earlier facet of its bucket
-    for a in range(n_points):  # end[a] is now the start of bucket a
-        stop = end[a + 1] if a + 1 < n_points else m
-        for x in range(end[a], stop):
-            if paired[x]:
+    end = np.zeros(span + 1, np.int32)  # per bucket, then where its items end
+    corner = np.empty(t, np.int8)
+    item, most = np.empty(0, np.int64), 0
+    for rep in range(2):  # count, then place
+        for i in range(t):
+            if rep == 0:
+                c = 0
+                for q in range(1, k):
+                    if s[i, q] < s[i, c]:
+                        c = q
+                corner[i] = c
+            c = corner[i]
+            rest = False
+            for j in range(k):
+                rest |= want[i, j] and j != c
+            if rest:
+                b = s[i, c] - low
+                if rep:
+                    item[end[b]] = 2 * i
+                end[b + 1 - rep] += 1
+            if want[i, c]:
+                b = s[i, 1] if c == 0 else s[i, 0]
+                for q in range(k):
+                    if q != c:
+                        b = min(b, s[i, q])
+                b -= low
+                if rep:
+                    item[end[b]] = 2 * i + 1
+                end[b + 1 - rep] += 1
+        if rep == 0:
+            for b in range(span):
+                most = max(most, end[b + 1])
+                end[b + 1] += end[b]  # where bucket b + 1 starts
+            item = np.empty(end[span], np.int64)
+    return corner, end, item, most
+
+
+@numba.njit(cache=True, nogil=True)
+def _facet_match(s, want, low, span, corner, end, item, most, nb, lo, hi):
+    """The neighbours across the facets of buckets ``[lo, hi)`` (see ``_facet_buckets``),
+    matched by their other points, into ``nb``; whether no facet is in 3 simplices."""
+    k = s.shape[1]
+    facet = np.empty(k * most, np.int64)  # a bucket's facets (k i + j) and their keys
+    key = np.empty(k * most, np.int64)
+    for b in range(lo, hi):
+        n = 0
+        for x in range(end[b - 1] if b else 0, end[b]):
+            i = item[x] >> 1
+            c = corner[i]
+            if item[x] & 1:
+                facet[n], key[n] = k * i + c, _facet_key(s, i, c, b + low, span)
+                n += 1
+                continue
+            for j in range(k):
+                if want[i, j] and j != c:
+                    facet[n], key[n] = k * i + j, _facet_key(s, i, j, b + low, span)
+                    n += 1
+        for x in range(n):
+            if facet[x] < 0:
                 continue
             found = False
-            for y in range(x + 1, stop):
+            for y in range(x + 1, n):
                 if key[x] == key[y]:
                     if found:
-                        return nb, False
-                    found = paired[y] = True
-                    ix, jx, iy, jy = entry[x] // k, entry[x] % k, entry[y] // k, entry[y] % k
+                        return False
+                    found = True
+                    ix, jx, iy, jy = facet[x] // k, facet[x] % k, facet[y] // k, facet[y] % k
                     nb[ix, jx], nb[iy, jy] = iy, ix
-    return nb, True
+                    facet[y] = -1
+    return True
 
 
 # --- Kuhn (Freudenthal) cells ---------------------------------------------------------
@@ -289,8 +351,9 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     Returns:
         ``(ids, perm, corner, corner_labels, neighbors, coords)``. For the n active
         simplices, sorted by id: ``ids`` (as in ``kuhn``); ``perm``, their permutation
-        index; ``corner`` ``(n, d+1)``, their corners (ordered as in ``kuhn``) as
-        ``2^d * i + b``, corner b of ``cells[i]`` (b's binary digits, most significant
+        index (int8); ``corner`` ``(n, d+1)`` (int32, as ``neighbors``, for fewer than
+        2^31 cell corners), their corners (ordered as in ``kuhn``) as ``2^d * i + b``,
+        corner b of ``cells[i]`` (b's binary digits, most significant
         first, are its offsets along the axes); ``corner_labels`` ``(n, d+1)``;
         ``neighbors`` ``(n, d+1)``, the index among the n of the simplex across each facet,
         valid where that facet has both labels (elsewhere anything). ``coords``: the cells'
@@ -306,9 +369,15 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     ncell = _cell_neighbours(cells, coords, cstride, shape - 1)
     nz = nb_cell != 0
     direction = np.where(nz.any(-1), 2 * np.argmax(nz, -1) + (nb_cell.sum(-1) < 0), 2 * d)
-    ids, perm, corner, lab, neighbors = _kuhn_active_kernel(
-        labels.ravel(), coords @ stride, cells, cube_off, in_cube, direction, nb_perm, ncell)
-    return ids, perm, corner, lab, neighbors, coords
+    nperm, m, base = len(offsets), d + 1, coords @ stride
+    local = _empty(len(cells) * nperm, np.int64)
+    n = _kuhn_active_count(labels.ravel(), base, cube_off, in_cube, local)
+    small = np.int32 if len(cells) * 2**d < 2**31 else np.int64  # corners, neighbours
+    out = (_empty(n, np.int64), _empty(n, np.int8), _empty((n, m), small),
+           _empty((n, m), np.int8), _empty((n, m), small))  # written on the pool's threads
+    in_parallel(_kuhn_active_rows, 0, len(cells), labels.ravel(), base, cells, cube_off,
+                in_cube, direction, nb_perm, ncell, local, out)
+    return *out, coords
 
 
 # Compiled (numba): a sorted search per direction took a tenth of a brain's extraction.
@@ -340,13 +409,14 @@ def _cell_neighbours(cells, coords, cstride, cell_shape):
 # The per-simplex work of kuhn_active, compiled (numba): in NumPy it took a dozen
 # gathers over all d! simplices of every cell (a quarter of a brain's extraction).
 @numba.njit(cache=True, nogil=True)
-def _kuhn_active_kernel(labels, base, cells, cube_off, in_cube, direction, nb_perm, ncell):
-    k, nperm, m = len(cells), in_cube.shape[0], in_cube.shape[1]
+def _kuhn_active_count(labels, base, cube_off, in_cube, local):
+    """Per (cell, permutation): its index among the active simplices, or -1, into
+    ``local``; their count."""
+    nperm, m = in_cube.shape
     nc = len(cube_off)
-    local = np.empty(k * nperm, np.int64)  # (cell, perm) -> index among the active ones
     cl = np.empty(nc, np.int8)
     n = 0
-    for i in range(k):
+    for i in range(len(base)):
         for b in range(nc):
             cl[b] = labels[base[i] + cube_off[b]]
         for p in range(nperm):
@@ -358,12 +428,17 @@ def _kuhn_active_kernel(labels, base, cells, cube_off, in_cube, direction, nb_pe
                 n += 1
             else:
                 local[i * nperm + p] = -1
-    ids = np.empty(n, np.int64)
-    perm = np.empty(n, np.int64)
-    corner = np.empty((n, m), np.int64)
-    lab = np.empty((n, m), np.int8)
-    neighbors = np.empty((n, m), np.int64)
-    for i in range(k):
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def _kuhn_active_rows(labels, base, cells, cube_off, in_cube, direction, nb_perm, ncell,
+                      local, out, lo, hi):
+    """The active simplices of cells ``[lo, hi)`` into ``out``."""
+    ids, perm, corner, lab, neighbors = out
+    nperm, m = in_cube.shape
+    nc = len(cube_off)
+    for i in range(lo, hi):
         for p in range(nperm):
             t = local[i * nperm + p]
             if t < 0:
@@ -376,7 +451,6 @@ def _kuhn_active_kernel(labels, base, cells, cube_off, in_cube, direction, nb_pe
                 lab[t, j] = labels[base[i] + cube_off[b]]
                 c = ncell[i, direction[p, j]]
                 neighbors[t, j] = local[c * nperm + nb_perm[p, j]] if c >= 0 else -1
-    return ids, perm, corner, lab, neighbors
 
 
 # --- Holes of unknown points in a lattice ---------------------------------------------
@@ -744,29 +818,61 @@ def hole_fill(labels: np.ndarray, qhull: bool = False, *, _block: int = 150, _ma
 
 def _sorted_rows(s: np.ndarray, n: int) -> np.ndarray:
     """Distinct rows ``(m, d+1)`` of point indices below ``n`` in lexicographic order."""
-    if s.shape[1] == 3:
-        return s[np.lexsort((s[:, 2], s[:, 1], s[:, 0]))]
-    # By the first two columns (a key below n^2 < 2^63), then by the last two among equal
-    # keys: a fifth of lexsort's time (two stable sorts) on a brain's band.
-    key = s[:, 0] * n + s[:, 1]
-    order = np.argsort(key)
-    _sorted_runs(order, key, s[:, 2] * n + s[:, 3])
-    return s[order]
+    if len(s) == 0:
+        return s
+    low = int(s[:, 0].min())
+    out = _by_first_point(s, low, int(s[:, 0].max()) - low + 1)
+    in_parallel(_sort_runs, 0, len(out), out)  # the runs on the pool's threads
+    return out
+
+
+# Compiled (numba): a counting sort by the first point, then an insertion sort of each
+# run of rows with the same first point (4 rows on average on a brain's band); there
+# 0.10 s for 1.5M rows against 0.15 s for an argsort by the first two points and an
+# insertion sort of the ties (on the loaded 2-core development machine).
+@numba.njit(cache=True, nogil=True)
+def _by_first_point(s, low, span):
+    """``s``'s rows (fewer than 2^31), their first points in ``[low, low + span)``,
+    sorted by their first point (a counting sort)."""
+    m, k = s.shape
+    start = np.zeros(span + 1, np.int32)
+    out = np.empty_like(s)
+    for i in range(m):
+        start[s[i, 0] - low + 1] += 1
+    for a in range(len(start) - 1):
+        start[a + 1] += start[a]
+    for i in range(m):  # now start[a]: where the next row that starts with low + a goes
+        r = start[s[i, 0] - low]
+        start[s[i, 0] - low] = r + 1
+        for j in range(k):
+            out[r, j] = s[i, j]
+    return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _sorted_runs(order, key, tie):
-    """Each run of ``order`` with equal ``key`` sorted by ``tie`` (insertion sort: the
-    runs are short)."""
-    start = 0
-    for i in range(1, len(order) + 1):
-        if i < len(order) and key[order[i]] == key[order[start]]:
+def _sort_runs(out, lo, hi):
+    """The runs of rows with the same first point that start in ``[lo, hi)``, each sorted
+    by its other points (insertion sort)."""
+    m, k = out.shape
+    first = lo
+    while first > 0 and first < hi and out[first - 1, 0] == out[first, 0]:
+        first += 1  # a run that started before lo
+    if first >= hi:
+        return
+    for i in range(first + 1, m + 1):
+        if i < m and out[i, 0] == out[first, 0]:
             continue
-        for j in range(start + 1, i):
-            o = order[j]
-            k = j
-            while k > start and tie[order[k - 1]] > tie[o]:
-                order[k] = order[k - 1]
-                k -= 1
-            order[k] = o
-        start = i
+        for x in range(first + 1, i):  # insertion sort of the run [first, i)
+            y = x
+            while y > first:
+                c = 1
+                while c < k - 1 and out[y - 1, c] == out[y, c]:
+                    c += 1
+                if out[y - 1, c] < out[y, c]:
+                    break
+                for j in range(1, k):
+                    out[y, j], out[y - 1, j] = out[y - 1, j], out[y, j]
+                y -= 1
+        first = i
+        if first >= hi:
+            break
