@@ -9,7 +9,7 @@ import numpy as np
 
 from ._mesh import DualMesh
 from ._tessellate import _empty, kuhn
-from ._threads import in_parallel
+from ._threads import in_parallel, pieces
 
 # The 6 edges (i, j) of a tetrahedron with its two other corners (k, l), each row an even
 # permutation of (0, 1, 2, 3): for a positively ordered tetrahedron det(pj-pi, pk-pi, pl-pi)
@@ -135,7 +135,7 @@ def _write_rings(start, offsets, nxt, u, corners):
     rings are independent: on the pool's threads."""
     n_entries = int(offsets[-1])
     out = _empty(n_entries, np.int32), _empty(n_entries, np.int8), _empty((n_entries, 2), np.int8)
-    in_parallel(_write_ring_rows, 0, len(start), start, offsets, nxt, u, corners, out)
+    in_parallel(_write_ring_rows, pieces(0, len(start)), start, offsets, nxt, u, corners, out)
     return out
 
 
@@ -259,8 +259,8 @@ def _kuhn_walk(starts, offsets, nb, perm, next_code, corners, n_entries):
     the corner across whose facet the ring goes on, and the edge's (inside, outside)
     corners. The rings are independent: on the pool's threads."""
     out = _empty(n_entries, np.int32), _empty(n_entries, np.int8), _empty((n_entries, 2), np.int8)
-    in_parallel(_kuhn_walk_rows, 0, len(starts), starts, offsets, nb, perm, next_code, corners,
-                out)
+    in_parallel(_kuhn_walk_rows, pieces(0, len(starts)), starts, offsets, nb, perm, next_code,
+                corners, out)
     return out
 
 
@@ -320,11 +320,11 @@ def _facets_edges_centroids(coords, labels, neighbors):
     none, the dual edges (i, j), i < j, sorted, and the centroids."""
     n, k, d = coords.shape
     nb, count = _empty((n, k), np.int32), _empty(n, np.int32)
-    open_ends = any(in_parallel(_active_facets, 0, n, labels, neighbors, nb, count))
+    open_ends = any(in_parallel(_active_facets, pieces(0, n), labels, neighbors, nb, count))
     offsets = np.zeros(n + 1, np.int64)
     np.cumsum(count, out=offsets[1:])
     edges, positions = _empty((int(offsets[-1]), 2), np.int32), _empty((n, d), coords.dtype)
-    in_parallel(_edges_centroids, 0, n, coords, nb, offsets, edges, positions)
+    in_parallel(_edges_centroids, pieces(0, n), coords, nb, offsets, edges, positions)
     return nb, open_ends, edges, positions
 
 
@@ -383,8 +383,8 @@ def _tet_successors(labels, nb, point_ids):
     m = _tet_entries(labels, _TET_EDGES, first)
     u = _empty(m, np.int32 if 16 * n < 2**31 else np.int64)
     nxt = _empty(m, first.dtype)
-    if any(in_parallel(_tet_successor_rows, 0, n, labels, nb, point_ids, _TET_EDGES, _CORNERS,
-                       _SLOT, first, u, nxt)):
+    if any(in_parallel(_tet_successor_rows, pieces(0, n), labels, nb, point_ids, _TET_EDGES,
+                       _CORNERS, _SLOT, first, u, nxt)):
         raise ValueError(_NON_CONFORMING)
     return u, nxt
 
@@ -409,8 +409,8 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
                                                       _CORNERS, open_ends)
         m = len(start)
         size, keep, key = out = _empty(m, np.int64), _empty(m, np.int8), _empty(m, np.int64)
-        if any(in_parallel(_kuhn_ring_sizes, 0, m, start, is_open, nb, perm, point_ids, span,
-                           next_code, _CORNERS, n_entries, out)):  # rings on the threads
+        if any(in_parallel(_kuhn_ring_sizes, pieces(0, m), start, is_open, nb, perm, point_ids,
+                           span, next_code, _CORNERS, n_entries, out)):  # rings on the threads
             raise ValueError(_NON_CONFORMING)
         ring = np.flatnonzero(keep)
         start, offsets, closed = _sorted_rings(start[ring], size[ring], keep[ring] == 1,

@@ -24,7 +24,7 @@ from ._tessellate import (
     orient,
     orientations,
 )
-from ._threads import in_parallel
+from ._threads import in_parallel, pieces
 
 
 def _finite(name: str, a: np.ndarray) -> None:
@@ -415,7 +415,7 @@ def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, p
     ids = np.int32 if np.prod(shape) < 2**31 else np.int64
     out = (_empty((n, k, d), dtype), _empty((n, k), ids), _empty((n, k), dtype),
            _empty((n, k), np.int64))
-    in_parallel(_kuhn_corner_rows, 0, n, corner, cell_coords, shape, vol, vol_strides,
+    in_parallel(_kuhn_corner_rows, pieces(0, n), corner, cell_coords, shape, vol, vol_strides,
                 vol_shape, pad, fill, origin, spacing, out)
     return out
 
@@ -513,7 +513,7 @@ def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad,
     ids = np.int32 if np.prod(shape) < 2**31 else np.int64
     out = (_empty((n, k), ids), _empty((n, k), np.int8), _empty((n, k), np.bool_),
            _empty((n, k, d), dtype), _empty((n, k), dtype), _empty((n, k), np.int64))
-    in_parallel(_band_rows, 0, n, kuhn, rows, keep, labels, shape, 1.0 / shape, vol,
+    in_parallel(_band_rows, pieces(0, n), kuhn, rows, keep, labels, shape, 1.0 / shape, vol,
                 vol_strides, vol_shape, pad, fill, origin, spacing, out)
     return keep, *out
 

@@ -24,7 +24,7 @@ from ._fill import (
     insertion_order,
     regular_tetrahedra,
 )
-from ._threads import in_parallel
+from ._threads import in_parallel, pieces
 
 
 @numba.njit(cache=True, nogil=True)
@@ -152,7 +152,7 @@ def neighbors_from_simplices(simplices: np.ndarray, want: np.ndarray | None = No
     span = high - low + 1
     nb = np.full(s.shape, -1, np.int32)
     # The buckets are independent: on the pool's threads.
-    if not all(in_parallel(_facet_match, 0, span, s, want, low, span,
+    if not all(in_parallel(_facet_match, pieces(0, span), s, want, low, span,
                            *_facet_buckets(s, want, low, span), nb)):
         raise ValueError("simplices do not form a manifold complex: a facet is in 3 or more")
     return nb
@@ -375,7 +375,7 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     small = np.int32 if len(cells) * 2**d < 2**31 else np.int64  # corners, neighbours
     out = (_empty(n, np.int64), _empty(n, np.int8), _empty((n, m), small),
            _empty((n, m), np.int8), _empty((n, m), small))  # written on the pool's threads
-    in_parallel(_kuhn_active_rows, 0, len(cells), labels.ravel(), base, cells, cube_off,
+    in_parallel(_kuhn_active_rows, pieces(0, len(cells)), labels.ravel(), base, cells, cube_off,
                 in_cube, direction, nb_perm, ncell, local, out)
     return *out, coords
 
@@ -822,7 +822,7 @@ def _sorted_rows(s: np.ndarray, n: int) -> np.ndarray:
         return s
     low = int(s[:, 0].min())
     out = _by_first_point(s, low, int(s[:, 0].max()) - low + 1)
-    in_parallel(_sort_runs, 0, len(out), out)  # the runs on the pool's threads
+    in_parallel(_sort_runs, pieces(0, len(out)), out)  # the runs on the pool's threads
     return out
 
 
