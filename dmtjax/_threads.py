@@ -6,60 +6,34 @@ nothing). :func:`in_parallel` runs it over given row ranges, fixed ones
 on every machine.
 
 The calling thread takes ranges itself, one after the other, and so do the pool's threads
-once they are awake: no range waits for a thread. Fewer than ``PARALLEL`` rows run in
-the calling thread alone: waking a sleeping pool thread took about 0.5 ms on the 2-core
-development VM, half a relaxation step on 1e5 rows, and the second core saved nothing
-there. (numba's OpenMP layer, whose threads spin between calls, did halve that step on
-an idle machine, but was 5-10x slower than one thread whenever other processes kept the
-cores busy.)
+once they are awake: no range waits for a thread that is still asleep (waking one took
+about 0.5 ms on the 2-core development VM, half a relaxation step on 1e5 rows; given a
+fixed share, the second core saved nothing there). Measured idle on that VM, a Jacobi
+step on the EPI's 1e5 vertices: 1.5 ms on one thread, 1.0-1.27 ms this way; on MNI152's
+1.5M, 21.6 against 15-15.7 ms. Fewer than ``PARALLEL`` rows run in the calling thread.
+
+Tried and left: numba's OpenMP layer (its threads spin between calls) halved the EPI step
+on an idle machine but was 5-10x slower than one thread whenever other processes kept
+the cores busy; helpers that spin a millisecond (yielding) before they sleep matched the
+pool on the EPI and lost 15% on MNI152 (their GIL hand-offs).
 """
 
 from __future__ import annotations
 
-import collections
+import concurrent.futures
 import itertools
 import os
 import threading
-import time
 
 import numpy as np
 
 ROWS = 1 << 13
 PARALLEL = 1 << 15  # fewer rows run in the calling thread alone
-SPIN = 1e-3  # seconds a helper keeps looking for work (yielding its core) before it sleeps
 _pool = None
 _lock = threading.Lock()
 
 
-class _Helpers:
-    """Threads that run the jobs handed to them. Done with one, a helper looks for the
-    next for ``SPIN`` seconds, yielding its core each time (``time.sleep(0)``), before it
-    sleeps: a relaxation's steps follow each other within microseconds, and waking a
-    sleeping thread took about 0.5 ms here."""
-
-    def __init__(self, n: int):
-        self.jobs = collections.deque()
-        self.ready = threading.Condition()
-        for _ in range(n):
-            threading.Thread(target=self._loop, daemon=True).start()
-
-    def submit(self, job) -> None:
-        self.jobs.append(job)
-        with self.ready:
-            self.ready.notify()
-
-    def _loop(self) -> None:
-        while True:
-            end = time.perf_counter() + SPIN
-            while not self.jobs and time.perf_counter() < end:
-                time.sleep(0)
-            with self.ready:
-                self.ready.wait_for(lambda: self.jobs)
-                job = self.jobs.popleft()
-            job()
-
-
-def _forked() -> None:  # a fork keeps the calling thread only
+def _forked() -> None:  # a fork keeps the calling thread only: a pool without threads
     global _pool
     _pool = None
 
@@ -85,7 +59,7 @@ def in_parallel(fn, ranges: np.ndarray, *args) -> list:
         return [fn(*args, a, b) for a, b in ranges]
     with _lock:
         if _pool is None:
-            _pool = _Helpers(os.cpu_count() - 1)
+            _pool = concurrent.futures.ThreadPoolExecutor(os.cpu_count() - 1)
     out = [None] * len(ranges)
     take = itertools.count().__next__  # atomic: it runs under the GIL
     done = threading.Condition()
@@ -105,7 +79,7 @@ def in_parallel(fn, ranges: np.ndarray, *args) -> list:
                 done.notify()
 
     for _ in range(helpers):
-        _pool.submit(lambda: work(True))
+        _pool.submit(work, True)
     work(False)
     with done:  # for the ranges that the helpers took; not for those still asleep
         done.wait_for(lambda: state["mine"] + state["theirs"] == len(ranges))
