@@ -10,7 +10,8 @@ once they are awake: no range waits for a thread that is still asleep (waking on
 about 0.5 ms on the 2-core development VM, half a relaxation step on 1e5 rows; given a
 fixed share, the second core saved nothing there). Measured idle on that VM, a Jacobi
 step on the EPI's 1e5 vertices: 1.5 ms on one thread, 1.0-1.27 ms this way; on MNI152's
-1.5M, 21.6 against 15-15.7 ms. Fewer than ``PARALLEL`` rows run in the calling thread.
+1.5M, 21.6 against 15-15.7 ms. Fewer than ``PARALLEL`` rows run in the calling thread:
+a Gauss-Seidel class of the EPI (50k rows, 0.9 ms) gained nothing on two.
 
 Tried and left: numba's OpenMP layer (its threads spin between calls) halved the EPI step
 on an idle machine but was 5-10x slower than one thread whenever other processes kept
@@ -28,7 +29,7 @@ import threading
 import numpy as np
 
 ROWS = 1 << 13
-PARALLEL = 1 << 15  # fewer rows run in the calling thread alone
+PARALLEL = 1 << 16  # fewer rows run in the calling thread alone
 _pool = None
 _lock = threading.Lock()
 
