@@ -268,8 +268,8 @@ def _sums(parts):
 
 class Tables:
     """What the host pass needs of one prepared mesh: neighbours (``n`` for none), the
-    reciprocal counts, the packed orthoschemes, in mesh order and (for Gauss-Seidel, built
-    on first use) in class order."""
+    reciprocal counts, the orthoschemes (:func:`_compact`), in mesh order and (for
+    Gauss-Seidel, built on first use) in class order."""
 
     def __init__(self, nb, inv_cnt, ortho: Orthoscheme, colour):
         self.nb, self.inv_cnt = nb.astype(np.int32), inv_cnt
