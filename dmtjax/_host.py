@@ -31,6 +31,7 @@ import numpy as np
 
 from ._prepared import Orthoscheme
 from ._threads import in_parallel as _in_parallel
+from ._threads import in_turn as _in_turn
 from ._threads import pieces
 
 # Orthoscheme rows packed per vertex (18 numbers: v0, the steps, the reciprocal sums in
@@ -364,20 +365,23 @@ class Pass:
             self.one, self.zero))
         return e, v / max(len(self.x), 1), r, g
 
-    def _sweep(self, omega, over: bool):
-        """One step: Jacobi (all rows from the last positions) without classes, else one
-        class after the other in place."""
+    def _sweeps(self, m: int, omega, over: bool) -> None:
+        """``m`` steps in one call of the threads (``_threads.in_turn``): Jacobi (all rows
+        from the last positions) without classes, else one class after the other in
+        place."""
+        if m == 0:
+            return
+        tail = (self.nb, self.inv_cnt, self.ortho, omega, over, self.one, self.zero)
         if self.classes is None:
             # Two buffers in turn: a new array per step would be new pages to fault in.
             out = getattr(self, "_spare", None)
-            out = np.empty_like(self.x) if out is None else out
-            _in_parallel(_sweep, self.rows, self.x, out, self.nb, self.inv_cnt,
-                         self.ortho, omega, over, self.one, self.zero)
-            self.x, self._spare = out, self.x
+            bufs = (self.x, np.empty_like(self.x) if out is None else out)
+            _in_turn(_sweep, [(self.rows, (bufs[k % 2], bufs[1 - k % 2]) + tail)
+                              for k in range(m)])
+            self.x, self._spare = bufs[m % 2], bufs[1 - m % 2]
             return
-        for ranges in self.classes.ranges:
-            _in_parallel(_sweep, ranges, self.x, self.x, self.nb, self.inv_cnt, self.ortho,
-                         omega, over, self.one, self.zero)
+        _in_turn(_sweep, [(r, (self.x, self.x) + tail) for _ in range(m)
+                          for r in self.classes.ranges])
 
 
 class Relaxation(Pass):
@@ -388,8 +392,7 @@ class Relaxation(Pass):
         self.over = relaxation != 1.0
 
     def steps(self, m: int) -> None:
-        for _ in range(m):
-            self._sweep(self.step_size, self.over)
+        self._sweeps(m, self.step_size, self.over)
 
 
 def _due(count, estimate):  # as SOR.step
@@ -399,7 +402,8 @@ def _due(count, estimate):  # as SOR.step
 class SuccessiveOverRelaxation(Pass):
     """:class:`dmtjax.solvers.SOR` on the host: its ``step``, omega's estimate included.
     The Rayleigh quotient of a step is summed while the step is taken
-    (:func:`_sweep_estimate`, in float64) rather than in a pass of its own after it."""
+    (:func:`_sweep_estimate`, in float64) rather than in a pass of its own after it; the
+    steps between two estimates (omega fixed) go to the threads in one call."""
 
     def __init__(self, tables: Tables, x0, solver):
         omega = 1.0 if solver.relaxation is None else solver.relaxation
@@ -412,20 +416,25 @@ class SuccessiveOverRelaxation(Pass):
 
     def steps(self, m: int) -> None:
         dtype, one = self.x.dtype.type, self.one
-        for _ in range(m):
+        end = self.count + m
+        while self.count < end:
             if self.estimate:
                 q = min(max(self.scale * self.quotient, self.zero), one)
                 omega = dtype(2) / (one + np.sqrt(q * (dtype(2) - q)))
                 self.step_size = min(max(omega, one), self.most)
-            if not _due(self.count + 1, self.estimate):
-                self._sweep(self.step_size, True)
-            else:  # the next step's estimate is this step's quotient
-                c, sums = self.classes, []
-                for k, ranges in enumerate(c.ranges):
-                    sums += _in_parallel(_sweep_estimate, ranges, self.x, self.old, c.cls, k,
-                                         self.nb, c.deg, self.inv_cnt, self.ortho,
-                                         self.step_size, one, self.zero)
-                dd, dnd, _, _ = _sums(sums)
-                if dd > 0:
-                    self.quotient = min(self.quotient, dtype((dd - dnd) / dd))
+            plain = 0  # the steps up to the next estimate, at this omega
+            while self.count + plain < end and not _due(self.count + plain + 1, self.estimate):
+                plain += 1
+            if plain:
+                self._sweeps(plain, self.step_size, True)
+                self.count += plain
+                continue
+            # The next step's estimate is this step's quotient.
+            c = self.classes
+            sums = _in_turn(_sweep_estimate, [
+                (r, (self.x, self.old, c.cls, k, self.nb, c.deg, self.inv_cnt, self.ortho,
+                     self.step_size, one, self.zero)) for k, r in enumerate(c.ranges)])
+            dd, dnd, _, _ = _sums([t for part in sums for t in part])
+            if dd > 0:
+                self.quotient = min(self.quotient, dtype((dd - dnd) / dd))
             self.count += 1

@@ -25,10 +25,12 @@ import concurrent.futures
 import itertools
 import os
 import threading
+import time
 
 import numpy as np
 
 ROWS = 1 << 13
+CPUS = os.cpu_count() or 1  # (read once: 60 us a call on the development VM)
 PARALLEL = 1 << 16  # fewer rows run in the calling thread alone
 _pool = None
 _lock = threading.Lock()
@@ -52,38 +54,48 @@ def pieces(lo: int, hi: int) -> np.ndarray:
 def in_parallel(fn, ranges: np.ndarray, *args) -> list:
     """``fn(*args, a, b)`` over the row ranges ``ranges`` ``(m, 2)``, on all cores; the
     results in the ranges' order."""
+    return in_turn(fn, [(ranges, args)])[0]
+
+
+_TODO = object()
+
+
+def in_turn(fn, phases: list) -> list:
+    """Phases ``[(ranges, args), ...]`` one after the other, each as :func:`in_parallel`
+    (``fn(*args, a, b)`` over its ranges, on all cores), every range of a phase done
+    before the next begins; per phase, its results in order. A pool thread awake for one
+    phase stays for the next ones (it waits out the others' last ranges, yielding), so
+    that one wake-up serves all of them: the colour classes of a Gauss-Seidel step, or
+    the steps between two records."""
     global _pool
-    rows = int((ranges[:, 1] - ranges[:, 0]).sum())
-    ranges = ranges.tolist()
-    helpers = min(len(ranges), os.cpu_count() or 1) - 1
+    ranges = [r.tolist() for r, _ in phases]
+    rows = sum(b - a for rs in ranges for a, b in rs)
+    helpers = min(max(map(len, ranges), default=0), CPUS) - 1
     if helpers < 1 or rows < PARALLEL:
-        return [fn(*args, a, b) for a, b in ranges]
+        return [[fn(*args, a, b) for a, b in rs] for rs, (_, args) in zip(ranges, phases)]
     with _lock:
         if _pool is None:
-            _pool = concurrent.futures.ThreadPoolExecutor(os.cpu_count() - 1)
-    out = [None] * len(ranges)
-    take = itertools.count().__next__  # atomic: it runs under the GIL
-    done = threading.Condition()
-    state = {"mine": 0, "theirs": 0, "error": None}
+            _pool = concurrent.futures.ThreadPoolExecutor(CPUS - 1)
+    out = [[_TODO] * len(rs) for rs in ranges]
+    takes = [itertools.count().__next__ for _ in ranges]  # atomic: they run under the GIL
+    errors = []
 
-    def work(helper: bool):
-        while (p := take()) < len(ranges):
-            try:
-                out[p] = fn(*args, *ranges[p])
-            except BaseException as e:  # re-raised in the calling thread
-                state["error"] = e
-            if not helper:
-                state["mine"] += 1
-                continue
-            with done:
-                state["theirs"] += 1
-                done.notify()
+    def work():
+        for rs, (_, args), take, res in zip(ranges, phases, takes, out):
+            while (i := take()) < len(rs):
+                try:
+                    res[i] = fn(*args, *rs[i])
+                except BaseException as e:  # re-raised in the calling thread
+                    errors.append(e)
+                    res[i] = None
+            while any(r is _TODO for r in res):  # the others' last ranges of the phase
+                time.sleep(0)
+            if errors:
+                return
 
     for _ in range(helpers):
-        _pool.submit(work, True)
-    work(False)
-    with done:  # for the ranges that the helpers took; not for those still asleep
-        done.wait_for(lambda: state["mine"] + state["theirs"] == len(ranges))
-    if state["error"] is not None:
-        raise state["error"]
+        _pool.submit(work)
+    work()
+    if errors:
+        raise errors[0]
     return out
