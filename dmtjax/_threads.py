@@ -10,8 +10,10 @@ once they are awake: no range waits for a thread that is still asleep (waking on
 about 0.5 ms on the 2-core development VM, half a relaxation step on 1e5 rows; given a
 fixed share, the second core saved nothing there). Measured idle on that VM, a Jacobi
 step on the EPI's 1e5 vertices: 1.5 ms on one thread, 1.0-1.27 ms this way; on MNI152's
-1.5M, 21.6 against 15-15.7 ms. Fewer than ``PARALLEL`` rows run in the calling thread:
-a Gauss-Seidel class of the EPI (50k rows, 0.9 ms) gained nothing on two.
+1.5M, 21.6 against 15-15.7 ms. Fewer than ``PARALLEL`` rows in a call run in the calling
+thread: one Gauss-Seidel class of the EPI (50k rows, 0.9 ms) gained nothing on two
+threads, while :func:`in_turn`, one wake-up for all the classes and steps between two
+records, took a Gauss-Seidel step there from 1.9 to 1.4 ms.
 
 Tried and left: numba's OpenMP layer (its threads spin between calls) halved the EPI step
 on an idle machine but was 5-10x slower than one thread whenever other processes kept
