@@ -4,6 +4,7 @@ order, errors raised in the calling thread."""
 import multiprocessing
 import os
 import threading
+import time
 import warnings
 
 import numpy as np
@@ -64,3 +65,25 @@ def test_a_forked_process_runs_without_the_parents_helpers():
         p.start()
     p.join(60)
     assert p.exitcode == 0 and q.get(timeout=1) == (True, 2 * _threads.PARALLEL)
+
+
+def test_phases_in_turn():
+    """Every range of a phase ends before any of the next phase starts; results per phase
+    in order."""
+    log, lock = [], threading.Lock()
+
+    def fn(phase, a, b):
+        with lock:
+            log.append(("start", phase))
+        total = sum(range(a, b))
+        time.sleep(1e-3)  # (the GIL released: the threads interleave)
+        with lock:
+            log.append(("end", phase))
+        return phase, a, total
+
+    ranges = _threads.pieces(0, _threads.PARALLEL + 5)
+    out = _threads.in_turn(fn, [(ranges, (p,)) for p in range(4)])
+    assert out == [[(p, a, sum(range(a, b))) for a, b in ranges.tolist()] for p in range(4)]
+    last_end = {p: max(i for i, e in enumerate(log) if e == ("end", p)) for p in range(4)}
+    first_start = {p: min(i for i, e in enumerate(log) if e == ("start", p)) for p in range(4)}
+    assert all(last_end[p] < first_start[p + 1] for p in range(3))
