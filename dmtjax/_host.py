@@ -188,14 +188,13 @@ def _sweep(src, dst, nb, inv_cnt, ortho, omega, over, one, zero, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
-def _sweep_estimate(x, old, cls, c, nb, deg, inv_cnt, ortho, omega, one, zero, lo, hi):
-    """:func:`_sweep` of the rows ``lo:hi`` of class ``c`` (``cls``: each row's), in
+def _sweep_estimate(x, old, start, nb, deg, inv_cnt, ortho, omega, one, zero, lo, hi):
+    """:func:`_sweep` of the rows ``lo:hi`` of a class that starts at row ``start``, in
     place and over-relaxed, with the Rayleigh quotient's sums of this step ``d``
     (``SOR._quotient``) in float64: ``deg d.d`` over the rows, and ``2 d_i.d_j`` for each
     neighbour ``j`` in an earlier class (every edge counts once, from its later end: the
     sum of ``d.(neighbour sum of d)`` once all classes are swept). ``old`` keeps each
     row's position before the step."""
-    n = x.shape[0]
     dd = dnd = 0.0
     v, code, o = ortho
     for i in range(lo, hi):
@@ -208,7 +207,7 @@ def _sweep_estimate(x, old, cls, c, nb, deg, inv_cnt, ortho, omega, one, zero, l
         s0 = s1 = s2 = zero
         for k in range(nb.shape[1]):
             j = nb[i, k]
-            if j < n and cls[j] < c:
+            if j < start:
                 s0 += x[j, 0] - old[j, 0]
                 s1 += x[j, 1] - old[j, 1]
                 s2 += x[j, 2] - old[j, 2]
@@ -280,24 +279,17 @@ class Tables:
         self._lock = threading.Lock()
 
     def class_order(self) -> types.SimpleNamespace:
-        """The tables in class order: ``order`` (class order -> mesh index), ``inverse``,
-        ``nb``, ``inv_cnt``, ``ortho``, ``cls`` (each row's class, int32), ``ranges`` (per
-        class its row ranges ``(m, 2)``) and ``deg`` (the neighbour counts, float64).
-
-        The order is by tiles of ``pieces`` rows of the mesh, and by class within a tile:
-        a class is a range per tile. Class after class over the whole mesh, a sweep read
-        the other classes' positions from far away: 1.5x the time of a Jacobi step on the
-        EPI (1e5 vertices), against 1.1x this way. (Any order within a class gives the
-        same Gauss-Seidel step: no two of its rows are neighbours.)"""
+        """The tables in class order (class ``c`` the rows ``bounds[c]:bounds[c + 1]``):
+        ``order`` (class order -> mesh index), ``inverse``, ``nb``, ``inv_cnt``,
+        ``ortho``, ``bounds``, ``ranges`` (per class its :func:`_threads.pieces`) and
+        ``deg`` (the neighbour counts, float64). (Laid out tile by tile of the mesh
+        instead, a class a range per tile, the steps took the same time: measured.)"""
         with self._lock:
             if self._class_order is None:
                 colour = np.asarray(self._colour(), np.int64)
-                n, k = len(colour), int(colour.max()) + 1
-                tiles = pieces(0, n)
-                key = np.repeat(np.arange(len(tiles)), tiles[:, 1] - tiles[:, 0]) * k + colour
-                order = np.argsort(key, kind="stable")
-                ends = np.cumsum(np.bincount(key, minlength=len(tiles) * k))
-                ranges = np.stack([np.r_[0, ends[:-1]], ends], axis=1).reshape(-1, k, 2)
+                n = len(colour)
+                order = np.argsort(colour, kind="stable")
+                bounds = np.r_[0, np.cumsum(np.bincount(colour))]
                 inverse = np.empty(n + 1, np.int64)
                 inverse[order], inverse[n] = np.arange(n), n
                 table = inverse[self.nb[order]]
@@ -305,8 +297,7 @@ class Tables:
                     order=order, inverse=inverse[:n], nb=table.astype(np.int32),
                     inv_cnt=self.inv_cnt[order],
                     ortho=(self.ortho[0][order], self.ortho[1][order], self.ortho[2]),
-                    cls=colour[order].astype(np.int32),
-                    ranges=[r[r[:, 1] > r[:, 0]] for r in ranges.transpose(1, 0, 2)],
+                    bounds=bounds, ranges=[pieces(a, b) for a, b in zip(bounds[:-1], bounds[1:])],
                     deg=(table < n).sum(axis=1).astype(np.float64))
             return self._class_order
 
@@ -432,8 +423,8 @@ class SuccessiveOverRelaxation(Pass):
             # The next step's estimate is this step's quotient.
             c = self.classes
             sums = _in_turn(_sweep_estimate, [
-                (r, (self.x, self.old, c.cls, k, self.nb, c.deg, self.inv_cnt, self.ortho,
-                     self.step_size, one, self.zero)) for k, r in enumerate(c.ranges)])
+                (r, (self.x, self.old, start, self.nb, c.deg, self.inv_cnt, self.ortho,
+                     self.step_size, one, self.zero)) for start, r in zip(c.bounds, c.ranges)])
             dd, dnd, _, _ = _sums([t for part in sums for t in part])
             if dd > 0:
                 self.quotient = min(self.quotient, dtype((dd - dnd) / dd))

@@ -13,7 +13,7 @@ step on the EPI's 1e5 vertices: 1.5 ms on one thread, 1.0-1.27 ms this way; on M
 1.5M, 21.6 against 15-15.7 ms. Fewer than ``PARALLEL`` rows in a call run in the calling
 thread: one Gauss-Seidel class of the EPI (50k rows, 0.9 ms) gained nothing on two
 threads, while :func:`in_turn`, one wake-up for all the classes and steps between two
-records, took a Gauss-Seidel step there from 1.9 to 1.4 ms.
+records, took a Gauss-Seidel step there from 1.8 ms on one thread to 1.4-1.65 ms.
 
 Tried and left: numba's OpenMP layer (its threads spin between calls) halved the EPI step
 on an idle machine but was 5-10x slower than one thread whenever other processes kept
