@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import concurrent.futures
 import itertools
 import math
 
@@ -24,7 +23,7 @@ from ._tessellate import (
     orient,
     orientations,
 )
-from ._threads import in_parallel, pieces
+from ._threads import in_parallel, pieces, pool
 
 
 def _finite(name: str, a: np.ndarray) -> None:
@@ -525,10 +524,7 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
     shape = np.array(labels.shape)
     # The Kuhn simplices while the holes are filled (on a thread of their own: the fill's
     # threads leave one idle at the end).
-    global _pool
-    if _pool is None:
-        _pool = concurrent.futures.ThreadPoolExecutor(1)
-    rows = _pool.submit(hole_fill, labels)
+    rows = pool("hole fill", 1).submit(hole_fill, labels)
     any_in, any_out = _cells(labels)
     # kuhn_active keeps the simplices whose labels sum to 1..d: never with an unknown point
     # as 65 (-1 & 65, as 0 & 65 = 0 and 1 & 65 = 1); an active one's cell has an inside
@@ -556,5 +552,3 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
     nb[:nk] = np.where(facets[:nk], nb[:nk], kuhn_nb)
     return build(xyz, s, lab, dens, nb, sim_ids, inputs)
 
-
-_pool = None

@@ -7,10 +7,8 @@ facet opposite corner ``j`` (-1 on the boundary).
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 import itertools
-import os
 
 import numba
 import numpy as np
@@ -24,7 +22,7 @@ from ._fill import (
     insertion_order,
     regular_tetrahedra,
 )
-from ._threads import in_parallel, pieces
+from ._threads import CPUS, in_parallel, pieces, pool
 
 
 @numba.njit(cache=True, nogil=True)
@@ -649,8 +647,6 @@ def _block_kept(tets, P, W, flat, lo, hi, low, high, unknown, shape):
     return out, volume, grow
 
 
-_pool = None
-
 
 def _block_fill(unknown: np.ndarray, block: int, margin: int):
     """The 3D fill (``hole_fill``'s) assembled from blocks of about ``block`` cells a
@@ -752,10 +748,7 @@ def _block_fill(unknown: np.ndarray, block: int, margin: int):
             low = np.maximum(low - np.where(grow[0] > 0, step[0], 0), 0)
             high = np.minimum(high + np.where(grow[1] > 0, step[1], 0), shape)
 
-    global _pool
-    if _pool is None:
-        _pool = concurrent.futures.ThreadPoolExecutor(min(2, os.cpu_count() or 1))
-    parts = list(_pool.map(one, busy))
+    parts = list(pool("blocks", min(2, CPUS)).map(one, busy))
     if any(p is None for p in parts) or sum(p[1] for p in parts) != sum(p[2] for p in parts):
         return None
     return np.concatenate([p[0] for p in parts] + [np.zeros((0, 4), np.int64)])

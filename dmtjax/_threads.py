@@ -34,13 +34,22 @@ import numpy as np
 ROWS = 1 << 13
 CPUS = os.cpu_count() or 1  # (read once: 60 us a call on the development VM)
 PARALLEL = 1 << 16  # fewer rows run in the calling thread alone
-_pool = None
+_pools = {}
 _lock = threading.Lock()
 
 
-def _forked() -> None:  # a fork keeps the calling thread only: a pool without threads
-    global _pool
-    _pool = None
+def pool(name: str, workers: int) -> concurrent.futures.ThreadPoolExecutor:
+    """The module-wide thread pool ``name`` of ``workers`` threads (made on first use;
+    made anew in a forked process, where the parent's threads are gone and a task handed
+    to its pool would never run)."""
+    with _lock:
+        if name not in _pools:
+            _pools[name] = concurrent.futures.ThreadPoolExecutor(workers)
+        return _pools[name]
+
+
+def _forked() -> None:
+    _pools.clear()
 
 
 if hasattr(os, "register_at_fork"):
@@ -69,15 +78,12 @@ def in_turn(fn, phases: list) -> list:
     phase stays for the next ones (it waits out the others' last ranges, yielding), so
     that one wake-up serves all of them: the colour classes of a Gauss-Seidel step, or
     the steps between two records."""
-    global _pool
     ranges = [r.tolist() for r, _ in phases]
     rows = sum(b - a for rs in ranges for a, b in rs)
     helpers = min(max(map(len, ranges), default=0), CPUS) - 1
     if helpers < 1 or rows < PARALLEL:
         return [[fn(*args, a, b) for a, b in rs] for rs, (_, args) in zip(ranges, phases)]
-    with _lock:
-        if _pool is None:
-            _pool = concurrent.futures.ThreadPoolExecutor(CPUS - 1)
+    helping = pool("ranges", CPUS - 1)
     out = [[_TODO] * len(rs) for rs in ranges]
     takes = [itertools.count().__next__ for _ in ranges]  # atomic: they run under the GIL
     errors = []
@@ -96,7 +102,7 @@ def in_turn(fn, phases: list) -> list:
                 return
 
     for _ in range(helpers):
-        _pool.submit(work)
+        helping.submit(work)
     work()
     if errors:
         raise errors[0]

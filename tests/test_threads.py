@@ -49,14 +49,18 @@ def _sum_rows(a, b):
 
 
 def _child(q):
-    fresh = _threads._pool is None  # the parent's helpers are not here
-    q.put((fresh, sum(_threads.in_parallel(_sum_rows, _threads.pieces(0, 2 * _threads.PARALLEL)))))
+    fresh = not _threads._pools  # the parent's pools (threads gone) are not here
+    ran = _threads.pool("test", 1).submit(_sum_rows, 0, 7).result(timeout=20)
+    q.put((fresh, ran, sum(_threads.in_parallel(_sum_rows,
+                                                _threads.pieces(0, 2 * _threads.PARALLEL)))))
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="no fork")
 def test_a_forked_process_runs_without_the_parents_helpers():
-    """The helpers' threads do not survive a fork: the child makes its own."""
+    """The pools' threads do not survive a fork: the child makes its own, and a task
+    handed to a pool the parent used runs."""
     _threads.in_parallel(_sum_rows, _threads.pieces(0, 2 * _threads.PARALLEL))
+    _threads.pool("test", 1).submit(_sum_rows, 0, 1).result()
     ctx = multiprocessing.get_context("fork")
     q = ctx.Queue()
     p = ctx.Process(target=_child, args=(q,))
@@ -64,7 +68,7 @@ def test_a_forked_process_runs_without_the_parents_helpers():
         warnings.simplefilter("ignore")
         p.start()
     p.join(60)
-    assert p.exitcode == 0 and q.get(timeout=1) == (True, 2 * _threads.PARALLEL)
+    assert p.exitcode == 0 and q.get(timeout=1) == (True, 7.0, 2 * _threads.PARALLEL)
 
 
 def test_phases_in_turn():
