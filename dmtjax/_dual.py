@@ -128,13 +128,19 @@ def _write_ring_rows(start, offsets, nxt, u, corners, out, lo, hi):
             e = nxt[e]
 
 
+def _ring_arrays(n_entries: int) -> tuple:
+    """The rings' entries, to be filled: simplex, corner across whose facet the ring goes
+    on, and the edge's (inside, outside) corners."""
+    return _empty(n_entries, np.int32), _empty(n_entries, np.int8), _empty((n_entries, 2), np.int8)
+
+
 def _write_rings(start, offsets, nxt, u, corners):
     """Each ring walked from its start and written at its offset: per entry (``u`` = 16
     simplex + code) its simplex, the corner across whose facet the ring goes on and the
     edge's (inside, outside) corners, ``corners[2, code]`` and ``corners[:2, code]``. The
     rings are independent: on the pool's threads."""
     n_entries = int(offsets[-1])
-    out = _empty(n_entries, np.int32), _empty(n_entries, np.int8), _empty((n_entries, 2), np.int8)
+    out = _ring_arrays(n_entries)
     in_parallel(_write_ring_rows, pieces(0, len(start)), start, offsets, nxt, u, corners, out)
     return out
 
@@ -258,7 +264,7 @@ def _kuhn_walk(starts, offsets, nb, perm, next_code, corners, n_entries):
     """Each ring walked from its start and written at its offset: per entry its simplex,
     the corner across whose facet the ring goes on, and the edge's (inside, outside)
     corners. The rings are independent: on the pool's threads."""
-    out = _empty(n_entries, np.int32), _empty(n_entries, np.int8), _empty((n_entries, 2), np.int8)
+    out = _ring_arrays(n_entries)
     in_parallel(_kuhn_walk_rows, pieces(0, len(starts)), starts, offsets, nb, perm, next_code,
                 corners, out)
     return out
