@@ -176,11 +176,13 @@ def _move(src, i, nb, inv_cnt, v, code, o, omega, over, one, zero):
 
 
 @numba.njit(cache=True, nogil=True)
-def _sweep(src, dst, nb, inv_cnt, ortho, omega, over, one, zero, lo, hi):
-    """Rows ``lo:hi`` of ``dst`` moved (:func:`_move`). ``src is dst`` is a Gauss-Seidel
-    class (no two rows of it neighbours). ``omega``, ``one``, ``zero``: scalars of the
-    positions' dtype."""
+def _sweep(src, dst, nb, inv_cnt, ortho, step, over, one, zero, lo, hi):
+    """Rows ``lo:hi`` of ``dst`` moved (:func:`_move`) with ``omega = step[0]``. ``src is
+    dst`` is a Gauss-Seidel class (no two rows of it neighbours). ``step`` ``(1,)``,
+    ``one``, ``zero``: of the positions' dtype (``step`` an array, so that a decision
+    between two phases of ``_threads.in_turn`` can set it)."""
     v, code, o = ortho
+    omega = step[0]
     for i in range(lo, hi):
         dst[i, 0], dst[i, 1], dst[i, 2] = _move(src, i, nb, inv_cnt, v, code, o, omega, over,
                                                 one, zero)
@@ -188,29 +190,35 @@ def _sweep(src, dst, nb, inv_cnt, ortho, omega, over, one, zero, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
-def _sweep_estimate(x, old, start, nb, deg, inv_cnt, ortho, omega, one, zero, lo, hi):
+def _sweep_estimate(x, old, start, nb, inv_cnt, ortho, step, one, zero, lo, hi):
     """:func:`_sweep` of the rows ``lo:hi`` of a class that starts at row ``start``, in
     place and over-relaxed, with the Rayleigh quotient's sums of this step ``d``
     (``SOR._quotient``) in float64: ``deg d.d`` over the rows, and ``2 d_i.d_j`` for each
     neighbour ``j`` in an earlier class (every edge counts once, from its later end: the
     sum of ``d.(neighbour sum of d)`` once all classes are swept). ``old`` keeps each
-    row's position before the step."""
+    row's position before the step. (An estimate step takes about 1.45 plain steps'
+    time on the EPI: with the degrees read from an array, or ``old`` kept only where a
+    later class reads it, it took the same.)"""
     dd = dnd = 0.0
+    n = x.shape[0]
     v, code, o = ortho
+    omega = step[0]
     for i in range(lo, hi):
         a0, a1, a2 = x[i, 0], x[i, 1], x[i, 2]
         old[i, 0], old[i, 1], old[i, 2] = a0, a1, a2
         b0, b1, b2 = _move(x, i, nb, inv_cnt, v, code, o, omega, True, one, zero)
         x[i, 0], x[i, 1], x[i, 2] = b0, b1, b2
         d0, d1, d2 = b0 - a0, b1 - a1, b2 - a2
-        dd += deg[i] * (np.float64(d0) * d0 + np.float64(d1) * d1 + np.float64(d2) * d2)
         s0 = s1 = s2 = zero
+        deg = 0
         for k in range(nb.shape[1]):
             j = nb[i, k]
+            deg += j < n
             if j < start:
                 s0 += x[j, 0] - old[j, 0]
                 s1 += x[j, 1] - old[j, 1]
                 s2 += x[j, 2] - old[j, 2]
+        dd += deg * (np.float64(d0) * d0 + np.float64(d1) * d1 + np.float64(d2) * d2)
         dnd += 2 * (d0 * s0 + d1 * s1 + d2 * s2)
     return dd, dnd, 0.0, 0.0
 
@@ -281,9 +289,9 @@ class Tables:
     def class_order(self) -> types.SimpleNamespace:
         """The tables in class order (class ``c`` the rows ``bounds[c]:bounds[c + 1]``):
         ``order`` (class order -> mesh index), ``inverse``, ``nb``, ``inv_cnt``,
-        ``ortho``, ``bounds``, ``ranges`` (per class its :func:`_threads.pieces`) and
-        ``deg`` (the neighbour counts, float64). (Laid out tile by tile of the mesh
-        instead, a class a range per tile, the steps took the same time: measured.)"""
+        ``ortho``, ``bounds`` and ``ranges`` (per class its :func:`_threads.pieces`).
+        (Laid out tile by tile of the mesh instead, a class a range per tile, or with the
+        positions in mesh order, the steps took the same time or longer: measured.)"""
         with self._lock:
             if self._class_order is None:
                 colour = np.asarray(self._colour(), np.int64)
@@ -297,8 +305,7 @@ class Tables:
                     order=order, inverse=inverse[:n], nb=table.astype(np.int32),
                     inv_cnt=self.inv_cnt[order],
                     ortho=(self.ortho[0][order], self.ortho[1][order], self.ortho[2]),
-                    bounds=bounds, ranges=[pieces(a, b) for a, b in zip(bounds[:-1], bounds[1:])],
-                    deg=(table < n).sum(axis=1).astype(np.float64))
+                    bounds=bounds, ranges=[pieces(a, b) for a, b in zip(bounds[:-1], bounds[1:])])
             return self._class_order
 
 
@@ -341,7 +348,12 @@ class Pass:
             self.x = np.array(x0, order="C")
         self.one, self.zero = self.x.dtype.type(1), self.x.dtype.type(0)
         self.rows = pieces(0, len(self.x))
-        self.step_size = self.x.dtype.type(step_size)
+        self.step = np.array([step_size], self.x.dtype)  # omega, read by the kernels
+
+    @property
+    def step_size(self):
+        """The relaxation factor omega of the last step (of the positions' dtype)."""
+        return self.step[0]
 
     def positions(self) -> np.ndarray:
         """The positions in mesh order."""
@@ -356,23 +368,11 @@ class Pass:
             self.one, self.zero))
         return e, v / max(len(self.x), 1), r, g
 
-    def _sweeps(self, m: int, omega, over: bool) -> None:
-        """``m`` steps in one call of the threads (``_threads.in_turn``): Jacobi (all rows
-        from the last positions) without classes, else one class after the other in
-        place."""
-        if m == 0:
-            return
-        tail = (self.nb, self.inv_cnt, self.ortho, omega, over, self.one, self.zero)
-        if self.classes is None:
-            # Two buffers in turn: a new array per step would be new pages to fault in.
-            out = getattr(self, "_spare", None)
-            bufs = (self.x, np.empty_like(self.x) if out is None else out)
-            _in_turn(_sweep, [(self.rows, (bufs[k % 2], bufs[1 - k % 2]) + tail)
-                              for k in range(m)])
-            self.x, self._spare = bufs[m % 2], bufs[1 - m % 2]
-            return
-        _in_turn(_sweep, [(r, (self.x, self.x) + tail) for _ in range(m)
-                          for r in self.classes.ranges])
+    def _class_sweeps(self, over: bool) -> list:
+        """The phases (``_threads.in_turn``) of one Gauss-Seidel step: one class after
+        the other, in place."""
+        tail = (self.nb, self.inv_cnt, self.ortho, self.step, over, self.one, self.zero)
+        return [(_sweep, r, (self.x, self.x) + tail) for r in self.classes.ranges]
 
 
 class Relaxation(Pass):
@@ -383,7 +383,20 @@ class Relaxation(Pass):
         self.over = relaxation != 1.0
 
     def steps(self, m: int) -> None:
-        self._sweeps(m, self.step_size, self.over)
+        """``m`` steps in one call of the threads (``_threads.in_turn``): Jacobi (all rows
+        from the last positions) without classes, else Gauss-Seidel."""
+        if m == 0:
+            return
+        if self.classes is not None:
+            _in_turn(self._class_sweeps(self.over) * m)
+            return
+        # Two buffers in turn: a new array per step would be new pages to fault in.
+        out = getattr(self, "_spare", None)
+        bufs = (self.x, np.empty_like(self.x) if out is None else out)
+        tail = (self.nb, self.inv_cnt, self.ortho, self.step, self.over, self.one, self.zero)
+        _in_turn([(_sweep, self.rows, (bufs[k % 2], bufs[1 - k % 2]) + tail)
+                  for k in range(m)])
+        self.x, self._spare = bufs[m % 2], bufs[1 - m % 2]
 
 
 def _due(count, estimate):  # as SOR.step
@@ -393,8 +406,9 @@ def _due(count, estimate):  # as SOR.step
 class SuccessiveOverRelaxation(Pass):
     """:class:`dmtjax.solvers.SOR` on the host: its ``step``, omega's estimate included.
     The Rayleigh quotient of a step is summed while the step is taken
-    (:func:`_sweep_estimate`, in float64) rather than in a pass of its own after it; the
-    steps between two estimates (omega fixed) go to the threads in one call."""
+    (:func:`_sweep_estimate`, in float64) rather than in a pass of its own after it, and
+    omega is set from it between two phases of the same call of the threads: all the
+    steps between two records go to them at once."""
 
     def __init__(self, tables: Tables, x0, solver):
         omega = 1.0 if solver.relaxation is None else solver.relaxation
@@ -405,27 +419,37 @@ class SuccessiveOverRelaxation(Pass):
         self.quotient, self.count = self.x.dtype.type(np.inf), 0
         self.old = np.empty_like(self.x) if self.estimate else None
 
-    def steps(self, m: int) -> None:
+    def _omega(self) -> None:
+        """omega from the smallest quotient so far, as ``SOR.step``."""
         dtype, one = self.x.dtype.type, self.one
-        end = self.count + m
-        while self.count < end:
-            if self.estimate:
-                q = min(max(self.scale * self.quotient, self.zero), one)
-                omega = dtype(2) / (one + np.sqrt(q * (dtype(2) - q)))
-                self.step_size = min(max(omega, one), self.most)
-            plain = 0  # the steps up to the next estimate, at this omega
-            while self.count + plain < end and not _due(self.count + plain + 1, self.estimate):
-                plain += 1
-            if plain:
-                self._sweeps(plain, self.step_size, True)
-                self.count += plain
+        q = min(max(self.scale * self.quotient, self.zero), one)
+        omega = dtype(2) / (one + np.sqrt(q * (dtype(2) - q)))
+        self.step[0] = min(max(omega, one), self.most)
+
+    def _estimated(self, results: list, more: bool) -> None:
+        """After an estimate step, its classes the last of ``results``: the quotient (the
+        next step's estimate is this step's) and, if ``more`` steps follow in the call,
+        their omega (else the last step's stays, as the state's ``step_size``)."""
+        parts = [t for part in results[-len(self.classes.ranges):] for t in part]
+        dd, dnd, _, _ = _sums(parts)
+        if dd > 0:
+            self.quotient = min(self.quotient, self.x.dtype.type((dd - dnd) / dd))
+        if more:
+            self._omega()
+
+    def steps(self, m: int) -> None:
+        if self.estimate:
+            self._omega()
+        c, phases, end = self.classes, [], self.count + m
+        for k in range(self.count + 1, end + 1):
+            if not _due(k, self.estimate):
+                phases += self._class_sweeps(True)
                 continue
-            # The next step's estimate is this step's quotient.
-            c = self.classes
-            sums = _in_turn(_sweep_estimate, [
-                (r, (self.x, self.old, start, self.nb, c.deg, self.inv_cnt, self.ortho,
-                     self.step_size, one, self.zero)) for start, r in zip(c.bounds, c.ranges)])
-            dd, dnd, _, _ = _sums([t for part in sums for t in part])
-            if dd > 0:
-                self.quotient = min(self.quotient, dtype((dd - dnd) / dd))
-            self.count += 1
+            phases += [(_sweep_estimate, r, (self.x, self.old, start, self.nb,
+                                             self.inv_cnt, self.ortho, self.step, self.one,
+                                             self.zero))
+                       for start, r in zip(c.bounds, c.ranges)]
+            phases.append((self._estimated, None, (k < end,)))
+        if phases:
+            _in_turn(phases)
+        self.count += m

@@ -13,7 +13,9 @@ step on the EPI's 1e5 vertices: 1.5 ms on one thread, 1.0-1.27 ms this way; on M
 1.5M, 21.6 against 15-15.7 ms. Fewer than ``PARALLEL`` rows in a call run in the calling
 thread: one Gauss-Seidel class of the EPI (50k rows, 0.9 ms) gained nothing on two
 threads, while :func:`in_turn`, one wake-up for all the classes and steps between two
-records, took a Gauss-Seidel step there from 1.8 ms on one thread to 1.4-1.65 ms.
+records, took a Gauss-Seidel step there from 1.8 ms on one thread to 1.4-1.65 ms. SOR's
+omega, set between two phases of the same call (a phase without ranges), put its 100 steps
+there in 11 calls instead of 61: 5% less time (in-process A/B, nine runs each).
 
 Tried and left: numba's OpenMP layer (its threads spin between calls) halved the EPI step
 on an idle machine but was 5-10x slower than one thread whenever other processes kept
@@ -57,7 +59,9 @@ if hasattr(os, "register_at_fork"):
 
 
 def pieces(lo: int, hi: int) -> np.ndarray:
-    """``[lo, hi)`` as ranges ``(m, 2)`` of ``ROWS`` rows (the last shorter)."""
+    """``[lo, hi)`` as ranges ``(m, 2)`` of ``ROWS`` rows (the last shorter). (The last
+    rows in smaller ranges, so that the threads would end a phase together, made a
+    Jacobi step on the EPI 10-15% slower: each range costs a hand-off of the GIL.)"""
     a = np.arange(lo, hi, ROWS) if hi > lo else np.array([lo])
     return np.stack([a, np.minimum(a + ROWS, hi)], axis=1)
 
@@ -65,32 +69,43 @@ def pieces(lo: int, hi: int) -> np.ndarray:
 def in_parallel(fn, ranges: np.ndarray, *args) -> list:
     """``fn(*args, a, b)`` over the row ranges ``ranges`` ``(m, 2)``, on all cores; the
     results in the ranges' order."""
-    return in_turn(fn, [(ranges, args)])[0]
+    return in_turn([(fn, ranges, args)])[0]
 
 
 _TODO = object()
 
 
-def in_turn(fn, phases: list) -> list:
-    """Phases ``[(ranges, args), ...]`` one after the other, each as :func:`in_parallel`
-    (``fn(*args, a, b)`` over its ranges, on all cores), every range of a phase done
-    before the next begins; per phase, its results in order. A pool thread awake for one
-    phase stays for the next ones (it waits out the others' last ranges, yielding), so
-    that one wake-up serves all of them: the colour classes of a Gauss-Seidel step, or
-    the steps between two records."""
-    ranges = [r.tolist() for r, _ in phases]
-    rows = sum(b - a for rs in ranges for a, b in rs)
-    helpers = min(max(map(len, ranges), default=0), CPUS) - 1
+def in_turn(phases: list) -> list:
+    """Phases ``[(fn, ranges, args), ...]`` one after the other, each as
+    :func:`in_parallel` (``fn(*args, a, b)`` over its ranges, on all cores), every range
+    of a phase done before the next begins; per phase, its results in order. A phase with
+    ``ranges`` None is ``fn(results, *args)``, called once by the calling thread (the
+    others wait) with the results of the phases before it: a decision between two phases
+    (SOR's omega from the quotient of the step before). A pool thread awake for one phase
+    stays for the next ones (it waits out the others' last ranges, yielding), so that one
+    wake-up serves all of them: the colour classes of a Gauss-Seidel step, or the steps
+    between two records."""
+    ranges = [None if r is None else r.tolist() for _, r, _ in phases]
+    rows = sum(b - a for rs in ranges if rs is not None for a, b in rs)
+    helpers = min(max((len(rs) for rs in ranges if rs is not None), default=0), CPUS) - 1
+    out = [[_TODO] * (1 if rs is None else len(rs)) for rs in ranges]
     if helpers < 1 or rows < PARALLEL:
-        return [[fn(*args, a, b) for a, b in rs] for rs, (_, args) in zip(ranges, phases)]
+        for p, ((fn, _, args), rs) in enumerate(zip(phases, ranges)):
+            out[p] = [fn(out[:p], *args)] if rs is None else [fn(*args, a, b) for a, b in rs]
+        return out
     helping = pool("ranges", CPUS - 1)
-    out = [[_TODO] * len(rs) for rs in ranges]
     takes = [itertools.count().__next__ for _ in ranges]  # atomic: they run under the GIL
     errors = []
 
-    def work():
-        for rs, (_, args), take, res in zip(ranges, phases, takes, out):
-            while (i := take()) < len(rs):
+    def work(calling: bool):
+        for p, ((fn, _, args), rs, take, res) in enumerate(zip(phases, ranges, takes, out)):
+            if rs is None and calling:
+                try:
+                    res[0] = fn(out[:p], *args)
+                except BaseException as e:
+                    errors.append(e)
+                    res[0] = None
+            while rs is not None and (i := take()) < len(rs):
                 try:
                     res[i] = fn(*args, *rs[i])
                 except BaseException as e:  # re-raised in the calling thread
@@ -102,8 +117,8 @@ def in_turn(fn, phases: list) -> list:
                 return
 
     for _ in range(helpers):
-        helping.submit(work)
-    work()
+        helping.submit(work, False)
+    work(True)
     if errors:
         raise errors[0]
     return out

@@ -47,10 +47,10 @@ def test_relaxation_is_bit_identical(dtype, monkeypatch):
 
 def test_sor_and_its_records_agree(monkeypatch):
     def run(prep):
-        return dmtjax.optimize(prep, "energy", solver="sor", max_steps=40, tol=0.0,
-                               record_every=8)
+        return dmtjax.optimize(prep, "energy", solver="sor", max_steps=41, tol=0.0,
+                               record_every=5)  # records after estimate steps (15, 25, 41)
     a, b = _runs(np.float64, monkeypatch, run)
-    assert a.steps == b.steps == 40
+    assert a.steps == b.steps == 41
     # The quotient's sums run in another order, so omega differs in its last bits.
     np.testing.assert_allclose(a.mesh.positions, b.mesh.positions, atol=1e-12)
     np.testing.assert_allclose(a.history["step_size"], b.history["step_size"], rtol=1e-12)

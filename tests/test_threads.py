@@ -86,8 +86,27 @@ def test_phases_in_turn():
         return phase, a, total
 
     ranges = _threads.pieces(0, _threads.PARALLEL + 5)
-    out = _threads.in_turn(fn, [(ranges, (p,)) for p in range(4)])
+    out = _threads.in_turn([(fn, ranges, (p,)) for p in range(4)])
     assert out == [[(p, a, sum(range(a, b))) for a, b in ranges.tolist()] for p in range(4)]
     last_end = {p: max(i for i, e in enumerate(log) if e == ("end", p)) for p in range(4)}
     first_start = {p: min(i for i, e in enumerate(log) if e == ("start", p)) for p in range(4)}
     assert all(last_end[p] < first_start[p + 1] for p in range(3))
+
+
+def test_a_decision_between_phases():
+    """A phase without ranges runs once, in the calling thread, after the phase before it
+    and before the next, with the results so far."""
+    box, calls = [1.0], []
+
+    def fn(a, b):
+        return box[0] * (b - a)
+
+    def decide(results, factor):
+        calls.append((threading.current_thread() is threading.main_thread(), len(results)))
+        box[0] = factor * sum(results[-1])
+
+    ranges = _threads.pieces(0, _threads.PARALLEL + 5)
+    n = _threads.PARALLEL + 5.0
+    out = _threads.in_turn([(fn, ranges, ()), (decide, None, (2.0,)), (fn, ranges, ())])
+    assert calls == [(True, 1)] and out[1] == [None]
+    assert sum(out[0]) == n and sum(out[2]) == 2 * n * n
