@@ -445,26 +445,11 @@ def _divmod(f, n, inv):
     return q, r
 
 
-@numba.njit(cache=True, nogil=True)
-def _active_rows(rows, labels, keep):
-    """The indices (into ``keep``) of the active ``rows`` (an inside and an outside corner,
-    no unknown one) among the rows of point indices with point ``labels``; their count."""
-    n = 0
-    for t in range(len(rows)):
-        lo, hi = 1, 0
-        for j in range(rows.shape[1]):
-            lo, hi = min(lo, labels[rows[t, j]]), max(hi, labels[rows[t, j]])
-        if lo == 0 and hi == 1:
-            keep[n] = t
-            n += 1
-    return n
-
-
 # Compiled (numba): in NumPy the activity test, a float determinant per simplex, the
 # reordering and the corners' data took a dozen passes over the holes' simplices (a
 # fifth of a brain's band extraction, hole fill aside).
 @numba.njit(cache=True, nogil=True)
-def _band_rows(kuhn, rows, keep, labels, shape, inv_shape, vol, vol_strides, vol_shape, pad,
+def _band_rows(kuhn, rows, labels, shape, inv_shape, vol, vol_strides, vol_shape, pad,
                fill, origin, spacing, out, lo, hi):
     """Simplices ``[lo, hi)`` of a band (see ``_band_simplices``) into ``out``."""
     s, lab, facets, xyz, dens, inputs = out
@@ -473,7 +458,7 @@ def _band_rows(kuhn, rows, keep, labels, shape, inv_shape, vol, vol_strides, vol
     x = np.empty((k, d), np.int64)
     for t in range(lo, hi):
         for j in range(k):
-            f = s[t, j] = kuhn[t, j] if t < nk else rows[keep[t - nk], j]
+            f = s[t, j] = kuhn[t, j] if t < nk else rows[t - nk, j]
             for a in range(d - 1, -1, -1):
                 f, x[j, a] = _divmod(f, shape[a], inv_shape[a])
             _put_point(t, j, x[j], xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill,
@@ -496,25 +481,23 @@ def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad,
                     spacing, dtype):
     """The simplices of a band, as flat C-order point indices into a lattice of ``shape``
     with point ``labels`` (flat): the Kuhn simplices ``kuhn`` ``(nk, d+1)``, positively
-    ordered, then the active ones (an inside and an outside corner, no unknown one) of
-    the holes' ``rows`` ``(m, d+1)``, positively ordered (the last two corners swapped
-    where the determinant of their lattice coordinates, exact in integers, is negative).
+    ordered, then the holes' active ``rows`` ``(m, d+1)`` (``hole_fill(active=True)``),
+    positively ordered (the last two corners swapped where the determinant of their
+    lattice coordinates, exact in integers, is negative).
 
-    Returns the active rows' indices, the n simplices ``(n, d+1)`` (int32 below 2^31
+    Returns the n simplices ``(n, d+1)`` (int32 below 2^31
     lattice points), their corners' labels, whether each facet is active (the corners
     other than its own carry both labels), and each corner's position, density and input
     index (see ``_kuhn_corner_data``). The simplices are independent: on the pool's
     threads (``_threads.in_parallel``).
     """
-    keep = _empty(len(rows), np.int64)
-    keep = keep[:_active_rows(rows, labels, keep)]
-    (n, k), d = (len(kuhn) + len(keep), kuhn.shape[1]), kuhn.shape[1] - 1
+    (n, k), d = (len(kuhn) + len(rows), kuhn.shape[1]), kuhn.shape[1] - 1
     ids = np.int32 if np.prod(shape) < 2**31 else np.int64
     out = (_empty((n, k), ids), _empty((n, k), np.int8), _empty((n, k), np.bool_),
            _empty((n, k, d), dtype), _empty((n, k), dtype), _empty((n, k), np.int64))
-    in_parallel(_band_rows, pieces(0, n), kuhn, rows, keep, labels, shape, 1.0 / shape, vol,
+    in_parallel(_band_rows, pieces(0, n), kuhn, rows, labels, shape, 1.0 / shape, vol,
                 vol_strides, vol_shape, pad, fill, origin, spacing, out)
-    return keep, *out
+    return out
 
 
 def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> DualMesh:
@@ -524,7 +507,7 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
     shape = np.array(labels.shape)
     # The Kuhn simplices while the holes are filled (on a thread of their own: the fill's
     # threads leave one idle at the end).
-    rows = pool("hole fill", 1).submit(hole_fill, labels)
+    rows = pool("hole fill", 1).submit(hole_fill, labels, active=True)
     any_in, any_out = _cells(labels)
     # kuhn_active keeps the simplices whose labels sum to 1..d: never with an unknown point
     # as 65 (-1 & 65, as 0 & 65 = 0 and 1 & 65 = 1); an active one's cell has an inside
@@ -536,13 +519,14 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
     cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
     kuhn_s = (coords @ stride)[corner >> d] + cube_off[corner & (2**d - 1)]  # positive
     del corner, coords
-    fill_act, s, lab, facets, xyz, dens, inputs = _band_simplices(
+    s, lab, facets, xyz, dens, inputs = _band_simplices(
         kuhn_s, rows.result(), labels.ravel(), shape, *_in_memory_order(vol),
         np.array(vol.shape), int(pad), fill, origin, spacing, dtype)
     if len(s) == 0:
         return empty_mesh(d, dtype)
     # Hole simplices are numbered after all the lattice's Kuhn simplices, in row order.
-    sim_ids = np.concatenate([ids, int(np.prod(shape - 1)) * math.factorial(d) + fill_act])
+    sim_ids = np.concatenate([ids, int(np.prod(shape - 1)) * math.factorial(d)
+                              + np.arange(len(s) - len(kuhn_s))])
     # The Kuhn simplices' neighbours are known across their active facets, but where that
     # neighbour has an unknown corner (-1): there, and on the holes' simplices, the active
     # facets are matched.

@@ -601,11 +601,12 @@ def _star_volume(unknown, shape, masks, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
-def _block_kept(tets, P, W, flat, lo, hi, low, high, unknown, shape):
+def _block_kept(tets, P, W, flat, lo, hi, low, high, unknown, shape, labels, active):
     """Of a block's triangulation ``tets`` ``(m, 4)`` (positively ordered indices into
     lattice points ``P``, with weights ``W`` and flat indices ``flat``): those with their
     centroid in the block ``[lo, hi)`` and in the star, as rows of flat indices, each
-    sorted, and their volume (6 times, an integer). Also how far ``(2, 3)`` the box
+    sorted (with ``active``, only those with corners of both ``labels`` 0 and 1, flat), and
+    the volume of all of them (6 times, an integer). Also how far ``(2, 3)`` the box
     ``[low, high)`` (clipped to the lattice) must grow below and above along each axis to
     certify every tetrahedron with its centroid in the star that meets the closed block
     (its bounding box does): all zeros when it certifies them."""
@@ -635,8 +636,14 @@ def _block_kept(tets, P, W, flat, lo, hi, low, high, unknown, shape):
                 grow[0, a] = max(grow[0, a], low[a] - np.int64(np.floor(x - ball[3])))
             if high[a] < shape[a]:
                 grow[1, a] = max(grow[1, a], np.int64(np.floor(x + ball[3])) + 1 - high[a])
-        keep[t] = inside
         volume += inside * _orient(P, tets[t, 0], tets[t, 1], tets[t, 2], tets[t, 3])
+        if inside and active:
+            least, most = 1, 0
+            for j in range(4):
+                c = labels[flat[tets[t, j]]]
+                least, most = min(least, c), max(most, c)
+            inside = least == 0 and most == 1
+        keep[t] = inside
     out = np.empty((keep.sum(), 4), np.int64)
     r = 0
     for t in range(m):
@@ -648,10 +655,11 @@ def _block_kept(tets, P, W, flat, lo, hi, low, high, unknown, shape):
 
 
 
-def _block_fill(unknown: np.ndarray, block: int, margin: int):
+def _block_fill(unknown: np.ndarray, block: int, margin: int, labels: np.ndarray | None = None):
     """The 3D fill (``hole_fill``'s) assembled from blocks of about ``block`` cells a
     side, on two threads; None where it cannot vouch for the result (the caller then
-    builds the global one).
+    builds the global one). With point ``labels`` (flat), only the active tetrahedra
+    (corners labelled 0 and 1).
 
     Soundness. The blocks ``B = [lo, hi)`` tile the lattice's cells (half-open: each point
     of space in exactly one). Block B triangulates ``Q_B``, the points of Q in a box
@@ -696,13 +704,16 @@ def _block_fill(unknown: np.ndarray, block: int, margin: int):
     than 117 on the brain) made a box grow, which costs more than the balance gains.
 
     Returns:
-        ``(m, 4)`` flat point indices, each row sorted (rows in no particular order).
+        ``(m, 4)`` flat point indices, each row sorted, the rows of each block sorted (in
+        the block's thread: a sort of all rows after the blocks, 0.15 s on the brain's
+        band, held up the extraction), the blocks in a fixed order.
     """
     shape = np.array(unknown.shape)
     if unknown[0].any() or unknown[-1].any() or unknown[:, 0].any() or unknown[:, -1].any() \
             or unknown[:, :, 0].any() or unknown[:, :, -1].any() or shape.max() >= 1 << 15:
         return None  # (coordinates are int16)
     flat_unknown = unknown.ravel()
+    flat_labels = np.zeros(1, np.int8) if labels is None else labels.ravel()
     q = _star_points(flat_unknown, shape)
     masks = (1 << (_kuhn_tables(3)[0] @ np.array([4, 2, 1]))).sum(1)
     # The blocks tile the cells, about ``block`` of them a side, evenly.
@@ -732,9 +743,11 @@ def _block_fill(unknown: np.ndarray, block: int, margin: int):
                 tri, flat = Triangulation(pts, lattice_weights(more)), more
             if tri is not None:
                 rows, vol, grow = _block_kept(tri.tetrahedra(), tri.P, tri.W, flat, lo, hi,
-                                              low, high, flat_unknown, shape)
+                                              low, high, flat_unknown, shape, flat_labels,
+                                              labels is not None)
                 if not grow.any():
-                    return rows, vol, _star_volume(flat_unknown, shape, masks, lo, hi)
+                    return (_sorted_rows(rows, threads=False), vol,
+                            _star_volume(flat_unknown, shape, masks, lo, hi))
             elif (low == 0).all() and (high == shape).all():
                 return np.zeros((0, 4), np.int64), 0, _star_volume(flat_unknown, shape, masks,
                                                                    lo, hi)
@@ -754,8 +767,8 @@ def _block_fill(unknown: np.ndarray, block: int, margin: int):
     return np.concatenate([p[0] for p in parts] + [np.zeros((0, 4), np.int64)])
 
 
-def hole_fill(labels: np.ndarray, qhull: bool = False, *, _block: int = 150, _margin: int = 8
-              ) -> np.ndarray:
+def hole_fill(labels: np.ndarray, qhull: bool = False, *, active: bool = False,
+              _block: int = 150, _margin: int = 8) -> np.ndarray:
     """The simplices that fill the holes left in the Kuhn tessellation of a lattice by its
     unknown points (labels -1): exactly the simplices of the tessellation of the valid
     points (Kuhn's, with ``lattice_weights`` for the new ties) that lie in the star of an
@@ -785,15 +798,19 @@ def hole_fill(labels: np.ndarray, qhull: bool = False, *, _block: int = 150, _ma
     where it cannot vouch for its result: unknown points on the lattice's border, or a
     block triangulation that misses a global tetrahedron.
 
+    With ``active``, only the active simplices (corners labelled 0 and 1): half of them
+    on a brain's band, and all that an extraction keeps.
+
     Returns:
-        ``(m, d+1)`` flat C-order point indices, each row sorted, rows sorted.
+        ``(m, d+1)`` flat C-order point indices, each row sorted; the rows sorted, or from
+        the block fill sorted within each block, the blocks in a fixed order.
     """
     d = labels.ndim
     unknown = labels < 0
     if d == 3 and not qhull and _block:
-        s = _block_fill(unknown, _block, _margin)
+        s = _block_fill(unknown, _block, _margin, labels if active else None)
         if s is not None:
-            return _sorted_rows(s, labels.size)
+            return s
     pts = np.argwhere(_kuhn_neighbours(unknown) & ~unknown)
     if len(pts) <= d or np.linalg.matrix_rank(pts - pts[0]) < d:
         return np.zeros((0, d + 1), np.int64)
@@ -805,17 +822,24 @@ def hole_fill(labels: np.ndarray, qhull: bool = False, *, _block: int = 150, _ma
         simp = order[regular_tetrahedra(rel[order].astype(np.int16), w[order])]
     else:
         simp, _ = delaunay(_compressed(pts.astype(np.float64)), w, strict=False)
-    return _sorted_rows(_in_star(simp, pts, flat, unknown.ravel(), np.array(labels.shape)),
-                        labels.size)
+    s = _in_star(simp, pts, flat, unknown.ravel(), np.array(labels.shape))
+    if active:
+        lab = labels.ravel()[s]
+        s = s[(lab.min(axis=1) == 0) & (lab.max(axis=1) == 1)]
+    return _sorted_rows(s)
 
 
-def _sorted_rows(s: np.ndarray, n: int) -> np.ndarray:
-    """Distinct rows ``(m, d+1)`` of point indices below ``n`` in lexicographic order."""
+def _sorted_rows(s: np.ndarray, threads: bool = True) -> np.ndarray:
+    """Distinct rows ``(m, d+1)`` of point indices in lexicographic order (the runs of
+    rows with the same first point sorted on the pool's threads, or in this one)."""
     if len(s) == 0:
         return s
     low = int(s[:, 0].min())
     out = _by_first_point(s, low, int(s[:, 0].max()) - low + 1)
-    in_parallel(_sort_runs, pieces(0, len(out)), out)  # the runs on the pool's threads
+    if threads:
+        in_parallel(_sort_runs, pieces(0, len(out)), out)
+    else:
+        _sort_runs(out, 0, len(out))
     return out
 
 

@@ -116,8 +116,12 @@ def test_block_fill_equals_the_global_construction(monkeypatch):
             f[2:14, 3:13, 1:15] = 0
         labels = np.pad(dmtjax.segment(f, th, -th), 1)
         ref = hole_fill(labels, _block=0)
-        for block, margin in ((4, 1), (7, 2)):
-            ours = tess._block_fill(labels < 0, block, margin)
+        lab = labels.ravel()[ref]
+        active = ref[(lab.min(axis=1) == 0) & (lab.max(axis=1) == 1)]
+        for block, margin, only in ((4, 1, None), (7, 2, None), (7, 2, labels)):
+            ours = tess._block_fill(labels < 0, block, margin, only)
             if trial < 2 or ours is not None:  # the large hole may fall back on the global
-                np.testing.assert_array_equal(tess._sorted_rows(ours, labels.size), ref)
+                np.testing.assert_array_equal(tess._sorted_rows(ours),
+                                              ref if only is None else active)
+                assert 0 < len(active) < len(ref)
     assert len(grown) > 10

@@ -134,9 +134,10 @@ def test_sorted_rows_are_lexicographic(k, monkeypatch):
     rng = np.random.default_rng(k)
     rows = np.unique(np.sort(rng.integers(5, 40, (3000, k)), axis=1), axis=0)
     shuffled = rows[rng.permutation(len(rows))]
-    np.testing.assert_array_equal(_sorted_rows(shuffled, 40), rows)
-    assert _sorted_rows(rows[:0], 40).shape == (0, k)
+    np.testing.assert_array_equal(_sorted_rows(shuffled), rows)
+    np.testing.assert_array_equal(_sorted_rows(shuffled, threads=False), rows)
+    assert _sorted_rows(rows[:0]).shape == (0, k)
     # Runs sorted on threads in pieces of 7 rows: runs straddle the pieces.
     monkeypatch.setattr(_threads, "ROWS", 7)
     monkeypatch.setattr(_threads, "PARALLEL", 1)
-    np.testing.assert_array_equal(_sorted_rows(shuffled, 40), rows)
+    np.testing.assert_array_equal(_sorted_rows(shuffled), rows)
