@@ -102,3 +102,16 @@ def test_compact_rows_against_numpy_unique():
         u, first = np.unique(packed[:, 3:], axis=0, return_index=True)
         assert len(table) == len(u)
         np.testing.assert_array_equal(table, packed[np.sort(first), 3:])
+
+
+def test_class_order_is_the_colours_stable_sort():
+    mesh = dmtjax.extract_volume(ball(6)[0], t_in=0.0)
+    t = dmtjax.prepare(mesh).host()
+    c, colour, n = t.class_order(), np.asarray(t._colour()), mesh.n_vertices
+    np.testing.assert_array_equal(c.order, np.argsort(colour, kind="stable"))
+    np.testing.assert_array_equal(c.inverse[c.order], np.arange(n))
+    np.testing.assert_array_equal(c.nb, np.r_[c.inverse, n][t.nb[c.order]])
+    np.testing.assert_array_equal(c.bounds, np.r_[0, np.cumsum(np.bincount(colour))])
+    for a, b in zip(c.ortho, (t.ortho[0][c.order], t.ortho[1][c.order], t.ortho[2])):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(c.inv_cnt, t.inv_cnt[c.order])
