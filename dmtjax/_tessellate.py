@@ -834,8 +834,11 @@ def _sorted_rows(s: np.ndarray, threads: bool = True) -> np.ndarray:
     rows with the same first point sorted on the pool's threads, or in this one)."""
     if len(s) == 0:
         return s
-    low = int(s[:, 0].min())
-    out = _by_first_point(s, low, int(s[:, 0].max()) - low + 1)
+    low, high = int(s[:, 0].min()), int(s[:, 0].max())
+    if high - low > 8 * len(s):  # a counting sort would walk the span (a block of 512^3's
+        out = s[np.argsort(s[:, 0], kind="stable")]  # band: 44M for 100k rows)
+    else:
+        out = _by_first_point(s, low, high - low + 1)
     if threads:
         in_parallel(_sort_runs, pieces(0, len(out)), out)
     else:

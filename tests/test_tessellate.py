@@ -136,6 +136,7 @@ def test_sorted_rows_are_lexicographic(k, monkeypatch):
     shuffled = rows[rng.permutation(len(rows))]
     np.testing.assert_array_equal(_sorted_rows(shuffled), rows)
     np.testing.assert_array_equal(_sorted_rows(shuffled, threads=False), rows)
+    np.testing.assert_array_equal(_sorted_rows(1000 * shuffled), 1000 * rows)  # sparse
     assert _sorted_rows(rows[:0]).shape == (0, k)
     # Runs sorted on threads in pieces of 7 rows: runs straddle the pieces.
     monkeypatch.setattr(_threads, "ROWS", 7)
