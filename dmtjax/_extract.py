@@ -485,10 +485,10 @@ def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad,
     positively ordered (the last two corners swapped where the determinant of their
     lattice coordinates, exact in integers, is negative).
 
-    Returns the n simplices ``(n, d+1)`` (int32 below 2^31
-    lattice points), their corners' labels, whether each facet is active (the corners
-    other than its own carry both labels), and each corner's position, density and input
-    index (see ``_kuhn_corner_data``). The simplices are independent: on the pool's
+    Returns the n simplices ``(n, d+1)`` (int32 below 2^31 lattice points), their
+    corners' labels, whether each facet is active (the corners other than its own carry
+    both labels), and each corner's position, density and input index (see
+    ``_kuhn_corner_data``). The simplices are independent: on the pool's
     threads (``_threads.in_parallel``).
     """
     (n, k), d = (len(kuhn) + len(rows), kuhn.shape[1]), kuhn.shape[1] - 1

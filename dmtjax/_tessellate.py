@@ -655,11 +655,11 @@ def _block_kept(tets, P, W, flat, lo, hi, low, high, unknown, shape, labels, act
 
 
 
-def _block_fill(unknown: np.ndarray, block: int, margin: int, labels: np.ndarray | None = None):
-    """The 3D fill (``hole_fill``'s) assembled from blocks of about ``block`` cells a
-    side, on two threads; None where it cannot vouch for the result (the caller then
-    builds the global one). With point ``labels`` (flat), only the active tetrahedra
-    (corners labelled 0 and 1).
+def _block_fill(labels: np.ndarray, block: int, margin: int, active: bool = False):
+    """The 3D fill (``hole_fill``'s) of the unknown points (``labels`` -1) assembled from
+    blocks of about ``block`` cells a side, on two threads; None where it cannot vouch for
+    the result (the caller then builds the global one). With ``active``, only the active
+    tetrahedra (corners labelled 0 and 1).
 
     Soundness. The blocks ``B = [lo, hi)`` tile the lattice's cells (half-open: each point
     of space in exactly one). Block B triangulates ``Q_B``, the points of Q in a box
@@ -708,12 +708,12 @@ def _block_fill(unknown: np.ndarray, block: int, margin: int, labels: np.ndarray
         the block's thread: a sort of all rows after the blocks, 0.15 s on the brain's
         band, held up the extraction), the blocks in a fixed order.
     """
+    unknown = labels < 0
     shape = np.array(unknown.shape)
     if unknown[0].any() or unknown[-1].any() or unknown[:, 0].any() or unknown[:, -1].any() \
             or unknown[:, :, 0].any() or unknown[:, :, -1].any() or shape.max() >= 1 << 15:
         return None  # (coordinates are int16)
-    flat_unknown = unknown.ravel()
-    flat_labels = np.zeros(1, np.int8) if labels is None else labels.ravel()
+    flat_unknown, flat_labels = unknown.ravel(), labels.ravel()
     q = _star_points(flat_unknown, shape)
     masks = (1 << (_kuhn_tables(3)[0] @ np.array([4, 2, 1]))).sum(1)
     # The blocks tile the cells, about ``block`` of them a side, evenly.
@@ -744,7 +744,7 @@ def _block_fill(unknown: np.ndarray, block: int, margin: int, labels: np.ndarray
             if tri is not None:
                 rows, vol, grow = _block_kept(tri.tetrahedra(), tri.P, tri.W, flat, lo, hi,
                                               low, high, flat_unknown, shape, flat_labels,
-                                              labels is not None)
+                                              active)
                 if not grow.any():
                     return (_sorted_rows(rows, threads=False), vol,
                             _star_volume(flat_unknown, shape, masks, lo, hi))
@@ -808,7 +808,7 @@ def hole_fill(labels: np.ndarray, qhull: bool = False, *, active: bool = False,
     d = labels.ndim
     unknown = labels < 0
     if d == 3 and not qhull and _block:
-        s = _block_fill(unknown, _block, _margin, labels if active else None)
+        s = _block_fill(labels, _block, _margin, active)
         if s is not None:
             return s
     pts = np.argwhere(_kuhn_neighbours(unknown) & ~unknown)

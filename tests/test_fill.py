@@ -118,10 +118,10 @@ def test_block_fill_equals_the_global_construction(monkeypatch):
         ref = hole_fill(labels, _block=0)
         lab = labels.ravel()[ref]
         active = ref[(lab.min(axis=1) == 0) & (lab.max(axis=1) == 1)]
-        for block, margin, only in ((4, 1, None), (7, 2, None), (7, 2, labels)):
-            ours = tess._block_fill(labels < 0, block, margin, only)
+        for block, margin, only_active in ((4, 1, False), (7, 2, False), (7, 2, True)):
+            ours = tess._block_fill(labels, block, margin, only_active)
             if trial < 2 or ours is not None:  # the large hole may fall back on the global
                 np.testing.assert_array_equal(tess._sorted_rows(ours),
-                                              ref if only is None else active)
+                                              active if only_active else ref)
                 assert 0 < len(active) < len(ref)
     assert len(grown) > 10
