@@ -150,23 +150,26 @@ def _project(t0, t1, t2, v, code, o, i, one, zero):
 
 @numba.njit(inline="always")
 def _move(src, i, nb, inv_cnt, v, code, o, omega, over, one, zero):
-    """Row ``i``'s new position: its neighbours' centroid in ``src`` (``nb`` >= n: none),
-    moved ``omega`` of the way from its ``src`` position if ``over``, into its simplex."""
-    n = src.shape[0]
+    """Row ``i``'s new position: its neighbours' centroid in ``src`` (rows ``n + 1``, the
+    last zero; ``nb`` is ``n`` for none), moved ``omega`` of the way from its ``src``
+    position if ``over``, into its simplex; ``inv_cnt`` 0 for a row without neighbours
+    (it stays).
+
+    The sum adds the zero row for a missing neighbour instead of testing for one: in
+    class order the test is taken at random (3 or 4 neighbours), and a Jacobi step there
+    took 1.3x the time (MNI152, one thread); the sum is the same, as the XLA path adds
+    its zero row too. In mesh order the branch-free sum also saved 12%."""
     x0, x1, x2 = src[i, 0], src[i, 1], src[i, 2]
     s0 = s1 = s2 = zero
-    has = False
     for k in range(nb.shape[1]):
         j = nb[i, k]
-        if j < n:
-            s0 += src[j, 0]
-            s1 += src[j, 1]
-            s2 += src[j, 2]
-            has = True
+        s0 += src[j, 0]
+        s1 += src[j, 1]
+        s2 += src[j, 2]
     # One projection, whichever the target: with two inlined copies of it the step took
     # 4x the time.
-    if has:
-        w = inv_cnt[i]
+    w = inv_cnt[i]
+    if w > zero:
         t0, t1, t2 = s0 * w, s1 * w, s2 * w
         if over:
             t0, t1, t2 = x0 + omega * (t0 - x0), x1 + omega * (t1 - x1), x2 + omega * (t2 - x2)
@@ -180,7 +183,9 @@ def _sweep(src, dst, nb, inv_cnt, ortho, step, over, one, zero, lo, hi):
     """Rows ``lo:hi`` of ``dst`` moved (:func:`_move`) with ``omega = step[0]``. ``src is
     dst`` is a Gauss-Seidel class (no two rows of it neighbours). ``step`` ``(1,)``,
     ``one``, ``zero``: of the positions' dtype (``step`` an array, so that a decision
-    between two phases of ``_threads.in_turn`` can set it)."""
+    between two phases of ``_threads.in_turn`` can set it). (With the records fused into
+    the step, each row's terms from the positions the step reads, a record still took
+    0.9x its own pass: its square roots and divisions, not its reads, are its time.)"""
     v, code, o = ortho
     omega = step[0]
     for i in range(lo, hi):
@@ -196,11 +201,12 @@ def _sweep_estimate(x, old, start, nb, inv_cnt, ortho, step, one, zero, lo, hi):
     (``SOR._quotient``) in float64: ``deg d.d`` over the rows, and ``2 d_i.d_j`` for each
     neighbour ``j`` in an earlier class (every edge counts once, from its later end: the
     sum of ``d.(neighbour sum of d)`` once all classes are swept). ``old`` keeps each
-    row's position before the step. (An estimate step takes about 1.45 plain steps'
-    time on the EPI: with the degrees read from an array, or ``old`` kept only where a
-    later class reads it, it took the same.)"""
+    row's position before the step (rows ``n + 1`` as ``x``, the last zero). (An
+    estimate step takes about 1.45 plain steps' time on the EPI: with the degrees read
+    from an array, or ``old`` kept only where a later class reads it, it took the
+    same.)"""
     dd = dnd = 0.0
-    n = x.shape[0]
+    n = x.shape[0] - 1
     v, code, o = ortho
     omega = step[0]
     for i in range(lo, hi):
@@ -214,10 +220,10 @@ def _sweep_estimate(x, old, start, nb, inv_cnt, ortho, step, one, zero, lo, hi):
         for k in range(nb.shape[1]):
             j = nb[i, k]
             deg += j < n
-            if j < start:
-                s0 += x[j, 0] - old[j, 0]
-                s1 += x[j, 1] - old[j, 1]
-                s2 += x[j, 2] - old[j, 2]
+            j = j if j < start else n  # the zero rows of x and old: no branch
+            s0 += x[j, 0] - old[j, 0]
+            s1 += x[j, 1] - old[j, 1]
+            s2 += x[j, 2] - old[j, 2]
         dd += deg * (np.float64(d0) * d0 + np.float64(d1) * d1 + np.float64(d2) * d2)
         dnd += 2 * (d0 * s0 + d1 * s1 + d2 * s2)
     return dd, dnd, 0.0, 0.0
@@ -231,8 +237,9 @@ def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
     terms are computed in the positions' dtype, as the XLA path computes them (in float32,
     0.7x the time of float64 arithmetic; ``v + v``, not ``2 * v``, which numba computes in
     float64: a float32 record with the objective took 1.25x the time), and summed in
-    float64."""
-    n = x.shape[0]
+    float64. (``x`` has ``n + 1`` rows, as in :func:`_move`; without the branches here, a
+    missing neighbour read as the row itself, a record took 1.2x the time.)"""
+    n = x.shape[0] - 1
     energy = vec = gap = 0.0
     res = zero
     v, code, o = ortho
@@ -278,11 +285,13 @@ def _sums(parts):
 
 class Tables:
     """What the host pass needs of one prepared mesh: neighbours (``n`` for none), the
-    reciprocal counts, the orthoschemes (:func:`_compact`), in mesh order and (for
-    Gauss-Seidel, built on first use) in class order."""
+    reciprocal counts (0 for a vertex without neighbours), the orthoschemes
+    (:func:`_compact`), in mesh order and (for Gauss-Seidel, built on first use) in class
+    order."""
 
     def __init__(self, nb, inv_cnt, ortho: Orthoscheme, colour):
-        self.nb, self.inv_cnt = nb.astype(np.int32), inv_cnt
+        self.nb = nb.astype(np.int32)
+        self.inv_cnt = np.where((self.nb < len(nb)).any(axis=1), inv_cnt, 0).astype(inv_cnt.dtype)
         self.ortho = _compact(_pack(ortho))  # (v0, code, table)
         self._colour = colour  # () -> the colouring (_sweep.colouring's)
         self._class_order = None
@@ -336,21 +345,26 @@ def project(tables: Tables, x: np.ndarray) -> np.ndarray:
 
 class Pass:
     """A solver's run on the host, one state in place: positions ``x`` in the pass' row
-    order, the tables in that order (``nb``, ``inv_cnt``, ``ortho``), ``step_size``.
-    Subclasses take ``steps(m)``."""
+    order (:meth:`padded`: ``n + 1`` rows, the last zero), the tables in that order
+    (``nb``, ``inv_cnt``, ``ortho``), ``step_size``. Subclasses take ``steps(m)``."""
 
     def __init__(self, tables: Tables, x0: np.ndarray, class_order: bool, step_size):
-        if class_order:
-            c = tables.class_order()
-            self.nb, self.inv_cnt, self.ortho, self.classes = c.nb, c.inv_cnt, c.ortho, c
-            self.x = np.ascontiguousarray(x0[c.order])
-        else:
-            self.nb, self.inv_cnt, self.ortho, self.classes = \
-                tables.nb, tables.inv_cnt, tables.ortho, None
-            self.x = np.array(x0, order="C")
+        self.n = n = len(x0)
+        self.classes = tables.class_order() if class_order else None
+        c = self.classes if class_order else tables
+        self.nb, self.inv_cnt, self.ortho = c.nb, c.inv_cnt, c.ortho
+        self.x = self.padded(x0 if self.classes is None else x0[self.classes.order])
         self.one, self.zero = self.x.dtype.type(1), self.x.dtype.type(0)
-        self.rows = pieces(0, len(self.x))
+        self.rows = pieces(0, n)
         self.step = np.array([step_size], self.x.dtype)  # omega, read by the kernels
+
+    @staticmethod
+    def padded(x: np.ndarray) -> np.ndarray:
+        """``(n, 3)`` rows as an ``(n + 1, 3)`` array, the last row zero: the row that
+        the neighbour tables' ``n`` (none) reads (:func:`_move`)."""
+        out = np.empty((len(x) + 1, x.shape[1]), x.dtype)
+        out[:-1], out[-1] = x, 0
+        return out
 
     @property
     def step_size(self):
@@ -358,8 +372,8 @@ class Pass:
         return self.step[0]
 
     def positions(self) -> np.ndarray:
-        """The positions in mesh order."""
-        return self.x if self.classes is None else self.x[self.classes.inverse]
+        """The positions in mesh order ``(n, 3)``."""
+        return self.x[:self.n] if self.classes is None else self.x[self.classes.inverse]
 
     def records(self, weight=None) -> tuple:
         """``(energy, vector, residual max, gap)`` at the positions, summed in float64
@@ -368,7 +382,7 @@ class Pass:
             _records, self.rows, self.x, self.nb, self.ortho,
             self.x.dtype.type(1.0 if weight is None else weight), weight is not None,
             self.one, self.zero))
-        return e, v / max(len(self.x), 1), r, g
+        return e, v / max(self.n, 1), r, g
 
     def _class_sweeps(self, over: bool) -> list:
         """The phases (``_threads.in_turn``) of one Gauss-Seidel step: one class after
@@ -394,7 +408,7 @@ class Relaxation(Pass):
             return
         # Two buffers in turn: a new array per step would be new pages to fault in.
         out = getattr(self, "_spare", None)
-        bufs = (self.x, np.empty_like(self.x) if out is None else out)
+        bufs = (self.x, np.zeros_like(self.x) if out is None else out)
         tail = (self.nb, self.inv_cnt, self.ortho, self.step, self.over, self.one, self.zero)
         _in_turn([(_sweep, self.rows, (bufs[k % 2], bufs[1 - k % 2]) + tail)
                   for k in range(m)])
@@ -419,7 +433,7 @@ class SuccessiveOverRelaxation(Pass):
         self.scale = self.x.dtype.type(solver.quotient_scale)
         self.most = self.x.dtype.type(solver.max_relaxation)
         self.quotient, self.count = self.x.dtype.type(np.inf), 0
-        self.old = np.empty_like(self.x) if self.estimate else None
+        self.old = np.zeros_like(self.x) if self.estimate else None
 
     def _omega(self) -> None:
         """omega from the smallest quotient so far, as ``SOR.step``."""

@@ -54,13 +54,16 @@ def record_steps(max_steps: int, record_every: int) -> np.ndarray:
     return np.unique(np.r_[np.arange(0, max_steps, record_every), max_steps])
 
 
-def auto_record_every(max_steps: int, records: int = 10) -> int:
-    """The default ``record_every``: about ``records`` records in a run of ``max_steps``.
+def auto_record_every(max_steps: int, records: int = 10, apart: int = 20) -> int:
+    """The default ``record_every``: about ``records`` records in a run of ``max_steps``,
+    at least ``apart`` steps apart.
 
-    A record evaluates the criteria, which costs about one relaxation step each (the
-    vector criterion, normals per ring, a little more): ten records in a run keep the
-    history to about 10% of a short run and less of a long one."""
-    return max(1, math.ceil(max_steps / records))
+    A record evaluates the criteria, which costs about one relaxation step (the vector
+    criterion's square roots, normals per ring; with an objective, its residual's
+    projection and the gap: 1.6 steps on MNI152 white matter): one every 20 steps keeps the
+    history to about 5% of a short run, ten in a long run to less. (Every tenth step, a
+    100-step ``relax`` spent 8-11% of its time recording.)"""
+    return max(apart, math.ceil(max_steps / records))
 
 
 class _Clock:

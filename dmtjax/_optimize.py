@@ -156,7 +156,8 @@ def optimize(
         margin: every barycentric coordinate stays ``>= margin`` (default 1e-3).
         record: names of criteria recorded, besides the objective.
         record_every: record (and test for convergence) every this many steps; the
-            default (None) about 10 times in ``max_steps``. ``1``: every step.
+            default (None) every 20 steps, or about 10 times in a longer ``max_steps``.
+            ``1``: every step.
         callback: ``callback(step, values)``, called on the host at every record.
 
     Returns:

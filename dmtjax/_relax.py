@@ -56,8 +56,9 @@ def relax(
             1e-3).
         record: names of criteria (see :mod:`dmtjax.criteria`) recorded in the history.
         record_every: record every this many iterations (and at 0 and at the end); the
-            default (None) records about 10 times in a run, which keeps the history to
-            about a tenth of the run's time. ``1`` records every iteration.
+            default (None) records every 20 iterations, or about 10 times in a longer
+            run, which keeps the history to about 5% of the run's time. ``1`` records
+            every iteration.
         callback: ``callback(step, values)``, called on the host at every record with the
             recorded values (for progress bars).
 

@@ -92,7 +92,7 @@ def kernel(mesh, iterations, host=True):
         def run(x):
             p = _host.Relaxation(tables, np.asarray(x), "jacobi", 1.0)
             p.steps(iterations)
-            return p.x
+            return p.positions()
         return run
     topo = prep.tables("jacobi")
     step = step_fn("jacobi", "exact", 1.0)

@@ -66,7 +66,7 @@ def test_smooth_relax_is_dmtjax_relax(files, tmp_path, capsys):
     assert code == 0
     s = json.loads(out)
     mesh = dmtjax.extract_volume(np.load(files / "disc.npy"), t_in=0.0)
-    ref = dmtjax.relax(mesh, 4, record=("energy",))
+    ref = dmtjax.relax(mesh, 4, record=("energy",), record_every=1)  # the CLI: every step
     m = meshio.read(tmp_path / "s.vtu")
     np.testing.assert_allclose(m.points[:mesh.n_vertices, :2], ref.mesh.positions, atol=1e-12)
     h = io.load_history(tmp_path / "h.json")

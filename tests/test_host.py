@@ -115,3 +115,31 @@ def test_class_order_is_the_colours_stable_sort():
     for a, b in zip(c.ortho, (t.ortho[0][c.order], t.ortho[1][c.order], t.ortho[2])):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(c.inv_cnt, t.inv_cnt[c.order])
+
+
+def test_vertices_cut_from_their_neighbours(monkeypatch):
+    """A vertex left with no neighbour stays, one with one or two moves to their centroid:
+    on the host pass as on the XLA path, bit for bit (the pass adds a zero row for a
+    missing neighbour instead of testing for one)."""
+    import equinox as eqx
+
+    mesh = dmtjax.extract_volume(ball(7)[0], t_in=0.0)
+    nb = np.asarray(mesh.neighbors).copy()
+    for i in (0, 40, 80):  # cut off: no neighbour left, and theirs lose one
+        for j in nb[i][nb[i] >= 0]:
+            nb[j][nb[j] == i] = -1
+        nb[i] = -1
+    count = (nb >= 0).sum(axis=1)
+    assert (count == 0).sum() == 3 and 0 < (count == 2).sum()
+    out = []
+    for host in (True, False):
+        cut = eqx.tree_at(lambda m: m.neighbors, mesh, jnp.asarray(nb))
+        with monkeypatch.context() as m:
+            if not host:
+                m.setattr(_host, "eligible", lambda *a: False)
+            assert (dmtjax.prepare(cut).host() is not None) == host
+            out.append([dmtjax.relax(cut, 5, schedule=s, record=()).mesh.positions
+                        for s in ("jacobi", "gauss-seidel")])
+    for a, b in zip(*out):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a[count == 0], np.asarray(mesh.positions)[count == 0])

@@ -128,9 +128,13 @@ def test_history_shape_and_time(ball10):
     for key in ("energy", "objective", "vector", "residual", "gap", "step_size", "time"):
         assert len(res.history[key]) == 26
     assert np.all(np.diff(res.history["time"]) >= 0)
-    # By default about ten records, the last one at the last step; the same values.
+    # By default every 20 steps or ten records a run, whichever are fewer, the last one
+    # at the last step; the same values.
     sparse = dmtjax.optimize(mesh, "energy", max_steps=25, tol=0.0, record=("vector",))
-    np.testing.assert_array_equal(sparse.history["step"], [0, 3, 6, 9, 12, 15, 18, 21, 24, 25])
+    np.testing.assert_array_equal(sparse.history["step"], [0, 20, 25])
+    longer = dmtjax.optimize(mesh, "energy", max_steps=250, tol=0.0, record=(),
+                             solver="sor")
+    np.testing.assert_array_equal(longer.history["step"], np.r_[0:250:25, 250])
     np.testing.assert_allclose(sparse.history["energy"],
                                np.asarray(res.history["energy"])[sparse.history["step"]],
                                rtol=1e-12)

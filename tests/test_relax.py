@@ -116,7 +116,7 @@ def test_history_and_inclusion_after_100(ball8):
     res = dmtjax.relax(mesh, 100)
     h = {k: np.asarray(v) for k, v in res.history.items()}
     assert set(h) == {"step", "time", "vector", "energy"}
-    np.testing.assert_array_equal(h["step"], np.arange(0, 101, 10))  # the default: 10 records
+    np.testing.assert_array_equal(h["step"], np.arange(0, 101, 20))  # the default: every 20
     assert np.all(np.diff(h["time"]) >= 0) and h["time"][0] == 0
     assert h["vector"][-1] < h["vector"][0] and h["energy"][-1] < h["energy"][0]
     np.testing.assert_allclose(h["energy"][-1], dmtjax.criteria.energy(res.mesh.positions, mesh))
@@ -205,8 +205,9 @@ def test_solver_checks_its_fields(kw):
 
 def test_empty_mesh():
     mesh = dmtjax.extract_volume(np.zeros((4, 4, 4)), t_in=1.0)
-    res = dmtjax.relax(mesh, 3)
+    res = dmtjax.relax(mesh, 3, record_every=1)
     assert res.mesh.n_vertices == 0 and len(res.history["energy"]) == 4
+    assert dmtjax.relax(mesh, 3).history["step"].tolist() == [0, 3]  # the default
 
 
 def test_real_scan_after_relaxation():
