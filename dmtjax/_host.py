@@ -195,37 +195,43 @@ def _sweep(src, dst, nb, inv_cnt, ortho, step, over, one, zero, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
-def _sweep_estimate(x, old, start, nb, inv_cnt, ortho, step, one, zero, lo, hi):
+def _sweep_estimate(x, d, start, nb, inv_cnt, ortho, step, one, zero, lo, hi):
     """:func:`_sweep` of the rows ``lo:hi`` of a class that starts at row ``start``, in
     place and over-relaxed, with the Rayleigh quotient's sums of this step ``d``
     (``SOR._quotient``) in float64: ``deg d.d`` over the rows, and ``2 d_i.d_j`` for each
     neighbour ``j`` in an earlier class (every edge counts once, from its later end: the
-    sum of ``d.(neighbour sum of d)`` once all classes are swept). ``old`` keeps each
-    row's position before the step (rows ``n + 1`` as ``x``, the last zero). (An
-    estimate step takes about 1.45 plain steps' time on the EPI: with the degrees read
-    from an array, or ``old`` kept only where a later class reads it, it took the
-    same.)"""
+    sum of ``d.(neighbour sum of d)`` once all classes are swept). ``d`` keeps each
+    row's move (rows ``n + 1`` as ``x``, the last zero).
+
+    The neighbours' moves are summed in a second loop over the rows, after they have
+    moved: in the moving loop, the step's own gather in front of them, the estimate step
+    took 1.56x a plain step's time (MNI152, one thread), this way 1.43x. (With the
+    degrees read from an array, or ``d`` kept only where a later class reads it, it
+    took the same.)"""
     dd = dnd = 0.0
     n = x.shape[0] - 1
     v, code, o = ortho
     omega = step[0]
     for i in range(lo, hi):
         a0, a1, a2 = x[i, 0], x[i, 1], x[i, 2]
-        old[i, 0], old[i, 1], old[i, 2] = a0, a1, a2
         b0, b1, b2 = _move(x, i, nb, inv_cnt, v, code, o, omega, True, one, zero)
         x[i, 0], x[i, 1], x[i, 2] = b0, b1, b2
         d0, d1, d2 = b0 - a0, b1 - a1, b2 - a2
-        s0 = s1 = s2 = zero
+        d[i, 0], d[i, 1], d[i, 2] = d0, d1, d2
         deg = 0
         for k in range(nb.shape[1]):
-            j = nb[i, k]
-            deg += j < n
-            j = j if j < start else n  # the zero rows of x and old: no branch
-            s0 += x[j, 0] - old[j, 0]
-            s1 += x[j, 1] - old[j, 1]
-            s2 += x[j, 2] - old[j, 2]
+            deg += nb[i, k] < n
         dd += deg * (np.float64(d0) * d0 + np.float64(d1) * d1 + np.float64(d2) * d2)
-        dnd += 2 * (d0 * s0 + d1 * s1 + d2 * s2)
+    if start > 0:  # (the first class has no earlier one)
+        for i in range(lo, hi):
+            s0 = s1 = s2 = zero
+            for k in range(nb.shape[1]):
+                j = nb[i, k]
+                j = j if j < start else n  # the zero row: no branch
+                s0 += d[j, 0]
+                s1 += d[j, 1]
+                s2 += d[j, 2]
+            dnd += 2 * (d[i, 0] * s0 + d[i, 1] * s1 + d[i, 2] * s2)
     return dd, dnd, 0.0, 0.0
 
 
@@ -433,7 +439,7 @@ class SuccessiveOverRelaxation(Pass):
         self.scale = self.x.dtype.type(solver.quotient_scale)
         self.most = self.x.dtype.type(solver.max_relaxation)
         self.quotient, self.count = self.x.dtype.type(np.inf), 0
-        self.old = np.zeros_like(self.x) if self.estimate else None
+        self.moves = np.zeros_like(self.x) if self.estimate else None
 
     def _omega(self) -> None:
         """omega from the smallest quotient so far, as ``SOR.step``."""
@@ -461,7 +467,7 @@ class SuccessiveOverRelaxation(Pass):
             if not _due(k, self.estimate):
                 phases += self._class_sweeps(True)
                 continue
-            phases += [(_sweep_estimate, r, (self.x, self.old, start, self.nb,
+            phases += [(_sweep_estimate, r, (self.x, self.moves, start, self.nb,
                                              self.inv_cnt, self.ortho, self.step, self.one,
                                              self.zero))
                        for start, r in zip(c.bounds, c.ranges)]
