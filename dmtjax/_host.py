@@ -296,8 +296,7 @@ class Tables:
     order."""
 
     def __init__(self, nb, inv_cnt, ortho: Orthoscheme, colour):
-        self.nb = nb.astype(np.int32)
-        self.inv_cnt = np.where((self.nb < len(nb)).any(axis=1), inv_cnt, 0).astype(inv_cnt.dtype)
+        self.nb, self.inv_cnt = nb.astype(np.int32), inv_cnt
         self.ortho = _compact(_pack(ortho))  # (v0, code, table)
         self._colour = colour  # () -> the colouring (_sweep.colouring's)
         self._class_order = None

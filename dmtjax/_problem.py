@@ -128,7 +128,8 @@ class PreparedMesh:
             if not _host.eligible(self.mesh, proj) or self.place is not None:
                 return None
             nb, cnt = padded_neighbors(self.mesh)
-            inv_cnt = (1.0 / np.maximum(cnt, 1)).astype(self.dtype)  # as _sweep.topology
+            # As _sweep.topology's, but 0 for a vertex without neighbours (_host.Tables).
+            inv_cnt = np.where(cnt > 0, 1.0 / np.maximum(cnt, 1), 0).astype(self.dtype)
             # Only the neighbours, not the mesh: the cache lets a preparation go with its
             # mesh, which its parts must then not keep alive.
             graph, colour = types.SimpleNamespace(neighbors=self.mesh.neighbors), self.colour
