@@ -570,21 +570,18 @@ def _check_row(args, mesh) -> dict:
 
 
 def _compare_figures(args, histories, specs, out, plot, plt) -> list[str]:
+    """Each criterion's suboptimality (against the best value any run reached) against the
+    steps and the seconds: one panel per criterion, one line per run that records it."""
     files = []
-    for x in ("step", "time"):  # time: the runs whose history has per-step times
-        if x == "time" and not any("time" in h for h in histories.values()):
+    for x in ("step", "time"):
+        grid = {c: runs for c in specs if (runs := {r: h for r, h in histories.items()
+                                                    if c in h and (x == "step" or "time" in h)})}
+        if not grid:
             continue
-        fig, axes = plt.subplots(1, len(specs), figsize=(5.5 * len(specs), 4), squeeze=False)
-        for ax, c in zip(axes[0], specs):
-            runs = {r: h for r, h in histories.items() if c in h and (x == "step" or "time" in h)}
-            if runs:
-                vals = np.concatenate([np.asarray(h[c], float).ravel() for h in runs.values()])
-                plot.convergence(runs, x=x, ax=ax, key=c, log=bool(np.all(vals > 0)))
-            ax.set_title(c)
-        fig.tight_layout()
+        axes = plot.convergence(grid, against=x, y="suboptimality")
         name = "convergence.png" if x == "step" else "convergence_time.png"
-        fig.savefig(_written(args, out / name), dpi=150)
-        plt.close(fig)
+        axes.flat[0].figure.savefig(_written(args, out / name), dpi=150, bbox_inches="tight")
+        plt.close(axes.flat[0].figure)
         files.append(str(out / name))
     return files
 

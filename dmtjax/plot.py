@@ -34,29 +34,112 @@ def _label(axis: int, unit: str | None) -> str:
 # convergence
 
 
-def convergence(histories: Mapping[str, Mapping], x: str = "step", ax=None, log: bool = True,
-                *, key: str | None = None):
-    """Several runs' histories in one labelled plot: one line per run.
+#: Line styles of the runs in a convergence plot, in turn: colour, dash and marker all
+#: change, so that runs stay apart in grey print and where curves overlap.
+_STYLES = [dict(color=c, ls=ls, marker=m, markevery=0.1, ms=4) for c, ls, m in zip(
+    ["#1b6ca8", "#d1495b", "#2e8b57", "#edae49", "#6a4c93", "#00798c", "#8c564b", "#444444"],
+    ["-", "--", "-.", ":", "-", "--", "-.", ":"], ["o", "s", "^", "D", "v", "P", "X", "*"])]
+_Y = ("value", "suboptimality", "residual", "gap")
+
+
+def _history(run) -> Mapping:
+    """A run's history: a :class:`dmtjax.Result`'s ``.history``, or the mapping itself."""
+    return run.history if hasattr(run, "history") else run
+
+
+def _is_group(value) -> bool:
+    """Whether ``value`` is a group of runs (name -> run) rather than one run's history."""
+    if hasattr(value, "history") or not isinstance(value, Mapping) or not value:
+        return False
+    return all(hasattr(v, "history") or isinstance(v, Mapping) for v in value.values())
+
+
+def convergence(histories: Mapping, x: str = "step", ax=None, log: bool = True, *,
+                key: str | None = None, against: str | None = None, y: str = "value",
+                best: float | str | None = None):
+    """Several runs' convergence in one labelled plot (one line per run), or a grid.
 
     Args:
-        histories: run name -> history (criterion name -> per-step values, as
-            the ``history`` of a :class:`dmtjax.Result`).
+        histories: run name -> :class:`dmtjax.Result` or its ``history`` (criterion name
+            -> per-record values). For a grid, panel title (e.g. a criterion) -> such a
+            mapping: one panel per entry, in a row, with one legend for all of them.
         x: ``"step"`` (the history's ``step`` key, the recorded steps; the index into
             the history where there is none) or ``"time"`` (the history's ``time`` key,
-            in seconds; every run needs it).
-        ax: the Axes to draw into (default: a new figure).
-        log: a logarithmic value axis (needs positive values).
-        key: the criterion to plot; may be left out when the runs share only one
-            (besides ``time``).
+            in seconds; every run needs it). ``against`` is the same, by another name.
+        ax: the Axes to draw into (default: a new figure; for a grid, one Axes per panel).
+        log: a logarithmic value axis (needs positive values; with
+            ``y="suboptimality"`` the points at 0, the best run's last, are left out).
+        key: the criterion to plot (for each panel of a grid: its title, where the runs
+            have it); may be left out when the runs share only one (besides ``time``,
+            ``step`` and the solvers' diagnostics).
+        y: ``"value"`` (the criterion), ``"suboptimality"`` (the criterion minus a
+            reference ``f*``, see ``best``), ``"residual"`` or ``"gap"`` (the
+            stationarity residual and the Frank-Wolfe gap that every run records).
+        best: ``f*`` for ``y="suboptimality"``: None, the best (least) value any run
+            recorded; ``"bound"``, the best Frank-Wolfe lower bound ``objective - gap``
+            of the runs whose objective is the plotted criterion (a true lower bound
+            where the criterion is convex, as ``energy``); or a number.
 
     Returns:
-        The Axes, with ``len(histories)`` lines and a legend.
+        The Axes, with ``len(histories)`` lines and a legend outside the data (right of
+        it); for a grid, the array ``(1, panels)`` of Axes.
     """
-    if x not in ("step", "time"):
-        raise ValueError(f"x must be 'step' or 'time', got {x!r}")
+    against = x if against is None else against
+    if against not in ("step", "time") or x not in ("step", "time"):
+        raise ValueError(f"x must be 'step' or 'time', got {against!r}")
+    if x != "step" and x != against:
+        raise ValueError(f"x={x!r} and against={against!r} disagree: give one of them")
+    if y not in _Y:
+        raise ValueError(f"y must be one of {', '.join(map(repr, _Y))}, got {y!r}")
     if not histories:
         raise ValueError("histories is empty: nothing to plot")
-    shared = set.intersection(*(set(h) for h in histories.values())) - {"time", "step"}
+    if _is_group(next(iter(histories.values()))):
+        return _grid(histories, against, ax, log, key, y, best)
+    series, ylabel = _series(histories, against, log, key, y, best)
+    new = ax is None
+    ax = _new_axes(ax, size=(7, 4))
+    _draw(ax, series, against, ylabel, log)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
+    if new:
+        ax.figure.tight_layout()
+    return ax
+
+
+def _grid(groups, against, axes, log, key, y, best):
+    import matplotlib.pyplot as plt
+
+    if axes is None:
+        fig, axes = plt.subplots(1, len(groups), figsize=(4.5 * len(groups) + 1.5, 4),
+                                 squeeze=False)
+    axes = np.asarray(axes, dtype=object).reshape(1, -1)
+    if axes.size != len(groups):
+        raise ValueError(f"{len(groups)} panels need {len(groups)} Axes, got {axes.size}")
+    styles, handles = {}, {}
+    for ax, (title, runs) in zip(axes.flat, groups.items()):
+        if not _is_group(runs):
+            raise ValueError(f"panel {title!r} is not a mapping of run name -> history")
+        k = key if key is not None else title if all(
+            title in _history(r) for r in runs.values()) else None
+        series, ylabel = _series(runs, against, log, k, y, best)
+        for name, *_ in series:  # one style per run name across the panels
+            styles.setdefault(name, _STYLES[len(styles) % len(_STYLES)])
+        for line in _draw(ax, series, against, ylabel, log, styles):
+            handles.setdefault(line.get_label(), line)
+        ax.set_title(title)
+    fig = axes.flat[0].figure
+    fig.tight_layout(rect=(0, 0, 1 - 1.5 / fig.get_size_inches()[0], 1))
+    fig.legend(handles.values(), handles.keys(), loc="center left", frameon=False,
+               bbox_to_anchor=(1 - 1.45 / fig.get_size_inches()[0], 0.5))
+    return axes
+
+
+def _series(histories, against, log, key, y, best):
+    """``[(name, x values, y values), ...]`` and the value axis' label."""
+    histories = {name: _history(run) for name, run in histories.items()}
+    diagnostics = {"time", "step", "objective", "residual", "gap", "step_size"}
+    if y in ("residual", "gap"):
+        key = y
+    shared = set.intersection(*(set(h) for h in histories.values())) - diagnostics
     if key is None:
         if len(shared) != 1:
             raise ValueError(f"the runs share the criteria {sorted(shared)}: pass key= to "
@@ -66,32 +149,58 @@ def convergence(histories: Mapping[str, Mapping], x: str = "step", ax=None, log:
     for name, h in histories.items():
         if key not in h:
             raise ValueError(f"run {name!r} has no {key!r} (has: {', '.join(h)})")
-        y = np.asarray(h[key], np.float64).reshape(-1)
-        if x == "time":
+        v = np.asarray(h[key], np.float64).reshape(-1)
+        if against == "time":
             if "time" not in h:
                 raise ValueError(f"run {name!r} has no 'time' in its history: use x='step'")
             t = np.asarray(h["time"], np.float64).reshape(-1)
-            if t.shape != y.shape:
-                raise ValueError(f"run {name!r}: 'time' has {len(t)} values, {key!r} {len(y)}")
+            if t.shape != v.shape:
+                raise ValueError(f"run {name!r}: 'time' has {len(t)} values, {key!r} {len(v)}")
         else:
-            t = np.asarray(h["step"]).reshape(-1) if "step" in h else np.arange(len(y))
-        if log and not np.all(y[np.isfinite(y)] > 0):
-            raise ValueError(f"run {name!r}: {key!r} has values <= 0; a log axis needs "
-                             "positive values (pass log=False)")
-        series.append((name, t, y))
-    new = ax is None
-    ax = _new_axes(ax, size=(6, 4))
-    for name, t, y in series:
-        ax.plot(t, y, lw=1.5, label=name)
+            t = np.asarray(h["step"]).reshape(-1) if "step" in h else np.arange(len(v))
+        series.append((name, t, v))
+    label = key + (" (degrees)" if key == "angle" else "")
+    if y == "suboptimality":
+        ref = _reference(histories, key, best)
+        series = [(name, t, v - ref) for name, t, v in series]
+        label = f"{key} - {key}*"
+        if log:  # the best run reaches 0: its last points are left out, not an error
+            series = [(name, t, np.where(v > 0, v, np.nan)) for name, t, v in series]
+    elif log:
+        for name, _, v in series:
+            if not np.all(v[np.isfinite(v)] > 0):
+                raise ValueError(f"run {name!r}: {key!r} has values <= 0; a log axis needs "
+                                 "positive values (pass log=False)")
+    return series, label
+
+
+def _reference(histories, key, best) -> float:
+    """``f*`` of ``y="suboptimality"`` (see :func:`convergence`)."""
+    if best is None:
+        return float(min(np.nanmin(np.asarray(h[key], np.float64)) for h in histories.values()))
+    if best == "bound":
+        bounds = [np.nanmax(np.asarray(h["objective"], np.float64) - np.asarray(h["gap"]))
+                  for h in histories.values() if {"objective", "gap"} <= set(h)
+                  and np.array_equal(np.asarray(h["objective"]), np.asarray(h[key]))]
+        if not bounds:
+            raise ValueError(f"best='bound' needs a run whose objective is {key!r}, with its "
+                             "Frank-Wolfe gap recorded")
+        return float(max(bounds))
+    if isinstance(best, (int, float)) and np.isfinite(best):
+        return float(best)
+    raise ValueError(f"best must be None, 'bound' or a finite number, got {best!r}")
+
+
+def _draw(ax, series, against, ylabel, log, styles=None) -> list:
+    lines = []
+    for i, (name, t, v) in enumerate(series):
+        style = styles[name] if styles else _STYLES[i % len(_STYLES)]
+        lines += ax.plot(t, v, lw=1.5, label=name, **style)
     if log:
         ax.set_yscale("log")
-    ax.set(xlabel="step" if x == "step" else "time (s)",
-           ylabel=key + (" (degrees)" if key == "angle" else ""))
+    ax.set(xlabel="step" if against == "step" else "time (s)", ylabel=ylabel)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(frameon=False)
-    if new:
-        ax.figure.tight_layout()
-    return ax
+    return lines
 
 
 # ------------------------------------------------------------------------------------------

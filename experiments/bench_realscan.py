@@ -23,17 +23,31 @@ Both libraries are imported before any timing (``import vtk`` took 0.3-0.9 s her
 modules as much; an earlier version counted VTK's import in its first run). The first
 calls do include numba loading dmtjax's compiled kernels from its cache.
 
-It prints the seconds and the ratios: end to end against VTK, the second ``relax`` against
-the compiled loop (its rate as a fraction of the loop's), and ``optimize(sor)`` against
-``relax``.
+With the unknown band (the thesis' tri-level segmentation; MNI152 0.74-0.82, EPI
+200-300), the whole workflow through the public API and the command line with their
+defaults, each phase with the process' peak resident size (``_common.Phase``): the
+extraction beside marching cubes at the band's middle, ``relax(mesh, 100)`` (its vertex-
+update rate against the single threshold's on the same scan), the CLI's inclusion check
+(``point_inclusion`` of every corner of an active simplex), the conforming surface, the
+file in each format, and ``dmtjax smooth scan.nii.gz -o wm.ply --t-in .. --t-out ..`` as a
+subprocess (wall time and its peak resident size), beside VTK's SurfaceNets3D + 100
+iterations at the single threshold in the same run.
+
+It prints the seconds and the ratios, and writes them with the date, commit, machine and
+load to ``experiments/results/bench_realscan.json`` and the docs' generated table
+``docs/benchmarks/bench_realscan.md`` (``--quick``: ``*_quick``).
 """
 
 import argparse
 import os
+import subprocess
+import sys
+import tempfile
 import time
 
 import jax
 import numpy as np
+from _common import Phase, provenance, write_results
 from bench_relax import kernel
 
 import dmtjax
@@ -41,7 +55,7 @@ from dmtjax._x64 import x64_for
 
 
 def scans(quick: bool):
-    """(name, float32 volume, spacing, threshold)."""
+    """(name, float32 volume, affine, threshold, unknown band (t_out, t_in))."""
     import nibabel as nib
     from nibabel.testing import data_path
     from nilearn.datasets import load_mni152_template
@@ -51,11 +65,13 @@ def scans(quick: bool):
     if quick:
         vol = vol[40:120, 50:150, 40:120]
     # White matter is the brightest tissue of this T1 template (intensities in [0, 1]); the
-    # valley between the grey- and white-matter peaks is near 0.78 (as bench_extract.py).
-    yield "MNI152 T1, white matter", vol, mni.header.get_zooms()[:3], 0.78
+    # valley between the grey- and white-matter peaks is near 0.78 (as bench_extract.py),
+    # the band 0.74-0.82 its unknown voxels.
+    yield "MNI152 T1, white matter", vol, mni.affine, 0.78, (0.74, 0.82)
     epi = nib.load(os.path.join(data_path, "example4d.nii.gz"))
-    yield ("EPI example, volume 0", epi.dataobj[..., 0].astype(np.float32),
-           epi.header.get_zooms()[:3], 250.0)  # the brain, 400-1100, over a background near 0
+    # the brain, 400-1100, over a background near 0
+    yield ("EPI example, volume 0", epi.dataobj[..., 0].astype(np.float32), epi.affine,
+           250.0, (200.0, 300.0))
 
 
 def vtk_surface_nets(vol, spacing, t_in, iterations=100):
@@ -94,42 +110,182 @@ def timed(fn, repeat=1):
     return best, out
 
 
+def single_case(vol, spacing, t_in, t_vtk, n_vtk) -> dict:
+    """The single threshold: extract + relax, a second relax, SOR, the compiled loop."""
+    t_ext, mesh = timed(lambda: dmtjax.extract_volume(vol, t_in=t_in, spacing=spacing))
+    t_rel1, res = timed(lambda: dmtjax.relax(mesh, 100))
+    t_rel2, _ = timed(lambda: dmtjax.relax(mesh, 100), repeat=3)
+
+    def sor_run():
+        return dmtjax.optimize(mesh, "energy", solver="sor", max_steps=100)
+
+    t_sor1, sor = timed(sor_run)  # first call: its own tables and compilation
+    t_sor, sor = timed(sor_run, repeat=3)
+    with x64_for(mesh.positions):  # the loop in the dtype relax computed in
+        run = kernel(mesh, 100)
+        x = jax.numpy.asarray(mesh.positions)
+        jax.block_until_ready(run(x))
+        t_kernel, _ = timed(lambda: run(x), repeat=3)
+    print(f"  single threshold: {mesh.n_vertices} DMT vertices "
+          f"({mesh.n_vertices / n_vtk:.1f}x VTK's {n_vtk}), {res.mesh.positions.dtype}")
+    print(f"  VTK SurfaceNets3D + 100 iterations      {t_vtk:8.2f} s")
+    print(f"  extract_volume + relax(mesh, 100)       {t_ext + t_rel1:8.2f} s "
+          f"({t_ext:.2f} + {t_rel1:.2f})   {(t_ext + t_rel1) / t_vtk:5.1f}x VTK")
+    print(f"  extract_volume + second relax           {t_ext + t_rel2:8.2f} s "
+          f"({t_ext:.2f} + {t_rel2:.2f})   {(t_ext + t_rel2) / t_vtk:5.1f}x VTK")
+    print(f"  second relax(mesh, 100) / compiled loop {t_rel2:8.2f} s / {t_kernel:.2f} s:"
+          f" {t_kernel / t_rel2:.0%} of the loop's rate")
+    print(f"  optimize(sor, 100 steps) / relax, first {t_sor1:8.2f} s / {t_rel1:.2f} s: "
+          f"{t_sor1 / t_rel1:.2f}x")
+    print(f"  optimize(sor, 100 steps) / relax, again {t_sor:8.2f} s / {t_rel2:.2f} s: "
+          f"{t_sor / t_rel2:.2f}x ({sor.steps} steps, {len(sor.history['step'])} records)",
+          flush=True)
+    return {"vertices": mesh.n_vertices, "extract_s": t_ext, "relax_first_s": t_rel1,
+            "relax_s": t_rel2, "sor_first_s": t_sor1, "sor_s": t_sor, "kernel_s": t_kernel,
+            "rate": 100 * mesh.n_vertices / t_rel2}
+
+
+FORMATS = (".ply", ".vtu", ".stl", ".obj", ".vtk")
+
+
+def band_case(vol, affine, band, single, t_vtk, folder) -> dict:
+    """The unknown band through the whole workflow, each phase with the process' peak
+    resident size: extract (beside marching cubes at the band's middle), relax(100) first
+    and second (its vertex-update rate against the single threshold's), the CLI's check
+    (every corner of an active simplex), the conforming surface, each file format, and
+    ``dmtjax smooth`` as a user runs it (a subprocess, its defaults, check on)."""
+    import nibabel as nib
+    from skimage.measure import marching_cubes
+
+    from dmtjax.cli import _corner_points  # the points the CLI's check tests
+
+    t_out, t_in = band
+    r = {}
+
+    def phase(key, fn, repeat=1):
+        best = np.inf
+        for _ in range(repeat):
+            with Phase() as p:
+                out = fn()
+                jax.block_until_ready(getattr(out, "mesh", out))
+            best = min(best, p.seconds)
+        r[key + "_s"], r[key + "_peak"] = best, p.peak
+        return out
+
+    t_mc = min(timed(lambda: marching_cubes(vol, (t_in + t_out) / 2))[0] for _ in range(3))
+    mesh = phase("extract", lambda: dmtjax.extract_volume(vol, t_in=t_in, t_out=t_out,
+                                                          affine=affine), repeat=3)
+    phase("relax_first", lambda: dmtjax.relax(mesh, 100))
+    smooth = phase("relax", lambda: dmtjax.relax(mesh, 100), repeat=3).mesh
+    points, labels = _corner_points(smooth)
+    wrong = phase("check", lambda: dmtjax.point_inclusion(smooth, points, labels))
+    pts, _ = phase("surface", lambda: smooth.surface())
+    sizes = {}
+    for ext in FORMATS:
+        path = os.path.join(folder, "band" + ext)
+        phase("write" + ext, lambda: smooth.write(path))  # noqa: B023 (called at once)
+        sizes[ext] = os.path.getsize(path)
+        os.remove(path)
+    scan = os.path.join(folder, "scan.nii.gz")
+    nib.save(nib.Nifti1Image(vol, affine), scan)
+    cli = os.path.join(os.path.dirname(sys.executable), "dmtjax")
+    t = time.perf_counter()
+    proc = subprocess.Popen([cli, "smooth", scan, "-o", os.path.join(folder, "wm.ply"),
+                             "--t-in", str(t_in), "--t-out", str(t_out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    _, code, usage = os.wait4(proc.pid, 0)
+    r["cli_smooth_s"], r["cli_smooth_peak"] = time.perf_counter() - t, usage.ru_maxrss * 1024
+    if code != 0:
+        raise RuntimeError(f"dmtjax smooth failed: {proc.stderr.read()}")
+    r.update(vertices=mesh.n_vertices, unknown=int((dmtjax.segment(vol, t_in, t_out) < 0)
+                                                     .sum()),
+             mc_s=t_mc, rate=100 * mesh.n_vertices / r["relax_s"], check_points=len(points),
+             check_wrong=list(wrong), surface_points=len(pts), sizes=sizes)
+    print(f"  band {t_out}-{t_in}: {r['unknown']} unknown voxels, {mesh.n_vertices} DMT "
+          f"vertices; peak resident size in brackets")
+    mib = 2.0 ** 20
+
+    def line(what, key, ratio=""):
+        print(f"  {what:<42} {r[key + '_s']:8.2f} s  [{r[key + '_peak'] / mib:6.0f} MiB]"
+              f"  {ratio}")
+
+    line("extract_volume", "extract", f"{r['extract_s'] / t_mc:.1f}x marching cubes")
+    line("relax(mesh, 100), first", "relax_first")
+    line("relax(mesh, 100), again", "relax", f"{r['rate'] / single['rate']:.0%} of the single "
+         f"threshold's rate ({r['rate']:.3g} / {single['rate']:.3g} updates/s)")
+    line(f"point_inclusion, {len(points)} corners", "check", f"wrong {tuple(wrong)}")
+    line("mesh.surface()", "surface", f"{len(pts) / mesh.n_vertices:.2f}x the dual vertices")
+    for ext in FORMATS:
+        line(f"mesh.write('band{ext}')", "write" + ext, f"{sizes[ext] / mib:.0f} MiB")
+    line("dmtjax smooth (CLI, defaults)", "cli_smooth",
+         f"{r['cli_smooth_s'] / t_vtk:.1f}x VTK")
+    return r
+
+
+def table(results) -> str:
+    """The docs' table of the latest run."""
+    rows = ["| | " + " | ".join(results["scans"]) + " |",
+            "|---|" + "---|" * len(results["scans"])]
+
+    def row(what, fmt):
+        rows.append(f"| {what} | " + " | ".join(fmt(s) for s in results["scans"].values())
+                    + " |")
+
+    mib = 2.0 ** 20
+    row("VTK SurfaceNets3D + 100 iterations", lambda s: f"{s['vtk_s']:.2f} s")
+    row("single threshold: extract + relax(100), first / second, vs VTK",
+        lambda s: f"{(s['single']['extract_s'] + s['single']['relax_first_s']) / s['vtk_s']:.1f}x"
+        f" / {(s['single']['extract_s'] + s['single']['relax_s']) / s['vtk_s']:.1f}x")
+    row("single threshold: second relax / compiled loop rate",
+        lambda s: f"{s['single']['kernel_s'] / s['single']['relax_s']:.0%}")
+    row("single threshold: optimize(sor, 100) / relax",
+        lambda s: f"{s['single']['sor_s'] / s['single']['relax_s']:.2f}x")
+    row("band: dual vertices (unknown voxels)",
+        lambda s: f"{s['band']['vertices']} ({s['band']['unknown']})")
+    row("band: extract_volume / marching cubes",
+        lambda s: f"{s['band']['extract_s'] / s['band']['mc_s']:.1f}x "
+        f"({s['band']['extract_s']:.2f} s)")
+    row("band: relax(100) rate / single threshold's",
+        lambda s: f"{s['band']['rate'] / s['single']['rate']:.0%} "
+        f"({s['band']['relax_s']:.2f} s)")
+    row("band: point_inclusion of the corners (wrong)",
+        lambda s: f"{s['band']['check_s']:.2f} s ({s['band']['check_points']}, "
+        f"{tuple(s['band']['check_wrong'])})")
+    row("band: conforming surface points / dual vertices",
+        lambda s: f"{s['band']['surface_points'] / s['band']['vertices']:.2f}x "
+        f"({s['band']['surface_s']:.2f} s)")
+    for ext in FORMATS:
+        row(f"band: write {ext}", lambda s, e=ext: f"{s['band']['write' + e + '_s']:.2f} s, "
+            f"{s['band']['sizes'][e] / mib:.0f} MiB")
+    row("band: `dmtjax smooth` (CLI, defaults), vs VTK",
+        lambda s: f"{s['band']['cli_smooth_s']:.1f} s, "
+        f"{s['band']['cli_smooth_s'] / s['vtk_s']:.0f}x")
+    row("band: peak resident size, library / CLI",
+        lambda s: f"{max(v for k, v in s['band'].items() if k.endswith('_peak')) / mib:.0f}"
+        f" / {s['band']['cli_smooth_peak'] / mib:.0f} MiB")
+    return "\n".join(rows) + "\n"
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a crop of the template")
+    ap.add_argument("--no-band", action="store_true", help="the single threshold only")
     args = ap.parse_args()
     # Imports outside the timings, for both (once per process: about a second each here).
     import vtk  # noqa: F401
     dmtjax.relax, dmtjax.optimize, dmtjax.extract_volume  # noqa: B018 (lazy submodules)
-    for name, vol, spacing, t_in in scans(args.quick):
-        t_vtk, n_vtk = vtk_surface_nets(vol, spacing, t_in)
-        t_ext, mesh = timed(lambda: dmtjax.extract_volume(vol, t_in=t_in, spacing=spacing))
-        t_rel1, res = timed(lambda: dmtjax.relax(mesh, 100))
-        t_rel2, _ = timed(lambda: dmtjax.relax(mesh, 100), repeat=3)
-        def sor_run():
-            return dmtjax.optimize(mesh, "energy", solver="sor", max_steps=100)
-        t_sor1, sor = timed(sor_run)  # first call: its own tables and compilation
-        t_sor, sor = timed(sor_run, repeat=3)
-        with x64_for(mesh.positions):  # the loop in the dtype relax computed in
-            run = kernel(mesh, 100)
-            x = jax.numpy.asarray(mesh.positions)
-            jax.block_until_ready(run(x))
-            t_kernel, _ = timed(lambda: run(x), repeat=3)
-        print(f"{name}: {vol.shape} voxels, {mesh.n_vertices} DMT vertices "
-              f"({mesh.n_vertices / n_vtk:.1f}x VTK's {n_vtk}), {res.mesh.positions.dtype}",
-              flush=True)
-        print(f"  VTK SurfaceNets3D + 100 iterations      {t_vtk:8.2f} s")
-        print(f"  extract_volume + relax(mesh, 100)       {t_ext + t_rel1:8.2f} s "
-              f"({t_ext:.2f} + {t_rel1:.2f})   {(t_ext + t_rel1) / t_vtk:5.1f}x VTK")
-        print(f"  extract_volume + second relax           {t_ext + t_rel2:8.2f} s "
-              f"({t_ext:.2f} + {t_rel2:.2f})   {(t_ext + t_rel2) / t_vtk:5.1f}x VTK")
-        print(f"  second relax(mesh, 100) / compiled loop {t_rel2:8.2f} s / {t_kernel:.2f} s:"
-              f" {t_kernel / t_rel2:.0%} of the loop's rate")
-        print(f"  optimize(sor, 100 steps) / relax, first {t_sor1:8.2f} s / {t_rel1:.2f} s: "
-              f"{t_sor1 / t_rel1:.2f}x")
-        print(f"  optimize(sor, 100 steps) / relax, again {t_sor:8.2f} s / {t_rel2:.2f} s: "
-              f"{t_sor / t_rel2:.2f}x ({sor.steps} steps, {len(sor.history['step'])} records)",
-              flush=True)
+    results = {"provenance": provenance(), "quick": args.quick, "scans": {}}
+    with tempfile.TemporaryDirectory() as folder:
+        for name, vol, affine, t_in, band in scans(args.quick):
+            spacing = tuple(float(s) for s in np.linalg.norm(affine[:3, :3], axis=0))
+            t_vtk, n_vtk = vtk_surface_nets(vol, spacing, t_in)
+            print(f"{name}: {vol.shape} voxels", flush=True)
+            s = results["scans"][name] = {"vtk_s": t_vtk, "vtk_vertices": n_vtk}
+            s["single"] = single_case(vol, spacing, t_in, t_vtk, n_vtk)
+            if not args.no_band:
+                s["band"] = band_case(vol, affine, band, s["single"], t_vtk, folder)
+    if not args.no_band:
+        write_results("bench_realscan" + "_quick" * args.quick, results, table(results))
 
 
 if __name__ == "__main__":

@@ -86,6 +86,66 @@ def test_convergence_log_needs_positive_values():
         plot.convergence({})
 
 
+RUNS = {  # as optimize records them: the objective also under the criterion's name
+    "relax": {"step": np.array([0, 10, 20]), "energy": np.array([5.0, 3.0, 2.5]),
+              "objective": np.array([5.0, 3.0, 2.5]), "gap": np.array([4.0, 1.5, 1.0]),
+              "residual": np.array([1.0, 0.1, 0.05]), "time": np.array([0.0, 0.1, 0.2])},
+    "sor": {"step": np.array([0, 10]), "energy": np.array([5.0, 2.0]),
+            "objective": np.array([5.0, 2.0]), "gap": np.array([4.0, 0.25]),
+            "residual": np.array([1.0, 1e-3]), "time": np.array([0.0, 0.3])},
+}
+
+
+def test_convergence_suboptimality_against_the_best_value():
+    ax = plot.convergence(RUNS, y="suboptimality", key="energy")
+    relax, sor = ax.get_lines()
+    np.testing.assert_array_equal(relax.get_ydata(), [3.0, 1.0, 0.5])  # f* = 2 (sor's last)
+    np.testing.assert_array_equal(sor.get_ydata(), [3.0, np.nan])  # 0: left out of the log
+    assert ax.get_ylabel() == "energy - energy*"
+    # The Frank-Wolfe bound: max over runs and records of objective - gap = 2 - 0.25.
+    ax = plot.convergence(RUNS, y="suboptimality", key="energy", best="bound", log=False)
+    np.testing.assert_allclose(ax.get_lines()[1].get_ydata(), [3.25, 0.25])
+    ax = plot.convergence(RUNS, y="suboptimality", key="energy", best=1.0, against="time")
+    np.testing.assert_array_equal(ax.get_lines()[0].get_ydata(), [4.0, 2.0, 1.5])
+    np.testing.assert_array_equal(ax.get_lines()[1].get_xdata(), [0.0, 0.3])
+    with pytest.raises(ValueError, match="needs a run whose objective"):
+        plot.convergence({"a": {"energy": np.ones(2)}}, y="suboptimality", best="bound")
+
+
+def test_convergence_residual_gap_and_results():
+    res = dmtjax.Result(None, RUNS["sor"], 10, "converged")
+    ax = plot.convergence({"relax": RUNS["relax"], "sor": res}, y="residual")
+    np.testing.assert_array_equal(ax.get_lines()[1].get_ydata(), RUNS["sor"]["residual"])
+    assert ax.get_ylabel() == "residual"
+    ax = plot.convergence(RUNS, y="gap", log=False)
+    np.testing.assert_array_equal(ax.get_lines()[0].get_ydata(), RUNS["relax"]["gap"])
+    with pytest.raises(ValueError, match="y must be"):
+        plot.convergence(RUNS, y="energy")
+
+
+def test_convergence_legend_outside_and_distinct_styles():
+    many = {f"run {i}": {"e": np.array([2.0, 1.0])} for i in range(5)}
+    ax = plot.convergence(many)
+    styles = {(ln.get_color(), ln.get_linestyle(), ln.get_marker()) for ln in ax.get_lines()}
+    assert len(styles) == 5
+    ax.figure.canvas.draw()
+    legend = ax.get_legend().get_window_extent()
+    assert legend.x0 >= ax.get_window_extent().x1  # right of the data, not over it
+
+
+def test_convergence_grid_of_criteria_and_solvers():
+    grid = {"energy": RUNS, "vector": {
+        "relax": {"step": np.array([0, 10]), "vector": np.array([0.5, 0.3])},
+        "fista": {"step": np.array([0, 10]), "vector": np.array([0.5, 0.2])}}}
+    axes = plot.convergence(grid, y="suboptimality", log=False)
+    assert axes.shape == (1, 2) and [a.get_title() for a in axes.flat] == ["energy", "vector"]
+    np.testing.assert_allclose(axes[0, 1].get_lines()[0].get_ydata(), [0.3, 0.1])
+    # relax keeps its style across the panels; one legend for the figure, three runs
+    assert axes[0, 0].get_lines()[0].get_color() == axes[0, 1].get_lines()[0].get_color()
+    (legend,) = axes[0, 0].figure.legends
+    assert [t.get_text() for t in legend.get_texts()] == ["relax", "sor", "fista"]
+
+
 def test_2d_points_tessellation_and_curves(disc, tmp_path):
     mesh, points, labels = disc
     ax = plot.before_after_2d(mesh, moved(mesh), points=points, labels=labels)
