@@ -9,9 +9,15 @@ import numpy as np
 if TYPE_CHECKING:  # annotations only: DualMesh.surface() calls this module
     from ._mesh import DualMesh
 
-# Extra points are kept this far (in barycentric coordinates) from the boundary of the
-# edge or facet they lie on, so that no corner of the tessellation ends on the surface.
+# Hubs are kept this far (in barycentric coordinates) from the ends of their edge, so that
+# no corner of the tessellation ends on the surface.
 _EPS = 1e-3
+# Facet points, and the crossings that let the conforming surface go straight from one
+# vertex to the next, are kept this far (barycentric coordinates in the facet) from the
+# facet's boundary: far above the rounding of the coordinates (about the float64 epsilon
+# times the simplex's condition number), far below the smoothing's margin (``MARGIN``),
+# where vertices held at that margin put their crossings.
+_FACET_EPS = 1e-6
 
 
 def _ring_links(mesh: DualMesh):
@@ -38,26 +44,38 @@ def edge_points(mesh: DualMesh, x: np.ndarray | None = None) -> np.ndarray:
     """One point per dual edge on the facet it crosses, ``(m, d)``.
 
     The point where the segment between the edge's two vertices meets the plane of the
-    shared facet, clamped into the facet's interior (barycentric coordinates >= 1e-3).
+    shared facet where that crossing lies inside the facet (barycentric coordinates in the
+    facet >= ``_FACET_EPS``); elsewhere it is moved towards the facet's centroid until it
+    is that far inside.
     """
-    x = np.asarray(mesh.positions if x is None else x, np.float64)
+    return _crossings(mesh, np.asarray(mesh.positions if x is None else x, np.float64))[0]
+
+
+def _crossings(mesh: DualMesh, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`edge_points` ``(m, d)``, and whether each is the crossing itself ``(m,)``: on
+    the segment between the edge's vertices, and inside the facet by the margin."""
     e = np.asarray(mesh.edges)
     if len(e) == 0:
-        return np.zeros((0, mesh.dim))
+        return np.zeros((0, mesh.dim)), np.zeros(0, bool)
     s = np.asarray(mesh.simplices, np.float64)[e[:, 0]]
     j = np.argmax(np.asarray(mesh.neighbors)[e[:, 0]] == e[:, 1:2], axis=1)
-    a, b = x[e[:, 0]], x[e[:, 1]]
-    la, lb = barycentric_np(a, s), barycentric_np(b, s)
-    ja, jb = la[np.arange(len(e)), j], lb[np.arange(len(e)), j]  # >= 0 and <= 0 ideally
+    r = np.arange(len(e))
+    la, lb = barycentric_np(x[e[:, 0]], s), barycentric_np(x[e[:, 1]], s)
+    ja, jb = la[r, j], lb[r, j]  # >= 0 and <= 0 when the vertices lie in their simplices
     den = ja - jb
     w = np.where(den > 1e-300, ja / np.where(den > 1e-300, den, 1.0), 0.5)
     lam = la + np.clip(w, 0.0, 1.0)[:, None] * (lb - la)
-    lam[np.arange(len(e)), j] = 0.0
-    lam = np.maximum(lam, 0.0)
-    lam /= lam.sum(axis=1, keepdims=True)
-    d1 = mesh.dim  # the facet has d corners; clamp them away from its boundary
-    lam = np.where(np.arange(d1 + 1) == j[:, None], 0.0, _EPS + (1 - d1 * _EPS) * lam)
-    return np.einsum("nk,nkd->nd", lam, s)
+    lam[r, j] = 0.0
+    tot = lam.sum(axis=1, keepdims=True)
+    d1 = mesh.dim  # the facet has d corners
+    c = np.where(np.arange(d1 + 1) == j[:, None], 0.0, 1.0 / d1)  # the facet's centroid
+    lam = np.where(tot > 0, lam / np.where(tot > 0, tot, 1.0), c)
+    # Towards the centroid, just far enough that every facet coordinate is >= the margin.
+    low = (lam < _FACET_EPS) & (c > 0)
+    scale = np.where(low, (c - _FACET_EPS) / np.where(low, c - lam, 1.0), 1.0).min(axis=1)
+    inside = (ja >= 0) & (jb <= 0) & (tot[:, 0] > 0) & (scale >= 1.0)
+    lam = c + scale[:, None] * (lam - c)
+    return np.einsum("nk,nkd->nd", lam, s), inside
 
 
 def _edge_index(mesh: DualMesh, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -70,14 +88,20 @@ def _edge_index(mesh: DualMesh, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def surface(mesh: DualMesh, kind: str = "conforming", x=None):
     """A triangle surface (3D) or segment curve (2D) on the dual complex.
 
-    ``kind="conforming"`` (default): every triangle lies inside a single simplex, which
-    keeps every inside point inside and every outside point outside for any vertex
-    positions inside their simplices. Points are the ``n`` dual vertices, then (3D) one
-    *hub* per ring on its active edge (the vertex mean of the ring projected onto the
-    edge), then one point per dual edge on the facet it crosses (:func:`edge_points`).
-    Each pair of consecutive ring vertices ``u, v`` across facet point ``f`` gives the
-    triangles ``(hub, u, f)`` and ``(hub, f, v)``. In 2D the curve runs
-    ``u -> f -> v`` through the edge points.
+    ``kind="conforming"`` (default): every triangle lies inside a single simplex or in
+    two neighbouring ones, which keeps every inside point inside and every outside point
+    outside for any vertex positions inside their simplices. Points are the ``n`` dual
+    vertices, then (3D) one *hub* per ring on its active edge (the vertex mean of the ring
+    projected onto the edge), then the facet points (:func:`edge_points`) that are needed.
+    Two consecutive ring vertices ``u, v`` across facet ``F`` give the triangles
+    ``(hub, u, f)`` and ``(hub, f, v)``, ``f`` the facet point, in 3D, and the segments
+    ``u -> f -> v`` in 2D; where the segment ``uv`` crosses the plane of ``F`` inside
+    ``F`` (facet coordinates >= ``_FACET_EPS``), ``f`` is that crossing, the two
+    triangles are exactly the one ``(hub, u, v)`` (the segment ``u -> v``), and that is
+    what is drawn, without ``f``. Each half still lies in one simplex: the hub is on the
+    active edge, which both simplices contain, ``u`` is in its simplex, ``f`` on the
+    facet they share, and a simplex is convex. So the surface is the same set, with the
+    same orientation, as with every facet point; only its triangulation is coarser.
 
     ``kind="fan"``: each polygon as a plain fan of its own vertices (3D) or the polyline
     through the vertices (2D): lighter, for display, but not guaranteed to keep point
@@ -93,7 +117,8 @@ def surface(mesh: DualMesh, kind: str = "conforming", x=None):
 
     Returns:
         ``(points (p, d), cells)``: triangles ``(t, 3)`` in 3D or segments ``(s, 2)`` in
-        2D, indices into points. The first ``n`` points are the positions.
+        2D, indices into points. The first ``n`` points are the positions, then (3D) the
+        ``mesh.n_rings`` hubs, then the facet points kept, in the order of ``mesh.edges``.
     """
     if kind not in ("conforming", "fan"):
         raise ValueError(f"kind must be 'conforming' or 'fan', got {kind!r}")
@@ -108,14 +133,19 @@ def surface(mesh: DualMesh, kind: str = "conforming", x=None):
         first = verts[np.asarray(mesh.ring_offsets)[:-1]][ring]
         tri = np.stack([first, u, v], axis=1)
         return x, tri[(u != first) & (v != first)]
-    f = n + (0 if d == 2 else mesh.n_rings) + _edge_index(mesh, u, v)
+    fp, straight = _crossings(mesh, x)
+    keep = ~straight  # facet points that stay
+    link = _edge_index(mesh, u, v)
+    f = n + (0 if d == 2 else mesh.n_rings) + (np.cumsum(keep) - 1)[link]
+    s, k = straight[link], keep[link]
     if d == 2:
-        pts = np.concatenate([x, edge_points(mesh, x)])
-        return pts, np.stack([np.r_[u, f], np.r_[f, v]], axis=1)
-    hubs = _hubs(mesh, x)
-    pts = np.concatenate([x, hubs, edge_points(mesh, x)])
+        pts = np.concatenate([x, fp[keep]])
+        return pts, np.concatenate([np.stack([u, v], 1)[s], np.stack([u, f], 1)[k],
+                                    np.stack([f, v], 1)[k]])
+    pts = np.concatenate([x, _hubs(mesh, x), fp[keep]])
     h = n + ring
-    tri = np.concatenate([np.stack([h, u, f], axis=1), np.stack([h, f, v], axis=1)])
+    tri = np.concatenate([np.stack([h, u, v], 1)[s], np.stack([h, u, f], 1)[k],
+                          np.stack([h, f, v], 1)[k]])
     return pts, tri
 
 

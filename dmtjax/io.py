@@ -476,14 +476,15 @@ def _ply_vertex_count(path) -> int | None:
 def curves(mesh: DualMesh, kind: str = "conforming") -> list[np.ndarray]:
     """2D only: each curve as an ``(k, 2)`` array of points, in order.
 
-    ``kind="conforming"``: through the vertices and, between two consecutive vertices, the
-    point where the curve crosses their shared facet (:func:`dmtjax.edge_points`), the same
-    segments as :func:`dmtjax.surface`; ``kind="fan"``: through the vertices only. A closed
-    curve repeats its first point at the end. Curves run with the inside on their left.
+    ``kind="conforming"``: through the vertices and, between two consecutive vertices
+    whose segment does not cross their shared facet inside it, the facet point
+    (:func:`dmtjax.edge_points`): the same segments as :func:`dmtjax.surface`;
+    ``kind="fan"``: through the vertices only. A closed curve repeats its first point at
+    the end. Curves run with the inside on their left.
     """
     if mesh.dim != 2:
         raise ValueError(f"curves are for 2D meshes, got a {mesh.dim}D mesh")
-    from ._surface import edge_points
+    from ._surface import _crossings, _edge_index
 
     if kind not in ("conforming", "fan"):
         raise ValueError(f"kind must be 'conforming' or 'fan', got {kind!r}")
@@ -491,17 +492,12 @@ def curves(mesh: DualMesh, kind: str = "conforming") -> list[np.ndarray]:
     lines = mesh.polylines()
     if kind == "fan":
         return [x[line] for line in lines]
-    ep = edge_points(mesh, x)
-    e = np.asarray(mesh.edges, np.int64)
-    n = max(mesh.n_vertices, 1)
-    keys = e[:, 0] * n + e[:, 1]
+    fp, straight = _crossings(mesh, x)
     out = []
     for line in lines:
-        a, b = line[:-1].astype(np.int64), line[1:].astype(np.int64)
-        f = np.searchsorted(keys, np.minimum(a, b) * n + np.maximum(a, b))
-        p = np.empty((2 * len(line) - 1, 2))
-        p[0::2], p[1::2] = x[line], ep[f]
-        out.append(p)
+        f = _edge_index(mesh, line[:-1].astype(np.int64), line[1:].astype(np.int64))
+        keep = ~straight[f]
+        out.append(np.insert(x[line], np.flatnonzero(keep) + 1, fp[f[keep]], axis=0))
     return out
 
 

@@ -121,3 +121,28 @@ def global_lattice_tessellation(labels):
     lab = labels.ravel()[s]
     s = s[(lab.min(1) == 0) & (lab.max(1) == 1)]
     return set(map(tuple, np.sort(s, axis=1)))
+
+
+def conforming_with_every_facet_point(mesh):
+    """The conforming surface as built before facet points were left out, with plain loops
+    over the rings: points are the vertices, one hub per 3D ring, then every facet point
+    in the order of ``mesh.edges``; consecutive ring vertices ``u, v`` across facet point
+    ``f`` give the triangles ``(hub, u, f), (hub, f, v)`` (3D) or the segments ``u -> f``,
+    ``f -> v`` (2D), each inside one simplex. Returns ``(points, cells)``."""
+    import dmtjax
+    from dmtjax._surface import _hubs
+
+    x = np.asarray(mesh.positions, np.float64)
+    n, d = mesh.n_vertices, mesh.dim
+    edge = {(int(a), int(b)): i for i, (a, b) in enumerate(np.asarray(mesh.edges))}
+    hubs = _hubs(mesh, x) if d == 3 else np.zeros((0, d))
+    first = n + len(hubs)
+    cells = []
+    for r, (ring, closed) in enumerate(zip(mesh.rings(), np.asarray(mesh.ring_closed))):
+        ring = [int(i) for i in ring]
+        pairs = zip(ring, ring[1:] + ring[:1]) if closed else zip(ring[:-1], ring[1:])
+        for u, v in pairs:
+            f = first + edge[min(u, v), max(u, v)]
+            cells += [(u, f), (f, v)] if d == 2 else [(n + r, u, f), (n + r, f, v)]
+    pts = np.concatenate([x, hubs, dmtjax.edge_points(mesh, x)])
+    return pts, np.array(cells, np.int64).reshape(-1, d)

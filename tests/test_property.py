@@ -2,8 +2,9 @@
 ``relax`` and ``optimize``, each result checked by independent code here, not the
 library's own verification:
 
-- every vertex lies in its simplex (barycentric coordinates solved here), and every
-  simplex is active under labels computed here from the thresholds;
+- every vertex lies in its simplex (barycentric coordinates solved here; extraction's
+  meshes are checked at random positions in the simplices too), and every simplex is
+  active under labels computed here from the thresholds;
 - the surface's triangles (segments in 2D) are consistently oriented, and closed exactly
   when the labels on the boundary of the tessellation's domain (the convex hull of the
   valid points, found here by Qhull) are all one;
@@ -224,7 +225,12 @@ def _extracted(case):
 def test_extraction(case):
     got = _extracted(case)
     if got is not None:
-        _check(got[0], *case[1:], got[1])
+        mesh = got[0]
+        _check(mesh, *case[1:], got[1])
+        # and at random positions inside the simplices, often near their faces
+        s = np.asarray(mesh.simplices, np.float64)
+        lam = np.random.default_rng(len(s)).dirichlet(np.full(s.shape[1], 0.3), len(s))
+        _check(mesh.with_positions(np.einsum("nk,nkd->nd", lam, s)), *case[1:], got[1])
 
 
 def _pocket():

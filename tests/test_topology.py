@@ -59,16 +59,30 @@ def test_conforming_triangles_lie_in_one_simplex():
     lam = rng.dirichlet(np.full(4, 0.3), mesh.n_vertices)  # near faces and corners
     mesh = mesh.with_positions(np.einsum("nk,nkd->nd", lam, mesh.simplices))
     p, tri = mesh.surface()
-    # Each triangle contains exactly one dual vertex; all its corners lie in that
-    # vertex's simplex (barycentric >= -1e-12: the tolerance of a 3x3 solve).
-    owner = tri.min(axis=1)
-    assert np.all(owner < mesh.n_vertices) and np.all(np.sort(tri, 1)[:, 1] >= mesh.n_vertices)
-    s = np.asarray(mesh.simplices)[owner]
-    for k in range(3):
-        x = p[tri[:, k]]
-        m = np.linalg.solve(np.swapaxes(s[:, 1:] - s[:, :1], 1, 2), (x - s[:, 0])[..., None])
-        lam = np.concatenate([1 - m[..., 0].sum(1, keepdims=True), m[..., 0]], axis=1)
-        assert lam.min() >= -1e-12
+    n = mesh.n_vertices
+    s = np.asarray(mesh.simplices)
+
+    def in_simplex(x, owner):  # barycentric >= -1e-12: the tolerance of a 3x3 solve
+        t = np.swapaxes(s[owner, 1:] - s[owner, :1], 1, 2)
+        m = np.linalg.solve(t, (x - s[owner, 0])[..., None])[..., 0]
+        return np.concatenate([1 - m.sum(1, keepdims=True), m], axis=1).min() >= -1e-12
+
+    # Each triangle holds one dual vertex and lies in its simplex, or (hub, u, v) with two
+    # and lies in the two: split where the segment u-v crosses their shared facet.
+    one = np.sort(tri, 1)[:, 1] >= n
+    owner = tri[one].min(axis=1)
+    assert np.all(owner < n)
+    assert all(in_simplex(p[tri[one, k]], owner) for k in range(3))
+    hub, u, v = tri[~one].T
+    assert np.all(hub >= n) and np.all(u < n) and np.all(v < n) and (~one).sum() > 0
+    e = np.asarray(mesh.edges)
+    f = dmtjax.edge_points(mesh)[np.searchsorted(e[:, 0] * n + e[:, 1],
+                                                 np.minimum(u, v) * n + np.maximum(u, v))]
+    assert in_simplex(p[hub], u) and in_simplex(p[u], u) and in_simplex(f, u)
+    assert in_simplex(p[hub], v) and in_simplex(p[v], v) and in_simplex(f, v)
+    a, b = p[u], p[v]
+    assert np.abs(np.cross(b - a, f - a)).max() < 1e-12  # f on the segment u-v
+    assert np.all(np.einsum("nd,nd->n", f - a, b - f) >= 0)
     assert dmtjax.point_inclusion(mesh, pts, dmtjax.segment(dens, 0.0)) == (0, 0)
 
 
