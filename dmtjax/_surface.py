@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
+
+from ._threads import in_parallel, pieces
 
 if TYPE_CHECKING:  # annotations only: DualMesh.surface() calls this module
     from ._mesh import DualMesh
@@ -45,7 +48,7 @@ def edge_points(mesh: DualMesh, x: np.ndarray | None = None) -> np.ndarray:
 
     The point where the segment between the edge's two vertices meets the plane of the
     shared facet where that crossing lies inside the facet (barycentric coordinates in the
-    facet >= ``_FACET_EPS``); elsewhere it is moved towards the facet's centroid until it
+    facet >= 1e-6); elsewhere it is moved towards the facet's centroid until it
     is that far inside.
     """
     return _crossings(mesh, np.asarray(mesh.positions if x is None else x, np.float64))[0]
@@ -55,27 +58,80 @@ def _crossings(mesh: DualMesh, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`edge_points` ``(m, d)``, and whether each is the crossing itself ``(m,)``: on
     the segment between the edge's vertices, and inside the facet by the margin."""
     e = np.asarray(mesh.edges)
-    if len(e) == 0:
-        return np.zeros((0, mesh.dim)), np.zeros(0, bool)
-    s = np.asarray(mesh.simplices, np.float64)[e[:, 0]]
-    j = np.argmax(np.asarray(mesh.neighbors)[e[:, 0]] == e[:, 1:2], axis=1)
-    r = np.arange(len(e))
-    la, lb = barycentric_np(x[e[:, 0]], s), barycentric_np(x[e[:, 1]], s)
-    ja, jb = la[r, j], lb[r, j]  # >= 0 and <= 0 when the vertices lie in their simplices
-    den = ja - jb
-    w = np.where(den > 1e-300, ja / np.where(den > 1e-300, den, 1.0), 0.5)
-    lam = la + np.clip(w, 0.0, 1.0)[:, None] * (lb - la)
-    lam[r, j] = 0.0
-    tot = lam.sum(axis=1, keepdims=True)
-    d1 = mesh.dim  # the facet has d corners
-    c = np.where(np.arange(d1 + 1) == j[:, None], 0.0, 1.0 / d1)  # the facet's centroid
-    lam = np.where(tot > 0, lam / np.where(tot > 0, tot, 1.0), c)
-    # Towards the centroid, just far enough that every facet coordinate is >= the margin.
-    low = (lam < _FACET_EPS) & (c > 0)
-    scale = np.where(low, (c - _FACET_EPS) / np.where(low, c - lam, 1.0), 1.0).min(axis=1)
-    inside = (ja >= 0) & (jb <= 0) & (tot[:, 0] > 0) & (scale >= 1.0)
-    lam = c + scale[:, None] * (lam - c)
-    return np.einsum("nk,nkd->nd", lam, s), inside
+    m, d = len(e), mesh.dim
+    points, inside = np.empty((m, d)), np.empty(m, bool)
+    if m:
+        in_parallel(_crossing_rows, pieces(0, m), x, np.asarray(mesh.simplices, np.float64),
+                    e, np.asarray(mesh.neighbors), _FACET_EPS, points, inside)
+    return points, inside
+
+
+@numba.njit(cache=True, nogil=True)
+def _barycentric(s, x, lam, a):
+    """Barycentric coordinates ``lam`` (d+1,) of ``x`` (d,) in the simplex ``s`` (d+1, d):
+    Gaussian elimination with partial pivoting on ``a`` (d, d+1), as LAPACK's solve."""
+    d = x.shape[0]
+    for r in range(d):
+        for c in range(d):
+            a[r, c] = s[c + 1, r] - s[0, r]
+        a[r, d] = x[r] - s[0, r]
+    for c in range(d):
+        p = c
+        for r in range(c + 1, d):
+            if abs(a[r, c]) > abs(a[p, c]):
+                p = r
+        for q in range(c, d + 1):
+            a[c, q], a[p, q] = a[p, q], a[c, q]
+        for r in range(c + 1, d):
+            f = a[r, c] / a[c, c]
+            for q in range(c, d + 1):
+                a[r, q] -= f * a[c, q]
+    lam[0] = 1.0
+    for c in range(d - 1, -1, -1):
+        v = a[c, d]
+        for q in range(c + 1, d):
+            v -= a[c, q] * lam[q + 1]
+        lam[c + 1] = v / a[c, c]
+        lam[0] -= lam[c + 1]
+
+
+@numba.njit(cache=True, nogil=True)
+def _crossing_rows(x, s, edges, neighbors, eps, points, inside, lo, hi):
+    """Rows ``[lo, hi)`` of :func:`_crossings`: where the segment between the edge's
+    vertices meets the plane of their shared facet (in facet coordinates of the first
+    vertex's simplex), moved towards the facet's centroid until its coordinates are all
+    >= ``eps``; ``inside`` where that moved nothing and the crossing is on the segment."""
+    d = x.shape[1]
+    la, lb, lam = np.empty(d + 1), np.empty(d + 1), np.empty(d + 1)
+    a = np.empty((d, d + 1))
+    centre = 1.0 / d
+    for r in range(lo, hi):
+        t, o = edges[r, 0], edges[r, 1]
+        j = 0
+        while neighbors[t, j] != o:  # the shared facet: opposite corner j of simplex t
+            j += 1
+        _barycentric(s[t], x[t], la, a)
+        _barycentric(s[t], x[o], lb, a)
+        ja, jb = la[j], lb[j]  # >= 0 and <= 0 when the vertices lie in their simplices
+        w = ja / (ja - jb) if ja - jb > 1e-300 else 0.5
+        w = min(max(w, 0.0), 1.0)
+        tot = 0.0
+        for c in range(d + 1):
+            lam[c] = 0.0 if c == j else la[c] + w * (lb[c] - la[c])
+            tot += lam[c]
+        scale = 1.0
+        for c in range(d + 1):
+            if c != j:
+                lam[c] = lam[c] / tot if tot > 0 else centre
+                if lam[c] < eps:  # just far enough towards the centroid
+                    scale = min(scale, (centre - eps) / (centre - lam[c]))
+        inside[r] = ja >= 0 and jb <= 0 and tot > 0 and scale >= 1.0
+        for q in range(d):
+            v = 0.0
+            for c in range(d + 1):
+                if c != j:
+                    v += (centre + scale * (lam[c] - centre)) * s[t, c, q]
+            points[r, q] = v
 
 
 def _edge_index(mesh: DualMesh, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -96,12 +152,16 @@ def surface(mesh: DualMesh, kind: str = "conforming", x=None):
     Two consecutive ring vertices ``u, v`` across facet ``F`` give the triangles
     ``(hub, u, f)`` and ``(hub, f, v)``, ``f`` the facet point, in 3D, and the segments
     ``u -> f -> v`` in 2D; where the segment ``uv`` crosses the plane of ``F`` inside
-    ``F`` (facet coordinates >= ``_FACET_EPS``), ``f`` is that crossing, the two
+    ``F`` (facet coordinates >= 1e-6), ``f`` is that crossing, the two
     triangles are exactly the one ``(hub, u, v)`` (the segment ``u -> v``), and that is
     what is drawn, without ``f``. Each half still lies in one simplex: the hub is on the
     active edge, which both simplices contain, ``u`` is in its simplex, ``f`` on the
     facet they share, and a simplex is convex. So the surface is the same set, with the
-    same orientation, as with every facet point; only its triangulation is coarser.
+    same orientation, as with every facet point; only its triangulation is coarser. (A
+    facet is shared by the two rings of its active edges, and both decide alike.) The
+    hubs stay: a polygon's vertices need not be coplanar with its hub, so triangles
+    without it would be another surface, and the simplices about an edge need not make a
+    convex region that would hold them.
 
     ``kind="fan"``: each polygon as a plain fan of its own vertices (3D) or the polyline
     through the vertices (2D): lighter, for display, but not guaranteed to keep point
