@@ -188,3 +188,13 @@ def test_facet_points_inside_their_facets(name):
     assert inside.sum() > 0 and outside.sum() > 0
     np.testing.assert_allclose(dmtjax.edge_points(mesh)[inside], q[inside], atol=1e-12)
     np.testing.assert_allclose(lam[outside].min(axis=1), _FACET_EPS, atol=1e-12)
+
+
+def test_curves_are_the_conforming_segments():
+    mesh = _positions(CASES["points 2D"][0], "random", seed=len("points 2D"))
+    pts, seg = dmtjax.surface(mesh)
+    assert len(pts) > mesh.n_vertices  # some facet points kept
+    lines = dmtjax.io.curves(mesh)
+    got = np.concatenate([np.stack([p[:-1], p[1:]], axis=1) for p in lines])
+    np.testing.assert_array_equal(np.sort(got.reshape(len(got), -1), axis=0),
+                                  np.sort(pts[seg].reshape(len(seg), -1), axis=0))
