@@ -1,6 +1,7 @@
 """The relaxation and its records on the CPU, compiled with numba: the fast path of the CPU
-backend for 3D meshes whose simplices are all orthoschemes (every
-:func:`dmtjax.extract_volume` mesh without an unknown band).
+backend for 3D meshes prepared on the host: every :func:`dmtjax.extract_volume` mesh,
+its orthoschemes and, with an unknown band, the general tetrahedra of its filled holes
+(one pass, a row kind per vertex: :class:`Tables`).
 
 Why a second implementation of the step. XLA:CPU compiles the JAX step (``_sweep.move``
 with ``Orthoscheme.project``) into one loop per output coordinate, each recomputing the
@@ -13,11 +14,15 @@ Where it applies, :func:`dmtjax._loop.iterate_host` runs the spine's loop around
 same records, stopping test and history as the compiled loop), with the state in NumPy in
 place: nothing is compiled by XLA, nothing is copied between steps. (Run inside the compiled
 loop as callbacks, it cost a second of compilation on every first call and 3-13 ms of
-copies per callback.) The arithmetic is the JAX step's, in the same order, so that Jacobi
-and Gauss-Seidel positions are bit for bit those of the XLA path (tested); the records sum
-in float64 (the XLA path sums in the positions' dtype, so they agree to its rounding). The
-XLA path stays for everything else: other devices, 2D, other simplices, differentiation,
-other solvers and objectives.
+copies per callback.) The arithmetic is the JAX step's, in the same order and with the
+same contractions into fused multiply-adds (XLA:CPU contracts a product into the sum
+that reads it; :func:`_muladd`), so that on orthoschemes Jacobi and Gauss-Seidel
+positions, damped or not (and SOR's with a fixed omega), are bit for bit those of the XLA
+path, on one thread or many (tested); on general simplices they agree to rounding (see
+:class:`Tables`), and so does SOR's estimated omega (its quotient is summed in another
+order). The records sum in float64 (the XLA path sums in the positions' dtype, so they
+agree to its rounding). The XLA path stays for everything else: other devices, 2D, the
+thesis' projection, differentiation, other solvers and objectives.
 """
 
 from __future__ import annotations
@@ -28,8 +33,11 @@ import types
 import jax
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import cgutils
+from numba.extending import intrinsic
 
-from ._prepared import Orthoscheme
+from ._prepared import Orthoscheme, Prepared, Split
 from ._threads import in_parallel as _in_parallel
 from ._threads import in_turn as _in_turn
 from ._threads import pieces
@@ -112,18 +120,116 @@ def _distinct_rows(b):
     return code, first[:m]
 
 
+@intrinsic
+def _muladd(typingctx, a, b, c):
+    """``a * b + c`` as XLA:CPU computes it where it contracts a multiply into the add that
+    reads it (its LLVM target allows floating-point op fusion): one fused multiply-add
+    where the machine has fast ones (LLVM's ``fmuladd``), else a product and a sum."""
+    def codegen(context, builder, sig, args):
+        ty = args[0].type
+        name = "llvm.fmuladd.f32" if ty == ir.FloatType() else "llvm.fmuladd.f64"
+        return builder.call(cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ty, [ty] * 3), name), args)
+    return a(a, a, a), codegen
+
+
 @numba.njit(inline="always")
-def _project(t0, t1, t2, v, code, o, i, one, zero):
-    """``Orthoscheme.project`` of one point, that of row ``i`` of the orthoschemes ``(v,
-    code, o)`` (:func:`_compact`; ``one``, ``zero`` in their dtype), the same operations in
-    the same order. (Arrays are indexed, not sliced nor unpacked from a tuple, in the
-    loops: each view or unpacking costs atomic reference counts, which threads then
-    contend for.)"""
+def _facet(lj, gj0, gj1, gj2, la, ga0, ga1, ga2, lb, gb0, gb1, gb2, lc, gc0, gc1, gc2,
+           zero):
+    """Facet ``j`` of :func:`_general` (``l``: barycentric coordinates, ``g``: their
+    gradients; ``a, b, c`` the other three): whether the point's projection onto its
+    plane lands in it, and the multiple ``s`` of ``g_j`` that projection moves by."""
+    s = lj / (gj0 * gj0 + gj1 * gj1 + gj2 * gj2)
+    ok = lj < zero and la - s * (ga0 * gj0 + ga1 * gj1 + ga2 * gj2) >= zero \
+        and lb - s * (gb0 * gj0 + gb1 * gj1 + gb2 * gj2) >= zero \
+        and lc - s * (gc0 * gj0 + gc1 * gj1 + gc2 * gj2) >= zero
+    return ok, s
+
+
+@numba.njit(inline="always")
+def _edge(r0, r1, r2, a0, a1, a2, b0, b1, b2, one, zero):
+    """The clamped projection of ``r`` onto the edge ``a b`` of :func:`_general`: its
+    squared distance and the point."""
+    v0, v1, v2 = b0 - a0, b1 - a1, b2 - a2
+    q0, q1, q2 = r0 - a0, r1 - a1, r2 - a2
+    t = (q0 * v0 + q1 * v1 + q2 * v2) / (v0 * v0 + v1 * v1 + v2 * v2)
+    t = t if t < one else one
+    t = t if t > zero else zero
+    e0, e1, e2 = q0 - t * v0, q1 - t * v1, q2 - t * v2
+    return e0 * e0 + e1 * e1 + e2 * e2, a0 + t * v0, a1 + t * v1, a2 + t * v2
+
+
+@numba.njit(nogil=True)
+def _general(t0, t1, t2, c00, c01, c02, g, k, one, zero):
+    """``Prepared.project`` of one point into general simplex ``k`` of the table ``g`` (per
+    row its corners 1..3 relative to corner 0 at ``c0``, then the inverse edge matrix,
+    row-major), the same operations in the same order, not contracted (see :class:`Tables`
+    on what XLA contracts there): a point inside comes back as it is; else the first facet
+    whose plane's projection lands in it; else the nearest clamped edge projection, the
+    first of equals. (Its own function, not inlined into the orthoschemes' step.)"""
+    r0, r1, r2 = t0 - c00, t1 - c01, t2 - c02
+    i00, i01, i02, i10, i11, i12, i20, i21, i22 = (g[k, 9], g[k, 10], g[k, 11], g[k, 12],
+                                                   g[k, 13], g[k, 14], g[k, 15], g[k, 16],
+                                                   g[k, 17])
+    h0, h1, h2 = -(i00 + i10 + i20), -(i01 + i11 + i21), -(i02 + i12 + i22)  # lam_0's
+    l1 = i00 * r0 + i01 * r1 + i02 * r2
+    l2 = i10 * r0 + i11 * r1 + i12 * r2
+    l3 = i20 * r0 + i21 * r1 + i22 * r2
+    l0 = one - (l1 + l2 + l3)
+    if l0 >= zero and l1 >= zero and l2 >= zero and l3 >= zero:
+        return t0, t1, t2
+    ok, s = _facet(l0, h0, h1, h2, l1, i00, i01, i02, l2, i10, i11, i12, l3, i20, i21, i22,
+                   zero)
+    if ok:
+        return (r0 - s * h0) + c00, (r1 - s * h1) + c01, (r2 - s * h2) + c02
+    ok, s = _facet(l1, i00, i01, i02, l0, h0, h1, h2, l2, i10, i11, i12, l3, i20, i21, i22,
+                   zero)
+    if ok:
+        return (r0 - s * i00) + c00, (r1 - s * i01) + c01, (r2 - s * i02) + c02
+    ok, s = _facet(l2, i10, i11, i12, l0, h0, h1, h2, l1, i00, i01, i02, l3, i20, i21, i22,
+                   zero)
+    if ok:
+        return (r0 - s * i10) + c00, (r1 - s * i11) + c01, (r2 - s * i12) + c02
+    ok, s = _facet(l3, i20, i21, i22, l0, h0, h1, h2, l1, i00, i01, i02, l2, i10, i11, i12,
+                   zero)
+    if ok:
+        return (r0 - s * i20) + c00, (r1 - s * i21) + c01, (r2 - s * i22) + c02
+    # Edges (and with them corners), corner 0 at the origin; in itertools.combinations'
+    # order, a later one taken only if strictly nearer.
+    u0, u1, u2, v0, v1, v2, w0, w1, w2 = (g[k, 0], g[k, 1], g[k, 2], g[k, 3], g[k, 4],
+                                          g[k, 5], g[k, 6], g[k, 7], g[k, 8])
+    best, y0, y1, y2 = _edge(r0, r1, r2, zero, zero, zero, u0, u1, u2, one, zero)
+    for e in range(5):
+        if e == 0:
+            d, z0, z1, z2 = _edge(r0, r1, r2, zero, zero, zero, v0, v1, v2, one, zero)
+        elif e == 1:
+            d, z0, z1, z2 = _edge(r0, r1, r2, zero, zero, zero, w0, w1, w2, one, zero)
+        elif e == 2:
+            d, z0, z1, z2 = _edge(r0, r1, r2, u0, u1, u2, v0, v1, v2, one, zero)
+        elif e == 3:
+            d, z0, z1, z2 = _edge(r0, r1, r2, u0, u1, u2, w0, w1, w2, one, zero)
+        else:
+            d, z0, z1, z2 = _edge(r0, r1, r2, v0, v1, v2, w0, w1, w2, one, zero)
+        if d < best:
+            best, y0, y1, y2 = d, z0, z1, z2
+    return y0 + c00, y1 + c01, y2 + c02
+
+
+@numba.njit(inline="always")
+def _project(t0, t1, t2, v, code, o, g, i, one, zero):
+    """The exact projection of one point into row ``i``'s simplex (:class:`Tables`' ``(v,
+    code, o, g)``; ``one``, ``zero`` in their dtype): for an orthoscheme
+    ``Orthoscheme.project``, the same operations in the same order (with XLA's
+    contractions, :func:`_muladd`), else :func:`_general`. (Arrays are indexed, not sliced
+    nor unpacked from a tuple, in the loops: each view or unpacking costs atomic reference
+    counts, which threads then contend for.)"""
     c = code[i]
+    if c < 0:
+        return _general(t0, t1, t2, v[i, 0], v[i, 1], v[i, 2], g, -1 - c, one, zero)
     r0, r1, r2 = t0 - v[i, 0], t1 - v[i, 1], t2 - v[i, 2]
-    p0 = r0 * o[c, 0] + r1 * o[c, 1] + r2 * o[c, 2]
-    p1 = r0 * o[c, 3] + r1 * o[c, 4] + r2 * o[c, 5]
-    p2 = r0 * o[c, 6] + r1 * o[c, 7] + r2 * o[c, 8]
+    p0 = _muladd(r2, o[c, 2], _muladd(r0, o[c, 0], r1 * o[c, 1]))
+    p1 = _muladd(r2, o[c, 5], _muladd(r0, o[c, 3], r1 * o[c, 4]))
+    p2 = _muladd(r2, o[c, 8], _muladd(r0, o[c, 6], r1 * o[c, 7]))
     m00, m11, m22 = p0 * o[c, 9], p1 * o[c, 12], p2 * o[c, 14]
     if m00 <= one and m22 >= zero and m00 >= m11 and m11 >= m22:
         return t0, t1, t2
@@ -143,13 +249,13 @@ def _project(t0, t1, t2, v, code, o, i, one, zero):
     z1 = z1 if z1 > zero else zero
     z2 = z2 if z2 < one else one
     z2 = z2 if z2 > zero else zero
-    return (v[i, 0] + (z0 * o[c, 0] + z1 * o[c, 3] + z2 * o[c, 6]),
-            v[i, 1] + (z0 * o[c, 1] + z1 * o[c, 4] + z2 * o[c, 7]),
-            v[i, 2] + (z0 * o[c, 2] + z1 * o[c, 5] + z2 * o[c, 8]))
+    return (v[i, 0] + _muladd(z2, o[c, 6], _muladd(z0, o[c, 0], z1 * o[c, 3])),
+            v[i, 1] + _muladd(z2, o[c, 7], _muladd(z0, o[c, 1], z1 * o[c, 4])),
+            v[i, 2] + _muladd(z2, o[c, 8], _muladd(z0, o[c, 2], z1 * o[c, 5])))
 
 
 @numba.njit(inline="always")
-def _move(src, i, nb, inv_cnt, v, code, o, omega, over, one, zero):
+def _move(src, i, nb, inv_cnt, v, code, o, g, omega, over, one, zero):
     """Row ``i``'s new position: its neighbours' centroid in ``src`` (rows ``n + 1``, the
     last zero; ``nb`` is ``n`` for none), moved ``omega`` of the way from its ``src``
     position if ``over``, into its simplex; ``inv_cnt`` 0 for a row without neighbours
@@ -168,14 +274,17 @@ def _move(src, i, nb, inv_cnt, v, code, o, omega, over, one, zero):
         s2 += src[j, 2]
     # One projection, whichever the target: with two inlined copies of it the step took
     # 4x the time.
+    # Damped, ``x + omega * (s * w - x)`` with both of XLA's contractions.
     w = inv_cnt[i]
-    if w > zero:
+    if w > zero and over:
+        t0 = _muladd(omega, _muladd(s0, w, -x0), x0)
+        t1 = _muladd(omega, _muladd(s1, w, -x1), x1)
+        t2 = _muladd(omega, _muladd(s2, w, -x2), x2)
+    elif w > zero:
         t0, t1, t2 = s0 * w, s1 * w, s2 * w
-        if over:
-            t0, t1, t2 = x0 + omega * (t0 - x0), x1 + omega * (t1 - x1), x2 + omega * (t2 - x2)
     else:
         t0, t1, t2 = x0, x1, x2
-    return _project(t0, t1, t2, v, code, o, i, one, zero)
+    return _project(t0, t1, t2, v, code, o, g, i, one, zero)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -186,11 +295,11 @@ def _sweep(src, dst, nb, inv_cnt, ortho, step, over, one, zero, lo, hi):
     between two phases of ``_threads.in_turn`` can set it). (With the records fused into
     the step, each row's terms from the positions the step reads, a record still took
     0.9x its own pass: its square roots and divisions, not its reads, are its time.)"""
-    v, code, o = ortho
+    v, code, o, g = ortho
     omega = step[0]
     for i in range(lo, hi):
-        dst[i, 0], dst[i, 1], dst[i, 2] = _move(src, i, nb, inv_cnt, v, code, o, omega, over,
-                                                one, zero)
+        dst[i, 0], dst[i, 1], dst[i, 2] = _move(src, i, nb, inv_cnt, v, code, o, g, omega,
+                                                over, one, zero)
     return 0.0, 0.0, 0.0, 0.0
 
 
@@ -210,11 +319,11 @@ def _sweep_estimate(x, d, start, nb, inv_cnt, ortho, step, one, zero, lo, hi):
     took the same.)"""
     dd = dnd = 0.0
     n = x.shape[0] - 1
-    v, code, o = ortho
+    v, code, o, g = ortho
     omega = step[0]
     for i in range(lo, hi):
         a0, a1, a2 = x[i, 0], x[i, 1], x[i, 2]
-        b0, b1, b2 = _move(x, i, nb, inv_cnt, v, code, o, omega, True, one, zero)
+        b0, b1, b2 = _move(x, i, nb, inv_cnt, v, code, o, g, omega, True, one, zero)
         x[i, 0], x[i, 1], x[i, 2] = b0, b1, b2
         d0, d1, d2 = b0 - a0, b1 - a1, b2 - a2
         d[i, 0], d[i, 1], d[i, 2] = d0, d1, d2
@@ -248,7 +357,7 @@ def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
     n = x.shape[0] - 1
     energy = vec = gap = 0.0
     res = zero
-    v, code, o = ortho
+    v, code, o, gt = ortho
     for i in range(lo, hi):
         x0, x1, x2 = x[i, 0], x[i, 1], x[i, 2]
         t0 = t1 = t2 = g0 = g1 = g2 = e = zero
@@ -270,15 +379,24 @@ def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
             vec += np.sqrt(np.float64(t0 * t0 + t1 * t1 + t2 * t2)) / deg
         if objective:
             g0, g1, g2 = g0 * weight, g1 * weight, g2 * weight
-            p0, p1, p2 = _project(x0 - g0, x1 - g1, x2 - g2, v, code, o, i, one, zero)
+            p0, p1, p2 = _project(x0 - g0, x1 - g1, x2 - g2, v, code, o, gt, i, one,
+                                  zero)
             res = max(res, abs(x0 - p0), abs(x1 - p1), abs(x2 - p2))
             # g . (x - v) at the corner v minimising g . v: the path's partial sums.
+            # (a general simplex: corner 0 plus the least of 0 and its other corners')
             c = code[i]
             dot = g0 * v[i, 0] + g1 * v[i, 1] + g2 * v[i, 2]
             low = dot
+            rel = zero
             for k in range(3):
-                dot += g0 * o[c, 3 * k] + g1 * o[c, 1 + 3 * k] + g2 * o[c, 2 + 3 * k]
-                low = min(low, dot)
+                if c >= 0:
+                    dot += g0 * o[c, 3 * k] + g1 * o[c, 1 + 3 * k] + g2 * o[c, 2 + 3 * k]
+                    low = min(low, dot)
+                else:
+                    a = -1 - c
+                    rel = min(rel, g0 * gt[a, 3 * k] + g1 * gt[a, 1 + 3 * k]
+                              + g2 * gt[a, 2 + 3 * k])
+            low += rel
             gap += np.float64(g0 * x0 + g1 * x1 + g2 * x2 - low)
     return energy, vec, np.float64(res), gap
 
@@ -289,15 +407,45 @@ def _sums(parts):
     return sum(e), sum(v), max(r), sum(g)
 
 
+def _rows(projection) -> tuple:
+    """The simplices of a projection (:func:`dmtjax._prepared.prepare`'s) as one row kind
+    per vertex: ``(v (n, 3), code (n,) int32, o (m, 15), g (k, 18))``. An orthoscheme row
+    has ``v`` its first corner and ``code`` its row of ``o`` (:func:`_compact`); a general
+    one ``v`` its corner 0 and ``code = -1 - j`` for row ``j`` of ``g`` (``Prepared``'s
+    other corners relative to corner 0, then its inverse edge matrix)."""
+    parts, index = (projection.parts, projection.index) if isinstance(projection, Split) \
+        else ((projection,), (slice(None),))
+    first = [np.asarray((p.v0 if isinstance(p, Orthoscheme) else p.c0)[0]) for p in parts]
+    v = np.empty((sum(map(len, first)), 3), first[0].dtype)
+    code = np.empty(len(v), np.int32)
+    o, g = np.zeros((0, 15), v.dtype), np.zeros((0, 18), v.dtype)
+    for p, rows in zip(parts, index):
+        if isinstance(p, Orthoscheme):
+            v[rows], code[rows], o = _compact(_pack(p))
+        else:
+            v[rows] = np.stack(p.c0, axis=1)
+            g = np.ascontiguousarray(np.stack(p.rel + p.inv, axis=1), v.dtype)
+            code[rows] = -1 - np.arange(len(g), dtype=np.int32)
+    return v, code, o, g
+
+
 class Tables:
     """What the host pass needs of one prepared mesh: neighbours (``n`` for none), the
-    reciprocal counts (0 for a vertex without neighbours), the orthoschemes
-    (:func:`_compact`), in mesh order and (for Gauss-Seidel, built on first use) in class
-    order."""
+    reciprocal counts (0 for a vertex without neighbours), the simplices (:func:`_rows`),
+    in mesh order and (for Gauss-Seidel, built on first use) in class order.
 
-    def __init__(self, nb, inv_cnt, ortho: Orthoscheme, colour):
+    Orthoscheme rows, and the relaxation's damping, are computed as the XLA path's step
+    is, contractions into fused multiply-adds included (:func:`_muladd`): positions bit
+    for bit those of the XLA path. General rows (:func:`_general`) are not contracted:
+    XLA:CPU contracts a product into the sum that reads it where that product has no
+    other use inside the loop it emits, and it splits that projection into loops and
+    per-coordinate branches by its own fusion decisions, so the contractions there are
+    not fixed by the operations. On those rows (and, through the neighbour sums, on the
+    rows they reach) the two paths agree to rounding (tested)."""
+
+    def __init__(self, nb, inv_cnt, projection, colour):
         self.nb, self.inv_cnt = nb.astype(np.int32), inv_cnt
-        self.ortho = _compact(_pack(ortho))  # (v0, code, table)
+        self.ortho = _rows(projection)  # (v, code, o, g)
         self._colour = colour  # () -> the colouring (_sweep.colouring's)
         self._class_order = None
         self._lock = threading.Lock()
@@ -320,23 +468,26 @@ class Tables:
                 self._class_order = types.SimpleNamespace(
                     order=order, inverse=inverse[:n], nb=table.astype(np.int32),
                     inv_cnt=self.inv_cnt[order],
-                    ortho=(self.ortho[0][order], self.ortho[1][order], self.ortho[2]),
+                    ortho=(self.ortho[0][order], self.ortho[1][order]) + self.ortho[2:],
                     bounds=bounds, ranges=[pieces(a, b) for a, b in zip(bounds[:-1], bounds[1:])])
             return self._class_order
 
 
 def eligible(mesh, projection) -> bool:
-    """Whether the host pass applies: CPU arrays, 3D, every simplex an orthoscheme."""
-    return (mesh.dim == 3 and isinstance(projection, Orthoscheme)
-            and jax.default_backend() == "cpu" and mesh.n_vertices > 0)
+    """Whether the host pass applies: CPU arrays, 3D, the projection prepared on the host
+    (orthoschemes, general simplices or both: not traced)."""
+    parts = projection.parts if isinstance(projection, Split) else (projection,)
+    return (mesh.dim == 3 and jax.default_backend() == "cpu" and mesh.n_vertices > 0
+            and all(isinstance(p, Orthoscheme | Prepared) for p in parts)
+            and all(isinstance(a, np.ndarray) for a in jax.tree.leaves(projection)))
 
 
 @numba.njit(cache=True, nogil=True)
 def _project_rows(x, ortho, one, zero, lo, hi):
-    v, code, o = ortho
+    v, code, o, g = ortho
     for i in range(lo, hi):
-        x[i, 0], x[i, 1], x[i, 2] = _project(x[i, 0], x[i, 1], x[i, 2], v, code, o, i, one,
-                                             zero)
+        x[i, 0], x[i, 1], x[i, 2] = _project(x[i, 0], x[i, 1], x[i, 2], v, code, o, g, i,
+                                             one, zero)
     return 0.0, 0.0, 0.0, 0.0
 
 

@@ -197,7 +197,8 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
     ``fn`` None: no objective and no stopping test (``relax``).
 
     On the CPU, where the solver has a compiled pass (:meth:`AbstractSolver.on_host`: the
-    relaxation with the exact projection, SOR) for the mesh (3D, all orthoschemes) and the
+    relaxation with the exact projection, SOR) for the mesh (3D, its projection prepared on
+    the host: orthoschemes and general simplices) and the
     objective, if any, is the energy, the same loop runs on the host around it
     (:func:`_on_host`): no XLA compilation, no copies between steps.
 

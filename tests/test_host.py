@@ -1,5 +1,7 @@
 """The CPU pass (dmtjax._host) against the XLA path it replaces: the same positions bit for
-bit (Jacobi, Gauss-Seidel), the same SOR run to rounding, the same records."""
+bit on orthoschemes (Jacobi, Gauss-Seidel, damped or not, below and above the threads'
+threshold), to rounding on general simplices (a band's filled holes) and for SOR's
+estimated omega, the same records."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -7,17 +9,17 @@ import pytest
 from helpers import ball
 
 import dmtjax
-from dmtjax import _host
+from dmtjax import _host, _threads
 from dmtjax._x64 import x64_for
 
 
-def _runs(dtype, monkeypatch, run):
+def _runs(dtype, monkeypatch, run, size=7, **band):
     """``run(mesh)`` on the host pass and on the XLA path, each on its own new mesh (the
-    preparation is cached per mesh)."""
-    dens, _ = ball(7)
+    preparation is cached per mesh); ``band``: ``t_out`` for a mesh with an unknown band."""
+    dens, _ = ball(size)
     out = []
     for host in (True, False):
-        mesh = dmtjax.extract_volume(dens.astype(dtype), t_in=0.0)
+        mesh = dmtjax.extract_volume(dens.astype(dtype), t_in=0.0, **band)
         with monkeypatch.context() as m:
             if not host:
                 m.setattr(_host, "eligible", lambda *a: False)
@@ -83,7 +85,8 @@ def test_the_pass_applies_where_it_can():
     dens, _ = ball(6)
     assert dmtjax.prepare(dmtjax.extract_volume(dens, t_in=0.0)).host() is not None
     band = dmtjax.extract_volume(dens, t_in=0.1, t_out=-0.1)  # hole fills: not orthoschemes
-    assert dmtjax.prepare(band).host() is None
+    code = dmtjax.prepare(band).host().ortho[1]
+    assert (code < 0).any() and (code >= 0).any()  # general rows among orthoschemes
     flat = dmtjax.extract_volume(ball(8, d=2)[0], t_in=0.0)  # 2D stays on XLA
     assert dmtjax.prepare(flat).host() is None
     res = dmtjax.relax(band, 3, record=())
@@ -112,7 +115,8 @@ def test_class_order_is_the_colours_stable_sort():
     np.testing.assert_array_equal(c.inverse[c.order], np.arange(n))
     np.testing.assert_array_equal(c.nb, np.r_[c.inverse, n][t.nb[c.order]])
     np.testing.assert_array_equal(c.bounds, np.r_[0, np.cumsum(np.bincount(colour))])
-    for a, b in zip(c.ortho, (t.ortho[0][c.order], t.ortho[1][c.order], t.ortho[2])):
+    assert len(c.ortho) == 4
+    for a, b in zip(c.ortho, (t.ortho[0][c.order], t.ortho[1][c.order], *t.ortho[2:])):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(c.inv_cnt, t.inv_cnt[c.order])
 
@@ -143,3 +147,104 @@ def test_vertices_cut_from_their_neighbours(monkeypatch):
     for a, b in zip(*out):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a[count == 0], np.asarray(mesh.positions)[count == 0])
+
+
+@pytest.fixture
+def threaded(monkeypatch):
+    """Every pass above the threads' threshold: small ranges, no row minimum, two cores at
+    least; yields the count of calls that handed ranges to the pool."""
+    calls = [0]
+    pool = _threads.pool
+
+    def counted(*a):
+        calls[0] += 1
+        return pool(*a)
+    monkeypatch.setattr(_threads, "ROWS", 64)
+    monkeypatch.setattr(_threads, "PARALLEL", 1)
+    monkeypatch.setattr(_threads, "CPUS", max(_threads.CPUS, 2))
+    monkeypatch.setattr(_threads, "pool", counted)
+    return calls
+
+
+def _relaxations(prep, steps=9):
+    return [dmtjax.relax(prep, steps, schedule=s, relaxation=r, record=())
+            for s in ("jacobi", "gauss-seidel") for r in (0.6, 1.0)]
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("threads", [False, True])
+def test_damped_relaxation_is_bit_identical(dtype, threads, request, monkeypatch):
+    """relaxation != 1 (and SOR's fixed omega): the damping contracted into fused
+    multiply-adds as XLA:CPU does, on one thread and on the pool's (every pass in ranges
+    of 64 rows)."""
+    calls = request.getfixturevalue("threaded") if threads else None
+
+    def run(prep):  # and SOR with a fixed omega: the damped Gauss-Seidel step
+        return _relaxations(prep) + [dmtjax.optimize(
+            prep, "energy", solver=dmtjax.solvers.SOR(relaxation=1.5), max_steps=9,
+            tol=0.0, record=())]
+    for a, b in zip(*_runs(dtype, monkeypatch, run)):
+        np.testing.assert_array_equal(a.mesh.positions, b.mesh.positions)
+    assert calls is None or calls[0] > 0
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_band_relaxation_agrees_to_rounding(dtype, monkeypatch, threaded):
+    """A band mesh (general simplices among orthoschemes) on the host pass, with the
+    threads: after one Jacobi step every orthoscheme row is the XLA path's bit for bit
+    and the general rows agree to rounding (XLA contracts their arithmetic as its fusion
+    decides); after more steps (the differences spread through the neighbour sums) all
+    rows agree to a few units in the last place."""
+    def run(prep):
+        return [dmtjax.relax(prep, 1, record=())] + _relaxations(prep, 12) + [
+            dmtjax.relax(prep, 12, record=("energy", "vector"), record_every=4)]
+    a, b = _runs(dtype, monkeypatch, run, size=8, t_out=-0.1)
+    code = dmtjax.prepare(a[0].mesh).host().ortho[1]
+    assert (code < 0).sum() > 20 and (code >= 0).sum() > 20
+    x, y = np.asarray(a[0].mesh.positions), np.asarray(b[0].mesh.positions)
+    np.testing.assert_array_equal(x[code >= 0], y[code >= 0])
+    ulps = 8 * np.finfo(dtype).eps * np.abs(y).max()
+    for p, q in zip(a, b):
+        assert p.mesh.positions.dtype == dtype
+        np.testing.assert_allclose(p.mesh.positions, q.mesh.positions, rtol=0, atol=ulps)
+    for k in ("energy", "vector"):
+        np.testing.assert_allclose(a[-1].history[k], b[-1].history[k],
+                                   rtol=1e-12 if dtype == np.float64 else 1e-5)
+    assert threaded[0] > 0
+
+
+def test_general_projection_against_the_face_enumeration():
+    """The host pass' projection on a band mesh against dmtjax.project's exact closest
+    point (every face's projection, the nearest feasible), an independent algorithm:
+    points far outside, near, and inside their simplices."""
+    mesh = dmtjax.extract_volume(ball(7)[0], t_in=0.0, t_out=-0.15)
+    tables = dmtjax.prepare(mesh, 0.01).host()
+    s = np.asarray(mesh.simplices)
+    rng = np.random.default_rng(3)
+    g = s.mean(axis=1)
+    for spread in (3.0, 0.5, 0.05):
+        x = g + spread * rng.normal(size=g.shape)
+        got = _host.project(tables, x)
+        want = np.asarray(dmtjax.project(x, s, margin=0.01))
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    general = tables.ortho[1] < 0
+    assert general.sum() > 20
+    np.testing.assert_array_equal(_host.project(tables, g), g)  # centroids stay
+
+
+def test_band_sor_agrees(monkeypatch, threaded):
+    """optimize(solver="sor") on a band mesh on the host pass: its records (the gap's
+    corners of general simplices included) and positions as the XLA path's, to rounding;
+    with a fixed omega the same."""
+    def run(prep):
+        return [dmtjax.optimize(prep, "energy", solver=s, max_steps=30, tol=0.0,
+                                record_every=5)
+                for s in ("sor", dmtjax.solvers.SOR(relaxation=1.5))]
+    for a, b in zip(*_runs(np.float64, monkeypatch, run, size=8, t_out=-0.1)):
+        assert a.steps == b.steps == 30
+        np.testing.assert_allclose(a.mesh.positions, b.mesh.positions, atol=1e-12)
+        for k in ("objective", "energy", "vector", "step_size"):
+            np.testing.assert_allclose(a.history[k], b.history[k], rtol=1e-12)
+        for k in ("residual", "gap"):
+            h, r = np.asarray(a.history[k]), np.asarray(b.history[k])
+            np.testing.assert_allclose(h, r, atol=1e-9 * np.abs(r).max())
