@@ -178,22 +178,26 @@ def _general(t0, t1, t2, c00, c01, c02, g, k, one, zero):
     l0 = one - (l1 + l2 + l3)
     if l0 >= zero and l1 >= zero and l2 >= zero and l3 >= zero:
         return t0, t1, t2
-    ok, s = _facet(l0, h0, h1, h2, l1, i00, i01, i02, l2, i10, i11, i12, l3, i20, i21, i22,
-                   zero)
-    if ok:
-        return (r0 - s * h0) + c00, (r1 - s * h1) + c01, (r2 - s * h2) + c02
-    ok, s = _facet(l1, i00, i01, i02, l0, h0, h1, h2, l2, i10, i11, i12, l3, i20, i21, i22,
-                   zero)
-    if ok:
-        return (r0 - s * i00) + c00, (r1 - s * i01) + c01, (r2 - s * i02) + c02
-    ok, s = _facet(l2, i10, i11, i12, l0, h0, h1, h2, l1, i00, i01, i02, l3, i20, i21, i22,
-                   zero)
-    if ok:
-        return (r0 - s * i10) + c00, (r1 - s * i11) + c01, (r2 - s * i12) + c02
-    ok, s = _facet(l3, i20, i21, i22, l0, h0, h1, h2, l1, i00, i01, i02, l2, i10, i11, i12,
-                   zero)
-    if ok:
-        return (r0 - s * i20) + c00, (r1 - s * i21) + c01, (r2 - s * i22) + c02
+    # The facets in turn (their gradient first, then the other three).
+    for j in range(4):
+        if j == 0:
+            ok, s = _facet(l0, h0, h1, h2, l1, i00, i01, i02, l2, i10, i11, i12, l3, i20,
+                           i21, i22, zero)
+            f0, f1, f2 = h0, h1, h2
+        elif j == 1:
+            ok, s = _facet(l1, i00, i01, i02, l0, h0, h1, h2, l2, i10, i11, i12, l3, i20,
+                           i21, i22, zero)
+            f0, f1, f2 = i00, i01, i02
+        elif j == 2:
+            ok, s = _facet(l2, i10, i11, i12, l0, h0, h1, h2, l1, i00, i01, i02, l3, i20,
+                           i21, i22, zero)
+            f0, f1, f2 = i10, i11, i12
+        else:
+            ok, s = _facet(l3, i20, i21, i22, l0, h0, h1, h2, l1, i00, i01, i02, l2, i10,
+                           i11, i12, zero)
+            f0, f1, f2 = i20, i21, i22
+        if ok:
+            return (r0 - s * f0) + c00, (r1 - s * f1) + c01, (r2 - s * f2) + c02
     # Edges (and with them corners), corner 0 at the origin; in itertools.combinations'
     # order, a later one taken only if strictly nearer.
     u0, u1, u2, v0, v1, v2, w0, w1, w2 = (g[k, 0], g[k, 1], g[k, 2], g[k, 3], g[k, 4],

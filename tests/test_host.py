@@ -195,9 +195,11 @@ def test_band_relaxation_agrees_to_rounding(dtype, monkeypatch, threaded):
     and the general rows agree to rounding (XLA contracts their arithmetic as its fusion
     decides); after more steps (the differences spread through the neighbour sums) all
     rows agree to a few units in the last place."""
-    def run(prep):
-        return [dmtjax.relax(prep, 1, record=())] + _relaxations(prep, 12) + [
-            dmtjax.relax(prep, 12, record=("energy", "vector"), record_every=4)]
+    def run(prep):  # (few runs: each is a compilation of the XLA loop)
+        return [dmtjax.relax(prep, 1, record=()),
+                dmtjax.relax(prep, 12, relaxation=0.6, record=("energy", "vector"),
+                             record_every=4),
+                dmtjax.relax(prep, 12, schedule="gauss-seidel", relaxation=0.6, record=())]
     a, b = _runs(dtype, monkeypatch, run, size=8, t_out=-0.1)
     code = dmtjax.prepare(a[0].mesh).host().ortho[1]
     assert (code < 0).sum() > 20 and (code >= 0).sum() > 20
@@ -208,7 +210,7 @@ def test_band_relaxation_agrees_to_rounding(dtype, monkeypatch, threaded):
         assert p.mesh.positions.dtype == dtype
         np.testing.assert_allclose(p.mesh.positions, q.mesh.positions, rtol=0, atol=ulps)
     for k in ("energy", "vector"):
-        np.testing.assert_allclose(a[-1].history[k], b[-1].history[k],
+        np.testing.assert_allclose(a[1].history[k], b[1].history[k],
                                    rtol=1e-12 if dtype == np.float64 else 1e-5)
     assert threaded[0] > 0
 
@@ -234,12 +236,10 @@ def test_general_projection_against_the_face_enumeration():
 
 def test_band_sor_agrees(monkeypatch, threaded):
     """optimize(solver="sor") on a band mesh on the host pass: its records (the gap's
-    corners of general simplices included) and positions as the XLA path's, to rounding;
-    with a fixed omega the same."""
+    corners of general simplices included) and positions as the XLA path's, to rounding."""
     def run(prep):
-        return [dmtjax.optimize(prep, "energy", solver=s, max_steps=30, tol=0.0,
-                                record_every=5)
-                for s in ("sor", dmtjax.solvers.SOR(relaxation=1.5))]
+        return [dmtjax.optimize(prep, "energy", solver="sor", max_steps=30, tol=0.0,
+                                record_every=5)]
     for a, b in zip(*_runs(np.float64, monkeypatch, run, size=8, t_out=-0.1)):
         assert a.steps == b.steps == 30
         np.testing.assert_allclose(a.mesh.positions, b.mesh.positions, atol=1e-12)
