@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from jaxtyping import Bool, Float, Int
 from scipy.sparse import coo_matrix
@@ -9,6 +10,7 @@ from scipy.sparse.csgraph import connected_components
 
 from ._mesh import DualMesh
 from ._surface import _ring_links, barycentric_np, surface
+from ._threads import in_parallel, pieces
 
 
 def boundary_edges(mesh: DualMesh) -> Int[np.ndarray, "b 2"]:
@@ -113,99 +115,154 @@ _R3 *= np.sign(np.linalg.det(_R3))
 _R2 = np.array([[np.cos(0.4321), -np.sin(0.4321)], [np.sin(0.4321), np.cos(0.4321)]])
 
 
-def _candidates(cmin, cmax, q):
-    """(query, cell) pairs whose bounding boxes share a grid cell.
+# The ray crossings, compiled. The queries are sorted into a uniform grid over their
+# projection along the ray (y in 2D, (y, z) in 3D), in CSR form (grid cell -> queries), and
+# each segment or triangle of the surface tests only the queries of the grid cells its
+# projected box covers, and of those only the ones in the box (where, exactly, every
+# crossing lies): the work grows with the points plus the surface, not their product, the
+# surface is read once in its own order, and the result does not depend on the grid. The
+# predicates are those of the NumPy reference (tests/helpers.py, ``winding_2d``,
+# ``winding_3d``), operation for operation, so that the winding numbers are the same
+# integers.
 
-    ``cmin, cmax``: ``(c, k)`` box corners of the cells (segments or triangles) in the k
-    coordinates transverse to the ray; ``q``: ``(N, k)`` queries. Returns index arrays.
-    """
-    k = cmin.shape[1]
-    h = 2 * max(float(np.median(cmax - cmin)) if len(cmin) else 1.0, 1e-12)
-    origin = np.minimum(cmin.min(axis=0), q.min(axis=0))
-    c0 = np.floor((cmin - origin) / h).astype(np.int64)
-    c1 = np.floor((cmax - origin) / h).astype(np.int64)
-    qc = np.floor((q - origin) / h).astype(np.int64)
-    dims = np.maximum(c1.max(axis=0), qc.max(axis=0)) + 1
-    span = c1 - c0 + 1
-    counts = np.prod(span, axis=1)
-    cid = np.repeat(np.arange(len(cmin)), counts)
-    r = np.arange(len(cid)) - np.repeat(np.cumsum(counts) - counts, counts)
-    if k == 1:
-        cell = c0[cid, 0] + r
-        qcell = qc[:, 0]
-    else:
-        sy = span[cid, 1]
-        cell = (c0[cid, 0] + r // sy) * dims[1] + c0[cid, 1] + r % sy
-        qcell = qc[:, 0] * dims[1] + qc[:, 1]
+
+@numba.njit(cache=True, nogil=True)
+def _sign(x):
+    return 1 if x > 0 else (-1 if x < 0 else 0)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _yz(p, i):
+    """The coordinates transverse to the ray: (y, z) in 3D, (y, 0) in 2D."""
+    return p[i, 1], (p[i, 2] if p.shape[1] == 3 else 0.0)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _column(v, lo, h, n):
+    """The grid column ``[0, n)`` of coordinate ``v``: monotone in ``v``, so that the
+    columns of a box's ends bound those of every query inside it."""
+    c = np.floor((v - lo) / h)
+    return 0 if c < 0 else (n - 1 if c > n - 1 else int(c))
+
+
+@numba.njit(cache=True, nogil=True)
+def _query_grid(q, lo_y, lo_z, h, ny, nz):
+    """The queries' grid cells ``(N,)`` and the CSR offsets ``(ny nz + 1,)`` of the
+    queries sorted by cell."""
+    cell = np.empty(len(q), np.int64)
+    offsets = np.zeros(ny * nz + 1, np.int64)
+    for i in range(len(q)):
+        y, z = _yz(q, i)
+        cell[i] = _column(y, lo_y, h, ny) * nz + _column(z, lo_z, h, nz)
+        offsets[cell[i] + 1] += 1
+    return cell, np.cumsum(offsets)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _edge_sign(p, u, v, qy, qz):
+    """The sign of the projected edge ``u -> v`` about ``(qy, qz)``: orient(pm, pM, q) of
+    its endpoints in index order (exact zeros broken as for q moved by (-eta, 1) eps),
+    negated when ``u > v``."""
+    m, M = min(u, v), max(u, v)
+    dx, dy = p[M, 1] - p[m, 1], p[M, 2] - p[m, 2]
+    o = dx * (qz - p[m, 2]) - dy * (qy - p[m, 1])
+    s = _sign(o) if o != 0 else (_sign(dx) if dx != 0 else _sign(dy))
+    return s if u < v else -s
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _crossing_3d(p, t0, t1, t2, qx, qy, qz):
+    """The ray from q crosses triangle ``(t0, t1, t2)``: +-1 (front, back), else 0. In
+    the projected triangle when its three edge signs agree (their common sign is its
+    orientation seen along the ray); ahead of q when the sign of normal . (p0 - q) is it."""
+    s0 = _edge_sign(p, t0, t1, qy, qz)
+    if s0 == 0 or _edge_sign(p, t1, t2, qy, qz) != s0 or _edge_sign(p, t2, t0, qy, qz) != s0:
+        return 0
+    ax, ay, az = p[t1, 0] - p[t0, 0], p[t1, 1] - p[t0, 1], p[t1, 2] - p[t0, 2]
+    bx, by, bz = p[t2, 0] - p[t0, 0], p[t2, 1] - p[t0, 1], p[t2, 2] - p[t0, 2]
+    dot = (ay * bz - az * by) * (p[t0, 0] - qx) + (az * bx - ax * bz) * (p[t0, 1] - qy) \
+        + (ax * by - ay * bx) * (p[t0, 2] - qz)
+    return s0 if _sign(dot) == s0 else 0
+
+
+@numba.njit(cache=True, nogil=True)
+def _crossings_rows(p, cells, qs, box, h, ny, nz, offsets, a, b):
+    """The crossings of surface cells ``a:b`` with the rays of the sorted queries ``qs``:
+    ``(query, sign)`` arrays. 2D: half-open in y (a segment counts when min y <= qy <
+    max y, so a vertex shared by two segments counts once), right of q by the sign of one
+    orientation; 3D: :func:`_crossing_3d`."""
+    lo_y, hi_y, lo_z, hi_z = box
+    hq, hs = np.empty(256, np.int64), np.empty(256, np.int64)
+    m = 0
+    for j in range(a, b):
+        y0, z0 = _yz(p, cells[j, 0])
+        y1, z1 = y0, z0
+        for k in range(1, cells.shape[1]):
+            y, z = _yz(p, cells[j, k])
+            y0, y1, z0, z1 = min(y0, y), max(y1, y), min(z0, z), max(z1, z)
+        if y1 < lo_y or y0 > hi_y or z1 < lo_z or z0 > hi_z:
+            continue
+        for cy in range(_column(y0, lo_y, h, ny), _column(y1, lo_y, h, ny) + 1):
+            for cz in range(_column(z0, lo_z, h, nz), _column(z1, lo_z, h, nz) + 1):
+                for i in range(offsets[cy * nz + cz], offsets[cy * nz + cz + 1]):
+                    if p.shape[1] == 2:
+                        u, v = cells[j, 0], cells[j, 1]
+                        qy = qs[i, 1]
+                        if not (y0 <= qy < y1):
+                            continue
+                        up = _sign(p[v, 1] - p[u, 1])
+                        o = (p[v, 0] - p[u, 0]) * (qy - p[u, 1]) \
+                            - (p[v, 1] - p[u, 1]) * (qs[i, 0] - p[u, 0])
+                        s = up if _sign(o) == up else 0  # q left of an upward segment, ...
+                    else:
+                        if qs[i, 1] < y0 or qs[i, 1] > y1 or qs[i, 2] < z0 or qs[i, 2] > z1:
+                            continue
+                        s = _crossing_3d(p, cells[j, 0], cells[j, 1], cells[j, 2],
+                                         qs[i, 0], qs[i, 1], qs[i, 2])
+                    if s != 0:
+                        if m == len(hq):
+                            hq, hs = np.concatenate((hq, hq)), np.concatenate((hs, hs))
+                        hq[m], hs[m] = i, s
+                        m += 1
+    return hq[:m], hs[:m]
+
+
+def _crossings(p, cells, q):
+    """Winding numbers ``(N,)`` of the closed surface ``(p, cells)`` (segments in 2D,
+    triangles in 3D) about the queries ``q``: the signed crossings of the rays
+    q + t (1, 0[, 0]), t > 0, +1 where the ray leaves through a triangle's front (3D) or a
+    segment crosses upwards (2D).
+
+    Each edge's orientation is computed from its endpoints in index order, so two
+    triangles sharing an edge see it identically and ties resolve the same way
+    (simulation of simplicity for the query point): every crossing is counted once, with
+    its sign.
+
+    The grid has about one query per cell (its side from the queries' projected box and
+    count), no more cells than queries; the surface's cells run in fixed ranges on all
+    cores, each returning its crossings."""
+    p, q = np.ascontiguousarray(p, np.float64), np.ascontiguousarray(q, np.float64)
+    cells = np.ascontiguousarray(cells, np.int64)
+    n = len(q)
+    y, z = q[:, 1], q[:, 2] if p.shape[1] == 3 else np.zeros(1)
+    box = (float(y.min()), float(y.max()), float(z.min()), float(z.max()))
+    wy, wz = box[1] - box[0], box[3] - box[2]
+    h = max(np.sqrt(wy * wz / n), max(wy, wz) / n) or 1.0
+    ny, nz = int(wy / h) + 1, int(wz / h) + 1
+    cell, offsets = _query_grid(q, box[0], box[2], h, ny, nz)
     order = np.argsort(cell, kind="stable")
-    cell, cid = cell[order], cid[order]
-    lo = np.searchsorted(cell, qcell, side="left")
-    n = np.searchsorted(cell, qcell, side="right") - lo
-    qi = np.repeat(np.arange(len(q)), n)
-    ci = cid[np.repeat(lo, n) + np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)]
-    return qi, ci
-
-
-def _winding_2d(pts, seg, q):
-    """Winding numbers of the curves about the points: the signed crossings of the rays
-    q + t (1, 0), t > 0, +1 where a segment crosses upwards.
-
-    Half-open in y (a segment counts when min y <= qy < max y), so a vertex shared by two
-    segments is counted once; whether the crossing is right of q is the sign of one
-    orientation, without a division.
-    """
-    y = pts[seg][:, :, 1]
-    qi, si = _candidates(y.min(axis=1)[:, None], y.max(axis=1)[:, None], q[:, 1:])
-    a, b, qq = pts[seg[si, 0]], pts[seg[si, 1]], q[qi]
-    lo, hi = np.minimum(a[:, 1], b[:, 1]), np.maximum(a[:, 1], b[:, 1])
-    span = (lo <= qq[:, 1]) & (qq[:, 1] < hi)
-    up = np.sign(b[:, 1] - a[:, 1])
-    o = (b[:, 0] - a[:, 0]) * (qq[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (qq[:, 0] - a[:, 0])
-    hit = span & (np.sign(o) == up)  # q left of an upward segment, right of a downward one
-    return np.bincount(qi[hit], weights=up[hit], minlength=len(q)).astype(np.int64)
-
-
-def _sign_orient(pm, pM, q):
-    """Sign of orient(pm, pM, q) with exact zeros broken as for q moved by (-eta, 1)*eps."""
-    dx, dy = pM[:, 0] - pm[:, 0], pM[:, 1] - pm[:, 1]
-    o = dx * (q[:, 1] - pm[:, 1]) - dy * (q[:, 0] - pm[:, 0])
-    tie = np.where(dx != 0, np.sign(dx), np.sign(dy))
-    return np.where(o != 0, np.sign(o), tie)
-
-
-def _winding_3d(pts, tri, q, chunk=2_000_000):
-    """Winding numbers of the surface about the points: the signed crossings of the rays
-    q + t (1, 0, 0), t > 0, +1 where the ray leaves through a triangle's front.
-
-    Projected onto (y, z), a query is in a triangle when the three edge orientations agree,
-    and their common sign is the triangle's orientation seen along the ray. Each edge's
-    orientation is computed from its endpoints in index order, so two triangles sharing an
-    edge see it identically and ties resolve the same way (simulation of simplicity for the
-    query point): every crossing is counted once, with its sign.
-    """
-    yz = pts[:, 1:]
-    qi_all, ti_all = _candidates(yz[tri].min(axis=1), yz[tri].max(axis=1), q[:, 1:])
-    w = np.zeros(len(q), np.int64)
-    for s in range(0, len(qi_all), chunk):
-        qi, ti = qi_all[s:s + chunk], ti_all[s:s + chunk]
-        t, qq = tri[ti], q[qi]
-        signs = []
-        for i, j in ((0, 1), (1, 2), (2, 0)):
-            u, v = t[:, i], t[:, j]
-            sgn = _sign_orient(yz[np.minimum(u, v)], yz[np.maximum(u, v)], qq[:, 1:])
-            signs.append(np.where(u < v, sgn, -sgn))
-        s0, s1, s2 = signs
-        inside = (s0 == s1) & (s1 == s2) & (s0 != 0)
-        p0, p1, p2 = pts[t[:, 0]], pts[t[:, 1]], pts[t[:, 2]]
-        ahead = np.sign(np.einsum("ni,ni->n", np.cross(p1 - p0, p2 - p0), p0 - qq)) == s0
-        hit = inside & ahead
-        w += np.bincount(qi[hit], weights=s0[hit], minlength=len(q)).astype(np.int64)
+    hits = in_parallel(_crossings_rows, pieces(0, len(cells)), p, cells,
+                       np.ascontiguousarray(q[order]), box, h, ny, nz, offsets)
+    w = np.empty(n, np.int64)
+    w[order] = np.bincount(np.concatenate([i for i, _ in hits]), minlength=n,
+                           weights=np.concatenate([s for _, s in hits])).astype(np.int64)
     return w
 
 
-def _winding(mesh: DualMesh, points, kind: str):
+def _winding(mesh: DualMesh, points, kind: str, count=_crossings):
     """Integer winding numbers ``(N,)`` of the closed surface about ``points`` (checked),
-    and the surface ``(pts, cells)``."""
+    and the surface ``(pts, cells)``. ``count(p, cells, q)``: the crossings in normalised,
+    rotated coordinates (the tests pass the NumPy reference)."""
     if not is_closed(mesh):
         raise ValueError("the surface is open: inside/outside is undefined "
                          f"({len(boundary_edges(mesh))} open rings)")
@@ -229,7 +286,7 @@ def _winding(mesh: DualMesh, points, kind: str):
         p, q, _ = _normalised(pts, points[near])
         r = _R2 if mesh.dim == 2 else _R3
         p, q = p @ r.T, q @ r.T
-        w[near] = (_winding_2d if mesh.dim == 2 else _winding_3d)(p, cells, q)
+        w[near] = count(p, cells, q)
     return w, (pts, cells)
 
 

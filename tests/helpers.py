@@ -146,3 +146,94 @@ def conforming_with_every_facet_point(mesh):
             cells += [(u, f), (f, v)] if d == 2 else [(n + r, u, f), (n + r, f, v)]
     pts = np.concatenate([x, hubs, dmtjax.edge_points(mesh, x)])
     return pts, np.array(cells, np.int64).reshape(-1, d)
+
+
+# The ray-crossing winding numbers in NumPy: the reference for dmtjax._topology's compiled
+# pass (``_crossings``), on small surfaces. The same predicates, operation for operation;
+# the candidate pairs from a grid of its own (any grid gives the same result: a triangle
+# counts only for queries in its closed projected box).
+
+
+def _candidates(cmin, cmax, q):
+    """(query, cell) pairs whose bounding boxes share a grid cell.
+
+    ``cmin, cmax``: ``(c, k)`` box corners of the cells (segments or triangles) in the k
+    coordinates transverse to the ray; ``q``: ``(N, k)`` queries. Returns index arrays.
+    """
+    k = cmin.shape[1]
+    h = 2 * max(float(np.mean(cmax - cmin)) if len(cmin) else 1.0, 1e-12)
+    origin = np.minimum(cmin.min(axis=0), q.min(axis=0))
+    c0 = np.floor((cmin - origin) / h).astype(np.int64)
+    c1 = np.floor((cmax - origin) / h).astype(np.int64)
+    qc = np.floor((q - origin) / h).astype(np.int64)
+    dims = np.maximum(c1.max(axis=0), qc.max(axis=0)) + 1
+    span = c1 - c0 + 1
+    counts = np.prod(span, axis=1)
+    cid = np.repeat(np.arange(len(cmin)), counts)
+    r = np.arange(len(cid)) - np.repeat(np.cumsum(counts) - counts, counts)
+    if k == 1:
+        cell = c0[cid, 0] + r
+        qcell = qc[:, 0]
+    else:
+        sy = span[cid, 1]
+        cell = (c0[cid, 0] + r // sy) * dims[1] + c0[cid, 1] + r % sy
+        qcell = qc[:, 0] * dims[1] + qc[:, 1]
+    order = np.argsort(cell, kind="stable")
+    cell, cid = cell[order], cid[order]
+    lo = np.searchsorted(cell, qcell, side="left")
+    n = np.searchsorted(cell, qcell, side="right") - lo
+    qi = np.repeat(np.arange(len(q)), n)
+    ci = cid[np.repeat(lo, n) + np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)]
+    return qi, ci
+
+
+def winding_2d(pts, seg, q):
+    """Winding numbers of the curves about the points: the signed crossings of the rays
+    q + t (1, 0), t > 0, +1 where a segment crosses upwards. Half-open in y (a segment
+    counts when min y <= qy < max y); right of q is the sign of one orientation."""
+    y = pts[seg][:, :, 1]
+    qi, si = _candidates(y.min(axis=1)[:, None], y.max(axis=1)[:, None], q[:, 1:])
+    a, b, qq = pts[seg[si, 0]], pts[seg[si, 1]], q[qi]
+    lo, hi = np.minimum(a[:, 1], b[:, 1]), np.maximum(a[:, 1], b[:, 1])
+    span = (lo <= qq[:, 1]) & (qq[:, 1] < hi)
+    up = np.sign(b[:, 1] - a[:, 1])
+    o = (b[:, 0] - a[:, 0]) * (qq[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (qq[:, 0] - a[:, 0])
+    hit = span & (np.sign(o) == up)  # q left of an upward segment, right of a downward one
+    return np.bincount(qi[hit], weights=up[hit], minlength=len(q)).astype(np.int64)
+
+
+def _sign_orient(pm, pM, q):
+    """Sign of orient(pm, pM, q) with exact zeros broken as for q moved by (-eta, 1)*eps."""
+    dx, dy = pM[:, 0] - pm[:, 0], pM[:, 1] - pm[:, 1]
+    o = dx * (q[:, 1] - pm[:, 1]) - dy * (q[:, 0] - pm[:, 0])
+    tie = np.where(dx != 0, np.sign(dx), np.sign(dy))
+    return np.where(o != 0, np.sign(o), tie)
+
+
+def winding_3d(pts, tri, q):
+    """Winding numbers of the surface about the points: the signed crossings of the rays
+    q + t (1, 0, 0), t > 0, +1 where the ray leaves through a triangle's front. Inside a
+    projected triangle (in its closed box, and its three edge orientations, each from its
+    endpoints in index order, agree), ahead of q along the ray."""
+    yz = pts[:, 1:]
+    bmin, bmax = yz[tri].min(axis=1), yz[tri].max(axis=1)
+    qi, ti = _candidates(bmin, bmax, q[:, 1:])
+    t, qq = tri[ti], q[qi]
+    inbox = np.all((bmin[ti] <= qq[:, 1:]) & (qq[:, 1:] <= bmax[ti]), axis=1)
+    signs = []
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        u, v = t[:, i], t[:, j]
+        sgn = _sign_orient(yz[np.minimum(u, v)], yz[np.maximum(u, v)], qq[:, 1:])
+        signs.append(np.where(u < v, sgn, -sgn))
+    s0, s1, s2 = signs
+    inside = inbox & (s0 == s1) & (s1 == s2) & (s0 != 0)
+    p0, p1, p2 = pts[t[:, 0]], pts[t[:, 1]], pts[t[:, 2]]
+    n, d = np.cross(p1 - p0, p2 - p0), p0 - qq
+    ahead = np.sign(n[:, 0] * d[:, 0] + n[:, 1] * d[:, 1] + n[:, 2] * d[:, 2]) == s0
+    hit = inside & ahead
+    return np.bincount(qi[hit], weights=s0[hit], minlength=len(q)).astype(np.int64)
+
+
+def winding_reference(p, cells, q):
+    """The NumPy reference of ``dmtjax._topology._crossings`` (same arguments)."""
+    return (winding_2d if p.shape[1] == 2 else winding_3d)(p, cells, q)
