@@ -258,11 +258,20 @@ def _extract(args, mesh_path=None):
 
 def _corner_points(mesh):
     """The corners of the active simplices and their labels (the points nearest the
-    surface, where inclusion can fail), deduplicated."""
+    surface, where inclusion can fail), deduplicated as ``np.unique(axis=0)`` does: rows in
+    lexicographic order, each with the label of its first occurrence. (Corners of one input
+    point are merged by index first, padding by coordinates only: ``unique``'s row sort
+    was most of the check's time on a brain.)"""
     pts = np.asarray(mesh.simplices, np.float64).reshape(-1, mesh.dim)
     lab = np.asarray(mesh.labels).reshape(-1)
-    pts, first = np.unique(pts, axis=0, return_index=True)
-    return pts, lab[first]
+    ids = np.asarray(mesh.corners).reshape(-1)
+    real = np.flatnonzero(ids >= 0)
+    first = np.sort(np.r_[real[np.unique(ids[real], return_index=True)[1]],
+                          np.flatnonzero(ids < 0)])
+    order = first[np.lexsort(pts[first].T[::-1])]  # stable: first occurrences first
+    s = pts[order]
+    keep = np.r_[True, np.any(s[1:] != s[:-1], axis=1)]
+    return s[keep], lab[order[keep]]
 
 
 def _measure(mesh, points=None, labels=None) -> dict:

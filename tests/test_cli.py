@@ -342,3 +342,19 @@ def test_console_script_help():
     assert r.returncode == 0
     for command in ("extract", "smooth", "compare", "demo"):
         assert command in r.stdout
+
+
+def test_corner_points_are_numpys_unique_rows():
+    # Corners shared by many simplices, and padding corners (index -1, told apart by
+    # their coordinates): a volume inside up to its edge, with an outside pocket.
+    from dmtjax.cli import _corner_points
+
+    v = np.ones((5, 5, 5))
+    v[1:4, 1:4, 1:4] = np.random.default_rng(0).random((3, 3, 3)) - 0.7
+    mesh = dmtjax.extract_volume(v, t_in=0.0)
+    assert (np.asarray(mesh.corners) < 0).any()
+    flat = np.asarray(mesh.simplices, np.float64).reshape(-1, 3)
+    ref, first = np.unique(flat, axis=0, return_index=True)
+    got, labels = _corner_points(mesh)
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(labels, np.asarray(mesh.labels).reshape(-1)[first])
