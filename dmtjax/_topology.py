@@ -95,12 +95,19 @@ def _normalised_volume(pts, cells) -> tuple[float, int]:
     return float(np.einsum("ni,ni->n", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6), e
 
 
+def _bounds(pts):
+    """The bounding box ``(lo, hi)`` of ``(n, d)`` points (column by column: a reduction
+    over the rows of an ``(n, 3)`` array runs an inner loop of 3)."""
+    return (np.array([pts[:, k].min() for k in range(pts.shape[1])]),
+            np.array([pts[:, k].max() for k in range(pts.shape[1])]))
+
+
 def _normalised(pts, *others):
     """``pts`` and ``others`` moved by the centre of the bounding box of ``pts`` and divided
     by ``2**e``, its half-size rounded up to a power of two: ``pts`` then lie in [-1, 1]^d,
     where products of coordinates neither over- nor underflow, whatever the input's scale.
     Returns the moved arrays, then ``e``."""
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    lo, hi = _bounds(pts)
     half = float(np.max(hi / 2 - lo / 2))
     e = int(np.ceil(np.log2(max(half, np.finfo(float).tiny))))
     centre = np.ldexp(lo / 2 + hi / 2, -e)
@@ -259,6 +266,18 @@ def _crossings(p, cells, q):
     return w
 
 
+@numba.njit(cache=True, nogil=True)
+def _rotated(a, r):
+    """``a @ r.T``, each row's sums in index order (the same on every machine, unlike a
+    BLAS product, and without its threads)."""
+    out = np.zeros(a.shape)
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            for k in range(a.shape[1]):
+                out[i, j] += r[j, k] * a[i, k]
+    return out
+
+
 def _winding(mesh: DualMesh, points, kind: str, count=_crossings):
     """Integer winding numbers ``(N,)`` of the closed surface about ``points`` (checked),
     and the surface ``(pts, cells)``. ``count(p, cells, q)``: the crossings in normalised,
@@ -281,11 +300,12 @@ def _winding(mesh: DualMesh, points, kind: str, count=_crossings):
     if not np.isfinite(pts).all():
         raise ValueError("the surface has non-finite vertex positions")
     # Outside the bounding box the winding number is 0; inside it, normalised coordinates.
-    near = np.all((points >= pts.min(axis=0)) & (points <= pts.max(axis=0)), axis=1)
+    lo, hi = _bounds(pts)
+    near = np.all((points >= lo) & (points <= hi), axis=1)
     if near.any():
         p, q, _ = _normalised(pts, points[near])
         r = _R2 if mesh.dim == 2 else _R3
-        p, q = p @ r.T, q @ r.T
+        p, q = _rotated(p, r), _rotated(q, r)
         w[near] = count(p, cells, q)
     return w, (pts, cells)
 
