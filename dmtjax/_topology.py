@@ -251,6 +251,8 @@ def _crossings(p, cells, q):
     p, q = np.ascontiguousarray(p, np.float64), np.ascontiguousarray(q, np.float64)
     cells = np.ascontiguousarray(cells, np.int64)
     n = len(q)
+    if n == 0 or len(cells) == 0:
+        return np.zeros(n, np.int64)
     y, z = q[:, 1], q[:, 2] if p.shape[1] == 3 else np.zeros(1)
     box = (float(y.min()), float(y.max()), float(z.min()), float(z.max()))
     wy, wz = box[1] - box[0], box[3] - box[2]
