@@ -17,10 +17,12 @@ _EXPORTS = {
     "surface": "._surface",
     "boundary_edges": "._topology",
     "components": "._topology",
+    "corner_points": "._topology",
     "euler_characteristic": "._topology",
     "inside_surface": "._topology",
     "is_closed": "._topology",
     "is_manifold": "._topology",
+    "measure": "._topology",
     "point_inclusion": "._topology",
     "signed_volume": "._topology",
     "vertices_in_simplices": "._topology",
@@ -76,10 +78,12 @@ if TYPE_CHECKING:
     from ._surface import surface as surface
     from ._topology import boundary_edges as boundary_edges
     from ._topology import components as components
+    from ._topology import corner_points as corner_points
     from ._topology import euler_characteristic as euler_characteristic
     from ._topology import inside_surface as inside_surface
     from ._topology import is_closed as is_closed
     from ._topology import is_manifold as is_manifold
+    from ._topology import measure as measure
     from ._topology import point_inclusion as point_inclusion
     from ._topology import signed_volume as signed_volume
     from ._topology import vertices_in_simplices as vertices_in_simplices

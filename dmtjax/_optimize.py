@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _bucket as bucket
-from . import _host, criteria
+from . import _host, _threads, criteria
 from ._loop import Result, auto_record_every, iterate, iterate_host, record_steps
 from ._mesh import DualMesh
 from ._prepared import prepare as prepare_projection
@@ -207,6 +207,7 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
     the mesh padded to size classes (:func:`dmtjax._bucket.bucketed`, built once and kept
     with the preparation), so that meshes of nearby sizes share one compilation; the
     result has the real rows only."""
+    _threads.check_fork()
     if isinstance(record_every, bool) or int(record_every) != record_every \
             or record_every < 1:
         raise ValueError(f"record_every must be a positive integer, got {record_every}")

@@ -28,6 +28,7 @@ from __future__ import annotations
 import concurrent.futures
 import itertools
 import os
+import sys
 import threading
 import time
 
@@ -50,8 +51,26 @@ def pool(name: str, workers: int) -> concurrent.futures.ThreadPoolExecutor:
         return _pools[name]
 
 
+#: Set in a process forked from one whose JAX runtime had started (its threads are gone).
+_forked_after_jax = False
+
+
 def _forked() -> None:
+    global _forked_after_jax
     _pools.clear()
+    bridge = sys.modules.get("jax._src.xla_bridge")  # None: JAX not even imported
+    _forked_after_jax = bridge is not None and bridge.backends_are_initialized()
+
+
+def check_fork() -> None:
+    """Raise where this process was forked after JAX had started: JAX's runtime threads do
+    not survive a fork, and a smoothing call in the child would hang for ever."""
+    if _forked_after_jax:
+        raise RuntimeError(
+            "this process was forked from one that had already run JAX (a dmtjax smoothing "
+            "call, or any JAX computation), and JAX cannot run in a forked child: it would "
+            "deadlock. Start worker processes with multiprocessing.get_context('spawn') "
+            "(or 'forkserver'), or run JAX only in the workers.")
 
 
 if hasattr(os, "register_at_fork"):

@@ -280,10 +280,10 @@ def _rotated(a, r):
     return out
 
 
-def _winding(mesh: DualMesh, points, kind: str, count=_crossings):
+def _winding(mesh: DualMesh, points, kind: str, count=_crossings, surf=None):
     """Integer winding numbers ``(N,)`` of the closed surface about ``points`` (checked),
-    and the surface ``(pts, cells)``. ``count(p, cells, q)``: the crossings in normalised,
-    rotated coordinates (the tests pass the NumPy reference)."""
+    and the surface ``(pts, cells)`` (``surf``, where given). ``count(p, cells, q)``: the
+    crossings in normalised, rotated coordinates (the tests pass the NumPy reference)."""
     if not is_closed(mesh):
         raise ValueError("the surface is open: inside/outside is undefined "
                          f"({len(boundary_edges(mesh))} open rings)")
@@ -295,7 +295,7 @@ def _winding(mesh: DualMesh, points, kind: str, count=_crossings):
     points = points.astype(np.float64)
     if not np.isfinite(points).all():
         raise ValueError("points contain NaN or inf")
-    pts, cells = surface(mesh, kind=kind)
+    pts, cells = surface(mesh, kind=kind) if surf is None else surf
     w = np.zeros(len(points), np.int64)
     if len(cells) == 0:
         return w, (pts, cells)
@@ -349,6 +349,10 @@ def point_inclusion(mesh: DualMesh, points: Float[np.ndarray, "N d"],
         ValueError: for an open surface, no points, labels not of shape ``(N,)`` or not in
             {-1, 0, 1}, or points not of shape ``(N, d)`` or not finite.
     """
+    return _inclusion(mesh, points, labels, kind)
+
+
+def _inclusion(mesh, points, labels, kind="conforming", surf=None) -> tuple[int, int]:
     labels = np.asarray(labels)
     if labels.shape != (len(points),):
         raise ValueError(f"labels must have shape ({len(points)},), got {labels.shape}")
@@ -356,7 +360,64 @@ def point_inclusion(mesh: DualMesh, points: Float[np.ndarray, "N d"],
         raise ValueError("no points to check")
     if not np.isin(labels, (-1, 0, 1)).all():
         raise ValueError("labels must be 1 (inside), 0 (outside) or -1 (unknown)")
-    w, _ = _winding(mesh, points, kind)
+    w, _ = _winding(mesh, points, kind, surf=surf)
     counts = [(int(np.sum((labels == 1) & (w != w_out + 1))),
                int(np.sum((labels == 0) & (w != w_out)))) for w_out in (0, -1)]
     return min(counts, key=sum)
+
+
+def corner_points(mesh: DualMesh) -> tuple[Float[np.ndarray, "N d"],
+                                            Int[np.ndarray, " N"]]:
+    """The corners of the active simplices and their labels (the points nearest the
+    surface, where inclusion can fail), deduplicated as ``np.unique(axis=0)`` does: rows in
+    lexicographic order, each with the label of its first occurrence. (Corners of one input
+    point are merged by index first, padding by coordinates only: ``unique``'s row sort
+    was most of the check's time on a brain.)"""
+    pts = np.asarray(mesh.simplices, np.float64).reshape(-1, mesh.dim)
+    lab = np.asarray(mesh.labels).reshape(-1)
+    ids = np.asarray(mesh.corners).reshape(-1)
+    real = np.flatnonzero(ids >= 0)
+    first = np.sort(np.r_[real[np.unique(ids[real], return_index=True)[1]],
+                          np.flatnonzero(ids < 0)])
+    order = first[np.lexsort(pts[first].T[::-1])]  # stable: first occurrences first
+    s = pts[order]
+    keep = np.r_[True, np.any(s[1:] != s[:-1], axis=1)]
+    return s[keep], lab[order[keep]]
+
+
+def measure(mesh: DualMesh, points: Float[np.ndarray, "N d"] | None = None,
+            labels: Int[np.ndarray, " N"] | None = None) -> dict:
+    """The summary of a mesh that the command line prints: counts, topology, volume, and
+    inclusion of ``points`` with their ``labels`` (by default the corners of the active
+    simplices, :func:`corner_points`: where inclusion can fail).
+
+    Returns:
+        ``vertices``, ``edges``, ``polygons`` (3D) or ``curves`` (2D), ``closed``,
+        ``manifold``, ``euler_characteristic``, ``components``, ``volume`` (3D) or
+        ``area`` (2D) (:func:`signed_volume`), ``vertices_outside_simplex`` (barycentric
+        tolerance 1e-9), ``inclusion_checked_points`` and ``inclusion_violations``
+        (:func:`point_inclusion`'s pair; None for an open surface, where inside and
+        outside are undefined). The conforming surface is built once for the volume and
+        the inclusion check.
+    """
+    if (points is None) != (labels is None):
+        raise ValueError("give both points and labels, or neither")
+    if points is None:
+        points, labels = corner_points(mesh)
+    closed = is_closed(mesh)
+    surf = surface(mesh)
+    v, e = _normalised_volume(*surf)
+    return {
+        "vertices": mesh.n_vertices,
+        "edges": int(len(mesh.edges)),
+        ("polygons" if mesh.dim == 3 else "curves"): mesh.n_rings,
+        "closed": closed,
+        "manifold": is_manifold(mesh),
+        "euler_characteristic": euler_characteristic(mesh),
+        "components": int(components(mesh)[0]),
+        ("volume" if mesh.dim == 3 else "area"): float(np.ldexp(v, mesh.dim * e)),
+        "vertices_outside_simplex": int((~vertices_in_simplices(mesh, 1e-9)).sum()),
+        "inclusion_checked_points": int(len(points)),
+        "inclusion_violations": list(_inclusion(mesh, points, labels, surf=surf))
+        if closed else None,
+    }

@@ -256,49 +256,10 @@ def _extract(args, mesh_path=None):
     return mesh, info, source
 
 
-def _corner_points(mesh):
-    """The corners of the active simplices and their labels (the points nearest the
-    surface, where inclusion can fail), deduplicated as ``np.unique(axis=0)`` does: rows in
-    lexicographic order, each with the label of its first occurrence. (Corners of one input
-    point are merged by index first, padding by coordinates only: ``unique``'s row sort
-    was most of the check's time on a brain.)"""
-    pts = np.asarray(mesh.simplices, np.float64).reshape(-1, mesh.dim)
-    lab = np.asarray(mesh.labels).reshape(-1)
-    ids = np.asarray(mesh.corners).reshape(-1)
-    real = np.flatnonzero(ids >= 0)
-    first = np.sort(np.r_[real[np.unique(ids[real], return_index=True)[1]],
-                          np.flatnonzero(ids < 0)])
-    order = first[np.lexsort(pts[first].T[::-1])]  # stable: first occurrences first
-    s = pts[order]
-    keep = np.r_[True, np.any(s[1:] != s[:-1], axis=1)]
-    return s[keep], lab[order[keep]]
-
-
 def _measure(mesh, points=None, labels=None) -> dict:
-    """Topology, volume and inclusion of a mesh (inclusion on ``points``, by default the
-    corners of the active simplices)."""
     import dmtjax
 
-    if points is None:
-        points, labels = _corner_points(mesh)
-    closed = dmtjax.is_closed(mesh)
-    out = {
-        "vertices": mesh.n_vertices,
-        "edges": int(len(mesh.edges)),
-        ("polygons" if mesh.dim == 3 else "curves"): mesh.n_rings,
-        "closed": closed,
-        "manifold": dmtjax.is_manifold(mesh),
-        "euler_characteristic": dmtjax.euler_characteristic(mesh),
-        "components": int(dmtjax.components(mesh)[0]),
-        ("volume" if mesh.dim == 3 else "area"): dmtjax.signed_volume(mesh),
-        "vertices_outside_simplex": int((~dmtjax.vertices_in_simplices(mesh, 1e-9)).sum()),
-        "inclusion_checked_points": int(len(points)),
-    }
-    if closed:
-        out["inclusion_violations"] = list(dmtjax.point_inclusion(mesh, points, labels))
-    else:
-        out["inclusion_violations"] = None  # inside/outside is undefined for an open surface
-    return out
+    return dmtjax.measure(mesh, points, labels)
 
 
 # ------------------------------------------------------------------------------------------

@@ -157,7 +157,7 @@ def band_case(vol, affine, band, single, t_vtk, folder) -> dict:
     import nibabel as nib
     from skimage.measure import marching_cubes
 
-    from dmtjax.cli import _corner_points  # the points the CLI's check tests
+    from dmtjax import corner_points  # the points the CLI checks
 
     t_out, t_in = band
     r = {}
@@ -177,7 +177,7 @@ def band_case(vol, affine, band, single, t_vtk, folder) -> dict:
                                                           affine=affine), repeat=3)
     phase("relax_first", lambda: dmtjax.relax(mesh, 100))
     smooth = phase("relax", lambda: dmtjax.relax(mesh, 100), repeat=3).mesh
-    points, labels = _corner_points(smooth)
+    points, labels = corner_points(smooth)
     wrong = phase("check", lambda: dmtjax.point_inclusion(smooth, points, labels))
     pts, _ = phase("surface", lambda: smooth.surface())
     sizes = {}

@@ -347,7 +347,7 @@ def test_console_script_help():
 def test_corner_points_are_numpys_unique_rows():
     # Corners shared by many simplices, and padding corners (index -1, told apart by
     # their coordinates): a volume inside up to its edge, with an outside pocket.
-    from dmtjax.cli import _corner_points
+    from dmtjax import corner_points as _corner_points
 
     v = np.ones((5, 5, 5))
     v[1:4, 1:4, 1:4] = np.random.default_rng(0).random((3, 3, 3)) - 0.7

@@ -110,3 +110,34 @@ def test_a_decision_between_phases():
     out = _threads.in_turn([(fn, ranges, ()), (decide, None, (2.0,)), (fn, ranges, ())])
     assert calls == [(True, 1)] and out[1] == [None]
     assert sum(out[0]) == n and sum(out[2]) == 2 * n * n
+
+
+_FORKED_RELAX = """
+import os, warnings
+import numpy as np, jax.numpy as jnp, dmtjax
+g = np.indices((6, 6, 6)).astype(float)
+mesh = dmtjax.extract_volume(1 - np.linalg.norm(g - 2.5, axis=0) / 2, t_in=0.0)
+jnp.zeros(1).block_until_ready()  # JAX's runtime started in the parent
+warnings.simplefilter("ignore")  # JAX warns of fork in a threaded process
+pid = os.fork()
+if pid == 0:
+    try:
+        dmtjax.relax(mesh, 1)
+    except RuntimeError as e:
+        os._exit(0 if "forked" in str(e) and "spawn" in str(e) else 2)
+    os._exit(1)
+_, status = os.waitpid(pid, 0)
+raise SystemExit(os.waitstatus_to_exitcode(status))
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="no fork")
+def test_smoothing_in_a_child_forked_after_jax_raises():
+    """JAX cannot run in a child forked after it started (it would hang): relax there
+    raises at once, saying to use spawn."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _FORKED_RELAX], timeout=120,
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]

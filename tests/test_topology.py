@@ -160,3 +160,27 @@ def test_surface_around_an_outside_pocket(d):
     padded = dmtjax.extract_volume(v, t_in=0)  # the same with padding: two surfaces
     assert dmtjax.point_inclusion(padded, g, labels) == (0, 0)
     assert dmtjax.point_inclusion(padded, g, 1 - labels) != (0, 0)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_measure_is_the_functions_summary(d):
+    """dmtjax.measure gives what each verification function gives on its own; its default
+    points are the active simplices' corners, each once, with their labels."""
+    dens, radius = ball(8, d=d)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    m = dmtjax.measure(mesh)
+    pts, labels = dmtjax.corner_points(mesh)
+    corners = np.asarray(mesh.simplices).reshape(-1, d)
+    assert len(pts) == len(np.unique(corners, axis=0)) and set(labels) == {0, 1}
+    assert m == {
+        "vertices": mesh.n_vertices, "edges": len(mesh.edges),
+        ("polygons" if d == 3 else "curves"): mesh.n_rings, "closed": True,
+        "manifold": dmtjax.is_manifold(mesh),
+        "euler_characteristic": 2 if d == 3 else 0, "components": 1,
+        ("volume" if d == 3 else "area"): dmtjax.signed_volume(mesh),
+        "vertices_outside_simplex": 0, "inclusion_checked_points": len(pts),
+        "inclusion_violations": [0, 0]}
+    # A reversed labelling is found wrong, on the given points.
+    assert sum(dmtjax.measure(mesh, pts, 1 - labels)["inclusion_violations"]) > 0
+    with pytest.raises(ValueError, match="both points and labels"):
+        dmtjax.measure(mesh, pts)
