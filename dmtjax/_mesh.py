@@ -143,8 +143,8 @@ class DualMesh(eqx.Module):
         """Triangles (3D) or segments (2D) drawn on the dual complex; see :func:`dmtjax.surface`."""
         return _surface(self, kind=kind)
 
-    def write(self, path, kind: str = "conforming") -> None:
+    def write(self, path, kind: str = "conforming", *, attributes: bool = False) -> None:
         """Write the surface to a file; see :func:`dmtjax.io.write_mesh`."""
         from .io import write_mesh  # io reads meshes too (it imports this module)
 
-        write_mesh(self, path, kind=kind)
+        write_mesh(self, path, kind=kind, attributes=attributes)

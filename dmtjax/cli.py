@@ -416,7 +416,8 @@ def _cmd_extract(args) -> dict:
     mesh, info, source = _extract(args, args.output)
     summary = {**info, **_checks(args, mesh)}
     with _stage(args, f"write {Path(args.output).name}"):
-        io.write_mesh(mesh, _written(args, args.output), kind=args.kind)
+        io.write_mesh(mesh, args.output, kind=args.kind)
+    _written(args, args.output)  # (after: a failed write leaves an earlier file as it was)
     _preview(args, mesh, source, "extracted")
     return {**summary, "output": str(args.output)}
 
@@ -477,10 +478,12 @@ def _cmd_smooth(args) -> dict:
                "criterion_start": _value(crit, mesh), "criterion_end": _value(crit, smoothed),
                "after": _checks(args, smoothed)}
     with _stage(args, f"write {Path(args.output).name}"):
-        io.write_mesh(smoothed, _written(args, args.output), kind=args.kind)
+        io.write_mesh(smoothed, args.output, kind=args.kind)
+    _written(args, args.output)  # (after: a failed write leaves an earlier file as it was)
     summary["output"] = str(args.output)
     if args.history:
-        io.write_history(hist, _written(args, args.history))
+        io.write_history(hist, args.history)
+        _written(args, args.history)
         summary["history"] = str(args.history)
     _preview(args, smoothed, source, f"{args.solver}-smoothed")
     return summary

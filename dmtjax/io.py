@@ -19,14 +19,17 @@ Formats:
 - scattered points (:func:`load_points`): ``.csv`` (columns ``x, y, [z,] density``, with or
   without a header row), ``.npy`` (an ``(N, d+1)`` array), ``.ply`` (vertex properties
   ``x, y, z, density``).
-- meshes (:func:`write_mesh`): ``.obj .ply .stl .vtk .vtu`` through meshio; 2D curves also
-  as ``.csv`` and ``.svg``.
+- meshes (:func:`write_mesh`): ``.obj .ply .stl .vtk .vtu`` (binary where the format has
+  it; float32 points unless per-point data are asked for); 2D curves also as ``.csv`` and
+  ``.svg``.
 - histories (:func:`write_history`, :func:`load_history`): ``.json`` and ``.npz``.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import secrets
 import warnings
 import zipfile
 import zlib
@@ -505,38 +508,67 @@ def curves(mesh: DualMesh, kind: str = "conforming") -> list[np.ndarray]:
     return out
 
 
-def write_mesh(mesh: DualMesh, path, kind: str = "conforming") -> None:
+def write_mesh(mesh: DualMesh, path, kind: str = "conforming", *,
+               attributes: bool = False) -> None:
     """Write the surface (3D) or curves (2D) of ``mesh``.
 
-    Through meshio: ``.obj .ply .stl .vtk .vtu``, triangles in 3D and line segments in 2D
-    (with z = 0; ``.obj`` and ``.stl`` hold triangles only), the points and cells of
-    :func:`dmtjax.surface`. Per-point data, where the format holds it (``.ply .vtk .vtu``):
+    The points and cells of :func:`dmtjax.surface`: triangles in 3D, line segments in 2D
+    (with z = 0; ``.obj`` and ``.stl`` hold triangles only), written from whole arrays:
+
+    - ``.ply``: binary little-endian PLY, 32-bit ``int`` indices;
+    - ``.stl``: binary STL (per triangle its unit normal and three corners);
+    - ``.vtu``: VTK XML ``UnstructuredGrid``, arrays appended raw (not compressed);
+    - ``.vtk``: legacy VTK 4.2, binary (the legacy version every VTK reads);
+    - ``.obj``: Wavefront text, ``v`` rows with nine significant digits, then ``f`` rows.
+
+    By default the file holds the mesh alone, points as float32: what a viewer (ParaView,
+    MeshLab, Blender, 3D Slicer) opens, in the coordinates of ``mesh`` (world
+    millimetres for a NIfTI read with its affine). float32 keeps a relative precision of
+    2**-24 (6e-8) per coordinate: under 1e-5 mm for coordinates within 256 mm. ``.obj``
+    writes each float32 with nine significant digits, which read back to the same
+    float32, so every format holds the same points; STL is float32 by definition.
+
+    ``attributes=True`` (``.ply .vtk .vtu``, the formats with per-point data) writes the
+    points as float64, exactly as ``mesh`` has them, and these per-point data:
 
     - ``vertex``: the dual vertex index (-1 for the extra points of the conforming surface);
     - ``simplex_id``: ``mesh.simplex_ids`` of the vertex's simplex (-1 for extra points);
     - ``displacement``: the position minus its simplex's centroid (NaN for extra points);
       a 3-vector in ``.vtk .vtu``, the scalars ``displacement_x``, ``displacement_y``,
-      ``displacement_z`` in
-      ``.ply``.
+      ``displacement_z`` in ``.ply``.
+
+    They are off by default because they are for analysis (all of them can be had from
+    ``mesh`` in Python) and make the file several times larger and slower to open than
+    the mesh alone.
 
     2D curves only: ``.csv`` with the header ``curve,x,y`` and one row per point of
     :func:`curves` (closed curves repeat their first point), and ``.svg`` with one
     ``<polyline>`` per curve (ids ``curve-0``, ...), in the mesh's coordinates with y up.
 
+    The file is written beside ``path`` under a temporary name and then renamed onto it:
+    a write that fails (a full disk, say) leaves an existing ``path`` as it was.
+
     Raises:
-        ValueError: an unknown extension, a format that cannot hold this dimension, an
-            empty mesh, or an unknown ``kind``.
+        ValueError: an unknown extension, a format that cannot hold this dimension (or
+            ``attributes``), a folder that does not exist or a ``path`` that is a folder,
+            an empty mesh, or an unknown ``kind`` (all before any work).
+        OSError: the write failed; its message starts with ``path``.
     """
     path = Path(path)
     if kind not in ("conforming", "fan"):
         raise ValueError(f"kind must be 'conforming' or 'fan', got {kind!r}")
     suffix = check_mesh_path(path, mesh.dim)
+    if attributes and suffix not in (".ply", ".vtk", ".vtu"):
+        raise _bad(path, f"{suffix} holds no per-point data; attributes=True needs .ply, "
+                         ".vtk or .vtu")
+    _check_target(path)
     if mesh.n_vertices == 0:
         raise _bad(path, "the mesh is empty (no active simplex): nothing to write")
     if suffix in CURVE_FORMATS:
-        (_write_csv if suffix == ".csv" else _write_svg)(curves(mesh, kind), path)
+        text = (_csv if suffix == ".csv" else _svg)(curves(mesh, kind))
+        _replace(path, lambda f: f.write(text.encode("utf-8")))
     else:
-        _write_meshio(mesh, path, kind, suffix)
+        _write_surface(mesh, path, kind, suffix, attributes)
 
 
 def check_mesh_path(path, dim: int | None = None) -> str:
@@ -564,48 +596,81 @@ def check_history_path(path) -> str:
     return suffix
 
 
-def _write_meshio(mesh, path, kind, suffix):
-    import meshio
+def _check_target(path: Path) -> None:
+    if path.is_dir():
+        raise _bad(path, "is a folder, not a file")
+    if not path.absolute().parent.is_dir():
+        raise _bad(path, f"cannot write there: the folder {path.absolute().parent} does not "
+                         "exist")
 
+
+def _replace(path: Path, write) -> None:
+    """``write(f)`` into a new binary file ``f`` beside ``path`` (same folder, so same
+    file system), then that file renamed onto ``path``: an existing ``path`` is replaced
+    whole or, if anything fails, left as it was (the new file removed). A symbolic link
+    is written through, as ``open(path, "w")`` would."""
+    target = path.resolve() if path.is_symlink() else path
+    tmp = target.with_name(f".{target.name}.{secrets.token_hex(4)}.tmp")
+    made = False
+    try:
+        with open(tmp, "xb") as f:  # (mode 0o666 less the umask, as open(path, "w"))
+            made = True
+            write(f)
+        os.replace(tmp, target)
+    except BaseException as e:
+        if made:
+            tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError):
+            msg = f"{path}: cannot write: {e.strerror or e}"
+            raise (OSError(e.errno, msg) if e.errno else OSError(msg)) from e
+        raise
+
+
+def _write_surface(mesh, path, kind, suffix, attributes):
     from ._surface import surface
 
     pts, cells = surface(mesh, kind=kind)
-    n, d = mesh.n_vertices, mesh.dim
+    data = None
+    if attributes:
+        centroid = np.asarray(mesh.simplices, np.float64).mean(axis=1)
+        data = _point_data(pts, mesh.n_vertices, centroid, np.asarray(mesh.simplex_ids))
+    _write_cells(path, suffix, pts, cells, data)
+
+
+def _point_data(pts, n, centroid, simplex_ids) -> dict[str, np.ndarray]:
+    """The per-point data of :func:`write_mesh` (``attributes=True``); the first ``n``
+    points are the dual vertices."""
+    d = pts.shape[1]
     disp = np.full((len(pts), 3), np.nan)
-    disp[:n, :d] = pts[:n] - np.asarray(mesh.simplices, np.float64).mean(axis=1)
+    disp[:n, :d] = pts[:n] - centroid
     disp[:n, d:] = 0.0
     vertex = np.full(len(pts), -1, np.int64)
     vertex[:n] = np.arange(n)
     sid = np.full(len(pts), -1, np.int64)
-    sid[:n] = np.asarray(mesh.simplex_ids)
-    if d == 2:
-        pts = np.column_stack([pts, np.zeros(len(pts))])
-    if suffix == ".ply":  # PLY: 32-bit integers, scalar properties only
-        cells = cells.astype(np.int32)
-        big = sid.max() >= 2**31
-        data = {"vertex": vertex.astype(np.int32),
-                "simplex_id": sid.astype(np.float64 if big else np.int32),
-                **{f"displacement_{c}": disp[:, i] for i, c in enumerate("xyz")}}
-    elif suffix in (".vtk", ".vtu"):
-        data = {"vertex": vertex, "simplex_id": sid, "displacement": disp}
-    else:
-        data = {}
-    cell_type = "triangle" if cells.shape[1] == 3 else "line"
-    m = meshio.Mesh(pts, [(cell_type, cells)], point_data=data)
-    if suffix == ".stl":
-        meshio.write(path, m, binary=True)  # meshio's ASCII STL reader trips on its own
-    else:
-        meshio.write(path, m)
+    sid[:n] = simplex_ids
+    return {"vertex": vertex, "simplex_id": sid, "displacement": disp}
 
 
-def _write_csv(lines, path):
+def _write_cells(path, suffix, pts, cells, data=None):
+    """Points ``(p, d)`` and cells to ``path``: float32 points and nothing else when
+    ``data`` is None, else float64 points and ``data``."""
+    from . import _write
+
+    x = np.zeros((len(pts), 3), np.float32 if data is None else np.float64)
+    x[:, :pts.shape[1]] = pts
+    writer = {".ply": _write.ply, ".stl": _write.stl, ".vtu": _write.vtu,
+              ".vtk": _write.vtk, ".obj": _write.obj}[suffix]
+    _replace(path, lambda f: writer(f, x, np.asarray(cells, np.int64), data or {}))
+
+
+def _csv(lines) -> str:
     rows = ["curve,x,y"]
     for c, p in enumerate(lines):
         rows.extend(f"{c},{x!r},{y!r}" for x, y in p.tolist())
-    Path(path).write_text("\n".join(rows) + "\n", encoding="utf-8")
+    return "\n".join(rows) + "\n"
 
 
-def _write_svg(lines, path):
+def _svg(lines) -> str:
     allp = np.concatenate(lines)
     lo, hi = allp.min(axis=0), allp.max(axis=0)
     pad = 0.05 * max(float((hi - lo).max()), 1e-12)
@@ -621,7 +686,7 @@ def _write_svg(lines, path):
         out.append(f'<polyline id="curve-{c}" vector-effect="non-scaling-stroke" '
                    f'points="{pts}"/>')
     out += ["</g>", "</svg>"]
-    Path(path).write_text("\n".join(out) + "\n", encoding="utf-8")
+    return "\n".join(out) + "\n"
 
 
 # ------------------------------------------------------------------------------------------
@@ -652,11 +717,13 @@ def write_history(history: Mapping, path) -> None:
     path = Path(path)
     suffix = check_history_path(path)
     h = _checked_history(history, path)
+    _check_target(path)
     if suffix == ".npz":
-        np.savez(path, **h)
+        _replace(path, lambda f: np.savez(f, **h))
         return
     obj = {k: _finite_or_none(a.tolist()) for k, a in h.items()}
-    path.write_text(json.dumps(obj, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+    text = json.dumps(obj, indent=1, allow_nan=False) + "\n"
+    _replace(path, lambda f: f.write(text.encode("utf-8")))
 
 
 def _finite_or_none(v):

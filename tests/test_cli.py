@@ -68,7 +68,8 @@ def test_smooth_relax_is_dmtjax_relax(files, tmp_path, capsys):
     mesh = dmtjax.extract_volume(np.load(files / "disc.npy"), t_in=0.0)
     ref = dmtjax.relax(mesh, 4, record=("energy",), record_every=1)  # the CLI: every step
     m = meshio.read(tmp_path / "s.vtu")
-    np.testing.assert_allclose(m.points[:mesh.n_vertices, :2], ref.mesh.positions, atol=1e-12)
+    np.testing.assert_array_equal(m.points[:mesh.n_vertices, :2],  # written as float32
+                                  np.asarray(ref.mesh.positions).astype(np.float32))
     h = io.load_history(tmp_path / "h.json")
     np.testing.assert_allclose(h["energy"], ref.history["energy"], rtol=1e-12)
     assert s["steps"] == 4 and s["after"]["inclusion_violations"] == [0, 0]

@@ -1,3 +1,4 @@
+import errno
 import json
 import xml.etree.ElementTree as ET
 
@@ -396,41 +397,217 @@ def test_bad_point_arrays(tmp_path):
 # meshes and curves
 
 
-@pytest.mark.parametrize("ext", [".obj", ".ply", ".stl", ".vtk", ".vtu"])
+MESH_EXTS = [".obj", ".ply", ".stl", ".vtk", ".vtu"]
+
+
+def _corners(points, cells):
+    """Each cell's corner coordinates, rows sorted: the same for any numbering of points
+    (STL has none: meshio merges its corners)."""
+    c = points[cells].reshape(len(cells), -1)
+    return c[np.lexsort(c.T[::-1])]
+
+
+@pytest.mark.parametrize("ext", MESH_EXTS)
 @pytest.mark.parametrize("kind", ["conforming", "fan"])
 def test_3d_mesh_round_trip(tmp_path, ball3, ext, kind):
     pts, tri = dmtjax.surface(ball3, kind=kind)
-    io.write_mesh(ball3, tmp_path / f"m{ext}", kind=kind)
-    m = meshio.read(tmp_path / f"m{ext}")
+    path = tmp_path / f"m{ext}"
+    io.write_mesh(ball3, path, kind=kind)
+    m = meshio.read(path)
     (block,) = m.cells
     assert block.type == "triangle" and len(block.data) == len(tri)
-    tol = 1e-6 if ext == ".stl" else 1e-12  # STL stores float32
-    # Compare the triangles' corner coordinates (STL merges and renumbers points).
-    got = np.sort(m.points[block.data].reshape(len(tri), -1), axis=0)
-    np.testing.assert_allclose(got, np.sort(pts[tri].reshape(len(tri), -1), axis=0),
-                               rtol=tol, atol=tol)
-    if ext in (".obj", ".stl"):
-        return
-    n = ball3.n_vertices
+    x32 = pts.astype(np.float32)  # the stated precision: float32, every format
+    got = m.points.astype(np.float32)  # (OBJ's nine digits, read as float64, round to it)
+    assert m.points.dtype.kind == "f" and m.points.itemsize == (8 if ext == ".obj" else 4)
+    np.testing.assert_array_equal(_corners(got, block.data), _corners(x32, tri))
+    if ext != ".stl":
+        np.testing.assert_array_equal(got, x32)
+        np.testing.assert_array_equal(block.data, tri)
+    assert m.point_data == {}  # the plain mesh
+    ball3.write(tmp_path / f"again{ext}", kind=kind)  # same input, same bytes
+    assert (tmp_path / f"again{ext}").read_bytes() == path.read_bytes()
+
+
+def _check_attributes(m, mesh, displacement_dims=3):
+    n = mesh.n_vertices
     np.testing.assert_array_equal(m.point_data["vertex"][:n], np.arange(n))
     assert np.all(m.point_data["vertex"][n:] == -1)
-    np.testing.assert_array_equal(m.point_data["simplex_id"][:n], ball3.simplex_ids)
+    np.testing.assert_array_equal(m.point_data["simplex_id"][:n], mesh.simplex_ids)
+    assert np.all(m.point_data["simplex_id"][n:] == -1)
     disp = (np.column_stack([m.point_data[f"displacement_{c}"] for c in "xyz"])
-            if ext == ".ply" else m.point_data["displacement"])
-    centroid = np.asarray(ball3.simplices).mean(axis=1)
-    np.testing.assert_allclose(disp[:n], np.asarray(ball3.positions) - centroid, atol=1e-12)
-    assert np.isnan(disp[n:]).all()
+            if "displacement_x" in m.point_data else m.point_data["displacement"])
+    centroid = np.asarray(mesh.simplices).mean(axis=1)
+    d = mesh.dim
+    np.testing.assert_allclose(disp[:n, :d], np.asarray(mesh.positions) - centroid,
+                               atol=1e-12)
+    assert np.all(disp[:n, d:] == 0) and np.isnan(disp[n:]).all()
 
 
 @pytest.mark.parametrize("ext", [".ply", ".vtk", ".vtu"])
-def test_2d_mesh_round_trip_through_meshio(tmp_path, disc, ext):
+def test_3d_mesh_attributes_round_trip(tmp_path, ball3, ext):
+    pts, tri = dmtjax.surface(ball3)
+    io.write_mesh(ball3, tmp_path / f"m{ext}", attributes=True)
+    m = meshio.read(tmp_path / f"m{ext}")
+    np.testing.assert_array_equal(m.points, pts)  # float64, as the mesh has them
+    np.testing.assert_array_equal(m.cells[0].data, tri)
+    _check_attributes(m, ball3)
+
+
+@pytest.mark.parametrize("ext", [".ply", ".vtk", ".vtu"])
+@pytest.mark.parametrize("attributes", [False, True])
+def test_2d_mesh_round_trip_through_meshio(tmp_path, disc, ext, attributes):
     pts, seg = dmtjax.surface(disc)
-    io.write_mesh(disc, tmp_path / f"c{ext}")
+    io.write_mesh(disc, tmp_path / f"c{ext}", attributes=attributes)
     m = meshio.read(tmp_path / f"c{ext}")
     assert m.cells[0].type == "line"
     np.testing.assert_array_equal(m.cells[0].data, seg)
-    np.testing.assert_allclose(m.points[:, :2], pts, atol=1e-12)
+    np.testing.assert_array_equal(m.points[:, :2], pts if attributes else pts.astype(np.float32))
     assert np.all(m.points[:, 2] == 0)
+    if attributes:
+        _check_attributes(m, disc)
+    else:
+        assert m.point_data == {}
+
+
+def test_ply_and_stl_read_by_trimesh(tmp_path, ball3):
+    trimesh = pytest.importorskip("trimesh")
+    pts, tri = dmtjax.surface(ball3)
+    x32 = pts.astype(np.float32)
+    for attributes in (False, True):
+        io.write_mesh(ball3, tmp_path / "m.ply", attributes=attributes)
+        t = trimesh.load(tmp_path / "m.ply", process=False)
+        np.testing.assert_array_equal(t.vertices, pts if attributes else x32)
+        np.testing.assert_array_equal(t.faces, tri)
+    io.write_mesh(ball3, tmp_path / "m.stl")
+    t = trimesh.load(tmp_path / "m.stl", process=False)
+    np.testing.assert_array_equal(_corners(t.vertices, t.faces), _corners(x32, tri))
+    # the stored normals: unit, outward (the triangles are counter-clockwise from outside)
+    rec = np.fromfile(tmp_path / "m.stl", [("n", "<f4", 3), ("v", "<f4", (3, 3)),
+                                           ("a", "<u2")], offset=84)
+    c = np.cross(x32[tri[:, 1]] - x32[tri[:, 0]], x32[tri[:, 2]] - x32[tri[:, 0]])
+    np.testing.assert_allclose(rec["n"], c / np.linalg.norm(c, axis=1, keepdims=True),
+                               atol=1e-6)
+    np.testing.assert_array_equal(rec["v"], x32[tri])
+
+
+def test_vtu_and_vtk_read_by_vtk(tmp_path, ball3):
+    vtk = pytest.importorskip("vtk")  # ParaView's readers
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    pts, tri = dmtjax.surface(ball3)
+    for attributes in (False, True):
+        for ext, reader in ((".vtu", vtk.vtkXMLUnstructuredGridReader),
+                            (".vtk", vtk.vtkUnstructuredGridReader)):
+            io.write_mesh(ball3, tmp_path / f"m{ext}", attributes=attributes)
+            r = reader()
+            r.SetFileName(str(tmp_path / f"m{ext}"))
+            r.Update()
+            g = r.GetOutput()
+            np.testing.assert_array_equal(vtk_to_numpy(g.GetPoints().GetData()),
+                                          pts if attributes else pts.astype(np.float32))
+            cells = vtk_to_numpy(g.GetCells().GetConnectivityArray()).reshape(-1, 3)
+            np.testing.assert_array_equal(cells, tri)
+            assert {g.GetCellType(i) for i in range(g.GetNumberOfCells())} == {5}  # triangles
+            pd = g.GetPointData()
+            assert pd.GetNumberOfArrays() == (3 if attributes else 0)
+            if attributes:
+                np.testing.assert_array_equal(vtk_to_numpy(pd.GetArray("simplex_id"))[
+                    :ball3.n_vertices], ball3.simplex_ids)
+
+
+def test_obj_numbers_are_nine_digit_g_and_read_back_exactly():
+    from dmtjax import _write
+
+    rng = np.random.default_rng(3)
+    bits = rng.integers(0, 2**32, 30000, dtype=np.uint64).astype(np.uint32)
+    anything = bits.view(np.float32)  # every exponent, subnormals too
+    anything = anything[np.isfinite(anything)]
+    mm = (rng.random(30000) * 2e3 - 1e3).astype(np.float32)
+    edges = np.array([0, -0.0, 1, -1, 513 / 512, 1e-4, 9.9999997e-5, 1e9, 999999936, 1e-5,
+                      123456792, 1.4e-45, 3.4028235e38, 0.1, 12.5, 1e8, -np.inf, np.nan],
+                     np.float32)
+    x = np.concatenate([edges, mm, anything])
+    x = np.concatenate([x, np.zeros(-len(x) % 3, np.float32)]).reshape(-1, 3)
+    text = bytes(_write._obj_points(x, 0, len(x))).decode("ascii")
+    rows = [r.split() for r in text.splitlines()]
+    assert len(rows) == len(x) and all(r[0] == "v" and len(r) == 4 for r in rows)
+    got = np.array([r[1:] for r in rows]).ravel()
+    v = x.ravel()
+    back = got.astype(np.float64).astype(np.float32)
+    np.testing.assert_array_equal(back, v)  # float32 read back exactly (NaN as NaN)
+    # Python's correctly rounded %.9g, exact where the kernel's scaling is ([1e-4, 1e9))
+    proven = (np.abs(v) >= 1e-4) & (np.abs(v) < 1e9) | ~np.isfinite(v) | (v == 0)
+    ref = np.array([f"{float(a):.9g}" for a in v])
+    np.testing.assert_array_equal(got[proven], ref[proven])
+    assert proven.sum() > 30000
+
+
+def test_failed_write_keeps_the_file_it_would_replace(tmp_path, ball3, monkeypatch):
+    from dmtjax import _write
+
+    old = tmp_path / "m.ply"
+    old.write_bytes(b"the earlier mesh")
+
+    def disk_full(f, *_):
+        f.write(b"part of a mesh")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(_write, "ply", disk_full)
+    with pytest.raises(OSError, match=r"m.ply: cannot write: No space left on device"):
+        io.write_mesh(ball3, old)
+    assert old.read_bytes() == b"the earlier mesh" and list(tmp_path.iterdir()) == [old]
+    monkeypatch.undo()
+
+    h = tmp_path / "h.json"
+    h.write_text("{}")
+
+    def no_rename(*_):
+        raise PermissionError(errno.EACCES, "Permission denied")
+
+    monkeypatch.setattr(io.os, "replace", no_rename)
+    with pytest.raises(PermissionError, match=r"h.json: cannot write: Permission denied"):
+        io.write_history({"e": [1.0]}, h)
+    assert h.read_text() == "{}" and sorted(tmp_path.iterdir()) == [h, old]
+    monkeypatch.undo()
+
+    link = tmp_path / "link.ply"  # written through, as open() would
+    link.symlink_to(old)
+    io.write_mesh(ball3, link)
+    assert link.is_symlink() and meshio.read(old).points.shape == meshio.read(link).points.shape
+    assert sorted(tmp_path.iterdir()) == [h, link, old]
+
+
+def test_bad_mesh_writes(tmp_path, ball3, disc):
+    with pytest.raises(ValueError, match="unknown mesh extension '.xyz'"):
+        io.write_mesh(ball3, tmp_path / "m.xyz")
+    with pytest.raises(ValueError, match="unknown mesh extension '.none.'"):
+        io.write_mesh(ball3, tmp_path / "m")
+    with pytest.raises(ValueError, match="m.csv: .csv holds 2D curves"):
+        io.write_mesh(ball3, tmp_path / "m.csv")
+    with pytest.raises(ValueError, match="c.stl: .stl holds triangles only"):
+        io.write_mesh(disc, tmp_path / "c.stl")
+    for name in ("m.obj", "m.stl"):
+        with pytest.raises(ValueError, match=f"{name}: .{name[-3:]} holds no per-point data"):
+            io.write_mesh(ball3, tmp_path / name, attributes=True)
+    with pytest.raises(ValueError, match="c.svg: .svg holds no per-point data"):
+        io.write_mesh(disc, tmp_path / "c.svg", attributes=True)
+    with pytest.raises(ValueError, match="kind must be"):
+        io.write_mesh(ball3, tmp_path / "m.ply", kind="smooth")
+    with pytest.raises(ValueError, match=r"nodir/m.ply: cannot write there: the folder "
+                                         r".*nodir does not exist"):
+        io.write_mesh(ball3, tmp_path / "nodir" / "m.ply")
+    (tmp_path / "d.vtu").mkdir()
+    with pytest.raises(ValueError, match="d.vtu: is a folder, not a file"):
+        io.write_mesh(ball3, tmp_path / "d.vtu")
+    with pytest.raises(ValueError, match="d.vtu: is a folder"):
+        ball3.write(tmp_path / "d.vtu")
+    (tmp_path / "d.vtu").rmdir()
+    empty = dmtjax.extract_volume(np.zeros((3, 3, 3)), t_in=0.5)
+    with pytest.raises(ValueError, match="the mesh is empty"):
+        io.write_mesh(empty, tmp_path / "e.ply")
+    with pytest.raises(ValueError, match="for 2D meshes"):
+        io.curves(ball3)
+    assert list(tmp_path.iterdir()) == []
 
 
 def _segments(lines):
@@ -468,23 +645,6 @@ def test_curves_csv_and_svg_round_trip(tmp_path, disc):
     for p, line in zip(polys, lines):
         xy = np.array([[float(v) for v in pair.split(",")] for pair in p.get("points").split()])
         np.testing.assert_array_equal(xy, line)
-
-
-def test_bad_mesh_writes(tmp_path, ball3, disc):
-    with pytest.raises(ValueError, match="unknown mesh extension '.xyz'"):
-        io.write_mesh(ball3, tmp_path / "m.xyz")
-    with pytest.raises(ValueError, match="m.csv: .csv holds 2D curves"):
-        io.write_mesh(ball3, tmp_path / "m.csv")
-    with pytest.raises(ValueError, match="c.stl: .stl holds triangles only"):
-        io.write_mesh(disc, tmp_path / "c.stl")
-    with pytest.raises(ValueError, match="kind must be"):
-        io.write_mesh(ball3, tmp_path / "m.ply", kind="smooth")
-    empty = dmtjax.extract_volume(np.zeros((3, 3, 3)), t_in=0.5)
-    with pytest.raises(ValueError, match="the mesh is empty"):
-        io.write_mesh(empty, tmp_path / "e.ply")
-    with pytest.raises(ValueError, match="for 2D meshes"):
-        io.curves(ball3)
-    assert list(tmp_path.iterdir()) == []
 
 
 # ------------------------------------------------------------------------------------------

@@ -1,0 +1,129 @@
+"""Benchmark: the mesh writers (dmtjax.io.write_mesh) beside the meshio calls they replaced,
+on the same surface in the same process.
+
+Run: python experiments/bench_write.py [--surface cache.npz] [--out DIR]
+
+The surface is the conforming surface of the MNI152 T1 template (nilearn's wheel) with the
+unknown band ``t_out=0.74``, ``t_in=0.82`` (voxel coordinates), as ``bench_extract.py``
+has it; ``--surface`` keeps it in a file (made on first use) so that reruns skip the
+extraction. For each format it times, one after the other on the same arrays:
+
+- ``old``: what ``write_mesh`` did before: the per-point data built and the whole mesh
+  written through meshio (float64 points, meshio's binary PLY, STL, VTK 5.1 and VTU
+  (zlib), its text OBJ);
+- ``new``: the plain mesh as ``write_mesh`` writes it by default (float32 points);
+- ``new+attributes``: ``attributes=True`` (float64 points and the per-point data), where
+  the format holds them;
+
+each a write to a file under ``--out`` (the surface itself is built before and not
+timed), then the file's size and ``meshio.read`` of it, checked against the surface.
+Times are wall seconds of one run each (the writes are seconds long; the page cache
+takes them, nothing is synced).
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+FORMATS = (".ply", ".stl", ".vtk", ".vtu", ".obj")
+
+
+def brain_surface(cache):
+    if cache and Path(cache).exists():
+        with np.load(cache) as f:
+            return {k: f[k] for k in f.files}
+    from nilearn.datasets import load_mni152_template
+
+    import dmtjax
+
+    vol = np.asarray(load_mni152_template().get_fdata(dtype=np.float32))
+    mesh = dmtjax.extract_volume(vol, t_in=0.82, t_out=0.74)
+    pts, tri = mesh.surface()
+    s = {"pts": pts, "tri": tri, "n": np.int64(mesh.n_vertices),
+         "sid": np.asarray(mesh.simplex_ids),
+         "centroid": np.asarray(mesh.simplices, np.float64).mean(axis=1)}
+    if cache:
+        np.savez(cache, **s)
+    return s
+
+
+def old_write(path, s):
+    """write_mesh before: the data for .ply .vtk .vtu, then meshio.write."""
+    import meshio
+
+    from dmtjax import io
+
+    pts, cells = s["pts"], s["tri"]
+    suffix = Path(path).suffix
+    data = io._point_data(pts, int(s["n"]), s["centroid"], s["sid"])
+    if suffix == ".ply":
+        cells = cells.astype(np.int32)
+        disp = data.pop("displacement")
+        data = {"vertex": data["vertex"].astype(np.int32),
+                "simplex_id": data["simplex_id"].astype(np.int32),
+                **{f"displacement_{c}": disp[:, i] for i, c in enumerate("xyz")}}
+    elif suffix not in (".vtk", ".vtu"):
+        data = {}
+    m = meshio.Mesh(pts, [("triangle", cells)], point_data=data)
+    meshio.write(path, m, **({"binary": True} if suffix == ".stl" else {}))
+
+
+def timed(fn):
+    t = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t, out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--surface", help="cache of the surface (.npz)")
+    ap.add_argument("--out", default="/tmp", help="folder for the files")
+    ap.add_argument("--formats", default=",".join(FORMATS))
+    a = ap.parse_args()
+    import warnings
+
+    import meshio
+
+    from dmtjax import io
+
+    warnings.simplefilter("ignore")  # meshio's int64 -> int32 notes
+    s = brain_surface(a.surface)
+    pts, tri = s["pts"], s["tri"]
+    print(f"surface: {len(pts)} points, {len(tri)} triangles", flush=True)
+    io._write_cells(Path(a.out) / "warm.obj", ".obj", pts[:10], tri[:10])  # compile once
+    os.remove(Path(a.out) / "warm.obj")
+    rows = []
+    for suffix in a.formats.split(","):
+        runs = [("old", lambda p: old_write(p, s))]
+        runs.append(("new", lambda p: io._write_cells(p, suffix, pts, tri)))
+        if suffix in (".ply", ".vtk", ".vtu"):
+            runs.append(("new+attributes", lambda p: io._write_cells(
+                p, suffix, pts, tri, io._point_data(pts, int(s["n"]), s["centroid"],
+                                                    s["sid"]))))
+        for name, write in runs:
+            path = Path(a.out) / f"bench_write_{name.replace('+', '_')}{suffix}"
+            if suffix == ".obj" and name == "old" and os.environ.get("SKIP_OLD_OBJ"):
+                continue
+            t_write, _ = timed(lambda: write(path))
+            size = path.stat().st_size
+            t_read, m = timed(lambda: meshio.read(path))
+            got = m.points.astype(np.float32 if name == "new" else np.float64)
+            same = (len(m.cells[0].data) == len(tri)
+                    and (suffix == ".stl" or (np.array_equal(m.cells[0].data, tri)
+                         and np.allclose(got, pts, rtol=0, atol=1e-4))))
+            os.remove(path)
+            row = {"format": suffix, "writer": name, "write_s": round(t_write, 2),
+                   "MB": round(size / 1e6, 1), "meshio_read_s": round(t_read, 2),
+                   "same_mesh": bool(same)}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return rows
+
+
+if __name__ == "__main__":
+    sys.exit(main() and 0)
