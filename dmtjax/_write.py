@@ -156,7 +156,7 @@ def vtk(f, pts, cells, data) -> None:
 # OBJ (text)
 
 # Longest row: "v" and three of " -1.23456789e-38" (sign, 9 digits, point, exponent); "f"
-# and three of " " + the largest index's digits.
+# and three of " " + the digits of the largest index (from 1).
 _V_ROW = 1 + 3 * 16 + 1
 _P10 = np.array([10.0**k for k in range(23)])  # exact in float64
 
@@ -304,7 +304,7 @@ def obj(f, pts, cells, data) -> None:
     exactly), then ``f a b c`` rows (from 1), formatted a block of rows at a time."""
     x = np.ascontiguousarray(pts, np.float32)
     t = np.ascontiguousarray(cells, np.int64)
-    row = 2 + t.shape[1] * (1 + len(str(max(len(x), 1))))
+    row = 2 + t.shape[1] * (1 + len(str(int(t.max(initial=0)) + 1)))
     for rows, fn, args in ((len(x), _obj_points, (x,)), (len(t), _obj_faces, (t, row))):
         for lo in range(0, rows, BLOCK):
             f.writelines(in_parallel(fn, pieces(lo, min(lo + BLOCK, rows)), *args))

@@ -656,11 +656,14 @@ def _write_cells(path, suffix, pts, cells, data=None):
     ``data`` is None, else float64 points and ``data``."""
     from . import _write
 
+    cells = np.asarray(cells, np.int64)
+    if cells.size and not 0 <= cells.min() <= cells.max() < len(pts):  # (compiled code reads)
+        raise ValueError(f"{path}: cell indices outside the {len(pts)} points")
     x = np.zeros((len(pts), 3), np.float32 if data is None else np.float64)
     x[:, :pts.shape[1]] = pts
     writer = {".ply": _write.ply, ".stl": _write.stl, ".vtu": _write.vtu,
               ".vtk": _write.vtk, ".obj": _write.obj}[suffix]
-    _replace(path, lambda f: writer(f, x, np.asarray(cells, np.int64), data or {}))
+    _replace(path, lambda f: writer(f, x, cells, data or {}))
 
 
 def _csv(lines) -> str:

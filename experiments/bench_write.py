@@ -95,7 +95,7 @@ def main():
     s = brain_surface(a.surface)
     pts, tri = s["pts"], s["tri"]
     print(f"surface: {len(pts)} points, {len(tri)} triangles", flush=True)
-    io._write_cells(Path(a.out) / "warm.obj", ".obj", pts[:10], tri[:10])  # compile once
+    io._write_cells(Path(a.out) / "warm.obj", ".obj", pts[:3], np.array([[0, 1, 2]]))  # compile
     os.remove(Path(a.out) / "warm.obj")
     rows = []
     for suffix in a.formats.split(","):

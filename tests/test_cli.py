@@ -269,9 +269,10 @@ def test_nifti_meshes_in_world_coordinates(tmp_path, capsys):
     n = expect.n_vertices
     np.testing.assert_allclose(voxel.points[:n], expect.positions, atol=1e-6)
     back = (world.points - a[:3, 3]) @ np.linalg.inv(a[:3, :3]).T
-    np.testing.assert_allclose(back[:n], voxel.points[:n], atol=1e-6)
+    np.testing.assert_allclose(back[:n], voxel.points[:n], atol=1e-5)  # float32 world points
     for m, scale in ((voxel, 1.0), (world, abs(np.linalg.det(a[:3, :3])))):
-        p = m.points[m.cells_dict["triangle"]]  # signed volume by the divergence theorem
+        # signed volume by the divergence theorem (in float64, of the float32 points)
+        p = m.points.astype(np.float64)[m.cells_dict["triangle"]]
         vol = np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6
         assert vol == pytest.approx(dmtjax.signed_volume(expect) * scale, rel=1e-6)
         assert vol > 0  # outward, although the affine flips

@@ -607,6 +607,9 @@ def test_bad_mesh_writes(tmp_path, ball3, disc):
         io.write_mesh(empty, tmp_path / "e.ply")
     with pytest.raises(ValueError, match="for 2D meshes"):
         io.curves(ball3)
+    pts, tri = dmtjax.surface(ball3)  # (the compiled writers index points by the cells)
+    with pytest.raises(ValueError, match=f"x.stl: cell indices outside the {len(pts)} points"):
+        io._write_cells(tmp_path / "x.stl", ".stl", pts, tri + 1)
     assert list(tmp_path.iterdir()) == []
 
 
