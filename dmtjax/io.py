@@ -715,7 +715,8 @@ def write_history(history: Mapping, path) -> None:
     """Write a history: a mapping name -> array, such as a :class:`dmtjax.Result`'s.
 
     ``.json``: an object of (nested) lists; NaN and inf are written as ``null`` (strict
-    JSON has neither) and read back as NaN. ``.npz``: one array per name.
+    JSON has neither) and read back as NaN. ``.npz``: one array per name. Written as
+    :func:`write_mesh` writes: a failed write leaves an existing file as it was.
     """
     path = Path(path)
     suffix = check_history_path(path)

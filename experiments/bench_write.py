@@ -1,7 +1,7 @@
 """Benchmark: the mesh writers (dmtjax.io.write_mesh) beside the meshio calls they replaced,
 on the same surface in the same process.
 
-Run: python experiments/bench_write.py [--surface cache.npz] [--out DIR]
+Run: python experiments/bench_write.py [--quick] [--surface cache.npz] [--out DIR]
 
 The surface is the conforming surface of the MNI152 T1 template (nilearn's wheel) with the
 unknown band ``t_out=0.74``, ``t_in=0.82`` (voxel coordinates), as ``bench_extract.py``
@@ -18,7 +18,8 @@ extraction. For each format it times, one after the other on the same arrays:
 each a write to a file under ``--out`` (the surface itself is built before and not
 timed), then the file's size and ``meshio.read`` of it, checked against the surface.
 Times are wall seconds of one run each (the writes are seconds long; the page cache
-takes them, nothing is synced).
+takes them, nothing is synced). ``--quick``: the first eighth of the triangles (all the
+points).
 """
 
 import argparse
@@ -84,6 +85,7 @@ def main():
     ap.add_argument("--surface", help="cache of the surface (.npz)")
     ap.add_argument("--out", default="/tmp", help="folder for the files")
     ap.add_argument("--formats", default=",".join(FORMATS))
+    ap.add_argument("--quick", action="store_true")
     a = ap.parse_args()
     import warnings
 
@@ -93,10 +95,13 @@ def main():
 
     warnings.simplefilter("ignore")  # meshio's int64 -> int32 notes
     s = brain_surface(a.surface)
+    if a.quick:
+        s["tri"] = s["tri"][:len(s["tri"]) // 8]
     pts, tri = s["pts"], s["tri"]
     print(f"surface: {len(pts)} points, {len(tri)} triangles", flush=True)
-    io._write_cells(Path(a.out) / "warm.obj", ".obj", pts[:3], np.array([[0, 1, 2]]))  # compile
-    os.remove(Path(a.out) / "warm.obj")
+    for suffix in (".obj", ".stl"):  # the compiled writers, compiled (or loaded) untimed
+        io._write_cells(Path(a.out) / f"warm{suffix}", suffix, pts[:3], np.array([[0, 1, 2]]))
+        os.remove(Path(a.out) / f"warm{suffix}")
     rows = []
     for suffix in a.formats.split(","):
         runs = [("old", lambda p: old_write(p, s))]
