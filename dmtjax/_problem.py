@@ -25,6 +25,10 @@ MARGIN = 1e-3
 #: How many prepared meshes :func:`prepare` keeps (least recently used goes first).
 CACHE_SIZE = 4
 
+#: The mesh's fields a preparation may read, whose identities key the cache: all but the
+#: positions.
+FIXED = tuple(f for f in DualMesh.__dataclass_fields__ if f != "positions")
+
 
 def check_margin(margin, d: int) -> float:
     """``margin`` as a float, or a ValueError unless ``0 <= margin < 1/(d+1)``."""
@@ -159,8 +163,9 @@ def prepare(mesh: DualMesh | PreparedMesh, margin: float = MARGIN) -> PreparedMe
     smoothing call on the same mesh (or on a mesh that shares its arrays, such as a
     result's ``.mesh`` or ``mesh.with_positions(x)``) pays no preparation: the last
     ``CACHE_SIZE`` (4) prepared meshes are kept while their meshes live, keyed by the
-    identity of the mesh's topology and simplex arrays, the margin and the dtype of the
-    positions. Call it
+    identity of every array of the mesh but its positions (so a mesh with other
+    densities, labels or simplices, such as one from ``eqx.tree_at``, is prepared
+    afresh), the margin and the dtype of the positions. Call it
     yourself to hold a preparation beyond that, or to pay for it at a time of your choice.
     Meshes whose simplices are traced (under ``jax.grad`` with respect to the input points)
     are prepared afresh every time.
@@ -183,8 +188,13 @@ def prepare(mesh: DualMesh | PreparedMesh, margin: float = MARGIN) -> PreparedMe
     dtype = np.dtype(getattr(mesh.positions, "dtype", None) or np.asarray(mesh.positions).dtype)
     if dtype.kind != "f":
         dtype = np.dtype(np.float64)
-    fixed = (mesh.simplices, mesh.neighbors, mesh.edges, mesh.ring_vertices)
-    if _is_traced((mesh.simplices, mesh.densities)):
+    # Every array the preparation reads: all but the positions (each run's own start).
+    fixed = tuple(getattr(mesh, f) for f in FIXED)
+    if _is_traced(fixed):
+        return PreparedMesh(mesh, margin, dtype)
+    try:
+        refs = [weakref.ref(a) for a in fixed]
+    except TypeError:  # not arrays (lists, numbers): prepared afresh, not cached
         return PreparedMesh(mesh, margin, dtype)
     key = (tuple(id(a) for a in fixed), margin, dtype.name)
     with _cache_lock:
@@ -199,7 +209,7 @@ def prepare(mesh: DualMesh | PreparedMesh, margin: float = MARGIN) -> PreparedMe
         prepared = PreparedMesh(mesh, margin, dtype)
         # Weak references: an entry goes when its mesh's arrays do (or when four newer
         # ones came), so the cache never keeps a mesh alive.
-        _cache[key] = ([weakref.ref(a) for a in fixed], prepared._parts, prepared._lock)
+        _cache[key] = (refs, prepared._parts, prepared._lock)
         weakref.finalize(mesh.simplices, _forget, key)
         while len(_cache) > CACHE_SIZE:
             _cache.popitem(last=False)

@@ -250,3 +250,81 @@ def test_smoothing(case):
     mesh, expect = got
     _check(dmtjax.relax(mesh, 20, record=()).mesh, *case[1:], expect)
     _check(dmtjax.optimize(mesh, "energy", max_steps=50, record=()).mesh, *case[1:], expect)
+
+
+# --- The preparation cache (dmtjax.prepare): never stale, never holding a tracer -----------
+
+
+def _cache_mesh():
+    """A small lattice mesh without padding (so that ``with_points`` applies), its points
+    and their densities."""
+    from helpers import ball, grid
+
+    v, _ = ball(5)
+    return dmtjax.extract_volume(v, t_in=0.0, pad=False), grid(v.shape), v.ravel()
+
+
+def _permuted(mesh, rng):
+    """``mesh`` with its vertices renumbered and its rings reversed in order: the same
+    surface, every array of the same shape, (almost) every one with other values."""
+    n = mesh.n_vertices
+    p = rng.permutation(n)  # new vertex i is old vertex p[i]
+    q = np.empty(n, np.int64)
+    q[p] = np.arange(n)
+    nb = np.asarray(mesh.neighbors)[p]
+    e = np.sort(q[np.asarray(mesh.edges)], axis=1)
+    e = e[np.lexsort((e[:, 1], e[:, 0]))]
+    rings = mesh.rings()[::-1]
+    offsets = np.asarray(mesh.ring_offsets)
+    slots = np.concatenate([np.arange(a, b) for a, b in zip(offsets[:-1], offsets[1:])][::-1])
+    fields = {f: np.asarray(getattr(mesh, f))[p] for f in
+              ("positions", "simplices", "labels", "densities", "corners", "simplex_ids")}
+    return dmtjax.DualMesh(
+        **fields, neighbors=np.where(nb >= 0, q[np.maximum(nb, 0)], -1).astype(nb.dtype),
+        edges=e.astype(mesh.edges.dtype),
+        ring_offsets=np.r_[0, np.cumsum([len(r) for r in rings])].astype(offsets.dtype),
+        ring_vertices=q[np.asarray(mesh.ring_vertices)[slots]].astype(np.int32),
+        ring_next=np.asarray(mesh.ring_next)[slots], ring_edge=np.asarray(mesh.ring_edge)[slots],
+        ring_closed=np.asarray(mesh.ring_closed)[::-1])
+
+
+def _fresh(mesh):
+    """A copy of ``mesh`` that shares no array with it (so no preparation either)."""
+    import jax
+
+    return jax.tree.map(np.array, mesh)
+
+
+def test_cache_follows_every_field():
+    """Issue 27 A: a mesh that differs from a prepared one in any array but its positions
+    (here each field in turn from a renumbered copy, the densities among them: the
+    reproducer) is prepared afresh, and smoothing it gives what a fresh copy gives; a mesh
+    that differs in its positions only shares the preparation."""
+    import equinox as eqx
+
+    from dmtjax.criteria import term
+
+    mesh = _cache_mesh()[0]
+    other = _permuted(mesh, np.random.default_rng(0))
+    crit = term("energy") + term("area") + 2 * term("data", t_iso=0.0)
+
+    def run(m):
+        r = dmtjax.optimize(m, crit, max_steps=30, record_every=10, record=())
+        return np.asarray(r.mesh.positions), np.asarray(r.history["objective"])
+
+    base = run(mesh)
+    s = np.asarray(mesh.simplices)
+    moved = mesh.with_positions(0.9 * s.mean(axis=1) + 0.1 * s[:, 0])
+    assert dmtjax.prepare(moved)._parts is dmtjax.prepare(mesh)._parts
+    np.testing.assert_array_equal(run(moved)[0], run(_fresh(moved))[0])
+    changed = 0
+    for field in mesh.__dataclass_fields__:
+        if field == "positions":
+            continue
+        m2 = eqx.tree_at(lambda m, f=field: getattr(m, f), mesh, getattr(other, field))
+        assert dmtjax.prepare(m2)._parts is not dmtjax.prepare(mesh)._parts, field
+        got, want = run(m2), run(_fresh(m2))
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(a, b, err_msg=field)
+        changed += not np.array_equal(got[0], base[0])
+    assert changed >= 5  # the fields the run reads changed its result
