@@ -193,8 +193,8 @@ def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced)
             state = steps(state, rest)
             last = record(state, max_steps)
             hist = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), hist, last)
-        return positions(state), hist, jnp.asarray(max_steps), jnp.asarray(False), \
-            len(hist["step"])
+        # Python numbers (static outputs): known without the values, also under jax.jit.
+        return positions(state), hist, max_steps, False, len(hist["step"])
 
     # One while loop whose body is traced once (the record at step 0 is its first pass,
     # with no steps): half the program to compile of a loop with a record before it.

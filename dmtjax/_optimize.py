@@ -325,6 +325,10 @@ def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_ever
 
     @jax.custom_vjp
     def argmin(diff):
+        if _is_traced(diff):  # jax.grad gives the values here; jit and vmap give tracers
+            raise ValueError("optimize does not run under jax.jit or jax.vmap (its step "
+                             "count and history depend on the values): call it outside "
+                             "them (jax.grad works); relax runs under all three")
         f, m = eqx.combine(diff, static)
         res = run(m, f, solver, max_steps, tol, margin, terms, record_every, callback)
         # The history and the step count ride along as outputs (no gradient).

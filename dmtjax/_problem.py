@@ -190,6 +190,13 @@ def prepare(mesh: DualMesh | PreparedMesh, margin: float = MARGIN) -> PreparedMe
         dtype = np.dtype(np.float64)
     # Every array the preparation reads: all but the positions (each run's own start).
     fixed = tuple(getattr(mesh, f) for f in FIXED)
+    traced = [f for f, a in zip(FIXED, fixed) if _is_traced(a)
+              and not jnp.issubdtype(a.dtype, jnp.inexact)]
+    if traced:
+        raise ValueError(f"the mesh's {', '.join(traced)} are traced (a mesh passed into "
+                         "jax.jit or jax.vmap): its topology must be concrete, so close over "
+                         "the mesh and pass only positions, points or densities "
+                         "(mesh.with_positions, mesh.with_points)")
     if _is_traced(fixed):
         return PreparedMesh(mesh, margin, dtype)
     try:

@@ -67,6 +67,9 @@ def relax(
         recorded criterion. Computed in the dtype of ``mesh.positions`` (float64 input
         runs with JAX's x64 enabled for the duration of the call). Differentiable: gradients
         flow through the unrolled iterations (``mesh.with_points`` for the input points).
+        Composes with ``jax.jit`` and ``jax.vmap`` of a function of the positions, points
+        or densities (the mesh's topology closed over, concrete): a traced run takes the
+        XLA loop, and its history's ``time`` is NaN.
     """
     if int(iterations) != iterations or iterations < 0:
         raise ValueError(f"iterations must be a non-negative integer, got {iterations}")

@@ -21,6 +21,7 @@ not once per mesh.
 """
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, assume, event, example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import ConvexHull
@@ -328,3 +329,34 @@ def test_cache_follows_every_field():
             np.testing.assert_array_equal(a, b, err_msg=field)
         changed += not np.array_equal(got[0], base[0])
     assert changed >= 5  # the fields the run reads changed its result
+
+
+def test_relax_under_jit_and_vmap():
+    """Issue 27 H: relax composes with jax.jit and jax.vmap (traced positions take the
+    XLA loop, never the CPU pass or the cache), with the eager result (the CPU pass on
+    this lattice mesh); a mesh whose topology is traced gets a clear error, and so does
+    optimize (whose step count depends on the values)."""
+    import jax
+    import jax.numpy as jnp
+
+    mesh = _cache_mesh()[0]
+    s = np.asarray(mesh.simplices)
+    starts = np.stack([s.mean(axis=1), 0.7 * s.mean(axis=1) + 0.3 * s[:, 0]])
+
+    def smoothed(x):
+        r = dmtjax.relax(mesh.with_positions(x), 4, record=("energy",), record_every=2)
+        return r.mesh.positions, r.history["energy"]
+
+    eager = [[np.asarray(a) for a in smoothed(x)] for x in starts]
+    for got, want in zip(jax.jit(smoothed)(starts[1]), eager[1]):
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-13)
+    batched = jax.vmap(smoothed)(jnp.asarray(starts))
+    for i in range(2):
+        for got, want in zip(batched, eager[i]):
+            np.testing.assert_allclose(got[i], want, rtol=1e-13, atol=1e-13)
+    with pytest.raises(ValueError, match="topology must be concrete"):
+        jax.jit(lambda m: dmtjax.relax(m, 2).mesh.positions)(mesh)
+    with pytest.raises(ValueError, match="optimize does not run under jax.jit"):
+        jax.jit(lambda x: dmtjax.optimize(mesh.with_positions(x)).mesh.positions)(starts[0])
+
+
