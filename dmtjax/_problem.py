@@ -7,6 +7,7 @@ import threading
 import types
 import weakref
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -73,6 +74,8 @@ class PreparedMesh:
         self.place = None
         #: The colouring of the dual graph, if not :func:`dmtjax._sweep.colouring`'s.
         self.colour = None
+        #: Whether the parts are shared with other calls (cached by :func:`prepare`).
+        self.shared = False
 
     def __repr__(self) -> str:
         return (f"PreparedMesh({self.mesh.n_vertices} vertices, d={self.mesh.dim}, "
@@ -80,26 +83,34 @@ class PreparedMesh:
 
     def _part(self, key, build):
         with self._lock, x64_for(np.zeros(0, self.dtype)):
-            if key not in self._parts:
-                part = build()
-                # NumPy, or for the host: the placed parts derive from it
-                host = key in ("host projection", "host")
-                self._parts[key] = part if self.place is None or host else self.place(part)
-            return self._parts[key]
+            if key in self._parts:
+                return self._parts[key]
+            part = build()
+            # NumPy, or for the host: the placed parts derive from it
+            host = key in ("host projection", "host")
+            part = part if self.place is None or host else self.place(part)
+            # Parts outlive the call (the cache shares them between calls): never a tracer,
+            # which would be stale in the next trace. (A preparation with traced arrays
+            # is never cached, see prepare; its parts live and die with it.)
+            if not (self.shared and _is_traced(part)):
+                self._parts[key] = part
+            return part
 
     def device_mesh(self) -> DualMesh:
         """The mesh with its floating arrays as JAX arrays in ``dtype`` (others as JAX
-        integer arrays); positions as given."""
-        def build():
-            def conv(a):
-                if isinstance(a, jax.Array) or _is_traced(a):
-                    return a.astype(self.dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
-                a = np.asarray(a)
-                # A copy: on the CPU an alias would keep the mesh's own array alive, and
-                # with it the cache entry (see prepare).
-                return jax.device_put(np.array(a, self.dtype if a.dtype.kind == "f" else None))
-            return jax.tree.map(conv, self.mesh)
-        return self._part("mesh", build)
+        integer arrays)."""
+        def conv(a):
+            if isinstance(a, jax.Array) or _is_traced(a):
+                return a.astype(self.dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+            a = np.asarray(a)
+            # A copy: on the CPU an alias would keep the mesh's own array alive, and
+            # with it the cache entry (see prepare).
+            return jax.device_put(np.array(a, self.dtype if a.dtype.kind == "f" else None))
+        # The fixed arrays are kept; the positions are this mesh's own (the parts are
+        # shared by meshes with other positions, traced ones among them).
+        fixed = self._part("mesh", lambda: jax.tree.map(conv, eqx.tree_at(
+            lambda m: m.positions, self.mesh, np.zeros((0, self.mesh.dim)))))
+        return eqx.tree_at(lambda m: m.positions, fixed, conv(self.mesh.positions))
 
     def _host_projection(self):
         """The projection's data in NumPy (see :func:`dmtjax._prepared.prepare`)."""
@@ -211,9 +222,10 @@ def prepare(mesh: DualMesh | PreparedMesh, margin: float = MARGIN) -> PreparedMe
             _cache.move_to_end(key)
             prepared = PreparedMesh(mesh, margin, dtype)
             # Shared parts; this mesh's positions.
-            prepared._parts, prepared._lock = hit[1], hit[2]
+            prepared._parts, prepared._lock, prepared.shared = hit[1], hit[2], True
             return prepared
         prepared = PreparedMesh(mesh, margin, dtype)
+        prepared.shared = True
         # Weak references: an entry goes when its mesh's arrays do (or when four newer
         # ones came), so the cache never keeps a mesh alive.
         _cache[key] = (refs, prepared._parts, prepared._lock)

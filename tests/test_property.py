@@ -331,6 +331,60 @@ def test_cache_follows_every_field():
     assert changed >= 5  # the fields the run reads changed its result
 
 
+def _no_tracer_cached():
+    import jax
+
+    from dmtjax import _problem
+
+    for _, parts, _ in _problem._cache.values():
+        leaves = jax.tree.leaves(list(parts.values()), is_leaf=lambda a: isinstance(
+            a, dmtjax.PreparedMesh))
+        assert not any(isinstance(a, jax.core.Tracer) for a in leaves)
+
+
+def test_cache_keeps_no_tracer():
+    """Issue 27 B: after a gradient (or a trace) with respect to each traced input in
+    turn (positions through Gauss-Seidel and Jacobi relaxation: the reproducers; the input
+    points; their densities) on a mesh not prepared before, no cached preparation holds a
+    tracer, and plain calls on that mesh run and give what they give on another copy (a
+    cached tracer raised UnexpectedTracerError)."""
+    import jax
+    import jax.numpy as jnp
+
+    mesh, points, dens = _cache_mesh()
+
+    def objective(x, m):
+        return jnp.sum((x - 1.0) ** 2)
+
+    calls = {
+        "gauss-seidel": lambda m: dmtjax.relax(m, 3, schedule="gauss-seidel"),
+        "sor": lambda m: dmtjax.optimize(m, "energy", solver="sor", max_steps=20),
+        "record area": lambda m: dmtjax.relax(m, 3, record=("area",)),
+        "thesis": lambda m: dmtjax.relax(m, 3, schedule="gauss-seidel", projection="thesis"),
+        "callable": lambda m: dmtjax.optimize(m, objective, max_steps=20),
+    }
+    want = {name: np.asarray(call(mesh).mesh.positions) for name, call in calls.items()}
+    traces = {  # (Tracing alone where it reaches the same parts: no compilation.)
+        "positions, Gauss-Seidel": lambda m: jax.grad(lambda x: dmtjax.relax(
+            m.with_positions(x), 3, schedule="gauss-seidel", record=()
+        ).mesh.positions.sum())(jnp.asarray(m.positions)),
+        "positions, Jacobi": lambda m: jax.grad(lambda x: dmtjax.relax(
+            m.with_positions(x), 3, record=("area",)).mesh.positions.sum())(
+                jnp.asarray(m.positions)),
+        "points": lambda m: jax.make_jaxpr(lambda p: dmtjax.relax(
+            m.with_points(p), 3, record=("area",)).mesh.positions)(points),
+        "densities": lambda m: jax.make_jaxpr(lambda d: dmtjax.relax(
+            m.with_points(points, d), 3, schedule="gauss-seidel").mesh.positions)(dens),
+    }
+    for traced, trace in traces.items():
+        m = _fresh(mesh)
+        trace(m)
+        _no_tracer_cached()
+        for name, call in calls.items():
+            np.testing.assert_array_equal(call(m).mesh.positions, want[name],
+                                          err_msg=f"{name} after a trace: {traced}")
+
+
 def test_relax_under_jit_and_vmap():
     """Issue 27 H: relax composes with jax.jit and jax.vmap (traced positions take the
     XLA loop, never the CPU pass or the cache), with the eager result (the CPU pass on
