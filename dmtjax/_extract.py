@@ -326,8 +326,7 @@ def extract_volume(
     labels = segment(vol, t_in, t_out, t_max)
     fill = 0.0  # the density of padding (when pad)
     if pad:
-        low = vol.min() if t_out is None else t_out
-        fill = min(float(low), float(np.nextafter(t_in, -np.inf)))
+        fill = _padding_density(vol, t_in, t_out, t_max, dtype)
         labels = np.pad(labels, 1, constant_values=0)
         origin = origin - spacing
     # C order, as the flat point indices below are: no copy for each flat view (a NIfTI
@@ -355,6 +354,21 @@ def extract_volume(
         int(pad), fill, origin, spacing, dtype)
     del corner
     return build(xyz, pts, lab, dens, nb, ids, inputs, kuhn_perm=perm if d == 3 else None)
+
+
+def _padding_density(vol, t_in, t_out, t_max, dtype) -> float:
+    """The density of padding points: ``t_out`` (binary: the volume's least density, or
+    ``t_in``), as a number of the mesh's ``dtype`` that :func:`segment` labels outside
+    there (rounding to ``dtype`` can land on or above a threshold: stepped down until)."""
+    start = t_out if t_out is not None else min(float(vol.min()), t_in)
+    with np.errstate(over="ignore"):
+        f = np.asarray(start, dtype)
+    while np.isfinite(f) and segment(f, t_in, t_out, t_max) != 0:
+        f = np.nextafter(f, dtype(-np.inf))
+    if not np.isfinite(f):
+        raise ValueError(f"no {np.dtype(dtype).name} density is labelled outside at "
+                         f"t_out={t_out}: padding needs one (use pad=False or float64)")
+    return float(f)
 
 
 def _in_memory_order(vol: np.ndarray):

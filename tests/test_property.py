@@ -414,3 +414,26 @@ def test_relax_under_jit_and_vmap():
         jax.jit(lambda x: dmtjax.optimize(mesh.with_positions(x)).mesh.positions)(starts[0])
 
 
+
+
+# --- Padding and input dtypes -----------------------------------------------------------
+
+
+PAD_THRESHOLDS = [dict(t_in=0.5, t_out=0.1), dict(t_in=0.1, t_out=0.1), dict(t_in=0.5),
+                  dict(t_in=0.3, t_out=0.1, t_max=0.8)]
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("kw", PAD_THRESHOLDS)
+def test_padding_is_outside(dtype, kw):
+    """Issue 27 C: padding densities are labelled outside (by segment, and by this suite's
+    own comparison in float64) in every dtype: a float32 0.1 (0.100000001) was unknown at
+    t_out=0.1, and inside at t_out == t_in or in an all-inside binary volume."""
+    noise = np.random.default_rng(1).random((4, 4, 4))
+    for vol in (noise, np.full((3, 3, 3), 0.6)):  # with unknowns (or not), all inside
+        mesh = dmtjax.extract_volume(vol.astype(dtype), **kw)
+        assert mesh.n_vertices > 0
+        pad = np.asarray(mesh.densities)[np.asarray(mesh.corners) < 0]
+        assert len(pad) and pad.dtype == np.dtype(dtype)
+        assert np.all(dmtjax.segment(pad, **kw) == 0)
+        assert np.all(_labels(pad, kw["t_in"], kw.get("t_out"), kw.get("t_max")) == 0)
