@@ -13,7 +13,7 @@ from jaxtyping import Float, Int
 from ._affine import check_affine, mapped
 from ._dual import build, empty_mesh
 from ._mesh import DualMesh
-from ._segment import check_thresholds, segment
+from ._segment import as_native, check_thresholds, segment
 from ._tessellate import (
     _empty,
     delaunay,
@@ -161,10 +161,10 @@ def extract(
         ``simplices``).
     """
     t_in, t_out, t_max = check_thresholds(t_in, t_out, t_max)
-    points = np.asarray(points)
+    points = as_native(np.asarray(points))
     dtype = _out_dtype(points)
     points = points.astype(np.float64)
-    densities = np.asarray(densities)
+    densities = as_native(np.asarray(densities))
     if points.ndim != 2 or points.shape[1] not in (2, 3):
         raise ValueError(f"points must have shape (N, 2) or (N, 3), got {points.shape}")
     n, d = points.shape
@@ -268,10 +268,11 @@ def extract_volume(
     ``pad=False``), there is nothing to tessellate: ValueError, as from :func:`extract`.
 
     The mesh's floats (positions, simplices, densities) are float32 when ``volume`` is
-    float32 (or float16), float64 otherwise (integer volumes included). Positions are
-    computed as ``origin + index * spacing`` (or through ``affine``) in float64 and then
-    rounded, so each is within half a unit in the last place of its dtype; a volume whose
-    coordinates would round by more than 1e-3 of the smallest spacing (an origin far from
+    float32 (or float16), float64 otherwise (integer volumes included), whatever the
+    volume's byte order (the mesh's is native). Positions are computed as ``origin +
+    index * spacing`` (or through ``affine``) in float64 and then rounded, so each is
+    within half a unit in the last place of its dtype; a volume whose coordinates would
+    round by more than 1e-3 of the smallest spacing (an origin far from
     0, such as 1e16, or ~1e4 spacings in float32) is refused with a ValueError rather than
     given flat simplices. Labels and the tessellation come from lattice indices, exactly.
 
@@ -300,7 +301,7 @@ def extract_volume(
         are numbered after all of those.
     """
     t_in, t_out, t_max = check_thresholds(t_in, t_out, t_max)
-    vol = np.asarray(volume)
+    vol = as_native(np.asarray(volume))
     if vol.ndim not in (2, 3):
         raise ValueError(f"volume must be a 2D or 3D array, got shape {vol.shape}")
     if vol.size == 0:

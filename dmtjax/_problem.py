@@ -15,6 +15,7 @@ import numpy as np
 from . import _host
 from ._mesh import DualMesh
 from ._prepared import prepare as prepare_projection
+from ._segment import as_native
 from ._sweep import colouring, padded_neighbors, topology
 from ._x64 import x64_for
 
@@ -196,9 +197,12 @@ def prepare(mesh: DualMesh | PreparedMesh, margin: float = MARGIN) -> PreparedMe
     if not isinstance(mesh, DualMesh):
         raise ValueError(f"expected a DualMesh or PreparedMesh, got {type(mesh).__name__}")
     margin = check_margin(margin, mesh.dim)
+    mesh = _native(mesh)
     dtype = np.dtype(getattr(mesh.positions, "dtype", None) or np.asarray(mesh.positions).dtype)
     if dtype.kind != "f":
         dtype = np.dtype(np.float64)
+    elif dtype.itemsize < 4:  # float16 (NumPy arrays are float32 by now) and bfloat16
+        dtype = np.dtype(np.float32)
     # Every array the preparation reads: all but the positions (each run's own start).
     fixed = tuple(getattr(mesh, f) for f in FIXED)
     traced = [f for f, a in zip(FIXED, fixed) if _is_traced(a)
@@ -233,6 +237,17 @@ def prepare(mesh: DualMesh | PreparedMesh, margin: float = MARGIN) -> PreparedMe
         while len(_cache) > CACHE_SIZE:
             _cache.popitem(last=False)
         return prepared
+
+
+def _native(mesh: DualMesh) -> DualMesh:
+    """``mesh`` with its NumPy arrays in native byte order and float16 ones as float32
+    (:func:`dmtjax._segment.as_native`); ``mesh`` itself when they all are."""
+    new = {f: as_native(a) for f in mesh.__dataclass_fields__
+           if isinstance(a := getattr(mesh, f), np.ndarray)}
+    new = {f: a for f, a in new.items() if a is not getattr(mesh, f)}
+    if not new:
+        return mesh
+    return eqx.tree_at(lambda m: [getattr(m, f) for f in new], mesh, list(new.values()))
 
 
 def _forget(key) -> None:

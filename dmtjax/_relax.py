@@ -64,8 +64,9 @@ def relax(
 
     Returns:
         :class:`Result`: ``.mesh`` smoothed, ``.history`` with ``step``, ``time`` and each
-        recorded criterion. Computed in the dtype of ``mesh.positions`` (float64 input
-        runs with JAX's x64 enabled for the duration of the call). Differentiable: gradients
+        recorded criterion. Computed in the dtype of ``mesh.positions`` (float16 as
+        float32, any byte order as native; float64 input runs with JAX's x64 enabled for
+        the duration of the call). Differentiable: gradients
         flow through the unrolled iterations (``mesh.with_points`` for the input points).
         Composes with ``jax.jit`` and ``jax.vmap`` of a function of the positions, points
         or densities (the mesh's topology closed over, concrete): a traced run takes the

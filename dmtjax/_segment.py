@@ -31,6 +31,15 @@ def check_thresholds(t_in, t_out=None, t_max=None) -> tuple[float, float | None,
     return t_in, t_out, t_max
 
 
+def as_native(a: np.ndarray) -> np.ndarray:
+    """``a`` in native byte order, float16 as float32 (``a`` itself when it is already):
+    the compiled (numba) passes take neither float16 nor another byte order, as NIfTI and
+    DICOM files may hold."""
+    if a.dtype == np.float16:
+        return a.astype(np.float32)
+    return a if a.dtype.isnative else a.astype(a.dtype.newbyteorder("="))
+
+
 def _threshold(t: float, dtype: np.dtype, up: bool):
     """``t`` in the densities' ``dtype`` when that is a float narrower than float64, rounded
     up (``up``) or down to a number of that dtype, so that ``d >= t`` (``d <= t``) compared

@@ -423,7 +423,7 @@ PAD_THRESHOLDS = [dict(t_in=0.5, t_out=0.1), dict(t_in=0.1, t_out=0.1), dict(t_i
                   dict(t_in=0.3, t_out=0.1, t_max=0.8)]
 
 
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
 @pytest.mark.parametrize("kw", PAD_THRESHOLDS)
 def test_padding_is_outside(dtype, kw):
     """Issue 27 C: padding densities are labelled outside (by segment, and by this suite's
@@ -434,6 +434,40 @@ def test_padding_is_outside(dtype, kw):
         mesh = dmtjax.extract_volume(vol.astype(dtype), **kw)
         assert mesh.n_vertices > 0
         pad = np.asarray(mesh.densities)[np.asarray(mesh.corners) < 0]
-        assert len(pad) and pad.dtype == np.dtype(dtype)
+        assert len(pad) and pad.dtype == (np.float64 if dtype == np.float64 else np.float32)
         assert np.all(dmtjax.segment(pad, **kw) == 0)
         assert np.all(_labels(pad, kw["t_in"], kw.get("t_out"), kw.get("t_max")) == 0)
+
+
+def _same_mesh(a, b):
+    for f in a.__dataclass_fields__:
+        x, y = np.asarray(getattr(a, f)), np.asarray(getattr(b, f))
+        assert x.dtype == y.dtype and x.dtype.isnative, f
+        np.testing.assert_array_equal(x, y, err_msg=f)
+
+
+@pytest.mark.parametrize("dtype", [np.float16, ">f4", ">f8", ">i2"])
+def test_float16_and_big_endian_input(dtype):
+    """Issue 27 E: float16 and big-endian volumes, points and meshes (as NIfTI files hold)
+    crashed in the compiled passes; they give what the same numbers give as native
+    float32 (float16) or in native byte order: extraction without and with unknown voxels,
+    scattered points, and relax on positions (and mesh arrays) of that dtype."""
+    rng = np.random.default_rng(2)
+    vol = (rng.random((5, 5, 5)) * 100).astype(dtype)
+    native = vol.astype(np.float32 if vol.dtype == np.float16 else vol.dtype.newbyteorder("="))
+    for kw in (dict(t_in=50.0), dict(t_in=50.0, t_out=30.0)):
+        _same_mesh(dmtjax.extract_volume(vol, **kw), dmtjax.extract_volume(native, **kw))
+    pts = (rng.random((30, 3)) * 1000).astype(dtype)
+    _same_mesh(dmtjax.extract(pts, vol.ravel()[:30], t_in=50.0),
+               dmtjax.extract(pts.astype(native.dtype), native.ravel()[:30], t_in=50.0))
+    if vol.dtype.kind != "f":
+        return
+    mesh = dmtjax.extract_volume(native, t_in=50.0)
+    odd = dmtjax.DualMesh(**{f: np.asarray(getattr(mesh, f)).astype(
+        vol.dtype if f in ("positions", "simplices", "densities") else
+        np.asarray(getattr(mesh, f)).dtype.newbyteorder(">")) for f in
+        mesh.__dataclass_fields__})
+    want = dmtjax.relax(dmtjax.DualMesh(**{f: np.asarray(
+        getattr(odd, f), native.dtype if f in ("positions", "simplices", "densities") else
+        getattr(mesh, f).dtype) for f in mesh.__dataclass_fields__}), 5, record=())
+    _same_mesh(dmtjax.relax(odd, 5, record=()).mesh, want.mesh)
