@@ -9,7 +9,8 @@ from ._mesh import DualMesh
 
 def check_affine(affine, d: int) -> np.ndarray:
     """``affine`` as a float64 ``(d+1, d+1)`` matrix ``[[L, t], [0, 1]]`` with ``L``
-    invertible and everything finite; else ``ValueError``."""
+    invertible (judged at any scale: its unit columns span more than 1e-12) and everything
+    finite; else ``ValueError``."""
     a = np.asarray(affine, dtype=np.float64)
     if a.shape != (d + 1, d + 1):
         raise ValueError(f"affine must be a ({d + 1}, {d + 1}) matrix for a {d}D volume, "
@@ -19,8 +20,15 @@ def check_affine(affine, d: int) -> np.ndarray:
     if not np.array_equal(a[d], np.r_[np.zeros(d), 1.0]):
         raise ValueError(f"affine's last row must be (0, ..., 0, 1), got {a[d].tolist()}")
     lin = a[:d, :d]
-    if abs(np.linalg.det(lin)) <= 1e-12 * max(np.abs(lin).max(), 1e-300) ** d:
-        raise ValueError(f"affine is singular: {lin.tolist()}")
+    # Scale-free: the volume spanned by the columns made unit vectors (1 for orthogonal
+    # columns, 0 for dependent ones), whatever the scales along the axes; each column
+    # divided by its largest entry first, so that its norm cannot overflow.
+    big = np.abs(lin).max(axis=0)
+    unit = lin / np.where(big > 0, big, 1.0)
+    unit = unit / np.where(big > 0, np.linalg.norm(unit, axis=0), 1.0)
+    if abs(np.linalg.det(unit)) <= 1e-12:
+        raise ValueError(f"affine is singular (its columns are linearly dependent, or "
+                         f"nearly): {lin.tolist()}")
     return a
 
 

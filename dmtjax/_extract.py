@@ -223,13 +223,15 @@ def _extract_given(points, labels, densities, simplices, dtype) -> DualMesh:
     return _mesh_of(points, labels, densities, s, nb, np.arange(n), dtype, ids)
 
 
-def _check_rounding(far, step, dtype, what: str) -> None:
+def _check_rounding(far, step, dtype, what: str,
+                    advice: str = "extract at origin 0 and translate the mesh afterwards"
+                    ) -> None:
     """Refuse coordinates (up to ``far`` per axis) that ``dtype`` would round by more than
     1e-3 of the smallest lattice step."""
     if np.finfo(dtype).eps * far.max() > 1e-3 * step.min():
         raise ValueError(f"{what} is too far from 0 for {np.dtype(dtype).name} coordinates "
-                         "at this spacing (they would round by more than 1e-3 of it): "
-                         "extract at origin 0 and translate the mesh afterwards")
+                         f"at this spacing (they would round by more than 1e-3 of it): "
+                         f"{advice}")
 
 
 def _per_axis(name: str, v, d: int) -> np.ndarray:
@@ -314,8 +316,11 @@ def extract_volume(
             raise ValueError("give either affine or spacing/origin, not both")
         a = check_affine(affine, d)
         lin = a[:d, :d]
-        _check_rounding(np.abs(a[:d, d]) + np.abs(lin) @ n, np.linalg.norm(lin, axis=0),
-                        dtype, "affine's translation")
+        big = np.abs(lin).max(axis=0)  # (column norms that cannot overflow)
+        _check_rounding(np.abs(a[:d, d]) + np.abs(lin) @ n,
+                        big * np.linalg.norm(lin / np.where(big > 0, big, 1), axis=0), dtype,
+                        "the volume mapped by the affine (by its translation, or by scales "
+                        "far apart)", "extract in voxel coordinates (no affine) instead")
         m = mapped(extract_volume(vol, t_in=t_in, t_out=t_out, t_max=t_max, pad=pad), a)
         return eqx.tree_at(lambda m: (m.positions, m.simplices), m,
                            (m.positions.astype(dtype), m.simplices.astype(dtype)))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 
 import equinox as eqx
@@ -31,6 +32,19 @@ def _solver(solver) -> AbstractSolver:
                      "AbstractSolver instance")
 
 
+def check_count(name: str, value, least: int = 0) -> int:
+    """``value`` as an int ``>= least`` (0 or 1), else a ValueError naming ``name``: also for
+    bools, strings, fractions, NaN and inf (which ``int`` refuses with other errors)."""
+    try:
+        ok = not isinstance(value, bool | np.bool_ | str) and int(value) == value >= least
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        kind = "non-negative" if least == 0 else "positive"
+        raise ValueError(f"{name} must be a {kind} integer, got {value!r}")
+    return int(value)
+
+
 #: Criteria where larger is smoother: minimising them would roughen the surface.
 MAXIMISED = ("angle",)
 
@@ -40,7 +54,11 @@ def _criterion(criterion):
         if criterion in MAXIMISED:
             raise ValueError(f"criterion {criterion!r} is larger when smoother: optimize "
                              "minimises, so pass e.g. -dmtjax.criteria.term('angle')")
-        return criterion, criteria.get(criterion)
+        try:
+            return criterion, criteria.get(criterion)
+        except TypeError as e:  # a criterion that needs arguments: data's t_iso
+            raise ValueError(f"criterion {criterion!r} cannot be given by name: {e}; pass "
+                             f"criteria.term({criterion!r}, ...) with its arguments") from None
     if callable(criterion):
         return "objective", criterion
     raise ValueError(f"criterion must be a name ({', '.join(criteria.names())}) or a "
@@ -170,20 +188,20 @@ def optimize(
         evaluations included, compilation not); ``.stop`` is ``"converged"`` or
         ``"max_steps"``. Differentiable: under ``jax.grad`` the gradient with respect to
         criterion weights, iso-values and input points comes from the implicit function
-        theorem at the projected fixed point.
+        theorem at the projected fixed point (a RuntimeWarning where the run stopped at
+        ``max_steps`` without converging: the gradient then holds only approximately).
     """
     name, fn = _criterion(criterion)
     solver = _solver(solver)
     terms = recorded_terms(record)
-    if int(max_steps) != max_steps or max_steps < 0:
-        raise ValueError(f"max_steps must be a non-negative integer, got {max_steps}")
+    max_steps = check_count("max_steps", max_steps)
     if tol is not None and not float(tol) >= 0:
         raise ValueError(f"tol must be a non-negative number or None, got {tol}")
-    every = auto_record_every(int(max_steps)) if record_every is None else record_every
+    every = auto_record_every(max_steps) if record_every is None else record_every
     # A recorded criterion that is the objective is the objective's record, not a second
     # evaluation.
     terms = tuple((r, t) for r, t in terms if r != name)
-    args = (solver, int(max_steps), tol, margin, terms, every, callback)
+    args = (solver, max_steps, tol, margin, terms, every, callback)
     base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
     if _is_traced((fn, base)):
         return _implicit(fn, mesh, name, *args)
@@ -208,9 +226,7 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
     with the preparation), so that meshes of nearby sizes share one compilation; the
     result has the real rows only."""
     _threads.check_fork()
-    if isinstance(record_every, bool) or int(record_every) != record_every \
-            or record_every < 1:
-        raise ValueError(f"record_every must be a positive integer, got {record_every}")
+    record_every = check_count("record_every", record_every, 1)
     base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
     if isinstance(base, ShardedMesh):  # the same spine on the layout's devices
         return run_sharded(base, margin, fn, terms, solver, lambda m, f, t, s: run(
@@ -337,6 +353,11 @@ def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_ever
 
     def fwd(diff):
         x, aux = argmin(diff)
+        if not bool(aux[2]):  # concrete here: fwd runs on the values (see argmin)
+            warnings.warn(f"differentiating an optimize run that stopped at max_steps "
+                          f"({max_steps}) without converging: the implicit gradient holds "
+                          "at the optimum only; raise max_steps (or tol)", RuntimeWarning,
+                          stacklevel=2)
         return (x, aux), (x, diff)
 
     @eqx.filter_jit

@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 from ._loop import Result, auto_record_every
 from ._mesh import DualMesh
-from ._optimize import recorded_terms, run
+from ._optimize import check_count, recorded_terms, run
 from ._problem import MARGIN, PreparedMesh
 from ._solver import Relax
 
@@ -72,9 +72,8 @@ def relax(
         or densities (the mesh's topology closed over, concrete): a traced run takes the
         XLA loop, and its history's ``time`` is NaN.
     """
-    if int(iterations) != iterations or iterations < 0:
-        raise ValueError(f"iterations must be a non-negative integer, got {iterations}")
+    iterations = check_count("iterations", iterations)
     solver = Relax(schedule=schedule, relaxation=relaxation, projection=projection)
     terms = recorded_terms(record)
-    every = auto_record_every(int(iterations)) if record_every is None else record_every
-    return run(mesh, None, solver, int(iterations), None, margin, terms, every, callback)
+    every = auto_record_every(iterations) if record_every is None else record_every
+    return run(mesh, None, solver, iterations, None, margin, terms, every, callback)

@@ -274,7 +274,9 @@ def _parse_criterion(spec: str) -> list[tuple[float, str]]:
         try:
             weight = float(w) if w else 1.0
         except ValueError:
-            raise CommandError(f"bad weight {w!r} in criterion {spec!r}") from None
+            weight = math.nan
+        if not math.isfinite(weight):  # nan*energy, inf*area: no criterion
+            raise CommandError(f"bad weight {w!r} in criterion {spec!r} (a finite number)")
         if name not in CRITERIA:
             raise CommandError(f"unknown criterion {name!r} in {spec!r}; known: "
                                f"{', '.join(CRITERIA)}")

@@ -141,3 +141,79 @@ def test_point_inclusion_rejects():
         dmtjax.point_inclusion(closed, g[:, :1], good)
     with pytest.raises(ValueError, match="open"):
         dmtjax.point_inclusion(dmtjax.extract(P3, D, t_in=0.5), P3, np.zeros(50))
+
+
+def _small_mesh():
+    v = np.hypot(*np.indices((7, 7)) - 3.0)
+    return dmtjax.extract_volume(v, t_in=2.0)  # inside: the disc's outside ring
+
+
+@pytest.mark.parametrize("bad", [float("inf"), float("nan"), 2.5, -1, True, "3"])
+def test_counts_must_be_integers(bad):
+    """Issue 27 J: inf gave OverflowError, NaN Python's own message."""
+    m = _small_mesh()
+    with pytest.raises(ValueError, match=r"iterations must be a non-negative integer"):
+        dmtjax.relax(m, bad)
+    with pytest.raises(ValueError, match=r"max_steps must be a non-negative integer"):
+        dmtjax.optimize(m, max_steps=bad)
+    with pytest.raises(ValueError, match=r"record_every must be a positive integer"):
+        dmtjax.relax(m, 3, record_every=bad)
+    with pytest.raises(ValueError, match=r"record_every must be a positive integer"):
+        dmtjax.optimize(m, record_every=bad)
+
+
+def test_criterion_by_name_needs_its_arguments():
+    with pytest.raises(ValueError, match=r"'data' cannot be given by name.*t_iso"):
+        dmtjax.optimize(_small_mesh(), "data")
+
+
+def test_affine_singular_at_any_scale():
+    """Issue 27 J: a map of scales far apart or a shear (det 1) was refused as singular
+    (an overflow, a threshold that grew with the largest entry); nearly dependent columns
+    still are, whatever their scale."""
+    v = np.random.default_rng(0).random((4, 4, 4))
+    shear = np.eye(4)
+    shear[0, 1] = 1e5
+    mesh = dmtjax.extract_volume(v, t_in=0.5)
+    mapped = dmtjax.extract_volume(v, t_in=0.5, affine=shear)
+    np.testing.assert_allclose(mapped.simplices, np.asarray(mesh.simplices) @ shear[:3, :3].T)
+    tiny = dmtjax.extract_volume(v, t_in=0.5, affine=np.diag([1e-100] * 3 + [1]))
+    np.testing.assert_allclose(tiny.simplices, np.asarray(mesh.simplices) * 1e-100)
+    with pytest.raises(ValueError, match="scales far apart") as e:
+        dmtjax.extract_volume(v, t_in=0.5, affine=np.diag([1e200, 1, 1, 1]))
+    assert "singular" not in str(e.value)
+    for scale in (1e-100, 1.0, 1e100):
+        near = np.eye(4)
+        near[:3, :3] = scale * np.array([[1, 1, 0], [0, 1e-13, 0], [0, 0, 1]])
+        with pytest.raises(ValueError, match="singular"):
+            dmtjax.extract_volume(v, t_in=0.5, affine=near)
+
+
+@pytest.mark.parametrize("spec", ["nan*energy", "inf*area", "1e999*energy", "x*energy"])
+def test_cli_criterion_weights_finite(spec):
+    from dmtjax.cli import CommandError, _parse_criterion
+
+    with pytest.raises(CommandError, match="bad weight"):
+        _parse_criterion(spec)
+    assert _parse_criterion("0.5*energy+area") == [(0.5, "energy"), (1.0, "area")]
+
+
+def test_gradient_of_an_unconverged_optimize_warns():
+    """Issue 27 J: the implicit gradient holds at the optimum; PGD and BFGS runs that
+    stopped at max_steps gave it silently."""
+    import jax
+    import jax.numpy as jnp
+
+    from dmtjax.criteria import term
+
+    m = _small_mesh()
+
+    def f(t, solver, steps):
+        r = dmtjax.optimize(m, term("energy") + term("data", t_iso=t), solver=solver,
+                            max_steps=steps, record=())
+        return jnp.sum(r.mesh.positions)
+
+    for solver in ("pgd", "bfgs"):
+        with pytest.warns(RuntimeWarning, match="without converging"):
+            g = jax.grad(f)(2.0, solver, 2)
+        assert np.isfinite(g)
