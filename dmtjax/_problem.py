@@ -179,8 +179,9 @@ def prepare(mesh: DualMesh | PreparedMesh, margin: float = MARGIN) -> PreparedMe
     densities, labels or simplices, such as one from ``eqx.tree_at``, is prepared
     afresh), the margin and the dtype of the positions. Call it
     yourself to hold a preparation beyond that, or to pay for it at a time of your choice.
-    Meshes whose simplices are traced (under ``jax.grad`` with respect to the input points)
-    are prepared afresh every time.
+    Meshes with traced floating arrays (under ``jax.grad`` with respect to the input points
+    or densities) are prepared afresh every time, and no traced value enters the cache;
+    traced index arrays (a mesh passed into ``jax.jit``) are refused with a ValueError.
 
     Args:
         mesh: a :class:`DualMesh` (or a ``PreparedMesh``, returned as it is if its margin
