@@ -12,7 +12,10 @@ runs the same loop on the host instead.
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import math
+import threading
 import time
 
 import equinox as eqx
@@ -67,13 +70,11 @@ def auto_record_every(max_steps: int, records: int = 10, apart: int = 20) -> int
 
 
 class _Clock:
-    """Host time read from inside the compiled loop, and the progress callback: a
-    module-level object, because the loop is compiled once and calls the same function
-    every run (XLA calls it from threads of its own). One run at a time sets them."""
+    """One run's host time and progress callback."""
 
-    def __init__(self):
+    def __init__(self, callback):
         self.start = None
-        self.callback = None
+        self.callback = callback
 
     def now(self, values):
         """The seconds since the first record; hands ``values`` to the callback."""
@@ -87,7 +88,29 @@ class _Clock:
         return t
 
 
-_clock = _Clock()
+# The runs of the compiled loop in flight, by token. The loop is compiled once and calls
+# the same host function in every run (from XLA's threads), so each run passes its own
+# token, a traced argument: concurrent runs keep their callbacks and times apart, and a
+# new callback compiles nothing.
+_runs: dict[int, _Clock] = {}
+_runs_lock = threading.Lock()
+
+
+@contextlib.contextmanager
+def _registered(callback):
+    """A token for a new run's clock, released when the run ends."""
+    with _runs_lock:
+        token = next(i for i in itertools.count() if i not in _runs)
+        _runs[token] = _Clock(callback)
+    try:
+        yield token
+    finally:
+        with _runs_lock:
+            del _runs[token]
+
+
+def _now(token, values):
+    return _runs[int(token)].now(values)
 
 
 def iterate(solver, problem, x0, *, max_steps: int, record_every: int, tol, diagnostics,
@@ -102,12 +125,13 @@ def iterate(solver, problem, x0, *, max_steps: int, record_every: int, tol, diag
     Returns positions (mesh order), history (trimmed to the records made), steps, stop.
     """
     traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves((problem, x0)))
-    _clock.start, _clock.callback = None, callback
-    try:
-        x, hist, k, done, r = _run(solver, problem, x0, int(max_steps), int(record_every),
-                                   None if tol is None else float(tol), diagnostics, traced)
-    finally:
-        _clock.callback = None
+    tol = None if tol is None else float(tol)
+    with _registered(callback) as token:
+        out = _run(solver, problem, x0, int(max_steps), int(record_every), tol, diagnostics,
+                   traced, jnp.asarray(token, jnp.int32))
+        if not traced:  # every callback of the run made before its token is released
+            out = jax.block_until_ready(out)
+    x, hist, k, done, r = out
     r = int(r)
     hist = {key: v[:r] for key, v in hist.items()}
     stop = "converged" if bool(done) else "max_steps"
@@ -122,26 +146,23 @@ def iterate_host(run, values, *, max_steps: int, record_every: int, terminate,
     loop around the compiled steps; nothing is compiled by XLA. ``values(run) -> dict`` of
     the recorded scalars; ``terminate(values)`` whether to stop. Returns positions (mesh
     order) and history in NumPy, steps, stop."""
-    _clock.start, _clock.callback = None, callback
+    clock = _Clock(callback)
     rows, k, done = [], 0, False
-    try:
-        for at in record_steps(max_steps, record_every):
-            run.steps(int(at - k))
-            k = int(at)
-            row = {"step": np.int32(k), **values(run)}
-            row["time"] = _clock.now(row)
-            rows.append(row)
-            if terminate(row):
-                done = True
-                break
-    finally:
-        _clock.callback = None
+    for at in record_steps(max_steps, record_every):
+        run.steps(int(at - k))
+        k = int(at)
+        row = {"step": np.int32(k), **values(run)}
+        row["time"] = clock.now(row)
+        rows.append(row)
+        if terminate(row):
+            done = True
+            break
     hist = {key: np.array([r[key] for r in rows]) for key in rows[0]}
     return run.positions(), hist, k, "converged" if done else "max_steps"
 
 
 @eqx.filter_jit
-def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced):
+def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced, token):
     state = solver.init(problem, x0)
     # The loop carries the state's arrays; the rest (optimistix' closure-converted
     # operators) is fixed, as in optimistix' own loop. The carry must keep its types: take
@@ -166,8 +187,8 @@ def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced)
         values = diagnostics(problem, x, state)
         values = {"step": jnp.asarray(k, jnp.int32), **values}
         if not traced:  # ordered: records reach the host in step order
-            values["time"] = io_callback(_clock.now, jax.ShapeDtypeStruct((), jnp.float32),
-                                         values, ordered=True)
+            values["time"] = io_callback(_now, jax.ShapeDtypeStruct((), jnp.float32),
+                                         token, values, ordered=True)
         else:
             values["time"] = jnp.full((), jnp.nan, jnp.float32)
         return values
