@@ -125,7 +125,8 @@ def iterate(solver, problem, x0, *, max_steps: int, record_every: int, tol, diag
     Returns positions (mesh order), history (trimmed to the records made), steps, stop.
     """
     traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves((problem, x0)))
-    tol = None if tol is None else float(tol)
+    # tol an array, traced: a new tolerance compiles nothing.
+    tol = None if tol is None else jnp.asarray(tol, jnp.result_type(x0))
     with _registered(callback) as token:
         out = _run(solver, problem, x0, int(max_steps), int(record_every), tol, diagnostics,
                    traced, jnp.asarray(token, jnp.int32))
@@ -133,7 +134,9 @@ def iterate(solver, problem, x0, *, max_steps: int, record_every: int, tol, diag
             out = jax.block_until_ready(out)
     x, hist, k, done, r = out
     r = int(r)
-    hist = {key: v[:r] for key, v in hist.items()}
+    # Trimmed in NumPy where concrete (a JAX slice would compile per length).
+    hist = {key: v[:r] if traced else jax.device_put(np.asarray(v)[:r])
+            for key, v in hist.items()}
     stop = "converged" if bool(done) else "max_steps"
     return x, hist, int(k), stop
 

@@ -140,6 +140,32 @@ def test_history_shape_and_time(ball10):
                                rtol=1e-12)
 
 
+def test_new_tol_and_callback_compile_nothing(ball10):
+    """tol and the callback are inputs of the compiled loop, not constants."""
+    _, mesh, _ = ball10
+    run = lambda **kw: dmtjax.optimize(mesh, "energy", max_steps=25, record=("vector",),  # noqa: E731
+                                       record_every=1, **kw)
+    full = run(tol=0.0)  # (the loop of test_history_shape_and_time)
+    compiles = []
+
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        seen = []
+        early = run(tol=0.05, callback=lambda k, v: seen.append(k))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiles == []
+    assert early.stop == "converged" and 0 < early.steps < full.steps == 25
+    assert seen == list(range(early.steps + 1))
+    # The same run, stopped earlier.
+    np.testing.assert_array_equal(early.history["objective"],
+                                  full.history["objective"][:early.steps + 1])
+
+
 @pytest.mark.parametrize("kw, msg", [(dict(solver="newton"), "solver"),
                                      (dict(criterion="smooth"), "smooth"),
                                      (dict(max_steps=-2), "max_steps"),
