@@ -349,10 +349,11 @@ def _sweep_estimate(x, d, start, nb, inv_cnt, ortho, step, one, zero, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
-def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
+def _records(x, nb, ortho, weight, step, objective, one, zero, lo, hi):
     """Over rows ``lo:hi``, float64 sums of the energy and the vector criterion (times the
     vertex count) and, with ``objective`` (the energy times ``weight``), the stationarity
-    residual's max and the Frank-Wolfe gap (see ``_optimize.Diagnostics``). Each row's
+    residual's max (of the gradient step ``step``), the Frank-Wolfe gap and the gradient's
+    max (see ``_optimize.Diagnostics``). Each row's
     terms are computed in the positions' dtype, as the XLA path computes them (in float32,
     0.7x the time of float64 arithmetic; ``v + v``, not ``2 * v``, which numba computes in
     float64: a float32 record with the objective took 1.25x the time), and summed in
@@ -360,7 +361,7 @@ def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
     missing neighbour read as the row itself, a record took 1.2x the time.)"""
     n = x.shape[0] - 1
     energy = vec = gap = 0.0
-    res = zero
+    res = most = zero
     v, code, o, gt = ortho
     for i in range(lo, hi):
         x0, x1, x2 = x[i, 0], x[i, 1], x[i, 2]
@@ -383,8 +384,9 @@ def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
             vec += np.sqrt(np.float64(t0 * t0 + t1 * t1 + t2 * t2)) / deg
         if objective:
             g0, g1, g2 = g0 * weight, g1 * weight, g2 * weight
-            p0, p1, p2 = _project(x0 - g0, x1 - g1, x2 - g2, v, code, o, gt, i, one,
-                                  zero)
+            most = max(most, abs(g0), abs(g1), abs(g2))
+            p0, p1, p2 = _project(x0 - step * g0, x1 - step * g1, x2 - step * g2, v, code,
+                                  o, gt, i, one, zero)
             res = max(res, abs(x0 - p0), abs(x1 - p1), abs(x2 - p2))
             # g . (x - v) at the corner v minimising g . v: the path's partial sums.
             # (a general simplex: corner 0 plus the least of 0 and its other corners')
@@ -402,11 +404,11 @@ def _records(x, nb, ortho, weight, objective, one, zero, lo, hi):
                               + g2 * gt[a, 2 + 3 * k])
             low += rel
             gap += np.float64(g0 * x0 + g1 * x1 + g2 * x2 - low)
-    return energy, vec, np.float64(res), gap
+    return energy, vec, np.float64(res), gap, np.float64(most)
 
 
 def _sums(parts):
-    """The partial results of :func:`_records` or :func:`_sweep_estimate` combined."""
+    """The partial results of :func:`_sweep_estimate` combined."""
     e, v, r, g = zip(*parts)
     return sum(e), sum(v), max(r), sum(g)
 
@@ -535,14 +537,16 @@ class Pass:
         """The positions in mesh order ``(n, 3)``."""
         return self.x[:self.n] if self.classes is None else self.x[self.classes.inverse]
 
-    def records(self, weight=None) -> tuple:
-        """``(energy, vector, residual max, gap)`` at the positions, summed in float64
-        (in the pass' row order); the last two of ``weight * energy`` (None: 0)."""
-        e, v, r, g = _sums(_in_parallel(
+    def records(self, weight=None, step=1.0) -> tuple:
+        """``(energy, vector, residual max, gap, gradient max)`` at the positions, summed
+        in float64 (in the pass' row order); the last three of ``weight * energy`` (None:
+        0), the residual of the gradient step ``step``."""
+        dtype = self.x.dtype.type
+        e, v, r, g, m = zip(*_in_parallel(
             _records, self.rows, self.x, self.nb, self.ortho,
-            self.x.dtype.type(1.0 if weight is None else weight), weight is not None,
+            dtype(1.0 if weight is None else weight), dtype(step), weight is not None,
             self.one, self.zero))
-        return e, v / max(self.n, 1), r, g
+        return sum(e), sum(v) / max(self.n, 1), max(r), sum(g), max(m)
 
     def _class_sweeps(self, over: bool) -> list:
         """The phases (``_threads.in_turn``) of one Gauss-Seidel step: one class after

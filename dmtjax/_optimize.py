@@ -87,7 +87,7 @@ class Diagnostics(eqx.Module):
         objective ``weight`` times the energy (None: no objective): ``energy`` and
         ``vector`` from one compiled pass, other criteria from the compiled JAX criterion
         on ``device_mesh()``."""
-        e, v, r, g = run.records(weight)
+        e, v, r, g, _ = run.records(weight)
         host = {"energy": e, "vector": v}
         dtype = run.x.dtype.type
         out = {}
