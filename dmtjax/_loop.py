@@ -40,8 +40,10 @@ class Result(eqx.Module):
         history: name -> ``(r,)`` array, one value per recorded step: ``step`` holds the
             step indices (0, ``record_every``, 2 ``record_every``, ..., and the last step);
             ``time`` the seconds since the loop started (NaN under differentiation); the
-            recorded criteria; for ``optimize`` also ``objective``, ``residual``, ``gap``
-            and ``step_size``.
+            recorded criteria; ``objective`` (for ``relax`` the energy, also under
+            ``energy``), ``residual`` (the scale-free stationarity residual that ``tol``
+            tests, see :func:`dmtjax.optimize`), ``gap`` (the Frank-Wolfe gap, in the
+            objective's units) and ``step_size``, the same for every solver.
         steps: the number of steps taken.
         stop: why it stopped: ``"max_steps"`` or ``"converged"``.
     """
@@ -50,6 +52,18 @@ class Result(eqx.Module):
     history: dict[str, Array]
     steps: int = eqx.field(static=True)
     stop: str = eqx.field(static=True, default="max_steps")
+
+    def objective_as(self, name: str) -> Result:
+        """This result with the history's objective also under ``name``."""
+        return Result(self.mesh, {**self.history, name: self.history["objective"]},
+                      self.steps, self.stop)
+
+
+def objective_as(name: str, callback):
+    """``callback`` handed the objective also under ``name``, as the history holds it."""
+    if callback is None:
+        return None
+    return lambda step, values: callback(step, {**values, name: values["objective"]})
 
 
 def record_steps(max_steps: int, record_every: int) -> np.ndarray:
@@ -118,7 +132,8 @@ def iterate(solver, problem, x0, *, max_steps: int, record_every: int, tol, diag
     """Run ``solver`` from ``x0`` for at most ``max_steps`` steps.
 
     ``diagnostics(problem, x, state) -> dict`` of scalars is recorded every
-    ``record_every`` steps (and at 0 and at the end); with ``tol`` not None, the run stops
+    ``record_every`` steps (and at 0 and at the end), on the problem
+    ``diagnostics.start(problem, x0)``; with ``tol`` not None, the run stops
     at the first record whose ``residual`` is ``<= tol``. ``callback(step, values)`` is
     called on the host at every record.
 
@@ -166,6 +181,7 @@ def iterate_host(run, values, *, max_steps: int, record_every: int, terminate,
 
 @eqx.filter_jit
 def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced, token):
+    problem = diagnostics.start(problem, x0)
     state = solver.init(problem, x0)
     # The loop carries the state's arrays; the rest (optimistix' closure-converted
     # operators) is fixed, as in optimistix' own loop. The carry must keep its types: take

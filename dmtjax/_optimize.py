@@ -11,7 +11,7 @@ import numpy as np
 
 from . import _bucket as bucket
 from . import _host, _threads, criteria
-from ._loop import Result, auto_record_every, iterate, iterate_host, record_steps
+from ._loop import Result, auto_record_every, iterate, iterate_host, objective_as, record_steps
 from ._mesh import DualMesh
 from ._prepared import prepare as prepare_projection
 from ._problem import MARGIN, PreparedMesh, _is_traced, prepare, to_device
@@ -30,6 +30,9 @@ def _solver(solver) -> AbstractSolver:
     raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)} or an "
                      "AbstractSolver instance")
 
+
+#: What ``relax`` records as its objective: the energy, which its steps descend.
+RELAXED = criteria.get("energy")
 
 #: Criteria where larger is smoother: minimising them would roughen the surface.
 MAXIMISED = ("angle",)
@@ -60,21 +63,40 @@ def recorded_terms(record) -> tuple:
     return tuple(terms)
 
 
+def residual_step(scale, most, xp=jnp):
+    """The gradient step t of the stationarity residual: the mean simplex edge ``scale``
+    over ``most``, the start's largest gradient coordinate (1 where that is 0). In NumPy
+    with ``xp=np``."""
+    return xp.where(most > 0, scale / xp.where(most > 0, most, 1), 1)
+
+
 class Diagnostics(eqx.Module):
-    """What the history records at ``x``: the criteria ``terms``; with an objective, also
-    its value, the stationarity residual (relative to the mean simplex edge), the
-    Frank-Wolfe gap and the solver's step size."""
+    """What the history records at ``x``: the criteria ``terms``; the objective's value,
+    the stationarity residual, the Frank-Wolfe gap and the solver's step size.
+
+    The residual is scale-free: ``max |x - P(x - t grad f(x))| / h``, h the mean simplex
+    edge and ``t = h / max |grad f(x0)|`` fixed at the start x0 (:meth:`start`), a step
+    that moves the start's fastest coordinate by h. So it is the largest move of a
+    projected-gradient step, in units of the largest move the start's gradient asked for:
+    the same when the mesh is scaled or the objective multiplied by a constant, and in
+    every dtype; of order 1 at a start that is not stationary, 0 at a stationary one.
+    (With the step 1, ``P(x - grad f(x))`` took the criterion's units for lengths: the
+    ``vector`` criterion, whose gradients are O(1 / n), looked converged from the start.)"""
 
     terms: tuple
-    objective: bool = eqx.field(static=True)
+
+    def start(self, problem: Problem, x0) -> Problem:
+        """``problem`` with the residual's step t from the start ``x0``."""
+        most = jnp.max(jnp.abs(problem.value_and_grad(x0)[1]))
+        step = residual_step(problem.scale, most).astype(x0.dtype)
+        return eqx.tree_at(lambda p: p.step, problem, step)
 
     def __call__(self, problem: Problem, x, state) -> dict:
         out = {name: fn(x, problem.mesh) for name, fn in self.terms}
-        if not self.objective:
-            return out
         f, g = problem.value_and_grad(x)
         out["objective"] = f
-        out["residual"] = jnp.max(jnp.abs(x - problem.project(x - g))) / problem.scale
+        out["residual"] = jnp.max(jnp.abs(x - problem.project(x - problem.step * g))) \
+            / problem.scale
         # Frank-Wolfe gap: sum_i max over corners v of g_i . (x_i - v) >= f(x) - f*
         # (convex f); coordinate by coordinate (no (n, d+1, d) array of corners).
         gx = sum(g[:, c] * x[:, c] for c in range(x.shape[1]))
@@ -82,12 +104,17 @@ class Diagnostics(eqx.Module):
         out["step_size"] = jnp.asarray(state.step_size, x.dtype)
         return out
 
-    def on_host(self, run, weight, scale, device_mesh) -> dict:
+    def start_on_host(self, run, weight, scale) -> float:
+        """:meth:`start`'s step for a CPU pass ``run`` at its start, its objective
+        ``weight`` times the energy."""
+        return float(residual_step(scale, run.records(weight)[4], np))
+
+    def on_host(self, run, weight, scale, step, device_mesh) -> dict:
         """The same values from a CPU pass ``run`` (:class:`dmtjax._host.Pass`), its
-        objective ``weight`` times the energy (None: no objective): ``energy`` and
-        ``vector`` from one compiled pass, other criteria from the compiled JAX criterion
-        on ``device_mesh()``."""
-        e, v, r, g, _ = run.records(weight)
+        objective ``weight`` times the energy, the residual's step ``step``: ``energy``
+        and ``vector`` from one compiled pass, other criteria from the compiled JAX
+        criterion on ``device_mesh()``."""
+        e, v, r, g, _ = run.records(weight, step)
         host = {"energy": e, "vector": v}
         dtype = run.x.dtype.type
         out = {}
@@ -95,9 +122,8 @@ class Diagnostics(eqx.Module):
             kind = _host_term(fn)
             out[name] = dtype(float(fn.weight) * host[kind]) if kind else \
                 dtype(_criterion_value(fn, jnp.asarray(run.positions()), device_mesh()))
-        if self.objective:
-            out.update(objective=dtype(weight * e), residual=dtype(r / scale), gap=dtype(g),
-                       step_size=run.step_size)
+        out.update(objective=dtype(weight * e), residual=dtype(r / scale), gap=dtype(g),
+                   step_size=run.step_size)
         return out
 
 
@@ -150,9 +176,14 @@ def optimize(
             over-relaxed, omega chosen online: the fastest on ``energy``, and it minimises
             ``energy`` only), or an instance of one of ``dmtjax.solvers``.
         max_steps: the most steps to take.
-        tol: stop at the first record where the stationarity residual ``max |x - P(x -
-            grad E(x))|``, divided by the mean edge length of the simplices, is at most
-            ``tol`` (default 1e-10 in float64, 1e-5 in float32).
+        tol: stop at the first record where the stationarity residual is at most
+            ``tol`` (default 1e-10 in float64, 1e-5 in float32, near the rounding of
+            positions there). The residual is relative, so ``tol`` means the same at
+            every scale, criterion weight and dtype: ``max |x - P(x - t grad f(x))| / h``
+            with h the mean edge of the simplices and ``t = h / max |grad f(x0)|``, the
+            step that moves the start's fastest coordinate by h: the projected-gradient
+            step's largest move, in units of the largest move asked for at the start
+            (of order 1 there unless the start is stationary).
         margin: every barycentric coordinate stays ``>= margin`` (default 1e-3).
         record: names of criteria recorded, besides the objective.
         record_every: record (and test for convergence) every this many steps; the
@@ -163,10 +194,11 @@ def optimize(
     Returns:
         :class:`Result`, as :func:`dmtjax.relax`'s: ``.mesh`` and ``.history`` with, at
         the recorded steps ``history["step"]``, ``objective`` (also under the criterion's
-        name), each recorded criterion, ``residual`` (the stationarity residual, relative
-        as for ``tol``), ``gap`` (the Frank-Wolfe gap, an upper bound on objective -
-        optimum when the criterion is convex, as ``energy``, ``laplacian`` and ``data``
-        are), ``step_size`` and ``time`` (seconds since the loop started, the history's
+        name), each recorded criterion, ``residual`` (the stationarity residual that
+        ``tol`` tests), ``gap`` (the Frank-Wolfe gap, in the objective's units: an upper
+        bound on objective - optimum when the criterion is convex, as ``energy``,
+        ``laplacian`` and ``data`` are; divide by the objective for a relative one),
+        ``step_size`` and ``time`` (seconds since the loop started, the history's
         evaluations included, compilation not); ``.stop`` is ``"converged"`` or
         ``"max_steps"``. Differentiable: under ``jax.grad`` the gradient with respect to
         criterion weights, iso-values and input points comes from the implicit function
@@ -183,18 +215,17 @@ def optimize(
     # A recorded criterion that is the objective is the objective's record, not a second
     # evaluation.
     terms = tuple((r, t) for r, t in terms if r != name)
-    args = (solver, int(max_steps), tol, margin, terms, every, callback)
+    args = (solver, int(max_steps), tol, margin, terms, every, objective_as(name, callback))
     base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
     if _is_traced((fn, base)):
         return _implicit(fn, mesh, name, *args)
-    res = run(mesh, fn, *args)
-    return Result(res.mesh, {**res.history, name: res.history["objective"]}, res.steps,
-                  res.stop)
+    return run(mesh, fn, *args).objective_as(name)
 
 
 def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback) -> Result:
     """The spine: prepare (cached), then the compiled loop of :func:`dmtjax._loop.iterate`.
-    ``fn`` None: no objective and no stopping test (``relax``).
+    ``fn`` None: ``relax``: the start as given, no stopping test, the energy recorded as
+    the objective (:data:`RELAXED`).
 
     On the CPU, where the solver has a compiled pass (:meth:`AbstractSolver.on_host`: the
     relaxation with the exact projection, SOR) for the mesh (3D, its projection prepared on
@@ -238,20 +269,18 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
             x0 = to_device(np.asarray(mesh.positions, dtype)) \
                 if isinstance(mesh.positions, np.ndarray) else jnp.asarray(mesh.positions, dtype)
         jmesh = prep.device_mesh()
-        if fn is not None:
-            # Python numbers in the criterion (weights, t_iso) become arrays: traced, not
-            # static, so that a new weight does not recompile.
-            fn = jax.tree.map(lambda v: jnp.asarray(v, dtype) if isinstance(v, float) else v,
-                              fn)
-        problem = Problem(fn, jmesh, prep.projection(),
+        # Python numbers in the criterion (weights, t_iso) become arrays: traced, not
+        # static, so that a new weight does not recompile.
+        objective = jax.tree.map(lambda v: jnp.asarray(v, dtype) if isinstance(v, float)
+                                 else v, RELAXED if fn is None else fn)
+        problem = Problem(objective, jmesh, prep.projection(),
                           {key: prep.tables(*key) for key in solver.tables()},
-                          jnp.asarray(prep.scale() if fn is not None else 1.0, dtype))
+                          jnp.asarray(prep.scale(), dtype))
         if fn is not None:
             x0 = _project(problem, x0)
         x, hist, k, stop = iterate(solver, problem, x0, max_steps=max_steps,
                                    record_every=int(record_every), tol=tol,
-                                   diagnostics=Diagnostics(terms, fn is not None),
-                                   callback=callback)
+                                   diagnostics=Diagnostics(terms), callback=callback)
         if x.shape[0] != n:
             x = x[:n]
     return Result(mesh.with_positions(x), hist, k, stop)
@@ -268,11 +297,12 @@ def _on_host(prep, fn, solver, max_steps, tol, terms, record_every, callback):
     if tables is None or (run := solver.on_host(
             tables, x0 if fn is None else _host.project(tables, x0))) is None:
         return None
-    weight = None if fn is None else float(fn.weight)
-    scale = prep.scale() if fn is not None else 1.0
-    diagnostics = Diagnostics(terms, fn is not None)
+    weight = 1.0 if fn is None else float(fn.weight)  # relax: RELAXED
+    scale = prep.scale()
+    diagnostics = Diagnostics(terms)
+    step = diagnostics.start_on_host(run, weight, scale)
     x, hist, k, stop = iterate_host(
-        run, lambda r: diagnostics.on_host(r, weight, scale, prep.device_mesh),
+        run, lambda r: diagnostics.on_host(r, weight, scale, step, prep.device_mesh),
         max_steps=max_steps, record_every=int(record_every), callback=callback,
         terminate=lambda values: tol is not None and bool(solver.terminate(None, run, values,
                                                                             tol)))
@@ -296,12 +326,10 @@ def _project(problem, x):
 def _empty(mesh, fn, max_steps, record_every, terms) -> Result:
     """The result on a mesh without vertices: nothing moves, every value is 0."""
     if fn is None:  # relax: the records of a run
-        steps = record_steps(max_steps, record_every)
-        keys, k, stop = [name for name, _ in terms], max_steps, "max_steps"
+        steps, k, stop = record_steps(max_steps, record_every), max_steps, "max_steps"
     else:
-        steps = np.zeros(1, np.int64)
-        keys = ["objective", "residual", "gap", "step_size", *(n for n, _ in terms)]
-        k, stop = 0, "converged"
+        steps, k, stop = np.zeros(1, np.int64), 0, "converged"
+    keys = ["objective", "residual", "gap", "step_size", *(n for n, _ in terms)]
     hist = {key: jnp.zeros(len(steps)) for key in (*keys, "time")}
     return Result(mesh, {"step": jnp.asarray(steps, jnp.int32), **hist}, k, stop)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from ._loop import Result, auto_record_every
+from ._loop import Result, auto_record_every, objective_as
 from ._mesh import DualMesh
 from ._optimize import recorded_terms, run
 from ._problem import MARGIN, PreparedMesh
@@ -54,7 +54,8 @@ def relax(
             (VTK's relaxation factor; 1 is the thesis).
         margin: the barycentric margin, ``0 <= margin < 1/(d+1)`` (default ``MARGIN`` =
             1e-3).
-        record: names of criteria (see :mod:`dmtjax.criteria`) recorded in the history.
+        record: names of criteria (see :mod:`dmtjax.criteria`) recorded in the history
+            besides the energy (the objective, always recorded).
         record_every: record every this many iterations (and at 0 and at the end); the
             default (None) records every 20 iterations, or about 10 times in a longer
             run, which keeps the history to about 5% of the run's time. ``1`` records
@@ -63,14 +64,18 @@ def relax(
             recorded values (for progress bars).
 
     Returns:
-        :class:`Result`: ``.mesh`` smoothed, ``.history`` with ``step``, ``time`` and each
-        recorded criterion. Computed in the dtype of ``mesh.positions`` (float64 input
+        :class:`Result`: ``.mesh`` smoothed, ``.history`` with ``step``, ``time``, each
+        recorded criterion and, as :func:`dmtjax.optimize`'s (the same code), the energy
+        it descends as ``objective`` (and ``energy``), ``residual``, ``gap`` and
+        ``step_size`` (omega). Computed in the dtype of ``mesh.positions`` (float64 input
         runs with JAX's x64 enabled for the duration of the call). Differentiable: gradients
         flow through the unrolled iterations (``mesh.with_points`` for the input points).
     """
     if int(iterations) != iterations or iterations < 0:
         raise ValueError(f"iterations must be a non-negative integer, got {iterations}")
     solver = Relax(schedule=schedule, relaxation=relaxation, projection=projection)
-    terms = recorded_terms(record)
+    # The energy is the objective's record, not a second evaluation.
+    terms = tuple((name, t) for name, t in recorded_terms(record) if name != "energy")
     every = auto_record_every(int(iterations)) if record_every is None else record_every
-    return run(mesh, None, solver, int(iterations), None, margin, terms, every, callback)
+    return run(mesh, None, solver, int(iterations), None, margin, terms, every,
+               objective_as("energy", callback)).objective_as("energy")

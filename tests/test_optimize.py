@@ -140,6 +140,28 @@ def test_history_shape_and_time(ball10):
                                rtol=1e-12)
 
 
+@pytest.mark.parametrize("criterion, tol, stop", [("energy", 1e-4, 50), ("vector", 0.45, 20)])
+def test_stopping_is_scale_free(criterion, tol, stop):
+    """The residual that tol tests is relative to the start's gradient: the same mesh at
+    three scales, in float64 and float32, stops at the same step, not at the start."""
+    dens, _ = ball(10)
+    run = lambda m, **kw: dmtjax.optimize(m, criterion, max_steps=60, record=(),  # noqa: E731
+                                          record_every=5, **kw)
+    for dtype in (np.float64, np.float32):
+        for spacing in (1e-3, 1.0, 1e3):
+            mesh = dmtjax.extract_volume(dens, t_in=0.0, spacing=spacing)
+            mesh = mesh.with_positions(np.asarray(mesh.positions, dtype))
+            res = run(mesh, tol=tol)
+            assert (res.steps, res.stop) == (stop, "converged"), (dtype, spacing)
+    if criterion == "energy":  # a start optimal to the tolerance stops there
+        assert run(run(mesh, tol=0.0).mesh, tol=tol).steps == 0
+    else:
+        # The default float32 tol: the absolute residual was below it at the start, and
+        # nothing moved. (Here the max-norm residual stays of order 1.)
+        res = run(mesh)
+        assert res.steps == 60 and res.history["vector"][-1] < 0.7 * res.history["vector"][0]
+
+
 def test_new_tol_and_callback_compile_nothing(ball10):
     """tol and the callback are inputs of the compiled loop, not constants."""
     _, mesh, _ = ball10

@@ -115,7 +115,8 @@ def test_history_and_inclusion_after_100(ball8):
     dens, mesh = ball8
     res = dmtjax.relax(mesh, 100)
     h = {k: np.asarray(v) for k, v in res.history.items()}
-    assert set(h) == {"step", "time", "vector", "energy"}
+    assert set(h) == {"step", "time", "vector", "energy", "objective", "residual", "gap",
+                      "step_size"}
     np.testing.assert_array_equal(h["step"], np.arange(0, 101, 20))  # the default: every 20
     assert np.all(np.diff(h["time"]) >= 0) and h["time"][0] == 0
     assert h["vector"][-1] < h["vector"][0] and h["energy"][-1] < h["energy"][0]
@@ -151,6 +152,22 @@ def test_2d_relax_keeps_inclusion():
     assert np.asarray(res.history["angle"])[-1] > np.asarray(res.history["angle"])[0]
     labels = dmtjax.segment(dens.ravel(), 0.0)
     assert dmtjax.point_inclusion(res.mesh, grid(dens.shape), labels) == (0, 0)
+
+
+def test_history_is_that_of_optimize(ball8):
+    """relax records the energy it descends as the objective, with the residual and the
+    gap, by optimize's code: its history is that of optimize with the same solver."""
+    _, mesh = ball8
+    res = dmtjax.relax(mesh, 10, record=("vector",), record_every=5)
+    opt = dmtjax.optimize(mesh, "energy", solver=dmtjax.solvers.Relax(schedule="jacobi"),
+                          max_steps=10, tol=0.0, record=("vector",), record_every=5)
+    assert res.history.keys() == opt.history.keys() >= {"objective", "residual", "gap"}
+    for key in set(res.history) - {"time"}:
+        np.testing.assert_allclose(res.history[key], opt.history[key], rtol=1e-12,
+                                   err_msg=key)
+    h = res.history
+    np.testing.assert_array_equal(h["energy"], h["objective"])
+    assert h["residual"][-1] < h["residual"][0] and h["gap"][-1] < h["gap"][0]
 
 
 def test_dtype_follows_the_positions(ball8):

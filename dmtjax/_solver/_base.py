@@ -19,13 +19,15 @@ class Problem(eqx.Module):
     """Minimise ``criterion(x, mesh)`` over positions with every vertex in its (shrunk)
     simplex. ``prepared`` holds the projection (:func:`dmtjax._prepared.prepare`),
     ``tables`` the relaxation's neighbour tables by ``(schedule, projection)`` (those the
-    solver's :meth:`AbstractSolver.tables` names), ``scale`` the mean simplex edge."""
+    solver's :meth:`AbstractSolver.tables` names), ``scale`` the mean simplex edge h,
+    ``step`` the gradient step of the stationarity residual (``Diagnostics.start``)."""
 
-    criterion: Any  # (x, mesh) -> scalar, e.g. a dmtjax.criteria.Term; None for relax
+    criterion: Any  # (x, mesh) -> scalar, e.g. a dmtjax.criteria.Term
     mesh: DualMesh
     prepared: Any  # from dmtjax._prepared.prepare
     tables: dict = eqx.field(default_factory=dict)
     scale: Any = 1.0
+    step: Any = 1.0
 
     def value(self, x: Float[Array, "n d"]) -> Float[Array, ""]:
         return self.criterion(x, self.mesh)
