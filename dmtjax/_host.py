@@ -480,10 +480,11 @@ class Tables:
 
 
 def eligible(mesh, projection) -> bool:
-    """Whether the host pass applies: CPU arrays, 3D, the projection prepared on the host
-    (orthoschemes, general simplices or both: not traced)."""
+    """Whether the host pass can run on the mesh: 3D, the projection prepared on the host
+    (orthoschemes, general simplices or both: not traced). (Whether it should, beside
+    JAX's loop, is :func:`dmtjax._optimize.plan`'s to decide.)"""
     parts = projection.parts if isinstance(projection, Split) else (projection,)
-    return (mesh.dim == 3 and jax.default_backend() == "cpu" and mesh.n_vertices > 0
+    return (mesh.dim == 3 and mesh.n_vertices > 0
             and all(isinstance(p, Orthoscheme | Prepared) for p in parts)
             and all(isinstance(a, np.ndarray) for a in jax.tree.leaves(projection)))
 

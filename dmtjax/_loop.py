@@ -46,17 +46,22 @@ class Result(eqx.Module):
             objective's units) and ``step_size``, the same for every solver.
         steps: the number of steps taken.
         stop: why it stopped: ``"max_steps"`` or ``"converged"``.
+        backend: where the steps ran (see ``backend=`` of :func:`dmtjax.relax`):
+            ``"cpu"`` (the compiled host pass, :mod:`dmtjax._host`), ``"xla"`` (JAX's
+            compiled loop, :mod:`dmtjax._loop`), or ``"none"`` for a mesh without
+            vertices, where nothing runs.
     """
 
     mesh: DualMesh
     history: dict[str, Array]
     steps: int = eqx.field(static=True)
     stop: str = eqx.field(static=True, default="max_steps")
+    backend: str = eqx.field(static=True, default="xla")
 
     def objective_as(self, name: str) -> Result:
         """This result with the history's objective also under ``name``."""
         return Result(self.mesh, {**self.history, name: self.history["objective"]},
-                      self.steps, self.stop)
+                      self.steps, self.stop, self.backend)
 
 
 def objective_as(name: str, callback):

@@ -169,6 +169,7 @@ def optimize(
     record=("energy", "vector"),
     record_every: int | None = None,
     callback: Callable[[int, dict], None] | None = None,
+    backend: str = "auto",
 ) -> Result:
     """Minimise a criterion over the vertex positions, each vertex kept in its simplex.
 
@@ -208,6 +209,15 @@ def optimize(
             default (None) every 20 steps, or about 10 times in a longer ``max_steps``.
             ``1``: every step.
         callback: ``callback(step, values)``, called on the host at every record.
+        backend: where the steps run: ``"auto"`` (default), the compiled CPU pass
+            (``"cpu"``, :mod:`dmtjax._host`) wherever it can run and JAX's default device
+            is the CPU, else JAX's compiled loop (``"xla"``: any device, differentiation,
+            sharding, every solver and criterion); ``"cpu"`` or ``"xla"`` force one
+            (``"cpu"`` raises a ValueError where it cannot run: a traced run, an
+            objective other than the energy, a solver without a pass (only relax with
+            the exact projection and sor have one), a 2D or sharded mesh).
+            ``Result.backend`` says which ran; the two agree bit for bit where their
+            arithmetic is the same (orthoschemes; to rounding on general simplices).
 
     Returns:
         :class:`Result`, as :func:`dmtjax.relax`'s: ``.mesh`` and ``.history`` with, at
@@ -233,23 +243,64 @@ def optimize(
     # A recorded criterion that is the objective is the objective's record, not a second
     # evaluation.
     terms = tuple((r, t) for r, t in terms if r != name)
-    args = (solver, max_steps, tol, margin, terms, every, objective_as(name, callback))
+    args = (solver, max_steps, tol, margin, terms, every, objective_as(name, callback), backend)
     base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
     if _is_traced((fn, base)):
         return _implicit(fn, mesh, name, *args)
     return run(mesh, fn, *args).objective_as(name)
 
 
-def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback) -> Result:
-    """The spine: prepare (cached), then the compiled loop of :func:`dmtjax._loop.iterate`.
-    ``fn`` None: ``relax``: the start as given, no stopping test, the energy recorded as
-    the objective (:data:`RELAXED`).
+#: The backends of a run (``backend=`` of :func:`dmtjax.relax` and :func:`dmtjax.optimize`),
+#: chosen by :func:`plan`.
+BACKENDS = ("auto", "cpu", "xla")
 
-    On the CPU, where the solver has a compiled pass (:meth:`AbstractSolver.on_host`: the
-    relaxation with the exact projection, SOR) for the mesh (3D, its projection prepared on
-    the host: orthoschemes and general simplices) and the
-    objective, if any, is the energy, the same loop runs on the host around it
-    (:func:`_on_host`): no XLA compilation, no copies between steps.
+
+def plan(prep, fn, solver, backend: str):
+    """The one place where a run's backend is chosen: ``("cpu", pass)``, the solver's
+    compiled host pass (:meth:`AbstractSolver.on_host`, :mod:`dmtjax._host`) from the
+    start, or ``("xla", None)``, JAX's compiled loop (:func:`dmtjax._loop.iterate`: any
+    device, differentiation, sharding, every solver and criterion).
+
+    ``"auto"`` takes the CPU pass wherever it can run and JAX's default device is the CPU;
+    ``"xla"`` always the loop; ``"cpu"`` the pass, or a ValueError saying why it cannot run
+    (the two agree bit for bit where their arithmetic is the same: see
+    :mod:`dmtjax._host`)."""
+    if backend == "xla":
+        return "xla", None
+    why, run = _no_host_pass(prep, fn, solver)
+    if why and backend == "cpu":
+        raise ValueError(f"backend='cpu' cannot run this: {why}; use backend='auto' or 'xla'")
+    if why or (backend == "auto" and jax.default_backend() != "cpu"):
+        return "xla", None
+    return "cpu", run
+
+
+def _no_host_pass(prep, fn, solver):
+    """``(why not, None)`` where the CPU pass cannot run, else ``(None, its pass)``."""
+    if _is_traced((fn, prep.mesh)):
+        return "the run is traced (jax.jit, jax.vmap or jax.grad): JAX's loop traces", None
+    if fn is not None and _host_term(fn) != "energy":
+        return "the CPU pass minimises the energy criterion only (times a weight)", None
+    if prep.place is not None:
+        return "the mesh is laid out on devices (dmtjax.shard)", None
+    tables = prep.host()
+    if tables is None:
+        return "the CPU pass is for 3D meshes with vertices", None
+    x0 = np.asarray(prep.mesh.positions, prep.dtype)
+    run = solver.on_host(tables, x0 if fn is None else _host.project(tables, x0))
+    if run is None:
+        return (f"the solver {type(solver).__name__} has none (relax with the exact "
+                "projection and SOR have one)"), None
+    return None, run
+
+
+def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback,
+        backend="auto") -> Result:
+    """The spine: prepare (cached), :func:`plan` the backend, then the steps and records
+    there: :func:`dmtjax._loop.iterate_host` around the CPU pass (no XLA compilation, no
+    copies between steps), or the compiled loop of :func:`dmtjax._loop.iterate`. ``fn``
+    None: ``relax``: the start as given, no stopping test, the energy recorded as the
+    objective (:data:`RELAXED`).
 
     Where :func:`dmtjax._bucket.applies` (Jacobi relaxation and the gradient solvers with
     the library's criteria, on concrete meshes of up to 2^20 vertices), the loop runs on
@@ -258,10 +309,16 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
     result has the real rows only."""
     _threads.check_fork()
     record_every = check_count("record_every", record_every, 1)
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(map(repr, BACKENDS))}, got "
+                         f"{backend!r}")
     base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
     if isinstance(base, ShardedMesh):  # the same spine on the layout's devices
+        if backend == "cpu":
+            raise ValueError("backend='cpu' cannot run a sharded mesh (dmtjax.shard): its "
+                             "steps run in JAX's loop on the layout's devices")
         return run_sharded(base, margin, fn, terms, solver, lambda m, f, t, s: run(
-            m, f, s, max_steps, tol, margin, t, record_every, callback))
+            m, f, s, max_steps, tol, margin, t, record_every, callback, backend))
     prep = prepare(mesh, margin)
     mesh = prep.mesh
     with x64_for(mesh.positions):
@@ -270,9 +327,10 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
             tol = 1e-10 if dtype == jnp.float64 else 1e-5
         if mesh.n_vertices == 0:
             return _empty(mesh, fn, max_steps, record_every, terms)
-        hosted = _on_host(prep, fn, solver, max_steps, tol, terms, record_every, callback)
-        if hosted is not None:
-            return hosted
+        where, host_pass = plan(prep, fn, solver, backend)
+        if where == "cpu":
+            return _on_host(prep, host_pass, fn, solver, max_steps, tol, terms,
+                            record_every, callback)
         # Bucketing (dmtjax._bucket): the run on a copy padded to size classes, so that
         # meshes of nearby sizes share one compiled loop; the user sees the real rows.
         n = mesh.n_vertices
@@ -299,20 +357,12 @@ def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback)
                                    diagnostics=Diagnostics(terms), callback=callback)
         if x.shape[0] != n:
             x = x[:n]
-    return Result(mesh.with_positions(x), hist, k, stop)
+    return Result(mesh.with_positions(x), hist, k, stop, "xla")
 
 
-def _on_host(prep, fn, solver, max_steps, tol, terms, record_every, callback):
-    """The run on the CPU pass of :mod:`dmtjax._host` (:func:`dmtjax._loop.iterate_host`)
-    where the mesh has its tables, the solver a pass and the objective (if any) is the
-    energy, nothing traced; else None."""
-    if _is_traced((fn, prep.mesh)) or (fn is not None and _host_term(fn) != "energy"):
-        return None
-    tables = prep.host()
-    x0 = np.asarray(prep.mesh.positions, prep.dtype)
-    if tables is None or (run := solver.on_host(
-            tables, x0 if fn is None else _host.project(tables, x0))) is None:
-        return None
+def _on_host(prep, run, fn, solver, max_steps, tol, terms, record_every, callback):
+    """The run of the CPU pass ``run`` (:func:`plan`'s) on the host loop
+    (:func:`dmtjax._loop.iterate_host`)."""
     weight = 1.0 if fn is None else float(fn.weight)  # relax: RELAXED
     scale = prep.scale()
     diagnostics = Diagnostics(terms)
@@ -323,7 +373,7 @@ def _on_host(prep, fn, solver, max_steps, tol, terms, record_every, callback):
         terminate=lambda values: tol is not None and bool(solver.terminate(None, run, values,
                                                                             tol)))
     return Result(prep.mesh.with_positions(to_device(x)),
-                  {key: to_device(v) for key, v in hist.items()}, k, stop)
+                  {key: to_device(v) for key, v in hist.items()}, k, stop, "cpu")
 
 
 def _concat(x, tail, dtype):
@@ -347,11 +397,11 @@ def _empty(mesh, fn, max_steps, record_every, terms) -> Result:
         steps, k, stop = np.zeros(1, np.int64), 0, "converged"
     keys = ["objective", "residual", "gap", "step_size", *(n for n, _ in terms)]
     hist = {key: jnp.zeros(len(steps)) for key in (*keys, "time")}
-    return Result(mesh, {"step": jnp.asarray(steps, jnp.int32), **hist}, k, stop)
+    return Result(mesh, {"step": jnp.asarray(steps, jnp.int32), **hist}, k, stop, "none")
 
 
 def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_every,
-              callback) -> Result:
+              callback, backend) -> Result:
     """``optimize`` under differentiation: the solve runs on the primal values, and the
     gradient comes from the implicit function theorem at the projected fixed point
     ``x = P(x - t grad E(x))`` (not from ``grad E = 0``, which is false at a constrained
@@ -367,6 +417,8 @@ def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_ever
         problem = Problem(f, m, prepare_projection(m.simplices, margin, x.dtype))
         return problem.project(x - t * jax.grad(problem.value)(x))
 
+    ran = {}  # the backend the solve took (argmin runs on the primal values)
+
     @jax.custom_vjp
     def argmin(diff):
         if _is_traced(diff):  # jax.grad gives the values here; jit and vmap give tracers
@@ -374,7 +426,9 @@ def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_ever
                              "count and history depend on the values): call it outside "
                              "them (jax.grad works); relax runs under all three")
         f, m = eqx.combine(diff, static)
-        res = run(m, f, solver, max_steps, tol, margin, terms, record_every, callback)
+        res = run(m, f, solver, max_steps, tol, margin, terms, record_every, callback,
+                  backend)
+        ran["backend"] = res.backend
         # The history and the step count ride along as outputs (no gradient).
         return jnp.asarray(res.mesh.positions), (res.history, jnp.asarray(res.steps),
                                                  jnp.asarray(res.stop == "converged"))
@@ -416,4 +470,4 @@ def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_ever
     x, (history, steps, converged) = argmin(diff)
     history = {**history, name: history["objective"]}
     return Result(mesh.with_positions(x), history, int(steps),
-                  "converged" if bool(converged) else "max_steps")
+                  "converged" if bool(converged) else "max_steps", ran["backend"])

@@ -156,10 +156,17 @@ class PreparedMesh:
     def scale(self) -> float:
         """The mean edge length of the simplices (the unit of the stationarity residual)."""
         def build():
-            s = np.asarray(self.mesh.simplices) if not _is_traced(self.mesh.simplices) \
-                else np.asarray(jax.lax.stop_gradient(self.mesh.simplices))
+            s = self.mesh.simplices
+            s = jax.lax.stop_gradient(s) if _is_traced(s) else s
+            if len(s) == 0:
+                return 1.0
+            try:
+                s = np.asarray(s)
+            except jax.errors.TracerArrayConversionError:  # under jit: a traced scale
+                e = s[:, 1:] - s[:, :1]
+                return jnp.mean(jnp.sqrt(jnp.sum(e * e, axis=-1)))
             e = s[:, 1:] - s[:, :1]
-            return float(np.mean(np.sqrt(np.einsum("nkd,nkd->nk", e, e)))) if len(s) else 1.0
+            return float(np.mean(np.sqrt(np.einsum("nkd,nkd->nk", e, e))))
         return self._part("scale", build)
 
 

@@ -23,6 +23,7 @@ def relax(
     record=("vector", "energy"),
     record_every: int | None = None,
     callback: Callable[[int, dict], None] | None = None,
+    backend: str = "auto",
 ) -> Result:
     """Constrained relaxation: each vertex to its neighbours' centroid, then into its simplex.
 
@@ -62,6 +63,14 @@ def relax(
             every iteration.
         callback: ``callback(step, values)``, called on the host at every record with the
             recorded values (for progress bars).
+        backend: where the steps run: ``"auto"`` (default), the compiled CPU pass
+            (``"cpu"``, :mod:`dmtjax._host`) wherever it can run and JAX's default device
+            is the CPU, else JAX's compiled loop (``"xla"``: any device, differentiation,
+            sharding, every solver and criterion); ``"cpu"`` or ``"xla"`` force one
+            (``"cpu"`` raises a ValueError where it cannot run: a traced run, the thesis
+            projection, a 2D or sharded mesh).
+            ``Result.backend`` says which ran; the two agree bit for bit where their
+            arithmetic is the same (orthoschemes; to rounding on general simplices).
 
     Returns:
         :class:`Result`: ``.mesh`` smoothed, ``.history`` with ``step``, ``time``, each
@@ -81,4 +90,4 @@ def relax(
     terms = tuple((name, t) for name, t in recorded_terms(record) if name != "energy")
     every = auto_record_every(iterations) if record_every is None else record_every
     return run(mesh, None, solver, iterations, None, margin, terms, every,
-               objective_as("energy", callback)).objective_as("energy")
+               objective_as("energy", callback), backend).objective_as("energy")

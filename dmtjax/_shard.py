@@ -343,4 +343,4 @@ def run_sharded(mesh: ShardedMesh, margin, fn, terms, solver, run):
         prep.colour = layout.colour(mesh)  # Gauss-Seidel in the one-device class order
         res = run(prep, fn, terms, _halo_solver(solver, layout, prep))
         x = layout.to_user(res.mesh.positions)
-    return Result(mesh.with_positions(x), res.history, res.steps, res.stop)
+    return Result(mesh.with_positions(x), res.history, res.steps, res.stop, res.backend)

@@ -334,12 +334,14 @@ def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str 
     if "angle" in names and mesh.dim != 2:
         raise CommandError("the angle criterion is 2D only")
     t0 = time.perf_counter()
+    backend = getattr(args, "backend", "auto")  # (demo has no --backend)
     every = max(1, -(-steps // 100))  # the history: at most about 100 points of the curve
     if solver in RELAX_SOLVERS:
         _check_recordable([t for terms in parsed.values() for t in terms])
         with _progress(args.progress, total=steps, desc=solver, unit="step") as bar:
             r = dmtjax.relax(mesh, steps, schedule=RELAX_SOLVERS[solver], projection=projection,
-                             record=names, record_every=every, callback=_advance(bar))
+                             record=names, record_every=every, callback=_advance(bar),
+                             backend=backend)
         hist = {n: np.asarray(v) for n, v in r.history.items()}
         for s, terms in parsed.items():
             if s not in hist:
@@ -355,12 +357,13 @@ def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str 
                        unit="step") as bar:
             r = dmtjax.optimize(mesh, crit, solver=solver, max_steps=steps,
                                 record=[n for n in names if n != "data"], record_every=every,
-                                callback=_advance(bar))
+                                callback=_advance(bar), backend=backend)
         hist = {str(n): np.asarray(v) for n, v in r.history.items()}
         hist.setdefault(spec, hist.get("objective"))
     else:
         raise CommandError(f"unknown solver {solver!r}; known: {', '.join(RELAX_SOLVERS)}")
-    info = {"steps": r.steps, "stop": r.stop, "wall_s": round(time.perf_counter() - t0, 3)}
+    info = {"steps": r.steps, "stop": r.stop, "backend": r.backend,
+            "wall_s": round(time.perf_counter() - t0, 3)}
     return r.mesh, hist, info
 
 
@@ -681,6 +684,9 @@ def _parser() -> argparse.ArgumentParser:
                    "(optimisers) (default: 100)")
     p.add_argument("--projection", choices=("exact", "thesis"), default="exact",
                    help="relax: closest point, or the thesis' bounding (default: exact)")
+    p.add_argument("--backend", choices=("auto", "cpu", "xla"), default="auto",
+                   help="where the steps run: the compiled CPU pass where it can, else "
+                   "JAX's loop (auto, default), or forced (see dmtjax.relax)")
     p.add_argument("--history", help="also write the per-step history (.json .npz)")
     p.add_argument("--kind", **kinds)
     p.add_argument("--preview", metavar="PNG", help="also write a picture of the smoothed "
@@ -698,6 +704,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=100, help="steps per run (default: 100)")
     p.add_argument("--projection", choices=("exact", "thesis"), default="exact",
                    help="relax: closest point, or the thesis' bounding (default: exact)")
+    p.add_argument("--backend", choices=("auto", "cpu", "xla"), default="auto",
+                   help="where the steps run: the compiled CPU pass where it can, else "
+                   "JAX's loop (auto, default), or forced (see dmtjax.relax)")
     _add_common(p)
 
     p = sub.add_parser("demo", help="extract a built-in ball, relax it 100 times; write "

@@ -13,30 +13,27 @@ from dmtjax import _host, _threads
 from dmtjax._x64 import x64_for
 
 
-def _runs(dtype, monkeypatch, run, size=7, **band):
-    """``run(mesh)`` on the host pass and on the XLA path, each on its own new mesh (the
-    preparation is cached per mesh); ``band``: ``t_out`` for a mesh with an unknown band."""
-    dens, _ = ball(size)
+def _runs(dtype, run, size=7, **band):
+    """``run(prep, backend)`` (a list of results) forced on the host pass and on the XLA
+    path, each checked to have run there; ``band``: ``t_out`` for a mesh with an unknown
+    band."""
+    mesh = dmtjax.extract_volume(ball(size)[0].astype(dtype), t_in=0.0, **band)
     out = []
-    for host in (True, False):
-        mesh = dmtjax.extract_volume(dens.astype(dtype), t_in=0.0, **band)
-        with monkeypatch.context() as m:
-            if not host:
-                m.setattr(_host, "eligible", lambda *a: False)
-            with x64_for(mesh.positions):
-                prep = dmtjax.prepare(mesh)
-                assert (prep.host() is not None) == host
-                out.append(run(prep))
+    for backend in ("cpu", "xla"):
+        with x64_for(mesh.positions):
+            results = run(dmtjax.prepare(mesh), backend)
+        assert {r.backend for r in results} == {backend}
+        out.append(results)
     return out
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_relaxation_is_bit_identical(dtype, monkeypatch):
-    def run(prep):  # "area": a criterion the host pass hands to JAX
-        return [dmtjax.relax(prep, 13, schedule=s, record_every=5,
+def test_relaxation_is_bit_identical(dtype):
+    def run(prep, backend):  # "area": a criterion the host pass hands to JAX
+        return [dmtjax.relax(prep, 13, schedule=s, record_every=5, backend=backend,
                              record=("vector", "energy", "area")[:3 if s == "jacobi" else 2])
                 for s in ("jacobi", "gauss-seidel")]
-    for a, b in zip(*_runs(dtype, monkeypatch, run)):
+    for a, b in zip(*_runs(dtype, run)):
         assert a.mesh.positions.dtype == dtype
         np.testing.assert_array_equal(a.mesh.positions, b.mesh.positions)
         np.testing.assert_array_equal(a.history["step"], [0, 5, 10, 13])
@@ -47,11 +44,11 @@ def test_relaxation_is_bit_identical(dtype, monkeypatch):
             np.testing.assert_allclose(a.history[k], b.history[k], rtol=tol)
 
 
-def test_sor_and_its_records_agree(monkeypatch):
-    def run(prep):
-        return dmtjax.optimize(prep, "energy", solver="sor", max_steps=41, tol=0.0,
-                               record_every=5)  # records after estimate steps (15, 25, 41)
-    a, b = _runs(np.float64, monkeypatch, run)
+def test_sor_and_its_records_agree():
+    def run(prep, backend):  # records after estimate steps (15, 25, 41)
+        return [dmtjax.optimize(prep, "energy", solver="sor", max_steps=41, tol=0.0,
+                                record_every=5, backend=backend)]
+    (a,), (b,) = _runs(np.float64, run)
     assert a.steps == b.steps == 41
     # The quotient's sums run in another order, so omega differs in its last bits.
     np.testing.assert_allclose(a.mesh.positions, b.mesh.positions, atol=1e-12)
@@ -121,7 +118,7 @@ def test_class_order_is_the_colours_stable_sort():
     np.testing.assert_array_equal(c.inv_cnt, t.inv_cnt[c.order])
 
 
-def test_vertices_cut_from_their_neighbours(monkeypatch):
+def test_vertices_cut_from_their_neighbours():
     """A vertex left with no neighbour stays, one with one or two moves to their centroid:
     on the host pass as on the XLA path, bit for bit (the pass adds a zero row for a
     missing neighbour instead of testing for one)."""
@@ -135,15 +132,9 @@ def test_vertices_cut_from_their_neighbours(monkeypatch):
         nb[i] = -1
     count = (nb >= 0).sum(axis=1)
     assert (count == 0).sum() == 3 and 0 < (count == 2).sum()
-    out = []
-    for host in (True, False):
-        cut = eqx.tree_at(lambda m: m.neighbors, mesh, jnp.asarray(nb))
-        with monkeypatch.context() as m:
-            if not host:
-                m.setattr(_host, "eligible", lambda *a: False)
-            assert (dmtjax.prepare(cut).host() is not None) == host
-            out.append([dmtjax.relax(cut, 5, schedule=s, record=()).mesh.positions
-                        for s in ("jacobi", "gauss-seidel")])
+    cut = eqx.tree_at(lambda m: m.neighbors, mesh, jnp.asarray(nb))
+    out = [[dmtjax.relax(cut, 5, schedule=s, record=(), backend=b).mesh.positions
+            for s in ("jacobi", "gauss-seidel")] for b in ("cpu", "xla")]
     for a, b in zip(*out):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a[count == 0], np.asarray(mesh.positions)[count == 0])
@@ -166,41 +157,42 @@ def threaded(monkeypatch):
     return calls
 
 
-def _relaxations(prep, steps=9):
-    return [dmtjax.relax(prep, steps, schedule=s, relaxation=r, record=())
+def _relaxations(prep, backend, steps=9):
+    return [dmtjax.relax(prep, steps, schedule=s, relaxation=r, record=(), backend=backend)
             for s in ("jacobi", "gauss-seidel") for r in (0.6, 1.0)]
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 @pytest.mark.parametrize("threads", [False, True])
-def test_damped_relaxation_is_bit_identical(dtype, threads, request, monkeypatch):
+def test_damped_relaxation_is_bit_identical(dtype, threads, request):
     """relaxation != 1 (and SOR's fixed omega): the damping contracted into fused
     multiply-adds as XLA:CPU does, on one thread and on the pool's (every pass in ranges
     of 64 rows)."""
     calls = request.getfixturevalue("threaded") if threads else None
 
-    def run(prep):  # and SOR with a fixed omega: the damped Gauss-Seidel step
-        return _relaxations(prep) + [dmtjax.optimize(
+    def run(prep, backend):  # and SOR with a fixed omega: the damped Gauss-Seidel step
+        return _relaxations(prep, backend) + [dmtjax.optimize(
             prep, "energy", solver=dmtjax.solvers.SOR(relaxation=1.5), max_steps=9,
-            tol=0.0, record=())]
-    for a, b in zip(*_runs(dtype, monkeypatch, run)):
+            tol=0.0, record=(), backend=backend)]
+    for a, b in zip(*_runs(dtype, run)):
         np.testing.assert_array_equal(a.mesh.positions, b.mesh.positions)
     assert calls is None or calls[0] > 0
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_band_relaxation_agrees_to_rounding(dtype, monkeypatch, threaded):
+def test_band_relaxation_agrees_to_rounding(dtype, threaded):
     """A band mesh (general simplices among orthoschemes) on the host pass, with the
     threads: after one Jacobi step every orthoscheme row is the XLA path's bit for bit
     and the general rows agree to rounding (XLA contracts their arithmetic as its fusion
     decides); after more steps (the differences spread through the neighbour sums) all
     rows agree to a few units in the last place."""
-    def run(prep):  # (few runs: each is a compilation of the XLA loop)
-        return [dmtjax.relax(prep, 1, record=()),
+    def run(prep, backend):  # (few runs: each is a compilation of the XLA loop)
+        return [dmtjax.relax(prep, 1, record=(), backend=backend),
                 dmtjax.relax(prep, 12, relaxation=0.6, record=("energy", "vector"),
-                             record_every=4),
-                dmtjax.relax(prep, 12, schedule="gauss-seidel", relaxation=0.6, record=())]
-    a, b = _runs(dtype, monkeypatch, run, size=8, t_out=-0.1)
+                             record_every=4, backend=backend),
+                dmtjax.relax(prep, 12, schedule="gauss-seidel", relaxation=0.6, record=(),
+                             backend=backend)]
+    a, b = _runs(dtype, run, size=8, t_out=-0.1)
     code = dmtjax.prepare(a[0].mesh).host().ortho[1]
     assert (code < 0).sum() > 20 and (code >= 0).sum() > 20
     x, y = np.asarray(a[0].mesh.positions), np.asarray(b[0].mesh.positions)
@@ -234,13 +226,13 @@ def test_general_projection_against_the_face_enumeration():
     np.testing.assert_array_equal(_host.project(tables, g), g)  # centroids stay
 
 
-def test_band_sor_agrees(monkeypatch, threaded):
+def test_band_sor_agrees(threaded):
     """optimize(solver="sor") on a band mesh on the host pass: its records (the gap's
     corners of general simplices included) and positions as the XLA path's, to rounding."""
-    def run(prep):
+    def run(prep, backend):
         return [dmtjax.optimize(prep, "energy", solver="sor", max_steps=30, tol=0.0,
-                                record_every=5)]
-    for a, b in zip(*_runs(np.float64, monkeypatch, run, size=8, t_out=-0.1)):
+                                record_every=5, backend=backend)]
+    for a, b in zip(*_runs(np.float64, run, size=8, t_out=-0.1)):
         assert a.steps == b.steps == 30
         np.testing.assert_allclose(a.mesh.positions, b.mesh.positions, atol=1e-12)
         for k in ("objective", "energy", "vector", "step_size"):

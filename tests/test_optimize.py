@@ -289,22 +289,19 @@ def _count_loop_traces(monkeypatch):
 
 
 def test_one_compile_per_size_class(same_class, monkeypatch):
-    from dmtjax import _host
-
     assert len({m.n_vertices for m in same_class}) == 3
-    # The compiled loop: on the CPU, relax takes the host pass on these meshes (nothing
-    # to compile, see test_host.py).
-    monkeypatch.setattr(_host, "eligible", lambda *a: False)
+    # The compiled loop (on the CPU, relax would take the host pass on these meshes:
+    # nothing to compile, see test_host.py).
     count = _count_loop_traces(monkeypatch)
     for mesh in same_class:
-        res = dmtjax.relax(mesh, 3, record=())
+        res = dmtjax.relax(mesh, 3, record=(), backend="xla")
         assert res.mesh.n_vertices == mesh.n_vertices  # the user sees the real vertices
         dmtjax.optimize(mesh, "energy", max_steps=3, record=())
     assert count[0] == 2  # one relax loop, one FISTA loop
     # Not vacuous: unpadded, each size compiles its own loop.
     _unbucketed(monkeypatch)
     for mesh in same_class:
-        dmtjax.relax(mesh, 3, record=())
+        dmtjax.relax(mesh, 3, record=(), backend="xla")
     assert count[0] == 5
 
 
@@ -372,3 +369,30 @@ def test_unbucketed_cases(ball10):
                            dmtjax.solvers.FISTA())
     assert [_bucket.size_class(n) for n in (0, 64, 65, 4096, 4097, 5000, 1 << 20)] == \
         [64, 64, 128, 4096, 4352, 5120, 1 << 20]
+
+
+def test_backend_forced_and_recorded():
+    """backend="auto" takes the CPU pass where it can run, "cpu" and "xla" force one:
+    Result.backend says which ran, and Jacobi positions agree bit for bit; a forced "cpu"
+    that cannot run says why, before any work."""
+    mesh = dmtjax.extract_volume(ball(6)[0], t_in=0.0)
+    auto, cpu, xla = (dmtjax.relax(mesh, 7, record=(), backend=b)
+                      for b in ("auto", "cpu", "xla"))
+    assert (auto.backend, cpu.backend, xla.backend) == ("cpu", "cpu", "xla")
+    np.testing.assert_array_equal(cpu.mesh.positions, xla.mesh.positions)
+    np.testing.assert_array_equal(auto.mesh.positions, xla.mesh.positions)
+    assert dmtjax.optimize(mesh, "energy", solver="sor", max_steps=5).backend == "cpu"
+    assert dmtjax.optimize(mesh, "energy", max_steps=2).backend == "xla"  # FISTA: no pass
+    for kwargs, why in [({"projection": "thesis"}, "the solver Relax has none"),
+                        ({"criterion": "area", "solver": "sor"}, "energy criterion only")]:
+        fn = dmtjax.relax if "criterion" not in kwargs else dmtjax.optimize
+        with pytest.raises(ValueError, match=f"backend='cpu' cannot run this: .*{why}"):
+            fn(mesh, backend="cpu", **kwargs)
+    disc = dmtjax.extract_volume(ball(6, d=2)[0], t_in=0.0)
+    with pytest.raises(ValueError, match="for 3D meshes"):
+        dmtjax.relax(disc, 2, backend="cpu")
+    with pytest.raises(ValueError, match="backend must be one of"):
+        dmtjax.relax(mesh, 2, backend="gpu")
+    with pytest.raises(ValueError, match="the run is traced"):
+        jax.grad(lambda x: dmtjax.relax(mesh.with_positions(x), 2, backend="cpu")
+                 .mesh.positions.sum())(jnp.asarray(mesh.positions))
