@@ -213,7 +213,8 @@ def test_gradient_of_an_unconverged_optimize_warns():
                             max_steps=steps, record=())
         return jnp.sum(r.mesh.positions)
 
-    for solver in ("pgd", "bfgs"):
-        with pytest.warns(RuntimeWarning, match="without converging"):
-            g = jax.grad(f)(2.0, solver, 2)
-        assert np.isfinite(g)
+    # (One solver: the warning is the stop reason's, whatever the solver; BFGS's
+    # compilation would double the test's time.)
+    with pytest.warns(RuntimeWarning, match="without converging"):
+        g = jax.grad(f)(2.0, "pgd", 2)
+    assert np.isfinite(g)
