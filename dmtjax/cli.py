@@ -321,8 +321,10 @@ def _check_solver(name: str) -> None:
         raise CommandError(f"unknown solver {name!r}; known: {', '.join(_solver_names())}")
 
 
-def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str = "exact"):
-    """Run one solver; returns (mesh, history, info).
+def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str = "exact",
+         curve: bool = False):
+    """Run one solver; returns (mesh, history, info). ``curve``: a record about every
+    hundredth step (for a convergence figure); else the library's default spacing.
 
     relax records every term of every criterion in ``specs`` (and each weighted sum,
     combined exactly from its terms); an optimiser minimises ``specs[0]``, the only one.
@@ -335,7 +337,7 @@ def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str 
         raise CommandError("the angle criterion is 2D only")
     t0 = time.perf_counter()
     backend = getattr(args, "backend", "auto")  # (demo has no --backend)
-    every = max(1, -(-steps // 100))  # the history: at most about 100 points of the curve
+    every = max(1, -(-steps // 100)) if curve else None  # None: relax's and optimize's
     if solver in RELAX_SOLVERS:
         _check_recordable([t for terms in parsed.values() for t in terms])
         with _progress(args.progress, total=steps, desc=solver, unit="step") as bar:
@@ -519,7 +521,8 @@ def _cmd_compare(args) -> dict:
              **_check_row(args, mesh)}]
     histories = {}
     for name, solver, run_specs in jobs:
-        smoothed, hist, run = _run(args, mesh, solver, run_specs, args.steps, args.projection)
+        smoothed, hist, run = _run(args, mesh, solver, run_specs, args.steps, args.projection,
+                                   curve=True)
         histories[name] = hist
         rows.append({"run": name, "solver": solver,
                      "minimises": "energy" if solver in RELAX_SOLVERS else run_specs[0], **run,
@@ -584,7 +587,7 @@ def _cmd_demo(args) -> dict:
         mesh = dmtjax.extract_volume(dens, t_in=0.0)
     points = np.indices(dens.shape).reshape(3, -1).T.astype(float)
     labels = dmtjax.segment(dens.ravel(), 0.0)
-    smoothed, hist, run = _run(args, mesh, "relax", ["vector", "energy"], 100)
+    smoothed, hist, run = _run(args, mesh, "relax", ["vector", "energy"], 100, curve=True)
     with _stage(args, "check"):
         summary = {
             "data": f"ball of radius {0.4 * n:g} on a {n}^3 lattice",

@@ -66,7 +66,7 @@ def test_smooth_relax_is_dmtjax_relax(files, tmp_path, capsys):
     assert code == 0
     s = json.loads(out)
     mesh = dmtjax.extract_volume(np.load(files / "disc.npy"), t_in=0.0)
-    ref = dmtjax.relax(mesh, 4, record=("energy",), record_every=1)  # the CLI: every step
+    ref = dmtjax.relax(mesh, 4, record=("energy",))  # the CLI: the library's spacing
     m = meshio.read(tmp_path / "s.vtu")
     np.testing.assert_array_equal(m.points[:mesh.n_vertices, :2],  # written as float32
                                   np.asarray(ref.mesh.positions).astype(np.float32))
@@ -78,7 +78,8 @@ def test_smooth_relax_is_dmtjax_relax(files, tmp_path, capsys):
 
 
 def test_compare_writes_figure_and_tables(files, tmp_path, capsys):
-    # The same mesh, steps and recorded terms as the smooth test: relax compiles once.
+    # The same mesh, steps and recorded terms as the smooth test (compare records every
+    # step, for its figure).
     code, out, _ = run(capsys, "compare", files / "disc.npy", "-o", tmp_path / "cmp",
                        "--t-in", 0, "--steps", 4, "--solvers", "relax",
                        "--criteria", "energy,2*energy", "--json")
