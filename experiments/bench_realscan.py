@@ -188,15 +188,23 @@ def band_case(vol, affine, band, single, t_vtk, folder) -> dict:
         os.remove(path)
     scan = os.path.join(folder, "scan.nii.gz")
     nib.save(nib.Nifti1Image(vol, affine), scan)
-    cli = os.path.join(os.path.dirname(sys.executable), "dmtjax")
+    # The console script's main, in a process of its own that writes its own peak
+    # (VmHWM: that of its memory map since exec; the rusage of a forked child would count
+    # the parent's pages it shared at the fork).
+    peak_file = os.path.join(folder, "peak")
+    script = ("import atexit, sys; from dmtjax.cli import main; atexit.register(lambda: "
+              "open(sys.argv[1], 'w').write(next(x for x in open('/proc/self/status') "
+              "if x.startswith('VmHWM:')).split()[1])); sys.exit(main(sys.argv[2:]))")
     t = time.perf_counter()
-    proc = subprocess.Popen([cli, "smooth", scan, "-o", os.path.join(folder, "wm.ply"),
-                             "--t-in", str(t_in), "--t-out", str(t_out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    _, code, usage = os.wait4(proc.pid, 0)
-    r["cli_smooth_s"], r["cli_smooth_peak"] = time.perf_counter() - t, usage.ru_maxrss * 1024
-    if code != 0:
-        raise RuntimeError(f"dmtjax smooth failed: {proc.stderr.read()}")
+    proc = subprocess.run([sys.executable, "-c", script, peak_file, "smooth", scan, "-o",
+                           os.path.join(folder, "wm.ply"), "--t-in", str(t_in), "--t-out",
+                           str(t_out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                          text=True)
+    r["cli_smooth_s"] = time.perf_counter() - t
+    if proc.returncode != 0:
+        raise RuntimeError(f"dmtjax smooth failed: {proc.stderr}")
+    with open(peak_file) as f:
+        r["cli_smooth_peak"] = int(f.read()) * 1024
     r.update(vertices=mesh.n_vertices, unknown=int((dmtjax.segment(vol, t_in, t_out) < 0)
                                                      .sum()),
              mc_s=t_mc, rate=100 * mesh.n_vertices / r["relax_s"], check_points=len(points),
