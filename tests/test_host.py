@@ -179,7 +179,9 @@ def test_damped_relaxation_is_bit_identical(dtype, threads, request):
     assert calls is None or calls[0] > 0
 
 
-@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+# float32, the users' dtype (float64 general rows: test_band_sor_agrees and the
+# projection against the face enumeration below; each dtype is an XLA compilation).
+@pytest.mark.parametrize("dtype", [np.float32])
 def test_band_relaxation_agrees_to_rounding(dtype, threaded):
     """A band mesh (general simplices among orthoschemes) on the host pass, with the
     threads: after one Jacobi step every orthoscheme row is the XLA path's bit for bit
