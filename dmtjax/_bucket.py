@@ -30,9 +30,11 @@ Sums over the vertices (the criteria, the Frank-Wolfe gap, the solvers' dot prod
 line searches) may differ in their last bits, because XLA sums a longer array in another
 association, and so may the positions of the gradient solvers and of the thesis
 projection (XLA vectorises its loops differently at another length): measured in float64
-on small meshes, histories within a relative 5e-14 and positions within 1e-15 (FISTA, PGD)
-to 1.3e-12 (BFGS, whose quasi-Newton updates amplify rounding) of the unpadded run; the
-tests allow 1e-10 and 1e-11.
+on small meshes, histories within a relative 5e-14 and positions within 1e-15 (FISTA,
+PGD) of the unpadded run; the tests allow 1e-10 and 1e-11 in float64, and in float32 the
+same stopping step and positions within 1e-5 of the mesh's size (fuzzed meshes). BFGS is
+not padded: its quasi-Newton updates amplify those last bits (float32 runs that had not
+converged ended up to 0.7 apart).
 
 Size classes (:func:`size_class`): up to ``SMALL`` (4096) the next power of two, at least
 ``MIN`` (64): small meshes, whose steps cost well under a millisecond, share few classes,
@@ -45,7 +47,7 @@ classes 1/16 apart (about 3% more memory and time per step on average, 6.25% at 
 Above ``LIMIT`` (2^20 vertices) there is no bucketing: such a run spends far longer
 stepping than compiling, and its padding would cost tens of MB.
 Bucketing applies to Jacobi relaxation (``relax``'s default) and to the gradient solvers
-(FISTA, PGD, BFGS) with the library's own criteria; Gauss-Seidel and SOR (their colour
+FISTA and PGD with the library's own criteria; Gauss-Seidel and SOR (their colour
 classes have sizes of their own), criteria given as arbitrary callables (which would see
 the padding), sharded meshes and traced meshes (under ``jax.grad``) run unpadded.
 """
@@ -80,14 +82,16 @@ def applies(mesh, fn, terms, solver) -> bool:
     """Whether a run of ``solver`` on ``mesh`` with objective ``fn`` (None for relax) and
     recorded ``terms`` runs bucketed (see the module docstring)."""
     from . import _criteria as criteria
-    from ._solver import BFGS, FISTA, PGD, Relax
+    from ._solver import FISTA, PGD, Relax
 
     n = mesh.n_vertices
     if not 0 < n <= LIMIT:
         return False
     # These solvers only: others (SOR, Gauss-Seidel, the sharded HaloJacobi, a user's
-    # subclass) may hold tables of their own sizes.
-    if type(solver) not in (Relax, FISTA, PGD, BFGS):
+    # subclass) may hold tables of their own sizes; BFGS's quasi-Newton updates amplify
+    # the last bits in which padded sums differ (float32 runs that had not converged
+    # ended 1e-2 to 0.7 apart), so it runs unpadded.
+    if type(solver) not in (Relax, FISTA, PGD):
         return False
     if isinstance(solver, Relax) and solver.schedule != "jacobi":
         return False

@@ -175,7 +175,7 @@ def optimize(
 
     The solver runs in one compiled loop on the device (see :mod:`dmtjax._loop`): the
     stopping test and the history are evaluated inside it, every ``record_every`` steps.
-    For the library's criteria and the solvers ``fista``, ``pgd`` and ``bfgs`` the loop
+    For the library's criteria and the solvers ``fista`` and ``pgd`` the loop
     runs on the mesh padded to a size class (:mod:`dmtjax._bucket`), so that meshes of
     nearby sizes compile once; the result is that of the unpadded run (to the rounding
     of sums).

@@ -329,8 +329,6 @@ def test_bucketed_runs_equal_unpadded(case, monkeypatch):
         runs["fista"] = lambda: dmtjax.optimize(mesh, "energy", max_steps=300, tol=1e-7,
                                                 record=names, record_every=5)
     else:  # the other solvers and criteria, without records
-        runs["bfgs"] = lambda: dmtjax.optimize(mesh, "energy", solver="bfgs", max_steps=4,
-                                               record=())
         runs["pgd"] = lambda: dmtjax.optimize(
             mesh, criteria.term("laplacian") + 0.1 * criteria.term("data", t_iso=0.5),
             solver="pgd", max_steps=4, record=())
@@ -355,8 +353,8 @@ def test_bucketed_runs_equal_unpadded(case, monkeypatch):
 
 
 def test_unbucketed_cases(ball10):
-    """Gauss-Seidel, SOR and arbitrary callables run unpadded (their result is unchanged;
-    a callable would see the padding)."""
+    """Gauss-Seidel, SOR, BFGS and arbitrary callables run unpadded (their result is
+    unchanged; a callable would see the padding)."""
     from dmtjax import _bucket
     from dmtjax._solver import SOR, Relax
 
@@ -365,6 +363,8 @@ def test_unbucketed_cases(ball10):
     assert not _bucket.applies(mesh, None, (), Relax())
     assert not _bucket.applies(mesh, None, (), SOR())
     assert not _bucket.applies(mesh, lambda x, m: jnp.sum(x), (), dmtjax.solvers.FISTA())
+    assert not _bucket.applies(mesh, dmtjax.criteria.term("energy"), (),
+                               dmtjax.solvers.BFGS())  # amplifies the padded sums' bits
     assert _bucket.applies(mesh, 2.0 * dmtjax.criteria.term("energy"), (),
                            dmtjax.solvers.FISTA())
     assert [_bucket.size_class(n) for n in (0, 64, 65, 4096, 4097, 5000, 1 << 20)] == \
@@ -396,3 +396,22 @@ def test_backend_forced_and_recorded():
     with pytest.raises(ValueError, match="the run is traced"):
         jax.grad(lambda x: dmtjax.relax(mesh.with_positions(x), 2, backend="cpu")
                  .mesh.positions.sum())(jnp.asarray(mesh.positions))
+
+
+def test_padding_is_invisible_in_float32(monkeypatch):
+    """Issue 27 I: on fuzzed float32 meshes, FISTA padded to a size class stops at the
+    unpadded run's step, at its positions to 1e-5 of the mesh's size."""
+    runs = []
+    for seed in (0, 7, 11):
+        rng = np.random.default_rng(seed)
+        pts = rng.random((int(rng.integers(60, 300)), 3)).astype(np.float32)
+        mesh = dmtjax.extract(pts, 0.35 - np.linalg.norm(pts - 0.5, axis=1), t_in=0.0)
+        runs.append((mesh, dmtjax.optimize(mesh, "energy", max_steps=150, record=())))
+    _unbucketed(monkeypatch)
+    for mesh, padded in runs:
+        want = dmtjax.optimize(mesh, "energy", max_steps=150, record=())
+        assert padded.mesh.positions.dtype == np.float32
+        assert (padded.steps, padded.stop) == (want.steps, want.stop)
+        assert padded.stop == "converged"
+        np.testing.assert_allclose(padded.mesh.positions, want.mesh.positions, rtol=0,
+                                   atol=1e-5)
