@@ -20,6 +20,7 @@ nav:
   - Large meshes: scale.md
   - Reproduction: reproduction.md
   - Gallery: gallery.md
+  - Architecture: architecture.md
   - Benchmarks: benchmarks/bench_realscan.md
   - API:
       - api/index.md

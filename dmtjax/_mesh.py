@@ -6,7 +6,7 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, Shaped
 
-from ._surface import surface as _surface
+from ._verification.surface import surface as _surface
 
 
 class DualMesh(eqx.Module):
@@ -51,7 +51,7 @@ class DualMesh(eqx.Module):
             C-order index into the input array; -1 for padding).
         simplex_ids: ``(n,)`` int64 index of each vertex's simplex in the tessellation;
             ``-1`` marks a padding vertex of an internal copy (size classes,
-            :mod:`dmtjax._bucket`; device blocks, :func:`dmtjax.shard`), which every
+            :mod:`dmtjax._smoothing.buckets`; device blocks, :func:`dmtjax.shard`), which every
             criterion leaves out.
         ring_offsets, ring_vertices, ring_next, ring_edge, ring_closed: the rings above.
     """

@@ -206,7 +206,7 @@ def _extract(args, mesh_path=None):
     once the dimension is known, to hold such a mesh (before the extraction)."""
     import dmtjax
     from dmtjax import io
-    from dmtjax._segment import check_thresholds
+    from dmtjax._extraction.segment import check_thresholds
 
     path = Path(args.input)
     kind = _input_kind(path, args.input_kind)

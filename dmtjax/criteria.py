@@ -1,21 +1,21 @@
 """Smoothness criteria and smoothing energies: ``dmtjax.criteria.angle(x, mesh)`` etc.
 
-See :mod:`dmtjax._criteria` and ``docs/criteria.md`` for the formulas.
+See :mod:`dmtjax._criteria.terms` and ``docs/criteria.md`` for the formulas.
 """
 
-from ._criteria import Energy as Energy
-from ._criteria import Term as Term
-from ._criteria import angle as angle
-from ._criteria import area as area
-from ._criteria import bending as bending
-from ._criteria import data as data
-from ._criteria import energy as energy
-from ._criteria import get as get
-from ._criteria import iso_points as iso_points
-from ._criteria import laplacian as laplacian
-from ._criteria import names as names
-from ._criteria import term as term
-from ._criteria import vector as vector
+from ._criteria.terms import Energy as Energy
+from ._criteria.terms import Term as Term
+from ._criteria.terms import angle as angle
+from ._criteria.terms import area as area
+from ._criteria.terms import bending as bending
+from ._criteria.terms import data as data
+from ._criteria.terms import energy as energy
+from ._criteria.terms import get as get
+from ._criteria.terms import iso_points as iso_points
+from ._criteria.terms import laplacian as laplacian
+from ._criteria.terms import names as names
+from ._criteria.terms import term as term
+from ._criteria.terms import vector as vector
 
 __all__ = [
     "Energy",

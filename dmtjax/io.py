@@ -487,7 +487,7 @@ def curves(mesh: DualMesh, kind: str = "conforming") -> list[np.ndarray]:
     """
     if mesh.dim != 2:
         raise ValueError(f"curves are for 2D meshes, got a {mesh.dim}D mesh")
-    from ._surface import _crossings, _edge_index
+    from ._verification.surface import _crossings, _edge_index
 
     if kind not in ("conforming", "fan"):
         raise ValueError(f"kind must be 'conforming' or 'fan', got {kind!r}")
@@ -623,7 +623,7 @@ def _replace(path: Path, write) -> None:
 
 
 def _write_surface(mesh, path, kind, suffix, attributes):
-    from ._surface import surface
+    from ._verification.surface import surface
 
     pts, cells = surface(mesh, kind=kind)
     data = None
@@ -650,7 +650,7 @@ def _point_data(pts, n, centroid, simplex_ids) -> dict[str, np.ndarray]:
 def _write_cells(path, suffix, pts, cells, data=None):
     """Points ``(p, d)`` and cells to ``path``: float32 points and nothing else when
     ``data`` is None, else float64 points and ``data``."""
-    from . import _write
+    from ._files import write as _write
 
     cells = np.asarray(cells, np.int64)
     if cells.size and not 0 <= cells.min() <= cells.max() < len(pts):  # (compiled code reads)

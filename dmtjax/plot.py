@@ -419,7 +419,7 @@ def preview(mesh: DualMesh, volume=None, affine=None, *, title: str | None = Non
     """
     import matplotlib.pyplot as plt
 
-    from ._affine import check_affine, mapped
+    from ._extraction.affine import check_affine, mapped
 
     d = mesh.dim
     a = np.eye(d + 1) if affine is None else check_affine(affine, d)

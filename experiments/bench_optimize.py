@@ -6,8 +6,8 @@ the reference optimum E* is the best energy any of them reached, and each solver
 to (E - E*) / E* <= 1e-6 are read off its history (recorded at every step). The seconds
 to the gap are the least of --repeats runs stopped there, each recording only its first
 and last step (history["time"] at the end: the compiled loop's time, compilation
-excluded): this shared machine's step times vary by +-20% between runs. Printed beside the relaxation
-baselines measured in the same run, as ratios; last, the fastest solver against the
+excluded): this shared machine's step times vary by +-20% between runs. Printed beside the
+relaxation baselines measured in the same run, as ratios; last, the fastest solver against the
 thesis' (Jacobi) relaxation, the bar of issue 4.
 """
 

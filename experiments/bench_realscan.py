@@ -16,7 +16,7 @@ volume of nibabel's EPI example, loaded as a researcher would (float32, as
 - VTK's ``vtkSurfaceNets3D`` with 100 smoothing iterations on the same labels (the volume
   thresholded at the same value, conversion to VTK included; the least of three runs);
 - the compiled loop alone (100 Jacobi steps on the prepared tables, nothing recorded, as
-  ``bench_relax.py`` measures it: on the CPU the compiled pass of ``dmtjax/_host.py``):
+  ``bench_relax.py`` measures it: on the CPU the compiled pass of ``dmtjax/_smoothing/cpu.py``):
   the second figure, not the user's.
 
 Both libraries are imported before any timing (``import vtk`` took 0.3-0.9 s here, dmtjax's
@@ -51,7 +51,7 @@ from _common import Phase, provenance, write_results
 from bench_relax import kernel
 
 import dmtjax
-from dmtjax._x64 import x64_for
+from dmtjax._util.x64 import x64_for
 
 
 def scans(quick: bool):

@@ -3,11 +3,11 @@
 Run: python experiments/bench_relax.py [--quick]
 For balls on growing lattices (about 1e4, 1e5, 1e6 dual vertices) prints vertex updates per
 second of dmtjax's Jacobi iterations as ``relax`` runs them, nothing recorded (``kernel``:
-on the CPU the compiled pass of ``dmtjax/_host.py``), in float32 and float64, and of the
+on the CPU the compiled pass of ``dmtjax/_smoothing/cpu.py``), in float32 and float64, and of the
 XLA step map it replaces there (``f32 XLA``, the path of other devices), beside two plain
 vectorised NumPy versions of the same iteration measured in the same run: ``numpy``
 projects by enumerating faces (any simplex), ``numpy-ortho`` with the orthoscheme formula
-dmtjax itself uses on these meshes (see ``dmtjax/_prepared.py``), so that the ratio to it
+dmtjax itself uses on these meshes (``dmtjax/_smoothing/projection.py``), so that the ratio to it
 measures the implementation alone. Beside them VTK's vtkSurfaceNets3D (100 smoothing
 iterations on the same ball volume) when vtk is installed.
 """
@@ -21,9 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import dmtjax
-from dmtjax import _host
-from dmtjax._prepared import orthoscheme_paths
-from dmtjax._sweep import step_fn
+from dmtjax._smoothing import cpu as _host
+from dmtjax._smoothing.neighbours import step_fn
+from dmtjax._smoothing.projection import orthoscheme_paths
 
 
 def ball(n):
@@ -84,7 +84,7 @@ def numpy_ortho_step(x, nb, inv_cnt, v0, u):
 
 def kernel(mesh, iterations, host=True):
     """The compiled loop alone: ``iterations`` Jacobi steps as ``relax`` takes them (the
-    CPU pass of ``dmtjax._host`` where it applies; ``host=False``: the XLA step map) on
+    CPU pass of ``dmtjax._smoothing.cpu`` where it applies; ``host=False``: the XLA step map) on
     prepared tables, nothing recorded; returns ``run(x) -> x``."""
     prep = dmtjax.prepare(mesh)
     tables = prep.host() if host else None

@@ -14,7 +14,7 @@ For balls with about 1e5 and 1e6 dual vertices (float32), and 4 and 8 devices:
 - ``moved``: what the compiled Jacobi loop actually moves per step and device, read from
   XLA's optimised program (the result size of every all-gather, collective-permute and
   all-to-all in it). Jacobi relaxation on a sharded mesh exchanges halos explicitly
-  (``dmtjax._shard.HaloJacobi``: one ``all_to_all`` of the boundary rows per step); the
+  (``dmtjax._smoothing.shard.HaloJacobi``: one ``all_to_all`` of the boundary rows per step); the
   other solvers leave the gathers to XLA's SPMD partitioner, which cannot know that the
   neighbour gather reads mostly local rows and all-gathers the positions: the
   Gauss-Seidel line below each row shows that volume;

@@ -66,8 +66,7 @@ def step_tests(quick, timeout):
 def on(device, fn):
     """``fn()`` with ``device`` the default and the prepared-mesh cache empty (prepared
     tables live on the device that built them)."""
-    from dmtjax import _problem
-
+    from dmtjax._smoothing import problem as _problem
     _problem._cache.clear()
     with jax.default_device(device):
         out = fn()

@@ -98,7 +98,7 @@ def global_lattice_tessellation(labels):
     one) the tessellation of all of their valid corners at once (compressed along the
     diagonal, lattice weights), its simplices with a centroid in a hole cell. Returns a
     set of sorted tuples of flat point indices."""
-    from dmtjax._tessellate import _compressed, delaunay, kuhn, lattice_weights
+    from dmtjax._extraction.tessellate import _compressed, delaunay, kuhn, lattice_weights
 
     d = labels.ndim
     cube = list(itertools.product((0, 1), repeat=d))
@@ -130,7 +130,7 @@ def conforming_with_every_facet_point(mesh):
     ``f`` give the triangles ``(hub, u, f), (hub, f, v)`` (3D) or the segments ``u -> f``,
     ``f -> v`` (2D), each inside one simplex. Returns ``(points, cells)``."""
     import dmtjax
-    from dmtjax._surface import _hubs
+    from dmtjax._verification.surface import _hubs
 
     x = np.asarray(mesh.positions, np.float64)
     n, d = mesh.n_vertices, mesh.dim
@@ -148,7 +148,7 @@ def conforming_with_every_facet_point(mesh):
     return pts, np.array(cells, np.int64).reshape(-1, d)
 
 
-# The ray-crossing winding numbers in NumPy: the reference for dmtjax._topology's compiled
+# The ray-crossing winding numbers in NumPy: the reference for the compiled
 # pass (``_crossings``), on small surfaces. The same predicates, operation for operation;
 # the candidate pairs from a grid of its own (any grid gives the same result: a triangle
 # counts only for queries in its closed projected box).
@@ -235,5 +235,5 @@ def winding_3d(pts, tri, q):
 
 
 def winding_reference(p, cells, q):
-    """The NumPy reference of ``dmtjax._topology._crossings`` (same arguments)."""
+    """The NumPy reference of ``dmtjax._verification.topology._crossings`` (same arguments)."""
     return (winding_2d if p.shape[1] == 2 else winding_3d)(p, cells, q)

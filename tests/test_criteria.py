@@ -582,12 +582,11 @@ def test_bending_3d_matches_brute_force():
 
 
 def test_padding_changes_no_criterion():
-    """Every criterion on a mesh padded to its size classes (dmtjax._bucket) has the
+    """Every criterion on a mesh padded to its size classes (dmtjax._smoothing.buckets) has the
     unpadded value (to the rounding of a longer sum) and gradient, and zero gradient at
     the padding vertices."""
     import dmtjax
-    from dmtjax import _bucket
-
+    from dmtjax._smoothing import buckets as _bucket
     rng = np.random.default_rng(0)
     for d in (2, 3):
         pts = rng.random((30, d))

@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial import Delaunay
 
 import dmtjax
-from dmtjax._dual import _NON_CONFORMING, _rings_2d, _rings_3d
+from dmtjax._extraction.dual import _NON_CONFORMING, _rings_2d, _rings_3d
 
 # A tetrahedron's edges (i, j) with its other corners (k, l), as in _dual.
 TET_EDGES = [(0, 1, 2, 3), (0, 2, 3, 1), (0, 3, 1, 2), (1, 2, 0, 3), (1, 3, 2, 0), (2, 3, 0, 1)]

@@ -6,7 +6,7 @@ import pytest
 from helpers import ball, epi, grid, naive_kuhn_active, torus
 
 import dmtjax
-from dmtjax._tessellate import orientations
+from dmtjax._extraction.tessellate import orientations
 
 
 def check_closed_surface(mesh, points, labels, volume=None, chi=2, ncomp=1):
@@ -112,7 +112,7 @@ def test_vertex_count_matches_brute_force(d):
 def test_kuhn_ring_tables_match_corner_matching(pad):
     """extract_volume's rings (from Kuhn tables) equal the generic rings of build (from
     matching corners) of the same simplices, open rings at the volume's edge included."""
-    from dmtjax._dual import build
+    from dmtjax._extraction.dual import build
 
     dens = np.random.default_rng(1).random((9, 8, 10)) - 0.5
     m = dmtjax.extract_volume(dens, t_in=0.0, pad=pad)
@@ -202,7 +202,7 @@ def test_spacing_and_origin():
 def test_unknown_holes_match_the_global_tessellation(d):
     """Local hole filling equals the tessellation of all valid lattice points (compressed
     along the diagonal, where Kuhn is Delaunay), restricted to the active simplices."""
-    from dmtjax._tessellate import delaunay, lattice_weights
+    from dmtjax._extraction.tessellate import delaunay, lattice_weights
 
     n = 9 if d == 3 else 16
     dens, _ = ball(n, d=d)
@@ -273,7 +273,7 @@ def test_hole_fill_equals_the_global_construction(d):
 def _small_lattice_tessellation(d, pad, unknown_bits):
     """The Kuhn simplices without an unknown corner and the hole fill of a 2x2x2 volume or
     3x3 image (padded or not) with these unknown points: flat point indices."""
-    from dmtjax._tessellate import hole_fill, kuhn
+    from dmtjax._extraction.tessellate import hole_fill, kuhn
 
     n = 2 if d == 3 else 3
     shape = (n + 2 * pad,) * d
@@ -296,7 +296,7 @@ def test_every_unknown_pattern_tessellates_exactly(d, pad):
     the volumes add up to the valid points' hull (scipy; 0 where they are flat)."""
     from scipy.spatial import ConvexHull
 
-    from dmtjax._tessellate import _compressed, lattice_weights
+    from dmtjax._extraction.tessellate import _compressed, lattice_weights
 
     n = 2 if d == 3 else 3
     pts = grid((n + 2 * pad,) * d)

@@ -6,8 +6,14 @@ import pytest
 from scipy import ndimage
 
 import dmtjax
-from dmtjax._fill import Triangulation, _exact_sign, insertion_order, regular_tetrahedra
-from dmtjax._tessellate import _compressed, delaunay, hole_fill, lattice_weights, orientations
+from dmtjax._extraction.fill import Triangulation, _exact_sign, insertion_order, regular_tetrahedra
+from dmtjax._extraction.tessellate import (
+    _compressed,
+    delaunay,
+    hole_fill,
+    lattice_weights,
+    orientations,
+)
 
 
 def _as_set(s):
@@ -46,7 +52,7 @@ def test_cached_power_test_is_the_exact_one():
     """The power test from a tetrahedron's cached form (its float filter) has the sign of
     the exact test's, 0 included (a tetrahedron's corners), on the triangulation of half
     the points against all of them."""
-    from dmtjax._fill import _power, _power_cached
+    from dmtjax._extraction.fill import _power, _power_cached
 
     rng = np.random.default_rng(2)
     pts = np.argwhere(rng.random((8, 9, 7)) < 0.5).astype(np.int16)
@@ -103,7 +109,7 @@ def test_block_fill_equals_the_global_construction(monkeypatch):
     """The fill from certified blocks equals the single global triangulation's, on blocks
     small enough that their borders cut the holes and the boxes grow (counted), holes that
     touch each other and the volume's border, and one hole larger than the blocks."""
-    import dmtjax._tessellate as tess
+    import dmtjax._extraction.tessellate as tess
 
     grown = []
     insert = Triangulation.insert

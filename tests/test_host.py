@@ -1,4 +1,4 @@
-"""The CPU pass (dmtjax._host) against the XLA path it replaces: the same positions bit for
+"""The CPU pass (dmtjax._smoothing.cpu) against the XLA path it replaces: the same positions bit for
 bit on orthoschemes (Jacobi, Gauss-Seidel, damped or not, below and above the threads'
 threshold), to rounding on general simplices (a band's filled holes) and for SOR's
 estimated omega, the same records."""
@@ -9,8 +9,9 @@ import pytest
 from helpers import ball
 
 import dmtjax
-from dmtjax import _host, _threads
-from dmtjax._x64 import x64_for
+from dmtjax._smoothing import cpu as _host
+from dmtjax._util import threads as _threads
+from dmtjax._util.x64 import x64_for
 
 
 def _runs(dtype, run, size=7, **band):

@@ -144,7 +144,7 @@ def _rings(mesh) -> set:
 
 @pytest.mark.parametrize("case", ["padded", "open", "unknown band", "2d open"])
 def test_flipping_affine_gives_the_rings_built_from_scratch(case):
-    from dmtjax._dual import build
+    from dmtjax._extraction.dual import build
 
     vol = {"padded": ball(6)[0], "open": ball(6)[0][1:], "unknown band": ball(7)[0],
            "2d open": ball(9, d=2)[0][2:]}[case]
@@ -516,8 +516,7 @@ def test_vtu_and_vtk_read_by_vtk(tmp_path, ball3):
 
 
 def test_obj_numbers_are_nine_digit_g_and_read_back_exactly():
-    from dmtjax import _write
-
+    from dmtjax._files import write as _write
     rng = np.random.default_rng(3)
     bits = rng.integers(0, 2**32, 30000, dtype=np.uint64).astype(np.uint32)
     anything = bits.view(np.float32)  # every exponent, subnormals too
@@ -543,8 +542,7 @@ def test_obj_numbers_are_nine_digit_g_and_read_back_exactly():
 
 
 def test_failed_write_keeps_the_file_it_would_replace(tmp_path, ball3, monkeypatch):
-    from dmtjax import _write
-
+    from dmtjax._files import write as _write
     old = tmp_path / "m.ply"
     old.write_bytes(b"the earlier mesh")
 

@@ -1,4 +1,4 @@
-"""The smoothing loop (dmtjax._loop): runs in threads keep their own callbacks and times."""
+"""The smoothing loop (_smoothing.loop): runs in threads keep their own callbacks and times."""
 
 import threading
 import time
@@ -12,8 +12,7 @@ import dmtjax
 
 @pytest.mark.parametrize("backend", ["host", "xla"])
 def test_concurrent_runs_keep_their_callbacks(backend, monkeypatch):
-    from dmtjax import _host
-
+    from dmtjax._smoothing import cpu as _host
     if backend == "xla":  # the compiled loop (on the CPU, relax takes the host pass)
         monkeypatch.setattr(_host, "eligible", lambda *a: False)
     mesh = dmtjax.extract_volume(ball(6)[0], t_in=0.0)

@@ -7,7 +7,7 @@ import pytest
 from helpers import ball, grid, qp_energy_optimum
 
 import dmtjax
-from dmtjax._prepared import prepare
+from dmtjax._smoothing.projection import prepare
 from dmtjax.solvers import Problem, ProjectedGradientDescent
 
 
@@ -237,20 +237,18 @@ def test_sor(ball10):
 
 
 # --------------------------------------------------------------------------------------
-# Shape bucketing (dmtjax._bucket): padded runs compile once per size class and give the
+# Shape bucketing (dmtjax._smoothing.buckets): padded runs compile once per size class and give the
 # unpadded answer.
 
 
 def _unbucketed(monkeypatch):
-    from dmtjax import _bucket
-
+    from dmtjax._smoothing import buckets as _bucket
     monkeypatch.setattr(_bucket, "LIMIT", 0)
 
 
 def _signature(mesh):
     """What the compiled loop's shapes depend on: the padded shapes of ``mesh``."""
-    from dmtjax import _bucket
-
+    from dmtjax._smoothing import buckets as _bucket
     source, proj = _bucket.layout(dmtjax.prepare(mesh)._host_projection(), mesh.n_vertices)
     padded = _bucket.padded_mesh(mesh, source)
     return (padded.n_vertices, len(padded.edges), len(padded.ring_vertices), padded.n_rings,
@@ -275,8 +273,7 @@ def _count_loop_traces(monkeypatch):
     """A counter of the traces (so compilations) of the smoothing loop."""
     import equinox as eqx
 
-    from dmtjax import _loop
-
+    from dmtjax._smoothing import loop as _loop
     count = [0]
     inner = _loop._run.__wrapped__
 
@@ -355,8 +352,8 @@ def test_bucketed_runs_equal_unpadded(case, monkeypatch):
 def test_unbucketed_cases(ball10):
     """Gauss-Seidel, SOR, BFGS and arbitrary callables run unpadded (their result is
     unchanged; a callable would see the padding)."""
-    from dmtjax import _bucket
-    from dmtjax._solver import SOR, Relax
+    from dmtjax._smoothing import buckets as _bucket
+    from dmtjax._smoothing.solvers import SOR, Relax
 
     mesh = ball10[1]
     assert _bucket.applies(mesh, None, (), Relax(schedule="jacobi"))

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import dmtjax
-from dmtjax._prepared import prepare, project_prepared
+from dmtjax._smoothing.projection import prepare, project_prepared
 
 
 def brute_force(x, s):
@@ -82,7 +82,7 @@ def orthoschemes(rng, n, d):
 
 def kuhn_simplices(shape, spacing):
     """Every Kuhn simplex of a small lattice with anisotropic spacing."""
-    from dmtjax._tessellate import kuhn
+    from dmtjax._extraction.tessellate import kuhn
 
     cells = np.indices(shape).reshape(len(shape), -1).T
     _, simplices, _ = kuhn(cells, tuple(n + 1 for n in shape))
@@ -114,7 +114,7 @@ def test_kind_per_simplex_and_split():
     ortho = orthoschemes(rng, 300, 3)
     other = rng.standard_normal((200, 4, 3))
     other = other[np.abs(np.linalg.det(other[:, 1:] - other[:, :1])) > 1e-2]
-    from dmtjax._prepared import orthoscheme_paths
+    from dmtjax._smoothing.projection import orthoscheme_paths
 
     assert (orthoscheme_paths(ortho)[:, 0] >= 0).all()
     assert (orthoscheme_paths(other)[:, 0] < 0).all()
@@ -169,7 +169,7 @@ def test_orthoscheme_gradient_and_traced_simplices():
 def test_compiled_preparation_is_the_numpy_one(d, dtype):
     # _orthoscheme_rows against orthoscheme_paths + shrink + _orthoscheme, bit for bit:
     # random orthoschemes, lattice simplices (anisotropic) and general simplices, mixed.
-    from dmtjax._prepared import _orthoscheme, orthoscheme_paths, shrink
+    from dmtjax._smoothing.projection import _orthoscheme, orthoscheme_paths, shrink
 
     rng = np.random.default_rng(7 + d)
     lattice = kuhn_simplices((3,) * d, np.array([0.7, 1.3, 2.0][:d]))

@@ -1,4 +1,4 @@
-"""Tests of ``dmtjax._project`` against a deliberately naive NumPy reference.
+"""Tests of ``dmtjax._smoothing.project`` against a deliberately naive NumPy reference.
 
 The reference (:func:`reference_project`) enumerates every corner subset with Python loops and
 ``np.linalg.lstsq``; it is itself checked against a generic QP solver (scipy SLSQP), and the
@@ -21,8 +21,7 @@ import pytest
 import scipy.optimize
 
 import dmtjax
-
-from dmtjax._project import (
+from dmtjax._smoothing.project import (
     _barycentric_rel,
     _onto_segment,
     _onto_triangle,

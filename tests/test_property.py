@@ -15,7 +15,7 @@ library's own verification:
 Examples per run: the hypothesis profile (``tests/conftest.py``): by default the same 100
 extractions and 4 smoothing runs (2 of them explicit) each time, within a minute;
 ``--hypothesis-profile=long`` (or ``DMTJAX_HYPOTHESIS=long``) for 2000 and 1000 new ones.
-Smoothing pads each mesh to a size class (``dmtjax._bucket``), so the runs compile once
+Smoothing pads each mesh to a size class (``dmtjax._smoothing.buckets``), so the runs compile once
 per class, dimension, dtype and kind of projection (about a dozen classes by default),
 not once per mesh.
 """
@@ -334,8 +334,7 @@ def test_cache_follows_every_field():
 def _no_tracer_cached():
     import jax
 
-    from dmtjax import _problem
-
+    from dmtjax._smoothing import problem as _problem
     for _, parts, _ in _problem._cache.values():
         leaves = jax.tree.leaves(list(parts.values()), is_leaf=lambda a: isinstance(
             a, dmtjax.PreparedMesh))

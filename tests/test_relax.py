@@ -5,7 +5,7 @@ import pytest
 from helpers import ball, epi, grid
 
 import dmtjax
-from dmtjax._sweep import _two_colouring, colouring, step_fn, topology
+from dmtjax._smoothing.neighbours import _two_colouring, colouring, step_fn, topology
 
 
 def naive_jacobi(mesh, iterations, margin):
@@ -239,7 +239,7 @@ def test_real_scan_after_relaxation():
 def test_the_cache_keeps_no_mesh_alive():
     import gc
 
-    import dmtjax._problem as problem
+    import dmtjax._smoothing.problem as problem
 
     mesh = dmtjax.extract_volume(ball(6)[0], t_in=0.0)
     res = dmtjax.relax(mesh, 2, record=())

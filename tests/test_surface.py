@@ -8,8 +8,8 @@ from helpers import ball, conforming_with_every_facet_point, grid
 from test_topology import winding_numbers
 
 import dmtjax
-from dmtjax._problem import MARGIN
-from dmtjax._surface import _FACET_EPS, barycentric_np
+from dmtjax._smoothing.problem import MARGIN
+from dmtjax._verification.surface import _FACET_EPS, barycentric_np
 
 
 def _positions(mesh, how, seed=0):

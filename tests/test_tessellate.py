@@ -3,7 +3,7 @@ import pytest
 from helpers import grid
 from scipy.spatial import ConvexHull, Delaunay
 
-from dmtjax._tessellate import (
+from dmtjax._extraction.tessellate import (
     _sorted_rows,
     delaunay,
     kuhn,
@@ -129,8 +129,7 @@ def test_kuhn_active_matches_kuhn(d):
 
 @pytest.mark.parametrize("k", [3, 4])
 def test_sorted_rows_are_lexicographic(k, monkeypatch):
-    from dmtjax import _threads
-
+    from dmtjax._util import threads as _threads
     rng = np.random.default_rng(k)
     rows = np.unique(np.sort(rng.integers(5, 40, (3000, k)), axis=1), axis=0)
     shuffled = rows[rng.permutation(len(rows))]

@@ -1,4 +1,4 @@
-"""The row ranges and the thread pool of dmtjax._threads: every range once, results in
+"""The row ranges and the thread pool of dmtjax._util.threads: every range once, results in
 order, errors raised in the calling thread."""
 
 import multiprocessing
@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 import pytest
 
-from dmtjax import _threads
+from dmtjax._util import threads as _threads
 
 
 def test_pieces_tile_the_range():

@@ -1,4 +1,4 @@
-"""The compiled winding number (``dmtjax._topology._crossings``) against the NumPy
+"""The compiled winding number (``dmtjax._verification.topology._crossings``) against the NumPy
 reference (``helpers.winding_reference``): the same integers on random closed surfaces,
 on exact ties, and at extreme scales; and the right answer where it is known."""
 
@@ -9,7 +9,7 @@ import pytest
 from helpers import grid, winding_reference
 
 import dmtjax
-from dmtjax._topology import _crossings, _winding
+from dmtjax._verification.topology import _crossings, _winding
 
 
 def _random_mesh(d, seed, n=6):

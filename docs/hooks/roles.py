@@ -6,8 +6,8 @@ role literally; this turns a role naming a public ``dmtjax`` object into a cross
 A leading ``~`` (Sphinx: show the last part only) is honoured. A ``.. math::`` directive
 (its formula on the same line and the more indented lines after it) becomes a ``$$``
 block and a ``:math:`` role inline ``$...$``, which ``pymdownx.arithmatex`` and
-``hooks/math.py`` render. A code span naming a private object (``_tessellate.delaunay``,
-``dmtjax._criteria``, ``_volume_with_unknowns``) has no API page to link to: it is
+``hooks/math.py`` render. A code span naming a private object (``tessellate.delaunay``,
+``dmtjax._criteria.terms``, ``_volume_with_unknowns``) has no API page to link to: it is
 rewritten to name the source file that holds it.
 """
 
@@ -29,27 +29,48 @@ def _math(match: re.Match) -> str:
     return f"{indent}$$\n" + "".join(f"{indent}{line}\n" for line in lines) + f"{indent}$$"
 
 
-PRIVATE = re.compile(r"``(dmtjax\.)?(_\w+)((?:\.\w+)*)``")
+PACKAGE = Path(__file__).resolve().parents[2] / "dmtjax"
+#: The modules of the private subpackages by their last name (``cpu`` -> dmtjax/_smoothing/cpu.py).
+MODULES = {p.stem: p.relative_to(PACKAGE.parent).as_posix() for p in PACKAGE.glob("_*/**/*.py")
+           if p.stem != "__init__"}
+PRIVATE = re.compile(r"``((?:dmtjax\.)?_\w+(?:\.\w+)*|(?:%s)\.\w+(?:\.\w+)*)``" % "|".join(MODULES))
+
+
+def _source(parts: list[str]) -> tuple[str, str] | None:
+    """The file that holds a dotted name (``dmtjax._smoothing.cpu.Pass``, ``cpu.Pass``) and
+    the rest of the name, or None where no private module holds it."""
+    if parts[0] in MODULES:
+        return MODULES[parts[0]], ".".join(parts[1:])
+    if parts[0] != "dmtjax":
+        return None
+    for i in range(len(parts), 1, -1):
+        path = "/".join(parts[:i])
+        for file in (f"{path}.py", f"{path}/__init__.py"):
+            if (PACKAGE.parent / file).exists():
+                return file, ".".join(parts[i:])
+    return None
 
 
 def _private(match: re.Match, module: str) -> str:
-    """``dmtjax._mod`` -> dmtjax/_mod.py; ``_mod.name`` -> name in dmtjax/_mod.py; a bare
-    ``_name`` -> _name in ``module`` (the docstring's own file)."""
-    package, first, rest = match.groups()
-    if rest:
-        return f"`{rest[1:]}` in `dmtjax/{first}.py`"
-    return f"`dmtjax/{first}.py`" if package else f"`{first}` in `{module}`"
+    """``dmtjax._pkg.mod`` -> dmtjax/_pkg/mod.py; ``mod.name`` -> name in dmtjax/_pkg/mod.py; a
+    bare ``_name`` -> _name in ``module`` (the docstring's own file)."""
+    name = match.group(1)
+    found = _source(name.split("."))
+    if found is None:
+        return f"`{name}` in `{module}`"
+    path, rest = found
+    return f"`{rest}` in `{path}`" if rest else f"`{path}`"
 
 
 def _markdown(match: re.Match) -> str:
     short, target = match.groups()
     title = target.rsplit(".", 1)[-1] if short else target
     parts = target.split(".")
-    private = [i for i, p in enumerate(parts) if p.startswith("_")]
-    if parts[0] == "dmtjax" and private:  # no API page: name the file that holds it
-        i = private[0]
-        path, rest = "/".join(parts[:i + 1]) + ".py", ".".join(parts[i + 1:])
-        return f"`{rest}` in `{path}`" if rest else f"`{path}`"
+    if parts[0] == "dmtjax" and any(p.startswith("_") for p in parts):
+        found = _source(parts)  # no API page: name the file that holds it
+        if found is not None:
+            path, rest = found
+            return f"`{rest}` in `{path}`" if rest else f"`{path}`"
     return f"[`{title}`][{target}]" if parts[0] == "dmtjax" else f"`{title}`"
 
 

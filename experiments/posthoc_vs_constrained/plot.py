@@ -10,8 +10,9 @@ from __future__ import annotations
 import json
 import pathlib
 
-import dmtjax
 import matplotlib
+
+import dmtjax
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402

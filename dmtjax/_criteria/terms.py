@@ -1,0 +1,673 @@
+"""Smoothness criteria and smoothing energies on the dual mesh.
+
+Every criterion is a pure function ``(positions, mesh, ...) -> scalar``: ``positions`` are
+the ``(n, d)`` vertex positions (the variables), ``mesh`` a :class:`~dmtjax.DualMesh`
+whose other fields give the fixed topology. The criteria are written with ``jnp``
+operations on static shapes only and are ``jax.jit``-compiled with the mesh as a (traced)
+argument, so they compile once per mesh shape and work inside a user's ``jit``, ``grad``
+or ``vmap`` whether the mesh is closed over or passed in. They are differentiable with
+respect to ``positions``; the result has the dtype of ``positions`` (float64 NumPy input
+runs with JAX's x64 on for the call, as everywhere in dmtjax).
+
+The thesis' criteria (chapter 4) are measurements: ``angle`` (larger is smoother),
+``vector`` and ``energy`` (smaller is smoother). ``area``, ``laplacian``, ``bending`` and
+``data`` are energies for optimisation (smaller is better). ``Term``/``Energy`` combine
+them into weighted sums; ``get`` looks them up by name.
+
+Padding: vertices with ``simplex_ids < 0`` (the internal padding of size classes,
+:mod:`dmtjax._smoothing.buckets`) take no part in any criterion, and means (``angle``, ``vector``)
+divide by the number of the others, so a padded mesh has the unpadded values (to the
+rounding of a longer sum) and zero gradient at its padding.
+
+Degenerate input: two vertices may coincide (both projected onto the same point of a
+shared facet), which gives zero-length edges. Every normalisation and norm here is
+guarded with a double ``where``, so values and gradients stay finite there; the
+convention each criterion takes for such an edge is written in its docstring.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import itertools
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Shaped
+
+from .._mesh import DualMesh
+from .._util.x64 import x64_for
+
+
+def _float64_in_float64_out(fn):
+    """Run ``fn`` with JAX's x64 on when ``positions`` (or, for :func:`iso_points`, the
+    mesh) is float64, so that NumPy float64 input is not silently computed in float32."""
+
+    @functools.wraps(fn)
+    def call(first, *args, **kwargs):
+        with x64_for(first.positions if isinstance(first, DualMesh) else first):
+            return fn(first, *args, **kwargs)
+
+    return call
+
+
+# --------------------------------------------------------------------------------------
+# Guarded helpers
+
+
+def _safe_norm(v: Float[Array, "*batch d"]) -> Float[Array, "*batch"]:
+    """``|v|`` along the last axis; 0 with zero gradient at ``v = 0``."""
+    sq = jnp.sum(v * v, axis=-1)
+    ok = sq > 0
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1)), 0)
+
+
+def _safe_unit(v: Float[Array, "*batch d"]) -> Float[Array, "*batch d"]:
+    """``v / |v|`` along the last axis; the zero vector (zero gradient) at ``v = 0``."""
+    sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    ok = sq > 0
+    return v * jnp.where(ok, 1 / jnp.sqrt(jnp.where(ok, sq, 1)), 0)
+
+
+def _edges(mesh: DualMesh) -> tuple[Int[Array, " m"], Int[Array, " m"]]:
+    edges = jnp.asarray(mesh.edges).reshape(-1, 2)
+    return edges[:, 0], edges[:, 1]
+
+
+def _edge_sums(
+    at_i: Shaped[Array, "m c"], at_j: Shaped[Array, "m c"], mesh: DualMesh, n: int
+) -> Shaped[Array, "n c"]:
+    """Per-vertex sums over the dual edges: edge ``(i, j)`` adds ``at_i`` to vertex ``i``
+    and ``at_j`` to vertex ``j`` (one ``segment_sum``)."""
+    i, j = _edges(mesh)
+    return jax.ops.segment_sum(jnp.concatenate([at_i, at_j]), jnp.concatenate([i, j]), n)
+
+
+def _corners_2d(
+    positions: Float[Array, "n 2"], mesh: DualMesh
+) -> tuple[Float[Array, " n"], Float[Array, " n"], Bool[Array, " n"], Bool[Array, " n"]]:
+    """2D: at each vertex with exactly two edges ``e0 = v0 - v``, ``e1 = v1 - v``, return
+    ``cross(e0, e1)``, ``dot(e0, e1)``, the mask ``|E_v| = 2``, and the mask of those whose
+    two edges both have nonzero length (``cross`` and ``dot`` are 0 elsewhere).
+
+    The two neighbours are found as the largest neighbour index and the sum of the
+    neighbour indices minus it (edges are distinct)."""
+    n = positions.shape[0]
+    i, j = _edges(mesh)
+    ones = jnp.ones_like(i)
+    count_sum = _edge_sums(jnp.stack([ones, j], 1), jnp.stack([ones, i], 1), mesh, n)
+    largest = jax.ops.segment_max(jnp.concatenate([j, i]), jnp.concatenate([i, j]), n)
+    two = count_sum[:, 0] == 2
+    own = jnp.arange(n)
+    e0 = positions[jnp.where(two, largest, own)] - positions
+    e1 = positions[jnp.where(two, count_sum[:, 1] - largest, own)] - positions
+    cross = e0[:, 0] * e1[:, 1] - e0[:, 1] * e1[:, 0]
+    dot = jnp.sum(e0 * e1, axis=-1)
+    ok = two & (cross * cross + dot * dot > 0)  # = |e0|^2 |e1|^2 > 0
+    return jnp.where(ok, cross, 0), jnp.where(ok, dot, 0), two, ok
+
+
+def _ring_segments(
+    mesh: DualMesh,
+) -> tuple[Int[Array, " k"], Int[Array, " k"], Int[Array, " k"], Bool[Array, " k"]]:
+    """For each ring slot ``k``: its ring id, its vertex ``a``, the next vertex ``b`` of the
+    ring (cyclically), and whether the segment ``(a, b)`` exists (not the missing closing
+    segment of an open ring)."""
+    offsets = jnp.asarray(mesh.ring_offsets)
+    verts = jnp.asarray(mesh.ring_vertices)
+    closed = jnp.asarray(mesh.ring_closed, dtype=bool)
+    k = jnp.arange(verts.shape[0])
+    # Ring ids by repeating each id over its ring's slots (10x faster than a search).
+    ring = jnp.repeat(jnp.arange(offsets.shape[0] - 1), jnp.diff(offsets),
+                      total_repeat_length=verts.shape[0])
+    last = k + 1 == offsets[ring + 1]
+    nxt = jnp.where(last, offsets[ring], k + 1)
+    return ring, verts, verts[nxt], ~last | closed[ring]
+
+
+def _fan_triangles(
+    positions: Float[Array, "n 3"], mesh: DualMesh
+) -> tuple[Float[Array, "k 3"], Int[Array, " k"], Int[Array, " k"], Int[Array, " k"], Array]:
+    """3D: the vector area ``(x_a - c) x (x_b - c) / 2`` of the fan triangle of every ring
+    segment ``(a, b)``, ``c`` the vertex mean of its ring (zero for a missing closing
+    segment); also the ring ids, ``a``, ``b`` and the mask from :func:`_ring_segments`."""
+    ring, a, b, active = _ring_segments(mesh)
+    active = active & _real(mesh)[a]  # padding ring slots point at a padding vertex
+    xa = positions[a]
+    ones = jnp.ones_like(xa[:, :1])
+    n_rings = mesh.ring_offsets.shape[0] - 1
+    sums = jax.ops.segment_sum(jnp.concatenate([xa, ones], 1), ring, n_rings)
+    centre = (sums[:, :3] / jnp.maximum(sums[:, 3:], 1))[ring]
+    tri = 0.5 * jnp.cross(xa - centre, positions[b] - centre)
+    return jnp.where(active[:, None], tri, 0), ring, a, b, active
+
+
+def _zero(positions: Array) -> Float[Array, ""]:
+    return jnp.zeros((), positions.dtype)
+
+
+def _real(mesh: DualMesh) -> Bool[Array, " n"]:
+    """The real vertices: those with ``simplex_ids >= 0``. Padding vertices (``-1``: the
+    size classes of :mod:`dmtjax._smoothing.buckets`, the device blocks of :func:`dmtjax.shard`)
+    take no part in any criterion; on a mesh without padding this is all true, and
+    masking with it changes no value."""
+    return jnp.asarray(mesh.simplex_ids) >= 0
+
+
+def _n_real(mesh: DualMesh, dtype) -> Array:
+    """The number of real vertices (see :func:`_real`), traced: means divide by it, not by
+    the (static) row count, so that a padded mesh compiles once per size class."""
+    return jnp.sum(_real(mesh)).astype(dtype)
+
+
+# --------------------------------------------------------------------------------------
+# The thesis' criteria (chapter 4)
+
+
+@_float64_in_float64_out
+@jax.jit
+def angle(positions: Float[Array, "n 2"], mesh: DualMesh) -> Float[Array, ""]:
+    r"""2D angle criterion (thesis 4, 3.1 a): mean non-reflex angle, in degrees.
+
+    .. math:: \mathrm{smoothness} = \frac{1}{|V|} \sum_{v:\,|E_v| = 2} c(v), \qquad
+              c(v) = \cos^{-1}\frac{e_0 \cdot e_1}{|e_0|\,|e_1|}
+
+    with ``e0, e1`` the two edges at ``v`` pointing away from it. ``|V|`` counts *all*
+    vertices, so vertices with fewer than two edges (ends of open curves) lower the mean.
+    Each ``c(v)`` lies in [0, 180]; a straight vertex has 180, so **larger is smoother**.
+
+    ``c(v)`` is computed as ``atan2(|e0 x e1|, e0 . e1)`` (equal to the arccos, but with
+    finite derivatives at 0 and 180 degrees). A vertex with a zero-length edge has no
+    defined angle; it counts as straight (180) with zero gradient.
+
+    Args:
+        positions: ``(n, 2)`` vertex positions.
+        mesh: a 2D :class:`DualMesh` (its ``edges`` define ``E_v``).
+
+    Returns:
+        Scalar in [0, 180], dtype of ``positions``.
+
+    Raises:
+        ValueError: if the mesh is not 2D.
+    """
+    if positions.shape[-1] != 2:
+        raise ValueError(f"angle() is a 2D criterion; got {positions.shape[-1]}D positions")
+    n = positions.shape[0]
+    if n == 0:
+        return _zero(positions)
+    cross, dot, two, ok = _corners_2d(positions, mesh)
+    phi = jnp.arctan2(jnp.abs(cross), jnp.where(ok, dot, -1))  # pi where not ok
+    real = _real(mesh)
+    return jnp.sum(jnp.where(two & real, jnp.degrees(phi), 0)) / _n_real(mesh, phi.dtype)
+
+
+@_float64_in_float64_out
+@jax.jit
+def vector(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
+    r"""Vector criterion (thesis 4, 3.1 b and 3.2 a), 2D and 3D.
+
+    .. math:: \mathrm{smoothness} = \frac{1}{|V|} \sum_{v:\,|E_v| \ge 2} c(v), \qquad
+              c(v) = |v - v'|, \quad v' = v + \frac{1}{|E_v|}\sum_{(v, w) \in E_v}
+              \frac{w - v}{|w - v|}
+
+    i.e. the length of the mean of the unit vectors along ``v``'s edges. ``|V|`` counts
+    all vertices. ``c(v) = 0`` at a straight vertex (2D) or a flat, symmetric one (3D), and
+    ``c(v) <= 1``; **smaller is smoother**. (In 2D ``|E_v| <= 2``, so ``>= 2`` and the
+    thesis' ``= 2`` agree.)
+
+    A zero-length edge contributes the zero vector to the mean but still counts in
+    ``|E_v|``; ``c`` has zero gradient where the mean is exactly zero.
+
+    Args:
+        positions: ``(n, d)`` vertex positions.
+        mesh: the :class:`DualMesh` (its ``edges`` define ``E_v``).
+
+    Returns:
+        Scalar in [0, 1], dtype of ``positions``.
+    """
+    n = positions.shape[0]
+    if n == 0:
+        return _zero(positions)
+    # Over the neighbour table (the dual edges at v are its active facets), one coordinate
+    # column at a time: 4x faster on CPU than over the edge list (a scatter) or over
+    # (n, d+1, d) arrays (XLA:CPU vectorises reductions over an axis of 3 poorly).
+    nb = jnp.asarray(mesh.neighbors)
+    deg = jnp.sum(nb >= 0, axis=1)  # |E_v|
+    total = [0.0] * positions.shape[1]
+    for diff in _neighbor_columns(positions, nb):
+        sq = sum(v * v for v in diff)
+        inv = jnp.where(sq > 0, jax.lax.rsqrt(jnp.where(sq > 0, sq, 1)), 0)  # 0 at v = 0
+        total = [t + v * inv for t, v in zip(total, diff)]
+    sq = sum(t * t for t in total) / jnp.maximum(deg, 1) ** 2  # |mean|^2
+    norm = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1)), 0)  # zero gradient at 0
+    # Padding vertices have no neighbours (deg 0): only the count needs them left out.
+    return jnp.sum(jnp.where(deg >= 2, norm, 0)) / _n_real(mesh, norm.dtype)
+
+
+@_float64_in_float64_out
+@jax.jit
+def energy(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
+    r"""Energy criterion (thesis 4, 3.1 c and 3.2 b; Gibson's Surface Nets energy).
+
+    .. math:: \mathrm{smoothness} = \sum_{(v_0, v_1) \in E} |v_1 - v_0|^2
+
+    Not normalised, not scale invariant; **smaller is smoother**. As an optimisation
+    energy this is the membrane (spring) energy, which shrinks the surface.
+
+    Args:
+        positions: ``(n, d)`` vertex positions.
+        mesh: the :class:`DualMesh` (its ``neighbors``: each dual edge is the neighbour
+            relation across an active facet, seen from both ends).
+
+    Returns:
+        Scalar >= 0, dtype of ``positions``.
+    """
+    return _energy(positions, jnp.asarray(mesh.neighbors))
+
+
+def _neighbor_columns(x, nb) -> list[list[Array]]:
+    """Per neighbour slot k, the d coordinates ``(n,)`` of x_j - x_i for the neighbour j
+    of i in that slot (0 where there is none)."""
+    n, d = x.shape
+    g = jnp.concatenate([x, jnp.zeros((1, d), x.dtype)]).at[jnp.where(nb >= 0, nb, n)].get(
+        mode="promise_in_bounds")
+    # Materialised: fused into its many uses, XLA would gather again at each (inside the
+    # smoothing loop, 6x slower).
+    g = jax.lax.optimization_barrier(g)
+    return [[jnp.where(nb[:, k] >= 0, g[:, k, c] - x[:, c], 0) for c in range(d)]
+            for k in range(nb.shape[1])]
+
+
+def _neighbor_differences(x, nb):
+    """``(n, d+1, d)``: x_j - x_i for each neighbour j of i (0 where there is none)."""
+    d = x[jnp.maximum(nb, 0)] - x[:, None]
+    return jnp.where((nb >= 0)[..., None], d, 0)
+
+
+# Summed over the (n, d+1) neighbour table, each edge twice, rather than over the edge
+# list; the gradient is given as a gather too (2 sum_j (x_i - x_j), the table being
+# symmetric), where autodiff would scatter-add: 2.5x faster on CPU. The value alone
+# measured fastest over the (n, d+1, d) table, the value with the gradient one
+# coordinate column at a time (1.7x faster than over the table).
+@jax.custom_jvp
+def _energy(x, nb):
+    d = _neighbor_differences(x, nb)
+    return 0.5 * jnp.sum(d * d)
+
+
+@_energy.defjvp
+def _energy_jvp(primals, tangents):
+    x, nb = primals
+    cols = _neighbor_columns(x, nb)
+    value = 0.5 * jnp.sum(sum(v * v for diff in cols for v in diff))
+    grad = -2 * jnp.stack([sum(diff[c] for diff in cols) for c in range(x.shape[1])], axis=1)
+    return value, jnp.vdot(grad, tangents[0])
+
+
+# --------------------------------------------------------------------------------------
+# Energies for optimisation
+
+
+@_float64_in_float64_out
+@jax.jit
+def area(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
+    r"""Surface area (3D) or curve length (2D).
+
+    3D: each ring (polygon) ``p = (v_0, ..., v_{k-1})`` is triangulated as a fan from its
+    vertex mean ``c_p``:
+
+    .. math:: A = \sum_p \sum_{a} \tfrac12 \left| (v_a - c_p) \times (v_{a+1} - c_p) \right|
+
+    where ``a + 1`` wraps around for a closed ring and the closing triangle is left out
+    for an open ring. 2D: :math:`L = \sum_{(i, j) \in E} |x_j - x_i|`. Exact for planar
+    convex polygons; degenerate triangles and zero-length edges have zero gradient.
+
+    Args:
+        positions: ``(n, d)`` vertex positions.
+        mesh: the :class:`DualMesh` (rings in 3D, ``edges`` in 2D).
+
+    Returns:
+        Scalar >= 0, dtype of ``positions``.
+    """
+    if positions.shape[-1] == 2:
+        i, j = _edges(mesh)
+        return jnp.sum(jnp.where(_real(mesh)[i], _safe_norm(positions[j] - positions[i]), 0))
+    if mesh.ring_vertices.shape[0] == 0:
+        return _zero(positions)
+    tri = _fan_triangles(positions, mesh)[0]
+    return jnp.sum(_safe_norm(tri))
+
+
+@_float64_in_float64_out
+@jax.jit
+def laplacian(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
+    r"""Squared umbrella (uniform Laplacian) energy.
+
+    .. math:: E = \sum_{i:\,|N_i| > 0} \Big| x_i - \frac{1}{|N_i|}\sum_{j \in N_i} x_j \Big|^2
+
+    with ``N_i`` the dual-edge neighbours of ``i``; vertices without neighbours give 0.
+    Zero exactly where every vertex is the mean of its neighbours.
+
+    Args:
+        positions: ``(n, d)`` vertex positions.
+        mesh: the :class:`DualMesh` (its ``edges``).
+
+    Returns:
+        Scalar >= 0, dtype of ``positions``.
+    """
+    n = positions.shape[0]
+    if n == 0:
+        return _zero(positions)
+    i, j = _edges(mesh)
+    ones = jnp.ones_like(positions[i][:, :1])
+    sums = _edge_sums(
+        jnp.concatenate([positions[j], ones], 1), jnp.concatenate([positions[i], ones], 1), mesh, n
+    )
+    deg = sums[:, -1:]
+    lap = positions - sums[:, :-1] / jnp.maximum(deg, 1)
+    return jnp.sum(jnp.where((deg > 0) & _real(mesh)[:, None], lap * lap, 0))
+
+
+@_float64_in_float64_out
+@jax.jit
+def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
+    r"""Scale-invariant hinge bending energy.
+
+    3D: with :math:`n_p` the unit normal of polygon ``p`` (its fan vector area, see
+    :func:`area`, normalised; the Newell normal for a closed ring),
+
+    .. math:: E = \sum_{\text{dual edges } e = p \cap q} |n_p - n_q|^2
+              = \sum_e 4 \sin^2(\theta_e / 2)
+
+    over the dual edges shared by two polygons, :math:`\theta_e` the dihedral (normal)
+    angle at ``e``. 2D: :math:`E = \sum_{v:\,|E_v| = 2} \theta_v^2` with
+    :math:`\theta_v = \pi - c(v)` the turning angle at ``v`` (zero when straight).
+
+    Why this one: it is the hinge (dihedral-angle) energy of discrete shells (Grinspun,
+    Hirani, Desbrun & Schröder, "Discrete Shells", SCA 2003, which weights
+    :math:`\theta_e^2` by the dimensionless :math:`|e|/\bar h_e`) and the turning-angle
+    bending energy of discrete elastic rods (Bergou, Wardetzky, Robinson, Audoly & Grinspun,
+    "Discrete Elastic Rods", SIGGRAPH 2008), here without length or area weights. Its terms
+    depend only on angles, so it is invariant under translation, rotation **and scaling**:
+    :math:`\sum_i x_i \cdot \partial E/\partial x_i = 0`, so its gradient has no
+    component that shrinks (or inflates) the surface, whereas the membrane ``energy`` has
+    :math:`\sum_i x_i \cdot \partial E/\partial x_i = 2E > 0` and shrinks every convex
+    region. By symmetry a regular polygon or a cube is a critical point (zero gradient).
+    On a uniform 3D mesh :math:`\sum_e \theta_e^2` behaves like a multiple of the
+    scale-invariant :math:`\int \kappa^2 \, dA` (Willmore-type); in 2D
+    :math:`\sum_v \theta_v^2 \approx h \int \kappa^2 \, ds` for edges of length ``h``.
+
+    Zero on a straight curve or a flat patch. A polygon with zero vector area (and an open
+    ring of two vertices, whose fan has none) has the zero normal, and a 2D vertex with a
+    zero-length edge has no turn; both stay finite with finite gradients. Each dual edge
+    lies in at most two rings (the dual mesh is manifold), which pairs them.
+
+    Args:
+        positions: ``(n, d)`` vertex positions.
+        mesh: the :class:`DualMesh` (rings in 3D, ``edges`` in 2D).
+
+    Returns:
+        Scalar >= 0, dtype of ``positions``.
+    """
+    n = positions.shape[0]
+    if n == 0:
+        return _zero(positions)
+    if positions.shape[-1] == 2:
+        cross, dot, _, ok = _corners_2d(positions, mesh)
+        theta = jnp.arctan2(cross, jnp.where(ok, -dot, 1))  # 0 where not ok
+        return jnp.sum(jnp.where(ok & _real(mesh), theta * theta, 0))
+    if mesh.ring_vertices.shape[0] < 2:
+        return _zero(positions)
+    tri, ring, a, b, active = _fan_triangles(positions, mesh)
+    n_rings = mesh.ring_offsets.shape[0] - 1
+    normal = _safe_unit(jax.ops.segment_sum(tri, ring, n_rings))
+    # An open ring of two vertices has no area: its "normal" would be rounding noise.
+    normal = jnp.where((jnp.diff(jnp.asarray(mesh.ring_offsets)) >= 3)[:, None], normal, 0)
+    # The two rings of each dual edge (a, b) (a dual mesh is manifold: at most two). The
+    # edge is named by its lower end and the neighbour slot of the other end there,
+    # lo * (d+1) + slot, and the rings of its segments gathered by a scatter-min and -max
+    # on that name: no sort per evaluation (a lexsort was 3x slower).
+    nb = jnp.asarray(mesh.neighbors)
+    k = nb.shape[1]
+    lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
+    slot = jnp.argmax(nb[lo] == hi[:, None], axis=1)
+    key = jnp.where(active, lo * k + slot, n * k)  # missing closing segments: a dummy
+    first = jnp.full(n * k + 1, n_rings, ring.dtype).at[key].min(ring)
+    second = jnp.full(n * k + 1, -1, ring.dtype).at[key].max(ring)
+    pair = (first < second)[:-1]
+    diff = normal[jnp.where(pair, first[:-1], 0)] - normal[jnp.where(pair, second[:-1], 0)]
+    return jnp.sum(jnp.where(pair[:, None], diff * diff, 0))
+
+
+# --------------------------------------------------------------------------------------
+# Data term (thesis chapter 7, future work)
+
+
+@_float64_in_float64_out
+@jax.jit
+def iso_points(mesh: DualMesh, t_iso: ArrayLike) -> Float[Array, "n d"]:
+    r"""For each vertex, the mean of the iso-crossings on its simplex's active edges.
+
+    For every edge ``(a, b)`` of the vertex's simplex whose corners have different
+    ``labels`` (an inside and an outside corner), the linear interpolation of
+    ``densities`` reaches ``t_iso`` at
+
+    .. math:: p_{ab} = c_a + t\,(c_b - c_a), \qquad
+              t = \mathrm{clip}\Big(\frac{t_\mathrm{iso} - \rho_a}{\rho_b - \rho_a}, 0, 1\Big)
+
+    (``t = 1/2`` where ``rho_a = rho_b``). :math:`x^\mathrm{iso}_i` is the mean of these
+    points; a simplex without active edges gets its centroid. Differentiable in ``t_iso``.
+
+    Args:
+        mesh: the :class:`DualMesh` (``simplices``, ``labels``, ``densities``).
+        t_iso: scalar iso-density (or anything broadcasting against ``(n,)``).
+
+    Returns:
+        ``(n, d)`` points, dtype of ``mesh.simplices`` (float).
+    """
+    corners = jnp.asarray(mesh.simplices)
+    if not jnp.issubdtype(corners.dtype, jnp.floating):
+        corners = corners.astype(float)
+    rho = jnp.asarray(mesh.densities).astype(corners.dtype)
+    labels = jnp.asarray(mesh.labels)
+    t_iso = jnp.asarray(t_iso).astype(corners.dtype)
+    total = jnp.zeros(corners.shape[:1] + corners.shape[2:], corners.dtype)
+    count = jnp.zeros(corners.shape[:1], corners.dtype)
+    for a, b in itertools.combinations(range(corners.shape[1]), 2):
+        active = labels[:, a] != labels[:, b]
+        step = rho[:, b] - rho[:, a]
+        flat = step == 0
+        t = jnp.where(flat, 0.5, (t_iso - rho[:, a]) / jnp.where(flat, 1, step))
+        t = jnp.clip(t, 0, 1)
+        point = corners[:, a] + t[:, None] * (corners[:, b] - corners[:, a])
+        total = total + jnp.where(active[:, None], point, 0)
+        count = count + active
+    centroid = jnp.mean(corners, axis=1)
+    mean = total / jnp.maximum(count, 1)[:, None]
+    return jnp.where(count[:, None] > 0, mean, centroid)
+
+
+@_float64_in_float64_out
+@jax.jit
+def data(positions: Float[Array, "n d"], mesh: DualMesh, t_iso: ArrayLike) -> Float[Array, ""]:
+    r"""Data term: squared distance to the iso-crossing points (thesis chapter 7).
+
+    .. math:: E = \sum_i |x_i - x^\mathrm{iso}_i|^2
+
+    with :math:`x^\mathrm{iso}` from :func:`iso_points`. Blend it with a smoothing energy
+    (``energy + w * data``) to trade smoothness against fidelity to the densities.
+    Differentiable in ``positions`` and ``t_iso``.
+
+    Args:
+        positions: ``(n, d)`` vertex positions.
+        mesh: the :class:`DualMesh`.
+        t_iso: scalar iso-density.
+
+    Returns:
+        Scalar >= 0, dtype of ``positions``.
+    """
+    d = positions - iso_points(mesh, t_iso).astype(positions.dtype)
+    return jnp.sum(jnp.where(_real(mesh)[:, None], d * d, 0))
+
+
+# --------------------------------------------------------------------------------------
+# Composition
+
+
+def _is_scalar(x: Any) -> bool:
+    return isinstance(x, (int, float)) or (
+        hasattr(x, "shape") and hasattr(x, "dtype") and tuple(x.shape) == ()
+    )
+
+
+class _Combinable(eqx.Module):
+    """Sums and scalar multiples of terms: ``a + b``, ``w * a``, ``a * w``, ``-a``, ``a - b``."""
+
+    def _terms(self) -> tuple[Term, ...]:
+        raise NotImplementedError
+
+    def _scaled(self, w) -> _Combinable:
+        raise NotImplementedError
+
+    def __add__(self, other):
+        if isinstance(other, _Combinable):
+            return Energy(self._terms() + other._terms())
+        return NotImplemented
+
+    def __radd__(self, other):
+        if isinstance(other, int) and other == 0:  # so that sum([...]) works
+            return self
+        return NotImplemented
+
+    def __mul__(self, w):
+        return self._scaled(w) if _is_scalar(w) else NotImplemented
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, w):
+        return self._scaled(1 / w) if _is_scalar(w) else NotImplemented
+
+    def __neg__(self):
+        return self._scaled(-1)
+
+    def __sub__(self, other):
+        if isinstance(other, _Combinable):
+            return self + (-other)
+        return NotImplemented
+
+
+class Term(_Combinable):
+    """One weighted criterion: ``Term(fn, weight, kwargs)(x, mesh)`` is
+    ``weight * fn(x, mesh, **kwargs)``.
+
+    ``fn`` is static; ``weight`` and the values of ``kwargs`` are pytree leaves, so they
+    may be JAX values to differentiate (e.g. ``t_iso`` of :func:`data`). The weight is cast
+    to the dtype of the criterion's value. Build one with :func:`term` or :func:`get`.
+    """
+
+    fn: Callable[..., Array] = eqx.field(static=True)
+    weight: Any = 1.0
+    kwargs: dict[str, Any] = eqx.field(default_factory=dict)
+
+    def __call__(self, positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
+        with x64_for(positions):  # a float64 value stays float64 through the weighting
+            value = self.fn(positions, mesh, **self.kwargs)
+            return jnp.asarray(self.weight).astype(value.dtype) * value
+
+    @property
+    def quadratic(self) -> bool:
+        """Whether the value is a quadratic function of the positions (its gradient
+        affine), which solvers may use: true for ``energy``, ``laplacian`` and ``data``."""
+        return self.fn in _QUADRATIC
+
+    def _terms(self) -> tuple[Term, ...]:
+        return (self,)
+
+    def _scaled(self, w) -> Term:
+        return Term(self.fn, w * self.weight, self.kwargs)
+
+
+class Energy(_Combinable):
+    """A weighted sum of terms: ``Energy(terms)(x, mesh) = sum(t(x, mesh) for t in terms)``.
+
+    Usually made by adding terms: ``term("energy") + 0.1 * term("data", t_iso=0.5)``.
+    An empty sum is 0.
+    """
+
+    terms: tuple[Term, ...] = ()
+
+    def __call__(self, positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
+        with x64_for(positions):
+            total = _zero(positions)
+            for t in self.terms:
+                total = total + t(positions, mesh)
+            return total
+
+    @property
+    def quadratic(self) -> bool:
+        """Whether every term is quadratic (see :attr:`Term.quadratic`)."""
+        return all(t.quadratic for t in self.terms)
+
+    def _terms(self) -> tuple[Term, ...]:
+        return self.terms
+
+    def _scaled(self, w) -> Energy:
+        return Energy(tuple(t._scaled(w) for t in self.terms))
+
+
+_REGISTRY: dict[str, Callable[..., Array]] = {
+    "angle": angle,
+    "vector": vector,
+    "energy": energy,
+    "area": area,
+    "laplacian": laplacian,
+    "bending": bending,
+    "data": data,
+}
+
+
+_QUADRATIC = (energy, laplacian, data)
+
+
+def names() -> tuple[str, ...]:
+    """The names known to :func:`get`."""
+    return tuple(_REGISTRY)
+
+
+def term(fn: str | Callable[..., Array], weight: Any = 1.0, **kwargs: Any) -> Term:
+    """A :class:`Term` from a criterion name (see :func:`names`) or any function
+    ``fn(positions, mesh, **kwargs) -> scalar``.
+
+    Raises:
+        ValueError: for an unknown name.
+        TypeError: if ``kwargs`` do not fit ``fn``'s signature (e.g. ``data`` without ``t_iso``).
+    """
+    if isinstance(fn, str):
+        if fn not in _REGISTRY:
+            raise ValueError(f"unknown criterion {fn!r}; known: {', '.join(_REGISTRY)}")
+        fn = _REGISTRY[fn]
+    try:
+        inspect.signature(fn).bind(None, None, **kwargs)
+    except TypeError as e:
+        name = getattr(fn, "__name__", repr(fn))
+        raise TypeError(f"bad arguments for criterion {name}: {e}") from None
+    except ValueError:  # no signature available (some builtins): check at call time
+        pass
+    return Term(fn, weight, dict(kwargs))
+
+
+def get(name: str, **kwargs: Any) -> Term:
+    """The criterion ``name`` as a :class:`Term` of weight 1 with keyword arguments ``kwargs``.
+
+    Known names: ``angle``, ``vector``, ``energy``, ``area``, ``laplacian``, ``bending``,
+    ``data`` (which needs ``t_iso``).
+
+    Raises:
+        ValueError: for an unknown name (the message lists the known ones).
+    """
+    if not isinstance(name, str) or name not in _REGISTRY:
+        raise ValueError(f"unknown criterion {name!r}; known: {', '.join(_REGISTRY)}")
+    return term(name, **kwargs)

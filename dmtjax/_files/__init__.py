@@ -1,0 +1,1 @@
+"""Mesh files written from whole arrays."""

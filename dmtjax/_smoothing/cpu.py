@@ -1,0 +1,636 @@
+"""The relaxation and its records on the CPU, compiled with numba: the fast path of the CPU
+backend for 3D meshes prepared on the host: every :func:`dmtjax.extract_volume` mesh,
+its orthoschemes and, with an unknown band, the general tetrahedra of its filled holes
+(one pass, a row kind per vertex: :class:`Tables`).
+
+Why a second implementation of the step. XLA:CPU compiles the JAX step (``neighbours.move``
+with ``Orthoscheme.project``) into one loop per output coordinate, each recomputing the
+centroid and the projection from strided ``(n, 3)`` columns; multi-output fusion, staging
+through materialised intermediates and a structure-of-arrays layout did not change that
+(measured). At 1.5M vertices (MNI152 white matter, float32) this pass took a third of the
+CPU time of the XLA step, and the records (``vector``, ``energy``) a fifth.
+
+Where it applies, :func:`dmtjax._smoothing.loop.iterate_host` runs the spine's loop around it (the
+same records, stopping test and history as the compiled loop), with the state in NumPy in
+place: nothing is compiled by XLA, nothing is copied between steps. (Run inside the compiled
+loop as callbacks, it cost a second of compilation on every first call and 3-13 ms of
+copies per callback.) The arithmetic is the JAX step's, in the same order and with the
+same contractions into fused multiply-adds (XLA:CPU contracts a product into the sum
+that reads it; :func:`_muladd`), so that on orthoschemes Jacobi and Gauss-Seidel
+positions, damped or not (and SOR's with a fixed omega), are bit for bit those of the XLA
+path, on one thread or many (tested); on general simplices they agree to rounding (see
+:class:`Tables`), and so does SOR's estimated omega (its quotient is summed in another
+order). The records sum in float64 (the XLA path sums in the positions' dtype, so they
+agree to its rounding). The XLA path stays for everything else: other devices, 2D, the
+thesis' projection, differentiation, other solvers and objectives.
+"""
+
+from __future__ import annotations
+
+import threading
+import types
+
+import jax
+import numba
+import numpy as np
+from llvmlite import ir
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+from .._util.threads import in_parallel as _in_parallel
+from .._util.threads import in_turn as _in_turn
+from .._util.threads import pieces
+from .projection import Orthoscheme, Prepared, Split
+
+# Orthoscheme rows packed per vertex (18 numbers: v0, the steps, the reciprocal sums in
+# this order of (j, k)), then split (``_compact``): ``v0`` per vertex, and the other 15
+# numbers as a row of a table of the distinct ones, with each vertex's row index.
+_SUMS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def _pack(o: Orthoscheme) -> np.ndarray:
+    cols = list(o.v0) + list(o.steps) + [o.inv_sums[k] for k in _SUMS]
+    base = cols[0].base  # prepared as the columns of one packed array (_prepared.prepare)
+    if isinstance(base, np.ndarray) and base.shape == (len(cols[0]), len(cols)) \
+            and base.flags.c_contiguous and all(
+                c.base is base and c.ctypes.data == base.ctypes.data + j * base.itemsize
+                and c.strides == base.strides[:1] for j, c in enumerate(cols)):
+        return base
+    return np.ascontiguousarray(np.stack(cols, axis=1))
+
+
+def _compact(packed: np.ndarray) -> tuple:
+    """The packed rows ``(n, 18)`` as ``(v0 (n, 3), code (n,) int32, table (m, 15))``, the
+    table's rows the distinct ones in order of first appearance.
+
+    Why. On a lattice the steps and their sums take a few values only (74 distinct rows
+    among MNI152's 1.5M vertices, 236 on the EPI: the float rounding of corner
+    differences), and the table stays in cache. At 1.5M vertices the packed rows were
+    half the bytes a relaxation step reads from memory, and the step took 0.75x the time
+    this way (single thread); the arithmetic and its values are the same."""
+    rest = packed[:, 3:]  # a view: its rows are read once, here
+    code, first = _distinct_rows(rest.view(np.uint32 if rest.itemsize == 4 else np.uint64))
+    return np.ascontiguousarray(packed[:, :3]), code, np.ascontiguousarray(rest[first])
+
+
+@numba.njit(cache=True, nogil=True)
+def _distinct_rows(b):
+    """Each row's index among the distinct rows of ``b`` ``(n, w)`` (unsigned integers:
+    the bits of the numbers), in order of first appearance, and the first row of each (a
+    hash table, grown as the distinct rows come: few of them stay in cache)."""
+    n, w = b.shape
+    code = np.empty(n, np.int32)
+    first = np.empty(n, np.int64)
+    hashes = np.empty(n, np.uint64)
+    slots = np.full(1024, -1, np.int64)
+    m = 0
+    for i in range(n):
+        h = np.uint64(0)
+        for k in range(w):
+            h = (h ^ np.uint64(b[i, k])) * np.uint64(0x9E3779B97F4A7C15)
+        h ^= h >> np.uint64(29)
+        mask = np.uint64(len(slots) - 1)
+        s = h & mask
+        while True:
+            r = slots[s]
+            if r < 0:
+                break
+            if hashes[r] == h:
+                f = first[r]
+                same = True
+                for k in range(w):
+                    same &= b[f, k] == b[i, k]
+                if same:
+                    break
+            s = (s + np.uint64(1)) & mask
+        if r >= 0:
+            code[i] = r
+            continue
+        code[i], first[m], hashes[m] = m, i, h
+        slots[s] = m
+        m += 1
+        if 2 * m > len(slots):  # rehash into twice the slots
+            slots = np.full(2 * len(slots), -1, np.int64)
+            mask = np.uint64(len(slots) - 1)
+            for r in range(m):
+                s = hashes[r] & mask
+                while slots[s] >= 0:
+                    s = (s + np.uint64(1)) & mask
+                slots[s] = r
+    return code, first[:m]
+
+
+@intrinsic
+def _muladd(typingctx, a, b, c):
+    """``a * b + c`` as XLA:CPU computes it where it contracts a multiply into the add that
+    reads it (its LLVM target allows floating-point op fusion): one fused multiply-add
+    where the machine has fast ones (LLVM's ``fmuladd``), else a product and a sum."""
+    def codegen(context, builder, sig, args):
+        ty = args[0].type
+        name = "llvm.fmuladd.f32" if ty == ir.FloatType() else "llvm.fmuladd.f64"
+        return builder.call(cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ty, [ty] * 3), name), args)
+    return a(a, a, a), codegen
+
+
+@numba.njit(inline="always")
+def _facet(lj, gj0, gj1, gj2, la, ga0, ga1, ga2, lb, gb0, gb1, gb2, lc, gc0, gc1, gc2,
+           zero):
+    """Facet ``j`` of :func:`_general` (``l``: barycentric coordinates, ``g``: their
+    gradients; ``a, b, c`` the other three): whether the point's projection onto its
+    plane lands in it, and the multiple ``s`` of ``g_j`` that projection moves by."""
+    s = lj / (gj0 * gj0 + gj1 * gj1 + gj2 * gj2)
+    ok = lj < zero and la - s * (ga0 * gj0 + ga1 * gj1 + ga2 * gj2) >= zero \
+        and lb - s * (gb0 * gj0 + gb1 * gj1 + gb2 * gj2) >= zero \
+        and lc - s * (gc0 * gj0 + gc1 * gj1 + gc2 * gj2) >= zero
+    return ok, s
+
+
+@numba.njit(inline="always")
+def _edge(r0, r1, r2, a0, a1, a2, b0, b1, b2, one, zero):
+    """The clamped projection of ``r`` onto the edge ``a b`` of :func:`_general`: its
+    squared distance and the point."""
+    v0, v1, v2 = b0 - a0, b1 - a1, b2 - a2
+    q0, q1, q2 = r0 - a0, r1 - a1, r2 - a2
+    t = (q0 * v0 + q1 * v1 + q2 * v2) / (v0 * v0 + v1 * v1 + v2 * v2)
+    t = t if t < one else one
+    t = t if t > zero else zero
+    e0, e1, e2 = q0 - t * v0, q1 - t * v1, q2 - t * v2
+    return e0 * e0 + e1 * e1 + e2 * e2, a0 + t * v0, a1 + t * v1, a2 + t * v2
+
+
+@numba.njit(nogil=True)
+def _general(t0, t1, t2, c00, c01, c02, g, k, one, zero):
+    """``Prepared.project`` of one point into general simplex ``k`` of the table ``g`` (per
+    row its corners 1..3 relative to corner 0 at ``c0``, then the inverse edge matrix,
+    row-major), the same operations in the same order, not contracted (see :class:`Tables`
+    on what XLA contracts there): a point inside comes back as it is; else the first facet
+    whose plane's projection lands in it; else the nearest clamped edge projection, the
+    first of equals. (Its own function, not inlined into the orthoschemes' step.)"""
+    r0, r1, r2 = t0 - c00, t1 - c01, t2 - c02
+    i00, i01, i02, i10, i11, i12, i20, i21, i22 = (g[k, 9], g[k, 10], g[k, 11], g[k, 12],
+                                                   g[k, 13], g[k, 14], g[k, 15], g[k, 16],
+                                                   g[k, 17])
+    h0, h1, h2 = -(i00 + i10 + i20), -(i01 + i11 + i21), -(i02 + i12 + i22)  # lam_0's
+    l1 = i00 * r0 + i01 * r1 + i02 * r2
+    l2 = i10 * r0 + i11 * r1 + i12 * r2
+    l3 = i20 * r0 + i21 * r1 + i22 * r2
+    l0 = one - (l1 + l2 + l3)
+    if l0 >= zero and l1 >= zero and l2 >= zero and l3 >= zero:
+        return t0, t1, t2
+    # The facets in turn (their gradient first, then the other three).
+    for j in range(4):
+        if j == 0:
+            ok, s = _facet(l0, h0, h1, h2, l1, i00, i01, i02, l2, i10, i11, i12, l3, i20,
+                           i21, i22, zero)
+            f0, f1, f2 = h0, h1, h2
+        elif j == 1:
+            ok, s = _facet(l1, i00, i01, i02, l0, h0, h1, h2, l2, i10, i11, i12, l3, i20,
+                           i21, i22, zero)
+            f0, f1, f2 = i00, i01, i02
+        elif j == 2:
+            ok, s = _facet(l2, i10, i11, i12, l0, h0, h1, h2, l1, i00, i01, i02, l3, i20,
+                           i21, i22, zero)
+            f0, f1, f2 = i10, i11, i12
+        else:
+            ok, s = _facet(l3, i20, i21, i22, l0, h0, h1, h2, l1, i00, i01, i02, l2, i10,
+                           i11, i12, zero)
+            f0, f1, f2 = i20, i21, i22
+        if ok:
+            return (r0 - s * f0) + c00, (r1 - s * f1) + c01, (r2 - s * f2) + c02
+    # Edges (and with them corners), corner 0 at the origin; in itertools.combinations'
+    # order, a later one taken only if strictly nearer.
+    u0, u1, u2, v0, v1, v2, w0, w1, w2 = (g[k, 0], g[k, 1], g[k, 2], g[k, 3], g[k, 4],
+                                          g[k, 5], g[k, 6], g[k, 7], g[k, 8])
+    best, y0, y1, y2 = _edge(r0, r1, r2, zero, zero, zero, u0, u1, u2, one, zero)
+    for e in range(5):
+        if e == 0:
+            d, z0, z1, z2 = _edge(r0, r1, r2, zero, zero, zero, v0, v1, v2, one, zero)
+        elif e == 1:
+            d, z0, z1, z2 = _edge(r0, r1, r2, zero, zero, zero, w0, w1, w2, one, zero)
+        elif e == 2:
+            d, z0, z1, z2 = _edge(r0, r1, r2, u0, u1, u2, v0, v1, v2, one, zero)
+        elif e == 3:
+            d, z0, z1, z2 = _edge(r0, r1, r2, u0, u1, u2, w0, w1, w2, one, zero)
+        else:
+            d, z0, z1, z2 = _edge(r0, r1, r2, v0, v1, v2, w0, w1, w2, one, zero)
+        if d < best:
+            best, y0, y1, y2 = d, z0, z1, z2
+    return y0 + c00, y1 + c01, y2 + c02
+
+
+@numba.njit(inline="always")
+def _project(t0, t1, t2, v, code, o, g, i, one, zero):
+    """The exact projection of one point into row ``i``'s simplex (:class:`Tables`' ``(v,
+    code, o, g)``; ``one``, ``zero`` in their dtype): for an orthoscheme
+    ``Orthoscheme.project``, the same operations in the same order (with XLA's
+    contractions, :func:`_muladd`), else :func:`_general`. (Arrays are indexed, not sliced
+    nor unpacked from a tuple, in the loops: each view or unpacking costs atomic reference
+    counts, which threads then contend for.)"""
+    c = code[i]
+    if c < 0:
+        return _general(t0, t1, t2, v[i, 0], v[i, 1], v[i, 2], g, -1 - c, one, zero)
+    r0, r1, r2 = t0 - v[i, 0], t1 - v[i, 1], t2 - v[i, 2]
+    p0 = _muladd(r2, o[c, 2], _muladd(r0, o[c, 0], r1 * o[c, 1]))
+    p1 = _muladd(r2, o[c, 5], _muladd(r0, o[c, 3], r1 * o[c, 4]))
+    p2 = _muladd(r2, o[c, 8], _muladd(r0, o[c, 6], r1 * o[c, 7]))
+    m00, m11, m22 = p0 * o[c, 9], p1 * o[c, 12], p2 * o[c, 14]
+    if m00 <= one and m22 >= zero and m00 >= m11 and m11 >= m22:
+        return t0, t1, t2
+    m01, m02, m12 = (p0 + p1) * o[c, 10], (p0 + p1 + p2) * o[c, 11], (p1 + p2) * o[c, 13]
+    # z_i = min over j <= i of max over k >= i of mean(j..k), clipped to [0, 1]; a
+    # comparison picks as _prepared._where_max / _where_min do.
+    h = m00 if m00 > m01 else m01
+    z0 = h if h > m02 else m02
+    a = m01 if m01 > m02 else m02
+    b = m11 if m11 > m12 else m12
+    z1 = b if b < a else a
+    z2 = m12 if m12 < m02 else m02
+    z2 = m22 if m22 < z2 else z2
+    z0 = z0 if z0 < one else one
+    z0 = z0 if z0 > zero else zero
+    z1 = z1 if z1 < one else one
+    z1 = z1 if z1 > zero else zero
+    z2 = z2 if z2 < one else one
+    z2 = z2 if z2 > zero else zero
+    return (v[i, 0] + _muladd(z2, o[c, 6], _muladd(z0, o[c, 0], z1 * o[c, 3])),
+            v[i, 1] + _muladd(z2, o[c, 7], _muladd(z0, o[c, 1], z1 * o[c, 4])),
+            v[i, 2] + _muladd(z2, o[c, 8], _muladd(z0, o[c, 2], z1 * o[c, 5])))
+
+
+@numba.njit(inline="always")
+def _move(src, i, nb, inv_cnt, v, code, o, g, omega, over, one, zero):
+    """Row ``i``'s new position: its neighbours' centroid in ``src`` (rows ``n + 1``, the
+    last zero; ``nb`` is ``n`` for none), moved ``omega`` of the way from its ``src``
+    position if ``over``, into its simplex; ``inv_cnt`` 0 for a row without neighbours
+    (it stays).
+
+    The sum adds the zero row for a missing neighbour instead of testing for one: in
+    class order the test is taken at random (3 or 4 neighbours), and a Jacobi step there
+    took 1.3x the time (MNI152, one thread); the sum is the same, as the XLA path adds
+    its zero row too. In mesh order the branch-free sum also saved 12%."""
+    x0, x1, x2 = src[i, 0], src[i, 1], src[i, 2]
+    s0 = s1 = s2 = zero
+    for k in range(nb.shape[1]):
+        j = nb[i, k]
+        s0 += src[j, 0]
+        s1 += src[j, 1]
+        s2 += src[j, 2]
+    # One projection, whichever the target: with two inlined copies of it the step took
+    # 4x the time.
+    # Damped, ``x + omega * (s * w - x)`` with both of XLA's contractions.
+    w = inv_cnt[i]
+    if w > zero and over:
+        t0 = _muladd(omega, _muladd(s0, w, -x0), x0)
+        t1 = _muladd(omega, _muladd(s1, w, -x1), x1)
+        t2 = _muladd(omega, _muladd(s2, w, -x2), x2)
+    elif w > zero:
+        t0, t1, t2 = s0 * w, s1 * w, s2 * w
+    else:
+        t0, t1, t2 = x0, x1, x2
+    return _project(t0, t1, t2, v, code, o, g, i, one, zero)
+
+
+@numba.njit(cache=True, nogil=True)
+def _sweep(src, dst, nb, inv_cnt, ortho, step, over, one, zero, lo, hi):
+    """Rows ``lo:hi`` of ``dst`` moved (:func:`_move`) with ``omega = step[0]``. ``src is
+    dst`` is a Gauss-Seidel class (no two rows of it neighbours). ``step`` ``(1,)``,
+    ``one``, ``zero``: of the positions' dtype (``step`` an array, so that a decision
+    between two phases of ``threads.in_turn`` can set it). (With the records fused into
+    the step, each row's terms from the positions the step reads, a record still took
+    0.9x its own pass: its square roots and divisions, not its reads, are its time.)"""
+    v, code, o, g = ortho
+    omega = step[0]
+    for i in range(lo, hi):
+        dst[i, 0], dst[i, 1], dst[i, 2] = _move(src, i, nb, inv_cnt, v, code, o, g, omega,
+                                                over, one, zero)
+    return 0.0, 0.0, 0.0, 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _sweep_estimate(x, d, start, nb, inv_cnt, ortho, step, one, zero, lo, hi):
+    """:func:`neighbours` of the rows ``lo:hi`` of a class that starts at row ``start``, in
+    place and over-relaxed, with the Rayleigh quotient's sums of this step ``d``
+    (``SOR._quotient``) in float64: ``deg d.d`` over the rows, and ``2 d_i.d_j`` for each
+    neighbour ``j`` in an earlier class (every edge counts once, from its later end: the
+    sum of ``d.(neighbour sum of d)`` once all classes are swept). ``d`` keeps each
+    row's move (rows ``n + 1`` as ``x``, the last zero).
+
+    The neighbours' moves are summed in a second loop over the rows, after they have
+    moved: in the moving loop, the step's own gather in front of them, the estimate step
+    took 1.56x a plain step's time (MNI152, one thread), this way 1.43x. (With the
+    degrees read from an array, or ``d`` kept only where a later class reads it, it
+    took the same.)"""
+    dd = dnd = 0.0
+    n = x.shape[0] - 1
+    v, code, o, g = ortho
+    omega = step[0]
+    for i in range(lo, hi):
+        a0, a1, a2 = x[i, 0], x[i, 1], x[i, 2]
+        b0, b1, b2 = _move(x, i, nb, inv_cnt, v, code, o, g, omega, True, one, zero)
+        x[i, 0], x[i, 1], x[i, 2] = b0, b1, b2
+        d0, d1, d2 = b0 - a0, b1 - a1, b2 - a2
+        d[i, 0], d[i, 1], d[i, 2] = d0, d1, d2
+        deg = 0
+        for k in range(nb.shape[1]):
+            deg += nb[i, k] < n
+        dd += deg * (np.float64(d0) * d0 + np.float64(d1) * d1 + np.float64(d2) * d2)
+    if start > 0:  # (the first class has no earlier one)
+        for i in range(lo, hi):
+            s0 = s1 = s2 = zero
+            for k in range(nb.shape[1]):
+                j = nb[i, k]
+                j = j if j < start else n  # the zero row: no branch
+                s0 += d[j, 0]
+                s1 += d[j, 1]
+                s2 += d[j, 2]
+            dnd += 2 * (d[i, 0] * s0 + d[i, 1] * s1 + d[i, 2] * s2)
+    return dd, dnd, 0.0, 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _records(x, nb, ortho, weight, step, objective, one, zero, lo, hi):
+    """Over rows ``lo:hi``, float64 sums of the energy and the vector criterion (times the
+    vertex count) and, with ``objective`` (the energy times ``weight``), the stationarity
+    residual's max (of the gradient step ``step``), the Frank-Wolfe gap and the gradient's
+    max (see ``optimize.Diagnostics``). Each row's
+    terms are computed in the positions' dtype, as the XLA path computes them (in float32,
+    0.7x the time of float64 arithmetic; ``v + v``, not ``2 * v``, which numba computes in
+    float64: a float32 record with the objective took 1.25x the time), and summed in
+    float64. (``x`` has ``n + 1`` rows, as in :func:`_move`; without the branches here, a
+    missing neighbour read as the row itself, a record took 1.2x the time.)"""
+    n = x.shape[0] - 1
+    energy = vec = gap = 0.0
+    res = most = zero
+    v, code, o, gt = ortho
+    for i in range(lo, hi):
+        x0, x1, x2 = x[i, 0], x[i, 1], x[i, 2]
+        t0 = t1 = t2 = g0 = g1 = g2 = e = zero
+        deg = 0
+        for k in range(nb.shape[1]):
+            j = nb[i, k]
+            if j < n:
+                deg += 1
+                v0, v1, v2 = x[j, 0] - x0, x[j, 1] - x1, x[j, 2] - x2
+                sq = v0 * v0 + v1 * v1 + v2 * v2
+                e += sq
+                if objective:  # (a test the compiler takes out of the loops)
+                    g0, g1, g2 = g0 - (v0 + v0), g1 - (v1 + v1), g2 - (v2 + v2)
+                if sq > 0:
+                    inv = one / np.sqrt(sq)
+                    t0, t1, t2 = t0 + v0 * inv, t1 + v1 * inv, t2 + v2 * inv
+        energy += 0.5 * np.float64(e)
+        if deg >= 2:
+            vec += np.sqrt(np.float64(t0 * t0 + t1 * t1 + t2 * t2)) / deg
+        if objective:
+            g0, g1, g2 = g0 * weight, g1 * weight, g2 * weight
+            most = max(most, abs(g0), abs(g1), abs(g2))
+            p0, p1, p2 = _project(x0 - step * g0, x1 - step * g1, x2 - step * g2, v, code,
+                                  o, gt, i, one, zero)
+            res = max(res, abs(x0 - p0), abs(x1 - p1), abs(x2 - p2))
+            # g . (x - v) at the corner v minimising g . v: the path's partial sums.
+            # (a general simplex: corner 0 plus the least of 0 and its other corners')
+            c = code[i]
+            dot = g0 * v[i, 0] + g1 * v[i, 1] + g2 * v[i, 2]
+            low = dot
+            rel = zero
+            for k in range(3):
+                if c >= 0:
+                    dot += g0 * o[c, 3 * k] + g1 * o[c, 1 + 3 * k] + g2 * o[c, 2 + 3 * k]
+                    low = min(low, dot)
+                else:
+                    a = -1 - c
+                    rel = min(rel, g0 * gt[a, 3 * k] + g1 * gt[a, 1 + 3 * k]
+                              + g2 * gt[a, 2 + 3 * k])
+            low += rel
+            gap += np.float64(g0 * x0 + g1 * x1 + g2 * x2 - low)
+    return energy, vec, np.float64(res), gap, np.float64(most)
+
+
+def _sums(parts):
+    """The partial results of :func:`_sweep_estimate` combined."""
+    e, v, r, g = zip(*parts)
+    return sum(e), sum(v), max(r), sum(g)
+
+
+def _rows(projection) -> tuple:
+    """The simplices of a projection (``projection.prepare``'s) as one row kind
+    per vertex: ``(v (n, 3), code (n,) int32, o (m, 15), g (k, 18))``. An orthoscheme row
+    has ``v`` its first corner and ``code`` its row of ``o`` (:func:`_compact`); a general
+    one ``v`` its corner 0 and ``code = -1 - j`` for row ``j`` of ``g`` (``Prepared``'s
+    other corners relative to corner 0, then its inverse edge matrix)."""
+    parts, index = (projection.parts, projection.index) if isinstance(projection, Split) \
+        else ((projection,), (slice(None),))
+    first = [np.asarray((p.v0 if isinstance(p, Orthoscheme) else p.c0)[0]) for p in parts]
+    v = np.empty((sum(map(len, first)), 3), first[0].dtype)
+    code = np.empty(len(v), np.int32)
+    o, g = np.zeros((0, 15), v.dtype), np.zeros((0, 18), v.dtype)
+    for p, rows in zip(parts, index):
+        if isinstance(p, Orthoscheme):
+            v[rows], code[rows], o = _compact(_pack(p))
+        else:
+            v[rows] = np.stack(p.c0, axis=1)
+            g = np.ascontiguousarray(np.stack(p.rel + p.inv, axis=1), v.dtype)
+            code[rows] = -1 - np.arange(len(g), dtype=np.int32)
+    return v, code, o, g
+
+
+class Tables:
+    """What the host pass needs of one prepared mesh: neighbours (``n`` for none), the
+    reciprocal counts (0 for a vertex without neighbours), the simplices (:func:`_rows`),
+    in mesh order and (for Gauss-Seidel, built on first use) in class order.
+
+    Orthoscheme rows, and the relaxation's damping, are computed as the XLA path's step
+    is, contractions into fused multiply-adds included (:func:`_muladd`): positions bit
+    for bit those of the XLA path. General rows (:func:`_general`) are not contracted:
+    XLA:CPU contracts a product into the sum that reads it where that product has no
+    other use inside the loop it emits, and it splits that projection into loops and
+    per-coordinate branches by its own fusion decisions, so the contractions there are
+    not fixed by the operations. On those rows (and, through the neighbour sums, on the
+    rows they reach) the two paths agree to rounding (tested)."""
+
+    def __init__(self, nb, inv_cnt, projection, colour):
+        self.nb, self.inv_cnt = nb.astype(np.int32), inv_cnt
+        self.ortho = _rows(projection)  # (v, code, o, g)
+        self._colour = colour  # () -> the colouring (_sweep.colouring's)
+        self._class_order = None
+        self._lock = threading.Lock()
+
+    def class_order(self) -> types.SimpleNamespace:
+        """The tables in class order (class ``c`` the rows ``bounds[c]:bounds[c + 1]``):
+        ``order`` (class order -> mesh index), ``inverse``, ``nb``, ``inv_cnt``,
+        ``ortho``, ``bounds`` and ``ranges`` (per class its :func:`threads.pieces`).
+        (Laid out tile by tile of the mesh instead, a class a range per tile, or with the
+        positions in mesh order, the steps took the same time or longer: measured.)"""
+        with self._lock:
+            if self._class_order is None:
+                colour = np.asarray(self._colour(), np.int64)
+                n = len(colour)
+                order = np.argsort(colour, kind="stable")
+                bounds = np.r_[0, np.cumsum(np.bincount(colour))]
+                inverse = np.empty(n + 1, np.int64)
+                inverse[order], inverse[n] = np.arange(n), n
+                table = inverse[self.nb[order]]
+                self._class_order = types.SimpleNamespace(
+                    order=order, inverse=inverse[:n], nb=table.astype(np.int32),
+                    inv_cnt=self.inv_cnt[order],
+                    ortho=(self.ortho[0][order], self.ortho[1][order]) + self.ortho[2:],
+                    bounds=bounds, ranges=[pieces(a, b) for a, b in zip(bounds[:-1], bounds[1:])])
+            return self._class_order
+
+
+def eligible(mesh, projection) -> bool:
+    """Whether the host pass can run on the mesh: 3D, the projection prepared on the host
+    (orthoschemes, general simplices or both: not traced). (Whether it should, beside
+    JAX's loop, is :func:`dmtjax._smoothing.optimize.plan`'s to decide.)"""
+    parts = projection.parts if isinstance(projection, Split) else (projection,)
+    return (mesh.dim == 3 and mesh.n_vertices > 0
+            and all(isinstance(p, Orthoscheme | Prepared) for p in parts)
+            and all(isinstance(a, np.ndarray) for a in jax.tree.leaves(projection)))
+
+
+@numba.njit(cache=True, nogil=True)
+def _project_rows(x, ortho, one, zero, lo, hi):
+    v, code, o, g = ortho
+    for i in range(lo, hi):
+        x[i, 0], x[i, 1], x[i, 2] = _project(x[i, 0], x[i, 1], x[i, 2], v, code, o, g, i,
+                                             one, zero)
+    return 0.0, 0.0, 0.0, 0.0
+
+
+def project(tables: Tables, x: np.ndarray) -> np.ndarray:
+    """``(n, 3)`` positions (mesh order) projected into the shrunk simplices: a copy."""
+    x = np.array(x, order="C")
+    _in_parallel(_project_rows, pieces(0, len(x)), x, tables.ortho, x.dtype.type(1),
+                 x.dtype.type(0))
+    return x
+
+
+class Pass:
+    """A solver's run on the host, one state in place: positions ``x`` in the pass' row
+    order (:meth:`padded`: ``n + 1`` rows, the last zero), the tables in that order
+    (``nb``, ``inv_cnt``, ``ortho``), ``step_size``. Subclasses take ``steps(m)``."""
+
+    def __init__(self, tables: Tables, x0: np.ndarray, class_order: bool, step_size):
+        self.n = n = len(x0)
+        self.classes = tables.class_order() if class_order else None
+        c = self.classes if class_order else tables
+        self.nb, self.inv_cnt, self.ortho = c.nb, c.inv_cnt, c.ortho
+        self.x = self.padded(x0 if self.classes is None else x0[self.classes.order])
+        self.one, self.zero = self.x.dtype.type(1), self.x.dtype.type(0)
+        self.rows = pieces(0, n)
+        self.step = np.array([step_size], self.x.dtype)  # omega, read by the kernels
+
+    @staticmethod
+    def padded(x: np.ndarray) -> np.ndarray:
+        """``(n, 3)`` rows as an ``(n + 1, 3)`` array, the last row zero: the row that
+        the neighbour tables' ``n`` (none) reads (:func:`_move`)."""
+        out = np.empty((len(x) + 1, x.shape[1]), x.dtype)
+        out[:-1], out[-1] = x, 0
+        return out
+
+    @property
+    def step_size(self):
+        """The relaxation factor omega of the last step (of the positions' dtype)."""
+        return self.step[0]
+
+    def positions(self) -> np.ndarray:
+        """The positions in mesh order ``(n, 3)``."""
+        return self.x[:self.n] if self.classes is None else self.x[self.classes.inverse]
+
+    def records(self, weight=None, step=1.0) -> tuple:
+        """``(energy, vector, residual max, gap, gradient max)`` at the positions, summed
+        in float64 (in the pass' row order); the last three of ``weight * energy`` (None:
+        0), the residual of the gradient step ``step``."""
+        dtype = self.x.dtype.type
+        e, v, r, g, m = zip(*_in_parallel(
+            _records, self.rows, self.x, self.nb, self.ortho,
+            dtype(1.0 if weight is None else weight), dtype(step), weight is not None,
+            self.one, self.zero))
+        return sum(e), sum(v) / max(self.n, 1), max(r), sum(g), max(m)
+
+    def _class_sweeps(self, over: bool) -> list:
+        """The phases (``threads.in_turn``) of one Gauss-Seidel step: one class after
+        the other, in place."""
+        tail = (self.nb, self.inv_cnt, self.ortho, self.step, over, self.one, self.zero)
+        return [(_sweep, r, (self.x, self.x) + tail) for r in self.classes.ranges]
+
+
+class Relaxation(Pass):
+    """:class:`dmtjax.solvers.Relax` (exact projection) on the host."""
+
+    def __init__(self, tables: Tables, x0, schedule: str, relaxation: float):
+        super().__init__(tables, x0, schedule != "jacobi", relaxation)
+        self.over = relaxation != 1.0
+
+    def steps(self, m: int) -> None:
+        """``m`` steps in one call of the threads (``threads.in_turn``): Jacobi (all rows
+        from the last positions) without classes, else Gauss-Seidel."""
+        if m == 0:
+            return
+        if self.classes is not None:
+            _in_turn(self._class_sweeps(self.over) * m)
+            return
+        # Two buffers in turn: a new array per step would be new pages to fault in.
+        out = getattr(self, "_spare", None)
+        bufs = (self.x, np.zeros_like(self.x) if out is None else out)
+        tail = (self.nb, self.inv_cnt, self.ortho, self.step, self.over, self.one, self.zero)
+        _in_turn([(_sweep, self.rows, (bufs[k % 2], bufs[1 - k % 2]) + tail)
+                  for k in range(m)])
+        self.x, self._spare = bufs[m % 2], bufs[1 - m % 2]
+
+
+def _due(count, estimate):  # as SOR.step
+    return estimate and count % 2 == 1 and (count < 24 or count % 8 == 1)
+
+
+class SuccessiveOverRelaxation(Pass):
+    """:class:`dmtjax.solvers.SOR` on the host: its ``step``, omega's estimate included.
+    The Rayleigh quotient of a step is summed while the step is taken
+    (:func:`_sweep_estimate`, in float64) rather than in a pass of its own after it, and
+    omega is set from it between two phases of the same call of the threads: all the
+    steps between two records go to them at once."""
+
+    def __init__(self, tables: Tables, x0, solver):
+        omega = 1.0 if solver.relaxation is None else solver.relaxation
+        super().__init__(tables, x0, True, omega)
+        self.estimate = solver.relaxation is None
+        self.scale = self.x.dtype.type(solver.quotient_scale)
+        self.most = self.x.dtype.type(solver.max_relaxation)
+        self.quotient, self.count = self.x.dtype.type(np.inf), 0
+        self.moves = np.zeros_like(self.x) if self.estimate else None
+
+    def _omega(self) -> None:
+        """omega from the smallest quotient so far, as ``SOR.step``."""
+        dtype, one = self.x.dtype.type, self.one
+        q = min(max(self.scale * self.quotient, self.zero), one)
+        omega = dtype(2) / (one + np.sqrt(q * (dtype(2) - q)))
+        self.step[0] = min(max(omega, one), self.most)
+
+    def _estimated(self, results: list, more: bool) -> None:
+        """After an estimate step, its classes the last of ``results``: the quotient (the
+        next step's estimate is this step's) and, if ``more`` steps follow in the call,
+        their omega (else the last step's stays, as the state's ``step_size``)."""
+        parts = [t for part in results[-len(self.classes.ranges):] for t in part]
+        dd, dnd, _, _ = _sums(parts)
+        if dd > 0:
+            self.quotient = min(self.quotient, self.x.dtype.type((dd - dnd) / dd))
+        if more:
+            self._omega()
+
+    def steps(self, m: int) -> None:
+        if self.estimate:
+            self._omega()
+        c, phases, end = self.classes, [], self.count + m
+        for k in range(self.count + 1, end + 1):
+            if not _due(k, self.estimate):
+                phases += self._class_sweeps(True)
+                continue
+            phases += [(_sweep_estimate, r, (self.x, self.moves, start, self.nb,
+                                             self.inv_cnt, self.ortho, self.step, self.one,
+                                             self.zero))
+                       for start, r in zip(c.bounds, c.ranges)]
+            phases.append((self._estimated, None, (k < end,)))
+        if phases:
+            _in_turn(phases)
+        self.count += m

@@ -1,0 +1,475 @@
+"""optimize: vertex positions minimising a criterion, every vertex kept in its simplex."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import criteria
+from .._mesh import DualMesh
+from .._util import threads as _threads
+from .._util.x64 import x64_for
+from . import buckets as bucket
+from . import cpu as _host
+from .loop import Result, auto_record_every, iterate, iterate_host, objective_as, record_steps
+from .problem import MARGIN, PreparedMesh, _is_traced, prepare, to_device
+from .projection import prepare as prepare_projection
+from .shard import ShardedMesh, run_sharded
+from .solvers import BFGS, FISTA, PGD, SOR, AbstractSolver, Problem, Relax
+
+SOLVERS = {"pgd": PGD, "fista": FISTA, "bfgs": BFGS, "relax": Relax, "sor": SOR}
+
+
+def _solver(solver) -> AbstractSolver:
+    if isinstance(solver, AbstractSolver):
+        return solver
+    if isinstance(solver, str) and solver in SOLVERS:
+        return SOLVERS[solver]()
+    raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)} or an "
+                     "AbstractSolver instance")
+
+
+def check_count(name: str, value, least: int = 0) -> int:
+    """``value`` as an int ``>= least`` (0 or 1), else a ValueError naming ``name``: also for
+    bools, strings, fractions, NaN and inf (which ``int`` refuses with other errors)."""
+    try:
+        ok = not isinstance(value, bool | np.bool_ | str) and int(value) == value >= least
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        kind = "non-negative" if least == 0 else "positive"
+        raise ValueError(f"{name} must be a {kind} integer, got {value!r}")
+    return int(value)
+
+
+#: What ``relax`` records as its objective: the energy, which its steps descend.
+RELAXED = criteria.get("energy")
+
+#: Criteria where larger is smoother: minimising them would roughen the surface.
+MAXIMISED = ("angle",)
+
+
+def _criterion(criterion):
+    if isinstance(criterion, str):
+        if criterion in MAXIMISED:
+            raise ValueError(f"criterion {criterion!r} is larger when smoother: optimize "
+                             "minimises, so pass e.g. -dmtjax.criteria.term('angle')")
+        try:
+            return criterion, criteria.get(criterion)
+        except TypeError as e:  # a criterion that needs arguments: data's t_iso
+            raise ValueError(f"criterion {criterion!r} cannot be given by name: {e}; pass "
+                             f"criteria.term({criterion!r}, ...) with its arguments") from None
+    if callable(criterion):
+        return "objective", criterion
+    raise ValueError(f"criterion must be a name ({', '.join(criteria.names())}) or a "
+                     f"callable (positions, mesh) -> scalar, got {criterion!r}")
+
+
+def recorded_terms(record) -> tuple:
+    """``record`` (criterion names) as ``((name, Term), ...)``, checked."""
+    if isinstance(record, str):
+        record = (record,)
+    terms = []
+    for name in record:
+        if name == "data":
+            raise ValueError("the 'data' criterion needs t_iso and cannot be recorded by "
+                             "name; put criteria.term('data', t_iso=...) in the objective")
+        terms.append((name, criteria.get(name)))
+    return tuple(terms)
+
+
+def residual_step(scale, most, xp=jnp):
+    """The gradient step t of the stationarity residual: the mean simplex edge ``scale``
+    over ``most``, the start's largest gradient coordinate (1 where that is 0). In NumPy
+    with ``xp=np``."""
+    return xp.where(most > 0, scale / xp.where(most > 0, most, 1), 1)
+
+
+class Diagnostics(eqx.Module):
+    """What the history records at ``x``: the criteria ``terms``; the objective's value,
+    the stationarity residual, the Frank-Wolfe gap and the solver's step size.
+
+    The residual is scale-free: ``max |x - P(x - t grad f(x))| / h``, h the mean simplex
+    edge and ``t = h / max |grad f(x0)|`` fixed at the start x0 (:meth:`start`), a step
+    that moves the start's fastest coordinate by h. So it is the largest move of a
+    projected-gradient step, in units of the largest move the start's gradient asked for:
+    the same when the mesh is scaled or the objective multiplied by a constant, and in
+    every dtype; of order 1 at a start that is not stationary, 0 at a stationary one.
+    (With the step 1, ``P(x - grad f(x))`` took the criterion's units for lengths: the
+    ``vector`` criterion, whose gradients are O(1 / n), looked converged from the start.)"""
+
+    terms: tuple
+
+    def start(self, problem: Problem, x0) -> Problem:
+        """``problem`` with the residual's step t from the start ``x0``."""
+        most = jnp.max(jnp.abs(problem.value_and_grad(x0)[1]))
+        step = residual_step(problem.scale, most).astype(x0.dtype)
+        return eqx.tree_at(lambda p: p.step, problem, step)
+
+    def __call__(self, problem: Problem, x, state) -> dict:
+        out = {name: fn(x, problem.mesh) for name, fn in self.terms}
+        f, g = problem.value_and_grad(x)
+        out["objective"] = f
+        out["residual"] = jnp.max(jnp.abs(x - problem.project(x - problem.step * g))) \
+            / problem.scale
+        # Frank-Wolfe gap: sum_i max over corners v of g_i . (x_i - v) >= f(x) - f*
+        # (convex f); coordinate by coordinate (no (n, d+1, d) array of corners).
+        gx = sum(g[:, c] * x[:, c] for c in range(x.shape[1]))
+        out["gap"] = jnp.sum(gx - problem.prepared.min_dot(g))
+        out["step_size"] = jnp.asarray(state.step_size, x.dtype)
+        return out
+
+    def start_on_host(self, run, weight, scale) -> float:
+        """:meth:`start`'s step for a CPU pass ``run`` at its start, its objective
+        ``weight`` times the energy."""
+        return float(residual_step(scale, run.records(weight)[4], np))
+
+    def on_host(self, run, weight, scale, step, device_mesh) -> dict:
+        """The same values from a CPU pass ``run`` (:class:`dmtjax._smoothing.cpu.Pass`), its
+        objective ``weight`` times the energy, the residual's step ``step``: ``energy``
+        and ``vector`` from one compiled pass, other criteria from the compiled JAX
+        criterion on ``device_mesh()``."""
+        e, v, r, g, _ = run.records(weight, step)
+        host = {"energy": e, "vector": v}
+        dtype = run.x.dtype.type
+        out = {}
+        for name, fn in self.terms:
+            kind = _host_term(fn)
+            out[name] = dtype(float(fn.weight) * host[kind]) if kind else \
+                dtype(_criterion_value(fn, jnp.asarray(run.positions()), device_mesh()))
+        out.update(objective=dtype(weight * e), residual=dtype(r / scale), gap=dtype(g),
+                   step_size=run.step_size)
+        return out
+
+
+@eqx.filter_jit
+def _criterion_value(fn, x, mesh):
+    return fn(x, mesh)
+
+
+def _host_term(fn) -> str | None:
+    """``"energy"`` or ``"vector"`` where ``fn`` is that criterion (times a weight), which
+    :meth:`dmtjax._smoothing.cpu.Pass.records` computes; else None."""
+    if isinstance(fn, criteria.Term) and not fn.kwargs:
+        return {criteria.energy: "energy", criteria.vector: "vector"}.get(fn.fn)
+    return None
+
+
+def optimize(
+    mesh: DualMesh | PreparedMesh,
+    criterion="energy",
+    *,
+    solver="fista",
+    max_steps: int = 1000,
+    tol: float | None = None,
+    margin: float = MARGIN,
+    record=("energy", "vector"),
+    record_every: int | None = None,
+    callback: Callable[[int, dict], None] | None = None,
+    backend: str = "auto",
+) -> Result:
+    """Minimise a criterion over the vertex positions, each vertex kept in its simplex.
+
+    The solver runs in one compiled loop on the device (see :mod:`dmtjax._smoothing.loop`): the
+    stopping test and the history are evaluated inside it, every ``record_every`` steps.
+    For the library's criteria and the solvers ``fista`` and ``pgd`` the loop
+    runs on the mesh padded to a size class (:mod:`dmtjax._smoothing.buckets`), so that meshes of
+    nearby sizes compile once; the result is that of the unpadded run (to the rounding
+    of sums).
+
+    Args:
+        mesh: the dual mesh, or a :func:`dmtjax.prepare`-d one; its positions are the
+            start (they must lie in the simplices shrunk by ``margin``; they are projected
+            there first). Preparation and compilation are paid once per mesh and reused.
+        criterion: a name (``"energy"``, ``"vector"``, ``"area"``, ``"laplacian"``,
+            ``"bending"``, ...; see :mod:`dmtjax.criteria`) or any callable
+            ``(positions, mesh) -> scalar``, such as ``criteria.term("energy") +
+            0.1 * criteria.term("data", t_iso=0.5)``.
+        solver: ``"fista"`` (accelerated projected gradient, the default), ``"pgd"``
+            (projected gradient with Armijo backtracking, in the optimistix idiom),
+            ``"bfgs"`` (optimistix BFGS on a softmax reparametrisation), ``"relax"`` (the
+            thesis' relaxation, colour-ordered Gauss-Seidel), ``"sor"`` (that relaxation
+            over-relaxed, omega chosen online: the fastest on ``energy``, and it minimises
+            ``energy`` only), or an instance of one of ``dmtjax.solvers``.
+        max_steps: the most steps to take.
+        tol: stop at the first record where the stationarity residual is at most
+            ``tol`` (default 1e-10 in float64, 1e-5 in float32, near the rounding of
+            positions there). The residual is relative, so ``tol`` means the same at
+            every scale, criterion weight and dtype: ``max |x - P(x - t grad f(x))| / h``
+            with h the mean edge of the simplices and ``t = h / max |grad f(x0)|``, the
+            step that moves the start's fastest coordinate by h: the projected-gradient
+            step's largest move, in units of the largest move asked for at the start
+            (of order 1 there unless the start is stationary).
+        margin: every barycentric coordinate stays ``>= margin`` (default 1e-3).
+        record: names of criteria recorded, besides the objective.
+        record_every: record (and test for convergence) every this many steps; the
+            default (None) every 20 steps, or about 10 times in a longer ``max_steps``.
+            ``1``: every step.
+        callback: ``callback(step, values)``, called on the host at every record.
+        backend: where the steps run: ``"auto"`` (default), the compiled CPU pass
+            (``"cpu"``, :mod:`dmtjax._smoothing.cpu`) wherever it can run and JAX's default device
+            is the CPU, else JAX's compiled loop (``"xla"``: any device, differentiation,
+            sharding, every solver and criterion); ``"cpu"`` or ``"xla"`` force one
+            (``"cpu"`` raises a ValueError where it cannot run: a traced run, an
+            objective other than the energy, a solver without a pass (only relax with
+            the exact projection and sor have one), a 2D or sharded mesh).
+            ``Result.backend`` says which ran; the two agree bit for bit where their
+            arithmetic is the same (orthoschemes; to rounding on general simplices).
+
+    Returns:
+        :class:`Result`, as :func:`dmtjax.relax`'s: ``.mesh`` and ``.history`` with, at
+        the recorded steps ``history["step"]``, ``objective`` (also under the criterion's
+        name), each recorded criterion, ``residual`` (the stationarity residual that
+        ``tol`` tests), ``gap`` (the Frank-Wolfe gap, in the objective's units: an upper
+        bound on objective - optimum when the criterion is convex, as ``energy``,
+        ``laplacian`` and ``data`` are; divide by the objective for a relative one),
+        ``step_size`` and ``time`` (seconds since the loop started, the history's
+        evaluations included, compilation not); ``.stop`` is ``"converged"`` or
+        ``"max_steps"``. Differentiable: under ``jax.grad`` the gradient with respect to
+        criterion weights, iso-values and input points comes from the implicit function
+        theorem at the projected fixed point (a RuntimeWarning where the run stopped at
+        ``max_steps`` without converging: the gradient then holds only approximately).
+    """
+    name, fn = _criterion(criterion)
+    solver = _solver(solver)
+    terms = recorded_terms(record)
+    max_steps = check_count("max_steps", max_steps)
+    if tol is not None and not float(tol) >= 0:
+        raise ValueError(f"tol must be a non-negative number or None, got {tol}")
+    every = auto_record_every(max_steps) if record_every is None else record_every
+    # A recorded criterion that is the objective is the objective's record, not a second
+    # evaluation.
+    terms = tuple((r, t) for r, t in terms if r != name)
+    args = (solver, max_steps, tol, margin, terms, every, objective_as(name, callback), backend)
+    base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
+    if _is_traced((fn, base)):
+        return _implicit(fn, mesh, name, *args)
+    return run(mesh, fn, *args).objective_as(name)
+
+
+#: The backends of a run (``backend=`` of :func:`dmtjax.relax` and :func:`dmtjax.optimize`),
+#: chosen by :func:`plan`.
+BACKENDS = ("auto", "cpu", "xla")
+
+
+def plan(prep, fn, solver, backend: str):
+    """The one place where a run's backend is chosen: ``("cpu", pass)``, the solver's
+    compiled host pass (:meth:`AbstractSolver.on_host`, :mod:`dmtjax._smoothing.cpu`) from the
+    start, or ``("xla", None)``, JAX's compiled loop (:func:`dmtjax._smoothing.loop.iterate`: any
+    device, differentiation, sharding, every solver and criterion).
+
+    ``"auto"`` takes the CPU pass wherever it can run and JAX's default device is the CPU;
+    ``"xla"`` always the loop; ``"cpu"`` the pass, or a ValueError saying why it cannot run
+    (the two agree bit for bit where their arithmetic is the same: see
+    :mod:`dmtjax._smoothing.cpu`)."""
+    if backend == "xla":
+        return "xla", None
+    why, run = _no_host_pass(prep, fn, solver)
+    if why and backend == "cpu":
+        raise ValueError(f"backend='cpu' cannot run this: {why}; use backend='auto' or 'xla'")
+    if why or (backend == "auto" and jax.default_backend() != "cpu"):
+        return "xla", None
+    return "cpu", run
+
+
+def _no_host_pass(prep, fn, solver):
+    """``(why not, None)`` where the CPU pass cannot run, else ``(None, its pass)``."""
+    if _is_traced((fn, prep.mesh)):
+        return "the run is traced (jax.jit, jax.vmap or jax.grad): JAX's loop traces", None
+    if fn is not None and _host_term(fn) != "energy":
+        return "the CPU pass minimises the energy criterion only (times a weight)", None
+    if prep.place is not None:
+        return "the mesh is laid out on devices (dmtjax.shard)", None
+    tables = prep.host()
+    if tables is None:
+        return "the CPU pass is for 3D meshes with vertices", None
+    x0 = np.asarray(prep.mesh.positions, prep.dtype)
+    run = solver.on_host(tables, x0 if fn is None else _host.project(tables, x0))
+    if run is None:
+        return (f"the solver {type(solver).__name__} has none (relax with the exact "
+                "projection and SOR have one)"), None
+    return None, run
+
+
+def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback,
+        backend="auto") -> Result:
+    """The spine: prepare (cached), :func:`plan` the backend, then the steps and records
+    there: :func:`dmtjax._smoothing.loop.iterate_host` around the CPU pass (no XLA compilation, no
+    copies between steps), or the compiled loop of :func:`dmtjax._smoothing.loop.iterate`. ``fn``
+    None: ``relax``: the start as given, no stopping test, the energy recorded as the
+    objective (:data:`RELAXED`).
+
+    Where :func:`dmtjax._smoothing.buckets.applies` (Jacobi relaxation and the gradient solvers with
+    the library's criteria, on concrete meshes of up to 2^20 vertices), the loop runs on
+    the mesh padded to size classes (:func:`dmtjax._smoothing.buckets.bucketed`, built once and kept
+    with the preparation), so that meshes of nearby sizes share one compilation; the
+    result has the real rows only."""
+    _threads.check_fork()
+    record_every = check_count("record_every", record_every, 1)
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(map(repr, BACKENDS))}, got "
+                         f"{backend!r}")
+    base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
+    if isinstance(base, ShardedMesh):  # the same spine on the layout's devices
+        if backend == "cpu":
+            raise ValueError("backend='cpu' cannot run a sharded mesh (dmtjax.shard): its "
+                             "steps run in JAX's loop on the layout's devices")
+        return run_sharded(base, margin, fn, terms, solver, lambda m, f, t, s: run(
+            m, f, s, max_steps, tol, margin, t, record_every, callback, backend))
+    prep = prepare(mesh, margin)
+    mesh = prep.mesh
+    with x64_for(mesh.positions):
+        dtype = prep.dtype
+        if tol is None and fn is not None:
+            tol = 1e-10 if dtype == jnp.float64 else 1e-5
+        if mesh.n_vertices == 0:
+            return _empty(mesh, fn, max_steps, record_every, terms)
+        where, host_pass = plan(prep, fn, solver, backend)
+        if where == "cpu":
+            return _on_host(prep, host_pass, fn, solver, max_steps, tol, terms,
+                            record_every, callback)
+        # Bucketing (dmtjax._smoothing.buckets): the run on a copy padded to size classes, so that
+        # meshes of nearby sizes share one compiled loop; the user sees the real rows.
+        n = mesh.n_vertices
+        # (Not for a preparation laid out by dmtjax.shard: place or colour are its own.)
+        plain = prep.place is None and prep.colour is None
+        if plain and not _is_traced((mesh, fn)) and bucket.applies(mesh, fn, terms, solver):
+            prep = bucket.bucketed(prep)
+            x0 = _concat(mesh.positions, np.asarray(prep.mesh.positions)[n:], dtype)
+        else:
+            x0 = to_device(np.asarray(mesh.positions, dtype)) \
+                if isinstance(mesh.positions, np.ndarray) else jnp.asarray(mesh.positions, dtype)
+        jmesh = prep.device_mesh()
+        # Python numbers in the criterion (weights, t_iso) become arrays: traced, not
+        # static, so that a new weight does not recompile.
+        objective = jax.tree.map(lambda v: jnp.asarray(v, dtype) if isinstance(v, float)
+                                 else v, RELAXED if fn is None else fn)
+        problem = Problem(objective, jmesh, prep.projection(),
+                          {key: prep.tables(*key) for key in solver.tables()},
+                          jnp.asarray(prep.scale(), dtype))
+        if fn is not None:
+            x0 = _project(problem, x0)
+        x, hist, k, stop = iterate(solver, problem, x0, max_steps=max_steps,
+                                   record_every=int(record_every), tol=tol,
+                                   diagnostics=Diagnostics(terms), callback=callback)
+        if x.shape[0] != n:
+            x = x[:n]
+    return Result(mesh.with_positions(x), hist, k, stop, "xla")
+
+
+def _on_host(prep, run, fn, solver, max_steps, tol, terms, record_every, callback):
+    """The run of the CPU pass ``run`` (:func:`plan`'s) on the host loop
+    (:func:`dmtjax._smoothing.loop.iterate_host`)."""
+    weight = 1.0 if fn is None else float(fn.weight)  # relax: RELAXED
+    scale = prep.scale()
+    diagnostics = Diagnostics(terms)
+    step = diagnostics.start_on_host(run, weight, scale)
+    x, hist, k, stop = iterate_host(
+        run, lambda r: diagnostics.on_host(r, weight, scale, step, prep.device_mesh),
+        max_steps=max_steps, record_every=int(record_every), callback=callback,
+        terminate=lambda values: tol is not None and bool(solver.terminate(None, run, values,
+                                                                            tol)))
+    return Result(prep.mesh.with_positions(to_device(x)),
+                  {key: to_device(v) for key, v in hist.items()}, k, stop, "cpu")
+
+
+def _concat(x, tail, dtype):
+    """``x`` with the rows ``tail`` appended, in ``dtype`` (in NumPy when ``x`` is NumPy:
+    no compilation per shape)."""
+    if isinstance(x, jax.Array):
+        return jnp.concatenate([x.astype(dtype), jnp.asarray(tail, dtype)])
+    return to_device(np.concatenate([np.asarray(x, dtype), np.asarray(tail, dtype)]))
+
+
+@eqx.filter_jit
+def _project(problem, x):
+    return problem.project(x)
+
+
+def _empty(mesh, fn, max_steps, record_every, terms) -> Result:
+    """The result on a mesh without vertices: nothing moves, every value is 0."""
+    if fn is None:  # relax: the records of a run
+        steps, k, stop = record_steps(max_steps, record_every), max_steps, "max_steps"
+    else:
+        steps, k, stop = np.zeros(1, np.int64), 0, "converged"
+    keys = ["objective", "residual", "gap", "step_size", *(n for n, _ in terms)]
+    hist = {key: jnp.zeros(len(steps)) for key in (*keys, "time")}
+    return Result(mesh, {"step": jnp.asarray(steps, jnp.int32), **hist}, k, stop, "none")
+
+
+def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_every,
+              callback, backend) -> Result:
+    """``optimize`` under differentiation: the solve runs on the primal values, and the
+    gradient comes from the implicit function theorem at the projected fixed point
+    ``x = P(x - t grad E(x))`` (not from ``grad E = 0``, which is false at a constrained
+    optimum), solved by GMRES (lineax) with the transposed Jacobian of that map."""
+    import lineax as lx
+
+    if isinstance(mesh, PreparedMesh):
+        mesh = mesh.mesh
+    diff, static = eqx.partition((fn, mesh), eqx.is_inexact_array)
+
+    def fixed_point_map(x, diff, t):
+        f, m = eqx.combine(diff, static)
+        problem = Problem(f, m, prepare_projection(m.simplices, margin, x.dtype))
+        return problem.project(x - t * jax.grad(problem.value)(x))
+
+    ran = {}  # the backend the solve took (argmin runs on the primal values)
+
+    @jax.custom_vjp
+    def argmin(diff):
+        if _is_traced(diff):  # jax.grad gives the values here; jit and vmap give tracers
+            raise ValueError("optimize does not run under jax.jit or jax.vmap (its step "
+                             "count and history depend on the values): call it outside "
+                             "them (jax.grad works); relax runs under all three")
+        f, m = eqx.combine(diff, static)
+        res = run(m, f, solver, max_steps, tol, margin, terms, record_every, callback,
+                  backend)
+        ran["backend"] = res.backend
+        # The history and the step count ride along as outputs (no gradient).
+        return jnp.asarray(res.mesh.positions), (res.history, jnp.asarray(res.steps),
+                                                 jnp.asarray(res.stop == "converged"))
+
+    def fwd(diff):
+        x, aux = argmin(diff)
+        if not bool(aux[2]):  # concrete here: fwd runs on the values (see argmin)
+            warnings.warn(f"differentiating an optimize run that stopped at max_steps "
+                          f"({max_steps}) without converging: the implicit gradient holds "
+                          "at the optimum only; raise max_steps (or tol)", RuntimeWarning,
+                          stacklevel=2)
+        return (x, aux), (x, diff)
+
+    @eqx.filter_jit
+    def bwd(res, cotangents):
+        x, diff = res
+        x_bar = cotangents[0]
+        f, m = eqx.combine(diff, static)
+        value = Problem(f, m, prepare_projection(m.simplices, margin, x.dtype)).value
+        # t = 1 / L, L from power iteration on the Hessian at x (any t > 0 has the same
+        # fixed points; this one makes the map a contraction on the free directions).
+        def hvp(v):
+            return jax.jvp(jax.grad(value), (x,), (v,))[1]
+
+        def power(_, v):
+            w = hvp(v)
+            return w / jnp.maximum(jnp.linalg.norm(w), jnp.finfo(x.dtype).tiny)
+
+        v = jax.lax.fori_loop(0, 30, power, jnp.ones_like(x) / jnp.sqrt(x.size))
+        t = 1.0 / jnp.maximum(jnp.vdot(v, hvp(v)), jnp.finfo(x.dtype).tiny)
+        _, vjp_x = jax.vjp(lambda y: fixed_point_map(y, diff, t), x)
+        op = lx.FunctionLinearOperator(lambda u: u - vjp_x(u)[0], jax.eval_shape(lambda: x))
+        sol = lx.linear_solve(op, x_bar, lx.GMRES(rtol=1e-10, atol=1e-12, restart=50,
+                                                  max_steps=5000), throw=False)
+        _, vjp_theta = jax.vjp(lambda p: fixed_point_map(x, p, t), diff)
+        return vjp_theta(sol.value)
+
+    argmin.defvjp(fwd, bwd)
+    x, (history, steps, converged) = argmin(diff)
+    history = {**history, name: history["objective"]}
+    return Result(mesh.with_positions(x), history, int(steps),
+                  "converged" if bool(converged) else "max_steps", ran["backend"])

@@ -1,0 +1,130 @@
+"""Accelerated projected gradient: FISTA with backtracking and adaptive restart.
+
+Beck & Teboulle, SIAM J. Imaging Sci. 2 (2009), doi:10.1137/080716542; the gradient restart
+of O'Donoghue & Candès, Found. Comput. Math. 15 (2015), doi:10.1007/s10208-013-9150-3.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .base import AbstractSolver
+
+
+class _FISTAState(eqx.Module):
+    x: Any
+    y: Any
+    t: Any
+    lipschitz: Any
+    step_size: Any
+    grad_x: Any = None  # quadratic criteria only: the gradients at x and y
+    grad_y: Any = None
+
+
+class FISTA(AbstractSolver):
+    """FISTA (``solver="fista"``).
+
+    Per step one trial: from the extrapolated point y, the projected step
+    ``x = P(y - D^-1 g / L)``. If the quadratic upper bound (in the metric D) holds at x,
+    the step is taken and L relaxed by ``shrink`` (so it can fall); otherwise x is
+    rejected and L doubled, and the next step retries (as optimistix' searches do: one
+    evaluation per step, no inner loop, which XLA runs slower). Momentum restarts whenever
+    the step and the momentum disagree. The bound is tested with a tolerance of
+    100 eps |f| (|g . dx| for quadratic criteria), so that in float32 rounding noise does
+    not inflate L forever.
+
+    For a quadratic criterion (``criterion.quadratic``: ``energy``, ``laplacian``,
+    ``data`` and their sums) each step costs one gradient and no function value: the
+    gradient is affine, so the gradient at ``y = x + beta (x - x_prev)`` is the same
+    combination of the gradients at x and x_prev, and the bound's slack
+    ``f(x) - f(y) - g_y . dx`` is exactly ``(g_x - g_y) . dx / 2``.
+
+    ``precondition=True`` (default) takes D_i = 2 * (number of neighbours of vertex i), the
+    diagonal of the energy criterion's Hessian. It is one number per vertex, so the
+    projection in the metric D is still each vertex's Euclidean projection; for the energy
+    the plain step with L = 1 is then exactly the Jacobi relaxation, and FISTA accelerates
+    it (L <= 2 for the normalised graph Laplacian).
+
+    ``lipschitz0`` is the first L; the default (None) is the curvature of the criterion
+    along the first step (see ``init``), so that criteria of any scale (``vector`` is
+    normalised by the number of vertices, ``energy`` is not) start with a useful step.
+    An L too small costs one rejected step per doubling, one too large many slow steps
+    (it falls by ``shrink`` per step), so the estimate is not inflated. (On the energy,
+    L = 2 is the bound for the preconditioned Laplacian.)
+    """
+
+    lipschitz0: float | None = None
+    shrink: float = 0.95
+    precondition: bool = True
+
+    def __check_init__(self):
+        if self.lipschitz0 is not None and not 0 < float(self.lipschitz0) < float("inf"):
+            raise ValueError(f"lipschitz0 must be a positive number or None, got "
+                             f"{self.lipschitz0!r}")
+        if not 0 < float(self.shrink) <= 1:
+            raise ValueError(f"shrink must be in (0, 1], got {self.shrink!r}")
+
+    def init(self, problem, x0):
+        fx, grad = problem.value_and_grad(x0)
+        metric = self._metric(problem, x0)
+        lip = self.lipschitz0
+        if lip is None:
+            # The curvature along the first (preconditioned) step, <v, Hv> / <v, Dv>: the
+            # exact line minimum for a quadratic, in the criterion's own units. Where it
+            # is not positive, a first step that moves the fastest vertex by the mean
+            # simplex edge h.
+            v = grad / metric
+            hv = jax.jvp(jax.grad(problem.value), (x0,), (v,))[1]
+            curv = jnp.vdot(v, hv) / jnp.vdot(v, metric * v)
+            h = problem.mean_edge()
+            fallback = jnp.max(jnp.abs(v)) / h
+            lip = jnp.where(curv > 0, curv, jnp.where(fallback > 0, fallback, 1.0))
+        lip = jnp.asarray(lip, x0.dtype)
+        one = jnp.ones((), x0.dtype)
+        if not getattr(problem.criterion, "quadratic", False):
+            grad = None
+        return _FISTAState(x0, x0, one, lip, 1 / lip, grad, grad)
+
+    def _metric(self, problem, x):
+        if not self.precondition:
+            return jnp.ones((x.shape[0], 1), x.dtype)
+        deg = jnp.sum(jnp.asarray(problem.mesh.neighbors) >= 0, axis=1)
+        return 2.0 * jnp.maximum(deg, 1).astype(x.dtype)[:, None]
+
+    def step(self, problem, state):
+        y, lip = state.y, state.lipschitz
+        eps = 100 * jnp.finfo(y.dtype).eps
+        metric = self._metric(problem, y)
+        if state.grad_y is None:
+            fy, gy = problem.value_and_grad(y)
+        else:
+            gy = state.grad_y
+        x = problem.project(y - gy / (metric * lip))
+        dx = x - y
+        gx = None if state.grad_y is None else problem.value_and_grad(x)[1]
+        # The dot products in one reduction: one pass over the arrays, not one each
+        # (a step 1.4x faster on CPU).
+        dots = [dx * metric * dx, gy * dx, (y - x) * (x - state.x)]
+        if gx is not None:
+            dots.append((gx - gy) * dx)
+        dots = jnp.sum(jnp.stack(dots, axis=-1), axis=(0, 1))
+        model, slope, restart = 0.5 * lip * dots[0], dots[1], dots[2] > 0
+        if gx is None:
+            ok = problem.value(x) <= fy + slope + model + eps * jnp.abs(fy)
+        else:
+            ok = 0.5 * dots[3] <= model + eps * jnp.abs(slope)
+        t_new = (1 + jnp.sqrt(1 + 4 * state.t**2)) / 2
+        t_new = jnp.where(restart, jnp.ones_like(t_new), t_new)
+        beta = jnp.where(restart, 0.0, (state.t - 1) / t_new)
+        y_new = x + beta * (x - state.x)  # the extrapolated point need not be feasible
+        keep = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
+        grads = (None, None)
+        if state.grad_y is not None:
+            grads = (keep(gx, state.grad_x), keep(gx + beta * (gx - state.grad_x), gy))
+        lip = jnp.where(ok, lip * self.shrink, 2 * lip)
+        return _FISTAState(keep(x, state.x), keep(y_new, y), keep(t_new, state.t), lip,
+                           1 / lip, *grads)

@@ -1,0 +1,1 @@
+"""Checks of a dual mesh: topology, point inclusion (winding numbers), conforming surfaces."""
