@@ -20,6 +20,7 @@ if TYPE_CHECKING:
     from ._extraction.extract import extract as extract
     from ._extraction.extract import extract_volume as extract_volume
     from ._extraction.segment import segment as segment
+    from ._extraction.segment import threshold as threshold
     from ._mesh import DualMesh as DualMesh
     from ._smoothing.loop import Result as Result
     from ._smoothing.optimize import optimize as optimize

@@ -163,30 +163,6 @@ def _threshold(text: str):
     return t if t.endswith("%") else v
 
 
-def _otsu(values, bins: int = 256) -> float:
-    """Otsu's threshold of ``values``: the bin centre of a ``bins``-bin histogram over
-    their range that maximises the variance between the values below and above it (as
-    ``skimage.filters.threshold_otsu`` computes it for float images)."""
-    v = np.asarray(values, np.float64).ravel()
-    if v.min() == v.max():
-        return float(v.min())
-    counts, edges = np.histogram(v, bins=bins, range=(v.min(), v.max()))
-    centres = (edges[:-1] + edges[1:]) / 2
-    w1, w2 = np.cumsum(counts), np.cumsum(counts[::-1])[::-1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        m1 = np.cumsum(counts * centres) / w1
-        m2 = (np.cumsum((counts * centres)[::-1]) / w2[::-1])[::-1]
-    between = w1[:-1] * w2[1:] * (m1[:-1] - m2[1:]) ** 2
-    return float(centres[np.nanargmax(between)])
-
-
-def _resolve(spec, values) -> float | None:
-    """A threshold from ``_threshold`` as a number, computed on ``values`` if need be."""
-    if not isinstance(spec, str):
-        return spec
-    return _otsu(values) if spec == "otsu" else float(np.percentile(values, float(spec[:-1])))
-
-
 def _data_stats(values) -> dict:
     v = np.asarray(values, np.float64).ravel()
     q = np.percentile(v, PERCENTILES)
@@ -206,7 +182,7 @@ def _extract(args, mesh_path=None):
     once the dimension is known, to hold such a mesh (before the extraction)."""
     import dmtjax
     from dmtjax import io
-    from dmtjax._extraction.segment import check_thresholds
+    from dmtjax._extraction.segment import check_thresholds, threshold
 
     path = Path(args.input)
     kind = _input_kind(path, args.input_kind)
@@ -232,7 +208,8 @@ def _extract(args, mesh_path=None):
     stats = _data_stats(values)
     names = ("t_in", "t_out", "t_max")
     given = {n: getattr(args, n) for n in names}
-    thresholds = {n: _resolve(v, values) for n, v in given.items()}
+    thresholds = {n: None if v is None else threshold(v, values)
+                  for n, v in given.items()}
     try:
         check_thresholds(**thresholds)
     except ValueError as e:

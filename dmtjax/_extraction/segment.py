@@ -31,6 +31,45 @@ def check_thresholds(t_in, t_out=None, t_max=None) -> tuple[float, float | None,
     return t_in, t_out, t_max
 
 
+def threshold(values: Float[np.ndarray, "..."], spec: float | str, *, bins: int = 256) -> float:
+    """A threshold for :func:`segment` computed from the densities ``values``.
+
+    ``spec``: a number (returned as it is), a percentile of the values (``"60%"``), or
+    ``"otsu"``: Otsu's threshold, the centre of the bin of a ``bins``-bin histogram over the
+    values' range that maximises the variance between the values below and above it (as
+    ``skimage.filters.threshold_otsu`` computes it for float images); a constant volume's
+    value for a constant volume. NaNs in ``values`` are refused.
+    """
+    if isinstance(spec, numbers.Real) and not isinstance(spec, bool | np.bool_):
+        if not np.isfinite(float(spec)):
+            raise ValueError(f"a threshold must be finite, got {spec!r}")
+        return float(spec)
+    text = str(spec).strip().lower()
+    v = np.asarray(values, np.float64).ravel()
+    if v.size == 0 or np.isnan(v).any():
+        raise ValueError("threshold needs densities without NaN (and at least one)")
+    if text == "otsu":
+        if v.min() == v.max():
+            return float(v.min())
+        counts, edges = np.histogram(v, bins=bins, range=(v.min(), v.max()))
+        centres = (edges[:-1] + edges[1:]) / 2
+        w1, w2 = np.cumsum(counts), np.cumsum(counts[::-1])[::-1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            m1 = np.cumsum(counts * centres) / w1
+            m2 = (np.cumsum((counts * centres)[::-1]) / w2[::-1])[::-1]
+        between = w1[:-1] * w2[1:] * (m1[:-1] - m2[1:]) ** 2
+        return float(centres[np.nanargmax(between)])
+    if text.endswith("%"):
+        try:
+            q = float(text[:-1])
+        except ValueError:
+            q = np.nan
+        if 0 <= q <= 100:
+            return float(np.percentile(v, q))
+    raise ValueError(f"threshold {spec!r}: a finite number, a percentile between 0% and "
+                     "100% such as '60%', or 'otsu'")
+
+
 def as_native(a: np.ndarray) -> np.ndarray:
     """``a`` in native byte order, float16 as float32 (``a`` itself when it is already):
     the compiled (numba) passes take neither float16 nor another byte order, as NIfTI and

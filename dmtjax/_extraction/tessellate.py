@@ -761,7 +761,7 @@ def _block_fill(labels: np.ndarray, block: int, margin: int, active: bool = Fals
             low = np.maximum(low - np.where(grow[0] > 0, step[0], 0), 0)
             high = np.minimum(high + np.where(grow[1] > 0, step[1], 0), shape)
 
-    parts = list(pool("blocks", min(2, CPUS)).map(one, busy))
+    parts = list(pool("blocks", CPUS).map(one, busy))
     if any(p is None for p in parts) or sum(p[1] for p in parts) != sum(p[2] for p in parts):
         return None
     return np.concatenate([p[0] for p in parts] + [np.zeros((0, 4), np.int64)])

@@ -3,39 +3,43 @@
 A kernel ``fn(*args, a, b)`` works on rows ``a:b`` (and returns partial sums, or
 nothing). :func:`in_parallel` runs it over given row ranges, fixed ones
 (:func:`pieces`, of ``ROWS`` rows) where it sums, so that sums over them come out the same
-on every machine.
+on every machine and thread count.
 
 The calling thread takes ranges itself, one after the other, and so do the pool's threads
-once they are awake: no range waits for a thread that is still asleep (waking one took
-about 0.5 ms on the 2-core development VM, half a relaxation step on 1e5 rows; given a
-fixed share, the second core saved nothing there). Measured idle on that VM, a Jacobi
-step on the EPI's 1e5 vertices: 1.5 ms on one thread, 1.0-1.27 ms this way; on MNI152's
-1.5M, 21.6 against 15-15.7 ms. Fewer than ``PARALLEL`` rows in a call run in the calling
-thread: one Gauss-Seidel class of the EPI (50k rows, 0.9 ms) gained nothing on two
-threads, while :func:`in_turn`, one wake-up for all the classes and steps between two
-records, took a Gauss-Seidel step there from 1.8 ms on one thread to 1.4-1.65 ms. SOR's
-omega, set between two phases of the same call (a phase without ranges), put its 100 steps
-there in 11 calls instead of 61: 5% less time (in-process A/B, nine runs each).
+once they are awake: no range waits for a thread that is still asleep (a wake-up costs
+about as much as a relaxation step on 1e5 rows). Fewer than ``PARALLEL`` rows in a call run
+in the calling thread alone. :func:`in_turn` runs several phases (the colour classes of
+Gauss-Seidel steps, the steps between two records) for one wake-up. The thread count is
+the machine's (:data:`CPUS`; ``NUMBA_NUM_THREADS`` caps it).
 
-Tried and left: numba's OpenMP layer (its threads spin between calls) halved the EPI step
-on an idle machine but was 5-10x slower than one thread whenever other processes kept
-the cores busy; helpers that spin a millisecond (yielding) before they sleep matched the
-pool on the EPI and lost 15% on MNI152 (their GIL hand-offs).
+Tried and left: numba's OpenMP layer (its threads spin between calls) was several times
+slower than one thread whenever other processes kept the cores busy.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
-import itertools
 import os
 import sys
 import threading
-import time
 
 import numpy as np
 
 ROWS = 1 << 13
-CPUS = os.cpu_count() or 1  # (read once: 60 us a call on the development VM)
+
+
+def _cpus() -> int:
+    """The threads to use: ``NUMBA_NUM_THREADS`` where set (numba's own setting, so one
+    variable caps both), else the cores this process may run on (its affinity mask, which
+    containers, ``taskset`` and batch schedulers narrow), else ``os.cpu_count()``."""
+    if os.environ.get("NUMBA_NUM_THREADS", "").strip():
+        return max(1, int(os.environ["NUMBA_NUM_THREADS"]))
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
+CPUS = _cpus()  # read once (a call costs tens of microseconds)
 PARALLEL = 1 << 16  # fewer rows run in the calling thread alone
 _pools = {}
 _lock = threading.Lock()
@@ -91,7 +95,26 @@ def in_parallel(fn, ranges: np.ndarray, *args) -> list:
     return in_turn([(fn, ranges, args)])[0]
 
 
-_TODO = object()
+class _Phase:
+    """One phase's ranges, handed out one at a time under a lock, and an event set when the
+    last of them is done (no reliance on the GIL, no spinning)."""
+
+    def __init__(self, count: int):
+        self._lock = threading.Lock()
+        self._next, self._left = 0, count
+        self.done = threading.Event()
+
+    def take(self) -> int:
+        with self._lock:
+            self._next += 1
+            return self._next - 1
+
+    def finished(self) -> None:
+        with self._lock:
+            self._left -= 1
+            last = self._left == 0
+        if last:
+            self.done.set()
 
 
 def in_turn(phases: list) -> list:
@@ -101,37 +124,36 @@ def in_turn(phases: list) -> list:
     ``ranges`` None is ``fn(results, *args)``, called once by the calling thread (the
     others wait) with the results of the phases before it: a decision between two phases
     (SOR's omega from the quotient of the step before). A pool thread awake for one phase
-    stays for the next ones (it waits out the others' last ranges, yielding), so that one
+    stays for the next ones (it waits for the phase's last range on an event), so that one
     wake-up serves all of them: the colour classes of a Gauss-Seidel step, or the steps
     between two records."""
     ranges = [None if r is None else r.tolist() for _, r, _ in phases]
     rows = sum(b - a for rs in ranges if rs is not None for a, b in rs)
     helpers = min(max((len(rs) for rs in ranges if rs is not None), default=0), CPUS) - 1
-    out = [[_TODO] * (1 if rs is None else len(rs)) for rs in ranges]
+    out = [[None] * (1 if rs is None else len(rs)) for rs in ranges]
     if helpers < 1 or rows < PARALLEL:
         for p, ((fn, _, args), rs) in enumerate(zip(phases, ranges)):
             out[p] = [fn(out[:p], *args)] if rs is None else [fn(*args, a, b) for a, b in rs]
         return out
     helping = pool("ranges", CPUS - 1)
-    takes = [itertools.count().__next__ for _ in ranges]  # atomic: they run under the GIL
+    state = [_Phase(1 if rs is None else len(rs)) for rs in ranges]
     errors = []
 
+    def guarded(res, i, fn, *args):
+        try:
+            res[i] = fn(*args)
+        except BaseException as e:  # re-raised in the calling thread
+            errors.append(e)
+
     def work(calling: bool):
-        for p, ((fn, _, args), rs, take, res) in enumerate(zip(phases, ranges, takes, out)):
+        for p, ((fn, _, args), rs, phase, res) in enumerate(zip(phases, ranges, state, out)):
             if rs is None and calling:
-                try:
-                    res[0] = fn(out[:p], *args)
-                except BaseException as e:
-                    errors.append(e)
-                    res[0] = None
-            while rs is not None and (i := take()) < len(rs):
-                try:
-                    res[i] = fn(*args, *rs[i])
-                except BaseException as e:  # re-raised in the calling thread
-                    errors.append(e)
-                    res[i] = None
-            while any(r is _TODO for r in res):  # the others' last ranges of the phase
-                time.sleep(0)
+                guarded(res, 0, fn, out[:p], *args)
+                phase.finished()
+            while rs is not None and (i := phase.take()) < len(rs):
+                guarded(res, i, fn, *args, *rs[i])
+                phase.finished()
+            phase.done.wait()
             if errors:
                 return
 
