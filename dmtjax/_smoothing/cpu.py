@@ -41,6 +41,7 @@ from .._util.threads import in_parallel as _in_parallel
 from .._util.threads import in_turn as _in_turn
 from .._util.threads import pieces
 from .projection import Orthoscheme, Prepared, Split
+from .schedules import estimate_due, omega_from
 
 # Orthoscheme rows packed per vertex (18 numbers: v0, the steps, the reciprocal sums in
 # this order of (j, k)), then split (``_compact``): ``v0`` per vertex, and the other 15
@@ -580,10 +581,6 @@ class Relaxation(Pass):
         self.x, self._spare = bufs[m % 2], bufs[1 - m % 2]
 
 
-def _due(count, estimate):  # as SOR.step
-    return estimate and count % 2 == 1 and (count < 24 or count % 8 == 1)
-
-
 class SuccessiveOverRelaxation(Pass):
     """:class:`dmtjax.solvers.SOR` on the host: its ``step``, omega's estimate included.
     The Rayleigh quotient of a step is summed while the step is taken
@@ -601,11 +598,8 @@ class SuccessiveOverRelaxation(Pass):
         self.moves = np.zeros_like(self.x) if self.estimate else None
 
     def _omega(self) -> None:
-        """omega from the smallest quotient so far, as ``SOR.step``."""
-        dtype, one = self.x.dtype.type, self.one
-        q = min(max(self.scale * self.quotient, self.zero), one)
-        omega = dtype(2) / (one + np.sqrt(q * (dtype(2) - q)))
-        self.step[0] = min(max(omega, one), self.most)
+        """omega from the smallest quotient so far (``SOR.step``'s ``omega_from``)."""
+        self.step[0] = omega_from(self.quotient, self.scale, self.most, np)
 
     def _estimated(self, results: list, more: bool) -> None:
         """After an estimate step, its classes the last of ``results``: the quotient (the
@@ -623,7 +617,7 @@ class SuccessiveOverRelaxation(Pass):
             self._omega()
         c, phases, end = self.classes, [], self.count + m
         for k in range(self.count + 1, end + 1):
-            if not _due(k, self.estimate):
+            if not (self.estimate and estimate_due(k, np)):
                 phases += self._class_sweeps(True)
                 continue
             phases += [(_sweep_estimate, r, (self.x, self.moves, start, self.nb,

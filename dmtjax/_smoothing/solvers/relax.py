@@ -11,6 +11,7 @@ import jax.numpy as jnp
 
 from .. import cpu as _host
 from ..neighbours import neighbour_sum, padded, step_fn
+from ..schedules import estimate_due, omega_from
 from .base import AbstractSolver
 
 SCHEDULES = ("jacobi", "gauss-seidel")
@@ -161,18 +162,13 @@ class SOR(AbstractSolver):
     def step(self, problem, state):
         omega, quotient = state.step_size, state.quotient
         if self.relaxation is None:
-            # Every other step for the first 24 steps, then every 8th: each estimate is
-            # one more gather and reduction, about a third of a sweep (at every step, a
-            # 64^3 ball took 24 sweeps instead of 25, at 4.4 instead of 3.9 ms each), and
-            # the smallest quotient is mostly found early.
             topo = problem.tables["gauss-seidel", "exact"]
-            due = (state.count % 2 == 1) & ((state.count < 24) | (state.count % 8 == 1))
-            quotient = jax.lax.cond(due, self._quotient,
+            quotient = jax.lax.cond(estimate_due(state.count), self._quotient,
                                     lambda s, t, g: s.quotient, state, topo["table"],
                                     topo["deg"])
-            q = jnp.clip(self.quotient_scale * quotient, 0.0, 1.0)
-            omega = jnp.clip(2 / (1 + jnp.sqrt(q * (2 - q))), 1.0, self.max_relaxation)
-            omega = omega.astype(state.xc.dtype)
+            dtype = state.xc.dtype
+            omega = omega_from(quotient.astype(dtype), jnp.asarray(self.quotient_scale, dtype),
+                               jnp.asarray(self.max_relaxation, dtype))
         topo = problem.tables["gauss-seidel", "exact"]
         xc = step_fn("gauss-seidel", "exact", omega, ordered=True)(state.xc, topo)
         return _SORState(xc, state.xc, quotient, omega, state.count + 1)
