@@ -40,6 +40,7 @@ from numba.extending import intrinsic
 from .._util.threads import in_parallel as _in_parallel
 from .._util.threads import in_turn as _in_turn
 from .._util.threads import pieces
+from .neighbours import class_order_of
 from .projection import Orthoscheme, Prepared, Split
 from .schedules import estimate_due, omega_from
 
@@ -465,15 +466,9 @@ class Tables:
         positions in mesh order, the steps took the same time or longer: measured.)"""
         with self._lock:
             if self._class_order is None:
-                colour = np.asarray(self._colour(), np.int64)
-                n = len(colour)
-                order = np.argsort(colour, kind="stable")
-                bounds = np.r_[0, np.cumsum(np.bincount(colour))]
-                inverse = np.empty(n + 1, np.int64)
-                inverse[order], inverse[n] = np.arange(n), n
-                table = inverse[self.nb[order]]
+                order, inverse, table, bounds = class_order_of(self.nb, self._colour())
                 self._class_order = types.SimpleNamespace(
-                    order=order, inverse=inverse[:n], nb=table.astype(np.int32),
+                    order=order, inverse=inverse, nb=table.astype(np.int32),
                     inv_cnt=self.inv_cnt[order],
                     ortho=(self.ortho[0][order], self.ortho[1][order]) + self.ortho[2:],
                     bounds=bounds, ranges=[pieces(a, b) for a, b in zip(bounds[:-1], bounds[1:])])

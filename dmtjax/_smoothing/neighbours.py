@@ -156,12 +156,19 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
 
 
 def class_order(mesh: DualMesh, colour=None):
-    """The Gauss-Seidel class order (see :func:`topology`): ``order`` (class order -> mesh
-    index), ``inverse`` (mesh index -> class order), the neighbour table in class order
-    (``n`` for none), and the class bounds (class ``c`` the rows ``bounds[c]:bounds[c+1]``)."""
+    """The Gauss-Seidel class order (see :func:`topology`) of ``mesh`` with ``colour``
+    (default :func:`colouring`): :func:`class_order_of` its neighbour table."""
     nb, _ = padded_neighbors(mesh)
+    return class_order_of(nb, colouring(mesh) if colour is None else colour)
+
+
+def class_order_of(nb, colour):
+    """The class order of the neighbour table ``nb`` ``(n, k)`` (``n`` for none) with the
+    colours ``colour`` ``(n,)``, for both backends: ``order`` (class order -> mesh index),
+    ``inverse`` (mesh index -> class order), the neighbour table in class order (``n`` for
+    none), and the class bounds (class ``c`` the rows ``bounds[c]:bounds[c+1]``)."""
+    colour = np.asarray(colour, np.int64)
     n = nb.shape[0]
-    colour = colouring(mesh) if colour is None else np.asarray(colour)
     order = np.argsort(colour, kind="stable")
     inverse = np.empty(n + 1, np.int64)
     inverse[order], inverse[n] = np.arange(n), n
