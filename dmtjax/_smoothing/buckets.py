@@ -205,9 +205,7 @@ def bucketed(prep):
 
     def build():
         source, proj = layout(prep._host_projection(), prep.mesh.n_vertices)
-        out = PreparedMesh(padded_mesh(prep.mesh, source), prep.margin, prep.dtype)
-        out._parts["host projection"] = proj
-        out._parts["scale"] = prep.scale()
-        return out
+        return PreparedMesh(padded_mesh(prep.mesh, source), prep.margin, prep.dtype,
+                            parts={"host projection": proj, "scale": prep.scale()})
 
     return prep._part("bucket", build)

@@ -67,16 +67,37 @@ class PreparedMesh:
         dtype: the floating dtype smoothing runs in (that of ``mesh.positions``).
     """
 
-    def __init__(self, mesh: DualMesh, margin: float, dtype):
+    def __init__(self, mesh: DualMesh, margin: float, dtype, *, parts: dict | None = None,
+                 lock=None, shared: bool = False, place=None, colour=None):
         self.mesh, self.margin, self.dtype = mesh, margin, jnp.dtype(dtype)
-        self._parts: dict = {}
-        self._lock = threading.RLock()
-        #: Applied to every part as it is built (``dmtjax.shard``: onto the devices).
-        self.place = None
-        #: The colouring of the dual graph, if not :func:`dmtjax._smoothing.neighbours.colouring`'s.
-        self.colour = None
-        #: Whether the parts are shared with other calls (cached by :func:`prepare`).
-        self.shared = False
+        # Set here only (nothing outside writes a preparation): the parts built so far
+        # (given: shared with the cache's other views of the same arrays, or seeded by
+        # the size classes), whether they are shared with other calls, and for
+        # dmtjax.shard the map that puts every part on the devices and its colouring.
+        self._parts: dict = {} if parts is None else parts
+        self._lock = threading.RLock() if lock is None else lock
+        self._shared, self._place, self._colour = shared, place, colour
+
+    @property
+    def shared(self) -> bool:
+        """Whether the parts are shared with other calls (cached by :func:`prepare`)."""
+        return self._shared
+
+    @property
+    def place(self):
+        """Applied to every part as it is built (``dmtjax.shard``: onto the devices)."""
+        return self._place
+
+    @property
+    def colour(self):
+        """The colouring of the dual graph, if not ``neighbours.colouring``'s."""
+        return self._colour
+
+    def placed(self, place, colour) -> PreparedMesh:
+        """This preparation's view whose parts go through ``place`` and whose Gauss-Seidel
+        uses ``colour`` (``dmtjax.shard``'s layout), sharing its parts."""
+        return PreparedMesh(self.mesh, self.margin, self.dtype, parts=self._parts,
+                            lock=self._lock, shared=self._shared, place=place, colour=colour)
 
     def __repr__(self) -> str:
         return (f"PreparedMesh({self.mesh.n_vertices} vertices, d={self.mesh.dim}, "
@@ -93,7 +114,7 @@ class PreparedMesh:
             # Parts outlive the call (the cache shares them between calls): never a tracer,
             # which would be stale in the next trace. (A preparation with traced arrays
             # is never cached, see prepare; its parts live and die with it.)
-            if not (self.shared and _is_traced(part)):
+            if not (self._shared and _is_traced(part)):
                 self._parts[key] = part
             return part
 
@@ -232,12 +253,9 @@ def prepare(mesh: DualMesh | PreparedMesh, margin: float = MARGIN) -> PreparedMe
         # The arrays must still be the ones the key names (ids are reused after a free).
         if hit is not None and all(ref() is a for ref, a in zip(hit[0], fixed)):
             _cache.move_to_end(key)
-            prepared = PreparedMesh(mesh, margin, dtype)
             # Shared parts; this mesh's positions.
-            prepared._parts, prepared._lock, prepared.shared = hit[1], hit[2], True
-            return prepared
-        prepared = PreparedMesh(mesh, margin, dtype)
-        prepared.shared = True
+            return PreparedMesh(mesh, margin, dtype, parts=hit[1], lock=hit[2], shared=True)
+        prepared = PreparedMesh(mesh, margin, dtype, shared=True)
         # Weak references: an entry goes when its mesh's arrays do (or when four newer
         # ones came), so the cache never keeps a mesh alive.
         _cache[key] = (refs, prepared._parts, prepared._lock)

@@ -338,9 +338,9 @@ def run_sharded(mesh: ShardedMesh, margin, fn, terms, solver, run):
         terms = tuple((name, Trimmed(f, n)) for name, f in terms)
     with x64_for(mesh.positions):
         inner = layout.internal.with_positions(layout.to_internal(mesh.positions))
-        prep = prepare(inner, margin)
-        prep.place = layout.place  # every table built for it goes onto the devices
-        prep.colour = layout.colour(mesh)  # Gauss-Seidel in the one-device class order
+        # Every table built for it goes onto the devices; Gauss-Seidel in the one-device
+        # class order.
+        prep = prepare(inner, margin).placed(layout.place, layout.colour(mesh))
         res = run(prep, fn, terms, _halo_solver(solver, layout, prep))
         x = layout.to_user(res.mesh.positions)
     return Result(mesh.with_positions(x), res.history, res.steps, res.stop, res.backend)
