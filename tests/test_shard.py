@@ -146,3 +146,28 @@ def test_gradient_through_sharded_relax(child):
     g = child["grad"]
     assert g["norm"] > 0.1
     assert g["diff"] <= 1e-10
+
+
+def test_a_layout_is_of_its_arrays_only():
+    """A sharded mesh whose densities (or any array but the positions) were replaced runs
+    as the mesh it now is, not as the layout's (one device, in this process)."""
+    import equinox as eqx
+    import numpy as np
+    from helpers import ball
+
+    import dmtjax
+
+    dens, _ = ball(8)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    sharded = dmtjax.shard(mesh)
+    layout = sharded.layout
+    assert layout.lays_out(sharded) and layout.lays_out(sharded.with_positions(
+        np.asarray(mesh.positions)))
+    other = eqx.tree_at(lambda m: m.densities, sharded, np.asarray(mesh.densities) + 0.25)
+    assert not layout.lays_out(other)
+    crit = dmtjax.criteria.term("data", t_iso=0.0)
+    want = dmtjax.optimize(eqx.tree_at(lambda m: m.densities, mesh, other.densities), crit,
+                           max_steps=5, record=(), tol=0.0)
+    got = dmtjax.optimize(other, crit, max_steps=5, record=(), tol=0.0)
+    np.testing.assert_allclose(np.asarray(got.mesh.positions),
+                               np.asarray(want.mesh.positions), rtol=0, atol=1e-12)

@@ -68,17 +68,23 @@ class Layout:
         pad: the number of padding rows after the ``n`` real ones.
         internal: the mesh in internal order, padded (NumPy arrays: the prepared problem
             built from it puts its own arrays on the devices).
-        simplices: the user-order simplices it was built from.
+        fixed: the user-order arrays it was built from, every field but the positions: a
+            mesh with any other array (densities, labels, moved simplices) is not laid out
+            here.
     """
 
-    def __init__(self, devices, order, pad, simplices):
+    def __init__(self, devices, order, pad, fixed: dict):
         self.devices, self.order, self.pad = devices, order, pad
-        self.simplices = simplices  # the user's: a mesh with others is not laid out here
+        self.fixed = fixed
         self.internal = None
         self.inverse = np.empty_like(order)
         self.inverse[order] = np.arange(len(order))
         self.rows = NamedSharding(devices, P(AXIS))
         self.replicated = NamedSharding(devices, P())
+
+    def lays_out(self, mesh: DualMesh) -> bool:
+        """Whether ``mesh`` holds the very arrays (but the positions) this layout is of."""
+        return all(getattr(mesh, f) is a for f, a in self.fixed.items())
 
     def __repr__(self) -> str:
         return (f"Layout({len(self.order)} vertices + {self.pad} padding rows on "
@@ -247,7 +253,8 @@ def shard(mesh: DualMesh, devices=None) -> ShardedMesh:
     pad = -n % len(devices) if n else len(devices)
     devmesh = jax.sharding.Mesh(np.array(devices), (AXIS,))
     with x64_for(base.positions):
-        layout = Layout(devmesh, order, pad, base.simplices)
+        fixed = {f: getattr(base, f) for f in DualMesh.__dataclass_fields__ if f != "positions"}
+        layout = Layout(devmesh, order, pad, fixed)
         layout.internal = _internal(base, order, pad) if n else base
         positions = jax.device_put(base.positions, layout.sharding(np.shape(base.positions)))
     fields = {f: getattr(base, f) for f in DualMesh.__dataclass_fields__}
@@ -329,7 +336,7 @@ def run_sharded(mesh: ShardedMesh, margin, fn, terms, solver, run):
     from .problem import prepare
 
     layout = mesh.layout
-    if mesh.n_vertices == 0 or mesh.simplices is not layout.simplices:
+    if mesh.n_vertices == 0 or not layout.lays_out(mesh):
         return run(DualMesh(**{f: getattr(mesh, f) for f in DualMesh.__dataclass_fields__}),
                    fn, terms, solver)
     if layout.pad:
