@@ -208,7 +208,7 @@ def _extract(args, mesh_path=None):
     stats = _data_stats(values)
     names = ("t_in", "t_out", "t_max")
     given = {n: getattr(args, n) for n in names}
-    thresholds = {n: None if v is None else threshold(v, values)
+    thresholds = {n: None if v is None else threshold(values, v)
                   for n, v in given.items()}
     try:
         check_thresholds(**thresholds)
