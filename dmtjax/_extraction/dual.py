@@ -1,4 +1,10 @@
-"""The dual mesh of the active simplices (thesis 3.c): vertices, edges and rings."""
+"""The dual mesh of the active simplices (thesis 3.c): vertices, edges and rings.
+
+Labels are ordered integers: a simplex is active when its corners carry two labels or
+more, an edge when its ends do, and an active edge's *inside* end is its larger label (a
+binary segmentation's 1, a label map's larger label), so that every polygon faces from
+the larger of its two labels to the smaller.
+"""
 
 from __future__ import annotations
 
@@ -207,7 +213,7 @@ def _kuhn_ring_starts(labels, nb, perm, first, tet_edges, corners, open_ends):
             if labels[t, i] == labels[t, j]:
                 continue
             n_entries += 1
-            code = 2 * e + (1 if labels[t, i] == 0 else 0)
+            code = 2 * e + (1 if labels[t, i] < labels[t, j] else 0)
             other = 6 - corners[0, code] - corners[1, code] - corners[2, code]
             o = open_ends and nb[t, other] < 0
             if first[perm[t], e] or o:
@@ -275,19 +281,21 @@ def _kuhn_walk(starts, offsets, nb, perm, next_code, corners, n_entries):
 @numba.njit(cache=True, nogil=True)
 def _active_facets(labels, neighbors, nb, count, lo, hi):
     """Rows ``[lo, hi)``: the neighbours across active facets (a facet is active when the
-    corners other than its own carry both labels; -1 elsewhere) into ``nb``, each row's
-    count of them with a larger index into ``count``; whether some active facet has none."""
+    corners other than its own carry two labels or more; -1 elsewhere) into ``nb``, each
+    row's count of them with a larger index into ``count``; whether some active facet has
+    none."""
     k = labels.shape[1]
     open_ends = False
     for t in range(lo, hi):
-        s = 0
-        for j in range(k):
-            s += labels[t, j]
         c = 0
         for j in range(k):
-            r = s - labels[t, j]
-            nb[t, j] = neighbors[t, j] if 0 < r < k - 1 else -1
-            if 0 < r < k - 1 and neighbors[t, j] < 0:
+            o = 1 if j == 0 else 0
+            least = most = labels[t, o]
+            for q in range(o + 1, k):
+                if q != j:
+                    least, most = min(least, labels[t, q]), max(most, labels[t, q])
+            nb[t, j] = neighbors[t, j] if least != most else -1
+            if least != most and neighbors[t, j] < 0:
                 open_ends = True
             c += nb[t, j] > t
         count[t] = c
@@ -354,10 +362,10 @@ def _tet_successor_rows(labels, nb, point_ids, tet_edges, corners, slot, first, 
     for t in range(lo, hi):
         r = first[t]
         for e in range(6):
-            i = tet_edges[e, 0]
-            if labels[t, i] == labels[t, tet_edges[e, 1]]:
+            i, j = tet_edges[e, 0], tet_edges[e, 1]
+            if labels[t, i] == labels[t, j]:
                 continue
-            code = 2 * e + (labels[t, i] == 0)
+            code = 2 * e + (labels[t, i] < labels[t, j])
             u[r] = 16 * t + code
             nxt[r] = -1
             nt = nb[t, corners[2, code]]
@@ -432,30 +440,43 @@ def _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends: bool):
     return *_write_rings(start, offsets, nxt, u, _CORNERS), offsets, closed
 
 
-# _CORNERS_2D[:, j]: corners (a, b, c) of a triangle's curve entry that leaves across the
-# edge opposite corner c = j, from inside corner a = j+2 to outside corner b = j+1.
-_CORNERS_2D = np.array([[2, 0, 1], [1, 2, 0], [0, 1, 2]], np.int8)
+# _CORNERS_2D[:, code]: corners (a, b, c) of a triangle's curve entry. Code j < 3: the
+# curve leaves across the edge opposite corner c = j, from inside corner a = j+2 to
+# outside corner b = j+1. Code 3 + j (a junction: three labels, one edge per pair): the
+# curve came in across that edge (inside a = j+1, outside b = j+2) and ends here.
+_CORNERS_2D = np.array([[2, 0, 1, 1, 2, 0], [1, 2, 0, 2, 0, 1], [0, 1, 2, 0, 1, 2]], np.int8)
 
 
 def _rings_2d(labels, nb):
     """The curves of triangles: (vertices, next corner, edge corners, offsets, closed).
 
-    Curves are sorted by their smallest vertex; one starts at its vertex without
-    predecessor, else (closed) at its smallest.
+    A triangle of two labels has one curve entry; a junction (three labels) one per pair
+    of labels, where the curve of that pair starts or ends (so a curve that meets a
+    junction is open there). Curves are sorted by their smallest entry (their smallest
+    vertex, without junctions); one starts at its entry without predecessor, else
+    (closed) at its smallest.
     """
     n = len(labels)
-    # The curve leaves through the counter-clockwise edge (j+1 -> j+2) that goes from an
-    # outside to an inside corner; that keeps the inside on its left.
     j = np.arange(3)
-    exits = (labels[:, (j + 1) % 3] == 0) & (labels[:, (j + 2) % 3] == 1)
-    nxt_corner = np.argmax(exits, axis=1)
-    nxt = nb[np.arange(n), nxt_corner].astype(np.int64)
+    # The curve leaves through the counter-clockwise edge (j+1 -> j+2) that goes from the
+    # smaller label (outside) to the larger (inside); that keeps the inside on its left.
+    exits = labels[:, (j + 1) % 3] < labels[:, (j + 2) % 3]
+    three = (labels != labels[:, [1, 2, 0]]).all(axis=1)
+    first = np.r_[0, np.cumsum(1 + 2 * three)]
+    # Entries: a two-label triangle's exit edge; each edge of a junction.
+    t, e = np.nonzero(np.where(three[:, None], True, j == np.argmax(exits, axis=1)[:, None]))
+    leaves = exits[t, e]
+    nt = nb[t, e].astype(np.int64)
+    go = leaves & (nt >= 0)
+    q = np.argmax(nb[nt[go]] == t[go, None], axis=1)  # the shared edge in the next triangle
+    nxt = np.full(len(t), -1, np.int64)
+    nxt[go] = first[nt[go]] + np.where(three[nt[go]], q, 0)
     start, size, closed, low, status = _chains(nxt)
     if status:
         raise ValueError(_NON_CONFORMING)
-    start, offsets, closed = _sorted_rings(start, size, closed, low, n)
-    return *_write_rings(start, offsets, nxt, 16 * np.arange(n) + nxt_corner, _CORNERS_2D), \
-        offsets, closed
+    start, offsets, closed = _sorted_rings(start, size, closed, low, len(t))
+    return *_write_rings(start, offsets, nxt, 16 * t + np.where(leaves, e, 3 + e),
+                         _CORNERS_2D), offsets, closed
 
 
 def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
@@ -465,7 +486,8 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
     Args:
         coords: ``(n, d+1, d)`` positively ordered corner coordinates.
         point_ids: ``(n, d+1)`` int, the tessellation's point index of each corner.
-        labels: ``(n, d+1)`` corner labels, each simplex with both 0 and 1.
+        labels: ``(n, d+1)`` integer corner labels (ordered: an edge's inside end is its
+            larger label), each simplex with two labels or more.
         densities: ``(n, d+1)`` corner densities.
         neighbors: ``(n, d+1)`` index (among these n) of the simplex across facet j, or -1;
             needed at least for the active facets.
@@ -477,7 +499,6 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
     n, k, d = coords.shape
     if n == 0:
         return empty_mesh(d, coords.dtype)
-    labels = labels.astype(np.int8, copy=False)
     nb, open_ends, edges, positions = _facets_edges_centroids(coords, labels, neighbors)
     if d == 3:
         rings = _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends)

@@ -37,9 +37,10 @@ def _out_dtype(a: np.ndarray):
 
 
 def _active(labels: np.ndarray) -> np.ndarray:
-    """Which simplices (rows of corner labels) have an inside and an outside corner and no
+    """Which simplices (rows of corner labels) have corners of two labels or more and no
     unknown one."""
-    return (labels.min(axis=1) == 0) & (labels.max(axis=1) == 1)
+    low = labels.min(axis=1)
+    return (low >= 0) & (low != labels.max(axis=1))
 
 
 def _mesh_of(points, labels, densities, simplices, neighbors, corners, dtype, ids=None
@@ -57,26 +58,19 @@ def _mesh_of(points, labels, densities, simplices, neighbors, corners, dtype, id
                  ids, corners[s])
 
 
-def _cells(labels: np.ndarray):
-    """Per lattice cell: whether some corner is inside, and whether some is outside."""
-    any_in, any_out = labels == 1, labels == 0
-    d = labels.ndim
-    for ax in range(d):
-        lo = tuple(slice(None, -1) if a == ax else slice(None) for a in range(d))
-        hi = tuple(slice(1, None) if a == ax else slice(None) for a in range(d))
-        any_in = any_in[lo] | any_in[hi]
-        any_out = any_out[lo] | any_out[hi]
-    return any_in, any_out
-
-
-def _mixed_cells(labels: np.ndarray) -> np.ndarray:
-    """Flat C-order indices of the lattice cells with both labels (labels all 0 or 1)."""
-    count = labels.view(np.uint8)  # per cell: its corners inside, summed axis by axis
+def _mixed_cells(labels: np.ndarray, unknown: bool) -> np.ndarray:
+    """Flat C-order indices of the lattice cells whose valid corners carry two labels or
+    more (``unknown``: some labels are -1, which do not count)."""
+    least = labels
+    if unknown:  # as the largest label, for the least valid one
+        least = np.where(labels < 0, np.iinfo(labels.dtype).max, labels)
+    most = labels
     for ax in range(labels.ndim):
         lo = tuple(slice(None, -1) if a == ax else slice(None) for a in range(labels.ndim))
         hi = tuple(slice(1, None) if a == ax else slice(None) for a in range(labels.ndim))
-        count = count[lo] + count[hi]
-    return np.flatnonzero(count - 1 < 2**labels.ndim - 1)  # neither 0 (wraps) nor all
+        least = np.minimum(least[lo], least[hi])
+        most = np.maximum(most[lo], most[hi])
+    return np.flatnonzero(least < most)
 
 
 def _check_spans(n: int, d: int, flat: bool) -> None:
@@ -312,28 +306,50 @@ def extract_volume(
     dtype = _out_dtype(vol)
     n = np.array(vol.shape) + 1  # padding included
     if affine is not None:
-        if np.any(np.asarray(spacing) != 1.0) or np.any(np.asarray(origin) != 0.0):
-            raise ValueError("give either affine or spacing/origin, not both")
-        a = check_affine(affine, d)
-        lin = a[:d, :d]
-        big = np.abs(lin).max(axis=0)  # (column norms that cannot overflow)
-        _check_rounding(np.abs(a[:d, d]) + np.abs(lin) @ n,
-                        big * np.linalg.norm(lin / np.where(big > 0, big, 1), axis=0), dtype,
-                        "the volume mapped by the affine (by its translation, or by scales "
-                        "far apart)", "extract in voxel coordinates (no affine) instead")
+        a = _checked_affine(affine, spacing, origin, d, n, dtype)
         m = mapped(extract_volume(vol, t_in=t_in, t_out=t_out, t_max=t_max, pad=pad), a)
         return eqx.tree_at(lambda m: (m.positions, m.simplices), m,
                            (m.positions.astype(dtype), m.simplices.astype(dtype)))
+    spacing, origin = _checked_grid(spacing, origin, d, n, dtype)
+    labels = segment(vol, t_in, t_out, t_max)
+    fill = _padding_density(vol, t_in, t_out, t_max, dtype) if pad else 0.0
+    return _lattice_mesh(labels, vol, pad, 0, fill, spacing, origin, dtype)
+
+
+def _checked_affine(affine, spacing, origin, d: int, n, dtype) -> np.ndarray:
+    """The checked ``(d+1, d+1)`` affine of a volume of ``n - 1`` points per axis (given
+    with neither spacing nor origin), which ``dtype`` coordinates must not round."""
+    if np.any(np.asarray(spacing) != 1.0) or np.any(np.asarray(origin) != 0.0):
+        raise ValueError("give either affine or spacing/origin, not both")
+    a = check_affine(affine, d)
+    lin = a[:d, :d]
+    big = np.abs(lin).max(axis=0)  # (column norms that cannot overflow)
+    _check_rounding(np.abs(a[:d, d]) + np.abs(lin) @ n,
+                    big * np.linalg.norm(lin / np.where(big > 0, big, 1), axis=0), dtype,
+                    "the volume mapped by the affine (by its translation, or by scales "
+                    "far apart)", "extract in voxel coordinates (no affine) instead")
+    return a
+
+
+def _checked_grid(spacing, origin, d: int, n, dtype):
+    """The checked per-axis spacing and origin of a volume of ``n - 1`` points per axis."""
     spacing = _per_axis("spacing", spacing, d)
     origin = _per_axis("origin", origin, d)
     if np.any(spacing <= 0):
         raise ValueError(f"spacing must be positive, got {spacing}")
     _check_rounding(np.abs(origin) + n * spacing, spacing, dtype, f"origin {origin}")
-    labels = segment(vol, t_in, t_out, t_max)
-    fill = 0.0  # the density of padding (when pad)
+    return spacing, origin
+
+
+def _lattice_mesh(labels, vol, pad: bool, pad_label: int, fill: float, spacing, origin,
+                  dtype) -> DualMesh:
+    """The dual mesh of a lattice's point ``labels`` (ordered integer codes, -1 unknown;
+    a volume's labels by :func:`segment`, or a label map's codes), the densities ``vol``
+    (of the same shape) at its points; with ``pad``, one more layer of points labelled
+    ``pad_label`` with density ``fill`` around it."""
+    d = labels.ndim
     if pad:
-        fill = _padding_density(vol, t_in, t_out, t_max, dtype)
-        labels = np.pad(labels, 1, constant_values=0)
+        labels = np.pad(labels, 1, constant_values=pad_label)
         origin = origin - spacing
     # C order, as the flat point indices below are: no copy for each flat view (a NIfTI
     # volume, so its labels, is often in Fortran order).
@@ -342,18 +358,20 @@ def extract_volume(
     if min(shape) < 2:
         raise ValueError(f"volume too small: shape {vol.shape} has fewer than 2 points on "
                          "an axis (use pad=True)")
-    unknown = (labels < 0).any()
+    unknown = bool((labels < 0).any())
     if unknown and not pad:  # unknown voxels may leave a flat set of valid ones
         valid = labels >= 0
         n_valid = int(valid.sum())
         _check_spans(n_valid, d, n_valid > d and _lattice_flat(valid))
         del valid
-    if (labels == 1).all() or not (labels == 1).any():
+    valid = labels[labels >= 0] if unknown else labels
+    if valid.size == 0 or valid.min() == valid.max():  # one label: nothing to separate
         return empty_mesh(d, dtype)
+    del valid
     if unknown:
         return _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype)
 
-    ids, perm, corner, lab, nb, cell_coords = kuhn_active(labels, _mixed_cells(labels))
+    ids, perm, corner, lab, nb, cell_coords = kuhn_active(labels, _mixed_cells(labels, False))
     del labels
     xyz, pts, dens, inputs = _kuhn_corner_data(
         corner, cell_coords, np.array(shape), *_in_memory_order(vol), np.array(vol.shape),
@@ -489,12 +507,15 @@ def _band_rows(kuhn, rows, labels, shape, inv_shape, vol, vol_strides, vol_shape
             inputs[t, d - 1], inputs[t, d] = inputs[t, d], inputs[t, d - 1]
             for a in range(d):
                 xyz[t, d - 1, a], xyz[t, d, a] = xyz[t, d, a], xyz[t, d - 1, a]
-        c = 0
         for j in range(k):
             lab[t, j] = labels[s[t, j]]
-            c += lab[t, j]
-        for j in range(k):
-            facets[t, j] = 0 < c - lab[t, j] < d
+        for j in range(k):  # the other corners carry two labels or more
+            o = 1 if j == 0 else 0
+            least = most = lab[t, o]
+            for q in range(o + 1, k):
+                if q != j:
+                    least, most = min(least, lab[t, q]), max(most, lab[t, q])
+            facets[t, j] = least != most
 
 
 def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad, fill, origin,
@@ -507,13 +528,13 @@ def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad,
 
     Returns the n simplices ``(n, d+1)`` (int32 below 2^31 lattice points), their
     corners' labels, whether each facet is active (the corners other than its own carry
-    both labels), and each corner's position, density and input index (see
+    two labels or more), and each corner's position, density and input index (see
     ``_kuhn_corner_data``). The simplices are independent: on the pool's
     threads (``threads.in_parallel``).
     """
     (n, k), d = (len(kuhn) + len(rows), kuhn.shape[1]), kuhn.shape[1] - 1
     ids = np.int32 if np.prod(shape) < 2**31 else np.int64
-    out = (_empty((n, k), ids), _empty((n, k), np.int8), _empty((n, k), np.bool_),
+    out = (_empty((n, k), ids), _empty((n, k), labels.dtype), _empty((n, k), np.bool_),
            _empty((n, k, d), dtype), _empty((n, k), dtype), _empty((n, k), np.int64))
     in_parallel(_band_rows, pieces(0, n), kuhn, rows, labels, shape, 1.0 / shape, vol,
                 vol_strides, vol_shape, pad, fill, origin, spacing, out)
@@ -528,13 +549,9 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
     # The Kuhn simplices while the holes are filled (on a thread of their own: the fill's
     # threads leave one idle at the end).
     rows = pool("hole fill", 1).submit(hole_fill, labels, active=True)
-    any_in, any_out = _cells(labels)
-    # kuhn_active keeps the simplices whose labels sum to 1..d: never with an unknown point
-    # as 65 (-1 & 65, as 0 & 65 = 0 and 1 & 65 = 1); an active one's cell has an inside
-    # and an outside corner, as has the neighbour across its active facets.
-    ids, _, corner, _, kuhn_nb, coords = kuhn_active(labels & np.int8(65),
-                                                     np.flatnonzero(any_in & any_out))
-    del any_in, any_out
+    # kuhn_active keeps the simplices of two labels or more without an unknown point; an
+    # active one's cell has two valid labels, as has the neighbour across its active facets.
+    ids, _, corner, _, kuhn_nb, coords = kuhn_active(labels, _mixed_cells(labels, True))
     stride = np.r_[np.cumprod(shape[:0:-1])[::-1], 1]
     cube_off = np.indices((2,) * d).reshape(d, -1).T @ stride
     kuhn_s = (coords @ stride)[corner >> d] + cube_off[corner & (2**d - 1)]  # positive

@@ -336,14 +336,15 @@ def kuhn(cells: np.ndarray, shape: tuple[int, ...]):
 
 
 def kuhn_active(labels: np.ndarray, cells: np.ndarray):
-    """The active Kuhn simplices (with both an inside and an outside corner) of some cells.
+    """The active Kuhn simplices (corners of two labels or more, none unknown) of some
+    cells.
 
     Unlike ``kuhn`` this never builds all d! simplices of a cell in full, nor searches
     for neighbours by simplex id: a neighbour lies in the same cell or in a face-adjacent
     one, found among ``cells`` by one sorted search per direction.
 
     Args:
-        labels: the lattice's point labels (0 or 1).
+        labels: the lattice's point labels (ordered codes, -1 unknown).
         cells: sorted flat C-order indices (over the ``shape - 1`` cells) of the cells.
 
     Returns:
@@ -354,7 +355,7 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
         corner b of ``cells[i]`` (b's binary digits, most significant
         first, are its offsets along the axes); ``corner_labels`` ``(n, d+1)``;
         ``neighbors`` ``(n, d+1)``, the index among the n of the simplex across each facet,
-        valid where that facet has both labels (elsewhere anything). ``coords``: the cells'
+        valid where that facet has two labels or more (elsewhere anything). ``coords``: the cells'
         ``(K, d)`` lattice coordinates.
     """
     d, shape = labels.ndim, np.array(labels.shape)
@@ -372,7 +373,7 @@ def kuhn_active(labels: np.ndarray, cells: np.ndarray):
     n = _kuhn_active_count(labels.ravel(), base, cube_off, in_cube, local)
     small = np.int32 if len(cells) * 2**d < 2**31 else np.int64  # corners, neighbours
     out = (_empty(n, np.int64), _empty(n, np.int8), _empty((n, m), small),
-           _empty((n, m), np.int8), _empty((n, m), small))  # written on the pool's threads
+           _empty((n, m), labels.dtype), _empty((n, m), small))  # written on the pool's threads
     in_parallel(_kuhn_active_rows, pieces(0, len(cells)), labels.ravel(), base, cells, cube_off,
                 in_cube, direction, nb_perm, ncell, local, out)
     return *out, coords
@@ -408,20 +409,20 @@ def _cell_neighbours(cells, coords, cstride, cell_shape):
 # gathers over all d! simplices of every cell (a quarter of a brain's extraction).
 @numba.njit(cache=True, nogil=True)
 def _kuhn_active_count(labels, base, cube_off, in_cube, local):
-    """Per (cell, permutation): its index among the active simplices, or -1, into
-    ``local``; their count."""
+    """Per (cell, permutation): its index among the active simplices (two labels or more,
+    no unknown corner), or -1, into ``local``; their count."""
     nperm, m = in_cube.shape
     nc = len(cube_off)
-    cl = np.empty(nc, np.int8)
+    cl = np.empty(nc, labels.dtype)
     n = 0
     for i in range(len(base)):
         for b in range(nc):
             cl[b] = labels[base[i] + cube_off[b]]
         for p in range(nperm):
-            s = 0
-            for j in range(m):
-                s += cl[in_cube[p, j]]
-            if 0 < s < m:
+            least = most = cl[in_cube[p, 0]]
+            for j in range(1, m):
+                least, most = min(least, cl[in_cube[p, j]]), max(most, cl[in_cube[p, j]])
+            if least >= 0 and least != most:  # two labels or more, none unknown
                 local[i * nperm + p] = n
                 n += 1
             else:
@@ -605,7 +606,7 @@ def _block_kept(tets, P, W, flat, lo, hi, low, high, unknown, shape, labels, act
     """Of a block's triangulation ``tets`` ``(m, 4)`` (positively ordered indices into
     lattice points ``P``, with weights ``W`` and flat indices ``flat``): those with their
     centroid in the block ``[lo, hi)`` and in the star, as rows of flat indices, each
-    sorted (with ``active``, only those with corners of both ``labels`` 0 and 1, flat), and
+    sorted (with ``active``, only those whose corners carry two ``labels`` or more, flat), and
     the volume of all of them (6 times, an integer). Also how far ``(2, 3)`` the box
     ``[low, high)`` (clipped to the lattice) must grow below and above along each axis to
     certify every tetrahedron with its centroid in the star that meets the closed block
@@ -637,12 +638,12 @@ def _block_kept(tets, P, W, flat, lo, hi, low, high, unknown, shape, labels, act
             if high[a] < shape[a]:
                 grow[1, a] = max(grow[1, a], np.int64(np.floor(x + ball[3])) + 1 - high[a])
         volume += inside * _orient(P, tets[t, 0], tets[t, 1], tets[t, 2], tets[t, 3])
-        if inside and active:
-            least, most = 1, 0
-            for j in range(4):
+        if inside and active:  # (corners of Q: none unknown)
+            least = most = labels[flat[tets[t, 0]]]
+            for j in range(1, 4):
                 c = labels[flat[tets[t, j]]]
                 least, most = min(least, c), max(most, c)
-            inside = least == 0 and most == 1
+            inside = least != most
         keep[t] = inside
     out = np.empty((keep.sum(), 4), np.int64)
     r = 0
@@ -659,7 +660,7 @@ def _block_fill(labels: np.ndarray, block: int, margin: int, active: bool = Fals
     """The 3D fill (``hole_fill``'s) of the unknown points (``labels`` -1) assembled from
     blocks of about ``block`` cells a side, on two threads; None where it cannot vouch for
     the result (the caller then builds the global one). With ``active``, only the active
-    tetrahedra (corners labelled 0 and 1).
+    tetrahedra (corners of two labels or more).
 
     Soundness. The blocks ``B = [lo, hi)`` tile the lattice's cells (half-open: each point
     of space in exactly one). Block B triangulates ``Q_B``, the points of Q in a box
@@ -798,7 +799,7 @@ def hole_fill(labels: np.ndarray, qhull: bool = False, *, active: bool = False,
     where it cannot vouch for its result: unknown points on the lattice's border, or a
     block triangulation that misses a global tetrahedron.
 
-    With ``active``, only the active simplices (corners labelled 0 and 1): half of them
+    With ``active``, only the active simplices (corners of two labels or more): half of them
     on a brain's band, and all that an extraction keeps.
 
     Returns:
@@ -823,9 +824,9 @@ def hole_fill(labels: np.ndarray, qhull: bool = False, *, active: bool = False,
     else:
         simp, _ = delaunay(_compressed(pts.astype(np.float64)), w, strict=False)
     s = _in_star(simp, pts, flat, unknown.ravel(), np.array(labels.shape))
-    if active:
+    if active:  # (the star's valid points: no unknown corner)
         lab = labels.ravel()[s]
-        s = s[(lab.min(axis=1) == 0) & (lab.max(axis=1) == 1)]
+        s = s[lab.min(axis=1) != lab.max(axis=1)]
     return _sorted_rows(s)
 
 
