@@ -18,6 +18,7 @@ if TYPE_CHECKING:
     from . import plot as plot
     from . import solvers as solvers
     from ._extraction.extract import extract as extract
+    from ._extraction.extract import extract_labels as extract_labels
     from ._extraction.extract import extract_volume as extract_volume
     from ._extraction.segment import segment as segment
     from ._extraction.segment import threshold as threshold
@@ -39,6 +40,7 @@ if TYPE_CHECKING:
     from ._verification.topology import inside_surface as inside_surface
     from ._verification.topology import is_closed as is_closed
     from ._verification.topology import is_manifold as is_manifold
+    from ._verification.topology import label_inclusion as label_inclusion
     from ._verification.topology import measure as measure
     from ._verification.topology import point_inclusion as point_inclusion
     from ._verification.topology import signed_volume as signed_volume

@@ -13,7 +13,8 @@ class DualMesh(eqx.Module):
     """The Dual Marching Tetrahedra mesh of a segmented tessellation.
 
     One vertex per *active* simplex (a triangle in 2D, a tetrahedron in 3D, with at least
-    one inside and one outside corner). Everything except ``positions`` is fixed topology
+    one inside and one outside corner; in a label map's mesh, :func:`dmtjax.extract_labels`,
+    with corners of two labels or more). Everything except ``positions`` is fixed topology
     and geometry of the tessellation; ``positions`` are the variables that smoothing moves.
     All arrays are NumPy arrays as built by :func:`dmtjax.extract`; ``positions`` may be a
     JAX array after smoothing. Write ``n`` vertices, dimension ``d`` (2 or 3).
@@ -22,7 +23,9 @@ class DualMesh(eqx.Module):
 
     - Corners of every simplex are ordered positively: ``det(c1 - c0, ..., cd - c0) > 0``.
     - Facet ``j`` of a simplex is the facet opposite its corner ``j``.
-    - Labels: 1 inside, 0 outside (unknown points take no part in the tessellation).
+    - Labels: 1 inside, 0 outside (unknown points take no part in the tessellation); a
+      label map's labels are its own, and of an edge's two labels the larger plays
+      inside, the smaller outside, in everything below.
     - *Polygons* are stored as rings in CSR form: ring ``p`` is
       ``ring_vertices[ring_offsets[p]:ring_offsets[p + 1]]``. In 3D there is one ring per
       active edge of the tessellation (an edge with an inside and an outside endpoint): the
@@ -32,8 +35,11 @@ class DualMesh(eqx.Module):
       around an inside region run counter-clockwise). ``ring_next[k]`` is the corner of
       vertex ``ring_vertices[k]`` whose opposite facet is shared with the next vertex of
       its ring (``neighbors[v, ring_next[k]]`` is that vertex, or -1 at the end of an open
-      ring). ``ring_edge[k]`` (3D only) holds the corners (inside, outside) of that vertex's
-      simplex that are the endpoints of the ring's active edge.
+      ring). ``ring_edge[k]`` holds the corners (inside, outside) of that vertex's
+      simplex that are the endpoints of the ring's active edge (2D: of the edge it leaves
+      by). In 2D a label map's curve also ends at a *junction* (a triangle with three
+      labels), open there: its ``ring_next`` is then the corner of the facet it came in
+      by, and ``ring_edge`` that facet's ends.
     - A ring is *closed* when its last vertex connects back to its first; an open ring ends
       where the surface reaches the boundary of the tessellation (the convex hull of
       scattered points, or the edge of an unpadded volume).
@@ -82,6 +88,16 @@ class DualMesh(eqx.Module):
     @property
     def n_rings(self) -> int:
         return int(self.ring_offsets.shape[0] - 1)
+
+    @property
+    def ring_labels(self) -> np.ndarray:
+        """``(n_rings, 2)``: each ring's labels (inside, outside), the labels of its active
+        edge's ends (2D: of an edge its curve crosses): the larger first, and the polygon
+        faces from the first to the second (a binary mesh's: ``(1, 0)``)."""
+        first = np.asarray(self.ring_offsets)[:-1]
+        v = np.asarray(self.ring_vertices)[first].astype(np.int64)
+        edge = np.asarray(self.ring_edge)[first].astype(np.int64)
+        return np.asarray(self.labels)[v[:, None], edge]
 
     def rings(self) -> list[np.ndarray]:
         """Each ring's vertex indices, in order (without repeating the first)."""
@@ -139,9 +155,11 @@ class DualMesh(eqx.Module):
         closed = np.asarray(self.ring_closed)
         return [np.append(r, r[0]) if c else r for r, c in zip(self.rings(), closed)]
 
-    def surface(self, kind: str = "conforming"):
-        """Triangles (3D) or segments (2D) drawn on the dual complex; see :func:`dmtjax.surface`."""
-        return _surface(self, kind=kind)
+    def surface(self, kind: str = "conforming", *, labels: int | None = None,
+                face_labels: bool = False):
+        """Triangles (3D) or segments (2D) drawn on the dual complex (with ``labels``, one
+        label's closed surface); see :func:`dmtjax.surface`."""
+        return _surface(self, kind=kind, labels=labels, face_labels=face_labels)
 
     def write(self, path, kind: str = "conforming", *, attributes: bool = False) -> None:
         """Write the surface to a file; see :func:`dmtjax.io.write_mesh`."""

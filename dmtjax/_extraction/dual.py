@@ -456,7 +456,6 @@ def _rings_2d(labels, nb):
     vertex, without junctions); one starts at its entry without predecessor, else
     (closed) at its smallest.
     """
-    n = len(labels)
     j = np.arange(3)
     # The curve leaves through the counter-clockwise edge (j+1 -> j+2) that goes from the
     # smaller label (outside) to the larger (inside); that keeps the inside on its left.

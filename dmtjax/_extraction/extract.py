@@ -573,3 +573,113 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
     nb[:nk] = np.where(facets[:nk], nb[:nk], kuhn_nb)
     return build(xyz, s, lab, dens, nb, sim_ids, inputs)
 
+
+
+def _codes(lab: np.ndarray, extra: list[int], unknown: np.ndarray | None):
+    """The label map's distinct values (with ``extra``, but not those of the ``unknown``
+    voxels), sorted, and each voxel's index among them (-1 unknown), in the smallest of
+    int8, int16, int32 that holds them: ordered codes, so that the extraction's kernels
+    compile once per code width whatever the label values."""
+    known = lab if unknown is None else lab[~unknown]
+    ends = [int(known.min()), int(known.max())] if known.size else []
+    low, high = min(ends + extra), max(ends + extra)
+    if high - low < 1 << 24:  # a table over the range: two passes, no sort
+        present = np.bincount(np.subtract(known, low, dtype=np.intp).ravel(),
+                              minlength=high - low + 1) > 0
+        present[np.asarray(extra, np.intp) - low] = True
+        values = np.flatnonzero(present) + low
+        codes = (np.cumsum(present) - 1)[np.subtract(lab, low, dtype=np.intp)]
+    else:
+        values = np.union1d(np.unique(known), extra)
+        codes = np.searchsorted(values, lab)
+    k = len(values)
+    codes = codes.astype(np.int8 if k < 2**7 else np.int16 if k < 2**15 else np.int32)
+    if unknown is not None:
+        codes[unknown] = -1
+    return values, codes
+
+
+def _label_value(name: str, v) -> int:
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer label, got {v!r}")
+    return int(v)
+
+
+def extract_labels(
+    labels: Int[np.ndarray, "*shape"],
+    *,
+    spacing: float | tuple[float, ...] = 1.0,
+    origin: float | tuple[float, ...] = 0.0,
+    affine: Float[np.ndarray, "d+1 d+1"] | None = None,
+    pad: bool = True,
+    background: int = 0,
+    unknown: int | np.ndarray | None = None,
+) -> DualMesh:
+    """The dual mesh of a label map (a 2D or 3D integer array, one label per voxel): the
+    walls between all its labels at once, on the Kuhn lattice of :func:`extract_volume`.
+
+    A simplex is active when its corners carry two labels or more, an edge when its ends
+    do; the polygon (3D) about an active edge, or the curve (2D) across active edges,
+    separates its two labels, and every vertex inside its own simplex keeps every corner
+    on its own label's side, for every pair of labels at once. Vertices of simplices with
+    three or four labels are the *junctions*; smoothing treats them like any other vertex
+    (their neighbours are the vertices across their active facets).
+
+    Orientation, as :class:`DualMesh`'s for a binary segmentation with its inside the
+    larger label: ``mesh.ring_labels[p] = (a, b)`` with ``a > b``, and polygon ``p``
+    faces from ``a`` to ``b`` (its normal points into ``b``); a 2D curve has ``a`` on its
+    left. A 2D curve ends at each junction it meets (``ring_closed`` is then false:
+    each label's own surface, ``mesh.surface(labels=L)``, is closed). A map with labels
+    0 and 1 gives :func:`extract_volume`'s mesh of it (but for ``densities``).
+
+    Args:
+        labels: ``(n0, n1)`` or ``(n0, n1, n2)`` integer labels.
+        spacing, origin, affine: the voxels' positions, as for :func:`extract_volume`.
+        pad: surround the map by one layer of ``background`` voxels, which closes every
+            label's surface where it touches the map's edge. Padding corners have
+            ``corners`` -1.
+        background: the label of the padding, a label like the others.
+        unknown: a label value, or a boolean mask of ``labels``' shape: those voxels drop
+            out and their holes are filled as :func:`extract_volume` fills its unknown
+            band's.
+
+    Returns:
+        The :class:`DualMesh`: ``labels`` the corners' label values (the map's dtype),
+        ``densities`` the same values as floats, the rest as from
+        :func:`extract_volume`; empty when the map (padding included) has one label.
+    """
+    lab = as_native(np.asarray(labels))
+    if not np.issubdtype(lab.dtype, np.integer):
+        raise ValueError(f"labels must be an integer array, got dtype {lab.dtype}")
+    if lab.ndim not in (2, 3):
+        raise ValueError(f"labels must be a 2D or 3D array, got shape {lab.shape}")
+    if lab.size == 0:
+        raise ValueError(f"labels is empty: shape {lab.shape}")
+    background = _label_value("background", background)
+    mask = None
+    if unknown is not None:
+        if np.ndim(unknown) == 0 and not isinstance(unknown, (bool, np.bool_)):
+            value = _label_value("unknown", unknown)
+            mask = lab == value
+            if not mask.any():
+                raise ValueError(f"unknown={value} is not a label of the map")
+            if pad and value == background:
+                raise ValueError(f"unknown={value} is the background, which pads the map")
+        else:
+            mask = np.asarray(unknown)
+            if mask.dtype != np.bool_ or mask.shape != lab.shape:
+                raise ValueError(f"unknown must be a label or a boolean mask of shape "
+                                 f"{lab.shape}, got {mask.dtype} {mask.shape}")
+        if mask.all() and not pad:
+            raise ValueError("every voxel is unknown")
+    d = lab.ndim
+    n = np.array(lab.shape) + 1  # padding included
+    if affine is not None:
+        a = _checked_affine(affine, spacing, origin, d, n, np.float64)
+        return mapped(extract_labels(lab, pad=pad, background=background, unknown=mask), a)
+    spacing, origin = _checked_grid(spacing, origin, d, n, np.float64)
+    values, codes = _codes(lab, [background] if pad else [], mask)
+    pad_code = int(np.searchsorted(values, background))
+    mesh = _lattice_mesh(codes, lab, pad, pad_code, float(background), spacing, origin,
+                         np.float64)
+    return eqx.tree_at(lambda m: m.labels, mesh, values.astype(lab.dtype)[mesh.labels])

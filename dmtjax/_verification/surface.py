@@ -141,7 +141,8 @@ def _edge_index(mesh: DualMesh, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.searchsorted(keys, np.minimum(a, b) * n + np.maximum(a, b))
 
 
-def surface(mesh: DualMesh, kind: str = "conforming", x=None):
+def surface(mesh: DualMesh, kind: str = "conforming", x=None, *, labels: int | None = None,
+            face_labels: bool = False):
     """A triangle surface (3D) or segment curve (2D) on the dual complex.
 
     ``kind="conforming"`` (default): every triangle lies inside a single simplex or in
@@ -170,16 +171,50 @@ def surface(mesh: DualMesh, kind: str = "conforming", x=None):
     Both are oriented outwards: triangles counter-clockwise seen from outside; 2D
     segments with the inside on their left. Open rings (at the boundary) stay open.
 
+    A label map's mesh (:func:`dmtjax.extract_labels`) gives the network of all its
+    walls, each once, facing from the larger of its two labels to the smaller
+    (``face_labels``: the pair of each cell); with ``labels=L``, label ``L``'s own
+    surface: the cells of the walls with ``L`` on one side, turned where needed to face
+    away from ``L``, closed where the mesh is (padded), with its points alone.
+
     Args:
         mesh: the dual mesh.
         kind: "conforming" or "fan".
         x: optional ``(n, d)`` positions to use instead of ``mesh.positions``.
+        labels: optional, one label: that label's surface.
+        face_labels: also return each cell's labels ``(c, 2)``: the labels it faces from
+            and into (``mesh.ring_labels`` of its ring; ``L`` first with ``labels=L``).
 
     Returns:
-        ``(points (p, d), cells)``: triangles ``(t, 3)`` in 3D or segments ``(s, 2)`` in
-        2D, indices into points. The first ``n`` points are the positions, then (3D) the
-        ``mesh.n_rings`` hubs, then the facet points kept, in the order of ``mesh.edges``.
+        ``(points (p, d), cells)`` (and the cells' labels): triangles ``(t, 3)`` in 3D or
+        segments ``(s, 2)`` in 2D, indices into points. The first ``n`` points are the
+        positions, then (3D) the ``mesh.n_rings`` hubs, then the facet points kept, in
+        the order of ``mesh.edges`` (with ``labels``, those of them that the label's
+        cells use, in that order).
     """
+    pts, cells, ring = _network(mesh, kind, x)
+    if labels is None and not face_labels:
+        return pts, cells
+    pairs = np.asarray(mesh.ring_labels)[ring]
+    if labels is not None:
+        pts, cells, pairs = _one_label(pts, cells, pairs, labels)
+    return (pts, cells, pairs) if face_labels else (pts, cells)
+
+
+def _one_label(pts, cells, pairs, label):
+    """Label ``label``'s cells of a network ``(pts, cells)`` with the cells' ``pairs``:
+    those with ``label`` on one side, reversed where it is the second (so that all face
+    away from it), on the points they use alone."""
+    keep = (pairs == label).any(axis=1)
+    cells, pairs = cells[keep], pairs[keep]
+    turn = pairs[:, 1] == label
+    cells[turn], pairs[turn] = cells[turn, ::-1], pairs[turn, ::-1]
+    used, cells = np.unique(cells, return_inverse=True)
+    return pts[used], cells.reshape(-1, pts.shape[1]), pairs
+
+
+def _network(mesh: DualMesh, kind: str, x):
+    """:func:`surface`'s points and cells, and each cell's ring."""
     if kind not in ("conforming", "fan"):
         raise ValueError(f"kind must be 'conforming' or 'fan', got {kind!r}")
     x = np.asarray(mesh.positions if x is None else x, np.float64)
@@ -189,24 +224,26 @@ def surface(mesh: DualMesh, kind: str = "conforming", x=None):
     u, v = verts[entry], verts[nxt]
     if kind == "fan":
         if d == 2:
-            return x, np.stack([u, v], axis=1)
+            return x, np.stack([u, v], axis=1), ring
         first = verts[np.asarray(mesh.ring_offsets)[:-1]][ring]
         tri = np.stack([first, u, v], axis=1)
-        return x, tri[(u != first) & (v != first)]
+        fan = (u != first) & (v != first)
+        return x, tri[fan], ring[fan]
     fp, straight = _crossings(mesh, x)
     keep = ~straight  # facet points that stay
     link = _edge_index(mesh, u, v)
     f = n + (0 if d == 2 else mesh.n_rings) + (np.cumsum(keep) - 1)[link]
     s, k = straight[link], keep[link]
+    rings = np.concatenate([ring[s], ring[k], ring[k]])
     if d == 2:
         pts = np.concatenate([x, fp[keep]])
         return pts, np.concatenate([np.stack([u, v], 1)[s], np.stack([u, f], 1)[k],
-                                    np.stack([f, v], 1)[k]])
+                                    np.stack([f, v], 1)[k]]), rings
     pts = np.concatenate([x, _hubs(mesh, x), fp[keep]])
     h = n + ring
     tri = np.concatenate([np.stack([h, u, v], 1)[s], np.stack([h, u, f], 1)[k],
                           np.stack([h, f, v], 1)[k]])
-    return pts, tri
+    return pts, tri, rings
 
 
 def _hubs(mesh: DualMesh, x: np.ndarray) -> np.ndarray:

@@ -10,7 +10,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .._mesh import DualMesh
 from .._util.threads import in_parallel, pieces
-from .surface import _ring_links, barycentric_np, surface
+from .surface import _one_label, _ring_links, barycentric_np, surface
 
 
 def boundary_edges(mesh: DualMesh) -> Int[np.ndarray, "b 2"]:
@@ -287,18 +287,29 @@ def _winding(mesh: DualMesh, points, kind: str, count=_crossings, surf=None):
     if not is_closed(mesh):
         raise ValueError("the surface is open: inside/outside is undefined "
                          f"({len(boundary_edges(mesh))} open rings)")
+    points = _checked_points(points, mesh.dim)
+    pts, cells = surface(mesh, kind=kind) if surf is None else surf
+    return _surface_winding(pts, cells, points, count), (pts, cells)
+
+
+def _checked_points(points, d: int) -> np.ndarray:
     points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != mesh.dim:
-        raise ValueError(f"points must have shape (N, {mesh.dim}), got {points.shape}")
+    if points.ndim != 2 or points.shape[1] != d:
+        raise ValueError(f"points must have shape (N, {d}), got {points.shape}")
     if not np.issubdtype(points.dtype, np.number) or np.iscomplexobj(points):
         raise ValueError(f"points must be real numbers, got dtype {points.dtype}")
     points = points.astype(np.float64)
     if not np.isfinite(points).all():
         raise ValueError("points contain NaN or inf")
-    pts, cells = surface(mesh, kind=kind) if surf is None else surf
+    return points
+
+
+def _surface_winding(pts, cells, points, count=_crossings) -> np.ndarray:
+    """The winding numbers ``(N,)`` of the closed surface ``(pts, cells)`` about the
+    (checked, float64) ``points``."""
     w = np.zeros(len(points), np.int64)
     if len(cells) == 0:
-        return w, (pts, cells)
+        return w
     if not np.isfinite(pts).all():
         raise ValueError("the surface has non-finite vertex positions")
     # Outside the bounding box the winding number is 0; inside it, normalised coordinates.
@@ -306,10 +317,70 @@ def _winding(mesh: DualMesh, points, kind: str, count=_crossings, surf=None):
     near = np.all((points >= lo) & (points <= hi), axis=1)
     if near.any():
         p, q, _ = _normalised(pts, points[near])
-        r = _R2 if mesh.dim == 2 else _R3
+        r = _R2 if pts.shape[1] == 2 else _R3
         p, q = _rotated(p, r), _rotated(q, r)
         w[near] = count(p, cells, q)
-    return w, (pts, cells)
+    return w
+
+
+def _cells_closed(cells: np.ndarray) -> bool:
+    """Whether a triangle surface's every directed edge is matched by one the other way
+    (3D), or every point of a curve ends as many segments as it starts (2D)."""
+    if len(cells) == 0:
+        return True
+    n = int(cells.max()) + 1
+    if cells.shape[1] == 2:
+        return np.array_equal(np.bincount(cells[:, 0], minlength=n),
+                              np.bincount(cells[:, 1], minlength=n))
+    e = cells[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)
+    return np.array_equal(np.sort(e[:, 0] * n + e[:, 1]), np.sort(e[:, 1] * n + e[:, 0]))
+
+
+def label_inclusion(mesh: DualMesh, points: Float[np.ndarray, "N d"],
+                    labels: Int[np.ndarray, " N"], kind: str = "conforming"
+                    ) -> tuple[dict[int, int], int]:
+    """Count the points on the wrong side of their own label's surface (a label map's
+    mesh, :func:`dmtjax.extract_labels`).
+
+    Label ``L``'s surface (``mesh.surface(labels=L)``) faces away from ``L``; the winding
+    number ``w`` about a point of label ``L`` is right when it is ``w_in``: 1 where that
+    surface encloses ``L`` (its signed volume is positive), 0 where it encloses the rest
+    (``L`` is outside, as the background of a padded map is). As :func:`point_inclusion`:
+    exact ray crossings in coordinates normalised by each surface's bounding box, so the
+    result does not depend on the mesh's scale. A label without walls is wrong for all
+    its points, unless the mesh has none at all and the points carry one label (a map
+    of one label). Pass the points to check only (a map's unknown voxels left out).
+
+    Returns:
+        ``(per_label, total)``: ``{label: number of its points with w != w_in}`` for
+        every label of ``labels``, and their sum.
+
+    Raises:
+        ValueError: for a label's open surface (``pad=False`` where it touches the
+            map's edge), no points, labels not an integer array of shape ``(N,)``, or
+            points not of shape ``(N, d)`` or not finite.
+    """
+    points = _checked_points(points, mesh.dim)
+    labels = np.asarray(labels)
+    if labels.shape != (len(points),) or not np.issubdtype(labels.dtype, np.integer):
+        raise ValueError(f"labels must be integers of shape ({len(points)},), got "
+                         f"{labels.dtype} {labels.shape}")
+    if len(labels) == 0:
+        raise ValueError("no points to check")
+    pts, cells, pairs = surface(mesh, kind=kind, face_labels=True)
+    values = np.unique(labels)
+    wrong = {}
+    for value in values.tolist():
+        own = labels == value
+        if not (pairs == value).any():
+            wrong[value] = 0 if len(cells) == 0 and len(values) == 1 else int(own.sum())
+            continue
+        p, c, _ = _one_label(pts, cells, pairs, value)
+        if not _cells_closed(c):
+            raise ValueError(f"label {value}'s surface is open: inside/outside is undefined")
+        w_in = 1 if _normalised_volume(p, c)[0] > 0 else 0
+        wrong[value] = int(np.sum(_surface_winding(p, c, points[own]) != w_in))
+    return wrong, sum(wrong.values())
 
 
 def inside_surface(mesh: DualMesh, points: Float[np.ndarray, "N d"],
