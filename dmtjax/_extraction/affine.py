@@ -58,7 +58,9 @@ def _turned_over(mesh: DualMesh, coords: np.ndarray) -> dict:
 
     In the reversed ring a vertex's next one is its old predecessor, across its other
     active facet: in 3D the facet opposite the corner that is neither an end of the ring's
-    edge nor the old ``ring_next``; in 2D the other of the two facets the curve crosses.
+    edge nor the old ``ring_next``; in 2D the other of the two facets the curve crosses
+    (a label map's junction keeps its entries' facets: a curve that started there now
+    ends there, and the other way round).
     """
     d = mesh.dim
     swap = np.r_[np.arange(d - 1), d, d - 1]  # old corner c is new corner swap[c]
@@ -77,9 +79,13 @@ def _turned_over(mesh: DualMesh, coords: np.ndarray) -> dict:
         edge = swap[edge]
     else:
         lab = labels[verts]
-        crossed = lab[:, [1, 2, 0]] != lab[:, [2, 0, 1]]  # corner j: its facet has both labels
-        nxt = swap[crossed @ np.arange(3) - old_next]
-        edge = np.stack([(nxt + 2) % 3, (nxt + 1) % 3], axis=1)
+        crossed = lab[:, [1, 2, 0]] != lab[:, [2, 0, 1]]  # corner j: its facet has two labels
+        # A junction's (three labels) entries keep their facet: a curve's start becomes
+        # its end, across the same facet, and the other way round.
+        three = crossed.all(axis=1)
+        nxt = swap[np.where(three, old_next, crossed @ np.arange(3) - old_next)]
+        edge = np.where(three[:, None], swap[np.asarray(mesh.ring_edge, np.int64)[src]],
+                        np.stack([(nxt + 2) % 3, (nxt + 1) % 3], axis=1))
     return {"simplices": coords[:, swap], "labels": labels[:, swap],
             "densities": np.asarray(mesh.densities)[:, swap],
             "corners": np.asarray(mesh.corners)[:, swap],

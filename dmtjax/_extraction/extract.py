@@ -576,24 +576,23 @@ def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> Dua
 
 
 def _codes(lab: np.ndarray, extra: list[int], unknown: np.ndarray | None):
-    """The label map's distinct values (with ``extra``, but not those of the ``unknown``
-    voxels), sorted, and each voxel's index among them (-1 unknown), in the smallest of
-    int8, int16, int32 that holds them: ordered codes, so that the extraction's kernels
-    compile once per code width whatever the label values."""
+    """Ordered codes of a label map's values (and of ``extra``, but not of the
+    ``unknown`` voxels): each voxel's code (-1 unknown) in int8 or int16 where they fit,
+    so that the extraction's kernels compile once per code width whatever the label
+    values, and the sorted values ``(k,)`` that codes ``0..k-1`` stand for. Over a range
+    of fewer than 2^15 values the codes are the values less the least (one pass, no
+    table); otherwise the values' ranks (int32 from 2^15 distinct values)."""
     known = lab if unknown is None else lab[~unknown]
     ends = [int(known.min()), int(known.max())] if known.size else []
     low, high = min(ends + extra), max(ends + extra)
-    if high - low < 1 << 24:  # a table over the range: two passes, no sort
-        present = np.bincount(np.subtract(known, low, dtype=np.intp).ravel(),
-                              minlength=high - low + 1) > 0
-        present[np.asarray(extra, np.intp) - low] = True
-        values = np.flatnonzero(present) + low
-        codes = (np.cumsum(present) - 1)[np.subtract(lab, low, dtype=np.intp)]
+    if high - low < 2**15 - 1:
+        code = np.int8 if high - low < 2**7 - 1 else np.int16
+        codes = np.subtract(lab, low, dtype=code, casting="unsafe")  # exact: in range
+        values = np.arange(low, high + 1)
     else:
         values = np.union1d(np.unique(known), extra)
-        codes = np.searchsorted(values, lab)
-    k = len(values)
-    codes = codes.astype(np.int8 if k < 2**7 else np.int16 if k < 2**15 else np.int32)
+        code = np.int16 if len(values) < 2**15 else np.int32
+        codes = np.searchsorted(values, lab).astype(code)
     if unknown is not None:
         codes[unknown] = -1
     return values, codes
@@ -679,7 +678,6 @@ def extract_labels(
         return mapped(extract_labels(lab, pad=pad, background=background, unknown=mask), a)
     spacing, origin = _checked_grid(spacing, origin, d, n, np.float64)
     values, codes = _codes(lab, [background] if pad else [], mask)
-    pad_code = int(np.searchsorted(values, background))
-    mesh = _lattice_mesh(codes, lab, pad, pad_code, float(background), spacing, origin,
-                         np.float64)
+    mesh = _lattice_mesh(codes, lab, pad, int(np.searchsorted(values, background)),
+                         float(background), spacing, origin, np.float64)
     return eqx.tree_at(lambda m: m.labels, mesh, values.astype(lab.dtype)[mesh.labels])
