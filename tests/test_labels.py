@@ -130,6 +130,12 @@ def test_label_inclusion_after_extract_and_relax(shape):
             smooth = dmtjax.relax(mesh, 15).mesh
             assert dmtjax.vertices_in_simplices(smooth).all()
             assert dmtjax.label_inclusion(smooth, pts, labels)[1] == 0
+    # Every criterion runs on a label mesh; optimize keeps the labels too.
+    for name in ("vector", "energy", "area", "laplacian", "bending"):
+        assert np.isfinite(float(getattr(dmtjax.criteria, name)(mesh.positions, mesh)))
+    smooth = dmtjax.optimize(mesh, "vector", max_steps=20).mesh
+    assert dmtjax.vertices_in_simplices(smooth).all()
+    assert dmtjax.label_inclusion(smooth, pts, labels)[1] == 0
     # The check can fail: vertices thrown out of their simplices, or labels swapped.
     rng = np.random.default_rng(0)
     thrown = mesh.with_positions(mesh.positions + rng.normal(0, 0.6, mesh.positions.shape))

@@ -620,9 +620,18 @@ def extract_labels(
     A simplex is active when its corners carry two labels or more, an edge when its ends
     do; the polygon (3D) about an active edge, or the curve (2D) across active edges,
     separates its two labels, and every vertex inside its own simplex keeps every corner
-    on its own label's side, for every pair of labels at once. Vertices of simplices with
-    three or four labels are the *junctions*; smoothing treats them like any other vertex
-    (their neighbours are the vertices across their active facets).
+    on its own label's side, for every pair of labels at once (:func:`dmtjax.label_inclusion`
+    counts the voxels on a wrong side). Vertices of simplices with three or four labels
+    are the *junctions*.
+
+    Smoothing treats a junction like any other vertex: its neighbours are the vertices
+    across its active facets, whatever their labels (Frisken's SurfaceNets restricts a
+    junction to junction neighbours, which keeps junction curves sharp). The guarantee
+    needs no restriction: every vertex stays in its own simplex, which keeps every corner
+    on its own label's side. And :func:`dmtjax.relax` is the descent of the energy over
+    the dual edges (``criteria.energy``) that it records and that :func:`dmtjax.optimize`
+    and the criteria share; restricted neighbours would descend another energy. A
+    junction curve rounds off, by no more than its simplices' width.
 
     Orientation, as :class:`DualMesh`'s for a binary segmentation with its inside the
     larger label: ``mesh.ring_labels[p] = (a, b)`` with ``a > b``, and polygon ``p``
