@@ -7,7 +7,7 @@ import pytest
 from helpers import ball, torus
 
 import dmtjax
-from dmtjax._surface import barycentric_np
+from dmtjax._verification.surface import barycentric_np
 
 # Every field but densities (a label map's are its label values).
 FIELDS = ("positions", "simplices", "neighbors", "edges", "labels", "corners", "simplex_ids",
