@@ -29,6 +29,9 @@ def test_binary_map_is_extract_volume():
     mesh = dmtjax.extract_labels((vol >= 0).astype(np.int16), spacing=(1, 2, 0.5))
     _same(dmtjax.extract_volume(vol, t_in=0.0, spacing=(1, 2, 0.5)), mesh)
     assert mesh.n_rings and (mesh.ring_labels == [1, 0]).all()
+    binary = (vol >= 0).astype(np.int16)  # as densities too: the same densities
+    np.testing.assert_array_equal(dmtjax.extract_volume(binary, t_in=1).densities,
+                                  dmtjax.extract_labels(binary).densities)
     # An unknown band: the label of segment's unknown points, and the same as a mask.
     seg = dmtjax.segment(vol, 0.2, -0.2)
     band = dmtjax.extract_volume(vol, t_in=0.2, t_out=-0.2)
@@ -184,6 +187,7 @@ def test_one_label_and_invalid_input():
     for bad, kw in [(lab.astype(float), {}), (lab[0, 0], {}), (np.zeros((0, 3), int), {}),
                     (lab, {"unknown": 99}), (lab, {"unknown": 0}),
                     (lab, {"unknown": np.ones((2, 3), bool)}), (lab, {"background": 1.5}),
+                    (lab.astype(np.uint8), {"background": -1}),
                     (lab, {"affine": np.eye(4), "spacing": 2})]:
         with pytest.raises(ValueError):
             dmtjax.extract_labels(bad, **kw)

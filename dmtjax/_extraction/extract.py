@@ -627,18 +627,18 @@ def extract_labels(
     Smoothing treats a junction like any other vertex: its neighbours are the vertices
     across its active facets, whatever their labels (Frisken's SurfaceNets restricts a
     junction to junction neighbours, which keeps junction curves sharp). The guarantee
-    needs no restriction: every vertex stays in its own simplex, which keeps every corner
-    on its own label's side. And :func:`dmtjax.relax` is the descent of the energy over
-    the dual edges (``criteria.energy``) that it records and that :func:`dmtjax.optimize`
-    and the criteria share; restricted neighbours would descend another energy. A
-    junction curve rounds off, by no more than its simplices' width.
+    needs no restriction, only each vertex in its own simplex; and :func:`dmtjax.relax`
+    descends the energy over the dual edges (``criteria.energy``) that it records and
+    that :func:`dmtjax.optimize` and the criteria share, which restricted neighbours
+    would change. A junction curve rounds off, by no more than its simplices' width.
 
     Orientation, as :class:`DualMesh`'s for a binary segmentation with its inside the
     larger label: ``mesh.ring_labels[p] = (a, b)`` with ``a > b``, and polygon ``p``
     faces from ``a`` to ``b`` (its normal points into ``b``); a 2D curve has ``a`` on its
     left. A 2D curve ends at each junction it meets (``ring_closed`` is then false:
-    each label's own surface, ``mesh.surface(labels=L)``, is closed). A map with labels
-    0 and 1 gives :func:`extract_volume`'s mesh of it (but for ``densities``).
+    each label's own surface, ``mesh.surface(labels=L)``, is closed). A map of labels 0
+    and 1 gives :func:`extract_volume`'s mesh of it at ``t_in=1`` (labels in the map's
+    dtype): the binary mesh is the two-label case of the same code.
 
     Args:
         labels: ``(n0, n1)`` or ``(n0, n1, n2)`` integer labels.
@@ -664,6 +664,8 @@ def extract_labels(
     if lab.size == 0:
         raise ValueError(f"labels is empty: shape {lab.shape}")
     background = _label_value("background", background)
+    if not np.iinfo(lab.dtype).min <= background <= np.iinfo(lab.dtype).max:
+        raise ValueError(f"background={background} is not a {lab.dtype} label")
     mask = None
     if unknown is not None:
         if np.ndim(unknown) == 0 and not isinstance(unknown, (bool, np.bool_)):

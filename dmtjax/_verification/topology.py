@@ -27,7 +27,9 @@ def boundary_edges(mesh: DualMesh) -> Int[np.ndarray, "b 2"]:
 
 
 def is_closed(mesh: DualMesh) -> bool:
-    """Whether every ring is closed (no boundary). An empty mesh is closed."""
+    """Whether every ring is closed (no boundary). An empty mesh is closed. (A 2D label
+    map's curves end at its junctions: there each label's own surface is closed,
+    ``mesh.surface(labels=L)``, which :func:`label_inclusion` checks.)"""
     return bool(np.all(np.asarray(mesh.ring_closed)))
 
 
