@@ -31,7 +31,7 @@ def check_thresholds(t_in, t_out=None, t_max=None) -> tuple[float, float | None,
     return t_in, t_out, t_max
 
 
-def threshold(values: Float[np.ndarray, "..."], spec: float | str, *, bins: int = 256) -> float:
+def threshold(values: Float[np.ndarray, " ..."], spec: float | str, *, bins: int = 256) -> float:
     """A threshold for :func:`segment` computed from the densities ``values``.
 
     ``spec``: a number (returned as it is), a percentile of the values (``"60%"``), or
