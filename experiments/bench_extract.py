@@ -18,6 +18,10 @@ Thresholds. The template is scaled to [0, 1]; its grey- and white-matter peaks l
 alone, or the band ``t_out=0.74``, ``t_in=0.82`` (324k unknown voxels). The EPI brain is
 400-1100 over a background near 0: ``t_in=250`` alone, or ``t_out=200``, ``t_in=300``.
 marching_cubes runs at the single threshold, or the band's middle.
+
+It prints the seconds and the ratios, and writes them with the date, commit, machine and
+load to ``experiments/results/bench_extract.json`` and the docs' generated table
+``docs/benchmarks/bench_extract.md`` (the cases run are listed in it).
 """
 
 import argparse
@@ -28,6 +32,7 @@ import sys
 import time
 
 import numpy as np
+from _common import provenance, status, write_results
 
 
 def ball(n):
@@ -61,13 +66,6 @@ CASES = {
     "EPI": ("epi", 250.0, None, 5),
     "EPI band": ("epi", 300.0, 200.0, 5),
 }
-
-
-def status(field: str) -> int:
-    """A size from /proc/self/status, in bytes (VmRSS: now, VmHWM: the peak)."""
-    with open("/proc/self/status") as f:
-        line = next(x for x in f if x.startswith(field + ":"))
-    return int(line.split()[1]) * 1024
 
 
 def run_case(name):
@@ -119,12 +117,15 @@ def main():
         ["ball64", "ball128", "ball256", "MNI152 WM", "MNI152 WM band", "EPI", "EPI band"]
     if args.big:
         names += ["ball512", "ball512 band"]
+    results = {"provenance": provenance(), "quick": args.quick, "big": args.big,
+               "volumes": [], "points": []}
     print(f"{'case':>15} {'shape':>15} {'unknown':>8} {'dual verts':>10} {'extract s':>9} "
           f"{'mc s':>6} {'ratio':>6} {'peak MiB':>8} {'B/voxel':>7} {'B/vertex':>8}")
     for name in names:
         out = subprocess.run([sys.executable, __file__, "--case", name], check=True,
                              capture_output=True, text=True).stdout
         r = json.loads(out.strip().splitlines()[-1])
+        results["volumes"].append(r)
         shape = "x".join(map(str, r["shape"]))
         print(f"{name:>15} {shape:>15} {r['unknown']:>8} {r['vertices']:>10} "
               f"{r['extract_s']:>9.2f} {r['mc_s']:>6.2f} {r['extract_s'] / r['mc_s']:>6.2f} "
@@ -137,6 +138,8 @@ def main():
 
     counts = [10**4, 10**5] if args.quick else [10**4, 10**5, 10**6]
     print(f"\n{'points':>8} {'dual verts':>10} {'extract s':>10} {'Delaunay s':>10} {'ratio':>6}")
+    dmtjax.extract(np.random.default_rng(1).random((100, 3)), np.zeros(100) - 0.5 +
+                   np.arange(100) % 2, t_in=0.0)  # compiles (or loads) its kernels, untimed
     rng = np.random.default_rng(0)
     for n in counts:
         pts = rng.random((n, 3))
@@ -148,6 +151,35 @@ def main():
         Delaunay(pts)
         t_del = time.perf_counter() - t
         print(f"{n:>8} {mesh.n_vertices:>10} {t_dmt:>10.3f} {t_del:>10.3f} {t_dmt / t_del:>6.2f}")
+        results["points"].append({"points": n, "vertices": mesh.n_vertices,
+                                  "extract_s": t_dmt, "delaunay_s": t_del})
+    write_results("bench_extract", results, table(results))
+
+
+def table(results) -> str:
+    """The docs' tables of the latest run: extract_volume against marching cubes (with its
+    peak memory), extract against Delaunay."""
+    mib = 2.0 ** 20
+    rows = ["`extract_volume` beside skimage's `marching_cubes` on the same volume, in the "
+            "same process (the least of a few interleaved runs), and the extraction's peak "
+            "memory above the process' size before it"
+            + (" (`--quick`)" if results["quick"] else "") + ".\n",
+            "| case | shape | unknown voxels | dual vertices | extract_volume | "
+            "marching_cubes | ratio | peak | per voxel | per dual vertex |",
+            "|---" * 10 + "|"]
+    for r in results["volumes"]:
+        rows.append(f"| {r['case']} | {'×'.join(map(str, r['shape']))} | {r['unknown']} "
+                    f"| {r['vertices']} | {r['extract_s']:.2f} s | {r['mc_s']:.2f} s "
+                    f"| {r['extract_s'] / r['mc_s']:.2f}x | {r['peak_bytes'] / mib:.0f} MiB "
+                    f"| {r['peak_bytes'] / r['voxels']:.1f} B "
+                    f"| {r['peak_bytes'] / max(r['vertices'], 1):.0f} B |")
+    rows += ["", "`extract` on random points (a ball's density) beside scipy's `Delaunay` of "
+             "the same points, one run each (after an untimed first call on a few points).\n",
+             "| points | dual vertices | extract | Delaunay | ratio |", "|---" * 5 + "|"]
+    for r in results["points"]:
+        rows.append(f"| {r['points']} | {r['vertices']} | {r['extract_s']:.3f} s "
+                    f"| {r['delaunay_s']:.3f} s | {r['extract_s'] / r['delaunay_s']:.2f}x |")
+    return "\n".join(rows) + "\n"
 
 
 if __name__ == "__main__":

@@ -10,6 +10,11 @@ projects by enumerating faces (any simplex), ``numpy-ortho`` with the orthoschem
 dmtjax itself uses on these meshes (``dmtjax/_smoothing/projection.py``), so that the ratio to it
 measures the implementation alone. Beside them VTK's vtkSurfaceNets3D (100 smoothing
 iterations on the same ball volume) when vtk is installed.
+
+It prints the rates and the ratios, and writes them with the date, commit, machine and load
+to ``experiments/results/bench_relax.json`` and the docs' generated table
+``docs/benchmarks/bench_relax.md`` (``--quick``: the two smaller lattices only, said so in
+the table).
 """
 
 import argparse
@@ -19,6 +24,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _common import provenance, write_results
 
 import dmtjax
 from dmtjax._smoothing import cpu as _host
@@ -131,6 +137,7 @@ def main():
     except ImportError:
         have_vtk = False
     sizes = [32, 88] if args.quick else [32, 88, 270]
+    results = {"provenance": provenance(), "quick": args.quick, "vtk": have_vtk, "rows": []}
     print(f"{'lattice':>8} {'vertices':>9} {'f32 upd/s':>10} {'f32 XLA':>10} {'f64 upd/s':>10} "
           f"{'numpy upd/s':>11} {'f32/numpy':>9} {'numpy-ortho':>11} {'f32/ortho':>9}"
           + (f" {'vtk upd/s':>10}" if have_vtk else ""))
@@ -159,8 +166,30 @@ def main():
                 f"{rates['numpy']:>11.3g} {rates['f32'] / rates['numpy']:>9.1f} "
                 f"{rates['ortho']:>11.3g} {rates['f32'] / rates['ortho']:>9.1f}")
         if have_vtk:
-            line += f" {vtk_rate(vol, numpy_to_vtk):>10.3g}"
+            rates["vtk"] = vtk_rate(vol, numpy_to_vtk)
+            line += f" {rates['vtk']:>10.3g}"
         print(line, flush=True)
+        results["rows"].append({"lattice": n, "vertices": nv, **rates})
+    write_results("bench_relax", results, table(results))
+
+
+def table(results) -> str:
+    """The docs' table of the latest run: vertex updates per second and the ratios."""
+    vtk = results["vtk"]
+    rows = ["Vertex updates per second of Jacobi relaxation, nothing recorded (the least of "
+            "three timed runs), and the ratios of dmtjax's float32 rate to the NumPy "
+            "versions measured in the same run" + (" (`--quick`)" if results["quick"] else "")
+            + ".\n",
+            "| lattice | dual vertices | float32 | float64 | float32, XLA step | NumPy (faces) "
+            "| float32 / NumPy | NumPy (orthoscheme) | float32 / NumPy (orthoscheme) |"
+            + (" VTK SurfaceNets3D |" if vtk else ""),
+            "|---" * (9 + vtk) + "|"]
+    for r in results["rows"]:
+        rows.append(f"| {r['lattice']}³ | {r['vertices']} | {r['f32']:.3g} | {r['f64']:.3g} "
+                    f"| {r['xla']:.3g} | {r['numpy']:.3g} | {r['f32'] / r['numpy']:.1f}x "
+                    f"| {r['ortho']:.3g} | {r['f32'] / r['ortho']:.1f}x |"
+                    + (f" {r['vtk']:.3g} |" if vtk else ""))
+    return "\n".join(rows) + "\n"
 
 
 def vtk_rate(vol, numpy_to_vtk):

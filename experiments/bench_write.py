@@ -20,6 +20,10 @@ timed), then the file's size and ``meshio.read`` of it, checked against the surf
 Times are wall seconds of one run each (the writes are seconds long; the page cache
 takes them, nothing is synced). ``--quick``: the first eighth of the triangles (all the
 points).
+
+It prints each write with its ratio to ``old`` on the same format, and writes them with the
+date, commit, machine and load to ``experiments/results/bench_write.json`` and the docs'
+generated table ``docs/benchmarks/bench_write.md``.
 """
 
 import argparse
@@ -30,6 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _common import provenance, write_results
 
 FORMATS = (".ply", ".stl", ".vtk", ".vtu", ".obj")
 
@@ -122,12 +127,37 @@ def main():
                     and (suffix == ".stl" or (np.array_equal(m.cells[0].data, tri)
                          and np.allclose(got, pts, rtol=0, atol=1e-4))))
             os.remove(path)
-            row = {"format": suffix, "writer": name, "write_s": round(t_write, 2),
-                   "MB": round(size / 1e6, 1), "meshio_read_s": round(t_read, 2),
-                   "same_mesh": bool(same)}
+            row = {"format": suffix, "writer": name, "write_s": t_write, "MB": size / 1e6,
+                   "meshio_read_s": t_read, "same_mesh": bool(same)}
+            old = next((r for r in rows if r["format"] == suffix and r["writer"] == "old"),
+                       None)
+            if old is not None:
+                row["old_over_this"] = old["write_s"] / t_write
             rows.append(row)
-            print(json.dumps(row), flush=True)
+            print(json.dumps({k: round(v, 2) if isinstance(v, float) else v
+                              for k, v in row.items()}), flush=True)
+    results = {"provenance": provenance(), "quick": a.quick, "points": len(pts),
+               "triangles": len(tri), "rows": rows}
+    write_results("bench_write", results, table(results))
     return rows
+
+
+def table(results) -> str:
+    """The docs' table of the latest run: each writer's seconds, size and meshio's read."""
+    lines = [f"The conforming surface of the MNI152 template's white-matter band, "
+             f"{results['points']} points and {results['triangles']} triangles"
+             + (" (`--quick`: the first eighth of the triangles)" if results["quick"] else "")
+             + "; one write each, into the page cache. `old`: the meshio calls `write_mesh` "
+             "made before; `new`: the default (float32 points); `new+attributes`: "
+             "`attributes=True`.\n",
+             "| format | writer | write | old / this | size | meshio.read | same mesh |",
+             "|---" * 7 + "|"]
+    for r in results["rows"]:
+        ratio = f"{r['old_over_this']:.1f}x" if "old_over_this" in r else ""
+        lines.append(f"| {r['format']} | {r['writer']} | {r['write_s']:.2f} s | {ratio} "
+                     f"| {r['MB']:.1f} MB | {r['meshio_read_s']:.2f} s "
+                     f"| {'yes' if r['same_mesh'] else 'no'} |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
