@@ -21,7 +21,12 @@ nav:
   - Reproduction: reproduction.md
   - Gallery: gallery.md
   - Architecture: architecture.md
-  - Benchmarks: benchmarks/bench_realscan.md
+  - Benchmarks:
+      - Real scans: benchmarks/bench_realscan.md
+      - Relaxation: benchmarks/bench_relax.md
+      - Extraction: benchmarks/bench_extract.md
+      - Files: benchmarks/bench_write.md
+      - Several devices: benchmarks/bench_shard.md
   - API:
       - api/index.md
       - Extraction: api/extraction.md

@@ -120,7 +120,7 @@ def _ring_segments(
     verts = jnp.asarray(mesh.ring_vertices)
     closed = jnp.asarray(mesh.ring_closed, dtype=bool)
     k = jnp.arange(verts.shape[0])
-    # Ring ids by repeating each id over its ring's slots (10x faster than a search).
+    # Ring ids by repeating each id over its ring's slots (faster than a search).
     ring = jnp.repeat(jnp.arange(offsets.shape[0] - 1), jnp.diff(offsets),
                       total_repeat_length=verts.shape[0])
     last = k + 1 == offsets[ring + 1]
@@ -232,7 +232,7 @@ def vector(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     if n == 0:
         return _zero(positions)
     # Over the neighbour table (the dual edges at v are its active facets), one coordinate
-    # column at a time: 4x faster on CPU than over the edge list (a scatter) or over
+    # column at a time: faster on CPU than over the edge list (a scatter) or over
     # (n, d+1, d) arrays (XLA:CPU vectorises reductions over an axis of 3 poorly).
     nb = jnp.asarray(mesh.neighbors)
     deg = jnp.sum(nb >= 0, axis=1)  # |E_v|
@@ -275,7 +275,7 @@ def _neighbor_columns(x, nb) -> list[list[Array]]:
     g = jnp.concatenate([x, jnp.zeros((1, d), x.dtype)]).at[jnp.where(nb >= 0, nb, n)].get(
         mode="promise_in_bounds")
     # Materialised: fused into its many uses, XLA would gather again at each (inside the
-    # smoothing loop, 6x slower).
+    # smoothing loop, several times slower).
     g = jax.lax.optimization_barrier(g)
     return [[jnp.where(nb[:, k] >= 0, g[:, k, c] - x[:, c], 0) for c in range(d)]
             for k in range(nb.shape[1])]
@@ -289,9 +289,9 @@ def _neighbor_differences(x, nb):
 
 # Summed over the (n, d+1) neighbour table, each edge twice, rather than over the edge
 # list; the gradient is given as a gather too (2 sum_j (x_i - x_j), the table being
-# symmetric), where autodiff would scatter-add: 2.5x faster on CPU. The value alone
-# measured fastest over the (n, d+1, d) table, the value with the gradient one
-# coordinate column at a time (1.7x faster than over the table).
+# symmetric), where autodiff would scatter-add: faster on CPU. The value alone is
+# fastest over the (n, d+1, d) table, the value with the gradient one coordinate column
+# at a time.
 @jax.custom_jvp
 def _energy(x, nb):
     d = _neighbor_differences(x, nb)
@@ -429,7 +429,7 @@ def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     # The two rings of each dual edge (a, b) (a dual mesh is manifold: at most two). The
     # edge is named by its lower end and the neighbour slot of the other end there,
     # lo * (d+1) + slot, and the rings of its segments gathered by a scatter-min and -max
-    # on that name: no sort per evaluation (a lexsort was 3x slower).
+    # on that name: no sort per evaluation (a lexsort was slower).
     nb = jnp.asarray(mesh.neighbors)
     k = nb.shape[1]
     lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)

@@ -193,8 +193,8 @@ def _kuhn_ring_tables():
 
 
 # The Kuhn ring walk is a pointer chase, sequential within each ring. In NumPy it took one
-# pass of gathers over all live rings per ring rank (about 45% of a brain's extraction at
-# a single threshold); compiled (numba, a dependency for this), it is one pass over the
+# pass of gathers over all live rings per ring rank (a large part of a brain's extraction
+# at a single threshold); compiled (numba, a dependency for this), it is one pass over the
 # entries, twice: once to size the rings, once to write them in their sorted order (the
 # rings on the pool's threads).
 @numba.njit(cache=True, nogil=True)

@@ -1,6 +1,6 @@
 """The regular triangulation of lattice points in 3D, compiled (numba): the hole fill's.
 
-Qhull's lifted hull costs ~50 us per point even on lattice points, which bound an unknown
+Qhull's lifted hull is slow per point even on lattice points, which bound an unknown
 band's extraction at hundreds of times marching cubes' cost. This is an incremental
 (Bowyer-Watson) regular triangulation with exact predicates, in lattice coordinates:
 
@@ -38,13 +38,11 @@ power test is 0.
 
 Cost, on the MNI152 white-matter band's blocks (~300k points, one thread): per point a
 walk of 7 steps, 43 conflict tests (20 tetrahedra in conflict) and 26 new tetrahedra
-(the star of a lattice point), never an exact fallback: 2.9-4.2 us per point of CPU
-time on the 2-core development machine, depending on its load (7.6k cycles per point at
-its least), against 4.8-5.2 us (12.4k cycles) for the full power test at every conflict
-test and a hash table linking the new faces, in the same runs. A 3k-point triangulation
-costs 15% less per point. The time goes to the conflict search (half: it waits on the
-rows of the tetrahedra it tests, prefetched as it finds the conflicts) and the star (40%:
-26 rows and forms written, most sensitive to the load), the walk (10%).
+(the star of a lattice point), never an exact fallback; the float filter before the
+exact power test and the new faces linked without a hash table make it cheaper than
+the full power test at every conflict. The time goes mostly to the conflict search (it
+waits on the rows of the tetrahedra it tests, prefetched as it finds the conflicts) and
+the star (26 rows and forms written), less to the walk.
 """
 
 from __future__ import annotations

@@ -29,8 +29,8 @@ from .fill import (
 def _empty(shape, dtype):
     """``np.empty`` from numba's allocator (malloc), for the outputs that kernels fill on
     the pool's threads (``threads.in_parallel``). NumPy's own asks for huge pages, which
-    on the development machine (a VM, memory shared with other processes) cost up to
-    0.4 s of system time per extraction in page faults, at random."""
+    on a machine whose memory is shared with other processes (a VM) can cost much system
+    time in page faults, at random."""
     return np.empty(shape, dtype)
 
 
@@ -191,8 +191,8 @@ def _facet_buckets(s, want, low, span):
     A simplex's facets other than the one opposite its smallest point are in that point's
     bucket: the simplex goes there once for all of them, the facet opposite its smallest
     point on its own, so that 2 items per simplex are sorted rather than d+1 facets (on the
-    brain's band, 2.6M facets, the join takes 0.14 s of CPU time against 0.16 s for a sort
-    of the facets). Returns each simplex's corner of
+    brain's band the join costs less than a sort of the facets). Returns each simplex's
+    corner of
     its smallest point, where each bucket ends, the items (2 i: simplex i, 2 i + 1 its
     facet) and the largest bucket's size.
     """
@@ -694,20 +694,20 @@ def _block_fill(labels: np.ndarray, block: int, margin: int, active: bool = Fals
 
     Cost: the global fill's, less the glue, plus the points in the margins. On the MNI152
     white-matter band (487k points of Q; the defaults give two blocks, 256k and 299k
-    points, no box grown) 2.7 s of CPU time, in 1.6 s where the second core is free (3.1 s
-    where it is not), against 3.7 s and 2.0 s (3.6 s) with the triangulation's full power
-    test at every conflict test, in the same runs; of a block's time the triangulation is
-    three quarters, ``_block_kept`` 13% (a conflict ball per tetrahedron in the star). On 4^3-32^3
-    blocks the margins' points (up to 4x) cost more than two threads gain, and per point a
-    small triangulation is barely faster (15% on 3k points). The global fill's tetrahedra
-    reach up to 10 lattice units beyond their centroid there (99.9% within 6.5), hence the
-    default margin of 8; cuts that share Q's points evenly between the blocks (111 rather
-    than 117 on the brain) made a box grow, which costs more than the balance gains.
+    points, no box grown) the blocks take less CPU time than the one triangulation with
+    its full power test at every conflict test, and less wall time where the cores are
+    free; of a block's time most is the triangulation, the rest ``_block_kept`` (a
+    conflict ball per tetrahedron in the star). On 4^3-32^3 blocks the margins' points
+    cost more than the threads gain, and per point a small triangulation is barely
+    faster. The global fill's tetrahedra reach up to 10 lattice units beyond their
+    centroid there (99.9% within 6.5), hence the default margin of 8; cuts that share Q's
+    points evenly between the blocks made a box grow, which costs more than the balance
+    gains.
 
     Returns:
         ``(m, 4)`` flat point indices, each row sorted, the rows of each block sorted (in
-        the block's thread: a sort of all rows after the blocks, 0.15 s on the brain's
-        band, held up the extraction), the blocks in a fixed order.
+        the block's thread: a sort of all rows after the blocks held up the
+        extraction), the blocks in a fixed order.
     """
     unknown = labels < 0
     shape = np.array(unknown.shape)
@@ -786,11 +786,11 @@ def hole_fill(labels: np.ndarray, qhull: bool = False, *, active: bool = False,
 
     The tessellation of Q is, in 3D, ``fill.regular_tetrahedra``: an incremental regular
     triangulation, compiled, with exact predicates in lattice coordinates, the same lift
-    and the same weights; about 3-4 us per point of Q on the 2-core development machine
-    under load (``fill``'s docstring). In 2D (images are small), where Q spans 1024
+    and the same weights, an order of magnitude cheaper per point of Q than Qhull
+    (``fill``'s docstring). In 2D (images are small), where Q spans 1024
     points or more along an axis (beyond the exact predicates' integer range), and with
     ``qhull``, it is Qhull's lifted hull (``delaunay``), the reference the compiled one is
-    tested against (``tests/test_fill.py``): 50-70 us per point of Q, as much as for random
+    tested against (``tests/test_fill.py``), as costly per point of Q as for random
     points.
 
     In 3D the compiled fill is assembled from certified blocks of about ``_block`` cells a
@@ -849,8 +849,7 @@ def _sorted_rows(s: np.ndarray, threads: bool = True) -> np.ndarray:
 
 # Compiled (numba): a counting sort by the first point, then an insertion sort of each
 # run of rows with the same first point (4 rows on average on a brain's band); there
-# 0.10 s for 1.5M rows against 0.15 s for an argsort by the first two points and an
-# insertion sort of the ties (on the loaded 2-core development machine).
+# faster than an argsort by the first two points and an insertion sort of the ties.
 @numba.njit(cache=True, nogil=True)
 def _by_first_point(s, low, span):
     """``s``'s rows (fewer than 2^31), their first points in ``[low, low + span)``,

@@ -29,12 +29,12 @@ relaxation with the exact projection agree bit for bit (the arithmetic is per ve
 Sums over the vertices (the criteria, the Frank-Wolfe gap, the solvers' dot products and
 line searches) may differ in their last bits, because XLA sums a longer array in another
 association, and so may the positions of the gradient solvers and of the thesis
-projection (XLA vectorises its loops differently at another length): measured in float64
-on small meshes, histories within a relative 5e-14 and positions within 1e-15 (FISTA,
-PGD) of the unpadded run; the tests allow 1e-10 and 1e-11 in float64, and in float32 the
-same stopping step and positions within 1e-5 of the mesh's size (fuzzed meshes). BFGS is
-not padded: its quasi-Newton updates amplify those last bits (float32 runs that had not
-converged ended up to 0.7 apart).
+projection (XLA vectorises its loops differently at another length): in float64 a few
+units in the last place of the unpadded run; the tests allow 1e-10 (histories) and 1e-11
+(positions of FISTA and PGD) in float64, and in float32 the same stopping step and
+positions within 1e-5 of the mesh's size (fuzzed meshes). BFGS is not padded: its
+quasi-Newton updates amplify those last bits (float32 runs that had not converged ended
+far apart).
 
 Size classes (:func:`size_class`): up to ``SMALL`` (4096) the next power of two, at least
 ``MIN`` (64): small meshes, whose steps cost well under a millisecond, share few classes,

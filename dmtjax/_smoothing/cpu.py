@@ -7,14 +7,14 @@ Why a second implementation of the step. XLA:CPU compiles the JAX step (``neighb
 with ``Orthoscheme.project``) into one loop per output coordinate, each recomputing the
 centroid and the projection from strided ``(n, 3)`` columns; multi-output fusion, staging
 through materialised intermediates and a structure-of-arrays layout did not change that
-(measured). At 1.5M vertices (MNI152 white matter, float32) this pass took a third of the
-CPU time of the XLA step, and the records (``vector``, ``energy``) a fifth.
+(measured). This pass reads each row once and takes a fraction of the XLA step's CPU
+time on large meshes, and so do its records (``vector``, ``energy``).
 
 Where it applies, :func:`dmtjax._smoothing.loop.iterate_host` runs the spine's loop around it (the
 same records, stopping test and history as the compiled loop), with the state in NumPy in
 place: nothing is compiled by XLA, nothing is copied between steps. (Run inside the compiled
-loop as callbacks, it cost a second of compilation on every first call and 3-13 ms of
-copies per callback.) The arithmetic is the JAX step's, in the same order and with the
+loop as callbacks, it cost a compilation on every first call and copies at every
+callback.) The arithmetic is the JAX step's, in the same order and with the
 same contractions into fused multiply-adds (XLA:CPU contracts a product into the sum
 that reads it; :func:`_muladd`), so that on orthoschemes Jacobi and Gauss-Seidel
 positions, damped or not (and SOR's with a fixed omega), are bit for bit those of the XLA
@@ -68,8 +68,8 @@ def _compact(packed: np.ndarray) -> tuple:
     Why. On a lattice the steps and their sums take a few values only (74 distinct rows
     among MNI152's 1.5M vertices, 236 on the EPI: the float rounding of corner
     differences), and the table stays in cache. At 1.5M vertices the packed rows were
-    half the bytes a relaxation step reads from memory, and the step took 0.75x the time
-    this way (single thread); the arithmetic and its values are the same."""
+    half the bytes a relaxation step reads from memory, and the step is faster this way;
+    the arithmetic and its values are the same."""
     rest = packed[:, 3:]  # a view: its rows are read once, here
     code, first = _distinct_rows(rest.view(np.uint32 if rest.itemsize == 4 else np.uint64))
     return np.ascontiguousarray(packed[:, :3]), code, np.ascontiguousarray(rest[first])
@@ -269,8 +269,8 @@ def _move(src, i, nb, inv_cnt, v, code, o, g, omega, over, one, zero):
 
     The sum adds the zero row for a missing neighbour instead of testing for one: in
     class order the test is taken at random (3 or 4 neighbours), and a Jacobi step there
-    took 1.3x the time (MNI152, one thread); the sum is the same, as the XLA path adds
-    its zero row too. In mesh order the branch-free sum also saved 12%."""
+    took longer; the sum is the same, as the XLA path adds its zero row too. In mesh
+    order the branch-free sum is faster too."""
     x0, x1, x2 = src[i, 0], src[i, 1], src[i, 2]
     s0 = s1 = s2 = zero
     for k in range(nb.shape[1]):
@@ -279,7 +279,7 @@ def _move(src, i, nb, inv_cnt, v, code, o, g, omega, over, one, zero):
         s1 += src[j, 1]
         s2 += src[j, 2]
     # One projection, whichever the target: with two inlined copies of it the step took
-    # 4x the time.
+    # several times as long.
     # Damped, ``x + omega * (s * w - x)`` with both of XLA's contractions.
     w = inv_cnt[i]
     if w > zero and over:
@@ -300,7 +300,8 @@ def _sweep(src, dst, nb, inv_cnt, ortho, step, over, one, zero, lo, hi):
     ``one``, ``zero``: of the positions' dtype (``step`` an array, so that a decision
     between two phases of ``threads.in_turn`` can set it). (With the records fused into
     the step, each row's terms from the positions the step reads, a record still took
-    0.9x its own pass: its square roots and divisions, not its reads, are its time.)"""
+    nearly its own pass's time: its square roots and divisions, not its reads, are its
+    time.)"""
     v, code, o, g = ortho
     omega = step[0]
     for i in range(lo, hi):
@@ -320,7 +321,7 @@ def _sweep_estimate(x, d, start, nb, inv_cnt, ortho, step, one, zero, lo, hi):
 
     The neighbours' moves are summed in a second loop over the rows, after they have
     moved: in the moving loop, the step's own gather in front of them, the estimate step
-    took 1.56x a plain step's time (MNI152, one thread), this way 1.43x. (With the
+    took longer than this way. (With the
     degrees read from an array, or ``d`` kept only where a later class reads it, it
     took the same.)"""
     dd = dnd = 0.0
@@ -357,10 +358,10 @@ def _records(x, nb, ortho, weight, step, objective, one, zero, lo, hi):
     residual's max (of the gradient step ``step``), the Frank-Wolfe gap and the gradient's
     max (see ``optimize.Diagnostics``). Each row's
     terms are computed in the positions' dtype, as the XLA path computes them (in float32,
-    0.7x the time of float64 arithmetic; ``v + v``, not ``2 * v``, which numba computes in
-    float64: a float32 record with the objective took 1.25x the time), and summed in
-    float64. (``x`` has ``n + 1`` rows, as in :func:`_move`; without the branches here, a
-    missing neighbour read as the row itself, a record took 1.2x the time.)"""
+    faster than float64 arithmetic; ``v + v``, not ``2 * v``, which numba computes in
+    float64, slowing a float32 record with the objective), and summed in float64. (``x``
+    has ``n + 1`` rows, as in :func:`_move`; without the branches here, a missing
+    neighbour read as the row itself, a record took longer.)"""
     n = x.shape[0] - 1
     energy = vec = gap = 0.0
     res = most = zero

@@ -82,9 +82,8 @@ def auto_record_every(max_steps: int, records: int = 10, apart: int = 20) -> int
 
     A record evaluates the criteria, which costs about one relaxation step (the vector
     criterion's square roots, normals per ring; with an objective, its residual's
-    projection and the gap: 1.6 steps on MNI152 white matter): one every 20 steps keeps the
-    history to about 5% of a short run, ten in a long run to less. (Every tenth step, a
-    100-step ``relax`` spent 8-11% of its time recording.)"""
+    projection and the gap, somewhat more): one every 20 steps keeps the history to a
+    small part of a short run, ten in a long run to less."""
     return max(apart, math.ceil(max_steps / records))
 
 
@@ -206,7 +205,7 @@ def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced,
     def record(dynamic, k):
         state = eqx.combine(dynamic, static)
         # Materialised: fused into the criteria's gathers, XLA would recompute the last
-        # step at each use (the vector criterion 4x slower).
+        # step at each use (the vector criterion several times slower).
         x = jax.lax.optimization_barrier(solver.positions(problem, state))
         values = diagnostics(problem, x, state)
         values = {"step": jnp.asarray(k, jnp.int32), **values}

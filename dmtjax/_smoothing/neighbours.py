@@ -64,8 +64,8 @@ def _two_colouring(nb: Int[np.ndarray, "n k"]) -> Int[np.ndarray, " n"] | None:
     return side if ok else None
 
 
-# A breadth-first search, compiled (numba): scipy's csgraph (components, then distances
-# from every component's first vertex) took 1.5 s at 1.5M vertices, this 0.05 s.
+# A breadth-first search, compiled (numba): one pass, where scipy's csgraph (components,
+# then distances from every component's first vertex) dominated a brain's preparation.
 @numba.njit(cache=True, nogil=True)
 def _bfs_parity(nb):
     """Breadth-first from each lowest-numbered unvisited vertex over ``nb`` (``n``: none);
@@ -105,12 +105,12 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
 
     Neighbour indices point into the positions with one zero row appended (index ``n``
     for "no neighbour"), so that the gather needs no bounds test or mask: XLA:CPU
-    otherwise materialises the masked ``(n, d+1, d)`` table (1.3x slower step).
+    otherwise materialises the masked ``(n, d+1, d)`` table (a slower step).
 
     Gauss-Seidel works in *class order*: the vertices renumbered so that each colour class
     is one contiguous block, each block in mesh order (``order``: class order -> mesh
     index; ``inverse``: mesh index -> class order). A class then reads and writes slices,
-    not scattered rows (1.2x faster than scattering into mesh order). ``"classes"`` holds
+    not scattered rows (faster than scattering into mesh order). ``"classes"`` holds
     per class its neighbour table (in class order) and its simplices' data, ``"table"``
     the whole neighbour table in class order. ``colour`` (default :func:`colouring`) is the
     colouring to use (:func:`dmtjax.shard` passes the user-order mesh's, renumbered)."""
@@ -184,8 +184,8 @@ def neighbour_sum(x_padded, nb):
     """``(m, d)``: per row of ``nb`` the sum of its neighbours' rows of ``x_padded``."""
     t = x_padded.at[nb].get(mode="promise_in_bounds")
     # The d+1 slices added, not a reduction over the table's axis: XLA:CPU hands such
-    # reductions to a YNNPACK kernel, which measured 1.4x slower here (float32, 10^6
-    # vertices) than the one fused loop this gives.
+    # reductions to a YNNPACK kernel, slower on large meshes than the one fused loop
+    # this gives.
     return sum(t[:, k] for k in range(t.shape[1]))
 
 

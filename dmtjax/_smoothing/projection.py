@@ -62,7 +62,7 @@ class Prepared(eqx.Module):
 
     Only ``d + d*d + d*d`` numbers per simplex (corner 0, the other corners relative to it,
     the inverse edge matrix): facet and edge data are recomputed from these rather than
-    stored, which measured faster at a million vertices (memory traffic).
+    stored, which is faster on large meshes (less memory traffic).
     """
 
     c0: tuple  # d arrays (n,): corner 0 of the shrunk simplex
@@ -91,7 +91,7 @@ class Prepared(eqx.Module):
     def project(self, x: Float[Array, "n d"]) -> Float[Array, "n d"]:
         d, k = self.dim, self.dim + 1
         # Materialise x: fused into its producer (a gradient, a gather), XLA would recompute
-        # the producer at every one of its many uses here (4x slower measured).
+        # the producer at every one of its many uses here (several times slower).
         x = jax.lax.optimization_barrier(x)
         r = [x[:, i] - self.c0[i] for i in range(d)]
         inv = [[self.inv[row * d + c] for c in range(d)] for row in range(d)]
@@ -251,7 +251,7 @@ def orthoscheme_paths(simplices: np.ndarray) -> np.ndarray:
     Every path's steps are edges of the simplex, so the edges' lengths and the dot products
     of pairs of edges are computed once, coordinate by coordinate on contiguous ``(n,)``
     rows, and each of the 12 paths (3D) is three comparisons of those; in chunks that stay
-    in the cache (2.5x faster than whole arrays at a million simplices)."""
+    in the cache (faster than whole arrays on large meshes)."""
     s = np.asarray(simplices)
     if len(s) > _CHUNK:
         return np.concatenate([orthoscheme_paths(s[i:i + _CHUNK])
@@ -286,7 +286,7 @@ def shrink(s: Float[Array, "n d+1 d"], margin) -> Float[Array, "n d+1 d"]:
     barycentric coordinates are all ``>= margin`` exactly when those in the shrunk simplex
     are ``>= 0``. NumPy in, NumPy out; JAX arrays (or tracers) in, JAX out."""
     k = s.shape[1]
-    g = (sum(s[:, i] for i in range(k)) / k)[:, None]  # slices: 3x faster than a mean
+    g = (sum(s[:, i] for i in range(k)) / k)[:, None]  # slices: faster than a mean
     return g + (1.0 - k * margin) * (s - g)
 
 
@@ -303,7 +303,7 @@ def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None)
     done eagerly in JAX, each of its dozens of small operations compiled on its own, it
     took several seconds for a large mesh. The orthoschemes in one compiled pass
     (:func:`_orthoscheme_rows`), which gives what :func:`orthoscheme_paths`, :func:`shrink`
-    and :func:`_orthoscheme` give in NumPy (tested), 10x faster at a million simplices.
+    and :func:`_orthoscheme` give in NumPy (tested), in a fraction of their time.
     Traced ones are prepared in JAX.
     """
     if isinstance(simplices, jax.core.Tracer):

@@ -59,7 +59,7 @@ def relax(
             besides the energy (the objective, always recorded).
         record_every: record every this many iterations (and at 0 and at the end); the
             default (None) records every 20 iterations, or about 10 times in a longer
-            run, which keeps the history to about 5% of the run's time. ``1`` records
+            run, which keeps the history to a small part of the run's time. ``1`` records
             every iteration.
         callback: ``callback(step, values)``, called on the host at every record with the
             recorded values (for progress bars).

@@ -265,9 +265,9 @@ class HaloJacobi(AbstractSolver):
     """:class:`dmtjax.solvers.Relax` with the Jacobi schedule on a sharded layout, its
     neighbour gather in ``shard_map``: each step, one ``all_to_all`` brings every device
     the rows of others that its vertices read (the halo), instead of the all-gather of
-    every position that XLA's SPMD partitioner inserts (``experiments/bench_shard.py``:
-    45 KiB against 11 MiB a step at 10^6 vertices on 4 devices). The same arithmetic in
-    the same order as on one device."""
+    every position that XLA's SPMD partitioner inserts (orders of magnitude less traffic;
+    ``experiments/bench_shard.py`` reads both from the compiled programs). The same
+    arithmetic in the same order as on one device."""
 
     relaxation: float = eqx.field(static=True)
     projection: str = eqx.field(static=True)

@@ -84,7 +84,7 @@ if hasattr(os, "register_at_fork"):
 def pieces(lo: int, hi: int) -> np.ndarray:
     """``[lo, hi)`` as ranges ``(m, 2)`` of ``ROWS`` rows (the last shorter). (The last
     rows in smaller ranges, so that the threads would end a phase together, made a
-    Jacobi step on the EPI 10-15% slower: each range costs a hand-off of the GIL.)"""
+    Jacobi step slower: each range costs a hand-off.)"""
     a = np.arange(lo, hi, ROWS) if hi > lo else np.array([lo])
     return np.stack([a, np.minimum(a + ROWS, hi)], axis=1)
 

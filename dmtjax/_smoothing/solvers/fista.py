@@ -107,7 +107,7 @@ class FISTA(AbstractSolver):
         dx = x - y
         gx = None if state.grad_y is None else problem.value_and_grad(x)[1]
         # The dot products in one reduction: one pass over the arrays, not one each
-        # (a step 1.4x faster on CPU).
+        # (a faster step on the CPU).
         dots = [dx * metric * dx, gy * dx, (y - x) * (x - state.x)]
         if gx is not None:
             dots.append((gx - gy) * dx)

@@ -104,27 +104,22 @@ class SOR(AbstractSolver):
     1971, doi:10.1137/0309028) for obstacle problems. With Young's factor
     ``omega* = 2 / (1 + sqrt(1 - mu^2))``, mu the spectral radius of the Jacobi relaxation
     on the free coordinates, the steps needed grow like the square root of those of
-    Gauss-Seidel rather than like them (64³ ball: 21 against 122 sweeps to a 1e-6 gap).
+    Gauss-Seidel rather than like them.
     For other criteria this is still the energy's relaxation (a smoothing heuristic, as
     :class:`Relax` is): it does not minimise them.
 
     ``relaxation=None`` (default) chooses omega online: mu = 1 - ``quotient_scale`` * q,
     with q the smallest Rayleigh quotient ``(d^T H d) / (d^T D d)`` of the steps d taken
     so far (H the energy's Hessian, D its diagonal), estimated every other step for the
-    first 24 steps and every 8th after (on the EPI scan with an unknown band, 109 sweeps
-    against 106 estimating every other step throughout, with 22 estimates per 100 steps
-    instead of 50). Once the
-    active constraints settle, the steps move free coordinates only, so q is at least the
-    smallest eigenvalue of ``D^-1 H`` there; but a step mixes several slow modes, and q
-    came out about 2x that eigenvalue (64³ ball: 0.018 against 0.0096 from a sparse
-    eigensolver), hence the default scale 0.5. Sweeps to a 1e-6 gap on the energy, scale
-    1 against 0.5 (E* the best of 2000 steps): balls 64³ 31 / 25, 128³ 43 / 35; torus
-    64³ 27 / 22; ellipsoid 64³ 32 / 25; 2D ellipse 400² 96 / 81; EPI scan with an
-    unknown band 133 / 106; MNI152 template 23 / 18. A fixed omega does better only where
-    it is tuned, and the optimum is sharp and moves from mesh to mesh (ball 64³: 1.6, 1.7,
-    1.8, 1.9 take 30, 21, 29, 58 sweeps; the 2D ellipse 1.8, 1.85, 1.9, 1.95 take 144,
-    99, 70, 105). omega starts at 1 (a Gauss-Seidel sweep); each estimate costs one more
-    neighbour gather. (Hageman & Young, *Applied Iterative Methods*, 1981, ch. 9, adapt
+    first 24 steps and every 8th after: each estimate costs one more neighbour gather, and
+    the smallest quotient is mostly found early. Once the active constraints settle, the
+    steps move free coordinates only, so q is at least the smallest eigenvalue of
+    ``D^-1 H`` there; but a step mixes several slow modes, and q came out well above that
+    eigenvalue (against a sparse eigensolver), hence the default scale 0.5, which took
+    fewer sweeps to a 1e-6 gap on the energy than 1 on every mesh tried (balls, a torus,
+    an ellipsoid, a 2D ellipse, the EPI scan with an unknown band, the MNI152 template).
+    A fixed omega does better only where it is tuned, and the optimum is sharp and moves
+    from mesh to mesh. omega starts at 1 (a Gauss-Seidel sweep). (Hageman & Young, *Applied Iterative Methods*, 1981, ch. 9, adapt
     omega from ratios of successive step norms instead; on these meshes that lagged far
     behind.)
     A fixed ``relaxation`` in (0, 2) skips the estimate.
@@ -178,10 +173,10 @@ class SOR(AbstractSolver):
         """min(state.quotient, Rayleigh quotient of the last step); ``table`` the
         neighbours in class order (n for none), ``deg`` their counts."""
         # From the last step, both inputs here: computed after the sweep, XLA would fuse
-        # the sweep into the gather below and recompute it per neighbour (2x slower).
+        # the sweep into the gather below and recompute it per neighbour (slower).
         d = state.xc - state.xc_prev
         nsum = neighbour_sum(padded(d), table)
-        # d^T L d / d^T deg d, both sums in one reduction (two measured 4x slower).
+        # d^T L d / d^T deg d, both sums in one reduction (two are several times slower).
         dd, dnd = jnp.sum(jnp.stack([deg * d * d, d * nsum], -1), axis=(0, 1))
         q = (dd - dnd) / jnp.where(dd > 0, dd, 1)
         return jnp.where(dd > 0, jnp.minimum(state.quotient, q), state.quotient)
