@@ -8,7 +8,7 @@ import jax.numpy as jnp
 def estimate_due(count, xp=jnp):
     """Whether SOR estimates the Rayleigh quotient at step ``count``: every other step for
     the first 24 steps, then every 8th (each estimate is one more gather and reduction,
-    about a third of a sweep, and the smallest quotient is mostly found early). The one
+    a fraction of a sweep, and the smallest quotient is mostly found early). The one
     schedule of both backends (``xp``: jax.numpy in the loop, numpy on the host)."""
     return (count % 2 == 1) & ((count < 24) | (count % 8 == 1))
 
