@@ -209,7 +209,7 @@ def table(results) -> str:
         rows.append(
             f"| {r['vertices']} | {r['devices']} | {r['share']:.3f} | {r['crossing']:.2%} "
             f"| {r['halo']} ({r['halo_over_own']:.2%}) | {r['moved'] / kib:.1f} KiB "
-            f"| {r.get('moved_record', 0) / kib:.1f} KiB "
+            f"| {r.get('moved_record', 0) / mib:.2f} MiB "
             f"| {r['bytes_per_vertex']:.0f} | {r['loop_bytes_per_vertex']:.0f} "
             f"| {r['step_s'] * 1e3:.1f} ms | {r['step_s'] / one['step_s']:.2f}x "
             f"| {r.get('moved_gauss_seidel', 0) / mib:.2f} MiB "

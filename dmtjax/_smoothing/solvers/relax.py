@@ -119,9 +119,9 @@ class SOR(AbstractSolver):
     fewer sweeps to a 1e-6 gap on the energy than 1 on every mesh tried (balls, a torus,
     an ellipsoid, a 2D ellipse, the EPI scan with an unknown band, the MNI152 template).
     A fixed omega does better only where it is tuned, and the optimum is sharp and moves
-    from mesh to mesh. omega starts at 1 (a Gauss-Seidel sweep). (Hageman & Young, *Applied Iterative Methods*, 1981, ch. 9, adapt
-    omega from ratios of successive step norms instead; on these meshes that lagged far
-    behind.)
+    from mesh to mesh. omega starts at 1 (a Gauss-Seidel sweep). (Hageman & Young,
+    *Applied Iterative Methods*, 1981, ch. 9, adapt omega from ratios of successive step
+    norms instead; on these meshes that lagged far behind.)
     A fixed ``relaxation`` in (0, 2) skips the estimate.
     """
 
