@@ -642,7 +642,10 @@ def extract_labels(
 
     Args:
         labels: ``(n0, n1)`` or ``(n0, n1, n2)`` integer labels.
-        spacing, origin, affine: the voxels' positions, as for :func:`extract_volume`.
+        spacing: the grid spacing, as for :func:`extract_volume`.
+        origin: the coordinates of index 0, as for :func:`extract_volume`.
+        affine: a voxel-to-world matrix instead of ``spacing`` and ``origin``, as for
+            :func:`extract_volume`.
         pad: surround the map by one layer of ``background`` voxels, which closes every
             label's surface where it touches the map's edge. Padding corners have
             ``corners`` -1.
