@@ -101,19 +101,20 @@ class DualMesh(eqx.Module):
         """The same topology on moved input points: ``simplices = points[corners]`` and the
         positions at the new centroids (``densities[corners]`` too when given).
 
-        Differentiable: use it to take gradients with respect to the input points. Only for
-        meshes whose corners all index ``points`` (not volumes with padding).
+        Differentiable: use it to take gradients with respect to the input points. The
+        padding corners of a volume (``extract_volume`` with ``pad=True``, ``corners``
+        -1) are no input points: they stay where they are, with their density, fixed
+        (not variables: nothing flows to them, and the gradient with respect to
+        ``points`` has the real corners' part only).
 
         Raises:
-            ValueError: for padding corners, or ``points`` (``densities``) not of shape
-                ``(N, d)`` (``(N,)``) with every corner index below ``N``.
+            ValueError: ``points`` (``densities``) not of shape ``(N, d)`` (``(N,)``) with
+                every corner index below ``N``.
         """
         import jax.numpy as jnp
 
         corners = np.asarray(self.corners)
-        if corners.size and corners.min() < 0:
-            raise ValueError("with_points needs every corner to be an input point; this mesh "
-                             "has padding corners (extract_volume with pad=True)")
+        padding = corners < 0
         # JAX clamps out-of-range indices: too few points would give a wrong mesh silently.
         need = int(corners.max(initial=-1)) + 1
         if np.ndim(points) != 2 or np.shape(points)[0] < need or np.shape(points)[1] != self.dim:
@@ -122,10 +123,19 @@ class DualMesh(eqx.Module):
         if densities is not None and (np.ndim(densities) != 1 or len(densities) < need):
             raise ValueError(f"densities must have shape (N,) with N >= {need}, got "
                              f"{np.shape(densities)}")
-        s = jnp.asarray(points)[corners]
+        index = np.where(padding, 0, corners)
+
+        def gather(values, kept):  # values[corners], the padding corners' ``kept``
+            got = jnp.asarray(values)[index]
+            if not padding.any():
+                return got
+            mask = padding.reshape(padding.shape + (1,) * (got.ndim - padding.ndim))
+            return jnp.where(mask, jnp.asarray(kept, got.dtype), got)
+
+        s = gather(points, self.simplices)
         new = eqx.tree_at(lambda m: (m.simplices, m.positions), self, (s, s.mean(axis=1)))
         if densities is not None:
-            new = eqx.tree_at(lambda m: m.densities, new, jnp.asarray(densities)[corners])
+            new = eqx.tree_at(lambda m: m.densities, new, gather(densities, self.densities))
         return new
 
     def polylines(self) -> list[np.ndarray]:

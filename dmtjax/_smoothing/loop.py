@@ -184,6 +184,25 @@ def iterate_host(run, values, *, max_steps: int, record_every: int, terminate,
     return run.positions(), hist, k, "converged" if done else "max_steps"
 
 
+def segment_length(steps: int) -> int:
+    """The steps of one checkpointed segment of a differentiated run of ``steps`` steps:
+    ``ceil(sqrt(steps))``, which makes the states kept (one per segment, and one
+    segment's steps while its gradient is taken) about ``2 sqrt(steps)``, the least for
+    one level of checkpoints."""
+    return max(1, math.isqrt(max(steps - 1, 0)) + 1)
+
+
+def checkpointed(steps, state, m: int, segment: int):
+    """``steps(state, m)`` in segments of ``segment`` steps under ``jax.checkpoint``:
+    reverse differentiation keeps the state at the start of each segment and recomputes
+    a segment's steps from it when its gradient is taken (one more forward pass), instead
+    of keeping every step's intermediates: O(m / segment + segment) states, not O(m)."""
+    n, rest = divmod(m, segment)
+    one = jax.checkpoint(lambda s: steps(s, segment))
+    state = jax.lax.fori_loop(0, n, lambda _, s: one(s), state)
+    return jax.checkpoint(lambda s: steps(s, rest))(state) if rest else state
+
+
 @eqx.filter_jit
 def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced, token):
     problem = diagnostics.start(problem, x0)
@@ -223,19 +242,21 @@ def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced,
     state = dynamic  # from here on, "state" is the carried arrays
     if traced and tol is None:
         # Under differentiation, a fixed number of steps: scan over chunks of static
-        # length (reverse-differentiable; a while loop is not).
+        # length (reverse-differentiable; a while loop is not), the steps in checkpointed
+        # segments (see checkpointed) and the records recomputed from the states too.
         n_full, rest = divmod(max_steps, record_every)
+        segment = segment_length(max_steps)
 
         def chunk(carry, _):
             state, k = carry
-            state = steps(state, record_every)
-            return (state, k + record_every), record(state, k + record_every)
+            state = checkpointed(steps, state, record_every, segment)
+            return (state, k + record_every), jax.checkpoint(record)(state, k + record_every)
 
         first = record(state, 0)
         (state, k), hist = jax.lax.scan(chunk, (state, 0), None, length=n_full)
         hist = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, hist)
         if rest:
-            state = steps(state, rest)
+            state = checkpointed(steps, state, rest, segment)
             last = record(state, max_steps)
             hist = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), hist, last)
         # Python numbers (static outputs): known without the values, also under jax.jit.

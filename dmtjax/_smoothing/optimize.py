@@ -18,7 +18,7 @@ from . import buckets as bucket
 from . import cpu as _host
 from .loop import Result, auto_record_every, iterate, iterate_host, objective_as, record_steps
 from .problem import MARGIN, PreparedMesh, _is_traced, prepare, to_device
-from .projection import prepare as prepare_projection
+from .projection import shrink
 from .shard import ShardedMesh, run_sharded
 from .solvers import BFGS, FISTA, PGD, SOR, AbstractSolver, Problem, Relax
 
@@ -402,23 +402,20 @@ def _empty(mesh, fn, max_steps, record_every, terms) -> Result:
     return Result(mesh, {"step": jnp.asarray(steps, jnp.int32), **hist}, k, stop, "none")
 
 
+#: The relative tolerance of the implicit gradient's linear solve, by dtype: the conjugate
+#: gradients stop when the residual's largest entry is at most this times the right-hand
+#: side's largest.
+IMPLICIT_RTOL = {"float32": 1e-5, "float64": 1e-10}
+
+
 def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_every,
               callback, backend) -> Result:
     """``optimize`` under differentiation: the solve runs on the primal values, and the
-    gradient comes from the implicit function theorem at the projected fixed point
-    ``x = P(x - t grad E(x))`` (not from ``grad E = 0``, which is false at a constrained
-    optimum), solved by GMRES (lineax) with the transposed Jacobian of that map."""
-    import lineax as lx
-
+    gradient comes from the implicit function theorem on the optimum's face
+    (:func:`_implicit_vjp`)."""
     if isinstance(mesh, PreparedMesh):
         mesh = mesh.mesh
     diff, static = eqx.partition((fn, mesh), eqx.is_inexact_array)
-
-    def fixed_point_map(x, diff, t):
-        f, m = eqx.combine(diff, static)
-        problem = Problem(f, m, prepare_projection(m.simplices, margin, x.dtype))
-        return problem.project(x - t * jax.grad(problem.value)(x))
-
     ran = {}  # the backend the solve took (argmin runs on the primal values)
 
     @jax.custom_vjp
@@ -444,32 +441,93 @@ def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_ever
                           stacklevel=2)
         return (x, aux), (x, diff)
 
-    @eqx.filter_jit
     def bwd(res, cotangents):
         x, diff = res
-        x_bar = cotangents[0]
-        f, m = eqx.combine(diff, static)
-        value = Problem(f, m, prepare_projection(m.simplices, margin, x.dtype)).value
-        # t = 1 / L, L from power iteration on the Hessian at x (any t > 0 has the same
-        # fixed points; this one makes the map a contraction on the free directions).
-        def hvp(v):
-            return jax.jvp(jax.grad(value), (x,), (v,))[1]
-
-        def power(_, v):
-            w = hvp(v)
-            return w / jnp.maximum(jnp.linalg.norm(w), jnp.finfo(x.dtype).tiny)
-
-        v = jax.lax.fori_loop(0, 30, power, jnp.ones_like(x) / jnp.sqrt(x.size))
-        t = 1.0 / jnp.maximum(jnp.vdot(v, hvp(v)), jnp.finfo(x.dtype).tiny)
-        _, vjp_x = jax.vjp(lambda y: fixed_point_map(y, diff, t), x)
-        op = lx.FunctionLinearOperator(lambda u: u - vjp_x(u)[0], jax.eval_shape(lambda: x))
-        sol = lx.linear_solve(op, x_bar, lx.GMRES(rtol=1e-10, atol=1e-12, restart=50,
-                                                  max_steps=5000), throw=False)
-        _, vjp_theta = jax.vjp(lambda p: fixed_point_map(x, p, t), diff)
-        return vjp_theta(sol.value)
+        # As arrays: a Python number differentiated arrives as a scalar that
+        # filter_jit would take for a static value (and give no gradient).
+        f, m = eqx.combine(jax.tree.map(jnp.asarray, diff), static)
+        grads, ok = _implicit_vjp(f, m, x, cotangents[0], margin)
+        if not bool(ok):  # concrete here, as in fwd
+            warnings.warn("the implicit gradient's conjugate gradients did not reach their "
+                          "tolerance (the Hessian on the optimum's face is singular or "
+                          "ill-conditioned): the gradient is approximate", RuntimeWarning,
+                          stacklevel=2)
+        return (grads,)
 
     argmin.defvjp(fwd, bwd)
     x, (history, steps, converged) = argmin(diff)
     history = {**history, name: history["objective"]}
     return Result(mesh.with_positions(x), history, int(steps),
                   "converged" if bool(converged) else "max_steps", ran["backend"])
+
+
+@eqx.filter_jit
+def _implicit_vjp(fn, mesh, x, x_bar, margin):
+    """The cotangents of ``(fn, mesh)``'s floating arrays from ``x_bar``, the cotangent
+    of the optimum ``x`` of ``fn`` over the simplices of ``mesh`` shrunk by ``margin``;
+    and whether the linear solve converged.
+
+    In barycentric coordinates z of the shrunk simplices, ``x = X(z, theta) = sum_k z_k
+    c_k(theta)``, the feasible set ``z >= 0, sum z = 1`` does not move with theta (the
+    criterion's weights and iso-values, the mesh's points and densities). At the optimum
+    z* the active set (the coordinates at 0, read off z*) is locally constant, and the
+    gradient of ``F(z, theta) = fn(X(z, theta))`` is 0 along the face: with Pi the
+    orthogonal projection onto the face's directions (zero on the active coordinates,
+    summing to zero), ``Pi H Pi dz = -Pi F_z,theta dtheta``. So the adjoint is one
+    symmetric positive (semi)definite solve on the free coordinates,
+    ``Pi H Pi mu = Pi X_z^T x_bar``, by conjugate gradients (lineax ``CG``, matrix-free:
+    each product a Hessian-vector product of ``fn``, linearised once at x*; relative
+    tolerance :data:`IMPLICIT_RTOL`), and
+    ``theta_bar = d/dtheta [x_bar . X(z*, theta) - mu . F_z(z*, theta)]``.
+    The projection and its tables take no part: the face is the converged active set.
+    Compiled once per mesh size, dtype and criterion structure (the mesh's arrays are
+    inputs)."""
+    import lineax as lx
+
+    dtype = x.dtype
+    diff, static = eqx.partition((fn, mesh), eqx.is_inexact_array)
+
+    def corners(diff):
+        """The shrunk simplices' corners, and the same relative to their centroids (for
+        the directions along a face, whose coordinates sum to 0; accurate in float32 far
+        from the origin)."""
+        c = shrink(jnp.asarray(eqx.combine(diff, static)[1].simplices, dtype), margin)
+        return c, c - jnp.mean(c, axis=1, keepdims=True)
+
+    c, rel = corners(diff)
+    edges = jnp.swapaxes(rel[:, 1:] - rel[:, :1], 1, 2)  # (n, d, d): columns c_k - c_0
+    w = jnp.linalg.solve(edges, (x - c[:, 0])[..., None])[..., 0]
+    z = jnp.concatenate([1 - jnp.sum(w, axis=1, keepdims=True), w], axis=1)
+    free = z > jnp.sqrt(jnp.finfo(dtype).eps)  # the coordinates off the active facets
+    count = jnp.maximum(jnp.sum(free, axis=1, keepdims=True), 1)
+
+    def along_face(v):  # Pi: onto the face's directions, orthogonally in z
+        v = jnp.where(free, v, 0)
+        return jnp.where(free, v - jnp.sum(v, axis=1, keepdims=True) / count, 0)
+
+    _, hvp = jax.linearize(jax.grad(lambda y: fn(y, mesh)), x)
+
+    def operator(v):  # Pi X_z^T H X_z Pi v
+        return along_face(jnp.einsum("nkd,nd->nk", rel, hvp(
+            jnp.einsum("nk,nkd->nd", along_face(v), rel))))
+
+    b = along_face(jnp.einsum("nkd,nd->nk", rel, x_bar.astype(dtype)))
+    # Scaled to a largest entry of 1: lineax' tolerances are per entry, atol = rtol then
+    # makes the test relative to the right-hand side's largest entry.
+    size = jnp.max(jnp.abs(b))
+    size = jnp.where(size > 0, size, 1)
+    rtol = IMPLICIT_RTOL[jnp.dtype(dtype).name]
+    op = lx.FunctionLinearOperator(operator, jax.eval_shape(lambda: b),
+                                   lx.positive_semidefinite_tag)
+    sol = lx.linear_solve(op, b / size, lx.CG(rtol=rtol, atol=rtol), throw=False)
+    mu = jax.lax.stop_gradient(sol.value * size)
+    z = jax.lax.stop_gradient(z)
+
+    def lagrangian(diff):
+        f, m = eqx.combine(diff, static)
+        c, rel = corners(diff)
+        xs = jnp.einsum("nk,nkd->nd", z, c)
+        gz = jnp.einsum("nkd,nd->nk", rel, jax.grad(lambda y: f(y, m))(xs))
+        return jnp.vdot(x_bar.astype(dtype), xs) - jnp.vdot(mu, gz)
+
+    return jax.grad(lagrangian)(diff), sol.result == lx.RESULTS.successful
