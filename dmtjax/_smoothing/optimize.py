@@ -446,12 +446,12 @@ def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_ever
         # As arrays: a Python number differentiated arrives as a scalar that
         # filter_jit would take for a static value (and give no gradient).
         f, m = eqx.combine(jax.tree.map(jnp.asarray, diff), static)
-        grads, ok = _implicit_vjp(f, m, x, cotangents[0], margin)
+        grads, ok, steps = _implicit_vjp(f, m, x, cotangents[0], margin)
         if not bool(ok):  # concrete here, as in fwd
-            warnings.warn("the implicit gradient's conjugate gradients did not reach their "
-                          "tolerance (the Hessian on the optimum's face is singular or "
-                          "ill-conditioned): the gradient is approximate", RuntimeWarning,
-                          stacklevel=2)
+            warnings.warn(f"the implicit gradient's conjugate gradients did not reach their "
+                          f"tolerance in {int(steps)} steps (the Hessian on the optimum's "
+                          "face is singular or ill-conditioned): the gradient is "
+                          "approximate", RuntimeWarning, stacklevel=2)
         return (grads,)
 
     argmin.defvjp(fwd, bwd)
@@ -465,7 +465,7 @@ def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_ever
 def _implicit_vjp(fn, mesh, x, x_bar, margin):
     """The cotangents of ``(fn, mesh)``'s floating arrays from ``x_bar``, the cotangent
     of the optimum ``x`` of ``fn`` over the simplices of ``mesh`` shrunk by ``margin``;
-    and whether the linear solve converged.
+    whether the linear solve converged, and its steps.
 
     In barycentric coordinates z of the shrunk simplices, ``x = X(z, theta) = sum_k z_k
     c_k(theta)``, the feasible set ``z >= 0, sum z = 1`` does not move with theta (the
@@ -530,4 +530,5 @@ def _implicit_vjp(fn, mesh, x, x_bar, margin):
         gz = jnp.einsum("nkd,nd->nk", rel, jax.grad(lambda y: f(y, m))(xs))
         return jnp.vdot(x_bar.astype(dtype), xs) - jnp.vdot(mu, gz)
 
-    return jax.grad(lagrangian)(diff), sol.result == lx.RESULTS.successful
+    return (jax.grad(lagrangian)(diff), sol.result == lx.RESULTS.successful,
+            sol.stats["num_steps"])
