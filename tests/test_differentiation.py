@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import ball, grid
 
 import dmtjax
 from dmtjax import criteria as C
@@ -75,7 +76,68 @@ def test_optimize_implicit_gradient(cloud):
     assert float(gw) != 0.0  # the unconstrained condition grad E = 0 would give garbage here
 
 
-def test_with_points_rejects_padding():
-    mesh = dmtjax.extract_volume(np.ones((3, 3, 3)), t_in=0.5)  # padding closes it
-    with pytest.raises(ValueError, match="padding"):
-        mesh.with_points(np.zeros((10, 3)))
+@pytest.fixture(scope="module")
+def padded():
+    """The default mesh of a volume (``pad=True``) whose surface the padding closes, and
+    the volume's lattice points (C order: the mesh's corners index them)."""
+    dens, _ = ball(6, radius=0.5)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0)
+    assert (np.asarray(mesh.corners) < 0).any()
+    return mesh, grid(dens.shape)
+
+
+def test_with_points_keeps_padding_corners_fixed(padded):
+    mesh, pts = padded
+    moved = mesh.with_points(pts)  # the same lattice: the same simplices, padding included
+    np.testing.assert_array_equal(np.asarray(moved.simplices), np.asarray(mesh.simplices))
+    shifted = np.asarray(mesh.with_points(pts + 0.25).simplices)
+    pad = np.asarray(mesh.corners) < 0
+    np.testing.assert_array_equal(shifted[pad], np.asarray(mesh.simplices)[pad])
+    np.testing.assert_array_equal(shifted[~pad], np.asarray(mesh.simplices)[~pad] + 0.25)
+
+
+def test_padded_volume_gradients_unrolled_and_implicit(padded):
+    """Gradients w.r.t. the points of a padded volume: through relax (unrolled,
+    checkpointed) and through optimize (implicit), against central differences, and
+    against each other where both reach the energy's constrained minimum."""
+    mesh, pts = padded
+    rng = np.random.default_rng(1)
+
+    def relaxed(p):
+        return C.energy(dmtjax.relax(mesh.with_points(p), 400, record=()).mesh.positions, mesh)
+
+    def optimised(p):
+        r = dmtjax.optimize(mesh.with_points(p), "energy", max_steps=5000, tol=1e-13,
+                            record=())
+        return C.energy(r.mesh.positions, mesh)
+
+    g_relax = jax.grad(relaxed)(jnp.asarray(pts))
+    g_opt = jax.grad(optimised)(jnp.asarray(pts))
+    dp = rng.standard_normal(pts.shape) * 1e-6
+    np.testing.assert_allclose(float(jnp.vdot(g_relax, dp)), central(relaxed, pts, dp),
+                               rtol=1e-5)
+    np.testing.assert_allclose(float(jnp.vdot(g_opt, dp)), central(optimised, pts, dp),
+                               rtol=1e-4)
+    # 400 Jacobi steps converge to the minimum, and their derivative to the implicit one.
+    np.testing.assert_allclose(np.asarray(g_relax), np.asarray(g_opt), rtol=1e-6,
+                               atol=1e-6 * float(jnp.max(jnp.abs(g_opt))))
+    # Points no corner reads (the lattice far from the surface) get nothing.
+    used = np.zeros(len(pts), bool)
+    used[np.asarray(mesh.corners)[np.asarray(mesh.corners) >= 0]] = True
+    assert not np.asarray(g_opt)[~used].any() and np.asarray(g_opt)[used].any()
+
+
+def test_relax_gradient_memory_grows_as_sqrt_k(padded):
+    """The checkpointed segments: the compiled gradient's scratch memory (XLA's own
+    count, nothing run) grows about as sqrt(k): 4x from 25 to 400 iterations, where
+    every iteration's intermediates kept would grow it 16x."""
+    mesh, _ = padded
+    x0 = jnp.asarray(mesh.positions)
+
+    def scratch(k):
+        def f(x):
+            return C.energy(dmtjax.relax(mesh.with_positions(x), k, record=()).mesh.positions,
+                            mesh)
+        return jax.jit(jax.grad(f)).lower(x0).compile().memory_analysis().temp_size_in_bytes
+
+    assert scratch(400) < 6 * scratch(25)

@@ -231,9 +231,13 @@ def optimize(
         ``step_size`` and ``time`` (seconds since the loop started, the history's
         evaluations included, compilation not); ``.stop`` is ``"converged"`` or
         ``"max_steps"``. Differentiable: under ``jax.grad`` the gradient with respect to
-        criterion weights, iso-values and input points comes from the implicit function
-        theorem at the projected fixed point (a RuntimeWarning where the run stopped at
-        ``max_steps`` without converging: the gradient then holds only approximately).
+        criterion weights, iso-values, input points and densities
+        (``mesh.with_points``) comes from the implicit function theorem on the optimum's
+        face: one conjugate-gradient solve with the criterion's Hessian restricted to the
+        coordinates off the active facets (:func:`_implicit_vjp`), compiled once per
+        mesh size and criterion. A RuntimeWarning where the run stopped at
+        ``max_steps`` without converging (the gradient then holds only approximately),
+        or where that solve did not reach its tolerance.
     """
     name, fn = _criterion(criterion)
     solver = _solver(solver)

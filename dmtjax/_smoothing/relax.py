@@ -79,7 +79,13 @@ def relax(
         ``step_size`` (omega). Computed in the dtype of ``mesh.positions`` (float16 as
         float32, any byte order as native; float64 input runs with JAX's x64 enabled for
         the duration of the call). Differentiable: gradients
-        flow through the unrolled iterations (``mesh.with_points`` for the input points).
+        flow through the unrolled iterations (``mesh.with_points`` for the input points,
+        also on a padded volume, whose padding corners stay fixed). Reverse mode
+        (``jax.grad``) runs them in checkpointed segments of ``ceil(sqrt(k))``
+        iterations (:func:`dmtjax._smoothing.loop.checkpointed`): it keeps the state at
+        each segment's start and one segment's intermediates at a time, O(sqrt(k))
+        (about ``2 sqrt(k)`` iterations' worth) instead of O(k), and pays one more
+        forward pass.
         Composes with ``jax.jit`` and ``jax.vmap`` of a function of the positions, points
         or densities (the mesh's topology closed over, concrete): a traced run takes the
         XLA loop, and its history's ``time`` is NaN.
