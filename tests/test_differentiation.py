@@ -102,14 +102,17 @@ def test_padded_volume_gradients_unrolled_and_implicit(padded):
     against each other where both reach the energy's constrained minimum."""
     mesh, pts = padded
     rng = np.random.default_rng(1)
+    # A fixed linear read-out (the energy itself would test little: at its optimum its
+    # gradient is normal to the face, and the face's solve gets zero).
+    w = jnp.asarray(rng.standard_normal(mesh.positions.shape))
 
     def relaxed(p):
-        return C.energy(dmtjax.relax(mesh.with_points(p), 400, record=()).mesh.positions, mesh)
+        return jnp.vdot(w, dmtjax.relax(mesh.with_points(p), 400, record=()).mesh.positions)
 
     def optimised(p):
         r = dmtjax.optimize(mesh.with_points(p), "energy", max_steps=5000, tol=1e-13,
                             record=())
-        return C.energy(r.mesh.positions, mesh)
+        return jnp.vdot(w, r.mesh.positions)
 
     g_relax = jax.grad(relaxed)(jnp.asarray(pts))
     g_opt = jax.grad(optimised)(jnp.asarray(pts))

@@ -407,9 +407,14 @@ def _empty(mesh, fn, max_steps, record_every, terms) -> Result:
 
 
 #: The relative tolerance of the implicit gradient's linear solve, by dtype: the conjugate
-#: gradients stop when the residual's largest entry is at most this times the right-hand
-#: side's largest.
+#: gradients stop when the residual's largest entry is at most this times the largest
+#: entry of the cotangent (in barycentric coordinates).
 IMPLICIT_RTOL = {"float32": 1e-5, "float64": 1e-10}
+
+#: The most conjugate-gradient steps of the implicit gradient's solve (in exact
+#: arithmetic it ends within the number of free coordinates; in floating point a
+#: stagnating solve stops here, with a RuntimeWarning).
+IMPLICIT_MAX_STEPS = 10_000
 
 
 def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_every,
@@ -479,15 +484,13 @@ def _implicit_vjp(fn, mesh, x, x_bar, margin):
     orthogonal projection onto the face's directions (zero on the active coordinates,
     summing to zero), ``Pi H Pi dz = -Pi F_z,theta dtheta``. So the adjoint is one
     symmetric positive (semi)definite solve on the free coordinates,
-    ``Pi H Pi mu = Pi X_z^T x_bar``, by conjugate gradients (lineax ``CG``, matrix-free:
-    each product a Hessian-vector product of ``fn``, linearised once at x*; relative
-    tolerance :data:`IMPLICIT_RTOL`), and
+    ``Pi H Pi mu = Pi X_z^T x_bar``, by conjugate gradients (:func:`conjugate_gradients`,
+    matrix-free: each product a Hessian-vector product of ``fn``, linearised once at x*;
+    relative tolerance :data:`IMPLICIT_RTOL`), and
     ``theta_bar = d/dtheta [x_bar . X(z*, theta) - mu . F_z(z*, theta)]``.
     The projection and its tables take no part: the face is the converged active set.
     Compiled once per mesh size, dtype and criterion structure (the mesh's arrays are
     inputs)."""
-    import lineax as lx
-
     dtype = x.dtype
     diff, static = eqx.partition((fn, mesh), eqx.is_inexact_array)
 
@@ -515,16 +518,14 @@ def _implicit_vjp(fn, mesh, x, x_bar, margin):
         return along_face(jnp.einsum("nkd,nd->nk", rel, hvp(
             jnp.einsum("nk,nkd->nd", along_face(v), rel))))
 
-    b = along_face(jnp.einsum("nkd,nd->nk", rel, x_bar.astype(dtype)))
-    # Scaled to a largest entry of 1: lineax' tolerances are per entry, atol = rtol then
-    # makes the test relative to the right-hand side's largest entry.
-    size = jnp.max(jnp.abs(b))
-    size = jnp.where(size > 0, size, 1)
-    rtol = IMPLICIT_RTOL[jnp.dtype(dtype).name]
-    op = lx.FunctionLinearOperator(operator, jax.eval_shape(lambda: b),
-                                   lx.positive_semidefinite_tag)
-    sol = lx.linear_solve(op, b / size, lx.CG(rtol=rtol, atol=rtol), throw=False)
-    mu = jax.lax.stop_gradient(sol.value * size)
+    b = jnp.einsum("nkd,nd->nk", rel, x_bar.astype(dtype))
+    # The tolerance relative to the cotangent's largest entry before the projection onto
+    # the face. (Not the projected one's: where the cotangent is normal to the face, as
+    # the objective's own gradient is at its optimum, the projection leaves rounding,
+    # which is zero to this tolerance, not a system to solve.)
+    tol = IMPLICIT_RTOL[jnp.dtype(dtype).name] * jnp.max(jnp.abs(b))
+    mu, ok, steps = conjugate_gradients(operator, along_face(b), tol, IMPLICIT_MAX_STEPS)
+    mu = jax.lax.stop_gradient(mu)
     z = jax.lax.stop_gradient(z)
 
     def lagrangian(diff):
@@ -534,5 +535,33 @@ def _implicit_vjp(fn, mesh, x, x_bar, margin):
         gz = jnp.einsum("nkd,nd->nk", rel, jax.grad(lambda y: f(y, m))(xs))
         return jnp.vdot(x_bar.astype(dtype), xs) - jnp.vdot(mu, gz)
 
-    return (jax.grad(lagrangian)(diff), sol.result == lx.RESULTS.successful,
-            sol.stats["num_steps"])
+    return jax.grad(lagrangian)(diff), ok, steps
+
+
+def conjugate_gradients(operator, b, tol, max_steps: int):
+    """``y`` with ``operator(y) = b`` by conjugate gradients from 0, ``operator`` symmetric
+    positive semidefinite (matrix-free), until the residual's largest entry is at most
+    ``tol``; and whether it got there, and the steps taken. A direction of zero curvature
+    ends it (b then has a part in the null space).
+
+    Not lineax' ``CG``: its breakdown test, ``p.Ap > 100 eps size r.r``, scales with the
+    number of unknowns, and in float32 on a mesh of 10^5-10^6 vertices it takes every
+    step whose curvature is below about 10 for a breakdown (NaN)."""
+    def cond(c):
+        _, r, _, _, k, curved = c
+        return (k < max_steps) & curved & (jnp.max(jnp.abs(r)) > tol)
+
+    def body(c):
+        y, r, p, rr, k, _ = c
+        q = operator(p)
+        pq = jnp.vdot(p, q)
+        curved = pq > 0
+        alpha = jnp.where(curved, rr / jnp.where(curved, pq, 1), 0)
+        y, r = y + alpha * p, r - alpha * q
+        rr_new = jnp.vdot(r, r)
+        return y, r, r + rr_new / jnp.where(rr > 0, rr, 1) * p, rr_new, k + 1, curved
+
+    zero = jnp.zeros_like(b)
+    y, r, _, _, k, _ = jax.lax.while_loop(
+        cond, body, (zero, b, b, jnp.vdot(b, b), jnp.asarray(0), jnp.asarray(True)))
+    return y, jnp.max(jnp.abs(r)) <= tol, k
