@@ -31,7 +31,7 @@ import functools
 import inspect
 import itertools
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -110,39 +110,100 @@ def _corners_2d(
     return jnp.where(ok, cross, 0), jnp.where(ok, dot, 0), two, ok
 
 
-def _ring_segments(
-    mesh: DualMesh,
-) -> tuple[Int[Array, " k"], Int[Array, " k"], Int[Array, " k"], Bool[Array, " k"]]:
-    """For each ring slot ``k``: its ring id, its vertex ``a``, the next vertex ``b`` of the
-    ring (cyclically), and whether the segment ``(a, b)`` exists (not the missing closing
-    segment of an open ring)."""
+class _Rings(NamedTuple):
+    """The fixed ring tables of a 3D mesh (integers, from the mesh's arrays: inside the
+    smoothing loop they are loop-invariant, and XLA computes them once). Per ring slot
+    ``k``: its ring, its vertex ``a``, the next and the previous slot of the ring
+    (cyclically), whether the segment to the next slot exists (not the missing closing
+    segment of an open ring, nor padding); per ring: its number of slots."""
+
+    ring: Int[Array, " k"]
+    a: Int[Array, " k"]
+    nxt: Int[Array, " k"]
+    prev: Int[Array, " k"]
+    active: Bool[Array, " k"]
+    count: Int[Array, " p"]
+
+
+def _rings(mesh: DualMesh) -> _Rings:
     offsets = jnp.asarray(mesh.ring_offsets)
     verts = jnp.asarray(mesh.ring_vertices)
     closed = jnp.asarray(mesh.ring_closed, dtype=bool)
     k = jnp.arange(verts.shape[0])
+    count = jnp.diff(offsets)
     # Ring ids by repeating each id over its ring's slots (10x faster than a search).
-    ring = jnp.repeat(jnp.arange(offsets.shape[0] - 1), jnp.diff(offsets),
-                      total_repeat_length=verts.shape[0])
-    last = k + 1 == offsets[ring + 1]
+    ring = jnp.repeat(jnp.arange(offsets.shape[0] - 1), count, total_repeat_length=k.shape[0])
+    first, last = k == offsets[ring], k + 1 == offsets[ring + 1]
     nxt = jnp.where(last, offsets[ring], k + 1)
-    return ring, verts, verts[nxt], ~last | closed[ring]
+    prev = jnp.where(first, offsets[ring + 1] - 1, k - 1)
+    active = (~last | closed[ring]) & _real(mesh)[verts]  # padding slots: padding vertices
+    return _Rings(ring, verts, nxt, prev, active, count)
 
 
-def _fan_triangles(
-    positions: Float[Array, "n 3"], mesh: DualMesh
-) -> tuple[Float[Array, "k 3"], Int[Array, " k"], Int[Array, " k"], Int[Array, " k"], Array]:
-    """3D: the vector area ``(x_a - c) x (x_b - c) / 2`` of the fan triangle of every ring
-    segment ``(a, b)``, ``c`` the vertex mean of its ring (zero for a missing closing
-    segment); also the ring ids, ``a``, ``b`` and the mask from :func:`_ring_segments`."""
-    ring, a, b, active = _ring_segments(mesh)
-    active = active & _real(mesh)[a]  # padding ring slots point at a padding vertex
-    xa = positions[a]
-    ones = jnp.ones_like(xa[:, :1])
-    n_rings = mesh.ring_offsets.shape[0] - 1
-    sums = jax.ops.segment_sum(jnp.concatenate([xa, ones], 1), ring, n_rings)
-    centre = (sums[:, :3] / jnp.maximum(sums[:, 3:], 1))[ring]
-    tri = 0.5 * jnp.cross(xa - centre, positions[b] - centre)
-    return jnp.where(active[:, None], tri, 0), ring, a, b, active
+def _ring_sums(v: Shaped[Array, " k"], rings: _Rings) -> Shaped[Array, " p"]:
+    """Per ring, the sum of ``v`` over its slots (a sorted segment sum: the slots of a
+    ring are contiguous)."""
+    v = jax.lax.optimization_barrier(v)
+    return jax.ops.segment_sum(v, rings.ring, rings.count.shape[0], indices_are_sorted=True)
+
+
+def _ring_means(cols: list[Array], rings: _Rings) -> list[Array]:
+    """Per slot, the mean of each column over the slots of its ring."""
+    count = jnp.maximum(rings.count, 1).astype(cols[0].dtype)
+    return [(_ring_sums(v, rings) / count)[rings.ring] for v in cols]
+
+
+def _cross(p: list[Array], q: list[Array]) -> list[Array]:
+    return [p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]]
+
+
+# The fan's arrays are kept as coordinate columns (k,): XLA:CPU vectorises (k, 3) arrays
+# and reductions over their axis of 3 poorly.
+def _fan(x: Float[Array, "n 3"], rings: _Rings):
+    """Per ring slot, the vector area ``(x_a - c) x (x_b - c) / 2`` of the fan triangle
+    of the segment ``(a, b)`` to the next slot, ``c`` the vertex mean of its ring (zero
+    for a missing segment), and the arms ``x_a - c``, ``x_b - c`` (columns)."""
+    xa = jax.lax.optimization_barrier([x[:, c][rings.a] for c in range(3)])
+    pa = jax.lax.optimization_barrier([v - m for v, m in zip(xa, _ring_means(xa, rings))])
+    pb = jax.lax.optimization_barrier([v[rings.nxt] for v in pa])  # x_b - c: same ring
+    tri = [jnp.where(rings.active, 0.5 * v, 0) for v in _cross(pa, pb)]
+    return tri, pa, pb
+
+
+def _fan_gradient(g: list[Array], pa, pb, rings: _Rings, n: int) -> Float[Array, "n 3"]:
+    """The gradient with respect to the positions of ``sum_k g_k . tri_k`` (``g`` zero on
+    missing segments): ``tri = (x_a - c) x (x_b - c) / 2`` gives ``(x_b - c) x g / 2`` at
+    ``a``, ``g x (x_a - c) / 2`` at ``b`` and minus their sum at ``c``, which spreads over
+    the ring's vertices. Gathered per slot, then one segment sum over the vertices."""
+    at_a = [0.5 * v for v in _cross(pb, g)]
+    at_b = [0.5 * v for v in _cross(g, pa)]
+    at_c = _ring_means([u + v for u, v in zip(at_a, at_b)], rings)
+    return _vertex_sums([u - w for u, w in zip(at_a, at_c)] + at_b,
+                        [rings.a, rings.a[rings.nxt]], n)
+
+
+def _vertex_sums(cols: list[Array], index: list[Array], n: int) -> Float[Array, "n 3"]:
+    """Columns of 3D vectors (``3 len(index)`` of them, coordinate-major per index array)
+    summed into ``n`` rows at each of ``index``, as an ``(n, 3)`` array: scattered into
+    one flat ``(3 n,)`` array and transposed (building ``(k, 3)`` updates from columns
+    costs more than the scatter)."""
+    flat = jnp.zeros(3 * n, cols[0].dtype)
+    for c, v in enumerate(cols):
+        flat = flat.at[index[c // 3] + (c % 3) * n].add(v, mode="promise_in_bounds")
+    return flat.reshape(3, n).T
+
+
+def _norm_cols(v: list[Array]) -> Array:
+    """``|v|`` of columns; 0 with zero gradient at 0."""
+    sq = sum(c * c for c in v)
+    return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1)), 0)
+
+
+def _unit_cols(v: list[Array]) -> list[Array]:
+    """``v / |v|`` of columns; 0 at 0."""
+    sq = sum(c * c for c in v)
+    inv = jnp.where(sq > 0, jax.lax.rsqrt(jnp.where(sq > 0, sq, 1)), 0)
+    return [c * inv for c in v]
 
 
 def _zero(positions: Array) -> Float[Array, ""]:
@@ -228,23 +289,59 @@ def vector(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     Returns:
         Scalar in [0, 1], dtype of ``positions``.
     """
-    n = positions.shape[0]
-    if n == 0:
+    if positions.shape[0] == 0:
         return _zero(positions)
-    # Over the neighbour table (the dual edges at v are its active facets), one coordinate
-    # column at a time: 4x faster on CPU than over the edge list (a scatter) or over
-    # (n, d+1, d) arrays (XLA:CPU vectorises reductions over an axis of 3 poorly).
-    nb = jnp.asarray(mesh.neighbors)
-    deg = jnp.sum(nb >= 0, axis=1)  # |E_v|
-    total = [0.0] * positions.shape[1]
-    for diff in _neighbor_columns(positions, nb):
+    return _vector(positions, jnp.asarray(mesh.neighbors), _n_real(mesh, positions.dtype))
+
+
+def _vector_terms(x, nb):
+    """Per vertex: the unit edge vectors ``u`` and reciprocal lengths ``inv`` per
+    neighbour slot (lists over the slots of ``d`` coordinate columns; 0 for an empty slot
+    or a zero-length edge), the sum of the unit vectors ``total``, ``|E_v|`` and
+    ``|total|`` (0 with zero gradient at 0)."""
+    units, invs = [], []
+    for diff in _neighbor_columns(x, nb):
         sq = sum(v * v for v in diff)
         inv = jnp.where(sq > 0, jax.lax.rsqrt(jnp.where(sq > 0, sq, 1)), 0)  # 0 at v = 0
-        total = [t + v * inv for t, v in zip(total, diff)]
-    sq = sum(t * t for t in total) / jnp.maximum(deg, 1) ** 2  # |mean|^2
-    norm = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1)), 0)  # zero gradient at 0
+        units.append([v * inv for v in diff])
+        invs.append(inv)
+    total = [sum(u[c] for u in units) for c in range(x.shape[1])]
+    deg = jnp.sum(nb >= 0, axis=1)  # |E_v|
+    sq = sum(t * t for t in total)
+    length = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1)), 0)
+    return units, invs, total, deg, length
+
+
+# Over the neighbour table (the dual edges at v are its active facets), one coordinate
+# column at a time: faster on CPU than over the edge list (a scatter) or over
+# (n, d+1, d) arrays (XLA:CPU vectorises reductions over an axis of 3 poorly). The
+# gradient is written out as gathers over the same table (the table is symmetric: the
+# edge (i, j) is in i's row and in j's), where autodiff would scatter-add.
+@jax.custom_jvp
+def _vector(x, nb, n_real):
+    _, _, _, deg, length = _vector_terms(x, nb)
     # Padding vertices have no neighbours (deg 0): only the count needs them left out.
-    return jnp.sum(jnp.where(deg >= 2, norm, 0)) / _n_real(mesh, norm.dtype)
+    return jnp.sum(jnp.where(deg >= 2, length / jnp.maximum(deg, 1), 0)) / n_real
+
+
+@_vector.defjvp
+def _vector_jvp(primals, tangents):
+    x, nb, n_real = primals
+    units, invs, total, deg, length = _vector_terms(x, nb)
+    mean = jnp.where(deg >= 2, length / jnp.maximum(deg, 1), 0)
+    value = jnp.sum(mean) / n_real
+    # d value / d total_v = total_v / (|total_v| |E_v| |V|), then through each unit
+    # vector u = e / |e| of an edge e = x_j - x_v: du = (I - u u^T) de / |e|, which the
+    # edge's two ends share: grad_v = sum_j (I - u u^T) (w_j - w_v) / |e|.
+    scale = jnp.where((deg >= 2) & (length > 0),
+                      1 / (jnp.where(length > 0, length, 1) * jnp.maximum(deg, 1) * n_real), 0)
+    w = jnp.stack([t * scale for t in total], axis=1)
+    cols = _neighbor_columns(w, nb)
+    grad = [0.0] * x.shape[1]
+    for u, inv, dw in zip(units, invs, cols):
+        along = sum(a * b for a, b in zip(u, dw))
+        grad = [g + (b - along * a) * inv for g, a, b in zip(grad, u, dw)]
+    return value, jnp.vdot(jnp.stack(grad, axis=1), tangents[0])
 
 
 @_float64_in_float64_out
@@ -272,6 +369,7 @@ def _neighbor_columns(x, nb) -> list[list[Array]]:
     """Per neighbour slot k, the d coordinates ``(n,)`` of x_j - x_i for the neighbour j
     of i in that slot (0 where there is none)."""
     n, d = x.shape
+    x = jax.lax.optimization_barrier(x)  # computed once, not inside the gather
     g = jnp.concatenate([x, jnp.zeros((1, d), x.dtype)]).at[jnp.where(nb >= 0, nb, n)].get(
         mode="promise_in_bounds")
     # Materialised: fused into its many uses, XLA would gather again at each (inside the
@@ -337,8 +435,22 @@ def area(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
         return jnp.sum(jnp.where(_real(mesh)[i], _safe_norm(positions[j] - positions[i]), 0))
     if mesh.ring_vertices.shape[0] == 0:
         return _zero(positions)
-    tri = _fan_triangles(positions, mesh)[0]
-    return jnp.sum(_safe_norm(tri))
+    return _area_3d(positions, _rings(mesh))
+
+
+# Value and gradient written out (the gradient gathered per ring slot, one segment sum
+# over the vertices), where autodiff would scatter-add at every gather.
+@jax.custom_jvp
+def _area_3d(x, rings):
+    return jnp.sum(_norm_cols(_fan(x, rings)[0]))
+
+
+@_area_3d.defjvp
+def _area_3d_jvp(primals, tangents):
+    x, rings = primals
+    tri, pa, pb = _fan(x, rings)
+    grad = _fan_gradient(_unit_cols(tri), pa, pb, rings, x.shape[0])
+    return jnp.sum(_norm_cols(tri)), jnp.vdot(grad, tangents[0])
 
 
 @_float64_in_float64_out
@@ -421,25 +533,71 @@ def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
         return jnp.sum(jnp.where(ok & _real(mesh), theta * theta, 0))
     if mesh.ring_vertices.shape[0] < 2:
         return _zero(positions)
-    tri, ring, a, b, active = _fan_triangles(positions, mesh)
-    n_rings = mesh.ring_offsets.shape[0] - 1
-    normal = _safe_unit(jax.ops.segment_sum(tri, ring, n_rings))
-    # An open ring of two vertices has no area: its "normal" would be rounding noise.
-    normal = jnp.where((jnp.diff(jnp.asarray(mesh.ring_offsets)) >= 3)[:, None], normal, 0)
-    # The two rings of each dual edge (a, b) (a dual mesh is manifold: at most two). The
-    # edge is named by its lower end and the neighbour slot of the other end there,
-    # lo * (d+1) + slot, and the rings of its segments gathered by a scatter-min and -max
-    # on that name: no sort per evaluation (a lexsort was 3x slower).
+    rings = _rings(mesh)
+    return _bending_3d(positions, rings, _partners(mesh, rings))
+
+
+def _partners(mesh: DualMesh, rings: _Rings) -> Int[Array, " k"]:
+    """Per ring slot, the other ring of the dual edge from its vertex to the next (a dual
+    mesh is manifold: at most two rings share an edge), or -1 where there is none.
+
+    The edge is named by its lower end and the neighbour slot of the other end there,
+    ``lo * (d+1) + slot``, and its rings found by a scatter-min and -max on that name: no
+    sort (a lexsort was 3x slower). Fixed topology: in the smoothing loop, computed once."""
     nb = jnp.asarray(mesh.neighbors)
-    k = nb.shape[1]
+    n, k = nb.shape
+    a, b = rings.a, rings.a[rings.nxt]
     lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
     slot = jnp.argmax(nb[lo] == hi[:, None], axis=1)
-    key = jnp.where(active, lo * k + slot, n * k)  # missing closing segments: a dummy
-    first = jnp.full(n * k + 1, n_rings, ring.dtype).at[key].min(ring)
-    second = jnp.full(n * k + 1, -1, ring.dtype).at[key].max(ring)
-    pair = (first < second)[:-1]
-    diff = normal[jnp.where(pair, first[:-1], 0)] - normal[jnp.where(pair, second[:-1], 0)]
-    return jnp.sum(jnp.where(pair[:, None], diff * diff, 0))
+    key = jnp.where(rings.active, lo * k + slot, n * k)  # missing segments: a dummy
+    p = rings.count.shape[0]
+    first = jnp.full(n * k + 1, p, rings.ring.dtype).at[key].min(rings.ring)[key]
+    second = jnp.full(n * k + 1, -1, rings.ring.dtype).at[key].max(rings.ring)[key]
+    other = jnp.where(first == rings.ring, second, first)
+    return jnp.where(rings.active & (first < second), other, -1)
+
+
+def _ring_normals(x, rings):
+    """The unit normal of each ring (its fan's vector area normalised; zero for a ring
+    of fewer than three vertices, whose "normal" would be rounding noise), the vector
+    area, the fan's arms (columns)."""
+    tri, pa, pb = _fan(x, rings)
+    area = [_ring_sums(v, rings) for v in tri]
+    normal = [jnp.where(rings.count >= 3, v, 0) for v in _unit_cols(area)]
+    return normal, area, pa, pb
+
+
+def _normal_jumps(normal, rings, partner):
+    """Per slot, ``n_p - n_q`` for its ring p and the partner ring q (0 without one)."""
+    has, q = partner >= 0, jnp.maximum(partner, 0)
+    return [jnp.where(has, v[rings.ring] - v[q], 0) for v in normal]
+
+
+# Summed per ring slot (each shared edge seen from both its rings, so halved); value and
+# gradient written out as gathers and sorted segment sums over the rings, one segment
+# sum over the vertices.
+@jax.custom_jvp
+def _bending_3d(x, rings, partner):
+    jump = _normal_jumps(_ring_normals(x, rings)[0], rings, partner)
+    return 0.5 * jnp.sum(sum(v * v for v in jump))
+
+
+@_bending_3d.defjvp
+def _bending_3d_jvp(primals, tangents):
+    x, rings, partner = primals
+    normal, area, pa, pb = _ring_normals(x, rings)
+    jump = _normal_jumps(normal, rings, partner)
+    value = 0.5 * jnp.sum(sum(v * v for v in jump))
+    # d/dn_p: 2 (n_p - n_q) over p's shared edges; then through n = A / |A|:
+    # (I - n n^T) / |A| (zero where the normal is).
+    g_normal = [2 * _ring_sums(v, rings) for v in jump]
+    along = sum(g * v for g, v in zip(g_normal, normal))
+    sq = sum(v * v for v in area)
+    inv = jnp.where((rings.count >= 3) & (sq > 0), jax.lax.rsqrt(jnp.where(sq > 0, sq, 1)), 0)
+    g_tri = [jnp.where(rings.active, ((g - along * v) * inv)[rings.ring], 0)
+             for g, v in zip(g_normal, normal)]
+    grad = _fan_gradient(g_tri, pa, pb, rings, x.shape[0])
+    return value, jnp.vdot(grad, tangents[0])
 
 
 # --------------------------------------------------------------------------------------
