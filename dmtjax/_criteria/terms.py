@@ -58,56 +58,46 @@ def _float64_in_float64_out(fn):
 # Guarded helpers
 
 
-def _safe_norm(v: Float[Array, "*batch d"]) -> Float[Array, "*batch"]:
-    """``|v|`` along the last axis; 0 with zero gradient at ``v = 0``."""
-    sq = jnp.sum(v * v, axis=-1)
-    ok = sq > 0
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1)), 0)
+class _Corners(NamedTuple):
+    """2D: per vertex its two neighbours ``j0``, ``j1`` where it has exactly two dual
+    edges and is real (``two``; elsewhere both are the vertex itself). Found from the
+    neighbour table as the largest neighbour and the sum of the neighbours minus it."""
+
+    j0: Int[Array, " n"]
+    j1: Int[Array, " n"]
+    two: Bool[Array, " n"]
 
 
-def _safe_unit(v: Float[Array, "*batch d"]) -> Float[Array, "*batch d"]:
-    """``v / |v|`` along the last axis; the zero vector (zero gradient) at ``v = 0``."""
-    sq = jnp.sum(v * v, axis=-1, keepdims=True)
-    ok = sq > 0
-    return v * jnp.where(ok, 1 / jnp.sqrt(jnp.where(ok, sq, 1)), 0)
+def _corners(mesh: DualMesh) -> _Corners:
+    nb = jnp.asarray(mesh.neighbors)
+    valid = nb >= 0
+    two = (jnp.sum(valid, axis=1) == 2) & _real(mesh)
+    largest = jnp.max(nb, axis=1)
+    own = jnp.arange(nb.shape[0], dtype=nb.dtype)
+    other = jnp.sum(jnp.where(valid, nb, 0), axis=1) - largest
+    return _Corners(jnp.where(two, largest, own), jnp.where(two, other, own), two)
 
 
-def _edges(mesh: DualMesh) -> tuple[Int[Array, " m"], Int[Array, " m"]]:
-    edges = jnp.asarray(mesh.edges).reshape(-1, 2)
-    return edges[:, 0], edges[:, 1]
-
-
-def _edge_sums(
-    at_i: Shaped[Array, "m c"], at_j: Shaped[Array, "m c"], mesh: DualMesh, n: int
-) -> Shaped[Array, "n c"]:
-    """Per-vertex sums over the dual edges: edge ``(i, j)`` adds ``at_i`` to vertex ``i``
-    and ``at_j`` to vertex ``j`` (one ``segment_sum``)."""
-    i, j = _edges(mesh)
-    return jax.ops.segment_sum(jnp.concatenate([at_i, at_j]), jnp.concatenate([i, j]), n)
-
-
-def _corners_2d(
-    positions: Float[Array, "n 2"], mesh: DualMesh
-) -> tuple[Float[Array, " n"], Float[Array, " n"], Bool[Array, " n"], Bool[Array, " n"]]:
-    """2D: at each vertex with exactly two edges ``e0 = v0 - v``, ``e1 = v1 - v``, return
-    ``cross(e0, e1)``, ``dot(e0, e1)``, the mask ``|E_v| = 2``, and the mask of those whose
-    two edges both have nonzero length (``cross`` and ``dot`` are 0 elsewhere).
-
-    The two neighbours are found as the largest neighbour index and the sum of the
-    neighbour indices minus it (edges are distinct)."""
-    n = positions.shape[0]
-    i, j = _edges(mesh)
-    ones = jnp.ones_like(i)
-    count_sum = _edge_sums(jnp.stack([ones, j], 1), jnp.stack([ones, i], 1), mesh, n)
-    largest = jax.ops.segment_max(jnp.concatenate([j, i]), jnp.concatenate([i, j]), n)
-    two = count_sum[:, 0] == 2
-    own = jnp.arange(n)
-    e0 = positions[jnp.where(two, largest, own)] - positions
-    e1 = positions[jnp.where(two, count_sum[:, 1] - largest, own)] - positions
+def _corner_terms(x: Float[Array, "n 2"], corners: _Corners):
+    """At each vertex the edges ``e0 = x_j0 - x``, ``e1 = x_j1 - x`` (zero where it has not
+    two), ``cross(e0, e1)``, ``dot(e0, e1)`` and whether both edges have nonzero length
+    (``ok``; ``cross`` and ``dot`` are 0 elsewhere)."""
+    e0, e1 = x[corners.j0] - x, x[corners.j1] - x
     cross = e0[:, 0] * e1[:, 1] - e0[:, 1] * e1[:, 0]
     dot = jnp.sum(e0 * e1, axis=-1)
-    ok = two & (cross * cross + dot * dot > 0)  # = |e0|^2 |e1|^2 > 0
-    return jnp.where(ok, cross, 0), jnp.where(ok, dot, 0), two, ok
+    ok = corners.two & (cross * cross + dot * dot > 0)  # = |e0|^2 |e1|^2 > 0
+    return e0, e1, jnp.where(ok, cross, 0), jnp.where(ok, dot, 0), ok
+
+
+def _corner_gradient(d_cross, d_dot, e0, e1, corners: _Corners) -> Float[Array, "n 2"]:
+    """The gradient with respect to the positions of ``sum_v (d_cross_v cross_v + d_dot_v
+    dot_v)``: per vertex the parts along ``e0`` and ``e1``, added at ``j0`` and ``j1`` and
+    taken from the vertex itself (one scatter per coordinate)."""
+    g0 = jnp.stack([d_cross * e1[:, 1], -d_cross * e1[:, 0]], 1) + d_dot[:, None] * e1
+    g1 = jnp.stack([-d_cross * e0[:, 1], d_cross * e0[:, 0]], 1) + d_dot[:, None] * e0
+    n = e0.shape[0]
+    return _vertex_sums([g0[:, 0], g0[:, 1], g1[:, 0], g1[:, 1]], [corners.j0, corners.j1],
+                        n, 2) - g0 - g1
 
 
 class _Rings(NamedTuple):
@@ -182,15 +172,15 @@ def _fan_gradient(g: list[Array], pa, pb, rings: _Rings, n: int) -> Float[Array,
                         [rings.a, rings.a[rings.nxt]], n)
 
 
-def _vertex_sums(cols: list[Array], index: list[Array], n: int) -> Float[Array, "n 3"]:
-    """Columns of 3D vectors (``3 len(index)`` of them, coordinate-major per index array)
-    summed into ``n`` rows at each of ``index``, as an ``(n, 3)`` array: scattered into
-    one flat ``(3 n,)`` array and transposed (building ``(k, 3)`` updates from columns
-    costs more than the scatter)."""
-    flat = jnp.zeros(3 * n, cols[0].dtype)
+def _vertex_sums(cols: list[Array], index: list[Array], n: int, d: int = 3) -> Array:
+    """Columns of d-vectors (``d len(index)`` of them, ``d`` per index array) summed into
+    ``n`` rows at each of ``index``, as an ``(n, d)`` array: scattered into one flat
+    ``(d n,)`` array and transposed (building ``(k, d)`` updates from columns costs more
+    than the scatter)."""
+    flat = jnp.zeros(d * n, cols[0].dtype)
     for c, v in enumerate(cols):
-        flat = flat.at[index[c // 3] + (c % 3) * n].add(v, mode="promise_in_bounds")
-    return flat.reshape(3, n).T
+        flat = flat.at[index[c // d] + (c % d) * n].add(v, mode="promise_in_bounds")
+    return flat.reshape(d, n).T
 
 
 def _norm_cols(v: list[Array]) -> Array:
@@ -256,13 +246,30 @@ def angle(positions: Float[Array, "n 2"], mesh: DualMesh) -> Float[Array, ""]:
     """
     if positions.shape[-1] != 2:
         raise ValueError(f"angle() is a 2D criterion; got {positions.shape[-1]}D positions")
-    n = positions.shape[0]
-    if n == 0:
+    if positions.shape[0] == 0:
         return _zero(positions)
-    cross, dot, two, ok = _corners_2d(positions, mesh)
+    return _angle(positions, _corners(mesh), _n_real(mesh, positions.dtype))
+
+
+# Value and gradient written out: d atan2(y, x) = (x dy - y dx) / (x^2 + y^2) through
+# cross and dot, where autodiff would scatter-add at every gather (also for bending).
+@jax.custom_jvp
+def _angle(x, corners, n_real):
+    _, _, cross, dot, ok = _corner_terms(x, corners)
     phi = jnp.arctan2(jnp.abs(cross), jnp.where(ok, dot, -1))  # pi where not ok
-    real = _real(mesh)
-    return jnp.sum(jnp.where(two & real, jnp.degrees(phi), 0)) / _n_real(mesh, phi.dtype)
+    return jnp.sum(jnp.where(corners.two, jnp.degrees(phi), 0)) / n_real
+
+
+@_angle.defjvp
+def _angle_jvp(primals, tangents):
+    x, corners, n_real = primals
+    e0, e1, cross, dot, ok = _corner_terms(x, corners)
+    phi = jnp.arctan2(jnp.abs(cross), jnp.where(ok, dot, -1))
+    value = jnp.sum(jnp.where(corners.two, jnp.degrees(phi), 0)) / n_real
+    unit = jnp.where(ok, (180 / jnp.pi) / (n_real * jnp.where(ok, cross**2 + dot**2, 1)), 0)
+    grad = _corner_gradient(jnp.sign(cross) * dot * unit, -jnp.abs(cross) * unit, e0, e1,
+                            corners)
+    return value, jnp.vdot(grad, tangents[0])
 
 
 @_float64_in_float64_out
@@ -431,8 +438,7 @@ def area(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
         Scalar >= 0, dtype of ``positions``.
     """
     if positions.shape[-1] == 2:
-        i, j = _edges(mesh)
-        return jnp.sum(jnp.where(_real(mesh)[i], _safe_norm(positions[j] - positions[i]), 0))
+        return _length(positions, jnp.asarray(mesh.neighbors))
     if mesh.ring_vertices.shape[0] == 0:
         return _zero(positions)
     return _area_3d(positions, _rings(mesh))
@@ -453,6 +459,23 @@ def _area_3d_jvp(primals, tangents):
     return jnp.sum(_norm_cols(tri)), jnp.vdot(grad, tangents[0])
 
 
+# Over the neighbour table, each edge seen from both ends (so halved); the gradient
+# -sum_j u_ij per row, where autodiff would scatter-add.
+@jax.custom_jvp
+def _length(x, nb):
+    return 0.5 * jnp.sum(sum(_norm_cols(diff) for diff in _neighbor_columns(x, nb)))
+
+
+@_length.defjvp
+def _length_jvp(primals, tangents):
+    x, nb = primals
+    cols = _neighbor_columns(x, nb)
+    value = 0.5 * jnp.sum(sum(_norm_cols(diff) for diff in cols))
+    units = [_unit_cols(diff) for diff in cols]
+    grad = -jnp.stack([sum(u[c] for u in units) for c in range(x.shape[1])], axis=1)
+    return value, jnp.vdot(grad, tangents[0])
+
+
 @_float64_in_float64_out
 @jax.jit
 def laplacian(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
@@ -470,17 +493,40 @@ def laplacian(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""
     Returns:
         Scalar >= 0, dtype of ``positions``.
     """
-    n = positions.shape[0]
-    if n == 0:
+    if positions.shape[0] == 0:
         return _zero(positions)
-    i, j = _edges(mesh)
-    ones = jnp.ones_like(positions[i][:, :1])
-    sums = _edge_sums(
-        jnp.concatenate([positions[j], ones], 1), jnp.concatenate([positions[i], ones], 1), mesh, n
-    )
-    deg = sums[:, -1:]
-    lap = positions - sums[:, :-1] / jnp.maximum(deg, 1)
-    return jnp.sum(jnp.where((deg > 0) & _real(mesh)[:, None], lap * lap, 0))
+    return _laplacian(positions, jnp.asarray(mesh.neighbors), _real(mesh))
+
+
+def _umbrella(x, nb, real):
+    """Per vertex, ``x_i - mean_j x_j`` (columns), its neighbour count and the mask of
+    the vertices that count (real, with neighbours)."""
+    cols = _neighbor_columns(x, nb)
+    deg = jnp.sum(nb >= 0, axis=1)
+    inv = (1 / jnp.maximum(deg, 1)).astype(x.dtype)
+    lap = [-sum(diff[c] for diff in cols) * inv for c in range(x.shape[1])]
+    return lap, deg, (deg > 0) & real
+
+
+# Over the neighbour table; the gradient 2 lap_i - sum_j 2 lap_j / |N_j| gathered over
+# the same (symmetric) table, where autodiff would scatter-add.
+@jax.custom_jvp
+def _laplacian(x, nb, real):
+    lap, _, counts = _umbrella(x, nb, real)
+    return jnp.sum(jnp.where(counts, sum(v * v for v in lap), 0))
+
+
+@_laplacian.defjvp
+def _laplacian_jvp(primals, tangents):
+    x, nb, real = primals
+    lap, deg, counts = _umbrella(x, nb, real)
+    value = jnp.sum(jnp.where(counts, sum(v * v for v in lap), 0))
+    own = jnp.stack([jnp.where(counts, 2 * v, 0) for v in lap], axis=1)
+    w = own / jnp.maximum(deg, 1)[:, None].astype(x.dtype)
+    # sum_j w_j = sum_j (w_j - w_i) + |N_i| w_i
+    spread = [sum(diff[c] for diff in _neighbor_columns(w, nb)) for c in range(x.shape[1])]
+    grad = own - jnp.stack(spread, axis=1) - deg[:, None].astype(x.dtype) * w
+    return value, jnp.vdot(grad, tangents[0])
 
 
 @_float64_in_float64_out
@@ -528,13 +574,28 @@ def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     if n == 0:
         return _zero(positions)
     if positions.shape[-1] == 2:
-        cross, dot, _, ok = _corners_2d(positions, mesh)
-        theta = jnp.arctan2(cross, jnp.where(ok, -dot, 1))  # 0 where not ok
-        return jnp.sum(jnp.where(ok & _real(mesh), theta * theta, 0))
+        return _turning(positions, _corners(mesh))
     if mesh.ring_vertices.shape[0] < 2:
         return _zero(positions)
     rings = _rings(mesh)
     return _bending_3d(positions, rings, _partners(mesh, rings))
+
+
+@jax.custom_jvp
+def _turning(x, corners):
+    _, _, cross, dot, ok = _corner_terms(x, corners)
+    theta = jnp.arctan2(cross, jnp.where(ok, -dot, 1))  # 0 where not ok
+    return jnp.sum(theta * theta)
+
+
+@_turning.defjvp
+def _turning_jvp(primals, tangents):
+    x, corners = primals
+    e0, e1, cross, dot, ok = _corner_terms(x, corners)
+    theta = jnp.arctan2(cross, jnp.where(ok, -dot, 1))
+    twice = jnp.where(ok, 2 * theta / jnp.where(ok, cross**2 + dot**2, 1), 0)
+    grad = _corner_gradient(-dot * twice, cross * twice, e0, e1, corners)
+    return jnp.sum(theta * theta), jnp.vdot(grad, tangents[0])
 
 
 def _partners(mesh: DualMesh, rings: _Rings) -> Int[Array, " k"]:
