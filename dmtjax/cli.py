@@ -32,10 +32,10 @@ import numpy as np
 
 #: Solvers the command line runs with :func:`dmtjax.relax`: name -> schedule.
 RELAX_SOLVERS = {"relax": "jacobi", "relax-gs": "gauss-seidel"}
-#: ``dmtjax.solvers.NAMES`` and ``dmtjax.criteria.names()``, spelled out so that the
-#: command line checks its arguments without importing JAX (a test keeps them equal).
+#: ``dmtjax.solvers.NAMES``, spelled out so that the command line checks its arguments
+#: without importing JAX (a test keeps them equal). The criteria come from the library's
+#: registry (:func:`dmtjax.criteria.names`), which :func:`dmtjax.criteria.register` adds to.
 OPTIMIZERS = ("pgd", "fista", "bfgs", "relax", "sor")
-CRITERIA = ("angle", "vector", "energy", "area", "laplacian", "bending", "data")
 #: Optimizers that relax the energy whatever the criterion: they minimise only energy.
 ENERGY_ONLY = ("relax", "sor")
 #: Percentiles shown with the data's range in summaries and threshold errors.
@@ -254,11 +254,19 @@ def _parse_criterion(spec: str) -> list[tuple[float, str]]:
             weight = math.nan
         if not math.isfinite(weight):  # nan*energy, inf*area: no criterion
             raise CommandError(f"bad weight {w!r} in criterion {spec!r} (a finite number)")
-        if name not in CRITERIA:
+        known = _criterion_names()
+        if name not in known:
             raise CommandError(f"unknown criterion {name!r} in {spec!r}; known: "
-                               f"{', '.join(CRITERIA)}")
+                               f"{', '.join(known)}")
         terms.append((weight, name))
     return terms
+
+
+def _criterion_names() -> tuple[str, ...]:
+    """The criteria known by name: the library's registry (registered ones included)."""
+    from dmtjax import criteria
+
+    return criteria.names()
 
 
 def _maximised(terms) -> bool:

@@ -14,6 +14,7 @@ from ._criteria.terms import get as get
 from ._criteria.terms import iso_points as iso_points
 from ._criteria.terms import laplacian as laplacian
 from ._criteria.terms import names as names
+from ._criteria.terms import register as register
 from ._criteria.terms import term as term
 from ._criteria.terms import vector as vector
 
@@ -29,6 +30,7 @@ __all__ = [
     "iso_points",
     "laplacian",
     "names",
+    "register",
     "term",
     "vector",
 ]

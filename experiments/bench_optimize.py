@@ -1,7 +1,21 @@
-"""Benchmark: seconds and steps to a relative optimality gap of 1e-6 on the energy criterion.
+"""Benchmark: the cost of a step of each criterion, and the seconds and steps to a
+relative optimality gap of 1e-6 on the energy criterion.
 
-Run: python experiments/bench_optimize.py [--quick]
-For ball meshes (64^3 and 128^3 lattices; --quick: 32^3 and 64^3) every solver runs long;
+Run: python experiments/bench_optimize.py [--quick] [--part criteria|solvers|all]
+
+Criteria (issue 26, item 2): on the MNI152 T1 template that nilearn ships (white matter at
+the single threshold 0.78, float32 as loaded) and on a 128^3 ball (float32; --quick: a
+crop of the template and a 64^3 ball), the seconds per step of FISTA and PGD on each
+library criterion (``vector``, ``area``, ``bending``, ``laplacian``, ``energy``; ``angle``
+and the 2D forms on a 2D slice of the template), read off the compiled loop's own clock
+(``history["time"]`` between its first and last record, one record of the objective and
+its gradient included, compilation excluded), the least of --repeats runs; beside it the
+criterion's value and its value with gradient as compiled functions, and a step of
+``relax`` (the default backend) measured in the same run: every figure is printed, and
+written, as a ratio to that relax step. This machine's step times vary between runs, and
+its other load varies: only the ratios compare.
+
+Solvers: for ball meshes (64^3 and 128^3 lattices; --quick: 32^3 and 64^3) every solver runs long;
 the reference optimum E* is the best energy any of them reached, and each solver's steps
 to (E - E*) / E* <= 1e-6 are read off its history (recorded at every step). The seconds
 to the gap are the least of --repeats runs stopped there, each recording only its first
@@ -12,11 +26,14 @@ thesis' (Jacobi) relaxation, the bar of issue 4.
 """
 
 import argparse
+import time
 
+import jax
 import numpy as np
+from _common import provenance, write_results
 
 import dmtjax
-from dmtjax import solvers
+from dmtjax import criteria, solvers
 
 GAP = 1e-6
 
@@ -26,14 +43,126 @@ def ball(n):
     return 1 - np.sqrt(((g - (n - 1) / 2) ** 2).sum(0)) / (0.4 * n)
 
 
+#: The criteria timed per step, by dimension.
+CRITERIA = {3: ("vector", "area", "bending", "laplacian", "energy"),
+            2: ("angle", "vector", "area", "bending", "laplacian", "energy")}
+
+
+def meshes(quick: bool):
+    """(name, float32 mesh): the MNI152 template's white matter (3D, and its middle axial
+    slice in 2D) and a ball."""
+    from nilearn.datasets import load_mni152_template
+
+    vol = load_mni152_template().get_fdata(dtype=np.float32)  # shipped: no download
+    if quick:
+        vol = vol[40:120, 50:150, 40:120]
+    n = 64 if quick else 128
+    yield "MNI152 T1 white matter, 2D slice", dmtjax.extract_volume(
+        vol[:, :, vol.shape[2] // 2], t_in=0.78)
+    yield "MNI152 T1 white matter", dmtjax.extract_volume(vol, t_in=0.78)
+    yield f"ball {n}^3", dmtjax.extract_volume(ball(n).astype(np.float32), t_in=0.0)
+
+
+def per_step(run, steps: int, repeats: int) -> float:
+    """The least seconds per step over ``repeats`` runs (after one that compiles), from
+    the loop's clock between its first and last record."""
+    best = np.inf
+    for _ in range(repeats + 1):
+        h = run().history
+        best = min(best, float(h["time"][-1] - h["time"][0]) / steps)
+    return best
+
+
+def seconds(fn, *args, repeats: int) -> float:
+    """The least seconds of a compiled call over ``repeats`` (after one that compiles)."""
+    jax.block_until_ready(fn(*args))
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def criteria_costs(quick: bool, steps: int, repeats: int) -> dict:
+    """Per mesh: a relax step and, per criterion, its FISTA and PGD steps, value and value
+    with gradient, in seconds and as ratios to the relax step."""
+    from dmtjax._smoothing.problem import prepare
+
+    out = {}
+    for name, mesh in meshes(quick):
+        relax = per_step(lambda: dmtjax.relax(mesh, steps, record=(), record_every=steps),
+                         steps, repeats)
+        device = prepare(mesh).device_mesh()
+        x = device.positions
+        row = out[name] = {"vertices": mesh.n_vertices, "dim": mesh.dim, "relax_s": relax,
+                           "criteria": {}}
+        print(f"\n{name}: {mesh.n_vertices} vertices, relax {relax * 1e3:.2f} ms a step",
+              flush=True)
+        print(f"{'criterion':>10} {'fista':>7} {'pgd':>7} {'value':>7} {'v+grad':>7}   "
+              "(per step, x a relax step)")
+        for c in CRITERIA[mesh.dim]:
+            fn = criteria.get(c)
+            if c in ("angle",):  # larger is smoother: optimize minimises its negative
+                fn = -fn
+            r = {s: per_step(lambda s=s: dmtjax.optimize(
+                mesh, fn, solver=s, max_steps=steps, tol=0.0, record=(), record_every=steps),
+                steps, repeats) for s in ("fista", "pgd")}
+            r["value"] = seconds(jax.jit(lambda x, m, f=fn: f(x, m)), x, device,
+                                 repeats=repeats)
+            r["value_and_grad"] = seconds(jax.jit(jax.value_and_grad(
+                lambda x, m, f=fn: f(x, m))), x, device, repeats=repeats)
+            row["criteria"][c] = {**{k + "_s": v for k, v in r.items()},
+                                  **{k + "_ratio": v / relax for k, v in r.items()}}
+            print(f"{c:>10} " + " ".join(f"{v / relax:>7.1f}" for v in r.values()), flush=True)
+    return out
+
+
+def criteria_table(results) -> str:
+    """The docs' table: per criterion and mesh, FISTA and PGD steps as multiples of a relax
+    step."""
+    cases = results["criteria"]
+    rows = ["Per step, as a multiple of one `relax` step on the same mesh in the same run "
+            "(FISTA / PGD; in brackets the criterion's value with its gradient alone).\n",
+            "| criterion | " + " | ".join(f"{k} ({v['vertices']} vertices)"
+                                          for k, v in cases.items()) + " |",
+            "|---|" + "---|" * len(cases)]
+    names = dict.fromkeys(c for v in cases.values() for c in v["criteria"])
+    for c in names:
+        cells = []
+        for v in cases.values():
+            r = v["criteria"].get(c)
+            cells.append("-" if r is None else f"{r['fista_ratio']:.1f}x / {r['pgd_ratio']:.1f}x"
+                         f" ({r['value_and_grad_ratio']:.1f}x)")
+        rows.append(f"| `{c}` | " + " | ".join(cells) + " |")
+    rows.append("| relax step | " + " | ".join(f"{v['relax_s'] * 1e3:.1f} ms"
+                                                for v in cases.values()) + " |")
+    return "\n".join(rows) + "\n"
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--part", choices=("criteria", "solvers", "all"), default="all")
+    ap.add_argument("--criterion-steps", type=int, default=20,
+                    help="steps per timed run of a criterion")
     ap.add_argument("--steps", type=int, default=3000, help="steps per solver")
     ap.add_argument("--sizes", type=int, nargs="*", help="lattice sizes (default 64 128)")
     ap.add_argument("--solvers", nargs="*", help="a subset of the solvers below, by name")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs to the gap, least kept")
     args = ap.parse_args()
+    if args.part in ("criteria", "all"):
+        results = {"provenance": provenance(), "quick": args.quick,
+                   "criteria": criteria_costs(args.quick, args.criterion_steps,
+                                              max(args.repeats, 1))}
+        write_results("bench_optimize" + "_quick" * args.quick, results,
+                      criteria_table(results))
+    if args.part in ("solvers", "all"):
+        solver_gaps(args)
+
+
+def solver_gaps(args):
+    """The solvers to a gap of 1e-6 on the energy criterion (printed)."""
     runs = {
         "sor": solvers.SOR(),
         "fista": solvers.FISTA(),

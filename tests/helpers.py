@@ -237,3 +237,150 @@ def winding_3d(pts, tri, q):
 def winding_reference(p, cells, q):
     """The NumPy reference of ``dmtjax._verification.topology._crossings`` (same arguments)."""
     return (winding_2d if p.shape[1] == 2 else winding_3d)(p, cells, q)
+
+
+# --------------------------------------------------------------------------------------
+# The criteria as plain formulas over the edge list and the rings, differentiated by JAX
+# (the library's own versions before their gradients were written out): the reference
+# for dmtjax.criteria's values, gradients and Hessian-vector products.
+
+
+def _ref_edges(mesh):
+    import jax.numpy as jnp
+
+    e = jnp.asarray(mesh.edges).reshape(-1, 2)
+    return e[:, 0], e[:, 1]
+
+
+def _ref_norm(v):
+    import jax.numpy as jnp
+
+    sq = jnp.sum(v * v, axis=-1)
+    return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1)), 0)
+
+
+def _ref_unit(v):
+    import jax.numpy as jnp
+
+    sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    return v * jnp.where(sq > 0, 1 / jnp.sqrt(jnp.where(sq > 0, sq, 1)), 0)
+
+
+def _ref_real(mesh):
+    import jax.numpy as jnp
+
+    return jnp.asarray(mesh.simplex_ids) >= 0
+
+
+def _ref_corners_2d(x, mesh):
+    import jax
+    import jax.numpy as jnp
+
+    n = x.shape[0]
+    i, j = _ref_edges(mesh)
+    ij, ji = jnp.concatenate([i, j]), jnp.concatenate([j, i])
+    count = jax.ops.segment_sum(jnp.ones_like(ij), ij, n)
+    total = jax.ops.segment_sum(ji, ij, n)
+    largest = jax.ops.segment_max(ji, ij, n)
+    two = count == 2
+    own = jnp.arange(n)
+    e0 = x[jnp.where(two, largest, own)] - x
+    e1 = x[jnp.where(two, total - largest, own)] - x
+    cross = e0[:, 0] * e1[:, 1] - e0[:, 1] * e1[:, 0]
+    dot = jnp.sum(e0 * e1, axis=-1)
+    ok = two & (cross * cross + dot * dot > 0)
+    return jnp.where(ok, cross, 0), jnp.where(ok, dot, 0), two, ok
+
+
+def _ref_fan(x, mesh):
+    import jax
+    import jax.numpy as jnp
+
+    offsets = jnp.asarray(mesh.ring_offsets)
+    verts = jnp.asarray(mesh.ring_vertices)
+    closed = jnp.asarray(mesh.ring_closed, dtype=bool)
+    k = jnp.arange(verts.shape[0])
+    p = offsets.shape[0] - 1
+    ring = jnp.repeat(jnp.arange(p), jnp.diff(offsets), total_repeat_length=verts.shape[0])
+    last = k + 1 == offsets[ring + 1]
+    a, b = verts, verts[jnp.where(last, offsets[ring], k + 1)]
+    active = (~last | closed[ring]) & _ref_real(mesh)[a]
+    sums = jax.ops.segment_sum(jnp.concatenate([x[a], jnp.ones_like(x[a][:, :1])], 1), ring, p)
+    centre = (sums[:, :3] / jnp.maximum(sums[:, 3:], 1))[ring]
+    tri = 0.5 * jnp.cross(x[a] - centre, x[b] - centre)
+    return jnp.where(active[:, None], tri, 0), ring, a, b, active
+
+
+def reference_angle(x, mesh):
+    import jax.numpy as jnp
+
+    cross, dot, two, ok = _ref_corners_2d(x, mesh)
+    phi = jnp.arctan2(jnp.abs(cross), jnp.where(ok, dot, -1))
+    real = _ref_real(mesh)
+    return jnp.sum(jnp.where(two & real, jnp.degrees(phi), 0)) / jnp.sum(real)
+
+
+def reference_vector(x, mesh):
+    import jax
+    import jax.numpy as jnp
+
+    n = x.shape[0]
+    i, j = _ref_edges(mesh)
+    u = _ref_unit(x[j] - x[i])
+    total = jax.ops.segment_sum(jnp.concatenate([u, -u]), jnp.concatenate([i, j]), n)
+    deg = jax.ops.segment_sum(jnp.ones(2 * len(i)), jnp.concatenate([i, j]), n)
+    c = _ref_norm(total) / jnp.maximum(deg, 1)
+    real = _ref_real(mesh)
+    return jnp.sum(jnp.where((deg >= 2) & real, c, 0)) / jnp.sum(real)
+
+
+def reference_area(x, mesh):
+    import jax.numpy as jnp
+
+    if x.shape[1] == 2:
+        i, j = _ref_edges(mesh)
+        return jnp.sum(jnp.where(_ref_real(mesh)[i], _ref_norm(x[j] - x[i]), 0))
+    return jnp.sum(_ref_norm(_ref_fan(x, mesh)[0]))
+
+
+def reference_laplacian(x, mesh):
+    import jax
+    import jax.numpy as jnp
+
+    n = x.shape[0]
+    i, j = _ref_edges(mesh)
+    ij = jnp.concatenate([i, j])
+    sums = jax.ops.segment_sum(jnp.concatenate([x[j], x[i]]), ij, n)
+    deg = jax.ops.segment_sum(jnp.ones(len(ij)), ij, n)[:, None]
+    lap = x - sums / jnp.maximum(deg, 1)
+    return jnp.sum(jnp.where((deg > 0) & _ref_real(mesh)[:, None], lap * lap, 0))
+
+
+def reference_bending(x, mesh):
+    """3D: the pairs of rings of each dual edge found by brute force in NumPy."""
+    import jax
+    import jax.numpy as jnp
+
+    if x.shape[1] == 2:
+        cross, dot, _, ok = _ref_corners_2d(x, mesh)
+        theta = jnp.arctan2(cross, jnp.where(ok, -dot, 1))
+        return jnp.sum(jnp.where(ok & _ref_real(mesh), theta * theta, 0))
+    tri, ring = _ref_fan(x, mesh)[:2]
+    p = len(mesh.ring_offsets) - 1
+    normal = _ref_unit(jax.ops.segment_sum(tri, ring, p))
+    normal = jnp.where((np.diff(mesh.ring_offsets) >= 3)[:, None], normal, 0)
+    rings_of = {}  # the rings of each dual edge, ring by ring
+    offsets, verts = np.asarray(mesh.ring_offsets), np.asarray(mesh.ring_vertices)
+    for r in range(p):
+        cycle = verts[offsets[r]:offsets[r + 1]]
+        segments = zip(cycle, np.roll(cycle, -1))
+        for s, t in list(segments)[:len(cycle) - (not mesh.ring_closed[r])]:
+            rings_of.setdefault((min(s, t), max(s, t)), set()).add(r)
+    pairs = np.array([sorted(v) for v in rings_of.values() if len(v) == 2]).reshape(-1, 2)
+    diff = normal[pairs[:, 0]] - normal[pairs[:, 1]]
+    return jnp.sum(diff * diff)
+
+
+REFERENCE_CRITERIA = {"angle": reference_angle, "vector": reference_vector,
+                      "area": reference_area, "laplacian": reference_laplacian,
+                      "bending": reference_bending}

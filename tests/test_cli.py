@@ -321,7 +321,55 @@ def test_negative_values_and_weights_parse():
 
 def test_names_match_the_library():
     assert cli.OPTIMIZERS == dmtjax.solvers.NAMES
-    assert cli.CRITERIA == dmtjax.criteria.names()
+    assert cli._criterion_names() == dmtjax.criteria.names()
+
+
+def test_a_registered_criterion_runs_in_optimize_and_compare(files, tmp_path, capsys):
+    """One register call: the criterion is known by name to optimize (objective and
+    record) and to the command line; its runs are not padded to size classes (it does not
+    leave the padding out: a mean over every row, which padding rows would move)."""
+    import jax.numpy as jnp
+
+    from dmtjax._criteria import terms
+    from dmtjax._smoothing import buckets
+    from dmtjax.solvers import FISTA
+
+    def spread(x, mesh):  # squared distances to the mean of all the rows
+        return jnp.sum((x - jnp.mean(x, axis=0)) ** 2)
+
+    dmtjax.criteria.register("spread", spread)
+    try:
+        for bad in ("spread", "a+b", "", "two words"):
+            with pytest.raises(ValueError, match="criterion"):
+                dmtjax.criteria.register(bad, spread)
+        with pytest.raises(ValueError, match="callable"):
+            dmtjax.criteria.register("other", 1.0)
+        assert dmtjax.criteria.names()[-1] == "spread"
+        mesh = dmtjax.extract_volume(np.load(files / "disc.npy"), t_in=0.0)
+        term = dmtjax.criteria.get("spread")
+        assert not buckets.applies(mesh, term, (), FISTA())
+        assert buckets.applies(mesh, dmtjax.criteria.get("energy"), (), FISTA())
+        res = dmtjax.optimize(mesh, "spread", max_steps=20, tol=0.0, record=("energy",))
+        h = res.history
+        assert h["spread"][-1] < 0.9 * h["spread"][0]
+        # The recorded values are the criterion's own on the user's mesh.
+        np.testing.assert_allclose(np.asarray(h["spread"])[[0, -1]], [
+            spread(jnp.asarray(m.positions), m) for m in (dmtjax.prepare(mesh).mesh, res.mesh)],
+            rtol=1e-12)
+        code, out, _ = run(capsys, "compare", files / "disc.npy", "-o", tmp_path / "cmp",
+                           "--t-in", 0, "--steps", 20, "--solvers", "fista",
+                           "--criteria", "spread,energy", "--json", "--no-check")
+        assert code == 0
+        runs = {r["run"]: r for r in json.loads(out)["runs"]}
+        assert runs["fista (spread)"]["minimises"] == "spread"
+        assert runs["fista (spread)"]["spread"] == pytest.approx(float(h["spread"][-1]),
+                                                                 rel=1e-9)
+        assert runs["fista (spread)"]["spread"] < runs["start"]["spread"]
+    finally:
+        del terms._REGISTRY["spread"]
+    code, _, err = run(capsys, "compare", files / "disc.npy", "-o", tmp_path / "c2",
+                       "--t-in", 0, "--solvers", "fista", "--criteria", "spread")
+    assert code != 0 and "unknown criterion 'spread'" in err
 
 
 def test_help_does_not_import_jax():

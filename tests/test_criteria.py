@@ -600,7 +600,7 @@ def test_padding_changes_no_criterion():
         n = mesh.n_vertices
         # Each criterion where padding could reach it: 2D code paths on edges, 3D on the
         # neighbour table, rings and simplices.
-        names = ("angle", "bending") if d == 2 else (
+        names = ("angle", "bending", "area", "laplacian", "vector") if d == 2 else (
             "vector", "energy", "area", "laplacian", "bending", "data")
         for name in names:
             t = criteria.get(name, **({"t_iso": 0.5} if name == "data" else {}))
@@ -609,3 +609,41 @@ def test_padding_changes_no_criterion():
             np.testing.assert_allclose(got, want, rtol=1e-13, err_msg=name)
             np.testing.assert_allclose(gp[:n], gw, rtol=1e-12, atol=1e-14, err_msg=name)
             np.testing.assert_array_equal(gp[n:], 0, err_msg=name)
+
+
+def test_written_out_gradients_match_the_plain_formulas():
+    """The criteria's gradients are written out (custom_jvp: gathers and segment sums,
+    not autodiff's scatters); against JAX's autodiff of the plain formulas over the edge
+    list and the rings (tests/helpers.py, the 3D bending's ring pairs by brute force): the
+    value, the gradient and a Hessian-vector product (forward over reverse, which FISTA's
+    first step and the implicit gradient take), on curves and surfaces with open and
+    closed rings and vertices of every degree, perturbed off their centroids."""
+    import dmtjax
+    from helpers import REFERENCE_CRITERIA, ball
+
+    rng = np.random.default_rng(3)
+    g = np.indices((14, 14)).astype(float)
+    wave = 1 - np.sqrt(((g - 6.5) ** 2).sum(0)) / 5 + 0.4 * np.sin(g[0] / 2)
+    cases = [dmtjax.extract_volume(wave, t_in=0.0, pad=False),  # open and closed curves
+             dmtjax.extract_volume(ball(6)[0][:, :, :4], t_in=0.0, pad=False)]  # open rings
+    for mesh in cases:
+        x = jnp.asarray(np.asarray(mesh.positions)
+                        + 0.2 * rng.standard_normal(mesh.positions.shape))
+        v = jnp.asarray(rng.standard_normal(x.shape))
+        # 2D: the paths of their own (vector and laplacian share the 3D code).
+        names = ("angle", "bending", "area") if mesh.dim == 2 else (
+            "vector", "area", "bending", "laplacian")
+        for name in names:
+            # One compilation each: the value, and the gradient with the Hessian-vector
+            # product (the primal and tangent of a jvp of the gradient).
+            (val, grad, hvp), (want, gwant, hwant) = (jax.jit(lambda x, v, f=f: (
+                f(x, mesh), *jax.jvp(lambda y: jax.grad(f)(y, mesh), (x,), (v,))))(x, v)
+                for f in (getattr(criteria, name), REFERENCE_CRITERIA[name]))
+            assert abs(float(want)) > 0 and float(jnp.max(jnp.abs(gwant))) > 0, name
+            np.testing.assert_allclose(val, want, rtol=1e-12, err_msg=name)
+            scale = float(jnp.max(jnp.abs(gwant)))
+            np.testing.assert_allclose(grad, gwant, rtol=1e-10, atol=1e-12 * scale,
+                                       err_msg=name)
+            np.testing.assert_allclose(hvp, hwant, rtol=1e-9,
+                                       atol=1e-11 * float(jnp.max(jnp.abs(hwant))),
+                                       err_msg=name)

@@ -837,6 +837,7 @@ class Energy(_Combinable):
         return Energy(tuple(t._scaled(w) for t in self.terms))
 
 
+#: The criteria by name: the library's, then those added by :func:`register`.
 _REGISTRY: dict[str, Callable[..., Array]] = {
     "angle": angle,
     "vector": vector,
@@ -847,13 +848,60 @@ _REGISTRY: dict[str, Callable[..., Array]] = {
     "data": data,
 }
 
-
 _QUADRATIC = (energy, laplacian, data)
+
+#: The criteria written to the padding contract of size classes (see :func:`paddable`):
+#: the library's own.
+_PADDABLE = frozenset(_REGISTRY.values())
+
+#: Characters that the criterion expressions of the command line give a meaning to.
+_RESERVED = set("+*,= ")
 
 
 def names() -> tuple[str, ...]:
-    """The names known to :func:`get`."""
+    """The names known to :func:`get`: the library's criteria, then the registered ones."""
     return tuple(_REGISTRY)
+
+
+def register(name: str, fn: Callable[..., Array]) -> None:
+    """Add the criterion ``fn(positions, mesh) -> scalar`` under ``name``: the one place a
+    criterion is added. From then on ``name`` works wherever a criterion name does:
+    :func:`get` and :func:`term`, ``dmtjax.optimize(mesh, name)`` and its ``record=``,
+    ``dmtjax relax/compare --criteria name`` through :func:`dmtjax.cli.main`.
+
+    ``fn`` takes the ``(n, d)`` positions and the :class:`DualMesh` and returns a scalar,
+    differentiable in the positions for the gradient solvers (any JAX function is).
+
+    Padding: the library's criteria leave out the padding vertices of size classes
+    (``simplex_ids < 0``, :mod:`dmtjax._smoothing.buckets`), which lets meshes of nearby
+    sizes share one compiled loop. A registered criterion is not assumed to: runs with it
+    (as objective or recorded) are never padded, so it always sees the user's mesh as it
+    is (one compilation per mesh size instead).
+
+    Raises:
+        ValueError: if ``name`` is not a non-empty string free of ``+*,=`` and spaces
+            (the command line's criterion expressions use them), is taken already, or
+            ``fn`` is not callable.
+    """
+    if not isinstance(name, str) or not name or _RESERVED & set(name):
+        raise ValueError(f"a criterion name must be a non-empty string without "
+                         f"'+', '*', ',', '=' or spaces, got {name!r}")
+    if name in _REGISTRY:
+        raise ValueError(f"criterion {name!r} exists already; known: {', '.join(_REGISTRY)}")
+    if not callable(fn):
+        raise ValueError(f"criterion {name!r} must be a callable (positions, mesh) -> "
+                         f"scalar, got {fn!r}")
+    _REGISTRY[name] = fn
+
+
+def paddable(fn) -> bool:
+    """Whether the criterion ``fn`` (a :class:`Term`, an :class:`Energy`, or anything
+    callable) keeps the padding contract of size classes: every padding vertex
+    (``simplex_ids < 0``) takes no part, and means divide by the real vertices. True for
+    sums of the library's criteria only (:func:`register`-ed ones are not assumed to)."""
+    if isinstance(fn, Term):
+        return fn.fn in _PADDABLE
+    return isinstance(fn, Energy) and all(paddable(t) for t in fn.terms)
 
 
 def term(fn: str | Callable[..., Array], weight: Any = 1.0, **kwargs: Any) -> Term:

@@ -48,8 +48,9 @@ Above ``LIMIT`` (2^20 vertices) there is no bucketing: such a run spends far lon
 stepping than compiling, and its padding would cost tens of MB.
 Bucketing applies to Jacobi relaxation (``relax``'s default) and to the gradient solvers
 FISTA and PGD with the library's own criteria; Gauss-Seidel and SOR (their colour
-classes have sizes of their own), criteria given as arbitrary callables (which would see
-the padding), sharded meshes and traced meshes (under ``jax.grad``) run unpadded.
+classes have sizes of their own), criteria given as arbitrary callables or added by
+``dmtjax.criteria.register`` (which would see the padding: see
+``dmtjax._criteria.terms.paddable``), sharded meshes and traced meshes (under ``jax.grad``) run unpadded.
 """
 
 from __future__ import annotations
@@ -95,14 +96,8 @@ def applies(mesh, fn, terms, solver) -> bool:
         return False
     if isinstance(solver, Relax) and solver.schedule != "jacobi":
         return False
-    known = set(criteria._REGISTRY.values())
-
-    def ours(f):
-        if isinstance(f, criteria.Term):
-            return f.fn in known
-        return isinstance(f, criteria.Energy) and all(ours(t) for t in f.terms)
-
-    return (fn is None or ours(fn)) and all(ours(t) for _, t in terms)
+    return (fn is None or criteria.paddable(fn)) and all(criteria.paddable(t)
+                                                         for _, t in terms)
 
 
 def _rows(a, total: int, fill=None) -> np.ndarray:
