@@ -91,14 +91,21 @@ def criteria_costs(quick: bool, steps: int, repeats: int) -> dict:
 
     out = {}
     for name, mesh in meshes(quick):
-        relax = per_step(lambda: dmtjax.relax(mesh, steps, record=(), record_every=steps),
-                         steps, repeats)
+        def relax_step(k):
+            return per_step(lambda: dmtjax.relax(mesh, k, record=(), record_every=k), k,
+                            repeats)
+
+        # Runs of at least about a second of relax steps (up to 100x ``steps``), so that
+        # the loop's fixed costs (a record, the clock's callback) do not dominate on
+        # small meshes.
+        steps_here = int(np.clip(1.0 / relax_step(steps), steps, 100 * steps))
+        relax = relax_step(steps_here)
         device = prepare(mesh).device_mesh()
         x = device.positions
         row = out[name] = {"vertices": mesh.n_vertices, "dim": mesh.dim, "relax_s": relax,
-                           "criteria": {}}
-        print(f"\n{name}: {mesh.n_vertices} vertices, relax {relax * 1e3:.2f} ms a step",
-              flush=True)
+                           "steps": steps_here, "criteria": {}}
+        print(f"\n{name}: {mesh.n_vertices} vertices, relax {relax * 1e3:.3f} ms a step "
+              f"({steps_here} steps a run)", flush=True)
         print(f"{'criterion':>10} {'fista':>7} {'pgd':>7} {'value':>7} {'v+grad':>7}   "
               "(per step, x a relax step)")
         for c in CRITERIA[mesh.dim]:
@@ -106,8 +113,8 @@ def criteria_costs(quick: bool, steps: int, repeats: int) -> dict:
             if c in ("angle",):  # larger is smoother: optimize minimises its negative
                 fn = -fn
             r = {s: per_step(lambda s=s: dmtjax.optimize(
-                mesh, fn, solver=s, max_steps=steps, tol=0.0, record=(), record_every=steps),
-                steps, repeats) for s in ("fista", "pgd")}
+                mesh, fn, solver=s, max_steps=steps_here, tol=0.0, record=(),
+                record_every=steps_here), steps_here, repeats) for s in ("fista", "pgd")}
             r["value"] = seconds(jax.jit(lambda x, m, f=fn: f(x, m)), x, device,
                                  repeats=repeats)
             r["value_and_grad"] = seconds(jax.jit(jax.value_and_grad(
@@ -135,8 +142,8 @@ def criteria_table(results) -> str:
             cells.append("-" if r is None else f"{r['fista_ratio']:.1f}x / {r['pgd_ratio']:.1f}x"
                          f" ({r['value_and_grad_ratio']:.1f}x)")
         rows.append(f"| `{c}` | " + " | ".join(cells) + " |")
-    rows.append("| relax step | " + " | ".join(f"{v['relax_s'] * 1e3:.1f} ms"
-                                                for v in cases.values()) + " |")
+    rows.append("| relax step (steps a run) | " + " | ".join(
+        f"{v['relax_s'] * 1e3:.3g} ms ({v['steps']})" for v in cases.values()) + " |")
     return "\n".join(rows) + "\n"
 
 

@@ -618,8 +618,9 @@ def test_written_out_gradients_match_the_plain_formulas():
     value, the gradient and a Hessian-vector product (forward over reverse, which FISTA's
     first step and the implicit gradient take), on curves and surfaces with open and
     closed rings and vertices of every degree, perturbed off their centroids."""
-    import dmtjax
     from helpers import REFERENCE_CRITERIA, ball
+
+    import dmtjax
 
     rng = np.random.default_rng(3)
     g = np.indices((14, 14)).astype(float)

@@ -19,6 +19,17 @@ Padding: vertices with ``simplex_ids < 0`` (the internal padding of size classes
 divide by the number of the others, so a padded mesh has the unpadded values (to the
 rounding of a longer sum) and zero gradient at its padding.
 
+Gradients: ``angle``, ``vector``, ``area``, ``laplacian`` and ``bending`` have theirs
+written out once, in the same pass as the value (``jax.custom_jvp``): gathers over the
+neighbour table (which lists every dual edge from both its ends) and over the rings,
+sorted segment sums per ring, one scatter per coordinate at most, where autodiff would
+scatter-add at every gather (the smoothing loop's cost per step). Forward-over-reverse
+(Hessian-vector products) differentiates the written gradient; the plain formulas they
+replace are the tests' reference (``tests/helpers.py``). The fixed tables (the rings'
+slots, the pairs of rings at each dual edge) are computed from the mesh's arrays: inside
+the smoothing loop they are loop-invariant (for XLA to hoist), and they cost integer
+gathers and a few scatters, less than the gradient.
+
 Degenerate input: two vertices may coincide (both projected onto the same point of a
 shared facet), which gives zero-length edges. Every normalisation and norm here is
 guarded with a double ``where``, so values and gradients stay finite there; the
@@ -102,7 +113,7 @@ def _corner_gradient(d_cross, d_dot, e0, e1, corners: _Corners) -> Float[Array, 
 
 class _Rings(NamedTuple):
     """The fixed ring tables of a 3D mesh (integers, from the mesh's arrays: inside the
-    smoothing loop they are loop-invariant, and XLA computes them once). Per ring slot
+    smoothing loop they are loop-invariant). Per ring slot
     ``k``: its ring, its vertex ``a``, the next and the previous slot of the ring
     (cyclically), whether the segment to the next slot exists (not the missing closing
     segment of an open ring, nor padding); per ring: its number of slots."""
@@ -236,7 +247,7 @@ def angle(positions: Float[Array, "n 2"], mesh: DualMesh) -> Float[Array, ""]:
 
     Args:
         positions: ``(n, 2)`` vertex positions.
-        mesh: a 2D :class:`DualMesh` (its ``edges`` define ``E_v``).
+        mesh: a 2D :class:`DualMesh` (its ``neighbors``, the dual edges, define ``E_v``).
 
     Returns:
         Scalar in [0, 180], dtype of ``positions``.
@@ -291,7 +302,7 @@ def vector(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
 
     Args:
         positions: ``(n, d)`` vertex positions.
-        mesh: the :class:`DualMesh` (its ``edges`` define ``E_v``).
+        mesh: the :class:`DualMesh` (its ``neighbors``, the dual edges, define ``E_v``).
 
     Returns:
         Scalar in [0, 1], dtype of ``positions``.
@@ -432,7 +443,7 @@ def area(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
 
     Args:
         positions: ``(n, d)`` vertex positions.
-        mesh: the :class:`DualMesh` (rings in 3D, ``edges`` in 2D).
+        mesh: the :class:`DualMesh` (rings in 3D, ``neighbors`` in 2D).
 
     Returns:
         Scalar >= 0, dtype of ``positions``.
@@ -488,7 +499,7 @@ def laplacian(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""
 
     Args:
         positions: ``(n, d)`` vertex positions.
-        mesh: the :class:`DualMesh` (its ``edges``).
+        mesh: the :class:`DualMesh` (its ``neighbors``, the dual edges).
 
     Returns:
         Scalar >= 0, dtype of ``positions``.
@@ -565,7 +576,7 @@ def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
 
     Args:
         positions: ``(n, d)`` vertex positions.
-        mesh: the :class:`DualMesh` (rings in 3D, ``edges`` in 2D).
+        mesh: the :class:`DualMesh` (rings in 3D, ``neighbors`` in 2D).
 
     Returns:
         Scalar >= 0, dtype of ``positions``.
@@ -604,7 +615,7 @@ def _partners(mesh: DualMesh, rings: _Rings) -> Int[Array, " k"]:
 
     The edge is named by its lower end and the neighbour slot of the other end there,
     ``lo * (d+1) + slot``, and its rings found by a scatter-min and -max on that name: no
-    sort (a lexsort was 3x slower). Fixed topology: in the smoothing loop, computed once."""
+    sort (a lexsort was 3x slower). Fixed topology: loop-invariant in the smoothing loop."""
     nb = jnp.asarray(mesh.neighbors)
     n, k = nb.shape
     a, b = rings.a, rings.a[rings.nxt]

@@ -50,7 +50,8 @@ Bucketing applies to Jacobi relaxation (``relax``'s default) and to the gradient
 FISTA and PGD with the library's own criteria; Gauss-Seidel and SOR (their colour
 classes have sizes of their own), criteria given as arbitrary callables or added by
 ``dmtjax.criteria.register`` (which would see the padding: see
-``dmtjax._criteria.terms.paddable``), sharded meshes and traced meshes (under ``jax.grad``) run unpadded.
+``dmtjax._criteria.terms.paddable``), sharded meshes and traced meshes (under
+``jax.grad``) run unpadded.
 """
 
 from __future__ import annotations
