@@ -24,6 +24,7 @@ nav:
   - Benchmarks:
       - Real scans: benchmarks/bench_realscan.md
       - Relaxation: benchmarks/bench_relax.md
+      - Criteria per step: benchmarks/bench_optimize.md
       - Extraction: benchmarks/bench_extract.md
       - Files: benchmarks/bench_write.md
       - Several devices: benchmarks/bench_shard.md

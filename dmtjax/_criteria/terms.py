@@ -19,6 +19,17 @@ Padding: vertices with ``simplex_ids < 0`` (the internal padding of size classes
 divide by the number of the others, so a padded mesh has the unpadded values (to the
 rounding of a longer sum) and zero gradient at its padding.
 
+Gradients: ``angle``, ``vector``, ``area``, ``laplacian`` and ``bending`` have theirs
+written out once, in the same pass as the value (``jax.custom_jvp``): gathers over the
+neighbour table (which lists every dual edge from both its ends) and over the rings,
+sorted segment sums per ring, one scatter per coordinate at most, where autodiff would
+scatter-add at every gather (the smoothing loop's cost per step). Forward-over-reverse
+(Hessian-vector products) differentiates the written gradient; the plain formulas they
+replace are the tests' reference (``tests/helpers.py``). The fixed tables (the rings'
+slots, the pairs of rings at each dual edge) are computed from the mesh's arrays: inside
+the smoothing loop they are loop-invariant (for XLA to hoist), and they cost integer
+gathers and a few scatters, less than the gradient.
+
 Degenerate input: two vertices may coincide (both projected onto the same point of a
 shared facet), which gives zero-length edges. Every normalisation and norm here is
 guarded with a double ``where``, so values and gradients stay finite there; the
@@ -31,7 +42,7 @@ import functools
 import inspect
 import itertools
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -58,91 +69,142 @@ def _float64_in_float64_out(fn):
 # Guarded helpers
 
 
-def _safe_norm(v: Float[Array, "*batch d"]) -> Float[Array, "*batch"]:
-    """``|v|`` along the last axis; 0 with zero gradient at ``v = 0``."""
-    sq = jnp.sum(v * v, axis=-1)
-    ok = sq > 0
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1)), 0)
+class _Corners(NamedTuple):
+    """2D: per vertex its two neighbours ``j0``, ``j1`` where it has exactly two dual
+    edges and is real (``two``; elsewhere both are the vertex itself). Found from the
+    neighbour table as the largest neighbour and the sum of the neighbours minus it."""
+
+    j0: Int[Array, " n"]
+    j1: Int[Array, " n"]
+    two: Bool[Array, " n"]
 
 
-def _safe_unit(v: Float[Array, "*batch d"]) -> Float[Array, "*batch d"]:
-    """``v / |v|`` along the last axis; the zero vector (zero gradient) at ``v = 0``."""
-    sq = jnp.sum(v * v, axis=-1, keepdims=True)
-    ok = sq > 0
-    return v * jnp.where(ok, 1 / jnp.sqrt(jnp.where(ok, sq, 1)), 0)
+def _corners(mesh: DualMesh) -> _Corners:
+    nb = jnp.asarray(mesh.neighbors)
+    valid = nb >= 0
+    two = (jnp.sum(valid, axis=1) == 2) & _real(mesh)
+    largest = jnp.max(nb, axis=1)
+    own = jnp.arange(nb.shape[0], dtype=nb.dtype)
+    other = jnp.sum(jnp.where(valid, nb, 0), axis=1) - largest
+    return _Corners(jnp.where(two, largest, own), jnp.where(two, other, own), two)
 
 
-def _edges(mesh: DualMesh) -> tuple[Int[Array, " m"], Int[Array, " m"]]:
-    edges = jnp.asarray(mesh.edges).reshape(-1, 2)
-    return edges[:, 0], edges[:, 1]
-
-
-def _edge_sums(
-    at_i: Shaped[Array, "m c"], at_j: Shaped[Array, "m c"], mesh: DualMesh, n: int
-) -> Shaped[Array, "n c"]:
-    """Per-vertex sums over the dual edges: edge ``(i, j)`` adds ``at_i`` to vertex ``i``
-    and ``at_j`` to vertex ``j`` (one ``segment_sum``)."""
-    i, j = _edges(mesh)
-    return jax.ops.segment_sum(jnp.concatenate([at_i, at_j]), jnp.concatenate([i, j]), n)
-
-
-def _corners_2d(
-    positions: Float[Array, "n 2"], mesh: DualMesh
-) -> tuple[Float[Array, " n"], Float[Array, " n"], Bool[Array, " n"], Bool[Array, " n"]]:
-    """2D: at each vertex with exactly two edges ``e0 = v0 - v``, ``e1 = v1 - v``, return
-    ``cross(e0, e1)``, ``dot(e0, e1)``, the mask ``|E_v| = 2``, and the mask of those whose
-    two edges both have nonzero length (``cross`` and ``dot`` are 0 elsewhere).
-
-    The two neighbours are found as the largest neighbour index and the sum of the
-    neighbour indices minus it (edges are distinct)."""
-    n = positions.shape[0]
-    i, j = _edges(mesh)
-    ones = jnp.ones_like(i)
-    count_sum = _edge_sums(jnp.stack([ones, j], 1), jnp.stack([ones, i], 1), mesh, n)
-    largest = jax.ops.segment_max(jnp.concatenate([j, i]), jnp.concatenate([i, j]), n)
-    two = count_sum[:, 0] == 2
-    own = jnp.arange(n)
-    e0 = positions[jnp.where(two, largest, own)] - positions
-    e1 = positions[jnp.where(two, count_sum[:, 1] - largest, own)] - positions
+def _corner_terms(x: Float[Array, "n 2"], corners: _Corners):
+    """At each vertex the edges ``e0 = x_j0 - x``, ``e1 = x_j1 - x`` (zero where it has not
+    two), ``cross(e0, e1)``, ``dot(e0, e1)`` and whether both edges have nonzero length
+    (``ok``; ``cross`` and ``dot`` are 0 elsewhere)."""
+    e0, e1 = x[corners.j0] - x, x[corners.j1] - x
     cross = e0[:, 0] * e1[:, 1] - e0[:, 1] * e1[:, 0]
     dot = jnp.sum(e0 * e1, axis=-1)
-    ok = two & (cross * cross + dot * dot > 0)  # = |e0|^2 |e1|^2 > 0
-    return jnp.where(ok, cross, 0), jnp.where(ok, dot, 0), two, ok
+    ok = corners.two & (cross * cross + dot * dot > 0)  # = |e0|^2 |e1|^2 > 0
+    return e0, e1, jnp.where(ok, cross, 0), jnp.where(ok, dot, 0), ok
 
 
-def _ring_segments(
-    mesh: DualMesh,
-) -> tuple[Int[Array, " k"], Int[Array, " k"], Int[Array, " k"], Bool[Array, " k"]]:
-    """For each ring slot ``k``: its ring id, its vertex ``a``, the next vertex ``b`` of the
-    ring (cyclically), and whether the segment ``(a, b)`` exists (not the missing closing
-    segment of an open ring)."""
+def _corner_gradient(d_cross, d_dot, e0, e1, corners: _Corners) -> Float[Array, "n 2"]:
+    """The gradient with respect to the positions of ``sum_v (d_cross_v cross_v + d_dot_v
+    dot_v)``: per vertex the parts along ``e0`` and ``e1``, added at ``j0`` and ``j1`` and
+    taken from the vertex itself (one scatter per coordinate)."""
+    g0 = jnp.stack([d_cross * e1[:, 1], -d_cross * e1[:, 0]], 1) + d_dot[:, None] * e1
+    g1 = jnp.stack([-d_cross * e0[:, 1], d_cross * e0[:, 0]], 1) + d_dot[:, None] * e0
+    n = e0.shape[0]
+    return _vertex_sums([g0[:, 0], g0[:, 1], g1[:, 0], g1[:, 1]], [corners.j0, corners.j1],
+                        n, 2) - g0 - g1
+
+
+class _Rings(NamedTuple):
+    """The fixed ring tables of a 3D mesh (integers, from the mesh's arrays: inside the
+    smoothing loop they are loop-invariant). Per ring slot
+    ``k``: its ring, its vertex ``a``, the next and the previous slot of the ring
+    (cyclically), whether the segment to the next slot exists (not the missing closing
+    segment of an open ring, nor padding); per ring: its number of slots."""
+
+    ring: Int[Array, " k"]
+    a: Int[Array, " k"]
+    nxt: Int[Array, " k"]
+    prev: Int[Array, " k"]
+    active: Bool[Array, " k"]
+    count: Int[Array, " p"]
+
+
+def _rings(mesh: DualMesh) -> _Rings:
     offsets = jnp.asarray(mesh.ring_offsets)
     verts = jnp.asarray(mesh.ring_vertices)
     closed = jnp.asarray(mesh.ring_closed, dtype=bool)
     k = jnp.arange(verts.shape[0])
+    count = jnp.diff(offsets)
     # Ring ids by repeating each id over its ring's slots (faster than a search).
-    ring = jnp.repeat(jnp.arange(offsets.shape[0] - 1), jnp.diff(offsets),
-                      total_repeat_length=verts.shape[0])
-    last = k + 1 == offsets[ring + 1]
+    ring = jnp.repeat(jnp.arange(offsets.shape[0] - 1), count, total_repeat_length=k.shape[0])
+    first, last = k == offsets[ring], k + 1 == offsets[ring + 1]
     nxt = jnp.where(last, offsets[ring], k + 1)
-    return ring, verts, verts[nxt], ~last | closed[ring]
+    prev = jnp.where(first, offsets[ring + 1] - 1, k - 1)
+    active = (~last | closed[ring]) & _real(mesh)[verts]  # padding slots: padding vertices
+    return _Rings(ring, verts, nxt, prev, active, count)
 
 
-def _fan_triangles(
-    positions: Float[Array, "n 3"], mesh: DualMesh
-) -> tuple[Float[Array, "k 3"], Int[Array, " k"], Int[Array, " k"], Int[Array, " k"], Array]:
-    """3D: the vector area ``(x_a - c) x (x_b - c) / 2`` of the fan triangle of every ring
-    segment ``(a, b)``, ``c`` the vertex mean of its ring (zero for a missing closing
-    segment); also the ring ids, ``a``, ``b`` and the mask from :func:`_ring_segments`."""
-    ring, a, b, active = _ring_segments(mesh)
-    active = active & _real(mesh)[a]  # padding ring slots point at a padding vertex
-    xa = positions[a]
-    ones = jnp.ones_like(xa[:, :1])
-    n_rings = mesh.ring_offsets.shape[0] - 1
-    sums = jax.ops.segment_sum(jnp.concatenate([xa, ones], 1), ring, n_rings)
-    centre = (sums[:, :3] / jnp.maximum(sums[:, 3:], 1))[ring]
-    tri = 0.5 * jnp.cross(xa - centre, positions[b] - centre)
-    return jnp.where(active[:, None], tri, 0), ring, a, b, active
+def _ring_sums(v: Shaped[Array, " k"], rings: _Rings) -> Shaped[Array, " p"]:
+    """Per ring, the sum of ``v`` over its slots (a sorted segment sum: the slots of a
+    ring are contiguous)."""
+    v = jax.lax.optimization_barrier(v)
+    return jax.ops.segment_sum(v, rings.ring, rings.count.shape[0], indices_are_sorted=True)
+
+
+def _ring_means(cols: list[Array], rings: _Rings) -> list[Array]:
+    """Per slot, the mean of each column over the slots of its ring."""
+    count = jnp.maximum(rings.count, 1).astype(cols[0].dtype)
+    return [(_ring_sums(v, rings) / count)[rings.ring] for v in cols]
+
+
+def _cross(p: list[Array], q: list[Array]) -> list[Array]:
+    return [p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]]
+
+
+# The fan's arrays are kept as coordinate columns (k,): XLA:CPU vectorises (k, 3) arrays
+# and reductions over their axis of 3 poorly.
+def _fan(x: Float[Array, "n 3"], rings: _Rings):
+    """Per ring slot, the vector area ``(x_a - c) x (x_b - c) / 2`` of the fan triangle
+    of the segment ``(a, b)`` to the next slot, ``c`` the vertex mean of its ring (zero
+    for a missing segment), and the arms ``x_a - c``, ``x_b - c`` (columns)."""
+    xa = jax.lax.optimization_barrier([x[:, c][rings.a] for c in range(3)])
+    pa = jax.lax.optimization_barrier([v - m for v, m in zip(xa, _ring_means(xa, rings))])
+    pb = jax.lax.optimization_barrier([v[rings.nxt] for v in pa])  # x_b - c: same ring
+    tri = [jnp.where(rings.active, 0.5 * v, 0) for v in _cross(pa, pb)]
+    return tri, pa, pb
+
+
+def _fan_gradient(g: list[Array], pa, pb, rings: _Rings, n: int) -> Float[Array, "n 3"]:
+    """The gradient with respect to the positions of ``sum_k g_k . tri_k`` (``g`` zero on
+    missing segments): ``tri = (x_a - c) x (x_b - c) / 2`` gives ``(x_b - c) x g / 2`` at
+    ``a``, ``g x (x_a - c) / 2`` at ``b`` and minus their sum at ``c``, which spreads over
+    the ring's vertices. Gathered per slot, then one segment sum over the vertices."""
+    at_a = [0.5 * v for v in _cross(pb, g)]
+    at_b = [0.5 * v for v in _cross(g, pa)]
+    at_c = _ring_means([u + v for u, v in zip(at_a, at_b)], rings)
+    return _vertex_sums([u - w for u, w in zip(at_a, at_c)] + at_b,
+                        [rings.a, rings.a[rings.nxt]], n)
+
+
+def _vertex_sums(cols: list[Array], index: list[Array], n: int, d: int = 3) -> Array:
+    """Columns of d-vectors (``d len(index)`` of them, ``d`` per index array) summed into
+    ``n`` rows at each of ``index``, as an ``(n, d)`` array: scattered into one flat
+    ``(d n,)`` array and transposed (building ``(k, d)`` updates from columns costs more
+    than the scatter)."""
+    flat = jnp.zeros(d * n, cols[0].dtype)
+    for c, v in enumerate(cols):
+        flat = flat.at[index[c // d] + (c % d) * n].add(v, mode="promise_in_bounds")
+    return flat.reshape(d, n).T
+
+
+def _norm_cols(v: list[Array]) -> Array:
+    """``|v|`` of columns; 0 with zero gradient at 0."""
+    sq = sum(c * c for c in v)
+    return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1)), 0)
+
+
+def _unit_cols(v: list[Array]) -> list[Array]:
+    """``v / |v|`` of columns; 0 at 0."""
+    sq = sum(c * c for c in v)
+    inv = jnp.where(sq > 0, jax.lax.rsqrt(jnp.where(sq > 0, sq, 1)), 0)
+    return [c * inv for c in v]
 
 
 def _zero(positions: Array) -> Float[Array, ""]:
@@ -185,7 +247,7 @@ def angle(positions: Float[Array, "n 2"], mesh: DualMesh) -> Float[Array, ""]:
 
     Args:
         positions: ``(n, 2)`` vertex positions.
-        mesh: a 2D :class:`DualMesh` (its ``edges`` define ``E_v``).
+        mesh: a 2D :class:`DualMesh` (its ``neighbors``, the dual edges, define ``E_v``).
 
     Returns:
         Scalar in [0, 180], dtype of ``positions``.
@@ -195,13 +257,30 @@ def angle(positions: Float[Array, "n 2"], mesh: DualMesh) -> Float[Array, ""]:
     """
     if positions.shape[-1] != 2:
         raise ValueError(f"angle() is a 2D criterion; got {positions.shape[-1]}D positions")
-    n = positions.shape[0]
-    if n == 0:
+    if positions.shape[0] == 0:
         return _zero(positions)
-    cross, dot, two, ok = _corners_2d(positions, mesh)
+    return _angle(positions, _corners(mesh), _n_real(mesh, positions.dtype))
+
+
+# Value and gradient written out: d atan2(y, x) = (x dy - y dx) / (x^2 + y^2) through
+# cross and dot, where autodiff would scatter-add at every gather (also for bending).
+@jax.custom_jvp
+def _angle(x, corners, n_real):
+    _, _, cross, dot, ok = _corner_terms(x, corners)
     phi = jnp.arctan2(jnp.abs(cross), jnp.where(ok, dot, -1))  # pi where not ok
-    real = _real(mesh)
-    return jnp.sum(jnp.where(two & real, jnp.degrees(phi), 0)) / _n_real(mesh, phi.dtype)
+    return jnp.sum(jnp.where(corners.two, jnp.degrees(phi), 0)) / n_real
+
+
+@_angle.defjvp
+def _angle_jvp(primals, tangents):
+    x, corners, n_real = primals
+    e0, e1, cross, dot, ok = _corner_terms(x, corners)
+    phi = jnp.arctan2(jnp.abs(cross), jnp.where(ok, dot, -1))
+    value = jnp.sum(jnp.where(corners.two, jnp.degrees(phi), 0)) / n_real
+    unit = jnp.where(ok, (180 / jnp.pi) / (n_real * jnp.where(ok, cross**2 + dot**2, 1)), 0)
+    grad = _corner_gradient(jnp.sign(cross) * dot * unit, -jnp.abs(cross) * unit, e0, e1,
+                            corners)
+    return value, jnp.vdot(grad, tangents[0])
 
 
 @_float64_in_float64_out
@@ -223,28 +302,64 @@ def vector(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
 
     Args:
         positions: ``(n, d)`` vertex positions.
-        mesh: the :class:`DualMesh` (its ``edges`` define ``E_v``).
+        mesh: the :class:`DualMesh` (its ``neighbors``, the dual edges, define ``E_v``).
 
     Returns:
         Scalar in [0, 1], dtype of ``positions``.
     """
-    n = positions.shape[0]
-    if n == 0:
+    if positions.shape[0] == 0:
         return _zero(positions)
-    # Over the neighbour table (the dual edges at v are its active facets), one coordinate
-    # column at a time: faster on CPU than over the edge list (a scatter) or over
-    # (n, d+1, d) arrays (XLA:CPU vectorises reductions over an axis of 3 poorly).
-    nb = jnp.asarray(mesh.neighbors)
-    deg = jnp.sum(nb >= 0, axis=1)  # |E_v|
-    total = [0.0] * positions.shape[1]
-    for diff in _neighbor_columns(positions, nb):
+    return _vector(positions, jnp.asarray(mesh.neighbors), _n_real(mesh, positions.dtype))
+
+
+def _vector_terms(x, nb):
+    """Per vertex: the unit edge vectors ``u`` and reciprocal lengths ``inv`` per
+    neighbour slot (lists over the slots of ``d`` coordinate columns; 0 for an empty slot
+    or a zero-length edge), the sum of the unit vectors ``total``, ``|E_v|`` and
+    ``|total|`` (0 with zero gradient at 0)."""
+    units, invs = [], []
+    for diff in _neighbor_columns(x, nb):
         sq = sum(v * v for v in diff)
         inv = jnp.where(sq > 0, jax.lax.rsqrt(jnp.where(sq > 0, sq, 1)), 0)  # 0 at v = 0
-        total = [t + v * inv for t, v in zip(total, diff)]
-    sq = sum(t * t for t in total) / jnp.maximum(deg, 1) ** 2  # |mean|^2
-    norm = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1)), 0)  # zero gradient at 0
+        units.append([v * inv for v in diff])
+        invs.append(inv)
+    total = [sum(u[c] for u in units) for c in range(x.shape[1])]
+    deg = jnp.sum(nb >= 0, axis=1)  # |E_v|
+    sq = sum(t * t for t in total)
+    length = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1)), 0)
+    return units, invs, total, deg, length
+
+
+# Over the neighbour table (the dual edges at v are its active facets), one coordinate
+# column at a time: faster on CPU than over the edge list (a scatter) or over
+# (n, d+1, d) arrays (XLA:CPU vectorises reductions over an axis of 3 poorly). The
+# gradient is written out as gathers over the same table (the table is symmetric: the
+# edge (i, j) is in i's row and in j's), where autodiff would scatter-add.
+@jax.custom_jvp
+def _vector(x, nb, n_real):
+    _, _, _, deg, length = _vector_terms(x, nb)
     # Padding vertices have no neighbours (deg 0): only the count needs them left out.
-    return jnp.sum(jnp.where(deg >= 2, norm, 0)) / _n_real(mesh, norm.dtype)
+    return jnp.sum(jnp.where(deg >= 2, length / jnp.maximum(deg, 1), 0)) / n_real
+
+
+@_vector.defjvp
+def _vector_jvp(primals, tangents):
+    x, nb, n_real = primals
+    units, invs, total, deg, length = _vector_terms(x, nb)
+    mean = jnp.where(deg >= 2, length / jnp.maximum(deg, 1), 0)
+    value = jnp.sum(mean) / n_real
+    # d value / d total_v = total_v / (|total_v| |E_v| |V|), then through each unit
+    # vector u = e / |e| of an edge e = x_j - x_v: du = (I - u u^T) de / |e|, which the
+    # edge's two ends share: grad_v = sum_j (I - u u^T) (w_j - w_v) / |e|.
+    scale = jnp.where((deg >= 2) & (length > 0),
+                      1 / (jnp.where(length > 0, length, 1) * jnp.maximum(deg, 1) * n_real), 0)
+    w = jnp.stack([t * scale for t in total], axis=1)
+    cols = _neighbor_columns(w, nb)
+    grad = [0.0] * x.shape[1]
+    for u, inv, dw in zip(units, invs, cols):
+        along = sum(a * b for a, b in zip(u, dw))
+        grad = [g + (b - along * a) * inv for g, a, b in zip(grad, u, dw)]
+    return value, jnp.vdot(jnp.stack(grad, axis=1), tangents[0])
 
 
 @_float64_in_float64_out
@@ -272,10 +387,11 @@ def _neighbor_columns(x, nb) -> list[list[Array]]:
     """Per neighbour slot k, the d coordinates ``(n,)`` of x_j - x_i for the neighbour j
     of i in that slot (0 where there is none)."""
     n, d = x.shape
+    x = jax.lax.optimization_barrier(x)  # computed once, not inside the gather
     g = jnp.concatenate([x, jnp.zeros((1, d), x.dtype)]).at[jnp.where(nb >= 0, nb, n)].get(
         mode="promise_in_bounds")
     # Materialised: fused into its many uses, XLA would gather again at each (inside the
-    # smoothing loop, several times slower).
+    # smoothing loop, 6x slower).
     g = jax.lax.optimization_barrier(g)
     return [[jnp.where(nb[:, k] >= 0, g[:, k, c] - x[:, c], 0) for c in range(d)]
             for k in range(nb.shape[1])]
@@ -289,9 +405,9 @@ def _neighbor_differences(x, nb):
 
 # Summed over the (n, d+1) neighbour table, each edge twice, rather than over the edge
 # list; the gradient is given as a gather too (2 sum_j (x_i - x_j), the table being
-# symmetric), where autodiff would scatter-add: faster on CPU. The value alone is
-# fastest over the (n, d+1, d) table, the value with the gradient one coordinate column
-# at a time.
+# symmetric), where autodiff would scatter-add: 2.5x faster on CPU. The value alone
+# measured fastest over the (n, d+1, d) table, the value with the gradient one
+# coordinate column at a time (1.7x faster than over the table).
 @jax.custom_jvp
 def _energy(x, nb):
     d = _neighbor_differences(x, nb)
@@ -327,18 +443,48 @@ def area(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
 
     Args:
         positions: ``(n, d)`` vertex positions.
-        mesh: the :class:`DualMesh` (rings in 3D, ``edges`` in 2D).
+        mesh: the :class:`DualMesh` (rings in 3D, ``neighbors`` in 2D).
 
     Returns:
         Scalar >= 0, dtype of ``positions``.
     """
     if positions.shape[-1] == 2:
-        i, j = _edges(mesh)
-        return jnp.sum(jnp.where(_real(mesh)[i], _safe_norm(positions[j] - positions[i]), 0))
+        return _length(positions, jnp.asarray(mesh.neighbors))
     if mesh.ring_vertices.shape[0] == 0:
         return _zero(positions)
-    tri = _fan_triangles(positions, mesh)[0]
-    return jnp.sum(_safe_norm(tri))
+    return _area_3d(positions, _rings(mesh))
+
+
+# Value and gradient written out (the gradient gathered per ring slot, one segment sum
+# over the vertices), where autodiff would scatter-add at every gather.
+@jax.custom_jvp
+def _area_3d(x, rings):
+    return jnp.sum(_norm_cols(_fan(x, rings)[0]))
+
+
+@_area_3d.defjvp
+def _area_3d_jvp(primals, tangents):
+    x, rings = primals
+    tri, pa, pb = _fan(x, rings)
+    grad = _fan_gradient(_unit_cols(tri), pa, pb, rings, x.shape[0])
+    return jnp.sum(_norm_cols(tri)), jnp.vdot(grad, tangents[0])
+
+
+# Over the neighbour table, each edge seen from both ends (so halved); the gradient
+# -sum_j u_ij per row, where autodiff would scatter-add.
+@jax.custom_jvp
+def _length(x, nb):
+    return 0.5 * jnp.sum(sum(_norm_cols(diff) for diff in _neighbor_columns(x, nb)))
+
+
+@_length.defjvp
+def _length_jvp(primals, tangents):
+    x, nb = primals
+    cols = _neighbor_columns(x, nb)
+    value = 0.5 * jnp.sum(sum(_norm_cols(diff) for diff in cols))
+    units = [_unit_cols(diff) for diff in cols]
+    grad = -jnp.stack([sum(u[c] for u in units) for c in range(x.shape[1])], axis=1)
+    return value, jnp.vdot(grad, tangents[0])
 
 
 @_float64_in_float64_out
@@ -353,22 +499,45 @@ def laplacian(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""
 
     Args:
         positions: ``(n, d)`` vertex positions.
-        mesh: the :class:`DualMesh` (its ``edges``).
+        mesh: the :class:`DualMesh` (its ``neighbors``, the dual edges).
 
     Returns:
         Scalar >= 0, dtype of ``positions``.
     """
-    n = positions.shape[0]
-    if n == 0:
+    if positions.shape[0] == 0:
         return _zero(positions)
-    i, j = _edges(mesh)
-    ones = jnp.ones_like(positions[i][:, :1])
-    sums = _edge_sums(
-        jnp.concatenate([positions[j], ones], 1), jnp.concatenate([positions[i], ones], 1), mesh, n
-    )
-    deg = sums[:, -1:]
-    lap = positions - sums[:, :-1] / jnp.maximum(deg, 1)
-    return jnp.sum(jnp.where((deg > 0) & _real(mesh)[:, None], lap * lap, 0))
+    return _laplacian(positions, jnp.asarray(mesh.neighbors), _real(mesh))
+
+
+def _umbrella(x, nb, real):
+    """Per vertex, ``x_i - mean_j x_j`` (columns), its neighbour count and the mask of
+    the vertices that count (real, with neighbours)."""
+    cols = _neighbor_columns(x, nb)
+    deg = jnp.sum(nb >= 0, axis=1)
+    inv = (1 / jnp.maximum(deg, 1)).astype(x.dtype)
+    lap = [-sum(diff[c] for diff in cols) * inv for c in range(x.shape[1])]
+    return lap, deg, (deg > 0) & real
+
+
+# Over the neighbour table; the gradient 2 lap_i - sum_j 2 lap_j / |N_j| gathered over
+# the same (symmetric) table, where autodiff would scatter-add.
+@jax.custom_jvp
+def _laplacian(x, nb, real):
+    lap, _, counts = _umbrella(x, nb, real)
+    return jnp.sum(jnp.where(counts, sum(v * v for v in lap), 0))
+
+
+@_laplacian.defjvp
+def _laplacian_jvp(primals, tangents):
+    x, nb, real = primals
+    lap, deg, counts = _umbrella(x, nb, real)
+    value = jnp.sum(jnp.where(counts, sum(v * v for v in lap), 0))
+    own = jnp.stack([jnp.where(counts, 2 * v, 0) for v in lap], axis=1)
+    w = own / jnp.maximum(deg, 1)[:, None].astype(x.dtype)
+    # sum_j w_j = sum_j (w_j - w_i) + |N_i| w_i
+    spread = [sum(diff[c] for diff in _neighbor_columns(w, nb)) for c in range(x.shape[1])]
+    grad = own - jnp.stack(spread, axis=1) - deg[:, None].astype(x.dtype) * w
+    return value, jnp.vdot(grad, tangents[0])
 
 
 @_float64_in_float64_out
@@ -407,7 +576,7 @@ def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
 
     Args:
         positions: ``(n, d)`` vertex positions.
-        mesh: the :class:`DualMesh` (rings in 3D, ``edges`` in 2D).
+        mesh: the :class:`DualMesh` (rings in 3D, ``neighbors`` in 2D).
 
     Returns:
         Scalar >= 0, dtype of ``positions``.
@@ -416,30 +585,91 @@ def bending(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     if n == 0:
         return _zero(positions)
     if positions.shape[-1] == 2:
-        cross, dot, _, ok = _corners_2d(positions, mesh)
-        theta = jnp.arctan2(cross, jnp.where(ok, -dot, 1))  # 0 where not ok
-        return jnp.sum(jnp.where(ok & _real(mesh), theta * theta, 0))
+        return _turning(positions, _corners(mesh))
     if mesh.ring_vertices.shape[0] < 2:
         return _zero(positions)
-    tri, ring, a, b, active = _fan_triangles(positions, mesh)
-    n_rings = mesh.ring_offsets.shape[0] - 1
-    normal = _safe_unit(jax.ops.segment_sum(tri, ring, n_rings))
-    # An open ring of two vertices has no area: its "normal" would be rounding noise.
-    normal = jnp.where((jnp.diff(jnp.asarray(mesh.ring_offsets)) >= 3)[:, None], normal, 0)
-    # The two rings of each dual edge (a, b) (a dual mesh is manifold: at most two). The
-    # edge is named by its lower end and the neighbour slot of the other end there,
-    # lo * (d+1) + slot, and the rings of its segments gathered by a scatter-min and -max
-    # on that name: no sort per evaluation (a lexsort was slower).
+    rings = _rings(mesh)
+    return _bending_3d(positions, rings, _partners(mesh, rings))
+
+
+@jax.custom_jvp
+def _turning(x, corners):
+    _, _, cross, dot, ok = _corner_terms(x, corners)
+    theta = jnp.arctan2(cross, jnp.where(ok, -dot, 1))  # 0 where not ok
+    return jnp.sum(theta * theta)
+
+
+@_turning.defjvp
+def _turning_jvp(primals, tangents):
+    x, corners = primals
+    e0, e1, cross, dot, ok = _corner_terms(x, corners)
+    theta = jnp.arctan2(cross, jnp.where(ok, -dot, 1))
+    twice = jnp.where(ok, 2 * theta / jnp.where(ok, cross**2 + dot**2, 1), 0)
+    grad = _corner_gradient(-dot * twice, cross * twice, e0, e1, corners)
+    return jnp.sum(theta * theta), jnp.vdot(grad, tangents[0])
+
+
+def _partners(mesh: DualMesh, rings: _Rings) -> Int[Array, " k"]:
+    """Per ring slot, the other ring of the dual edge from its vertex to the next (a dual
+    mesh is manifold: at most two rings share an edge), or -1 where there is none.
+
+    The edge is named by its lower end and the neighbour slot of the other end there,
+    ``lo * (d+1) + slot``, and its rings found by a scatter-min and -max on that name: no
+    sort (a lexsort was slower). Fixed topology: loop-invariant in the smoothing loop."""
     nb = jnp.asarray(mesh.neighbors)
-    k = nb.shape[1]
+    n, k = nb.shape
+    a, b = rings.a, rings.a[rings.nxt]
     lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
     slot = jnp.argmax(nb[lo] == hi[:, None], axis=1)
-    key = jnp.where(active, lo * k + slot, n * k)  # missing closing segments: a dummy
-    first = jnp.full(n * k + 1, n_rings, ring.dtype).at[key].min(ring)
-    second = jnp.full(n * k + 1, -1, ring.dtype).at[key].max(ring)
-    pair = (first < second)[:-1]
-    diff = normal[jnp.where(pair, first[:-1], 0)] - normal[jnp.where(pair, second[:-1], 0)]
-    return jnp.sum(jnp.where(pair[:, None], diff * diff, 0))
+    key = jnp.where(rings.active, lo * k + slot, n * k)  # missing segments: a dummy
+    p = rings.count.shape[0]
+    first = jnp.full(n * k + 1, p, rings.ring.dtype).at[key].min(rings.ring)[key]
+    second = jnp.full(n * k + 1, -1, rings.ring.dtype).at[key].max(rings.ring)[key]
+    other = jnp.where(first == rings.ring, second, first)
+    return jnp.where(rings.active & (first < second), other, -1)
+
+
+def _ring_normals(x, rings):
+    """The unit normal of each ring (its fan's vector area normalised; zero for a ring
+    of fewer than three vertices, whose "normal" would be rounding noise), the vector
+    area, the fan's arms (columns)."""
+    tri, pa, pb = _fan(x, rings)
+    area = [_ring_sums(v, rings) for v in tri]
+    normal = [jnp.where(rings.count >= 3, v, 0) for v in _unit_cols(area)]
+    return normal, area, pa, pb
+
+
+def _normal_jumps(normal, rings, partner):
+    """Per slot, ``n_p - n_q`` for its ring p and the partner ring q (0 without one)."""
+    has, q = partner >= 0, jnp.maximum(partner, 0)
+    return [jnp.where(has, v[rings.ring] - v[q], 0) for v in normal]
+
+
+# Summed per ring slot (each shared edge seen from both its rings, so halved); value and
+# gradient written out as gathers and sorted segment sums over the rings, one segment
+# sum over the vertices.
+@jax.custom_jvp
+def _bending_3d(x, rings, partner):
+    jump = _normal_jumps(_ring_normals(x, rings)[0], rings, partner)
+    return 0.5 * jnp.sum(sum(v * v for v in jump))
+
+
+@_bending_3d.defjvp
+def _bending_3d_jvp(primals, tangents):
+    x, rings, partner = primals
+    normal, area, pa, pb = _ring_normals(x, rings)
+    jump = _normal_jumps(normal, rings, partner)
+    value = 0.5 * jnp.sum(sum(v * v for v in jump))
+    # d/dn_p: 2 (n_p - n_q) over p's shared edges; then through n = A / |A|:
+    # (I - n n^T) / |A| (zero where the normal is).
+    g_normal = [2 * _ring_sums(v, rings) for v in jump]
+    along = sum(g * v for g, v in zip(g_normal, normal))
+    sq = sum(v * v for v in area)
+    inv = jnp.where((rings.count >= 3) & (sq > 0), jax.lax.rsqrt(jnp.where(sq > 0, sq, 1)), 0)
+    g_tri = [jnp.where(rings.active, ((g - along * v) * inv)[rings.ring], 0)
+             for g, v in zip(g_normal, normal)]
+    grad = _fan_gradient(g_tri, pa, pb, rings, x.shape[0])
+    return value, jnp.vdot(grad, tangents[0])
 
 
 # --------------------------------------------------------------------------------------
@@ -618,6 +848,7 @@ class Energy(_Combinable):
         return Energy(tuple(t._scaled(w) for t in self.terms))
 
 
+#: The criteria by name: the library's, then those added by :func:`register`.
 _REGISTRY: dict[str, Callable[..., Array]] = {
     "angle": angle,
     "vector": vector,
@@ -628,13 +859,60 @@ _REGISTRY: dict[str, Callable[..., Array]] = {
     "data": data,
 }
 
-
 _QUADRATIC = (energy, laplacian, data)
+
+#: The criteria written to the padding contract of size classes (see :func:`paddable`):
+#: the library's own.
+_PADDABLE = frozenset(_REGISTRY.values())
+
+#: Characters that the criterion expressions of the command line give a meaning to.
+_RESERVED = set("+*,= ")
 
 
 def names() -> tuple[str, ...]:
-    """The names known to :func:`get`."""
+    """The names known to :func:`get`: the library's criteria, then the registered ones."""
     return tuple(_REGISTRY)
+
+
+def register(name: str, fn: Callable[..., Array]) -> None:
+    """Add the criterion ``fn(positions, mesh) -> scalar`` under ``name``: the one place a
+    criterion is added. From then on ``name`` works wherever a criterion name does:
+    :func:`get` and :func:`term`, ``dmtjax.optimize(mesh, name)`` and its ``record=``,
+    ``dmtjax relax/compare --criteria name`` through :func:`dmtjax.cli.main`.
+
+    ``fn`` takes the ``(n, d)`` positions and the :class:`DualMesh` and returns a scalar,
+    differentiable in the positions for the gradient solvers (any JAX function is).
+
+    Padding: the library's criteria leave out the padding vertices of size classes
+    (``simplex_ids < 0``, :mod:`dmtjax._smoothing.buckets`), which lets meshes of nearby
+    sizes share one compiled loop. A registered criterion is not assumed to: runs with it
+    (as objective or recorded) are never padded, so it always sees the user's mesh as it
+    is (one compilation per mesh size instead).
+
+    Raises:
+        ValueError: if ``name`` is not a non-empty string free of ``+*,=`` and spaces
+            (the command line's criterion expressions use them), is taken already, or
+            ``fn`` is not callable.
+    """
+    if not isinstance(name, str) or not name or _RESERVED & set(name):
+        raise ValueError(f"a criterion name must be a non-empty string without "
+                         f"'+', '*', ',', '=' or spaces, got {name!r}")
+    if name in _REGISTRY:
+        raise ValueError(f"criterion {name!r} exists already; known: {', '.join(_REGISTRY)}")
+    if not callable(fn):
+        raise ValueError(f"criterion {name!r} must be a callable (positions, mesh) -> "
+                         f"scalar, got {fn!r}")
+    _REGISTRY[name] = fn
+
+
+def paddable(fn) -> bool:
+    """Whether the criterion ``fn`` (a :class:`Term`, an :class:`Energy`, or anything
+    callable) keeps the padding contract of size classes: every padding vertex
+    (``simplex_ids < 0``) takes no part, and means divide by the real vertices. True for
+    sums of the library's criteria only (:func:`register`-ed ones are not assumed to)."""
+    if isinstance(fn, Term):
+        return fn.fn in _PADDABLE
+    return isinstance(fn, Energy) and all(paddable(t) for t in fn.terms)
 
 
 def term(fn: str | Callable[..., Array], weight: Any = 1.0, **kwargs: Any) -> Term:
