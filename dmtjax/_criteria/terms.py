@@ -391,7 +391,7 @@ def _neighbor_columns(x, nb) -> list[list[Array]]:
     g = jnp.concatenate([x, jnp.zeros((1, d), x.dtype)]).at[jnp.where(nb >= 0, nb, n)].get(
         mode="promise_in_bounds")
     # Materialised: fused into its many uses, XLA would gather again at each (inside the
-    # smoothing loop, 6x slower).
+    # smoothing loop, several times slower).
     g = jax.lax.optimization_barrier(g)
     return [[jnp.where(nb[:, k] >= 0, g[:, k, c] - x[:, c], 0) for c in range(d)]
             for k in range(nb.shape[1])]
@@ -405,9 +405,9 @@ def _neighbor_differences(x, nb):
 
 # Summed over the (n, d+1) neighbour table, each edge twice, rather than over the edge
 # list; the gradient is given as a gather too (2 sum_j (x_i - x_j), the table being
-# symmetric), where autodiff would scatter-add: 2.5x faster on CPU. The value alone
-# measured fastest over the (n, d+1, d) table, the value with the gradient one
-# coordinate column at a time (1.7x faster than over the table).
+# symmetric), where autodiff would scatter-add: faster on CPU. The value alone is
+# fastest over the (n, d+1, d) table, the value with the gradient one coordinate column
+# at a time.
 @jax.custom_jvp
 def _energy(x, nb):
     d = _neighbor_differences(x, nb)
