@@ -227,6 +227,22 @@ def test_general_projection_against_the_face_enumeration():
     general = tables.ortho[1] < 0
     assert general.sum() > 20
     np.testing.assert_array_equal(_host.project(tables, g), g)  # centroids stay
+    # Beyond each corner and each edge's midpoint, away from the centroid: the edge and
+    # corner cases, where only the edges of facets with a negative coordinate are tried.
+    ends = [s[:, a] for a in range(4)] + [(s[:, a] + s[:, b]) / 2
+                                          for a in range(4) for b in range(a + 1, 4)]
+    on_edges = 0
+    for e in ends:
+        for far in (0.3, 2.0):
+            x = e + far * (e - g) + 0.2 * rng.normal(size=g.shape)
+            got = _host.project(tables, x)
+            want = np.asarray(dmtjax.project(x, s, margin=0.01))
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+            lam = np.einsum("nij,nj->ni", np.linalg.inv(np.swapaxes(
+                s[:, 1:] - s[:, :1], 1, 2)), want - s[:, 0])
+            lam = np.column_stack([1 - lam.sum(axis=1), lam])
+            on_edges += ((np.abs(lam - 0.01) < 1e-9).sum(axis=1) >= 2)[general].sum()
+    assert on_edges > 100  # general rows whose closest point is on an edge or a corner
 
 
 def test_band_sor_agrees(threaded):

@@ -138,10 +138,11 @@ def _muladd(typingctx, a, b, c):
 def _facet(lj, gj0, gj1, gj2, la, ga0, ga1, ga2, lb, gb0, gb1, gb2, lc, gc0, gc1, gc2,
            zero):
     """Facet ``j`` of :func:`_general` (``l``: barycentric coordinates, ``g``: their
-    gradients; ``a, b, c`` the other three): whether the point's projection onto its
-    plane lands in it, and the multiple ``s`` of ``g_j`` that projection moves by."""
+    gradients; ``a, b, c`` the other three), for a point with ``l_j < 0``: whether its
+    projection onto the facet's plane lands in the facet, and the multiple ``s`` of
+    ``g_j`` that projection moves by."""
     s = lj / (gj0 * gj0 + gj1 * gj1 + gj2 * gj2)
-    ok = lj < zero and la - s * (ga0 * gj0 + ga1 * gj1 + ga2 * gj2) >= zero \
+    ok = la - s * (ga0 * gj0 + ga1 * gj1 + ga2 * gj2) >= zero \
         and lb - s * (gb0 * gj0 + gb1 * gj1 + gb2 * gj2) >= zero \
         and lc - s * (gc0 * gj0 + gc1 * gj1 + gc2 * gj2) >= zero
     return ok, s
@@ -161,13 +162,49 @@ def _edge(r0, r1, r2, a0, a1, a2, b0, b1, b2, one, zero):
 
 
 @numba.njit(nogil=True)
+def _edges(r0, r1, r2, g, k, l0, l1, l2, l3, one, zero):
+    """The edge part of :func:`_general` (``r`` relative to corner 0, ``l`` its
+    barycentric coordinates): the closest point of the edges, relative to corner 0. (A
+    function of its own, called: the facets' part is inlined into the steps.)"""
+    # Edges (and with them corners), corner 0 at the origin, in itertools.combinations'
+    # order, a later one taken only if strictly nearer; only the edges of facets with
+    # l_c < 0 (edge a b: c, d the other corners): the closest point y lies on such an
+    # edge, since x - y = -(alpha g_c + beta g_d), alpha, beta >= 0, at a point of edge
+    # a b, so alpha l_c(x) + beta l_d(x) = -|alpha g_c + beta g_d|^2 < 0 (at a corner the
+    # same with three facets). Dropping the others changes no result but by rounding.
+    u0, u1, u2, v0, v1, v2, w0, w1, w2 = (g[k, 0], g[k, 1], g[k, 2], g[k, 3], g[k, 4],
+                                          g[k, 5], g[k, 6], g[k, 7], g[k, 8])
+    n0, n1, n2, n3 = l0 < zero, l1 < zero, l2 < zero, l3 < zero
+    best = y0 = y1 = y2 = zero
+    found = False
+    for e in range(6):
+        if e == 0 and (n2 or n3):
+            d, z0, z1, z2 = _edge(r0, r1, r2, zero, zero, zero, u0, u1, u2, one, zero)
+        elif e == 1 and (n1 or n3):
+            d, z0, z1, z2 = _edge(r0, r1, r2, zero, zero, zero, v0, v1, v2, one, zero)
+        elif e == 2 and (n1 or n2):
+            d, z0, z1, z2 = _edge(r0, r1, r2, zero, zero, zero, w0, w1, w2, one, zero)
+        elif e == 3 and (n0 or n3):
+            d, z0, z1, z2 = _edge(r0, r1, r2, u0, u1, u2, v0, v1, v2, one, zero)
+        elif e == 4 and (n0 or n2):
+            d, z0, z1, z2 = _edge(r0, r1, r2, u0, u1, u2, w0, w1, w2, one, zero)
+        elif e == 5 and (n0 or n1):
+            d, z0, z1, z2 = _edge(r0, r1, r2, v0, v1, v2, w0, w1, w2, one, zero)
+        else:
+            continue
+        if not found or d < best:
+            best, y0, y1, y2, found = d, z0, z1, z2, True
+    return y0, y1, y2
+
+
 def _general(t0, t1, t2, c00, c01, c02, g, k, one, zero):
     """``Prepared.project`` of one point into general simplex ``k`` of the table ``g`` (per
     row its corners 1..3 relative to corner 0 at ``c0``, then the inverse edge matrix,
     row-major), the same operations in the same order, not contracted (see :class:`Tables`
     on what XLA contracts there): a point inside comes back as it is; else the first facet
     whose plane's projection lands in it; else the nearest clamped edge projection, the
-    first of equals. (Its own function, not inlined into the orthoschemes' step.)"""
+    first of equals. Only the candidates that can hold the closest point are tried: the
+    same result but by rounding. (Compiled twice, :func:`_projection`.)"""
     r0, r1, r2 = t0 - c00, t1 - c01, t2 - c02
     i00, i01, i02, i10, i11, i12, i20, i21, i22 = (g[k, 9], g[k, 10], g[k, 11], g[k, 12],
                                                    g[k, 13], g[k, 14], g[k, 15], g[k, 16],
@@ -179,84 +216,83 @@ def _general(t0, t1, t2, c00, c01, c02, g, k, one, zero):
     l0 = one - (l1 + l2 + l3)
     if l0 >= zero and l1 >= zero and l2 >= zero and l3 >= zero:
         return t0, t1, t2
-    # The facets in turn (their gradient first, then the other three).
-    for j in range(4):
-        if j == 0:
-            ok, s = _facet(l0, h0, h1, h2, l1, i00, i01, i02, l2, i10, i11, i12, l3, i20,
-                           i21, i22, zero)
-            f0, f1, f2 = h0, h1, h2
-        elif j == 1:
-            ok, s = _facet(l1, i00, i01, i02, l0, h0, h1, h2, l2, i10, i11, i12, l3, i20,
-                           i21, i22, zero)
-            f0, f1, f2 = i00, i01, i02
-        elif j == 2:
-            ok, s = _facet(l2, i10, i11, i12, l0, h0, h1, h2, l1, i00, i01, i02, l3, i20,
-                           i21, i22, zero)
-            f0, f1, f2 = i10, i11, i12
-        else:
-            ok, s = _facet(l3, i20, i21, i22, l0, h0, h1, h2, l1, i00, i01, i02, l2, i10,
-                           i11, i12, zero)
-            f0, f1, f2 = i20, i21, i22
+    # The facets with l_j < 0 in turn (their gradient first, then the other three): no
+    # other can hold the projection (Prepared.project's test ``l_j < 0``).
+    if l0 < zero:
+        ok, s = _facet(l0, h0, h1, h2, l1, i00, i01, i02, l2, i10, i11, i12, l3, i20, i21,
+                       i22, zero)
         if ok:
-            return (r0 - s * f0) + c00, (r1 - s * f1) + c01, (r2 - s * f2) + c02
-    # Edges (and with them corners), corner 0 at the origin; in itertools.combinations'
-    # order, a later one taken only if strictly nearer.
-    u0, u1, u2, v0, v1, v2, w0, w1, w2 = (g[k, 0], g[k, 1], g[k, 2], g[k, 3], g[k, 4],
-                                          g[k, 5], g[k, 6], g[k, 7], g[k, 8])
-    best, y0, y1, y2 = _edge(r0, r1, r2, zero, zero, zero, u0, u1, u2, one, zero)
-    for e in range(5):
-        if e == 0:
-            d, z0, z1, z2 = _edge(r0, r1, r2, zero, zero, zero, v0, v1, v2, one, zero)
-        elif e == 1:
-            d, z0, z1, z2 = _edge(r0, r1, r2, zero, zero, zero, w0, w1, w2, one, zero)
-        elif e == 2:
-            d, z0, z1, z2 = _edge(r0, r1, r2, u0, u1, u2, v0, v1, v2, one, zero)
-        elif e == 3:
-            d, z0, z1, z2 = _edge(r0, r1, r2, u0, u1, u2, w0, w1, w2, one, zero)
-        else:
-            d, z0, z1, z2 = _edge(r0, r1, r2, v0, v1, v2, w0, w1, w2, one, zero)
-        if d < best:
-            best, y0, y1, y2 = d, z0, z1, z2
+            return (r0 - s * h0) + c00, (r1 - s * h1) + c01, (r2 - s * h2) + c02
+    if l1 < zero:
+        ok, s = _facet(l1, i00, i01, i02, l0, h0, h1, h2, l2, i10, i11, i12, l3, i20, i21,
+                       i22, zero)
+        if ok:
+            return (r0 - s * i00) + c00, (r1 - s * i01) + c01, (r2 - s * i02) + c02
+    if l2 < zero:
+        ok, s = _facet(l2, i10, i11, i12, l0, h0, h1, h2, l1, i00, i01, i02, l3, i20, i21,
+                       i22, zero)
+        if ok:
+            return (r0 - s * i10) + c00, (r1 - s * i11) + c01, (r2 - s * i12) + c02
+    if l3 < zero:
+        ok, s = _facet(l3, i20, i21, i22, l0, h0, h1, h2, l1, i00, i01, i02, l2, i10, i11,
+                       i12, zero)
+        if ok:
+            return (r0 - s * i20) + c00, (r1 - s * i21) + c01, (r2 - s * i22) + c02
+    y0, y1, y2 = _edges(r0, r1, r2, g, k, l0, l1, l2, l3, one, zero)
     return y0 + c00, y1 + c01, y2 + c02
 
 
-@numba.njit(inline="always")
-def _project(t0, t1, t2, v, code, o, g, i, one, zero):
-    """The exact projection of one point into row ``i``'s simplex (:class:`Tables`' ``(v,
-    code, o, g)``; ``one``, ``zero`` in their dtype): for an orthoscheme
-    ``Orthoscheme.project``, the same operations in the same order (with XLA's
-    contractions, :func:`_muladd`), else :func:`_general`. (Arrays are indexed, not sliced
-    nor unpacked from a tuple, in the loops: each view or unpacking costs atomic reference
-    counts, which threads then contend for.)"""
-    c = code[i]
-    if c < 0:
-        return _general(t0, t1, t2, v[i, 0], v[i, 1], v[i, 2], g, -1 - c, one, zero)
-    r0, r1, r2 = t0 - v[i, 0], t1 - v[i, 1], t2 - v[i, 2]
-    p0 = _muladd(r2, o[c, 2], _muladd(r0, o[c, 0], r1 * o[c, 1]))
-    p1 = _muladd(r2, o[c, 5], _muladd(r0, o[c, 3], r1 * o[c, 4]))
-    p2 = _muladd(r2, o[c, 8], _muladd(r0, o[c, 6], r1 * o[c, 7]))
-    m00, m11, m22 = p0 * o[c, 9], p1 * o[c, 12], p2 * o[c, 14]
-    if m00 <= one and m22 >= zero and m00 >= m11 and m11 >= m22:
-        return t0, t1, t2
-    m01, m02, m12 = (p0 + p1) * o[c, 10], (p0 + p1 + p2) * o[c, 11], (p1 + p2) * o[c, 13]
-    # z_i = min over j <= i of max over k >= i of mean(j..k), clipped to [0, 1]; a
-    # comparison picks as _prepared._where_max / _where_min do.
-    h = m00 if m00 > m01 else m01
-    z0 = h if h > m02 else m02
-    a = m01 if m01 > m02 else m02
-    b = m11 if m11 > m12 else m12
-    z1 = b if b < a else a
-    z2 = m12 if m12 < m02 else m02
-    z2 = m22 if m22 < z2 else z2
-    z0 = z0 if z0 < one else one
-    z0 = z0 if z0 > zero else zero
-    z1 = z1 if z1 < one else one
-    z1 = z1 if z1 > zero else zero
-    z2 = z2 if z2 < one else one
-    z2 = z2 if z2 > zero else zero
-    return (v[i, 0] + _muladd(z2, o[c, 6], _muladd(z0, o[c, 0], z1 * o[c, 3])),
-            v[i, 1] + _muladd(z2, o[c, 7], _muladd(z0, o[c, 1], z1 * o[c, 4])),
-            v[i, 2] + _muladd(z2, o[c, 8], _muladd(z0, o[c, 2], z1 * o[c, 5])))
+# The general projection inlined into the steps (called from them, as a function of its
+# own, the band's steps took longer), called elsewhere (inlined everywhere, the kernels
+# took four times as long to compile).
+_general_inlined = numba.njit(inline="always")(_general)
+_general_called = numba.njit(nogil=True)(_general)
+
+
+def _projection(general):
+    """:func:`_project` with ``general`` (a compilation of :func:`_general`)."""
+    @numba.njit(inline="always")
+    def project(t0, t1, t2, v, code, o, g, i, one, zero):
+        """The exact projection of one point into row ``i``'s simplex (:class:`Tables`' ``(v,
+        code, o, g)``; ``one``, ``zero`` in their dtype): for an orthoscheme
+        ``Orthoscheme.project``, the same operations in the same order (with XLA's
+        contractions, :func:`_muladd`), else :func:`_general`. (Arrays are indexed, not sliced
+        nor unpacked from a tuple, in the loops: each view or unpacking costs atomic reference
+        counts, which threads then contend for.)"""
+        c = code[i]
+        if c < 0:
+            return general(t0, t1, t2, v[i, 0], v[i, 1], v[i, 2], g, -1 - c, one, zero)
+        r0, r1, r2 = t0 - v[i, 0], t1 - v[i, 1], t2 - v[i, 2]
+        p0 = _muladd(r2, o[c, 2], _muladd(r0, o[c, 0], r1 * o[c, 1]))
+        p1 = _muladd(r2, o[c, 5], _muladd(r0, o[c, 3], r1 * o[c, 4]))
+        p2 = _muladd(r2, o[c, 8], _muladd(r0, o[c, 6], r1 * o[c, 7]))
+        m00, m11, m22 = p0 * o[c, 9], p1 * o[c, 12], p2 * o[c, 14]
+        if m00 <= one and m22 >= zero and m00 >= m11 and m11 >= m22:
+            return t0, t1, t2
+        m01, m02, m12 = (p0 + p1) * o[c, 10], (p0 + p1 + p2) * o[c, 11], (p1 + p2) * o[c, 13]
+        # z_i = min over j <= i of max over k >= i of mean(j..k), clipped to [0, 1]; a
+        # comparison picks as _prepared._where_max / _where_min do.
+        h = m00 if m00 > m01 else m01
+        z0 = h if h > m02 else m02
+        a = m01 if m01 > m02 else m02
+        b = m11 if m11 > m12 else m12
+        z1 = b if b < a else a
+        z2 = m12 if m12 < m02 else m02
+        z2 = m22 if m22 < z2 else z2
+        z0 = z0 if z0 < one else one
+        z0 = z0 if z0 > zero else zero
+        z1 = z1 if z1 < one else one
+        z1 = z1 if z1 > zero else zero
+        z2 = z2 if z2 < one else one
+        z2 = z2 if z2 > zero else zero
+        return (v[i, 0] + _muladd(z2, o[c, 6], _muladd(z0, o[c, 0], z1 * o[c, 3])),
+                v[i, 1] + _muladd(z2, o[c, 7], _muladd(z0, o[c, 1], z1 * o[c, 4])),
+                v[i, 2] + _muladd(z2, o[c, 8], _muladd(z0, o[c, 2], z1 * o[c, 5])))
+    return project
+
+
+_project = _projection(_general_called)
+_project_inlined = _projection(_general_inlined)
 
 
 @numba.njit(inline="always")
@@ -289,7 +325,7 @@ def _move(src, i, nb, inv_cnt, v, code, o, g, omega, over, one, zero):
         t0, t1, t2 = s0 * w, s1 * w, s2 * w
     else:
         t0, t1, t2 = x0, x1, x2
-    return _project(t0, t1, t2, v, code, o, g, i, one, zero)
+    return _project_inlined(t0, t1, t2, v, code, o, g, i, one, zero)
 
 
 @numba.njit(cache=True, nogil=True)
