@@ -5,7 +5,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from helpers import ball  # noqa: E402
+from helpers import ball, conforming_with_every_facet_point  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
@@ -36,6 +36,52 @@ def disc():
 def ball3():
     dens, radius = ball(8)
     return dens, radius, dmtjax.extract_volume(dens, t_in=0.0)
+
+
+def assert_draws_the_curves(drawn, mesh):
+    """The drawn polylines are, as a set of points and segments, the mesh's curves with
+    every facet point (``helpers``' plain loops): each drawn point is a reference point,
+    each reference segment lies on a drawn one (a facet point left out of the drawing
+    lies on the segment it would split), each drawn segment on a reference one."""
+    pts, cells = conforming_with_every_facet_point(mesh)
+    ref = pts[cells]
+    segs = np.concatenate([np.stack([ln[:-1], ln[1:]], axis=1) for ln in drawn])
+
+    def off(q, s):  # the distance of each point q to the nearest segment of s
+        a, b = s[None, :, 0], s[None, :, 1]
+        t = np.clip(((q[:, None] - a) * (b - a)).sum(-1) / ((b - a) ** 2).sum(-1), 0, 1)
+        return np.linalg.norm(q[:, None] - (a + t[..., None] * (b - a)), axis=-1).min(1)
+
+    points = np.concatenate(drawn)
+    assert np.abs(points[:, None] - pts[None]).max(-1).min(1).max() < 1e-12
+    assert off(np.concatenate([ref[:, 0], ref.mean(1), ref[:, 1]]), segs).max() < 1e-9
+    assert off(segs.mean(1), ref).max() < 1e-9
+
+
+def section_by_loops(pts, tri, axis, value):
+    """Brute force: each triangle's crossing with the plane, edge by edge (a point on the
+    plane counts as above), as its two points in the other coordinates."""
+    out = []
+    for t in tri:
+        p = pts[t]
+        cross = []
+        for i in range(3):
+            a, b = p[i], p[(i + 1) % 3]
+            if (a[axis] >= value) != (b[axis] >= value):
+                cross.append(a + (value - a[axis]) / (b[axis] - a[axis]) * (b - a))
+        if cross:
+            assert len(cross) == 2
+            out.append(np.delete(np.array(cross), axis, axis=1))
+    return np.array(out)
+
+
+def same_segments(a, b):
+    """Two (s, 2, 2) segment sets, equal up to order and direction."""
+    def canon(s):
+        s = np.array([sorted(map(tuple, seg)) for seg in np.asarray(s).round(9)])
+        return s[np.lexsort(s.reshape(len(s), -1).T[::-1])]
+    assert len(a) == len(b) > 0
+    np.testing.assert_allclose(canon(a), canon(b), atol=1e-9)
 
 
 def saved(fig, tmp_path, name="f.png"):
@@ -148,7 +194,8 @@ def test_convergence_grid_of_criteria_and_solvers():
 
 def test_2d_points_tessellation_and_curves(disc, tmp_path):
     mesh, points, labels = disc
-    ax = plot.before_after_2d(mesh, moved(mesh), points=points, labels=labels)
+    after = moved(mesh)
+    ax = plot.before_after_2d(mesh, after, points=points, labels=labels)
     legend = [t.get_text() for t in ax.get_legend().get_texts()]
     assert legend == ["inside", "outside", "before", "after"]
     triplot = ax.get_lines()[:2]  # triplot: the edges, then the (invisible) markers
@@ -157,8 +204,9 @@ def test_2d_points_tessellation_and_curves(disc, tmp_path):
     assert {tuple(p) for p in xy[~np.isnan(xy[:, 0])]} == corners
     curve_lines = ax.get_lines()[2:]
     assert len(curve_lines) == 2 * mesh.n_rings
-    before = np.column_stack([curve_lines[0].get_xdata(), curve_lines[0].get_ydata()])
-    np.testing.assert_array_equal(before, dmtjax.io.curves(mesh)[0])
+    n = mesh.n_rings  # before's curves, then after's
+    assert_draws_the_curves([ln.get_xydata() for ln in curve_lines[:n]], mesh)
+    assert_draws_the_curves([ln.get_xydata() for ln in curve_lines[n:]], after)
     assert len(ax.collections) == 2  # inside and outside points
     assert saved(ax.figure, tmp_path)
 
@@ -199,14 +247,17 @@ def test_section_is_closed_and_on_the_sphere(ball3, z):
 
 
 def test_slice_draws_the_image_and_the_section(ball3, tmp_path):
-    dens, _, mesh = ball3
-    ax = plot.slice(dens, mesh, axis=0, index=4, spacing=1.0, unit="mm")
+    dens = ball3[0]
+    spacing, origin = (0.5, 1.0, 2.0), (1.0, 2.0, 3.0)
+    mesh = dmtjax.extract_volume(dens, t_in=0.0, spacing=spacing, origin=origin)
+    ax = plot.slice(dens, mesh, axis=0, index=4, spacing=spacing, origin=origin, unit="mm")
     (im,) = ax.images
     np.testing.assert_array_equal(im.get_array(), dens[4].T)
+    assert im.get_extent() == [1.5, 9.5, 2.0, 18.0]  # voxel centres at 2 + j, 3 + 2 k
     (lines,) = [c for c in ax.collections if isinstance(c, LineCollection)]
-    np.testing.assert_array_equal(np.asarray(lines.get_segments()), plot.section(mesh, 0, 4.0))
+    same_segments(lines.get_segments(), section_by_loops(*mesh.surface(), 0, 3.0))  # 1 + 4/2
     assert ax.get_xlabel() == "y (mm)" and ax.get_ylabel() == "z (mm)"
-    assert ax.get_title() == "x = 4 mm"
+    assert ax.get_title() == "x = 3 mm"
     assert saved(ax.figure, tmp_path)
 
 
@@ -232,12 +283,10 @@ def test_preview_slices_a_world_mesh_in_voxels(tmp_path):
     fig = plot.preview(world, dens, affine, title="t")
     render, slices = fig.axes[0], fig.axes[1::2]  # each slice has a colour bar after it
     assert len(slices) == 3 and len(render.collections) == 1
-    for axis, ax in enumerate(slices):  # the same section as the voxel-space mesh's
+    for axis, ax in enumerate(slices):  # the voxel-space mesh's section, by plain loops
         (segs,) = [c for c in ax.collections if isinstance(c, LineCollection)]
-        expect = plot.section(voxel, axis, 2)  # the middle of the surface: index 2 of 0..5
-        assert ax.get_title() == f"slice {'ijk'[axis]} = 2"
-        np.testing.assert_allclose(np.sort(np.concatenate(segs.get_segments()), axis=0),
-                                   np.sort(expect.reshape(-1, 2), axis=0), atol=1e-9)
+        assert ax.get_title() == f"slice {'ijk'[axis]} = 2"  # the middle: index 2 of 0..5
+        same_segments(segs.get_segments(), section_by_loops(*voxel.surface(), axis, 2.0))
     fig.savefig(tmp_path / "p.png")
 
 
@@ -250,4 +299,4 @@ def test_preview_2d_draws_the_image_through_the_affine(disc):
     x, y = mesh_img.get_coordinates()[..., 0], mesh_img.get_coordinates()[..., 1]
     assert (x.min(), x.max(), y.min(), y.max()) == (-0.5, 9.5, -0.5, 9.5)
     (line,) = ax.lines
-    np.testing.assert_allclose(line.get_xydata(), dmtjax.io.curves(mesh)[0])
+    assert_draws_the_curves([line.get_xydata()], mesh)
