@@ -1,4 +1,3 @@
-import inspect
 import json
 import shutil
 import subprocess
@@ -105,38 +104,39 @@ def test_compare_writes_figure_and_tables(files, tmp_path, capsys):
 
 
 def test_smooth_hands_other_solvers_to_optimize(files, tmp_path, capsys, monkeypatch):
-    # dmtjax.optimize compiles for seconds; its own tests run it. Here a stand-in that
-    # checks each call against optimize's real signature (when it exists) and returns a
-    # Result as documented tests the command line's side of the contract.
-    real = getattr(dmtjax, "optimize", None)
-    calls = []
+    # The real dmtjax.optimize, watched: what the command line passes it, and that what it
+    # reports and writes is the run's, checked against the criterion written out here.
+    real, calls = dmtjax.optimize, []
 
     def optimize(mesh, criterion, **kwargs):
-        if real is not None:
-            inspect.signature(real).bind(mesh, criterion, **kwargs)
-        calls.append((criterion, kwargs))
-        hist = {"objective": np.array([3.0, 2.0, 1.5]), "time": np.array([0.0, 0.1, 0.2]),
-                "energy": np.array([3.0, 2.0, 1.5])}
-        return dmtjax.Result(mesh, hist, 2, "converged")
+        calls.append((criterion, kwargs, real(mesh, criterion, **kwargs)))
+        return calls[-1][2]
 
-    monkeypatch.setattr(dmtjax, "optimize", optimize, raising=False)
-    monkeypatch.setattr(cli, "_solver_names", lambda: ["relax", "relax-gs", "pgd"])
+    monkeypatch.setattr(dmtjax, "optimize", optimize)
     code, out, _ = run(capsys, "smooth", files / "disc.npy", "-o", tmp_path / "s.svg",
                        "--t-in", 0, "--solver", "pgd", "--steps", 7,
                        "--criterion", "energy+0.5*data", "--history", tmp_path / "h.npz",
                        "--json")
     assert code == 0
     s = json.loads(out)
-    ((criterion, kwargs),) = calls
+    ((criterion, kwargs, res),) = calls
     assert kwargs["solver"] == "pgd" and kwargs["max_steps"] == 7
     assert list(kwargs["record"]) == ["energy"]  # data needs t_iso: only in the objective
+
+    def expect(x, mesh):  # t_iso is --t-in
+        return float(dmtjax.criteria.energy(x, mesh) + 0.5 * dmtjax.criteria.data(
+            x, mesh, t_iso=0.0))
+
     mesh = dmtjax.extract_volume(np.load(files / "disc.npy"), t_in=0.0)
-    expect = dmtjax.criteria.energy(mesh.positions, mesh) + 0.5 * dmtjax.criteria.data(
-        mesh.positions, mesh, t_iso=0.0)  # t_iso is --t-in
-    assert criterion(mesh.positions, mesh) == pytest.approx(float(expect), rel=1e-6)
-    assert s["steps"] == 2 and s["stop"] == "converged"
+    assert criterion(mesh.positions, mesh) == pytest.approx(expect(mesh.positions, mesh),
+                                                            rel=1e-6)
     h = io.load_history(tmp_path / "h.npz")
-    np.testing.assert_array_equal(h["energy+0.5*data"], [3.0, 2.0, 1.5])  # the objective
+    assert (s["steps"], s["stop"]) == (int(h["step"][-1]), "max_steps") == (7, res.stop)
+    objective = h["energy+0.5*data"]  # the objective, under its expression
+    assert objective[-1] == pytest.approx(expect(res.mesh.positions, mesh), rel=1e-9)
+    assert objective[0] == pytest.approx(expect(mesh.positions, mesh), rel=1e-9)
+    assert objective[-1] < objective[0]
+    np.testing.assert_array_equal(h["energy"], res.history["energy"])
 
 
 def test_demo_writes_meshes_picture_and_summary(tmp_path, capsys):

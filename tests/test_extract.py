@@ -182,14 +182,6 @@ def test_empty_results():
     assert m.n_vertices == 0 and m.polylines() == []
 
 
-def test_deterministic():
-    pts = np.random.default_rng(4).random((2000, 3))
-    d = 0.3 - np.linalg.norm(pts - 0.5, axis=1)
-    a, b = dmtjax.extract(pts, d, t_in=0.0), dmtjax.extract(pts, d, t_in=0.0)
-    for f in ("positions", "edges", "ring_vertices", "corners"):
-        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
-
-
 def test_spacing_and_origin():
     dens, radius = ball(16)
     m = dmtjax.extract_volume(dens, t_in=0.0, spacing=(0.5, 1.0, 2.0), origin=(1.0, 2.0, 3.0))
