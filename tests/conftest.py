@@ -12,3 +12,16 @@ jax.config.update("jax_enable_x64", True)
 settings.register_profile("dmtjax", max_examples=100, deadline=None, derandomize=True)
 settings.register_profile("long", max_examples=2000, deadline=None)
 settings.load_profile(os.environ.get("DMTJAX_HYPOTHESIS", "dmtjax"))
+
+
+def pytest_xdist_make_scheduler(config, log):
+    """With ``-n`` (the README runs 2 workers) and no ``--dist`` given, each file's tests
+    run on one worker: a module's fixtures (the child processes of test_shard.py and
+    test_user_process.py, the QP references) are built once, and its tests reuse one
+    another's compiled loops, instead of both workers compiling the same ones."""
+    if config.getvalue("dist") == "load" and not any(
+            a.startswith(("--dist", "-d")) for a in config.invocation_params.args):
+        from xdist.scheduler import LoadFileScheduling
+
+        return LoadFileScheduling(config, log)
+    return None
