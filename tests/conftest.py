@@ -1,6 +1,7 @@
 import os
 
 import jax
+import pytest
 from hypothesis import settings
 
 # Accuracy is tested in float64; dmtjax itself never turns this on globally.
@@ -14,6 +15,7 @@ settings.register_profile("long", max_examples=2000, deadline=None)
 settings.load_profile(os.environ.get("DMTJAX_HYPOTHESIS", "dmtjax"))
 
 
+@pytest.hookimpl(optionalhook=True)  # (no such hook without pytest-xdist)
 def pytest_xdist_make_scheduler(config, log):
     """With ``-n`` (the README runs 2 workers) and no ``--dist`` given, each file's tests
     run on one worker: a module's fixtures (the child processes of test_shard.py and
