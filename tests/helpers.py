@@ -384,3 +384,20 @@ def reference_bending(x, mesh):
 REFERENCE_CRITERIA = {"angle": reference_angle, "vector": reference_vector,
                       "area": reference_area, "laplacian": reference_laplacian,
                       "bending": reference_bending}
+
+
+def child_result(code, *args, env):
+    """Run ``python -c code tests_dir *args`` in the repository root with ``env`` and
+    return the JSON it printed on its last line starting with ``RESULT``."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tests = Path(__file__).parent
+    r = subprocess.run([sys.executable, "-c", code, str(tests), *map(str, args)],
+                       capture_output=True, text=True, env=env, timeout=300,
+                       cwd=str(tests.parent))
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")]
+    assert r.returncode == 0 and lines, r.stderr[-4000:]
+    return json.loads(lines[-1][len("RESULT"):])

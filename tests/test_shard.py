@@ -6,13 +6,10 @@ prints what it measured as JSON; the tests here check it. The one-device runs in
 (``jax.devices()[:1]`` implicitly: plain meshes are not sharded) are the references.
 """
 
-import json
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
+from helpers import child_result
 
 CHILD = r"""
 import json, sys
@@ -87,14 +84,8 @@ print("RESULT" + json.dumps(out))
 
 @pytest.fixture(scope="module")
 def child():
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
-           "JAX_PLATFORMS": "cpu"}
-    tests = str(Path(__file__).parent)
-    r = subprocess.run([sys.executable, "-c", CHILD, tests], capture_output=True, text=True,
-                       env=env, timeout=300, cwd=str(Path(__file__).parent.parent))
-    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")]
-    assert r.returncode == 0 and lines, r.stderr[-4000:]
-    return json.loads(lines[-1][len("RESULT"):])
+    return child_result(CHILD, env={**os.environ, "JAX_PLATFORMS": "cpu",
+                                    "XLA_FLAGS": "--xla_force_host_platform_device_count=4"})
 
 
 def test_layout(child):

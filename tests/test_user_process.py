@@ -7,15 +7,11 @@ got; the tests here check that against float64 references computed in this proce
 CPU pass's relaxation, an interior-point QP solver's optimum, the extraction here).
 """
 
-import json
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import ball, qp_energy_optimum
+from helpers import ball, child_result, qp_energy_optimum
 
 import dmtjax
 
@@ -60,14 +56,8 @@ print("RESULT" + json.dumps(out))
 def child(tmp_path_factory):
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
     env.update(PYTHONHASHSEED="12345", NUMBA_NUM_THREADS="1", JAX_PLATFORMS="cpu")
-    tests = Path(__file__).parent
     saved = tmp_path_factory.mktemp("user") / "runs.npz"
-    r = subprocess.run([sys.executable, "-c", CHILD, str(tests), str(saved)],
-                       capture_output=True, text=True, env=env, timeout=300,
-                       cwd=str(tests.parent))
-    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")]
-    assert r.returncode == 0 and lines, r.stderr[-4000:]
-    return json.loads(lines[-1][len("RESULT"):]), dict(np.load(saved))
+    return child_result(CHILD, saved, env=env), dict(np.load(saved))
 
 
 @pytest.fixture(scope="module")
