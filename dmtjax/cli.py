@@ -35,7 +35,7 @@ RELAX_SOLVERS = {"relax": "jacobi", "relax-gs": "gauss-seidel"}
 #: ``dmtjax.solvers.NAMES``, spelled out so that the command line checks its arguments
 #: without importing JAX (a test keeps them equal). The criteria come from the library's
 #: registry (:func:`dmtjax.criteria.names`), which :func:`dmtjax.criteria.register` adds to.
-OPTIMIZERS = ("pgd", "fista", "bfgs", "relax", "sor")
+OPTIMIZERS = ("pgd", "fista", "bfgs", "lbfgs", "relax", "sor")
 #: Optimizers that relax the energy whatever the criterion: they minimise only energy.
 ENERGY_ONLY = ("relax", "sor")
 #: Percentiles shown with the data's range in summaries and threshold errors.

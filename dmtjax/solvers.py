@@ -10,5 +10,8 @@ from ._smoothing.solvers import Problem as Problem
 from ._smoothing.solvers import ProjectedGradientDescent as ProjectedGradientDescent
 from ._smoothing.solvers import Relax as Relax
 
+#: ``BFGS`` by what it is: limited-memory BFGS.
+LBFGS = BFGS
+
 #: The solver names :func:`dmtjax.optimize` accepts.
 NAMES = tuple(_SOLVERS)

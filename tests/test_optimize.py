@@ -210,7 +210,7 @@ def test_solvers_check_their_fields(make, msg):
 def test_maximised_criterion_is_refused(ball10):
     with pytest.raises(ValueError, match="larger when smoother"):
         dmtjax.optimize(ball10[1], "angle")
-    assert dmtjax.solvers.NAMES == ("pgd", "fista", "bfgs", "relax", "sor")
+    assert dmtjax.solvers.NAMES == ("pgd", "fista", "bfgs", "lbfgs", "relax", "sor")
 
 
 def test_sor(ball10):
@@ -219,8 +219,9 @@ def test_sor(ball10):
     run = lambda solver, k: dmtjax.optimize(mesh, "energy", solver=solver, max_steps=k,  # noqa: E731
                                             tol=0.0, record=(), record_every=1)
     # omega = 1 is the Gauss-Seidel relaxation, bit for bit.
+    gauss_seidel = s.Relax(schedule="gauss-seidel")
     np.testing.assert_array_equal(run(s.SOR(relaxation=1.0), 7).mesh.positions,
-                                  run(s.Relax(), 7).mesh.positions)
+                                  run(gauss_seidel, 7).mesh.positions)
     # The online omega starts at 1, never falls, stays below 2 ...
     auto = run(s.SOR(), 300)
     omega = auto.history["step_size"][1:]
@@ -229,7 +230,7 @@ def test_sor(ball10):
     # ... and reaches the optimum in fewer sweeps than Gauss-Seidel.
     gap = lambda h: (h["objective"] - e_star) / e_star  # noqa: E731
     sweeps = lambda h: int(np.flatnonzero(gap(h) <= 1e-6)[0])  # noqa: E731
-    assert sweeps(auto.history) < 0.7 * sweeps(run(s.Relax(), 300).history)
+    assert sweeps(auto.history) < 0.7 * sweeps(run(gauss_seidel, 300).history)
     with pytest.raises(ValueError, match="relaxation"):
         s.SOR(relaxation=2.0)
     with pytest.raises(ValueError, match="quotient_scale"):
@@ -356,8 +357,8 @@ def test_unbucketed_cases(ball10):
     from dmtjax._smoothing.solvers import SOR, Relax
 
     mesh = ball10[1]
-    assert _bucket.applies(mesh, None, (), Relax(schedule="jacobi"))
-    assert not _bucket.applies(mesh, None, (), Relax())
+    assert _bucket.applies(mesh, None, (), Relax())  # Jacobi, relax's default
+    assert not _bucket.applies(mesh, None, (), Relax(schedule="gauss-seidel"))
     assert not _bucket.applies(mesh, None, (), SOR())
     assert not _bucket.applies(mesh, lambda x, m: jnp.sum(x), (), dmtjax.solvers.FISTA())
     assert not _bucket.applies(mesh, dmtjax.criteria.term("energy"), (),

@@ -22,7 +22,8 @@ from .projection import shrink
 from .shard import ShardedMesh, run_sharded
 from .solvers import BFGS, FISTA, PGD, SOR, AbstractSolver, Problem, Relax
 
-SOLVERS = {"pgd": PGD, "fista": FISTA, "bfgs": BFGS, "relax": Relax, "sor": SOR}
+#: Solver names; ``"lbfgs"`` names ``BFGS`` by what it is (limited-memory BFGS).
+SOLVERS = {"pgd": PGD, "fista": FISTA, "bfgs": BFGS, "lbfgs": BFGS, "relax": Relax, "sor": SOR}
 
 
 def _solver(solver) -> AbstractSolver:
@@ -192,8 +193,10 @@ def optimize(
             0.1 * criteria.term("data", t_iso=0.5)``.
         solver: ``"fista"`` (accelerated projected gradient, the default), ``"pgd"``
             (projected gradient with Armijo backtracking, in the optimistix idiom),
-            ``"bfgs"`` (optimistix BFGS on a softmax reparametrisation), ``"relax"`` (the
-            thesis' relaxation, colour-ordered Gauss-Seidel), ``"sor"`` (that relaxation
+            ``"lbfgs"`` (or ``"bfgs"``: optimistix' limited-memory BFGS on a softmax
+            reparametrisation), ``"relax"`` (the thesis' relaxation, Jacobi as in
+            :func:`dmtjax.relax`; ``dmtjax.solvers.Relax(schedule="gauss-seidel")`` for
+            the colour-ordered one), ``"sor"`` (the Gauss-Seidel relaxation
             over-relaxed, omega chosen online: the fastest on ``energy``, and it minimises
             ``energy`` only), or an instance of one of ``dmtjax.solvers``.
         max_steps: the most steps to take.

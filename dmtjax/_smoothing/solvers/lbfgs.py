@@ -38,7 +38,8 @@ def _fn(theta, args):
 
 
 class BFGS(AbstractSolver):
-    """Limited-memory BFGS on softmax barycentric coordinates (``solver="bfgs"``).
+    """Limited-memory BFGS on softmax barycentric coordinates (``solver="lbfgs"`` or
+    ``"bfgs"``; also ``dmtjax.solvers.LBFGS``).
 
     The criterion is scaled by ``1 / max|d f / d theta|`` at the start, so that the first
     step (along the gradient, step 1) changes the logits theta by at most 1 whatever the

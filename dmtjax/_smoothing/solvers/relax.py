@@ -46,15 +46,16 @@ class Relax(AbstractSolver):
     """Constrained relaxation (``solver="relax"``), see :func:`dmtjax.relax`.
 
     It moves vertices to their neighbours' centroid whatever the criterion: it is the
-    baseline, and with ``schedule="gauss-seidel"`` (the default here) and the exact
-    projection, exact block-coordinate descent on the ``energy`` criterion.
+    baseline. Its defaults are :func:`dmtjax.relax`'s (the thesis' Jacobi schedule); with
+    ``schedule="gauss-seidel"`` and the exact projection it is exact block-coordinate
+    descent on the ``energy`` criterion.
 
-    Fields: ``schedule`` (``"jacobi"`` or ``"gauss-seidel"``), ``relaxation`` (the
+    Fields: ``schedule`` (``"jacobi"``, default, or ``"gauss-seidel"``), ``relaxation`` (the
     factor omega: (0, 1] for Jacobi, (0, 2) for Gauss-Seidel), ``projection``
     (``"exact"`` or ``"thesis"``).
     """
 
-    schedule: str = eqx.field(static=True, default="gauss-seidel")
+    schedule: str = eqx.field(static=True, default="jacobi")
     relaxation: float = eqx.field(static=True, default=1.0)
     projection: str = eqx.field(static=True, default="exact")
 
