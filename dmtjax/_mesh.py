@@ -161,8 +161,9 @@ class DualMesh(eqx.Module):
         label's closed surface); see :func:`dmtjax.surface`."""
         return _surface(self, kind=kind, labels=labels, face_labels=face_labels)
 
-    def write(self, path, kind: str = "conforming", *, attributes: bool = False) -> None:
+    def write(self, path, kind: str = "conforming", *, attributes: bool = False,
+              labels=None) -> None:
         """Write the surface to a file; see :func:`dmtjax.io.write_mesh`."""
         from .io import write_mesh  # io reads meshes too (it imports this module)
 
-        write_mesh(self, path, kind=kind, attributes=attributes)
+        write_mesh(self, path, kind=kind, attributes=attributes, labels=labels)

@@ -1,6 +1,7 @@
 """The ``dmtjax`` command line.
 
     dmtjax extract IN -o OUT --t-in T [--t-out T] [--t-max T] [--preview PNG]
+    dmtjax extract IN -o OUT --labels [L1,L2,...]
     dmtjax smooth  IN -o OUT --t-in T [--solver relax] [--criterion energy] [--steps 100]
     dmtjax compare IN -o DIR --t-in T [--solvers relax,relax-gs] [--criteria vector,energy]
     dmtjax demo [-o DIR]
@@ -8,7 +9,12 @@
 ``IN`` is a volume (.npy .npz .nii .nii.gz .png, or a folder of DICOM .dcm slices) or a
 points file (.csv .ply, or an (N, d+1) .npy); see :mod:`dmtjax.io`. Meshes are written in
 the file's world coordinates (``--voxel-space``: in array indices). A threshold is a number,
-a percentile of the data (``60%``) or ``otsu``. Every command prints a summary (``--json``:
+a percentile of the data (``60%``) or ``otsu``. ``--labels`` (extract, smooth, compare)
+reads ``IN`` as an integer label map instead (an atlas, a segmentation: no thresholds) and
+extracts the walls between all its labels at once (:func:`dmtjax.extract_labels`); the
+mesh file holds each wall once with its pair of labels (:func:`dmtjax.io.write_mesh`'s
+``labels``): all walls, or with ``--labels 3,7`` the walls of the selected labels. Every
+command prints a summary (``--json``:
 one machine-readable line) with the data's range; progress goes to stderr (bars on a
 terminal, otherwise one line per phase; ``--quiet``: none). Errors are one line on stderr,
 ``dmtjax: error: ...``, with exit code 1 (2 for a bad command line), and leave no output
@@ -175,34 +181,103 @@ def _data_text(stats: dict) -> str:
     return f"the data range from {stats['min']:.6g} to {stats['max']:.6g} (percentiles {pct})"
 
 
-def _extract(args, mesh_path=None):
-    """Read ``args.input`` and extract; returns the mesh, a summary of the input, and the
-    volume and its affine (None for points). Thresholds given as a percentile or ``otsu``
-    are computed here and written back into ``args`` as numbers. ``mesh_path``: checked,
-    once the dimension is known, to hold such a mesh (before the extraction)."""
-    import dmtjax
-    from dmtjax import io
-    from dmtjax._extraction.segment import check_thresholds, threshold
+def _label_spec(text: str):
+    """argparse type of ``--labels``: ``"all"`` or comma-separated integer labels."""
+    if text.strip().lower() == "all":
+        return "all"
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integer "
+                                         "labels such as 3,7 (or all)") from None
+    return tuple(dict.fromkeys(values))
 
-    path = Path(args.input)
-    kind = _input_kind(path, args.input_kind)
+
+def _label_map(path, values) -> np.ndarray:
+    """A volume's values as an integer label map (int32 where they fit, else int64)."""
+    whole = np.round(values)
+    if not np.array_equal(whole, values):
+        bad = values[whole != values]
+        raise CommandError(f"{path}: --labels reads an integer label map, but "
+                           f"{len(bad)} voxels are not integers (e.g. {bad[0]:.6g})")
+    if whole.min() < -2**63 or whole.max() >= 2**63:
+        raise CommandError(f"{path}: labels beyond 64-bit integers")
+    fits = whole.min() >= -2**31 and whole.max() < 2**31
+    return whole.astype(np.int32 if fits else np.int64)
+
+
+def _read(args, path: Path, kind: str):
+    """The points and their values (``source`` None), or a volume's values and its
+    affine (``source``): ``(pts, values, info, source)``."""
+    from dmtjax import io
+
     if kind == "points" and (args.voxel_space or args.volume is not None):
         raise CommandError(f"{path}: --voxel-space and --volume are for volumes; this file "
                            "is read as points")
     with _stage(args, f"read {path.name}"):
         if kind == "points":
             pts, values = io.load_points(path)
-            info = {"input": str(path), "input_kind": "points", "points": len(pts)}
-            source = None
-        else:
-            values, affine = io.load_volume(path, volume=args.volume, return_affine=True)
-            if args.voxel_space:
-                affine = np.eye(values.ndim + 1)
-            info = {"input": str(path), "input_kind": "volume", "shape": list(values.shape),
-                    **({} if args.volume is None else {"volume": args.volume}),
-                    "coordinates": "voxel" if args.voxel_space else "world",
-                    "affine": affine.tolist()}
-            source = values, affine
+            return pts, values, {"input": str(path), "input_kind": "points",
+                                 "points": len(pts)}, None
+        values, affine = io.load_volume(path, volume=args.volume, return_affine=True)
+        if args.voxel_space:
+            affine = np.eye(values.ndim + 1)
+        info = {"input": str(path), "input_kind": "volume", "shape": list(values.shape),
+                **({} if args.volume is None else {"volume": args.volume}),
+                "coordinates": "voxel" if args.voxel_space else "world",
+                "affine": affine.tolist()}
+        return None, values, info, (values, affine)
+
+
+def _extract_labels(args, path: Path, kind: str, mesh_path):
+    """``_extract`` for ``--labels``: the walls of the label map ``args.input``."""
+    import dmtjax
+    from dmtjax import io
+
+    if kind == "points":
+        raise CommandError(f"{path}: --labels reads a label map (a volume); this file is "
+                           "read as points")
+    _, values, info, (values, affine) = _read(args, path, kind)
+    if mesh_path is not None:
+        io.check_mesh_path(mesh_path, values.ndim)
+    lab = _label_map(path, values)
+    present, counts = np.unique(lab, return_counts=True)
+    if args.labels != "all":
+        missing = [v for v in args.labels if v not in set(present.tolist())]
+        if missing:
+            raise CommandError(f"{path}: label {missing[0]} is not in the map (its labels: "
+                               f"{_listed(present)})")
+    if present.tolist() == [0]:
+        raise CommandError(f"{path}: no walls: every voxel has the label 0, the padding's")
+    with _stage(args, "extract"):
+        mesh = dmtjax.extract_labels(lab, affine=affine)
+    info = {**info, "labels": len(present), "label_voxels": dict(zip(present.tolist(),
+                                                                      counts.tolist())),
+            **({} if args.labels == "all" else {"selected_labels": list(args.labels)})}
+    return mesh, info, (lab, affine)
+
+
+def _listed(values, most: int = 20) -> str:
+    shown = ", ".join(str(v) for v in values[:most].tolist())
+    return shown + (", ..." if len(values) > most else "")
+
+
+def _extract(args, mesh_path=None):
+    """Read ``args.input`` and extract; returns the mesh, a summary of the input, and the
+    volume and its affine (None for points). Thresholds given as a percentile or ``otsu``
+    are computed here and written back into ``args`` as numbers. ``mesh_path``: checked,
+    once the dimension is known, to hold such a mesh (before the extraction). With
+    ``--labels``, the walls of a label map (``_extract_labels``)."""
+    import dmtjax
+    from dmtjax import io
+    from dmtjax._extraction.segment import check_thresholds, threshold
+
+    path = Path(args.input)
+    kind = _input_kind(path, args.input_kind)
+    if args.labels is not None:
+        return _extract_labels(args, path, kind, mesh_path)
+    pts, values, info, source = _read(args, path, kind)
+    affine = None if source is None else source[1]
     if mesh_path is not None:
         io.check_mesh_path(mesh_path, pts.shape[1] if kind == "points" else values.ndim)
     stats = _data_stats(values)
@@ -239,6 +314,29 @@ def _measure(mesh, points=None, labels=None) -> dict:
     return dmtjax.measure(mesh, points, labels)
 
 
+def _label_measure(mesh) -> dict:
+    """The summary of a label map's mesh: counts, junctions, vertices in their simplices,
+    and :func:`dmtjax.label_inclusion` of the corners of the active simplices
+    (:func:`dmtjax.corner_points`: the voxels next to a wall, and padding) with their
+    labels: how many are on the wrong side of their label's surface. It checks that each
+    label's surface is closed first (and raises if one is not), so a summary says
+    ``label_surfaces_closed``."""
+    import dmtjax
+
+    points, labels = dmtjax.corner_points(mesh)
+    per_label, total = dmtjax.label_inclusion(mesh, points, labels)
+    lab = np.sort(np.asarray(mesh.labels), axis=1)
+    kinds = (lab[:, 1:] != lab[:, :-1]).sum(axis=1) + 1  # labels per simplex
+    return {"vertices": mesh.n_vertices, "edges": int(len(mesh.edges)),
+            ("polygons" if mesh.dim == 3 else "curves"): mesh.n_rings,
+            "junction_vertices": int((kinds >= 3).sum()),
+            "labels_with_walls": len(per_label), "label_surfaces_closed": True,
+            "vertices_outside_simplex": int((~dmtjax.vertices_in_simplices(mesh, 1e-9)).sum()),
+            "label_inclusion_checked_points": len(points), "label_inclusion_wrong": total,
+            **({"label_inclusion_wrong_by_label": {k: v for k, v in per_label.items() if v}}
+               if total else {})}
+
+
 # ------------------------------------------------------------------------------------------
 # criteria and solvers
 
@@ -264,6 +362,12 @@ def _parse_criterion(spec: str) -> list[tuple[float, str]]:
 def _maximised(terms) -> bool:
     """Whether a criterion has a positive ``angle`` term (larger is smoother, not smaller)."""
     return any(n == "angle" and w > 0 for w, n in terms)
+
+
+def _check_label_terms(args, terms) -> None:
+    if args.labels is not None and any(n == "data" for _, n in terms):
+        raise CommandError("the data criterion needs t_iso (--t-in): a label map (--labels) "
+                           "has none; choose other criteria")
 
 
 def _check_recordable(terms) -> None:
@@ -370,10 +474,15 @@ def _cmd_extract(args) -> dict:
     mesh, info, source = _extract(args, args.output)
     summary = {**info, **_checks(args, mesh)}
     with _stage(args, f"write {Path(args.output).name}"):
-        io.write_mesh(mesh, args.output, kind=args.kind)
+        io.write_mesh(mesh, args.output, kind=args.kind, labels=_written_labels(args))
     _written(args, args.output)  # (after: a failed write leaves an earlier file as it was)
     _preview(args, mesh, source, "extracted")
     return {**summary, "output": str(args.output)}
+
+
+def _written_labels(args):
+    """``write_mesh``'s ``labels`` for ``--labels``: all walls, or the selected labels'."""
+    return None if args.labels is None else True if args.labels == "all" else list(args.labels)
 
 
 def _checks(args, mesh) -> dict:
@@ -381,7 +490,7 @@ def _checks(args, mesh) -> dict:
     if args.no_check:
         return {"checked": False}
     with _stage(args, "check"):
-        return _measure(mesh)
+        return _measure(mesh) if args.labels is None else _label_measure(mesh)
 
 
 def _preview(args, mesh, source, what: str) -> None:
@@ -395,8 +504,9 @@ def _preview(args, mesh, source, what: str) -> None:
     with _stage(args, f"write {Path(args.preview).name}"):
         volume, affine = source if source is not None else (None, None)
         shape = "surface" if mesh.dim == 3 else "curves"
+        how = "label walls" if args.labels is not None else f"t_in = {args.t_in:.6g}"
         fig = plot.preview(mesh, volume, affine, title=f"{Path(args.input).name}: {what} "
-                           f"{shape}, t_in = {args.t_in:.6g}")
+                           f"{shape}, {how}")
         fig.savefig(_written(args, args.preview), dpi=100)
         plt.close(fig)
 
@@ -414,6 +524,7 @@ def _cmd_smooth(args) -> dict:
     _check_steps(args.steps)
     _check_solver(args.solver)
     terms = _parse_criterion(args.criterion)
+    _check_label_terms(args, terms)
     if args.solver in RELAX_SOLVERS:
         _check_recordable(terms)
     else:
@@ -432,7 +543,7 @@ def _cmd_smooth(args) -> dict:
                "criterion_start": _value(crit, mesh), "criterion_end": _value(crit, smoothed),
                "after": _checks(args, smoothed)}
     with _stage(args, f"write {Path(args.output).name}"):
-        io.write_mesh(smoothed, args.output, kind=args.kind)
+        io.write_mesh(smoothed, args.output, kind=args.kind, labels=_written_labels(args))
     _written(args, args.output)  # (after: a failed write leaves an earlier file as it was)
     summary["output"] = str(args.output)
     if args.history:
@@ -475,6 +586,7 @@ def _cmd_compare(args) -> dict:
         raise CommandError("--criteria and --solvers need at least one name each")
     for s in solvers:
         _check_solver(s)
+    _check_label_terms(args, [t for s in specs for t in _parse_criterion(s)])
     if any(s in RELAX_SOLVERS for s in solvers):
         _check_recordable([t for s in specs for t in _parse_criterion(s)])
     # relax (the energy's relaxation) does not depend on the criterion: one run records
@@ -521,6 +633,9 @@ def _cmd_compare(args) -> dict:
 def _check_row(args, mesh) -> dict:
     if args.no_check:
         return {}
+    if args.labels is not None:
+        m = _label_measure(mesh)
+        return {k: m[k] for k in ("vertices_outside_simplex", "label_inclusion_wrong")}
     m = _measure(mesh)
     v = m["inclusion_violations"]
     return {"vertices_outside_simplex": m["vertices_outside_simplex"],
@@ -604,17 +719,35 @@ class _UsageError(Exception):
     pass
 
 
+def _check_labels_or_thresholds(args) -> None:
+    """Thresholds for densities, none for a label map (``--labels``)."""
+    given = [f"--{n.replace('_', '-')}" for n in ("t_in", "t_out", "t_max")
+             if getattr(args, n) is not None]
+    if args.labels is None and args.t_in is None:
+        raise _UsageError("the following arguments are required: --t-in (or --labels for a "
+                          "label map)")
+    if args.labels is not None and given:
+        raise _UsageError(f"--labels reads a label map, which takes no thresholds: drop "
+                          f"{', '.join(given)}")
+
+
 def _add_input(p):
     p.add_argument("input", metavar="IN", help="volume (.npy .npz .nii .nii.gz .png, a DICOM "
                    "folder) or points (.csv .ply, an (N, d+1) .npy)")
     t = ("a number, a percentile of the data such as 60%% (its value at 60%% of the "
          "sorted data), or otsu (Otsu's threshold)")
-    p.add_argument("--t-in", type=_threshold, required=True, metavar="T",
-                   help=f"inside where density >= T; T is {t}")
+    p.add_argument("--t-in", type=_threshold, metavar="T",
+                   help=f"inside where density >= T; T is {t} (required, but for --labels)")
     p.add_argument("--t-out", type=_threshold, metavar="T", help="outside where density <= T "
                    "(default: below t-in); in between is unknown; T as for --t-in")
     p.add_argument("--t-max", type=_threshold, metavar="T", help="outside again above T; T as "
                    "for --t-in")
+    p.add_argument("--labels", type=_label_spec, nargs="?", const="all", metavar="L1,L2",
+                   help="read IN as an integer label map (no thresholds) and extract the "
+                   "walls between all its labels at once; the mesh holds each wall once with "
+                   "its label pair (cell data 'labels'; .ply: labels_in, labels_out): all "
+                   "walls, or given labels the walls of those labels, each label's closed "
+                   "surface the walls with it on one side")
     p.add_argument("--input-kind", choices=("auto", "volume", "points"), default="auto",
                    help="how to read IN (default: by extension; an .npy of shape (N, 3) or "
                    "(N, 4) is points)")
@@ -754,6 +887,12 @@ def main(argv=None) -> int:
         return 2
     except SystemExit as e:  # --help
         return int(e.code or 0)
+    if args.command != "demo":
+        try:
+            _check_labels_or_thresholds(args)
+        except _UsageError as e:
+            print(f"dmtjax: error: {e} (see dmtjax {args.command} --help)", file=sys.stderr)
+            return 2
     import matplotlib
 
     matplotlib.use("Agg")

@@ -505,7 +505,7 @@ def curves(mesh: DualMesh, kind: str = "conforming") -> list[np.ndarray]:
 
 
 def write_mesh(mesh: DualMesh, path, kind: str = "conforming", *,
-               attributes: bool = False) -> None:
+               attributes: bool = False, labels=None) -> None:
     """Write the surface (3D) or curves (2D) of ``mesh``.
 
     The points and cells of :func:`dmtjax.surface`: triangles in 3D, line segments in 2D
@@ -537,6 +537,23 @@ def write_mesh(mesh: DualMesh, path, kind: str = "conforming", *,
     ``mesh`` in Python) and make the file several times larger and slower to open than
     the mesh alone.
 
+    ``labels`` (a label map's mesh, :func:`dmtjax.extract_labels`) writes its walls with
+    each cell's pair of labels, the per-cell data ``labels``: an ``(m, 2)`` integer array
+    in ``.vtu`` and ``.vtk`` (Int32 where the labels fit, else Int64), the int properties
+    ``labels_in`` and ``labels_out`` of each face in ``.ply`` (double beyond int32);
+    ``.obj`` and ``.stl`` hold the cells alone. The pair is (inside, outside): each
+    cell faces from its first label to its second (3D: counter-clockwise seen from the
+    second; 2D: the first on its left).
+
+    - ``labels=True``: the whole network, each wall once, from the larger label to the
+      smaller (``mesh.surface(face_labels=True)``).
+    - ``labels=L`` or ``labels=[L1, L2, ...]``: the walls with a selected label on one
+      side, each once, turned to face away from a selected label (from the larger where
+      both sides are selected): for one label, its own closed surface
+      (``mesh.surface(labels=L)``); for several, the union of their surfaces with each
+      shared wall once, and each selected label's closed surface is the cells whose pair
+      holds it. Only the points those cells use are written, in the network's order.
+
     2D curves only: ``.csv`` with the header ``curve,x,y`` and one row per point of
     :func:`curves` (closed curves repeat their first point), and ``.svg`` with one
     ``<polyline>`` per curve (ids ``curve-0``, ...), in the mesh's coordinates with y up.
@@ -546,8 +563,9 @@ def write_mesh(mesh: DualMesh, path, kind: str = "conforming", *,
 
     Raises:
         ValueError: an unknown extension, a format that cannot hold this dimension (or
-            ``attributes``), a folder that does not exist or a ``path`` that is a folder,
-            an empty mesh, or an unknown ``kind`` (all before any work).
+            ``attributes``, or 2D ``labels``), a folder that does not exist or a ``path``
+            that is a folder, an empty mesh, an unknown ``kind``, or ``labels`` neither
+            True nor integers, or naming a label without walls (all before any work).
         OSError: the write failed; its message starts with ``path``.
     """
     path = Path(path)
@@ -557,14 +575,37 @@ def write_mesh(mesh: DualMesh, path, kind: str = "conforming", *,
     if attributes and suffix not in (".ply", ".vtk", ".vtu"):
         raise _bad(path, f"{suffix} holds no per-point data; attributes=True needs .ply, "
                          ".vtk or .vtu")
+    if labels is not None and suffix in CURVE_FORMATS:
+        raise _bad(path, f"{suffix} holds curves without labels; write labelled walls as "
+                         ".ply, .vtk or .vtu")
     _check_target(path)
     if mesh.n_vertices == 0:
         raise _bad(path, "the mesh is empty (no active simplex): nothing to write")
+    selected = None if labels is None else _selected_labels(mesh, labels, path)
     if suffix in CURVE_FORMATS:
         text = (_csv if suffix == ".csv" else _svg)(curves(mesh, kind))
         _replace(path, lambda f: f.write(text.encode("utf-8")))
     else:
-        _write_surface(mesh, path, kind, suffix, attributes)
+        _write_surface(mesh, path, kind, suffix, attributes, selected)
+
+
+def _selected_labels(mesh, labels, path) -> np.ndarray | None:
+    """``write_mesh``'s ``labels`` checked: None for all (True), else the selected label
+    values, each of which has walls in ``mesh``."""
+    if labels is True:
+        return None
+    values = np.atleast_1d(np.asarray(labels))
+    if (labels is False or values.ndim != 1 or values.size == 0
+            or not np.issubdtype(values.dtype, np.integer)):
+        raise _bad(path, f"labels must be True (all) or one or more integer labels, got "
+                         f"{labels!r}")
+    present = np.unique(mesh.ring_labels)
+    missing = values[~np.isin(values, present)]
+    if missing.size:
+        shown = ", ".join(map(str, present[:20].tolist())) + (", ..." if len(present) > 20
+                                                              else "")
+        raise _bad(path, f"label {missing[0]} has no walls in the mesh (its labels: {shown})")
+    return values
 
 
 def check_mesh_path(path, dim: int | None = None) -> str:
@@ -622,15 +663,38 @@ def _replace(path: Path, write) -> None:
         raise
 
 
-def _write_surface(mesh, path, kind, suffix, attributes):
+def _write_surface(mesh, path, kind, suffix, attributes, selected=False):
+    """``selected``: False (no labels), None (all), or the label values of the walls."""
     from ._verification.surface import surface
 
-    pts, cells = surface(mesh, kind=kind)
+    pts, cells, *pairs = surface(mesh, kind=kind, face_labels=selected is not False)
     data = None
     if attributes:
         centroid = np.asarray(mesh.simplices, np.float64).mean(axis=1)
         data = _point_data(pts, mesh.n_vertices, centroid, np.asarray(mesh.simplex_ids))
-    _write_cells(path, suffix, pts, cells, data)
+    cell_data = None
+    if pairs:
+        pairs = pairs[0]
+        if selected is not None:
+            cells, pairs, used = _walls(cells, pairs, selected)
+            pts = pts[used]
+            data = None if data is None else {k: v[used] for k, v in data.items()}
+        if suffix in (".ply", ".vtk", ".vtu"):
+            cell_data = {"labels": pairs}
+    _write_cells(path, suffix, pts, cells, data, cell_data)
+
+
+def _walls(cells, pairs, selected):
+    """The cells of a network with a ``selected`` label on one side, turned where only
+    the second is selected, renumbered to the points they use: ``(cells, pairs, used)``,
+    ``used`` the points' indices into the network's."""
+    keep = np.isin(pairs, selected)
+    turn = ~keep[:, 0]
+    keep = keep.any(axis=1)
+    cells, pairs, turn = cells[keep], pairs[keep], turn[keep]
+    cells[turn], pairs[turn] = cells[turn, ::-1], pairs[turn, ::-1]
+    used, inverse = np.unique(cells, return_inverse=True)
+    return inverse.reshape(cells.shape), pairs, used
 
 
 def _point_data(pts, n, centroid, simplex_ids) -> dict[str, np.ndarray]:
@@ -647,9 +711,9 @@ def _point_data(pts, n, centroid, simplex_ids) -> dict[str, np.ndarray]:
     return {"vertex": vertex, "simplex_id": sid, "displacement": disp}
 
 
-def _write_cells(path, suffix, pts, cells, data=None):
-    """Points ``(p, d)`` and cells to ``path``: float32 points and nothing else when
-    ``data`` is None, else float64 points and ``data``."""
+def _write_cells(path, suffix, pts, cells, data=None, cell_data=None):
+    """Points ``(p, d)`` and cells to ``path``: float32 points when ``data`` is None, else
+    float64 points and ``data``; and the per-cell ``cell_data`` (.ply .vtk .vtu)."""
     from ._files import write as _write
 
     cells = np.asarray(cells, np.int64)
@@ -659,7 +723,8 @@ def _write_cells(path, suffix, pts, cells, data=None):
     x[:, :pts.shape[1]] = pts
     writer = {".ply": _write.ply, ".stl": _write.stl, ".vtu": _write.vtu,
               ".vtk": _write.vtk, ".obj": _write.obj}[suffix]
-    _replace(path, lambda f: writer(f, x, cells, data or {}))
+    extra = () if cell_data is None else (cell_data,)
+    _replace(path, lambda f: writer(f, x, cells, data or {}, *extra))
 
 
 def _csv(lines) -> str:

@@ -2,10 +2,11 @@
 binary writer, already whole-array), and OBJ text formatted by a compiled kernel.
 
 Each writer takes an open binary file, the points ``(p, 3)`` (float32 or float64), the
-cells ``(m, k)`` (triangles or segments, int64) and per-point data (name -> ``(p,)`` or
-``(p, 3)`` array; empty for a plain mesh). All byte orders are fixed (little-endian, big
-for legacy VTK) and nothing varies between runs (no dates), so the same mesh gives the
-same bytes.
+cells ``(m, k)`` (triangles or segments, int64), per-point data (name -> ``(p,)`` or
+``(p, 3)`` array) and, where the format has them (PLY, VTU, legacy VTK), per-cell data
+(name -> ``(m,)`` or ``(m, c)`` integer array); both empty for a plain mesh. All byte
+orders are fixed (little-endian, big for legacy VTK) and nothing varies between runs (no
+dates), so the same mesh gives the same bytes.
 """
 
 from __future__ import annotations
@@ -30,34 +31,53 @@ def _index_dtype(top: int) -> np.dtype:
 _PLY_TYPES = {np.dtype("<f4"): "float", np.dtype("<f8"): "double", np.dtype("<i4"): "int"}
 
 
-def ply(f, pts, cells, data) -> None:
-    """Vertices ``x y z`` then each datum as a scalar property (vectors as ``name_x``,
-    ``name_y``, ``name_z``); cells as the element ``face`` with ``uchar`` counts and
-    ``int`` indices (PLY's 32 bits), segments as faces of two (as meshio reads them)."""
-    if len(pts) >= _INT32:
-        raise ValueError(f"PLY indices are 32-bit: {len(pts)} points are too many")
-    cols = {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2]}
+def _ply_columns(data, names) -> dict[str, np.ndarray]:
+    """Each datum as scalar properties: vectors as ``name`` + each of ``names`` (their
+    components), integers as int32 where they fit, else exactly as double."""
+    cols = {}
     for name, a in data.items():
         if a.ndim == 2:
-            cols.update({f"{name}_{c}": a[:, i] for i, c in enumerate("xyz")})
-        elif a.dtype.kind == "i":  # int32 where it fits, else exact as double
-            fits = len(a) == 0 or (a.min() >= -_INT32 and a.max() < _INT32)
-            cols[name] = a.astype("<i4" if fits else "<f8")
+            cols.update({f"{name}{c}": a[:, i] for i, c in enumerate(names)})
         else:
             cols[name] = a
-    vdt = np.dtype([(k, v.dtype.newbyteorder("<")) for k, v in cols.items()])
-    head = ["ply", "format binary_little_endian 1.0", f"element vertex {len(pts)}",
-            *(f"property {_PLY_TYPES[vdt[k]]} {k}" for k in vdt.names),
-            f"element face {len(cells)}", "property list uchar int vertex_indices",
+    for name, a in cols.items():
+        if a.dtype.kind in "iu":
+            fits = len(a) == 0 or (a.min() >= -_INT32 and a.max() < _INT32)
+            cols[name] = a.astype("<i4" if fits else "<f8")
+    return cols
+
+
+def _records(n: int, fields, cols) -> np.ndarray:
+    """``n`` little-endian records: the ``fields`` ``[(name, dtype[, shape])]``, then one
+    field per column of ``cols``; the columns filled in (the other fields are the
+    caller's)."""
+    rec = np.empty(n, [*fields, *((k, a.dtype.newbyteorder("<")) for k, a in cols.items())])
+    for k, a in cols.items():
+        rec[k] = a
+    return rec
+
+
+def ply(f, pts, cells, data, cell_data=None) -> None:
+    """Vertices ``x y z`` then each datum as a scalar property (vectors as ``name_x``,
+    ``name_y``, ``name_z``); cells as the element ``face`` with ``uchar`` counts and
+    ``int`` indices (PLY's 32 bits), segments as faces of two (as meshio reads them),
+    then each cell datum as a scalar property (pairs ``(m, 2)`` as ``name_in`` and
+    ``name_out``)."""
+    if len(pts) >= _INT32:
+        raise ValueError(f"PLY indices are 32-bit: {len(pts)} points are too many")
+    v = _records(len(pts), [], {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2],
+                      **_ply_columns(data, ("_x", "_y", "_z"))})
+    k = cells.shape[1]
+    extra = _ply_columns(cell_data or {}, ("_in", "_out"))
+    c = _records(len(cells), [("n", "u1"), ("i", "<i4", (k,))], extra)
+    c["n"], c["i"] = k, cells
+    props = [*(f"property {_PLY_TYPES[v.dtype[n]]} {n}" for n in v.dtype.names),
+             f"element face {len(cells)}", "property list uchar int vertex_indices",
+             *(f"property {_PLY_TYPES[c.dtype[n]]} {n}" for n in extra)]
+    head = ["ply", "format binary_little_endian 1.0", f"element vertex {len(pts)}", *props,
             "end_header"]
     f.write(("\n".join(head) + "\n").encode("ascii"))
-    v = np.empty(len(pts), vdt)
-    for k, a in cols.items():
-        v[k] = a
     f.write(memoryview(v).cast("B"))
-    k = cells.shape[1]
-    c = np.empty(len(cells), [("n", "u1"), ("i", "<i4", (k,))])
-    c["n"], c["i"] = k, cells
     f.write(memoryview(c).cast("B"))
 
 
@@ -107,9 +127,10 @@ _VTU_TYPES = {"f4": "Float32", "f8": "Float64", "i4": "Int32", "i8": "Int64", "u
 _VTK_CELL = {2: 3, 3: 5}  # VTK_LINE, VTK_TRIANGLE
 
 
-def vtu(f, pts, cells, data) -> None:
+def vtu(f, pts, cells, data, cell_data=None) -> None:
     """An ``UnstructuredGrid`` with every array appended raw (``encoding="raw"``, a UInt64
-    byte count before each), as ParaView and VTK's XML readers (and meshio) read it."""
+    byte count before each), as ParaView and VTK's XML readers (and meshio) read it;
+    integer cell data as Int32 where they fit, else Int64."""
     m, k = cells.shape
     arrays = [("Points", pts, "")]
     conn = cells.astype(_index_dtype(len(pts)))
@@ -117,7 +138,8 @@ def vtu(f, pts, cells, data) -> None:
                ("Cells", np.arange(k, k * m + 1, k, dtype=_index_dtype(k * m + 1)), "offsets"),
                ("Cells", np.full(m, _VTK_CELL[k], np.uint8), "types")]
     arrays += [("PointData", np.asarray(a), name) for name, a in data.items()]
-    xml, blocks, offset = {"Points": [], "Cells": [], "PointData": []}, [], 0
+    arrays += [("CellData", _fitted(a), name) for name, a in (cell_data or {}).items()]
+    xml, blocks, offset = {"Points": [], "Cells": [], "PointData": [], "CellData": []}, [], 0
     for section, a, name in arrays:
         a = np.ascontiguousarray(a, a.dtype.newbyteorder("<"))
         named = f' Name="{name}"' if name else ""
@@ -127,7 +149,8 @@ def vtu(f, pts, cells, data) -> None:
                             f'format="appended" offset="{offset}"/>')
         blocks.append(a)
         offset += 8 + a.nbytes
-    body = "".join(f"<{s}>{''.join(v)}</{s}>" for s, v in xml.items() if v or s != "PointData")
+    body = "".join(f"<{s}>{''.join(v)}</{s}>" for s, v in xml.items()
+                   if v or s in ("Points", "Cells"))
     f.write(('<?xml version="1.0"?>\n<VTKFile type="UnstructuredGrid" version="1.0" '
              'byte_order="LittleEndian" header_type="UInt64">\n<UnstructuredGrid>\n'
              f'<Piece NumberOfPoints="{len(pts)}" NumberOfCells="{m}">\n{body}\n</Piece>\n'
@@ -138,18 +161,29 @@ def vtu(f, pts, cells, data) -> None:
     f.write(b"\n</AppendedData>\n</VTKFile>\n")
 
 
+def _fitted(a: np.ndarray) -> np.ndarray:
+    """Integers as int32 where they fit, else int64."""
+    fits = a.size == 0 or (a.min() >= -_INT32 and a.max() < _INT32)
+    return a.astype(np.int32 if fits else np.int64)
+
+
 # ------------------------------------------------------------------------------------------
 # legacy VTK
 
 
-def vtk(f, pts, cells, data) -> None:
+def vtk(f, pts, cells, data, cell_data=None) -> None:
     """Legacy VTK 4.2 (binary; 32-bit cell indices), through meshio's whole-array writer:
-    version 4.2 is the one every VTK and ParaView reads."""
+    version 4.2 is the one every VTK and ParaView reads. Cell data follow as ``FIELD``
+    arrays of as many components as they have (integers as in :func:`vtu`; meshio's
+    writer would pad pairs to 3-vectors)."""
     import meshio
     from meshio.vtk import _vtk_42
 
     cell_type = "triangle" if cells.shape[1] == 3 else "line"
     _vtk_42.write(f, meshio.Mesh(pts, [(cell_type, cells)], point_data=dict(data)), binary=True)
+    if cell_data:
+        f.write(f"CELL_DATA {len(cells)}\n".encode("ascii"))
+        _vtk_42._write_field_data(f, {k: _fitted(a) for k, a in cell_data.items()}, True)
 
 
 # ------------------------------------------------------------------------------------------
