@@ -283,7 +283,7 @@ def _extract(args, mesh_path=None):
     stats = _data_stats(values)
     names = ("t_in", "t_out", "t_max")
     given = {n: getattr(args, n) for n in names}
-    thresholds = {n: None if v is None else threshold(v, values)
+    thresholds = {n: None if v is None else threshold(values, v)
                   for n, v in given.items()}
     try:
         check_thresholds(**thresholds)
@@ -898,7 +898,7 @@ def main(argv=None) -> int:
     matplotlib.use("Agg")
     args.progress = None if args.quiet else "bars" if sys.stderr.isatty() else "lines"
     args.created = []  # what the command wrote, removed if it fails
-    for name in ("voxel_space", "no_check", "preview"):
+    for name in ("voxel_space", "no_check", "preview", "labels"):
         args.__dict__.setdefault(name, None)
     error = None
     with warnings.catch_warnings(record=True) as caught:

@@ -581,7 +581,7 @@ def write_mesh(mesh: DualMesh, path, kind: str = "conforming", *,
     _check_target(path)
     if mesh.n_vertices == 0:
         raise _bad(path, "the mesh is empty (no active simplex): nothing to write")
-    selected = None if labels is None else _selected_labels(mesh, labels, path)
+    selected = False if labels is None else _selected_labels(mesh, labels, path)
     if suffix in CURVE_FORMATS:
         text = (_csv if suffix == ".csv" else _svg)(curves(mesh, kind))
         _replace(path, lambda f: f.write(text.encode("utf-8")))

@@ -66,6 +66,8 @@ def test_walls_and_label_surfaces_read_back(junction, tmp_path, ext):
         np.testing.assert_array_equal(cells, c)
         np.testing.assert_array_equal(pairs, p)
     assert (pairs[:, 0] == 4).all() and _closed(cells)
+    mesh.write(tmp_path / f"p{ext}")  # no labels asked for: none written
+    assert b"labels" not in (tmp_path / f"p{ext}").read_bytes()
     # Two labels: each wall once (the 2|4 wall too), each label's closed surface the
     # cells whose pair holds it, turned to face away from it.
     mesh.write(tmp_path / f"s{ext}", labels=[2, 4])
