@@ -21,7 +21,9 @@ nav:
   - Reproduction: reproduction.md
   - Gallery: gallery.md
   - Architecture: architecture.md
-  - Benchmarks: benchmarks/bench_realscan.md
+  - Benchmarks:
+      - Real scans: benchmarks/bench_realscan.md
+      - Label maps: benchmarks/bench_labels.md
   - API:
       - api/index.md
       - Extraction: api/extraction.md

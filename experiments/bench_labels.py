@@ -37,7 +37,10 @@ For each map:
   must be closed (every directed edge matched), and every voxel centre of that label must
   have winding number ``w_in`` about it (1 where the surface encloses the label, 0 where
   it encloses the rest, as for label 0): the voxels on the wrong side of their own
-  label's surface, the count ``dmtjax.label_inclusion`` makes, by its own functions.
+  label's surface, the count ``dmtjax.label_inclusion`` makes, by its own functions. A
+  label whose surface is open (SurfaceNets leaves edges with one face where a label's
+  voxels touch diagonally, across a cube) has no inside: its voxels are not counted, and
+  the table says how many they are.
 
 The machine may be shared: the load average is recorded at the start, and the speed is
 given as ratios of times measured in the same run.
@@ -57,6 +60,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _common import Phase, provenance, status, write_results  # noqa: E402
 
 ITERATIONS = 100
+CHUNK = 1 << 20  # voxels checked at a time (the winding's temporaries grow with them)
 
 
 # ------------------------------------------------------------------------------------------
@@ -180,21 +184,24 @@ def wrong_side(surf, lab: np.ndarray) -> dict:
     order = np.argsort(flat, kind="stable")
     values, starts = np.unique(flat[order], return_index=True)
     ends = np.r_[starts[1:], len(flat)]
-    wrong, open_, t = {}, [], time.perf_counter()
+    wrong, open_, unchecked, t = {}, [], 0, time.perf_counter()
     for value, a, b in zip(values.tolist(), starts, ends):
         points = np.stack(np.unravel_index(order[a:b], lab.shape), axis=1).astype(np.float64)
         if not (pairs == value).any():
             wrong[value] = len(points)
             continue
         p, c, _ = _one_label(pts, cells, pairs, value)
-        if not topology._cells_closed(c):
+        if not topology._cells_closed(c):  # inside and outside undefined
             open_.append(value)
+            unchecked += len(points)
             continue
         w_in = 1 if topology._normalised_volume(p, c)[0] > 0 else 0
-        wrong[value] = int(np.sum(topology._surface_winding(p, c, points) != w_in))
+        wrong[value] = sum(int(np.sum(topology._surface_winding(p, c, points[i:i + CHUNK])
+                                      != w_in)) for i in range(0, len(points), CHUNK))
     return {"wrong_voxels": sum(wrong.values()),
             "labels_wrong": {k: v for k, v in wrong.items() if v},
-            "open_labels": open_, "labels": len(values), "check_s": time.perf_counter() - t}
+            "open_labels": open_, "unchecked_voxels": unchecked, "labels": len(values),
+            "check_s": time.perf_counter() - t}
 
 
 # ------------------------------------------------------------------------------------------
@@ -210,7 +217,8 @@ def case(name: str, lab: np.ndarray) -> dict:
         out[key] = v
         print(f"  {key} SurfaceNets3D + {ITERATIONS}: {v['s']:.2f} s, {v['vertices']} vertices, "
               f"{v['check']['wrong_voxels']} voxels on the wrong side, "
-              f"{len(v['check']['open_labels'])} open label surfaces", flush=True)
+              f"{len(v['check']['open_labels'])} open label surfaces "
+              f"({v['check']['unchecked_voxels']} voxels)", flush=True)
     d, surf = dmtjax_case(lab)
     d["check"] = wrong_side(surf, lab)
     del surf
@@ -229,7 +237,8 @@ def case(name: str, lab: np.ndarray) -> dict:
 
 def table(results: dict) -> str:
     rows = ["| map | labels | voxels | | time (s) | vs VTK | vertices | triangles | "
-            "wrong-side voxels | open label surfaces |", "|---" * 10 + "|"]
+            "wrong-side voxels | open label surfaces (their voxels, unchecked) |",
+            "|---" * 10 + "|"]
     for name, c in results["maps"].items():
         d = c["dmtjax"]
         runs = [("VTK SurfaceNets3D + 100", c["vtk"], f"{c['vtk']['s']:.2f}", "1"),
@@ -243,7 +252,8 @@ def table(results: dict) -> str:
             head = f"| {name} | {c['labels']} | {c['voxels']:,} " if i == 0 else "| | | "
             rows.append(f"{head}| {who} | {t} | {ratio} | {r['vertices']:,} | "
                         f"{r['triangles']:,} | {r['check']['wrong_voxels']:,} | "
-                        f"{len(r['check']['open_labels'])} |")
+                        f"{len(r['check']['open_labels'])} "
+                        f"({r['check']['unchecked_voxels']:,}) |")
     text = "\n".join(rows) + "\n"
     bar = results["maps"].get("destrieux")
     if bar is not None:
