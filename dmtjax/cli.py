@@ -246,7 +246,7 @@ def _extract_labels(args, path: Path, kind: str, mesh_path):
         missing = [v for v in args.labels if v not in set(present.tolist())]
         if missing:
             raise CommandError(f"{path}: label {missing[0]} is not in the map (its labels: "
-                               f"{_listed(present)})")
+                               f"{io._listed(present)})")
     if present.tolist() == [0]:
         raise CommandError(f"{path}: no walls: every voxel has the label 0, the padding's")
     with _stage(args, "extract"):
@@ -255,11 +255,6 @@ def _extract_labels(args, path: Path, kind: str, mesh_path):
                                                                       counts.tolist())),
             **({} if args.labels == "all" else {"selected_labels": list(args.labels)})}
     return mesh, info, (lab, affine)
-
-
-def _listed(values, most: int = 20) -> str:
-    shown = ", ".join(str(v) for v in values[:most].tolist())
-    return shown + (", ..." if len(values) > most else "")
 
 
 def _extract(args, mesh_path=None):
@@ -330,7 +325,7 @@ def _label_measure(mesh) -> dict:
     return {"vertices": mesh.n_vertices, "edges": int(len(mesh.edges)),
             ("polygons" if mesh.dim == 3 else "curves"): mesh.n_rings,
             "junction_vertices": int((kinds >= 3).sum()),
-            "labels_with_walls": len(per_label), "label_surfaces_closed": True,
+            "labels_checked": len(per_label), "label_surfaces_closed": True,
             "vertices_outside_simplex": int((~dmtjax.vertices_in_simplices(mesh, 1e-9)).sum()),
             "label_inclusion_checked_points": len(points), "label_inclusion_wrong": total,
             **({"label_inclusion_wrong_by_label": {k: v for k, v in per_label.items() if v}}

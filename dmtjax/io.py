@@ -563,9 +563,10 @@ def write_mesh(mesh: DualMesh, path, kind: str = "conforming", *,
 
     Raises:
         ValueError: an unknown extension, a format that cannot hold this dimension (or
-            ``attributes``, or 2D ``labels``), a folder that does not exist or a ``path``
-            that is a folder, an empty mesh, an unknown ``kind``, or ``labels`` neither
-            True nor integers, or naming a label without walls (all before any work).
+            ``attributes``, or ``labels``: ``.csv`` and ``.svg``), a folder that does not
+            exist or a ``path`` that is a folder, an empty mesh, an unknown ``kind``, or
+            ``labels`` neither True nor integers, or naming a label without walls (all
+            before any work).
         OSError: the write failed; its message starts with ``path``.
     """
     path = Path(path)
@@ -602,10 +603,14 @@ def _selected_labels(mesh, labels, path) -> np.ndarray | None:
     present = np.unique(mesh.ring_labels)
     missing = values[~np.isin(values, present)]
     if missing.size:
-        shown = ", ".join(map(str, present[:20].tolist())) + (", ..." if len(present) > 20
-                                                              else "")
-        raise _bad(path, f"label {missing[0]} has no walls in the mesh (its labels: {shown})")
+        raise _bad(path, f"label {missing[0]} has no walls in the mesh (its labels: "
+                         f"{_listed(present)})")
     return values
+
+
+def _listed(values, most: int = 20) -> str:
+    """The first ``most`` of ``values``, comma-separated (``...`` for the rest)."""
+    return ", ".join(map(str, values[:most].tolist())) + (", ..." if len(values) > most else "")
 
 
 def check_mesh_path(path, dim: int | None = None) -> str:

@@ -37,10 +37,12 @@ For each map:
   must be closed (every directed edge matched), and every voxel centre of that label must
   have winding number ``w_in`` about it (1 where the surface encloses the label, 0 where
   it encloses the rest, as for label 0): the voxels on the wrong side of their own
-  label's surface, the count ``dmtjax.label_inclusion`` makes, by its own functions. A
-  label whose surface is open (SurfaceNets leaves edges with one face where a label's
-  voxels touch diagonally, across a cube) has no inside: its voxels are not counted, and
-  the table says how many they are.
+  label's surface, the count ``dmtjax.label_inclusion`` makes, by its own functions.
+  VTK's coincident points are merged first. A label whose surface is still open has no
+  inside: SurfaceNets makes one point per label at a cube where a label's voxels touch
+  across a diagonal, and its smoothing moves them apart, which opens cracks. Such a
+  label's voxels are counted apart: how many, and how many have the wrong winding
+  number about the open surface (its ray crossings; indicative only).
 
 The machine may be shared: the load average is recorded at the start, and the speed is
 given as ratios of times measured in the same run.
@@ -139,6 +141,10 @@ def vtk_case(lab: np.ndarray, box: bool = False) -> tuple[dict, tuple]:
     pts = vtk_to_numpy(out.GetPoints().GetData()).astype(np.float64)
     cells = vtk_to_numpy(out.GetPolys().GetConnectivityArray()).reshape(-1, 3).astype(np.int64)
     pairs = vtk_to_numpy(out.GetCellData().GetArray("BoundaryLabels")).astype(np.int64)
+    # SurfaceNets makes several points at one place where a label's voxels touch across a
+    # cube's diagonal: merged where they still coincide, so only real holes count.
+    pts, inverse = np.unique(pts, axis=0, return_inverse=True)
+    cells = inverse.reshape(-1)[cells]
     return {"s": best, "vertices": int(out.GetNumberOfPoints()), "triangles": len(cells)}, \
         (pts, cells, pairs)
 
@@ -175,7 +181,9 @@ def _surface_nets(lab: np.ndarray, box: bool):
 def wrong_side(surf, lab: np.ndarray) -> dict:
     """The voxels on the wrong side of their own label's surface, and the labels whose
     surface is open, for the triangles ``surf = (pts, cells, pairs)``: by
-    ``dmtjax.label_inclusion``'s own functions (see the module docstring)."""
+    ``dmtjax.label_inclusion``'s own functions (see the module docstring). An open
+    label's voxels are counted apart (``wrong_voxels_open``): the ray crossings of an
+    open surface, whose inside is undefined, say little more than where its holes are."""
     from dmtjax._verification import topology
     from dmtjax._verification.surface import _one_label
 
@@ -184,23 +192,24 @@ def wrong_side(surf, lab: np.ndarray) -> dict:
     order = np.argsort(flat, kind="stable")
     values, starts = np.unique(flat[order], return_index=True)
     ends = np.r_[starts[1:], len(flat)]
-    wrong, open_, unchecked, t = {}, [], 0, time.perf_counter()
+    wrong, wrong_open, open_, t = {}, {}, {}, time.perf_counter()
     for value, a, b in zip(values.tolist(), starts, ends):
         points = np.stack(np.unravel_index(order[a:b], lab.shape), axis=1).astype(np.float64)
         if not (pairs == value).any():
             wrong[value] = len(points)
             continue
         p, c, _ = _one_label(pts, cells, pairs, value)
-        if not topology._cells_closed(c):  # inside and outside undefined
-            open_.append(value)
-            unchecked += len(points)
-            continue
+        closed = topology._cells_closed(c)
+        if not closed:
+            open_[value] = len(points)
         w_in = 1 if topology._normalised_volume(p, c)[0] > 0 else 0
-        wrong[value] = sum(int(np.sum(topology._surface_winding(p, c, points[i:i + CHUNK])
-                                      != w_in)) for i in range(0, len(points), CHUNK))
+        n = sum(int(np.sum(topology._surface_winding(p, c, points[i:i + CHUNK]) != w_in))
+                for i in range(0, len(points), CHUNK))
+        (wrong if closed else wrong_open)[value] = n
     return {"wrong_voxels": sum(wrong.values()),
             "labels_wrong": {k: v for k, v in wrong.items() if v},
-            "open_labels": open_, "unchecked_voxels": unchecked, "labels": len(values),
+            "open_labels": list(open_), "open_label_voxels": sum(open_.values()),
+            "wrong_voxels_open": sum(wrong_open.values()), "labels": len(values),
             "check_s": time.perf_counter() - t}
 
 
@@ -218,7 +227,8 @@ def case(name: str, lab: np.ndarray) -> dict:
         print(f"  {key} SurfaceNets3D + {ITERATIONS}: {v['s']:.2f} s, {v['vertices']} vertices, "
               f"{v['check']['wrong_voxels']} voxels on the wrong side, "
               f"{len(v['check']['open_labels'])} open label surfaces "
-              f"({v['check']['unchecked_voxels']} voxels)", flush=True)
+              f"({v['check']['open_label_voxels']} voxels, "
+              f"{v['check']['wrong_voxels_open']} with the wrong winding)", flush=True)
     d, surf = dmtjax_case(lab)
     d["check"] = wrong_side(surf, lab)
     del surf
@@ -237,7 +247,8 @@ def case(name: str, lab: np.ndarray) -> dict:
 
 def table(results: dict) -> str:
     rows = ["| map | labels | voxels | | time (s) | vs VTK | vertices | triangles | "
-            "wrong-side voxels | open label surfaces (their voxels, unchecked) |",
+            "wrong-side voxels (closed labels) | open label surfaces: labels, their voxels, "
+            "wrong winding (indicative) |",
             "|---" * 10 + "|"]
     for name, c in results["maps"].items():
         d = c["dmtjax"]
@@ -252,8 +263,9 @@ def table(results: dict) -> str:
             head = f"| {name} | {c['labels']} | {c['voxels']:,} " if i == 0 else "| | | "
             rows.append(f"{head}| {who} | {t} | {ratio} | {r['vertices']:,} | "
                         f"{r['triangles']:,} | {r['check']['wrong_voxels']:,} | "
-                        f"{len(r['check']['open_labels'])} "
-                        f"({r['check']['unchecked_voxels']:,}) |")
+                        f"{len(r['check']['open_labels'])}, "
+                        f"{r['check']['open_label_voxels']:,}, "
+                        f"{r['check']['wrong_voxels_open']:,} |")
     text = "\n".join(rows) + "\n"
     bar = results["maps"].get("destrieux")
     if bar is not None:
