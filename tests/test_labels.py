@@ -194,3 +194,36 @@ def test_one_label_and_invalid_input():
     mesh = dmtjax.extract_labels(lab)
     with pytest.raises(ValueError, match="integers"):
         dmtjax.label_inclusion(mesh, _points(lab.shape), lab.ravel() + 0.5)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_scattered_points_with_labels(d):
+    """extract(points, labels=...): the binary map is the densities' mesh; the walls of
+    three labels inside a background shell keep every point on its side, extracted and
+    relaxed."""
+    rng = np.random.default_rng(d)
+    pts = rng.random((2500 if d == 3 else 700, d))
+    r = np.linalg.norm(pts - 0.5, axis=1)
+    binary = dmtjax.extract(pts, 0.3 - r, t_in=0.0)
+    as_labels = dmtjax.extract(pts, labels=(r <= 0.3).astype(np.int32))
+    for f in ("positions", "simplices", "neighbors", "edges", "corners", "ring_vertices"):
+        np.testing.assert_array_equal(np.asarray(getattr(as_labels, f)),
+                                      np.asarray(getattr(binary, f)))
+    lab = np.where(r > 0.42, 0, np.where(r < 0.2, 7, np.where(pts[:, 0] < 0.5, 2, 5)))
+    lab = lab.astype(np.int16)
+    mesh = dmtjax.extract(pts, labels=lab)
+    assert mesh.labels.dtype == np.int16
+    assert {tuple(p) for p in np.asarray(mesh.ring_labels)} == {(2, 0), (5, 0), (5, 2),
+                                                               (7, 2), (7, 5)}
+    assert dmtjax.label_inclusion(mesh, pts, lab)[1] == 0
+    assert dmtjax.label_inclusion(dmtjax.relax(mesh, 10).mesh, pts, lab)[1] == 0
+
+
+@pytest.mark.parametrize("kwargs, msg", [
+    ({"labels": np.zeros(5, int), "t_in": 0.0}, "not both"),
+    ({"labels": np.zeros(5)}, "integers"),
+    ({}, "densities \\(with t_in\\) or labels"),
+    ({"labels": np.zeros(4, int)}, "labels must have shape")])
+def test_scattered_labels_refused(kwargs, msg):
+    with pytest.raises(ValueError, match=msg):
+        dmtjax.extract(np.random.default_rng(0).random((5, 3)), **kwargs)

@@ -116,14 +116,15 @@ def _lattice_flat(mask: np.ndarray) -> bool:
 
 def extract(
     points: Float[np.ndarray, "N d"],
-    densities: Float[np.ndarray, " N"],
+    densities: Float[np.ndarray, " N"] | None = None,
     *,
-    t_in: float,
+    t_in: float | None = None,
     t_out: float | None = None,
     t_max: float | None = None,
     simplices: Int[np.ndarray, "T d+1"] | None = None,
+    labels: Int[np.ndarray, " N"] | None = None,
 ) -> DualMesh:
-    """The dual mesh of scattered points that each carry a density.
+    """The dual mesh of scattered points that each carry a density (or an integer label).
 
     Points are segmented (see :func:`dmtjax.segment`); unknown points are dropped. Without
     ``simplices`` the remaining points are tessellated by Delaunay (a regular triangulation
@@ -148,13 +149,28 @@ def extract(
         t_out: the outside threshold (``None``: binary).
         t_max: the upper threshold (``None``: none).
         simplices: optional ``(T, d+1)`` point indices.
+        labels: ``(N,)`` integer labels instead of ``densities`` and thresholds: the walls
+            between every pair of labels, as :func:`dmtjax.extract_labels` builds them on
+            a lattice (the mesh's ``labels`` are these values, its ``densities`` the same
+            values as floats; no point is unknown).
 
     Returns:
         The :class:`DualMesh`, its vertices at the centroids; empty when no simplex is active.
         ``corners`` index ``points``; ``simplex_ids`` index the Delaunay simplices (or
         ``simplices``).
     """
-    t_in, t_out, t_max = check_thresholds(t_in, t_out, t_max)
+    if labels is not None:
+        if densities is not None or t_in is not None or t_out is not None \
+                or t_max is not None:
+            raise ValueError("give labels, or densities with thresholds, not both")
+        values = np.asarray(labels)
+        if not np.issubdtype(values.dtype, np.integer):
+            raise ValueError(f"labels must be integers, got dtype {values.dtype}")
+        densities = values
+    elif densities is None:
+        raise ValueError("extract needs densities (with t_in) or labels")
+    else:
+        t_in, t_out, t_max = check_thresholds(t_in, t_out, t_max)
     points = as_native(np.asarray(points))
     dtype = _out_dtype(points)
     points = points.astype(np.float64)
@@ -163,11 +179,25 @@ def extract(
         raise ValueError(f"points must have shape (N, 2) or (N, 3), got {points.shape}")
     n, d = points.shape
     if densities.shape != (n,):
-        raise ValueError(f"densities must have shape ({n},) to match points, got "
-                         f"{densities.shape}")
+        raise ValueError(f"{'labels' if labels is not None else 'densities'} must have "
+                         f"shape ({n},) to match points, got {densities.shape}")
     _finite("points", points)
-    labels = segment(densities, t_in, t_out, t_max)
+    if labels is None:
+        labels = segment(densities, t_in, t_out, t_max)
+        values = None
+    else:
+        densities_dtype = densities.dtype
+        values, labels = _codes(densities, [], None)
     densities = densities.astype(dtype)
+    mesh = _extract_points(points, labels, densities, simplices, dtype, n, d)
+    if values is None or mesh.n_vertices == 0:
+        return mesh
+    return eqx.tree_at(lambda m: m.labels, mesh,
+                       values.astype(densities_dtype)[np.asarray(mesh.labels)])
+
+
+def _extract_points(points, labels, densities, simplices, dtype, n, d) -> DualMesh:
+    """:func:`extract` after its checks: ``labels`` ordered codes (-1 unknown)."""
     if simplices is not None:
         return _extract_given(points, labels, densities, simplices, dtype)
 
