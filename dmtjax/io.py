@@ -670,7 +670,7 @@ def _replace(path: Path, write) -> None:
 
 def _write_surface(mesh, path, kind, suffix, attributes, selected=False):
     """``selected``: False (no labels), None (all), or the label values of the walls."""
-    from ._verification.surface import surface
+    from ._verification.surface import surface, walls
 
     pts, cells, *pairs = surface(mesh, kind=kind, face_labels=selected is not False)
     data = None
@@ -681,25 +681,12 @@ def _write_surface(mesh, path, kind, suffix, attributes, selected=False):
     if pairs:
         pairs = pairs[0]
         if selected is not None:
-            cells, pairs, used = _walls(cells, pairs, selected)
+            cells, pairs, used = walls(cells, pairs, selected)
             pts = pts[used]
             data = None if data is None else {k: v[used] for k, v in data.items()}
         if suffix in (".ply", ".vtk", ".vtu"):
             cell_data = {"labels": pairs}
     _write_cells(path, suffix, pts, cells, data, cell_data)
-
-
-def _walls(cells, pairs, selected):
-    """The cells of a network with a ``selected`` label on one side, turned where only
-    the second is selected, renumbered to the points they use: ``(cells, pairs, used)``,
-    ``used`` the points' indices into the network's."""
-    keep = np.isin(pairs, selected)
-    turn = ~keep[:, 0]
-    keep = keep.any(axis=1)
-    cells, pairs, turn = cells[keep], pairs[keep], turn[keep]
-    cells[turn], pairs[turn] = cells[turn, ::-1], pairs[turn, ::-1]
-    used, inverse = np.unique(cells, return_inverse=True)
-    return inverse.reshape(cells.shape), pairs, used
 
 
 def _point_data(pts, n, centroid, simplex_ids) -> dict[str, np.ndarray]:

@@ -186,18 +186,18 @@ def extract(
         labels = segment(densities, t_in, t_out, t_max)
         values = None
     else:
-        densities_dtype = densities.dtype
         values, labels = _codes(densities, [], None)
+        values = values.astype(densities.dtype)  # the labels' own dtype, as given
     densities = densities.astype(dtype)
-    mesh = _extract_points(points, labels, densities, simplices, dtype, n, d)
+    mesh = _extract_points(points, labels, densities, simplices, dtype)
     if values is None or mesh.n_vertices == 0:
         return mesh
-    return eqx.tree_at(lambda m: m.labels, mesh,
-                       values.astype(densities_dtype)[np.asarray(mesh.labels)])
+    return eqx.tree_at(lambda m: m.labels, mesh, values[np.asarray(mesh.labels)])
 
 
-def _extract_points(points, labels, densities, simplices, dtype, n, d) -> DualMesh:
+def _extract_points(points, labels, densities, simplices, dtype) -> DualMesh:
     """:func:`extract` after its checks: ``labels`` ordered codes (-1 unknown)."""
+    d = points.shape[1]
     if simplices is not None:
         return _extract_given(points, labels, densities, simplices, dtype)
 

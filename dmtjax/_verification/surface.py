@@ -205,12 +205,22 @@ def _one_label(pts, cells, pairs, label):
     """Label ``label``'s cells of a network ``(pts, cells)`` with the cells' ``pairs``:
     those with ``label`` on one side, reversed where it is the second (so that all face
     away from it), on the points they use alone."""
-    keep = (pairs == label).any(axis=1)
-    cells, pairs = cells[keep], pairs[keep]
-    turn = pairs[:, 1] == label
+    cells, pairs, used = walls(cells, pairs, [label])
+    return pts[used], cells, pairs
+
+
+def walls(cells, pairs, selected):
+    """The cells of a network with a ``selected`` label on one side, turned where only
+    the second is selected (so that each faces away from a selected label), renumbered to
+    the points they use: ``(cells, pairs, used)``, ``used`` the points' indices into the
+    network's."""
+    keep = np.isin(pairs, selected)
+    turn = ~keep[:, 0]
+    keep = keep.any(axis=1)
+    cells, pairs, turn = cells[keep], pairs[keep], turn[keep]
     cells[turn], pairs[turn] = cells[turn, ::-1], pairs[turn, ::-1]
-    used, cells = np.unique(cells, return_inverse=True)
-    return pts[used], cells.reshape(-1, pts.shape[1]), pairs
+    used, inverse = np.unique(cells, return_inverse=True)
+    return inverse.reshape(cells.shape), pairs, used
 
 
 def _network(mesh: DualMesh, kind: str, x):
