@@ -110,8 +110,8 @@ def test_padded_volume_gradients_unrolled_and_implicit(padded):
         return jnp.vdot(w, dmtjax.relax(mesh.with_points(p), 400, record=()).mesh.positions)
 
     def optimised(p):
-        r = dmtjax.optimize(mesh.with_points(p), "energy", max_steps=5000, tol=1e-13,
-                            record=())
+        r = dmtjax.optimize(mesh.with_points(p), "energy", solver="fista", max_steps=5000,
+                            tol=1e-13, record=())
         return jnp.vdot(w, r.mesh.positions)
 
     g_relax = jax.grad(relaxed)(jnp.asarray(pts))

@@ -122,15 +122,16 @@ def test_projected_gradient_runs_under_optimistix_minimise(ball10):
 
 def test_history_shape_and_time(ball10):
     _, mesh, _ = ball10
-    res = dmtjax.optimize(mesh, "energy", max_steps=25, tol=0.0, record=("vector",),
-                          record_every=1)
+    res = dmtjax.optimize(mesh, "energy", solver="fista", max_steps=25, tol=0.0,
+                          record=("vector",), record_every=1)
     assert res.steps == 25 and res.stop == "max_steps"
     for key in ("energy", "objective", "vector", "residual", "gap", "step_size", "time"):
         assert len(res.history[key]) == 26
     assert np.all(np.diff(res.history["time"]) >= 0)
     # By default every 20 steps or ten records a run, whichever are fewer, the last one
     # at the last step; the same values.
-    sparse = dmtjax.optimize(mesh, "energy", max_steps=25, tol=0.0, record=("vector",))
+    sparse = dmtjax.optimize(mesh, "energy", solver="fista", max_steps=25, tol=0.0,
+                             record=("vector",))
     np.testing.assert_array_equal(sparse.history["step"], [0, 20, 25])
     longer = dmtjax.optimize(mesh, "energy", max_steps=250, tol=0.0, record=(),
                              solver="sor")
@@ -143,16 +144,24 @@ def test_history_shape_and_time(ball10):
 @pytest.mark.parametrize("criterion, tol, stop", [("energy", 1e-4, 50), ("vector", 0.45, 20)])
 def test_stopping_is_scale_free(criterion, tol, stop):
     """The residual that tol tests is relative to the start's gradient: the same mesh at
-    three scales, in float64 and float32, stops at the same step, not at the start."""
+    three scales, in float64 and float32, stops at the same step, not at the start. So
+    does the default tolerance with the default solver (SOR on the energy, whose float32
+    residual stalls at the rounding floor that the default tolerance accounts for)."""
     dens, _ = ball(10)
-    run = lambda m, **kw: dmtjax.optimize(m, criterion, max_steps=60, record=(),  # noqa: E731
-                                          record_every=5, **kw)
+    run = lambda m, solver="fista", **kw: dmtjax.optimize(  # noqa: E731
+        m, criterion, solver=solver, max_steps=60, record=(), record_every=5, **kw)
     for dtype in (np.float64, np.float32):
+        default = set()
         for spacing in (1e-3, 1.0, 1e3):
             mesh = dmtjax.extract_volume(dens, t_in=0.0, spacing=spacing)
             mesh = mesh.with_positions(np.asarray(mesh.positions, dtype))
             res = run(mesh, tol=tol)
             assert (res.steps, res.stop) == (stop, "converged"), (dtype, spacing)
+            if criterion == "energy":
+                res = run(mesh, solver="auto")
+                assert res.solver == "SOR" and res.stop == "converged" and res.steps > 0
+                default.add(res.steps)
+        assert len(default) <= 1, (dtype, default)
     if criterion == "energy":  # a start optimal to the tolerance stops there
         assert run(run(mesh, tol=0.0).mesh, tol=tol).steps == 0
     else:
@@ -165,7 +174,8 @@ def test_stopping_is_scale_free(criterion, tol, stop):
 def test_new_tol_and_callback_compile_nothing(ball10):
     """tol and the callback are inputs of the compiled loop, not constants."""
     _, mesh, _ = ball10
-    run = lambda **kw: dmtjax.optimize(mesh, "energy", max_steps=25, record=("vector",),  # noqa: E731
+    run = lambda **kw: dmtjax.optimize(mesh, "energy", solver="fista", max_steps=25,
+                                       record=("vector",),  # noqa: E731
                                        record_every=1, **kw)
     full = run(tol=0.0)  # (the loop of test_history_shape_and_time)
     compiles = []
@@ -294,7 +304,7 @@ def test_one_compile_per_size_class(same_class, monkeypatch):
     for mesh in same_class:
         res = dmtjax.relax(mesh, 3, record=(), backend="xla")
         assert res.mesh.n_vertices == mesh.n_vertices  # the user sees the real vertices
-        dmtjax.optimize(mesh, "energy", max_steps=3, record=())
+        dmtjax.optimize(mesh, "energy", solver="fista", max_steps=3, record=())
     assert count[0] == 2  # one relax loop, one FISTA loop
     # Not vacuous: unpadded, each size compiles its own loop.
     _unbucketed(monkeypatch)
@@ -380,7 +390,7 @@ def test_backend_forced_and_recorded():
     np.testing.assert_array_equal(cpu.mesh.positions, xla.mesh.positions)
     np.testing.assert_array_equal(auto.mesh.positions, xla.mesh.positions)
     assert dmtjax.optimize(mesh, "energy", solver="sor", max_steps=5).backend == "cpu"
-    assert dmtjax.optimize(mesh, "energy", max_steps=2).backend == "xla"  # FISTA: no pass
+    assert dmtjax.optimize(mesh, "area", max_steps=2).backend == "xla"  # FISTA: no pass
     for kwargs, why in [({"projection": "thesis"}, "the solver Relax has none"),
                         ({"criterion": "area", "solver": "sor"}, "energy criterion only")]:
         fn = dmtjax.relax if "criterion" not in kwargs else dmtjax.optimize
@@ -404,10 +414,11 @@ def test_padding_is_invisible_in_float32(monkeypatch):
         rng = np.random.default_rng(seed)
         pts = rng.random((int(rng.integers(60, 300)), 3)).astype(np.float32)
         mesh = dmtjax.extract(pts, 0.35 - np.linalg.norm(pts - 0.5, axis=1), t_in=0.0)
-        runs.append((mesh, dmtjax.optimize(mesh, "energy", max_steps=150, record=())))
+        runs.append((mesh, dmtjax.optimize(mesh, "energy", solver="fista", max_steps=150,
+                                           record=())))
     _unbucketed(monkeypatch)
     for mesh, padded in runs:
-        want = dmtjax.optimize(mesh, "energy", max_steps=150, record=())
+        want = dmtjax.optimize(mesh, "energy", solver="fista", max_steps=150, record=())
         assert padded.mesh.positions.dtype == np.float32
         assert (padded.steps, padded.stop) == (want.steps, want.stop)
         assert padded.stop == "converged"

@@ -39,11 +39,12 @@ runs = {}
 for backend in ("cpu", "xla"):
     runs["relax-" + backend] = dmtjax.relax(mesh, 30, backend=backend)
     runs["sor-" + backend] = dmtjax.optimize(mesh, "energy", solver="sor", backend=backend)
-runs["default"] = dmtjax.optimize(mesh)  # FISTA on the energy: JAX's loop
+runs["default"] = dmtjax.optimize(mesh)  # SOR on the energy: the CPU pass
+runs["fista"] = dmtjax.optimize(mesh, solver="fista")  # JAX's loop
 for name, r in runs.items():
     arrays[name] = np.asarray(r.mesh.positions)
     out[name] = {"backend": r.backend, "steps": int(r.steps), "stop": r.stop,
-                 "dtype": str(r.mesh.positions.dtype),
+                 "dtype": str(r.mesh.positions.dtype), "solver": r.solver,
                  "energy": float(r.history["energy"][-1]),
                  "inclusion": list(dmtjax.point_inclusion(r.mesh, g, labels))}
 out["x64_after_runs"] = bool(jax.config.jax_enable_x64)
@@ -100,24 +101,19 @@ def test_float32_relax_on_both_backends(child, ball10):
 
 
 def test_float32_optimize_reaches_the_qp_optimum(child, ball10):
-    """SOR on both backends and the default optimize (FISTA, which stops by its
-    tolerance) reach in float32 the energy optimum of an independent float64 QP solver, to
-    float32's rounding, inside their simplices and with every lattice point on its side."""
+    """SOR on both backends, the default optimize (SOR on the CPU) and FISTA, each
+    stopping by its default tolerance, reach in float32 the energy optimum of an
+    independent float64 QP solver, to float32's rounding, inside their simplices and with
+    every lattice point on its side."""
     out, arrays = child
     dens, mesh = ball10
     e_star = qp_energy_optimum(mesh, 1e-3)[0]
-    assert out["default"]["stop"] == "converged"
-    for name, backend in (("sor-cpu", "cpu"), ("sor-xla", "xla"), ("default", "xla")):
+    assert out["default"]["solver"] == "SOR" and out["fista"]["solver"] == "FISTA"
+    for name, backend in (("sor-cpu", "cpu"), ("sor-xla", "xla"), ("default", "cpu"),
+                          ("fista", "xla")):
+        assert out[name]["stop"] == "converged", name
         r = out[name]
         assert (r["backend"], r["dtype"]) == (backend, "float32")
         assert abs(r["energy"] - e_star) <= 1e-6 * e_star, name
         assert r["inclusion"] == [0, 0]
         assert dmtjax.vertices_in_simplices(mesh.with_positions(arrays[name])).all()
-
-
-@pytest.mark.xfail(strict=True, reason="float32 SOR reaches the optimum's energy but its "
-                   "residual stays above the float32 default tol (1e-5): it runs to max_steps")
-@pytest.mark.parametrize("backend", ["cpu", "xla"])
-def test_float32_sor_stops_by_its_default_tolerance(child, backend):
-    r = child[0]["sor-" + backend]
-    assert r["stop"] == "converged", r

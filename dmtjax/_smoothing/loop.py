@@ -13,6 +13,7 @@ runs the same loop on the host instead.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import itertools
 import math
 import threading
@@ -50,6 +51,8 @@ class Result(eqx.Module):
             ``"cpu"`` (the compiled host pass, :mod:`dmtjax._smoothing.cpu`), ``"xla"`` (JAX's
             compiled loop, :mod:`dmtjax._smoothing.loop`), or ``"none"`` for a mesh without
             vertices, where nothing runs.
+        solver: the solver that ran, by its class name (``"SOR"``, ``"FISTA"``,
+            ``"Relax"``, ...; ``optimize(solver="auto")`` chooses one).
     """
 
     mesh: DualMesh
@@ -57,11 +60,12 @@ class Result(eqx.Module):
     steps: int = eqx.field(static=True)
     stop: str = eqx.field(static=True, default="max_steps")
     backend: str = eqx.field(static=True, default="xla")
+    solver: str = eqx.field(static=True, default="")
 
     def objective_as(self, name: str) -> Result:
         """This result with the history's objective also under ``name``."""
-        return Result(self.mesh, {**self.history, name: self.history["objective"]},
-                      self.steps, self.stop, self.backend)
+        return dataclasses.replace(self, history={**self.history,
+                                                  name: self.history["objective"]})
 
 
 def objective_as(name: str, callback):

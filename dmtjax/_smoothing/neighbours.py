@@ -94,6 +94,12 @@ def _bfs_parity(nb):
     return side, ok
 
 
+def reciprocal_counts(cnt: Int[np.ndarray, " n"], dtype) -> np.ndarray:
+    """``1 / cnt`` per vertex in ``dtype``, 0 for a vertex without neighbours (which every
+    pass keeps in place): the centroid's factor, for both backends."""
+    return np.where(cnt > 0, 1.0 / np.maximum(cnt, 1), 0).astype(dtype)
+
+
 def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: float, dtype,
              prepared=None, colour=None) -> dict:
     """The fixed arrays one relaxation step needs, as NumPy arrays (JAX ones where the
@@ -122,7 +128,7 @@ def topology(mesh: DualMesh, schedule: str, projection: str | None, margin: floa
     def arrays(rows, table):
         topo = {
             "nb": table.astype(np.int32),
-            "inv_cnt": (1.0 / np.maximum(cnt[rows], 1)).astype(dtype)[:, None],
+            "inv_cnt": reciprocal_counts(cnt[rows], dtype)[:, None],
             "has": (cnt[rows] > 0)[:, None],
         }
         if projection == "exact":

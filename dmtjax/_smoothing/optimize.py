@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Callable
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -33,6 +35,13 @@ def _solver(solver) -> AbstractSolver:
         return SOLVERS[solver]()
     raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)} or an "
                      "AbstractSolver instance")
+
+
+def fastest(fn) -> str:
+    """``solver="auto"``'s choice for the objective ``fn``: ``"sor"`` for the energy
+    criterion (times a weight), whose exact minimiser it is and which it reaches in the
+    fewest sweeps; ``"fista"`` for every other objective."""
+    return "sor" if _host_term(fn) == "energy" else "fista"
 
 
 def check_count(name: str, value, least: int = 0) -> int:
@@ -165,7 +174,7 @@ def optimize(
     mesh: DualMesh | PreparedMesh,
     criterion="energy",
     *,
-    solver="fista",
+    solver="auto",
     max_steps: int = 1000,
     tol: float | None = None,
     margin: float = MARGIN,
@@ -191,7 +200,9 @@ def optimize(
             ``"bending"``, ...; see :mod:`dmtjax.criteria`) or any callable
             ``(positions, mesh) -> scalar``, such as ``criteria.term("energy") +
             0.1 * criteria.term("data", t_iso=0.5)``.
-        solver: ``"fista"`` (accelerated projected gradient, the default), ``"pgd"``
+        solver: ``"auto"`` (the default: the fastest exact method for the objective,
+            :func:`fastest`: ``"sor"`` for ``energy`` times a weight, ``"fista"``
+            otherwise), ``"fista"`` (accelerated projected gradient), ``"pgd"``
             (projected gradient with Armijo backtracking, in the optimistix idiom),
             ``"lbfgs"`` (or ``"bfgs"``: optimistix' limited-memory BFGS on a softmax
             reparametrisation), ``"relax"`` (the thesis' relaxation, Jacobi as in
@@ -199,15 +210,20 @@ def optimize(
             the colour-ordered one), ``"sor"`` (the Gauss-Seidel relaxation
             over-relaxed, omega chosen online: the fastest on ``energy``, and it minimises
             ``energy`` only), or an instance of one of ``dmtjax.solvers``.
+            ``Result.solver`` names the one that ran.
         max_steps: the most steps to take.
         tol: stop at the first record where the stationarity residual is at most
-            ``tol`` (default 1e-10 in float64, 1e-5 in float32, near the rounding of
-            positions there). The residual is relative, so ``tol`` means the same at
-            every scale, criterion weight and dtype: ``max |x - P(x - t grad f(x))| / h``
-            with h the mean edge of the simplices and ``t = h / max |grad f(x0)|``, the
-            step that moves the start's fastest coordinate by h: the projected-gradient
-            step's largest move, in units of the largest move asked for at the start
-            (of order 1 there unless the start is stationary).
+            ``tol``. The residual is relative, so ``tol`` means the same at every scale,
+            criterion weight and dtype: ``max |x - P(x - t grad f(x))| / h`` with h the
+            mean edge of the simplices and ``t = h / max |grad f(x0)|``, the step that
+            moves the start's fastest coordinate by h: the projected-gradient step's
+            largest move, in units of the largest move asked for at the start (of order 1
+            there unless the start is stationary). The default (None): the larger of
+            1e-10 (float64) or 1e-5 (float32) and 64 times the residual's rounding floor
+            ``eps R / h``, R the largest absolute coordinate (positions are rounded to
+            ``eps R``, and no solver's residual goes below some 30 times that floor;
+            :func:`default_tol`). In float32 the floor is the larger wherever R exceeds
+            about 1.3 h; in float64 it passes 1e-10 only at R beyond some 7000 h.
         margin: every barycentric coordinate stays ``>= margin`` (default 1e-3).
         record: names of criteria recorded, besides the objective.
         record_every: record (and test for convergence) every this many steps; the
@@ -243,7 +259,7 @@ def optimize(
         or where that solve did not reach its tolerance.
     """
     name, fn = _criterion(criterion)
-    solver = _solver(solver)
+    solver = _solver(fastest(fn) if isinstance(solver, str) and solver == "auto" else solver)
     terms = recorded_terms(record)
     max_steps = check_count("max_steps", max_steps)
     if tol is not None and not float(tol) >= 0:
@@ -252,36 +268,111 @@ def optimize(
     # A recorded criterion that is the objective is the objective's record, not a second
     # evaluation.
     terms = tuple((r, t) for r, t in terms if r != name)
-    args = (solver, max_steps, tol, margin, terms, every, objective_as(name, callback), backend)
+    job = Job(fn, solver, max_steps, tol, margin, terms, every, objective_as(name, callback),
+              backend)
     base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
     if _is_traced((fn, base)):
-        return _implicit(fn, mesh, name, *args)
-    return run(mesh, fn, *args).objective_as(name)
+        return _implicit(mesh, job, name)
+    return run(mesh, job).objective_as(name)
 
 
 #: The backends of a run (``backend=`` of :func:`dmtjax.relax` and :func:`dmtjax.optimize`),
 #: chosen by :func:`plan`.
 BACKENDS = ("auto", "cpu", "xla")
 
+#: The default ``tol`` by dtype, and the factor of the residual's rounding floor that it
+#: never goes below (:func:`default_tol`).
+TOL = {"float32": 1e-5, "float64": 1e-10}
+ROUNDING = 64
 
-def plan(prep, fn, solver, backend: str):
-    """The one place where a run's backend is chosen: ``("cpu", pass)``, the solver's
-    compiled host pass (:meth:`AbstractSolver.on_host`, :mod:`dmtjax._smoothing.cpu`) from the
-    start, or ``("xla", None)``, JAX's compiled loop (:func:`dmtjax._smoothing.loop.iterate`: any
-    device, differentiation, sharding, every solver and criterion).
 
-    ``"auto"`` takes the CPU pass wherever it can run and JAX's default device is the CPU;
-    ``"xla"`` always the loop; ``"cpu"`` the pass, or a ValueError saying why it cannot run
-    (the two agree bit for bit where their arithmetic is the same: see
-    :mod:`dmtjax._smoothing.cpu`)."""
-    if backend == "xla":
-        return "xla", None
-    why, run = _no_host_pass(prep, fn, solver)
-    if why and backend == "cpu":
-        raise ValueError(f"backend='cpu' cannot run this: {why}; use backend='auto' or 'xla'")
-    if why or (backend == "auto" and jax.default_backend() != "cpu"):
-        return "xla", None
-    return "cpu", run
+def default_tol(prep) -> float:
+    """``optimize``'s default tolerance on ``prep``: :data:`TOL` of its dtype, or, where
+    larger, :data:`ROUNDING` times the residual's rounding floor ``eps R / h`` (R the
+    largest absolute coordinate, h the mean simplex edge). Positions are stored rounded
+    to ``eps R``, so the gradient, and the residual with it, carry an error of some
+    ``eps R / h`` that no solver removes (a projected Gauss-Seidel sweep jitters by tens
+    of times that): below it a run would go on to ``max_steps``. The floor
+    is unchanged when the mesh is scaled or the objective weighted."""
+    dtype = np.dtype(prep.dtype)
+    return max(TOL[dtype.name], ROUNDING * float(np.finfo(dtype).eps) * prep.extent()
+               / prep.scale())
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """What a run is asked: the objective ``fn`` (None: :func:`dmtjax.relax`, which
+    starts from the positions as given, tests no stopping and records the energy as the
+    objective, :data:`RELAXED`), the solver, at most ``max_steps`` steps, the tolerance
+    (None: :func:`default_tol` for an objective), the margin, the recorded ``terms``,
+    the record spacing, the host ``callback`` and the ``backend`` asked for."""
+
+    fn: Any
+    solver: AbstractSolver
+    max_steps: int
+    tol: float | None
+    margin: float
+    terms: tuple
+    record_every: int
+    callback: Callable[[int, dict], None] | None = None
+    backend: str = "auto"
+
+    def replace(self, **changes) -> Job:
+        return dataclasses.replace(self, **changes)
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """How a job runs, decided by :func:`plan`: on which ``backend`` (``"cpu"``, the
+    solver's compiled host pass ``host_pass``; ``"xla"``, JAX's compiled loop;
+    ``"none"``, nothing to run on a mesh without vertices), on which ``layout`` of the
+    mesh (``"plain"``; ``"padded"`` to a size class, :mod:`dmtjax._smoothing.buckets`;
+    ``"sharded"`` over devices, :mod:`dmtjax._smoothing.shard`), the preparation
+    ``prep`` it runs on (None for ``"sharded"``: the layout's own) and the tolerance."""
+
+    backend: str
+    layout: str
+    prep: PreparedMesh | None
+    tol: float | None = None
+    host_pass: Any = None
+
+
+def plan(mesh, job: Job) -> Plan:
+    """The one place where a run's execution is chosen (:class:`Plan`).
+
+    The backend: ``"auto"`` takes the CPU pass wherever it can run and JAX's default
+    device is the CPU; ``"xla"`` always the loop; ``"cpu"`` the pass, or a ValueError
+    saying why it cannot run (the two agree bit for bit where their arithmetic is the
+    same: see :mod:`dmtjax._smoothing.cpu`). The layout: a :class:`ShardedMesh` runs
+    sharded (in the loop); the loop runs padded where :func:`dmtjax._smoothing.buckets.applies`
+    (so that meshes of nearby sizes share one compilation; the result has the real rows
+    only), else plain."""
+    if job.backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(map(repr, BACKENDS))}, got "
+                         f"{job.backend!r}")
+    base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
+    if isinstance(base, ShardedMesh):
+        if job.backend == "cpu":
+            raise ValueError("backend='cpu' cannot run a sharded mesh (dmtjax.shard): its "
+                             "steps run in JAX's loop on the layout's devices")
+        return Plan("xla", "sharded", None)
+    prep = prepare(mesh, job.margin)
+    tol = job.tol
+    if tol is None and job.fn is not None:
+        tol = default_tol(prep)
+    if prep.mesh.n_vertices == 0:
+        return Plan("none", "plain", prep, tol)
+    if job.backend != "xla":
+        why, host_pass = _no_host_pass(prep, job.fn, job.solver)
+        if why and job.backend == "cpu":
+            raise ValueError(f"backend='cpu' cannot run this: {why}; use backend='auto' or "
+                             "'xla'")
+        if not why and (job.backend == "cpu" or jax.default_backend() == "cpu"):
+            return Plan("cpu", "plain", prep, tol, host_pass)
+    # (Not for a preparation laid out by dmtjax.shard: place or colour are its own.)
+    padded = prep.place is None and prep.colour is None and not _is_traced(
+        (prep.mesh, job.fn)) and bucket.applies(prep.mesh, job.fn, job.terms, job.solver)
+    return Plan("xla", "padded" if padded else "plain", prep, tol)
 
 
 def _no_host_pass(prep, fn, solver):
@@ -303,86 +394,69 @@ def _no_host_pass(prep, fn, solver):
     return None, run
 
 
-def run(mesh, fn, solver, max_steps, tol, margin, terms, record_every, callback,
-        backend="auto") -> Result:
-    """The spine: prepare (cached), :func:`plan` the backend, then the steps and records
-    there: :func:`dmtjax._smoothing.loop.iterate_host` around the CPU pass (no XLA compilation, no
-    copies between steps), or the compiled loop of :func:`dmtjax._smoothing.loop.iterate`. ``fn``
-    None: ``relax``: the start as given, no stopping test, the energy recorded as the
-    objective (:data:`RELAXED`).
-
-    Where :func:`dmtjax._smoothing.buckets.applies` (Jacobi relaxation and the gradient solvers with
-    the library's criteria, on concrete meshes of up to 2^20 vertices), the loop runs on
-    the mesh padded to size classes (:func:`dmtjax._smoothing.buckets.bucketed`, built once and kept
-    with the preparation), so that meshes of nearby sizes share one compilation; the
-    result has the real rows only."""
+def run(mesh, job: Job) -> Result:
+    """The spine: :func:`plan` the job, then execute the plan: the steps and records on
+    its backend (:func:`_on_host`: :func:`dmtjax._smoothing.loop.iterate_host` around the CPU
+    pass, no XLA compilation, no copies between steps; :func:`_on_xla`: the compiled
+    loop of :func:`dmtjax._smoothing.loop.iterate`), on its layout."""
     _threads.check_fork()
-    record_every = check_count("record_every", record_every, 1)
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {', '.join(map(repr, BACKENDS))}, got "
-                         f"{backend!r}")
-    base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
-    if isinstance(base, ShardedMesh):  # the same spine on the layout's devices
-        if backend == "cpu":
-            raise ValueError("backend='cpu' cannot run a sharded mesh (dmtjax.shard): its "
-                             "steps run in JAX's loop on the layout's devices")
-        return run_sharded(base, margin, fn, terms, solver, lambda m, f, t, s: run(
-            m, f, s, max_steps, tol, margin, t, record_every, callback, backend))
-    prep = prepare(mesh, margin)
-    mesh = prep.mesh
-    with x64_for(mesh.positions):
-        dtype = prep.dtype
-        if tol is None and fn is not None:
-            tol = 1e-10 if dtype == jnp.float64 else 1e-5
-        if mesh.n_vertices == 0:
-            return _empty(mesh, fn, max_steps, record_every, terms)
-        where, host_pass = plan(prep, fn, solver, backend)
-        if where == "cpu":
-            return _on_host(prep, host_pass, fn, solver, max_steps, tol, terms,
-                            record_every, callback)
-        # Bucketing (dmtjax._smoothing.buckets): the run on a copy padded to size classes, so that
-        # meshes of nearby sizes share one compiled loop; the user sees the real rows.
-        n = mesh.n_vertices
-        # (Not for a preparation laid out by dmtjax.shard: place or colour are its own.)
-        plain = prep.place is None and prep.colour is None
-        if plain and not _is_traced((mesh, fn)) and bucket.applies(mesh, fn, terms, solver):
-            prep = bucket.bucketed(prep)
-            x0 = _concat(mesh.positions, np.asarray(prep.mesh.positions)[n:], dtype)
+    job = job.replace(record_every=check_count("record_every", job.record_every, 1))
+    positions = (mesh.mesh if isinstance(mesh, PreparedMesh) else mesh).positions
+    with x64_for(positions):
+        how = plan(mesh, job)
+        if how.layout == "sharded":  # the same spine on the layout's internal mesh
+            base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
+            res = run_sharded(base, job, run)
         else:
-            x0 = to_device(np.asarray(mesh.positions, dtype)) \
-                if isinstance(mesh.positions, np.ndarray) else jnp.asarray(mesh.positions, dtype)
-        jmesh = prep.device_mesh()
-        # Python numbers in the criterion (weights, t_iso) become arrays: traced, not
-        # static, so that a new weight does not recompile.
-        objective = jax.tree.map(lambda v: jnp.asarray(v, dtype) if isinstance(v, float)
-                                 else v, RELAXED if fn is None else fn)
-        problem = Problem(objective, jmesh, prep.projection(),
-                          {key: prep.tables(*key) for key in solver.tables()},
-                          jnp.asarray(prep.scale(), dtype))
-        if fn is not None:
-            x0 = _project(problem, x0)
-        x, hist, k, stop = iterate(solver, problem, x0, max_steps=max_steps,
-                                   record_every=int(record_every), tol=tol,
-                                   diagnostics=Diagnostics(terms), callback=callback)
-        if x.shape[0] != n:
-            x = x[:n]
-    return Result(mesh.with_positions(x), hist, k, stop, "xla")
+            execute = {"none": _empty, "cpu": _on_host, "xla": _on_xla}[how.backend]
+            res = execute(how, job.replace(tol=how.tol))
+    return dataclasses.replace(res, solver=type(job.solver).__name__)
 
 
-def _on_host(prep, run, fn, solver, max_steps, tol, terms, record_every, callback):
-    """The run of the CPU pass ``run`` (:func:`plan`'s) on the host loop
+def _on_host(how: Plan, job: Job) -> Result:
+    """The run of the plan's CPU pass on the host loop
     (:func:`dmtjax._smoothing.loop.iterate_host`)."""
+    prep, run, fn = how.prep, how.host_pass, job.fn
     weight = 1.0 if fn is None else float(fn.weight)  # relax: RELAXED
     scale = prep.scale()
-    diagnostics = Diagnostics(terms)
+    diagnostics = Diagnostics(job.terms)
     step = diagnostics.start_on_host(run, weight, scale)
+    tol = job.tol
     x, hist, k, stop = iterate_host(
         run, lambda r: diagnostics.on_host(r, weight, scale, step, prep.device_mesh),
-        max_steps=max_steps, record_every=int(record_every), callback=callback,
-        terminate=lambda values: tol is not None and bool(solver.terminate(None, run, values,
-                                                                            tol)))
+        max_steps=job.max_steps, record_every=job.record_every, callback=job.callback,
+        terminate=lambda values: tol is not None and bool(job.solver.terminate(
+            None, run, values, tol)))
     return Result(prep.mesh.with_positions(to_device(x)),
                   {key: to_device(v) for key, v in hist.items()}, k, stop, "cpu")
+
+
+def _on_xla(how: Plan, job: Job) -> Result:
+    """The run of JAX's compiled loop (:func:`dmtjax._smoothing.loop.iterate`) on the plan's
+    layout: padded (:func:`dmtjax._smoothing.buckets.bucketed`, the user sees the real rows)
+    or plain."""
+    prep, fn = how.prep, job.fn
+    mesh, dtype, n = prep.mesh, prep.dtype, prep.mesh.n_vertices
+    if how.layout == "padded":
+        prep = bucket.bucketed(prep)
+        x0 = _concat(mesh.positions, np.asarray(prep.mesh.positions)[n:], dtype)
+    else:
+        x0 = to_device(np.asarray(mesh.positions, dtype)) \
+            if isinstance(mesh.positions, np.ndarray) else jnp.asarray(mesh.positions, dtype)
+    # Python numbers in the criterion (weights, t_iso) become arrays: traced, not static,
+    # so that a new weight does not recompile.
+    objective = jax.tree.map(lambda v: jnp.asarray(v, dtype) if isinstance(v, float)
+                             else v, RELAXED if fn is None else fn)
+    problem = Problem(objective, prep.device_mesh(), prep.projection(),
+                      {key: prep.tables(*key) for key in job.solver.tables()},
+                      jnp.asarray(prep.scale(), dtype))
+    if fn is not None:
+        x0 = _project(problem, x0)
+    x, hist, k, stop = iterate(job.solver, problem, x0, max_steps=job.max_steps,
+                               record_every=job.record_every, tol=job.tol,
+                               diagnostics=Diagnostics(job.terms), callback=job.callback)
+    return Result(mesh.with_positions(x[:n] if x.shape[0] != n else x), hist, k, stop,
+                  "xla")
 
 
 def _concat(x, tail, dtype):
@@ -398,15 +472,17 @@ def _project(problem, x):
     return problem.project(x)
 
 
-def _empty(mesh, fn, max_steps, record_every, terms) -> Result:
+def _empty(how: Plan, job: Job) -> Result:
     """The result on a mesh without vertices: nothing moves, every value is 0."""
-    if fn is None:  # relax: the records of a run
-        steps, k, stop = record_steps(max_steps, record_every), max_steps, "max_steps"
+    if job.fn is None:  # relax: the records of a run
+        steps, k, stop = record_steps(job.max_steps, job.record_every), job.max_steps, \
+            "max_steps"
     else:
         steps, k, stop = np.zeros(1, np.int64), 0, "converged"
-    keys = ["objective", "residual", "gap", "step_size", *(n for n, _ in terms)]
+    keys = ["objective", "residual", "gap", "step_size", *(n for n, _ in job.terms)]
     hist = {key: jnp.zeros(len(steps)) for key in (*keys, "time")}
-    return Result(mesh, {"step": jnp.asarray(steps, jnp.int32), **hist}, k, stop, "none")
+    return Result(how.prep.mesh, {"step": jnp.asarray(steps, jnp.int32), **hist}, k, stop,
+                  "none")
 
 
 #: The relative tolerance of the implicit gradient's linear solve, by dtype: the conjugate
@@ -420,13 +496,13 @@ IMPLICIT_RTOL = {"float32": 1e-5, "float64": 1e-10}
 IMPLICIT_MAX_STEPS = 10_000
 
 
-def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_every,
-              callback, backend) -> Result:
+def _implicit(mesh, job: Job, name: str) -> Result:
     """``optimize`` under differentiation: the solve runs on the primal values, and the
     gradient comes from the implicit function theorem on the optimum's face
     (:func:`_implicit_vjp`)."""
     if isinstance(mesh, PreparedMesh):
         mesh = mesh.mesh
+    fn, margin, max_steps = job.fn, job.margin, job.max_steps
     diff, static = eqx.partition((fn, mesh), eqx.is_inexact_array)
     ran = {}  # the backend the solve took (argmin runs on the primal values)
 
@@ -437,9 +513,8 @@ def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_ever
                              "count and history depend on the values): call it outside "
                              "them (jax.grad works); relax runs under all three")
         f, m = eqx.combine(diff, static)
-        res = run(m, f, solver, max_steps, tol, margin, terms, record_every, callback,
-                  backend)
-        ran["backend"] = res.backend
+        res = run(m, job.replace(fn=f))
+        ran.update(backend=res.backend, solver=res.solver)
         # The history and the step count ride along as outputs (no gradient).
         return jnp.asarray(res.mesh.positions), (res.history, jnp.asarray(res.steps),
                                                  jnp.asarray(res.stop == "converged"))
@@ -470,7 +545,7 @@ def _implicit(fn, mesh, name, solver, max_steps, tol, margin, terms, record_ever
     x, (history, steps, converged) = argmin(diff)
     history = {**history, name: history["objective"]}
     return Result(mesh.with_positions(x), history, int(steps),
-                  "converged" if bool(converged) else "max_steps", ran["backend"])
+                  "converged" if bool(converged) else "max_steps", ran["backend"], ran["solver"])
 
 
 @eqx.filter_jit

@@ -16,7 +16,7 @@ from .._extraction.segment import as_native
 from .._mesh import DualMesh
 from .._util.x64 import x64_for
 from . import cpu as _host
-from .neighbours import colouring, padded_neighbors, topology
+from .neighbours import colouring, padded_neighbors, reciprocal_counts, topology
 from .projection import prepare as prepare_projection
 
 #: Default margin: every barycentric coordinate stays >= 1e-3. With margin 0 relaxation
@@ -165,14 +165,22 @@ class PreparedMesh:
             if not _host.eligible(self.mesh, proj) or self.place is not None:
                 return None
             nb, cnt = padded_neighbors(self.mesh)
-            # As _sweep.topology's, but 0 for a vertex without neighbours (_host.Tables).
-            inv_cnt = np.where(cnt > 0, 1.0 / np.maximum(cnt, 1), 0).astype(self.dtype)
+            inv_cnt = reciprocal_counts(cnt, self.dtype)
             # Only the neighbours, not the mesh: the cache lets a preparation go with its
             # mesh, which its parts must then not keep alive.
             graph, colour = types.SimpleNamespace(neighbors=self.mesh.neighbors), self.colour
             return _host.Tables(nb, inv_cnt, proj,
                                 lambda: colouring(graph) if colour is None else colour)
         return self._part("host", build)
+
+    def extent(self) -> float:
+        """The largest absolute coordinate of the simplices' corners: the magnitude at
+        which positions are rounded (the floor of the stationarity residual, see
+        :func:`dmtjax._smoothing.optimize.default_tol`)."""
+        def build():
+            s = self.mesh.simplices
+            return float(np.abs(np.asarray(s)).max()) if len(s) else 0.0
+        return self._part("extent", build)
 
     def scale(self) -> float:
         """The mean edge length of the simplices (the unit of the stationarity residual)."""

@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 from .._mesh import DualMesh
 from .loop import Result, auto_record_every, objective_as
-from .optimize import check_count, recorded_terms, run
+from .optimize import Job, check_count, recorded_terms, run
 from .problem import MARGIN, PreparedMesh
 from .solvers import Relax
 
@@ -95,5 +95,6 @@ def relax(
     # The energy is the objective's record, not a second evaluation.
     terms = tuple((name, t) for name, t in recorded_terms(record) if name != "energy")
     every = auto_record_every(iterations) if record_every is None else record_every
-    return run(mesh, None, solver, iterations, None, margin, terms, every,
-               objective_as("energy", callback), backend).objective_as("energy")
+    job = Job(None, solver, iterations, None, margin, terms, every,
+              objective_as("energy", callback), backend)
+    return run(mesh, job).objective_as("energy")

@@ -328,9 +328,9 @@ class Trimmed(eqx.Module):
         return self.fn(x[:self.n], trimmed)
 
 
-def run_sharded(mesh: ShardedMesh, margin, fn, terms, solver, run):
-    """``run(prepared, fn, terms, solver)`` (the spine, see :func:`dmtjax._smoothing.optimize.run`)
-    on the layout's internal mesh from ``mesh``'s positions, the criteria on its real rows,
+def run_sharded(mesh: ShardedMesh, job, run):
+    """``run(prepared, job)`` (the spine, see :func:`dmtjax._smoothing.optimize.run`) on the
+    layout's internal mesh from ``mesh``'s positions, the criteria on its real rows,
     Jacobi relaxation by :class:`HaloJacobi`; the result back in ``mesh``'s order."""
     from .loop import Result
     from .problem import prepare
@@ -338,16 +338,16 @@ def run_sharded(mesh: ShardedMesh, margin, fn, terms, solver, run):
     layout = mesh.layout
     if mesh.n_vertices == 0 or not layout.lays_out(mesh):
         return run(DualMesh(**{f: getattr(mesh, f) for f in DualMesh.__dataclass_fields__}),
-                   fn, terms, solver)
+                   job)
     if layout.pad:
         n = mesh.n_vertices
-        fn = None if fn is None else Trimmed(fn, n)
-        terms = tuple((name, Trimmed(f, n)) for name, f in terms)
+        job = job.replace(fn=None if job.fn is None else Trimmed(job.fn, n),
+                          terms=tuple((name, Trimmed(f, n)) for name, f in job.terms))
     with x64_for(mesh.positions):
         inner = layout.internal.with_positions(layout.to_internal(mesh.positions))
         # Every table built for it goes onto the devices; Gauss-Seidel in the one-device
         # class order.
-        prep = prepare(inner, margin).placed(layout.place, layout.colour(mesh))
-        res = run(prep, fn, terms, _halo_solver(solver, layout, prep))
+        prep = prepare(inner, job.margin).placed(layout.place, layout.colour(mesh))
+        res = run(prep, job.replace(solver=_halo_solver(job.solver, layout, prep)))
         x = layout.to_user(res.mesh.positions)
     return Result(mesh.with_positions(x), res.history, res.steps, res.stop, res.backend)
