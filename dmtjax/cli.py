@@ -36,12 +36,12 @@ from pathlib import Path
 
 import numpy as np
 
-#: Solvers the command line runs with :func:`dmtjax.relax`: name -> schedule.
+#: Solvers the command line runs with :func:`dmtjax.relax` (one run records every
+#: criterion): name -> schedule. Every other solver name is :func:`dmtjax.optimize`'s, from
+#: the library's registry (:func:`dmtjax.solvers.names`, which
+#: :func:`dmtjax.solvers.register` adds to and which needs no JAX), as the criteria are
+#: (:func:`dmtjax.criteria.names`, :func:`dmtjax.criteria.register`).
 RELAX_SOLVERS = {"relax": "jacobi", "relax-gs": "gauss-seidel"}
-#: ``dmtjax.solvers.NAMES``, spelled out so that the command line checks its arguments
-#: without importing JAX (a test keeps them equal). The criteria come from the library's
-#: registry (:func:`dmtjax.criteria.names`), which :func:`dmtjax.criteria.register` adds to.
-OPTIMIZERS = ("pgd", "fista", "bfgs", "lbfgs", "relax", "sor")
 #: Optimizers that relax the energy whatever the criterion: they minimise only energy.
 ENERGY_ONLY = ("relax", "sor")
 #: Percentiles shown with the data's range in summaries and threshold errors.
@@ -337,29 +337,14 @@ def _label_measure(mesh) -> dict:
 
 
 def _parse_criterion(spec: str) -> list[tuple[float, str]]:
-    """``"energy"``, ``"energy + 0.1*data"`` -> [(1.0, "energy"), (0.1, "data")]."""
-    terms = []
-    for part in spec.replace(" ", "").split("+"):
-        w, _, name = part.rpartition("*")
-        try:
-            weight = float(w) if w else 1.0
-        except ValueError:
-            weight = math.nan
-        if not math.isfinite(weight):  # nan*energy, inf*area: no criterion
-            raise CommandError(f"bad weight {w!r} in criterion {spec!r} (a finite number)")
-        known = _criterion_names()
-        if name not in known:
-            raise CommandError(f"unknown criterion {name!r} in {spec!r}; known: "
-                               f"{', '.join(known)}")
-        terms.append((weight, name))
-    return terms
-
-
-def _criterion_names() -> tuple[str, ...]:
-    """The criteria known by name: the library's registry (registered ones included)."""
+    """``"energy"``, ``"energy + 0.1*data"`` -> [(1.0, "energy"), (0.1, "data")]
+    (:func:`dmtjax.criteria.parse_terms`)."""
     from dmtjax import criteria
 
-    return criteria.names()
+    try:
+        return criteria.parse_terms(spec)
+    except ValueError as e:
+        raise CommandError(str(e)) from None
 
 
 def _maximised(terms) -> bool:
@@ -379,13 +364,15 @@ def _check_recordable(terms) -> None:
                            "(it needs t_iso): choose other criteria for relax")
 
 
-def _criterion(terms, t_iso: float):
-    """The weighted sum as a :class:`dmtjax.criteria.Term` or ``Energy`` (``data`` gets
-    ``t_iso``)."""
+def _criterion(spec: str, t_iso: float | None):
+    """The criterion ``spec`` as a :class:`dmtjax.criteria.Term` or ``Energy``
+    (:func:`dmtjax.criteria.parse`; ``data`` gets ``t_iso``)."""
     from dmtjax import criteria
 
-    return sum(criteria.term(n, w, **({"t_iso": t_iso} if n == "data" else {}))
-               for w, n in terms)
+    try:
+        return criteria.parse(spec, **({} if t_iso is None else {"t_iso": t_iso}))
+    except ValueError as e:
+        raise CommandError(str(e)) from None
 
 
 def _value(crit, mesh) -> float:
@@ -396,8 +383,11 @@ def _value(crit, mesh) -> float:
 
 
 def _solver_names() -> list[str]:
-    """The relax solvers, then the names :func:`dmtjax.optimize` knows."""
-    return list(dict.fromkeys([*RELAX_SOLVERS, *OPTIMIZERS]))
+    """The relax solvers, then the names :func:`dmtjax.optimize` knows (registered ones
+    included)."""
+    from dmtjax._smoothing import registry
+
+    return list(dict.fromkeys([*RELAX_SOLVERS, *registry.names()]))
 
 
 def _check_solver(name: str) -> None:
@@ -438,7 +428,7 @@ def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str 
         (spec,) = specs
         _check_objective(solver, spec, parsed[spec])
         bare = parsed[spec] == [(1.0, spec)] and spec != "data"
-        crit = spec if bare else _criterion(parsed[spec], args.t_in)
+        crit = spec if bare else _criterion(spec, args.t_in)
         with _progress(args.progress, total=steps, desc=f"{solver} (at most {steps} steps)",
                        unit="step") as bar:
             r = dmtjax.optimize(mesh, crit, solver=solver, max_steps=steps,
@@ -539,7 +529,7 @@ def _cmd_smooth(args) -> dict:
         _check_output(args.history)
     _check_preview(args)
     mesh, info, source = _extract(args, args.output)
-    crit = _criterion(terms, args.t_in)
+    crit = _criterion(args.criterion, args.t_in)
     smoothed, hist, run = _run(args, mesh, args.solver, [args.criterion], args.steps,
                                args.projection)
     summary = {**info, "solver": args.solver, "criterion": args.criterion, **run,
@@ -607,7 +597,7 @@ def _cmd_compare(args) -> dict:
                            "smoother); add another criterion or a relax solver")
     out = _check_output(args.output, folder=True)
     mesh, info, _ = _extract(args)
-    crits = {s: _criterion(_parse_criterion(s), args.t_in) for s in specs}
+    crits = {s: _criterion(s, args.t_in) for s in specs}
     rows = [{"run": "start", "solver": "-", "minimises": "-", "steps": 0, "stop": None,
              "wall_s": None, **{c: _value(crits[c], mesh) for c in specs},
              **_check_row(args, mesh)}]
@@ -787,8 +777,8 @@ def _parser() -> argparse.ArgumentParser:
 
     solvers = ("relax, relax-gs (dmtjax.relax: Jacobi, Gauss-Seidel) or a solver of "
                f"dmtjax.optimize; known: {', '.join(_solver_names())}")
-    crit_help = ("a criterion name or weighted sum, e.g. 'energy' or 'energy+0.1*data' "
-                 "(data uses t_iso = t-in)")
+    crit_help = ("a criterion name or weighted sum (dmtjax.criteria.parse), e.g. 'energy', "
+                 "'energy+0.1*data' (data uses t_iso = t-in) or '-1*angle'")
     p = sub.add_parser("smooth", help="extract, smooth, and write the smoothed surface")
     _add_input(p)
     p.add_argument("-o", "--output", required=True, help="mesh file, as for extract")

@@ -1,4 +1,6 @@
-"""Smoothness criteria and smoothing energies: ``dmtjax.criteria.angle(x, mesh)`` etc.
+"""Smoothness criteria and smoothing energies: ``dmtjax.criteria.angle(x, mesh)`` etc.; their
+names (:func:`names`, :func:`get`, :func:`register`, the one place a criterion is added) and
+weighted sums written as text (:func:`parse`: ``"energy + 0.1*data"``).
 
 See :mod:`dmtjax._criteria.terms` and ``docs/criteria.md`` for the formulas.
 """
@@ -14,6 +16,8 @@ from ._criteria.terms import get as get
 from ._criteria.terms import iso_points as iso_points
 from ._criteria.terms import laplacian as laplacian
 from ._criteria.terms import names as names
+from ._criteria.terms import parse as parse
+from ._criteria.terms import parse_terms as parse_terms
 from ._criteria.terms import register as register
 from ._criteria.terms import term as term
 from ._criteria.terms import vector as vector
@@ -30,6 +34,8 @@ __all__ = [
     "iso_points",
     "laplacian",
     "names",
+    "parse",
+    "parse_terms",
     "register",
     "term",
     "vector",

@@ -1,6 +1,10 @@
-"""Solver objects for :func:`dmtjax.optimize` (``solver=dmtjax.solvers.FISTA(...)``)."""
+"""Solvers for :func:`dmtjax.optimize`: the solver objects (``solver=dmtjax.solvers.FISTA(...)``)
+and the solver names (``solver="fista"``): :func:`names`, :func:`get`, and :func:`register`,
+the one place a solver name is added."""
 
-from ._smoothing.optimize import SOLVERS as _SOLVERS
+from ._smoothing.registry import get as get
+from ._smoothing.registry import names as names
+from ._smoothing.registry import register as register
 from ._smoothing.solvers import BFGS as BFGS
 from ._smoothing.solvers import FISTA as FISTA
 from ._smoothing.solvers import PGD as PGD
@@ -13,5 +17,8 @@ from ._smoothing.solvers import Relax as Relax
 #: ``BFGS`` by what it is: limited-memory BFGS.
 LBFGS = BFGS
 
-#: The solver names :func:`dmtjax.optimize` accepts.
-NAMES = tuple(_SOLVERS)
+
+def __getattr__(name: str):
+    if name == "NAMES":  # the solver names, as names(): registered ones included
+        return names()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

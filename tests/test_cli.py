@@ -319,11 +319,6 @@ def test_negative_values_and_weights_parse():
     assert args.t_in == -1000.0 and args.criterion == "-1*angle"
 
 
-def test_names_match_the_library():
-    assert cli.OPTIMIZERS == dmtjax.solvers.NAMES
-    assert cli._criterion_names() == dmtjax.criteria.names()
-
-
 def test_a_registered_criterion_runs_in_optimize_and_compare(files, tmp_path, capsys):
     """One register call: the criterion is known by name to optimize (objective and
     record) and to the command line; its runs are not padded to size classes (it does not
@@ -370,6 +365,73 @@ def test_a_registered_criterion_runs_in_optimize_and_compare(files, tmp_path, ca
     code, _, err = run(capsys, "compare", files / "disc.npy", "-o", tmp_path / "c2",
                        "--t-in", 0, "--solvers", "fista", "--criteria", "spread")
     assert code != 0 and "unknown criterion 'spread'" in err
+
+
+def test_a_registered_solver_runs_in_optimize_and_compare(files, tmp_path, capsys):
+    """One register call: a solver of its own step rule (projected gradient with a fixed
+    step) is known by name to optimize and to the command line, and what runs is its
+    iteration (the same iteration written out with dmtjax.project and jax.grad)."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from dmtjax._smoothing import registry
+
+    class State(eqx.Module):
+        x: jax.Array
+        step_size: jax.Array
+
+    class FixedStep(dmtjax.solvers.AbstractSolver):
+        step_length: float = eqx.field(static=True, default=0.05)
+
+        def init(self, problem, x0):
+            return State(x0, jnp.asarray(self.step_length, x0.dtype))
+
+        def step(self, problem, state):
+            g = jax.grad(problem.value)(state.x)
+            return State(problem.project(state.x - state.step_size * g), state.step_size)
+
+    dmtjax.solvers.register("fixed", FixedStep)
+    dmtjax.solvers.register("fixed-i", FixedStep(0.01))
+    try:
+        for bad, msg in [("fista", "exists already"), ("a,b", "solver name"), ("", "solver name"),
+                         ("two words", "solver name"), (3, "solver name")]:
+            with pytest.raises(ValueError, match=msg):
+                dmtjax.solvers.register(bad, FixedStep)
+        for bad, msg in [(dict, "not a subclass"), (1.0, "zero-argument factory"),
+                         (lambda: 1, "gave int"), (lambda k: FixedStep(k), "without arguments"),
+                         (dmtjax.solvers.AbstractSolver, "without arguments")]:
+            with pytest.raises(ValueError, match=msg):
+                dmtjax.solvers.register("other", bad)
+        assert dmtjax.solvers.names()[-2:] == ("fixed", "fixed-i") == dmtjax.solvers.NAMES[-2:]
+        assert dmtjax.solvers.get("fixed-i") == FixedStep(0.01)
+        assert cli._solver_names()[-2:] == ["fixed", "fixed-i"]
+        mesh = dmtjax.extract_volume(np.load(files / "disc.npy"), t_in=0.0)
+        res = dmtjax.optimize(mesh, "energy", solver="fixed", max_steps=20, record_every=1,
+                              record=("energy",))
+        assert res.steps == 20 and res.backend == "xla"
+        with jax.enable_x64(True):
+            simplices = jnp.asarray(mesh.simplices)
+            x = dmtjax.project(jnp.asarray(mesh.positions), simplices, margin=1e-3)
+            for _ in range(20):
+                x = dmtjax.project(x - 0.05 * jax.grad(dmtjax.criteria.energy)(x, mesh),
+                                   simplices, margin=1e-3)
+            np.testing.assert_allclose(res.mesh.positions, x, rtol=1e-12, atol=1e-12)
+        assert res.history["energy"][-1] < 0.9 * res.history["energy"][0]
+        code, out, _ = run(capsys, "compare", files / "disc.npy", "-o", tmp_path / "cmp",
+                           "--t-in", 0, "--steps", 20, "--solvers", "fixed",
+                           "--criteria", "energy", "--json", "--no-check")
+        assert code == 0
+        row = {r["run"]: r for r in json.loads(out)["runs"]}["fixed (energy)"]
+        assert row["solver"] == "fixed" and row["steps"] == 20
+        assert row["energy"] == pytest.approx(float(res.history["energy"][-1]), rel=1e-9)
+    finally:
+        del registry._REGISTRY["fixed"], registry._REGISTRY["fixed-i"]
+    with pytest.raises(ValueError, match="unknown solver 'fixed'"):
+        dmtjax.optimize(mesh, solver="fixed")
+    code, _, err = run(capsys, "compare", files / "disc.npy", "-o", tmp_path / "c2",
+                       "--t-in", 0, "--solvers", "fixed")
+    assert code != 0 and "unknown solver 'fixed'" in err
 
 
 def test_help_does_not_import_jax():

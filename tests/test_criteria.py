@@ -495,6 +495,55 @@ def test_registry():
         criteria.get("energy", t_iso=0.5)
 
 
+def test_parse_is_the_hand_built_sum():
+    """Expressions against the criteria called directly, at random positions; a registered
+    criterion parses, and gets the keyword arguments it takes."""
+    from dmtjax._criteria import terms
+
+    m = _with_data(cube(), seed=1)
+
+    def shifted(x, mesh, t_iso):
+        return jnp.sum((x - t_iso) ** 2)
+
+    criteria.register("shifted", shifted)
+    try:
+        cases = {
+            "energy": lambda x: criteria.energy(x, m),
+            " energy + 0.1*data ": lambda x: criteria.energy(x, m)
+            + 0.1 * criteria.data(x, m, 0.5),
+            "-vector": lambda x: -criteria.vector(x, m),
+            "area - 1e-3 * bending + -2*laplacian": lambda x: criteria.area(x, m)
+            - 1e-3 * criteria.bending(x, m) - 2 * criteria.laplacian(x, m),
+            "+.5*shifted-energy": lambda x: 0.5 * shifted(x, m, 0.5) - criteria.energy(x, m),
+        }
+        for seed, (text, expected) in enumerate(cases.items()):
+            parsed = criteria.parse(text, t_iso=0.5)
+            for x in (perturbed(m, 0.1, seed=10 + seed), perturbed(m, 0.3, seed=20 + seed)):
+                x = jnp.asarray(x)
+                assert float(parsed(x, m)) == pytest.approx(float(expected(x)), rel=1e-12)
+        assert criteria.parse("energy", t_iso=0.5) == criteria.Term(criteria.energy, 1.0)
+        assert criteria.parse_terms("2*energy - data") == [(2.0, "energy"), (-1.0, "data")]
+        with pytest.raises(ValueError, match=r"'shifted' in 'energy\+shifted' needs t_iso"):
+            criteria.parse("energy+shifted")
+    finally:
+        del terms._REGISTRY["shifted"]
+    with pytest.raises(ValueError, match="unknown criterion 'shifted'"):
+        criteria.parse("shifted", t_iso=0.5)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("", "empty criterion expression"), ("energy+", "name at the end"),
+    ("*energy", "name at '\\*'"), ("energy area", "'\\+' or '-' before 'area'"),
+    ("0.1 energy", "'\\*' after the weight '0.1'"), ("nan*energy", "bad weight 'nan'"),
+    ("1e999*energy", "bad weight '1e999'"), ("energy + curvature", "unknown criterion "
+     "'curvature' in 'energy \\+ curvature'; known: angle"), ("energy/2", "unknown criterion"),
+    ("energy,area", "unexpected ','"), ("--energy", "name at '-'"), (None, "is a string"),
+    ("data", "'data' in 'data' needs t_iso")])
+def test_parse_errors(text, message):
+    with pytest.raises(ValueError, match=message):
+        criteria.parse(text)
+
+
 # --------------------------------------------------------------------------------------
 # jit (mesh closed over or as an argument) and dtypes
 

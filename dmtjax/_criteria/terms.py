@@ -41,6 +41,8 @@ from __future__ import annotations
 import functools
 import inspect
 import itertools
+import math
+import re
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -865,8 +867,9 @@ _QUADRATIC = (energy, laplacian, data)
 #: the library's own.
 _PADDABLE = frozenset(_REGISTRY.values())
 
-#: Characters that the criterion expressions of the command line give a meaning to.
-_RESERVED = set("+*,= ")
+#: A criterion name: a letter or ``_``, then anything but spaces and the characters that
+#: criterion expressions (:func:`parse`) and the command line's lists give a meaning to.
+NAME = re.compile(r"[A-Za-z_][^\s+\-*,=]*")
 
 
 def names() -> tuple[str, ...]:
@@ -890,13 +893,13 @@ def register(name: str, fn: Callable[..., Array]) -> None:
     is (one compilation per mesh size instead).
 
     Raises:
-        ValueError: if ``name`` is not a non-empty string free of ``+*,=`` and spaces
-            (the command line's criterion expressions use them), is taken already, or
-            ``fn`` is not callable.
+        ValueError: if ``name`` does not start with a letter or ``_`` or holds one of
+            ``+-*,=`` or a space (:func:`parse`'s expressions and the command line's lists
+            use them), is taken already, or ``fn`` is not callable.
     """
-    if not isinstance(name, str) or not name or _RESERVED & set(name):
-        raise ValueError(f"a criterion name must be a non-empty string without "
-                         f"'+', '*', ',', '=' or spaces, got {name!r}")
+    if not isinstance(name, str) or not NAME.fullmatch(name):
+        raise ValueError(f"a criterion name must start with a letter or '_' and hold no "
+                         f"'+', '-', '*', ',', '=' or spaces, got {name!r}")
     if name in _REGISTRY:
         raise ValueError(f"criterion {name!r} exists already; known: {', '.join(_REGISTRY)}")
     if not callable(fn):
@@ -949,3 +952,108 @@ def get(name: str, **kwargs: Any) -> Term:
     if not isinstance(name, str) or name not in _REGISTRY:
         raise ValueError(f"unknown criterion {name!r}; known: {', '.join(_REGISTRY)}")
     return term(name, **kwargs)
+
+
+#: A weight in a criterion expression: a number without sign (the sign is the term's).
+_NUMBER = r"(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?"
+_TOKEN = re.compile(rf"\s*(?:(?P<number>{_NUMBER})|(?P<name>{NAME.pattern})|(?P<op>[-+*])"
+                    r"|(?P<other>\S))")
+
+
+def parse_terms(text: str) -> list[tuple[float, str]]:
+    """The weighted criterion names of the expression ``text`` (see :func:`parse` for the
+    grammar): ``"energy + 0.1*data"`` -> ``[(1.0, "energy"), (0.1, "data")]``,
+    ``"-angle"`` -> ``[(-1.0, "angle")]``.
+
+    Raises:
+        ValueError: naming the problem: not a string, an empty expression, a weight that
+            is not a finite number, an unknown criterion name, a missing ``*``, name or
+            operator, a character of no meaning.
+    """
+    if not isinstance(text, str):
+        raise ValueError(f"a criterion expression is a string, got {text!r}")
+    tokens = [(m.lastgroup, m.group(m.lastgroup)) for m in _TOKEN.finditer(text)]
+    if not tokens:
+        raise ValueError("empty criterion expression: give a criterion name such as 'energy'")
+    for kind, value in tokens:
+        if kind == "other":
+            raise ValueError(f"unexpected {value!r} in criterion {text!r}")
+    tokens.append(("end", ""))
+    signs = (("op", "+"), ("op", "-"))
+    out, i, sign = [], 0, 1.0
+    while True:
+        if tokens[i] in signs:  # the term's own sign
+            sign *= -1.0 if tokens[i][1] == "-" else 1.0
+            i += 1
+        weight = 1.0
+        if tokens[i][0] != "end" and tokens[i + 1] == ("op", "*"):
+            w = tokens[i][1]
+            weight = float(w) if tokens[i][0] == "number" else math.nan
+            if not math.isfinite(weight):  # nan*energy, 1e999*energy, x*energy
+                raise ValueError(f"bad weight {w!r} in criterion {text!r} (a finite number)")
+            i += 2
+        kind, name = tokens[i]
+        if kind == "number":
+            raise ValueError(f"expected '*' after the weight {name!r} in criterion {text!r}")
+        if kind != "name":
+            where = f"{name!r}" if name else "the end"
+            raise ValueError(f"expected a criterion name at {where} in criterion {text!r}")
+        if name not in _REGISTRY:
+            raise ValueError(f"unknown criterion {name!r} in {text!r}; known: "
+                             f"{', '.join(_REGISTRY)}")
+        out.append((sign * weight, name))
+        i += 1
+        if tokens[i][0] == "end":
+            return out
+        if tokens[i] not in signs:
+            raise ValueError(f"expected '+' or '-' before {tokens[i][1]!r} in criterion "
+                             f"{text!r}")
+        sign = -1.0 if tokens[i][1] == "-" else 1.0
+        i += 1
+
+
+def parse(text: str, **kwargs: Any) -> Term | Energy:
+    """The criterion written as the expression ``text``: a weighted sum of criterion names,
+    as the command line's ``--criterion`` and ``--criteria`` take them.
+
+    Grammar (spaces between the parts are free):
+
+        expression := term { ("+" | "-") term }
+        term       := [ "+" | "-" ] [ weight "*" ] name
+        weight     := a number without sign: 2, 0.1, .5, 1e-3 (finite)
+        name       := a criterion name of names(), the registered ones included
+
+    For example ``"energy"``, ``"energy + 0.1*data"``, ``"-angle"`` (angle is larger when
+    smoother: minimise its negative), ``"area - 1e-3*bending"``. A sum of one term is a
+    :class:`Term` of that weight, else an :class:`Energy` of the terms in order:
+    ``parse("energy + 0.1*data", t_iso=0.5)`` is ``term("energy") + term("data", 0.1,
+    t_iso=0.5)``.
+
+    Args:
+        text: the expression.
+        **kwargs: arguments offered to the criteria: each term gets those its function
+            takes by name (all, for a function with ``**kwargs``), e.g. ``t_iso`` for
+            ``data``; an argument no term takes is not used.
+
+    Raises:
+        ValueError: for a bad expression (see :func:`parse_terms`), or a criterion in it
+            whose required argument is not in ``kwargs`` (``data`` without ``t_iso``).
+    """
+    terms = []
+    for weight, name in parse_terms(text):
+        fn = _REGISTRY[name]
+        try:
+            params = list(inspect.signature(fn).parameters.values())[2:]
+        except (TypeError, ValueError):  # no signature available: no arguments passed
+            params = []
+        if any(p.kind is p.VAR_KEYWORD for p in params):
+            args = dict(kwargs)
+        else:
+            args = {p.name: kwargs[p.name] for p in params if p.name in kwargs}
+        missing = [p.name for p in params if p.default is p.empty and p.name not in args
+                   and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+        if missing:
+            raise ValueError(f"criterion {name!r} in {text!r} needs {', '.join(missing)}: "
+                             f"pass it to parse, e.g. parse({text!r}, {missing[0]}=...)")
+        terms.append(term(fn, weight, **args))
+    return sum(terms)

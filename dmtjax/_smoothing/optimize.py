@@ -19,20 +19,9 @@ from . import cpu as _host
 from .loop import Result, auto_record_every, iterate, iterate_host, objective_as, record_steps
 from .problem import MARGIN, PreparedMesh, _is_traced, prepare, to_device
 from .projection import shrink
+from .registry import resolve as _solver  # solver names: dmtjax.solvers.register
 from .shard import ShardedMesh, run_sharded
-from .solvers import BFGS, FISTA, PGD, SOR, AbstractSolver, Problem, Relax
-
-#: Solver names; ``"lbfgs"`` names ``BFGS`` by what it is (limited-memory BFGS).
-SOLVERS = {"pgd": PGD, "fista": FISTA, "bfgs": BFGS, "lbfgs": BFGS, "relax": Relax, "sor": SOR}
-
-
-def _solver(solver) -> AbstractSolver:
-    if isinstance(solver, AbstractSolver):
-        return solver
-    if isinstance(solver, str) and solver in SOLVERS:
-        return SOLVERS[solver]()
-    raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)} or an "
-                     "AbstractSolver instance")
+from .solvers import Problem
 
 
 def check_count(name: str, value, least: int = 0) -> int:
