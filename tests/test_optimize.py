@@ -174,9 +174,9 @@ def test_stopping_is_scale_free(criterion, tol, stop):
 def test_new_tol_and_callback_compile_nothing(ball10):
     """tol and the callback are inputs of the compiled loop, not constants."""
     _, mesh, _ = ball10
-    run = lambda **kw: dmtjax.optimize(mesh, "energy", solver="fista", max_steps=25,
-                                       record=("vector",),  # noqa: E731
-                                       record_every=1, **kw)
+    def run(**kw):
+        return dmtjax.optimize(mesh, "energy", solver="fista", max_steps=25,
+                               record=("vector",), record_every=1, **kw)
     full = run(tol=0.0)  # (the loop of test_history_shape_and_time)
     compiles = []
 

@@ -23,6 +23,11 @@ The padding takes no part in anything computed:
 - the projection is the unpadded mesh's own (the padding does not change which simplices
   are orthoschemes), with rows for the padding vertices copied from their sources.
 
+This is the one padding contract: padding rows come after the real ones and have
+``simplex_ids < 0``; a sharded layout pads to a multiple of its devices by the same rule
+(:mod:`dmtjax._smoothing.shard`), and :func:`on_real_rows` gives a criterion that does not
+keep it only the real rows there.
+
 What a user sees: nothing. ``Result.mesh`` has the user's ``n`` rows, and the history,
 step count and stop reason are those of the unpadded run. Positions after Jacobi
 relaxation with the exact projection agree bit for bit (the arithmetic is per vertex).
@@ -56,6 +61,9 @@ classes have sizes of their own), criteria given as arbitrary callables or added
 
 from __future__ import annotations
 
+from typing import Any
+
+import equinox as eqx
 import numpy as np
 
 #: Up to this many, the next power of two (at least MIN).
@@ -101,8 +109,39 @@ def applies(mesh, fn, terms, solver) -> bool:
                                                          for _, t in terms)
 
 
-def _rows(a, total: int, fill=None) -> np.ndarray:
-    """``a`` (NumPy) grown to ``total`` rows: copies of its last row, or ``fill``."""
+class RealRows(eqx.Module):
+    """A criterion that does not keep the padding contract (:func:`on_real_rows`), on the
+    first ``n`` rows of a padded mesh: the padding rows take no part (means over the
+    vertices divide by ``n``) and their gradient is zero. ``n`` is static: a layout of
+    fixed size only (a sharded one), not the size classes, whose point is to share one
+    compilation between sizes."""
+
+    fn: Any
+    n: int = eqx.field(static=True)
+
+    def __call__(self, x, mesh):
+        rows = ("positions", "simplices", "neighbors", "labels", "densities", "corners",
+                "simplex_ids")
+        trimmed = eqx.tree_at(lambda m: [getattr(m, f) for f in rows], mesh,
+                              [getattr(mesh, f)[:self.n] for f in rows])
+        return self.fn(x[:self.n], trimmed)
+
+
+def on_real_rows(fn, n: int):
+    """``fn`` on a mesh whose rows after the first ``n`` are padding (``simplex_ids < 0``,
+    the one padding contract): ``fn`` itself where it keeps the contract
+    (:func:`dmtjax._criteria.terms.paddable`), else :class:`RealRows`; None stays None
+    (relax's objective)."""
+    from .._criteria import terms as criteria
+
+    if fn is None or criteria.paddable(fn):
+        return fn
+    return RealRows(fn, n)
+
+
+def padded_rows(a, total: int, fill=None) -> np.ndarray:
+    """``a`` (NumPy) grown to ``total`` rows: copies of its last row, or ``fill``. (The
+    padding of size classes here and of a sharded layout, :mod:`dmtjax._smoothing.shard`.)"""
     a = np.asarray(a)
     extra = total - a.shape[0]
     tail = np.repeat(a[-1:], extra, axis=0) if fill is None else np.full(
@@ -124,7 +163,7 @@ def layout(proj, n: int) -> tuple[np.ndarray, object]:
     from .projection import Split
 
     def grow(part, total):
-        return jax.tree.map(lambda a: _rows(a, total), part)
+        return jax.tree.map(lambda a: padded_rows(a, total), part)
 
     if not isinstance(proj, Split):
         big = size_class(n + 1)
@@ -179,18 +218,18 @@ def padded_mesh(mesh, source: np.ndarray):
                                 simplices[n:].mean(axis=1).astype(dtype)])
     ring_offsets = np.concatenate([offsets, np.full(rings - p, slots, offsets.dtype)])
 
-    def ring_rows(a, fill):
+    def ringpadded_rows(a, fill):
         a = np.asarray(a)
-        return _rows(a, slots, fill) if a.shape[:1] == (k,) else a
+        return padded_rows(a, slots, fill) if a.shape[:1] == (k,) else a
 
     return DualMesh(
         positions=positions, simplices=simplices, neighbors=rows(mesh.neighbors, -1),
-        edges=_rows(np.asarray(mesh.edges).reshape(-1, 2), edges, last),
+        edges=padded_rows(np.asarray(mesh.edges).reshape(-1, 2), edges, last),
         labels=rows(mesh.labels), densities=rows(mesh.densities),
         corners=rows(mesh.corners, -1), simplex_ids=rows(mesh.simplex_ids, -1),
-        ring_offsets=ring_offsets, ring_vertices=ring_rows(mesh.ring_vertices, last),
-        ring_next=ring_rows(mesh.ring_next, 0), ring_edge=ring_rows(mesh.ring_edge, 0),
-        ring_closed=_rows(np.asarray(mesh.ring_closed, bool), rings, False))
+        ring_offsets=ring_offsets, ring_vertices=ringpadded_rows(mesh.ring_vertices, last),
+        ring_next=ringpadded_rows(mesh.ring_next, 0), ring_edge=ringpadded_rows(mesh.ring_edge, 0),
+        ring_closed=padded_rows(np.asarray(mesh.ring_closed, bool), rings, False))
 
 
 def bucketed(prep):

@@ -198,8 +198,9 @@ def optimize(
             :func:`dmtjax.relax`; ``dmtjax.solvers.Relax(schedule="gauss-seidel")`` for
             the colour-ordered one), ``"sor"`` (the Gauss-Seidel relaxation
             over-relaxed, omega chosen online: the fastest on ``energy``, and it minimises
-            ``energy`` only), or an instance of one of ``dmtjax.solvers``.
-            ``Result.solver`` names the one that ran.
+            ``energy`` only), a name added by :func:`dmtjax.solvers.register`, or an
+            instance of one of ``dmtjax.solvers``. ``Result.solver`` names the one that
+            ran.
         max_steps: the most steps to take.
         tol: stop at the first record where the stationarity residual is at most
             ``tol``. The residual is relative, so ``tol`` means the same at every scale,
@@ -297,7 +298,7 @@ class Job:
     the record spacing, the host ``callback`` and the ``backend`` asked for."""
 
     fn: Any
-    solver: AbstractSolver
+    solver: Any  # an AbstractSolver
     max_steps: int
     tol: float | None
     margin: float

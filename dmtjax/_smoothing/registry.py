@@ -71,6 +71,9 @@ def register(name: str, factory) -> None:
     if not isinstance(name, str) or not NAME.fullmatch(name):
         raise ValueError(f"a solver name must start with a letter or '_' followed by letters, "
                          f"digits, '_', '-' or '.', got {name!r}")
+    if name == "auto":
+        raise ValueError("the solver name 'auto' is reserved: optimize's own choice of "
+                         "solver (dmtjax.optimize)")
     if name in _REGISTRY:
         raise ValueError(f"solver {name!r} exists already; known: {', '.join(_REGISTRY)}")
     if isinstance(factory, AbstractSolver):

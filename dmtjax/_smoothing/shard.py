@@ -16,9 +16,11 @@ the positions, except for Jacobi relaxation: :class:`HaloJacobi` runs its step i
 that order on the way in and back to the user's order on the way out, so the user sees
 vertex ``i`` at row ``i`` throughout.
 
-Padding vertices have no neighbours, no edges and no rings, and a simplex whose corners
-are all outside (a copy of the last real vertex's simplex): they do not move, and add
-nothing to any criterion.
+Padding vertices have no neighbours, no edges and no rings, a simplex whose corners are
+all outside (a copy of the last real vertex's simplex) and ``simplex_ids == -1``: the
+padding contract of the size classes (:func:`dmtjax._smoothing.buckets.on_real_rows`), so
+they do not move, the library's criteria leave them out, and any other criterion sees
+the real rows only.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from jax.sharding import PartitionSpec as P
 
 from .._mesh import DualMesh
 from .._util.x64 import x64_for
+from .buckets import on_real_rows, padded_rows
 from .neighbours import move, padded_neighbors
 from .projection import Split
 from .solvers import AbstractSolver, Relax
@@ -187,10 +190,7 @@ def _internal(mesh: DualMesh, order: np.ndarray, pad: int) -> DualMesh:
     inverse[order] = np.arange(n)
 
     def rows(a, fill=None):
-        a = np.asarray(a)[order]
-        tail = np.repeat(a[-1:], pad, axis=0) if fill is None else np.full(
-            (pad, *a.shape[1:]), fill, a.dtype)
-        return np.concatenate([a, tail])
+        return padded_rows(np.asarray(a)[order], n + pad, fill)
 
     nb = np.asarray(mesh.neighbors)
     nb = np.where(nb >= 0, inverse[np.maximum(nb, 0)], -1).astype(nb.dtype)
@@ -312,22 +312,6 @@ def _halo_solver(solver, layout: Layout, prep):
                       local)
 
 
-class Trimmed(eqx.Module):
-    """A criterion on the first ``n`` rows of the internal mesh: the padding rows take no
-    part (criteria that are means over the vertices, such as ``vector``, divide by
-    ``n``), and their gradient is zero."""
-
-    fn: Any
-    n: int = eqx.field(static=True)
-
-    def __call__(self, x, mesh):
-        rows = ("positions", "simplices", "neighbors", "labels", "densities", "corners",
-                "simplex_ids")
-        trimmed = eqx.tree_at(lambda m: [getattr(m, f) for f in rows], mesh,
-                              [getattr(mesh, f)[:self.n] for f in rows])
-        return self.fn(x[:self.n], trimmed)
-
-
 def run_sharded(mesh: ShardedMesh, job, run):
     """``run(prepared, job)`` (the spine, see :func:`dmtjax._smoothing.optimize.run`) on the
     layout's internal mesh from ``mesh``'s positions, the criteria on its real rows,
@@ -341,8 +325,8 @@ def run_sharded(mesh: ShardedMesh, job, run):
                    job)
     if layout.pad:
         n = mesh.n_vertices
-        job = job.replace(fn=None if job.fn is None else Trimmed(job.fn, n),
-                          terms=tuple((name, Trimmed(f, n)) for name, f in job.terms))
+        job = job.replace(fn=on_real_rows(job.fn, n),
+                          terms=tuple((name, on_real_rows(f, n)) for name, f in job.terms))
     with x64_for(mesh.positions):
         inner = layout.internal.with_positions(layout.to_internal(mesh.positions))
         # Every table built for it goes onto the devices; Gauss-Seidel in the one-device
