@@ -23,6 +23,7 @@ nav:
   - Architecture: architecture.md
   - Benchmarks:
       - Real scans: benchmarks/bench_realscan.md
+      - Comparing solvers on a scan: benchmarks/bench_realscan_compare.md
       - Label maps: benchmarks/bench_labels.md
       - Relaxation: benchmarks/bench_relax.md
       - Criteria per step: benchmarks/bench_optimize.md

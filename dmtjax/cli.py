@@ -36,6 +36,12 @@ from pathlib import Path
 
 import numpy as np
 
+#: Records per run in compare's convergence figure: every ``ceil(steps / CURVE_POINTS)``-th
+#: step. Each record evaluates the recorded criteria, the
+#: residual and the gap, about as much work as a step: recording every step of a short run
+#: would double its cost.
+CURVE_POINTS = 25
+
 #: Solvers the command line runs with :func:`dmtjax.relax`: name -> schedule.
 RELAX_SOLVERS = {"relax": "jacobi", "relax-gs": "gauss-seidel"}
 #: ``dmtjax.solvers.NAMES``, spelled out so that the command line checks its arguments
@@ -406,9 +412,9 @@ def _check_solver(name: str) -> None:
 
 
 def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str = "exact",
-         curve: bool = False):
-    """Run one solver; returns (mesh, history, info). ``curve``: a record about every
-    hundredth step (for a convergence figure); else the library's default spacing.
+         curve: int | None = None):
+    """Run one solver; returns (mesh, history, info). ``curve``: about this many records
+    (for a convergence figure); None: the library's default spacing.
 
     relax records every term of every criterion in ``specs`` (and each weighted sum,
     combined exactly from its terms); an optimiser minimises ``specs[0]``, the only one.
@@ -421,7 +427,7 @@ def _run(args, mesh, solver: str, specs: list[str], steps: int, projection: str 
         raise CommandError("the angle criterion is 2D only")
     t0 = time.perf_counter()
     backend = getattr(args, "backend", "auto")  # (demo has no --backend)
-    every = max(1, -(-steps // 100)) if curve else None  # None: relax's and optimize's
+    every = None if curve is None else max(1, -(-steps // curve))  # None: the library's
     if solver in RELAX_SOLVERS:
         _check_recordable([t for terms in parsed.values() for t in terms])
         with _progress(args.progress, total=steps, desc=solver, unit="step") as bar:
@@ -614,7 +620,7 @@ def _cmd_compare(args) -> dict:
     histories = {}
     for name, solver, run_specs in jobs:
         smoothed, hist, run = _run(args, mesh, solver, run_specs, args.steps, args.projection,
-                                   curve=True)
+                                   curve=CURVE_POINTS)
         histories[name] = hist
         rows.append({"run": name, "solver": solver,
                      "minimises": "energy" if solver in RELAX_SOLVERS else run_specs[0], **run,
@@ -682,7 +688,7 @@ def _cmd_demo(args) -> dict:
         mesh = dmtjax.extract_volume(dens, t_in=0.0)
     points = np.indices(dens.shape).reshape(3, -1).T.astype(float)
     labels = dmtjax.segment(dens.ravel(), 0.0)
-    smoothed, hist, run = _run(args, mesh, "relax", ["vector", "energy"], 100, curve=True)
+    smoothed, hist, run = _run(args, mesh, "relax", ["vector", "energy"], 100, curve=100)
     with _stage(args, "check"):
         summary = {
             "data": f"ball of radius {0.4 * n:g} on a {n}^3 lattice",
@@ -817,7 +823,8 @@ def _parser() -> argparse.ArgumentParser:
                    "(default: relax,relax-gs)")
     p.add_argument("--criteria", default="vector,energy", help="comma-separated criteria, "
                    "each " + crit_help + " (default: vector,energy)")
-    p.add_argument("--steps", type=int, default=100, help="steps per run (default: 100)")
+    p.add_argument("--steps", type=int, default=100, help="steps per run (default: 100); the "
+                   f"figure and the history record about {CURVE_POINTS} of them")
     p.add_argument("--projection", choices=("exact", "thesis"), default="exact",
                    help="relax: closest point, or the thesis' bounding (default: exact)")
     p.add_argument("--backend", choices=("auto", "cpu", "xla"), default="auto",

@@ -1,7 +1,7 @@
 """Benchmark: real scans end to end through the public API, beside VTK in the same run.
 
-Run: python experiments/bench_realscan.py [--quick]    (needs the bench and experiments
-extras: vtk, nilearn, nibabel)
+Run: python experiments/bench_realscan.py [--quick] [--part scans|compare|all]    (needs
+the bench and experiments extras: vtk, nilearn, nibabel)
 
 On the MNI152 T1 template that nilearn ships (white matter, a single threshold) and on one
 volume of nibabel's EPI example, loaded as a researcher would (float32, as
@@ -33,6 +33,13 @@ file in each format, and ``dmtjax smooth scan.nii.gz -o wm.ply --t-in .. --t-out
 subprocess (wall time and its peak resident size), beside VTK's SurfaceNets3D + 100
 iterations at the single threshold in the same run.
 
+The compare part (issue 26, item 6; ``--part compare``): ``dmtjax compare`` as a user runs
+it, on a 64^3 block of the MNI152 template centred on its white matter with the band
+(``_common.mni_block``; ``--quick``: 32^3), ``--solvers relax,fista,pgd,sor --criteria
+energy,vector``, its other options at their defaults: wall and CPU time, peak resident size
+and each run's seconds, written to ``experiments/results/bench_realscan_compare.json`` and
+``docs/benchmarks/bench_realscan_compare.md``.
+
 It prints the seconds and the ratios, and writes them with the date, commit, machine and
 load to ``experiments/results/bench_realscan.json`` and the docs' generated table
 ``docs/benchmarks/bench_realscan.md`` (``--quick``: ``*_quick``).
@@ -47,7 +54,7 @@ import time
 
 import jax
 import numpy as np
-from _common import Phase, provenance, write_results
+from _common import MNI_BAND, Phase, mni_block, provenance, write_results
 from bench_relax import kernel
 
 import dmtjax
@@ -67,7 +74,7 @@ def scans(quick: bool):
     # White matter is the brightest tissue of this T1 template (intensities in [0, 1]); the
     # valley between the grey- and white-matter peaks is near 0.78 (as bench_extract.py),
     # the band 0.74-0.82 its unknown voxels.
-    yield "MNI152 T1, white matter", vol, mni.affine, 0.78, (0.74, 0.82)
+    yield "MNI152 T1, white matter", vol, mni.affine, 0.78, MNI_BAND
     epi = nib.load(os.path.join(data_path, "example4d.nii.gz"))
     # the brain, 400-1100, over a background near 0
     yield ("EPI example, volume 0", epi.dataobj[..., 0].astype(np.float32), epi.affine,
@@ -148,6 +155,33 @@ def single_case(vol, spacing, t_in, t_vtk, n_vtk) -> dict:
 FORMATS = (".ply", ".vtu", ".stl", ".obj", ".vtk")
 
 
+def run_cli(argv, folder) -> dict:
+    """``dmtjax <argv>`` as a user runs it: the console script's main in a process of its
+    own. Its wall time, its CPU time (user + system, from the children's rusage: on a
+    loaded machine the figure that does not depend on the other load), its peak resident
+    size (VmHWM, written by the process itself: that of its own memory map since exec; the
+    rusage of a forked child would count the parent's pages it shared at the fork) and its
+    stdout."""
+    import resource
+
+    peak_file = os.path.join(folder, "peak")
+    script = ("import atexit, sys; from dmtjax.cli import main; atexit.register(lambda: "
+              "open(sys.argv[1], 'w').write(next(x for x in open('/proc/self/status') "
+              "if x.startswith('VmHWM:')).split()[1])); sys.exit(main(sys.argv[2:]))")
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", script, peak_file, *argv],
+                          capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode != 0:
+        raise RuntimeError(f"dmtjax {argv[0]} failed: {proc.stderr}")
+    with open(peak_file) as f:
+        peak = int(f.read()) * 1024
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"wall_s": wall, "cpu_s": cpu, "peak": peak, "stdout": proc.stdout}
+
+
 def band_case(vol, affine, band, single, t_vtk, folder) -> dict:
     """The unknown band through the whole workflow, each phase with the process' peak
     resident size: extract (beside marching cubes at the band's middle), relax(100) first
@@ -188,23 +222,9 @@ def band_case(vol, affine, band, single, t_vtk, folder) -> dict:
         os.remove(path)
     scan = os.path.join(folder, "scan.nii.gz")
     nib.save(nib.Nifti1Image(vol, affine), scan)
-    # The console script's main, in a process of its own that writes its own peak
-    # (VmHWM: that of its memory map since exec; the rusage of a forked child would count
-    # the parent's pages it shared at the fork).
-    peak_file = os.path.join(folder, "peak")
-    script = ("import atexit, sys; from dmtjax.cli import main; atexit.register(lambda: "
-              "open(sys.argv[1], 'w').write(next(x for x in open('/proc/self/status') "
-              "if x.startswith('VmHWM:')).split()[1])); sys.exit(main(sys.argv[2:]))")
-    t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", script, peak_file, "smooth", scan, "-o",
-                           os.path.join(folder, "wm.ply"), "--t-in", str(t_in), "--t-out",
-                           str(t_out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                          text=True)
-    r["cli_smooth_s"] = time.perf_counter() - t
-    if proc.returncode != 0:
-        raise RuntimeError(f"dmtjax smooth failed: {proc.stderr}")
-    with open(peak_file) as f:
-        r["cli_smooth_peak"] = int(f.read()) * 1024
+    cli = run_cli(["smooth", scan, "-o", os.path.join(folder, "wm.ply"), "--t-in", str(t_in),
+                   "--t-out", str(t_out)], folder)
+    r["cli_smooth_s"], r["cli_smooth_peak"] = cli["wall_s"], cli["peak"]
     r.update(vertices=mesh.n_vertices, unknown=int((dmtjax.segment(vol, t_in, t_out) < 0)
                                                      .sum()),
              mc_s=t_mc, rate=100 * mesh.n_vertices / r["relax_s"], check_points=len(points),
@@ -228,6 +248,80 @@ def band_case(vol, affine, band, single, t_vtk, folder) -> dict:
     line("dmtjax smooth (CLI, defaults)", "cli_smooth",
          f"{r['cli_smooth_s'] / t_vtk:.1f}x VTK")
     return r
+
+
+#: The compare part (issue 26, item 6): a cube of the MNI152 template (1 mm voxels) centred
+#: on its white matter, with the unknown band, and these solvers and criteria; the rest of
+#: ``dmtjax compare``'s options at their defaults.
+COMPARE_BLOCK = 64
+COMPARE_SOLVERS = "relax,fista,pgd,sor"
+COMPARE_CRITERIA = "energy,vector"
+
+
+def compare_case(folder, quick: bool) -> dict:
+    """``dmtjax compare`` on a block of the MNI152 template, as a user runs it (a
+    subprocess, its defaults but for the solvers and criteria): wall and CPU time, peak
+    resident size, each run's seconds (the command's own ``wall_s``)."""
+    import json
+
+    import nibabel as nib
+
+    t_out, t_in = MNI_BAND
+    n = 32 if quick else COMPARE_BLOCK
+    block, affine, lo = mni_block(n)
+    scan = os.path.join(folder, "block.nii.gz")
+    nib.save(nib.Nifti1Image(block, affine), scan)
+    mesh = dmtjax.extract_volume(block, t_in=t_in, t_out=t_out, affine=affine)
+    load = os.getloadavg()[0]
+    cli = run_cli(["compare", scan, "-o", os.path.join(folder, "compare"), "--t-in",
+                   str(t_in), "--t-out", str(t_out), "--solvers", COMPARE_SOLVERS,
+                   "--criteria", COMPARE_CRITERIA, "--json"], folder)
+    summary = json.loads(cli["stdout"])
+    runs = [{k: r.get(k) for k in ("run", "steps", "stop", "backend", "wall_s", "energy",
+                                   "vector")} for r in summary["runs"]]
+    r = {"block": [n] * 3, "first_voxel": lo.tolist(), "band": [t_out, t_in],
+         "vertices": mesh.n_vertices, "unknown": int((dmtjax.segment(block, t_in, t_out) < 0)
+                                                     .sum()),
+         "solvers": COMPARE_SOLVERS, "criteria": COMPARE_CRITERIA, "load_start": load,
+         "load_end": os.getloadavg()[0], "runs": runs,
+         **{k: cli[k] for k in ("wall_s", "cpu_s", "peak")}}
+    print(f"dmtjax compare on an MNI152 block {n}^3 at voxel {tuple(lo.tolist())}, band "
+          f"{t_out}-{t_in}: {mesh.n_vertices} dual vertices; --solvers {COMPARE_SOLVERS} "
+          f"--criteria {COMPARE_CRITERIA}")
+    print(f"  wall {r['wall_s']:.1f} s, CPU {r['cpu_s']:.1f} s, peak "
+          f"{r['peak'] / 2**20:.0f} MiB (load average {load:.2f} -> {r['load_end']:.2f})")
+    for run in runs[1:]:
+        print(f"  {run['run']:<16} {run['steps']:4d} steps {run['wall_s']:7.2f} s")
+    return r
+
+
+def compare_table(results) -> str:
+    """The docs' table of the compare part."""
+    c = results["compare"]
+    runs = c["runs"][1:]
+    lines = [f"`dmtjax compare` on a {'x'.join(map(str, c['block']))} block of the MNI152 T1 "
+             f"template (1 mm voxels, from voxel {tuple(c['first_voxel'])}: centred on its "
+             f"white matter), the unknown band {c['band'][0]}-{c['band'][1]} "
+             f"({c['vertices']} dual vertices, {c['unknown']} unknown voxels), "
+             f"`--solvers {c['solvers']} --criteria {c['criteria']}`, its other options at "
+             "their defaults (100 steps per run, the check on), as a subprocess. *CPU*: user "
+             "+ system seconds of the process (the figure that does not depend on the "
+             f"machine's other load: the load average was {c['load_start']:.2f} at the start "
+             f"of the command, {c['load_end']:.2f} at its end).", "",
+             "| wall (s) | CPU (s) | peak resident size (MiB) | the runs' seconds (the "
+             "command's `wall_s`) | the rest: read, extract, checks, figures, imports (s) |",
+             "|---|---|---|---|---|",
+             f"| {c['wall_s']:.1f} | {c['cpu_s']:.1f} | {c['peak'] / 2**20:.0f} | "
+             f"{sum(r['wall_s'] for r in runs):.1f} | "
+             f"{c['wall_s'] - sum(r['wall_s'] for r in runs):.1f} |", "",
+             "| run | steps | stop | backend | seconds | energy | vector |",
+             "|---|---|---|---|---|---|---|"]
+    for r in c["runs"]:
+        lines.append(f"| {r['run']} | {r['steps']} | {r['stop'] or '-'} | "
+                     f"{r['backend'] or '-'} | "
+                     f"{'-' if r['wall_s'] is None else format(r['wall_s'], '.2f')} | "
+                     f"{r['energy']:.6g} | {r['vector']:.6g} |")
+    return "\n".join(lines) + "\n"
 
 
 def table(results) -> str:
@@ -278,7 +372,18 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a crop of the template")
     ap.add_argument("--no-band", action="store_true", help="the single threshold only")
+    ap.add_argument("--part", choices=("scans", "compare", "all"), default="all",
+                    help="the scans (VTK beside, the band's workflow), `dmtjax compare` on "
+                    "a block of the template (bench_realscan_compare), or both")
     args = ap.parse_args()
+    if args.part in ("compare", "all"):
+        with tempfile.TemporaryDirectory() as folder:
+            results = {"provenance": provenance(), "quick": args.quick,
+                       "compare": compare_case(folder, args.quick)}
+        write_results("bench_realscan_compare" + "_quick" * args.quick, results,
+                      compare_table(results), script="bench_realscan.py --part compare")
+    if args.part == "compare":
+        return
     # Imports outside the timings, for both (once per process: about a second each here).
     import vtk  # noqa: F401
     dmtjax.relax, dmtjax.optimize, dmtjax.extract_volume  # noqa: B018 (lazy submodules)
