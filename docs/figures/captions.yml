@@ -14,12 +14,15 @@ compare_energies/renders.png: >-
   and energy look alike; vector and bending keep the staircase; energy + data is the
   smoothest ball and torus and keeps the cube's faces flat.
 convergence/ball32.png: >-
-  Every solver of dmtjax.optimize on the 32³ ball, minimising energy (top two rows) and
-  vector (bottom two), against steps and against seconds without compilation: the objective
-  above the best value found, the stationarity residual and the Frank-Wolfe gap.
+  Every solver of dmtjax.optimize on the 32³ ball, minimising energy (left) and vector
+  (right), one dmtjax.plot.convergence grid per row: the objective above the best value
+  any solver reached, against steps and against seconds without compilation, the relative
+  stationarity residual and the Frank-Wolfe gap.
 convergence/epi.png: >-
-  The same on nibabel's EPI example (88k vertices, an unknown band between t_out 200 and
-  t_in 300).
+  The same on nibabel's EPI example (88k vertices, float32, an unknown band between t_out
+  200 and t_in 300). Minimising vector from relax's result gets far less below relax
+  here than on the ball: 1.1 % against 44-49 % (see how-to-choose and the experiment's
+  table).
 posthoc_vs_constrained/sections.png: >-
   One z slice of the 40³ ball, the 40³ cube and the EPI scan after 100 iterations: marching
   cubes and the DMT fan mesh smoothed without constraint (Laplacian, Taubin) against
