@@ -141,7 +141,7 @@ def test_history_shape_and_time(ball10):
                                rtol=1e-12)
 
 
-@pytest.mark.parametrize("criterion, tol, stop", [("energy", 1e-4, 50), ("vector", 0.45, 20)])
+@pytest.mark.parametrize("criterion, tol, stop", [("energy", 1e-4, 50), ("vector", 0.45, 15)])
 def test_stopping_is_scale_free(criterion, tol, stop):
     """The residual that tol tests is relative to the start's gradient: the same mesh at
     three scales, in float64 and float32, stops at the same step, not at the start. So
@@ -169,6 +169,26 @@ def test_stopping_is_scale_free(criterion, tol, stop):
         # nothing moved. (Here the max-norm residual stays of order 1.)
         res = run(mesh)
         assert res.steps == 60 and res.history["vector"][-1] < 0.7 * res.history["vector"][0]
+
+
+def test_fista_first_step_at_a_cusp(ball10):
+    """FISTA's first step comes from the curvature over a move of about one simplex edge,
+    not from the Hessian at the start, which is unbounded at a cusp: ``vector`` is a norm,
+    and at a vertex whose unit edge vectors cancel to rounding (float64 starts on real
+    scans) its Hessian is about 1 / rounding. Here a term with curvature 1e9 at the start
+    and 1e-6 its size one edge away: the first step still moves the mesh, and the
+    criterion falls as without the term."""
+    _, mesh, _ = ball10
+    x0 = jnp.asarray(mesh.positions)
+    cusp = lambda x, m: 1e-6 * jnp.sqrt(jnp.sum((x[0] - x0[0]) ** 2) + 1e-30)  # noqa: E731
+    runs = [dmtjax.optimize(mesh, crit, solver="fista", max_steps=10, record=("vector",),
+                            record_every=10) for crit in
+            (dmtjax.criteria.term("vector"),
+             dmtjax.criteria.term("vector") + dmtjax.criteria.term(cusp))]
+    first = [float(r.history["step_size"][0]) for r in runs]
+    assert first[1] > 0.1 * first[0], first
+    drop = [1 - float(r.history["vector"][-1] / r.history["vector"][0]) for r in runs]
+    assert drop[1] > 0.5 * drop[0] > 0.05, drop
 
 
 def test_new_tol_and_callback_compile_nothing(ball10):

@@ -50,8 +50,9 @@ class FISTA(AbstractSolver):
     it (L <= 2 for the normalised graph Laplacian).
 
     ``lipschitz0`` is the first L; the default (None) is the curvature of the criterion
-    along the first step (see ``init``), so that criteria of any scale (``vector`` is
-    normalised by the number of vertices, ``energy`` is not) start with a useful step.
+    along the first step, as a secant over a move of about one simplex edge (see
+    ``init``), so that criteria of any scale (``vector`` is normalised by the number of
+    vertices, ``energy`` is not) start with a useful step.
     An L too small costs one rejected step per doubling, one too large many slow steps
     (it falls by ``shrink`` per step), so the estimate is not inflated. (On the energy,
     L = 2 is the bound for the preconditioned Laplacian.)
@@ -73,16 +74,21 @@ class FISTA(AbstractSolver):
         metric = self._metric(problem, x0)
         lip = self.lipschitz0
         if lip is None:
-            # The curvature along the first (preconditioned) step, <v, Hv> / <v, Dv>: the
-            # exact line minimum for a quadratic, in the criterion's own units. Where it
-            # is not positive, a first step that moves the fastest vertex by the mean
-            # simplex edge h.
+            # The curvature along the first (preconditioned) step -v, as the secant of the
+            # gradient over a move of the fastest vertex by the mean simplex edge h:
+            # <v, g(x0) - g(x0 - s v)> / (s <v, Dv>), s = h / max |v|. For a quadratic it
+            # is <v, Hv> / <v, Dv>, the exact line minimum, in the criterion's own units;
+            # for others it is the mean curvature over that move, not the curvature at
+            # x0, which is unbounded where a criterion is not smooth (``vector`` at a
+            # vertex whose unit edge vectors sum to 0, as at symmetric starts on a
+            # lattice: the first step would be some 1e-6 of its size). Where it is not
+            # positive, the step s itself (1 / L = s moves the fastest vertex by h).
             v = grad / metric
-            hv = jax.jvp(jax.grad(problem.value), (x0,), (v,))[1]
-            curv = jnp.vdot(v, hv) / jnp.vdot(v, metric * v)
-            h = problem.mean_edge()
-            fallback = jnp.max(jnp.abs(v)) / h
-            lip = jnp.where(curv > 0, curv, jnp.where(fallback > 0, fallback, 1.0))
+            most = jnp.max(jnp.abs(v))
+            s = problem.mean_edge() / jnp.where(most > 0, most, 1)
+            dg = grad - jax.grad(problem.value)(x0 - s * v)
+            curv = jnp.vdot(v, dg) / (s * jnp.vdot(v, metric * v))
+            lip = jnp.where(curv > 0, curv, jnp.where(most > 0, 1 / s, 1.0))
         lip = jnp.asarray(lip, x0.dtype)
         one = jnp.ones((), x0.dtype)
         if not getattr(problem.criterion, "quadratic", False):
