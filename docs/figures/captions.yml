@@ -21,7 +21,7 @@ convergence/ball32.png: >-
 convergence/epi.png: >-
   The same on nibabel's EPI example (88k vertices, float32, an unknown band between t_out
   200 and t_in 300). Minimising vector from relax's result gets far less below relax
-  here than on the ball: 1.1 % against 44-49 % (see how-to-choose and the experiment's
+  here than on the ball: 1.2 % against 43-49 % (see how-to-choose and the experiment's
   table).
 posthoc_vs_constrained/sections.png: >-
   One z slice of the 40³ ball, the 40³ cube and the EPI scan after 100 iterations: marching
