@@ -2,6 +2,8 @@
 (``helpers.conforming_with_every_facet_point``): the same triangles where a facet point is
 kept, the union of two of them where it is left out, and the same inclusion."""
 
+import functools
+
 import numpy as np
 import pytest
 from helpers import ball, conforming_with_every_facet_point, grid
@@ -29,7 +31,10 @@ def _positions(mesh, how, seed=0):
     return mesh.with_positions(np.einsum("nk,nkd->nd", lam, s))
 
 
+@functools.cache
 def _cases():
+    """The meshes, built on first use (not at collection: every xdist worker collects
+    every file, and would compile the extraction's kernels for these)."""
     dens, _ = ball(7)
     disc, _ = ball(14, d=2)
     rng = np.random.default_rng(4)
@@ -46,7 +51,7 @@ def _cases():
     }
 
 
-CASES = _cases()
+CASES = ("ball", "ball with a band", "points 3D", "disc", "points 2D")
 
 
 def _normalise(cell):
@@ -68,9 +73,9 @@ def _as_reference(mesh):
 
 
 @pytest.mark.parametrize("how", ["centroid", "random", "margin"])
-@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("name", CASES)
 def test_each_cell_is_a_reference_cell_or_the_union_of_two(name, how):
-    mesh = _positions(CASES[name][0], how, seed=len(name))
+    mesh = _positions(_cases()[name][0], how, seed=len(name))
     cells, ref, ref_pts = _as_reference(mesh)
     n, d = mesh.n_vertices, mesh.dim
     base = n + (mesh.n_rings if d == 3 else 0)
@@ -120,9 +125,9 @@ def _euler(pts, cells):
     return len(np.unique(cells)) - len(e) + (len(cells) if cells.shape[1] == 3 else 0)
 
 
-@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("name", CASES)
 def test_same_surface_fewer_points(name):
-    mesh = _positions(CASES[name][0], "margin", seed=1)
+    mesh = _positions(_cases()[name][0], "margin", seed=1)
     pts, cells = dmtjax.surface(mesh)
     ref_pts, ref = conforming_with_every_facet_point(mesh)
     assert len(pts) < len(ref_pts) and len(cells) < len(ref)
@@ -144,9 +149,9 @@ def test_same_surface_fewer_points(name):
 
 
 @pytest.mark.parametrize("how", ["random", "margin"])
-@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("name", CASES)
 def test_inclusion_as_with_every_facet_point(name, how):
-    mesh, points, dens, kw = CASES[name]
+    mesh, points, dens, kw = _cases()[name]
     mesh = _positions(mesh, how, seed=2)
     labels = dmtjax.segment(dens, kw.get("t_in", 0.0), kw.get("t_out"))
     # The corners of the active simplices: the points next to the surface (the rest are
@@ -162,7 +167,7 @@ def test_inclusion_as_with_every_facet_point(name, how):
 
 @pytest.mark.parametrize("name", ["ball with a band", "points 3D"])
 def test_facet_points_inside_their_facets(name):
-    mesh = _positions(CASES[name][0], "random", seed=3)
+    mesh = _positions(_cases()[name][0], "random", seed=3)
     x = np.asarray(mesh.positions)
     e = np.asarray(mesh.edges)
     s = np.asarray(mesh.simplices, np.float64)[e[:, 0]]
@@ -191,7 +196,7 @@ def test_facet_points_inside_their_facets(name):
 
 
 def test_curves_are_the_conforming_segments():
-    mesh = _positions(CASES["points 2D"][0], "random", seed=len("points 2D"))
+    mesh = _positions(_cases()["points 2D"][0], "random", seed=len("points 2D"))
     pts, seg = dmtjax.surface(mesh)
     assert len(pts) > mesh.n_vertices  # some facet points kept
     lines = dmtjax.io.curves(mesh)
