@@ -18,11 +18,14 @@ settings.load_profile(os.environ.get("DMTJAX_HYPOTHESIS", "dmtjax"))
 # The files that take longest (compiling most), slowest first: with each file on one
 # worker (below), the workers take files in this order as they become free, so that the
 # long files start early and the two workers finish at about the same time; the other
-# files follow in collection order.
-SLOWEST_FIRST = ("test_optimize.py", "test_property.py", "test_relax.py", "test_host.py",
+# files follow in collection order. The second and third, which extract nothing, keep the
+# second worker in JAX while the first compiles numba's extraction and CPU-pass kernels
+# into its cache (from a cold cache, as in CI, both workers would otherwise compile the
+# same kernels at the same time).
+SLOWEST_FIRST = ("test_optimize.py", "test_project.py", "test_prepared.py",
+                 "test_property.py", "test_relax.py", "test_host.py",
                  "test_differentiation.py", "test_fill.py", "test_criteria.py",
-                 "test_shard.py", "test_project.py", "test_prepared.py", "test_labels.py",
-                 "test_extract.py")
+                 "test_shard.py", "test_labels.py", "test_extract.py")
 
 
 def pytest_collection_modifyitems(config, items):
