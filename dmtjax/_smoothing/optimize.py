@@ -23,7 +23,7 @@ from .problem import MARGIN, PreparedMesh, _is_traced, prepare, to_device
 from .projection import shrink
 from .registry import resolve as _solver  # solver names: dmtjax.solvers.register
 from .shard import ShardedMesh, run_sharded
-from .solvers import Problem
+from .solvers import AbstractSolver, Problem
 
 
 def fastest(fn) -> str:
@@ -352,12 +352,12 @@ def plan(mesh, job: Job) -> Plan:
         tol = default_tol(prep)
     if prep.mesh.n_vertices == 0:
         return Plan("none", "plain", prep, tol)
-    if job.backend != "xla":
+    if job.backend == "cpu" or (job.backend == "auto" and jax.default_backend() == "cpu"):
         why, host_pass = _no_host_pass(prep, job.fn, job.solver)
         if why and job.backend == "cpu":
             raise ValueError(f"backend='cpu' cannot run this: {why}; use backend='auto' or "
                              "'xla'")
-        if not why and (job.backend == "cpu" or jax.default_backend() == "cpu"):
+        if not why:
             return Plan("cpu", "plain", prep, tol, host_pass)
     # (Not for a preparation laid out by dmtjax.shard: place or colour are its own.)
     padded = prep.place is None and prep.colour is None and not _is_traced(
@@ -376,12 +376,18 @@ def _no_host_pass(prep, fn, solver):
     tables = prep.host()
     if tables is None:
         return "the CPU pass is for 3D meshes with vertices", None
+    if type(solver).on_host is AbstractSolver.on_host:  # (before projecting the start)
+        return _no_pass(solver), None
     x0 = np.asarray(prep.mesh.positions, prep.dtype)
     run = solver.on_host(tables, x0 if fn is None else _host.project(tables, x0))
     if run is None:
-        return (f"the solver {type(solver).__name__} has none (relax with the exact "
-                "projection and SOR have one)"), None
+        return _no_pass(solver), None
     return None, run
+
+
+def _no_pass(solver) -> str:
+    return (f"the solver {type(solver).__name__} has none (relax with the exact projection "
+            "and SOR have one)")
 
 
 def run(mesh, job: Job) -> Result:
@@ -391,11 +397,10 @@ def run(mesh, job: Job) -> Result:
     loop of :func:`dmtjax._smoothing.loop.iterate`), on its layout."""
     _threads.check_fork()
     job = job.replace(record_every=check_count("record_every", job.record_every, 1))
-    positions = (mesh.mesh if isinstance(mesh, PreparedMesh) else mesh).positions
-    with x64_for(positions):
+    base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
+    with x64_for(base.positions):
         how = plan(mesh, job)
         if how.layout == "sharded":  # the same spine on the layout's internal mesh
-            base = mesh.mesh if isinstance(mesh, PreparedMesh) else mesh
             res = run_sharded(base, job, run)
         else:
             execute = {"none": _empty, "cpu": _on_host, "xla": _on_xla}[how.backend]
