@@ -95,6 +95,7 @@ def _corner_terms(x: Float[Array, "n 2"], corners: _Corners):
     """At each vertex the edges ``e0 = x_j0 - x``, ``e1 = x_j1 - x`` (zero where it has not
     two), ``cross(e0, e1)``, ``dot(e0, e1)`` and whether both edges have nonzero length
     (``ok``; ``cross`` and ``dot`` are 0 elsewhere)."""
+    x = jax.lax.optimization_barrier(x)  # computed once, not inside the gathers
     e0, e1 = x[corners.j0] - x, x[corners.j1] - x
     cross = e0[:, 0] * e1[:, 1] - e0[:, 1] * e1[:, 0]
     dot = jnp.sum(e0 * e1, axis=-1)
@@ -143,32 +144,39 @@ def _rings(mesh: DualMesh) -> _Rings:
     return _Rings(ring, verts, nxt, prev, active, count)
 
 
-def _ring_sums(v: Shaped[Array, " k"], rings: _Rings) -> Shaped[Array, " p"]:
+def _ring_sums(v: Shaped[Array, "k ..."], rings: _Rings) -> Shaped[Array, "p ..."]:
     """Per ring, the sum of ``v`` over its slots (a sorted segment sum: the slots of a
     ring are contiguous)."""
     v = jax.lax.optimization_barrier(v)
     return jax.ops.segment_sum(v, rings.ring, rings.count.shape[0], indices_are_sorted=True)
 
 
-def _ring_means(cols: list[Array], rings: _Rings) -> list[Array]:
-    """Per slot, the mean of each column over the slots of its ring."""
-    count = jnp.maximum(rings.count, 1).astype(cols[0].dtype)
-    return [(_ring_sums(v, rings) / count)[rings.ring] for v in cols]
+def _ring_means(v: Float[Array, "k ..."], rings: _Rings) -> Float[Array, "k ..."]:
+    """Per slot, the mean of ``v`` (a column, or rows) over the slots of its ring."""
+    count = jnp.maximum(rings.count, 1).astype(v.dtype)
+    return (_ring_sums(v, rings) / count.reshape(-1, *(1,) * (v.ndim - 1)))[rings.ring]
+
+
+def _columns(v: Array) -> list[Array]:
+    return [v[:, c] for c in range(v.shape[1])]
 
 
 def _cross(p: list[Array], q: list[Array]) -> list[Array]:
     return [p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]]
 
 
-# The fan's arrays are kept as coordinate columns (k,): XLA:CPU vectorises (k, 3) arrays
-# and reductions over their axis of 3 poorly.
+# The fan's arrays are gathered as rows (one gather of a vertex's three coordinates costs
+# about half of three gathers of one) and computed on as coordinate columns (k,): XLA:CPU
+# vectorises arithmetic on (k, 3) arrays and reductions over their axis of 3 poorly.
 def _fan(x: Float[Array, "n 3"], rings: _Rings):
     """Per ring slot, the vector area ``(x_a - c) x (x_b - c) / 2`` of the fan triangle
     of the segment ``(a, b)`` to the next slot, ``c`` the vertex mean of its ring (zero
     for a missing segment), and the arms ``x_a - c``, ``x_b - c`` (columns)."""
-    xa = jax.lax.optimization_barrier([x[:, c][rings.a] for c in range(3)])
-    pa = jax.lax.optimization_barrier([v - m for v, m in zip(xa, _ring_means(xa, rings))])
-    pb = jax.lax.optimization_barrier([v[rings.nxt] for v in pa])  # x_b - c: same ring
+    x = jax.lax.optimization_barrier(x)  # computed once, not inside the gathers
+    xa = jax.lax.optimization_barrier(x[rings.a])
+    pa = jax.lax.optimization_barrier(xa - _ring_means(xa, rings))
+    pb = jax.lax.optimization_barrier(pa[rings.nxt])  # x_b - c: same ring
+    pa, pb = _columns(pa), _columns(pb)
     tri = [jnp.where(rings.active, 0.5 * v, 0) for v in _cross(pa, pb)]
     return tri, pa, pb
 
@@ -177,23 +185,25 @@ def _fan_gradient(g: list[Array], pa, pb, rings: _Rings, n: int) -> Float[Array,
     """The gradient with respect to the positions of ``sum_k g_k . tri_k`` (``g`` zero on
     missing segments): ``tri = (x_a - c) x (x_b - c) / 2`` gives ``(x_b - c) x g / 2`` at
     ``a``, ``g x (x_a - c) / 2`` at ``b`` and minus their sum at ``c``, which spreads over
-    the ring's vertices. Gathered per slot, then one segment sum over the vertices."""
+    the ring's vertices. Per slot (in columns), its vertex's part of its own triangle, of
+    the previous slot's (whose ``b`` it is) and of its ring's centre, then one scatter of
+    the rows into the vertices."""
     at_a = [0.5 * v for v in _cross(pb, g)]
-    at_b = [0.5 * v for v in _cross(g, pa)]
-    at_c = _ring_means([u + v for u, v in zip(at_a, at_b)], rings)
-    return _vertex_sums([u - w for u, w in zip(at_a, at_c)] + at_b,
-                        [rings.a, rings.a[rings.nxt]], n)
+    at_b = jax.lax.optimization_barrier([0.5 * v for v in _cross(g, pa)])
+    cols = [u + v[rings.prev] - _ring_means(u + v, rings) for u, v in zip(at_a, at_b)]
+    return jnp.zeros((n, 3), cols[0].dtype).at[rings.a].add(jnp.stack(cols, axis=1),
+                                                          mode="promise_in_bounds")
 
 
 def _vertex_sums(cols: list[Array], index: list[Array], n: int, d: int = 3) -> Array:
     """Columns of d-vectors (``d len(index)`` of them, ``d`` per index array) summed into
-    ``n`` rows at each of ``index``, as an ``(n, d)`` array: scattered into one flat
-    ``(d n,)`` array and transposed (building ``(k, d)`` updates from columns costs more
-    than the scatter)."""
-    flat = jnp.zeros(d * n, cols[0].dtype)
-    for c, v in enumerate(cols):
-        flat = flat.at[index[c // d] + (c % d) * n].add(v, mode="promise_in_bounds")
-    return flat.reshape(d, n).T
+    ``n`` rows at each of ``index``, as an ``(n, d)`` array: one scatter of all the rows
+    (one scatter per column, or per index array, costs two to three times as much on the
+    CPU)."""
+    rows = jnp.concatenate([jnp.stack(cols[i * d:(i + 1) * d], axis=1)
+                            for i in range(len(index))])
+    return jnp.zeros((n, d), cols[0].dtype).at[jnp.concatenate(index)].add(
+        rows, mode="promise_in_bounds")
 
 
 def _norm_cols(v: list[Array]) -> Array:
