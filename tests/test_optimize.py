@@ -191,11 +191,12 @@ def test_fista_first_step_at_a_cusp(ball10):
     assert drop[1] > 0.5 * drop[0] > 0.05, drop
 
 
-def test_new_tol_and_callback_compile_nothing(ball10):
-    """tol and the callback are inputs of the compiled loop, not constants."""
+def test_new_tol_callback_and_length_compile_nothing(ball10):
+    """tol, the callback and the run's length (within the history's power of two of
+    records) are inputs of the compiled loop, not constants."""
     _, mesh, _ = ball10
-    def run(**kw):
-        return dmtjax.optimize(mesh, "energy", solver="fista", max_steps=25,
+    def run(max_steps=25, **kw):
+        return dmtjax.optimize(mesh, "energy", solver="fista", max_steps=max_steps,
                                record=("vector",), record_every=1, **kw)
     full = run(tol=0.0)  # (the loop of test_history_shape_and_time)
     compiles = []
@@ -208,9 +209,12 @@ def test_new_tol_and_callback_compile_nothing(ball10):
     try:
         seen = []
         early = run(tol=0.05, callback=lambda k, v: seen.append(k))
+        longer = run(max_steps=30, tol=0.0)  # 31 records: room for 32, as for 26
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
     assert compiles == []
+    assert longer.steps == 30 and longer.history["step"].tolist() == list(range(31))
+    np.testing.assert_array_equal(longer.history["objective"][:26], full.history["objective"])
     assert early.stop == "converged" and 0 < early.steps < full.steps == 25
     assert seen == list(range(early.steps + 1))
     # The same run, stopped earlier.
