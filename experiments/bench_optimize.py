@@ -130,7 +130,9 @@ def criteria_table(results) -> str:
     step."""
     cases = results["criteria"]
     rows = ["Per step, as a multiple of one `relax` step on the same mesh in the same run "
-            "(FISTA / PGD; in brackets the criterion's value with its gradient alone).\n",
+            "(FISTA / PGD; in brackets the criterion's value with its gradient as one compiled "
+            "call, which also allocates its temporaries each time, where the loop allocates "
+            "them once).\n",
             "| criterion | " + " | ".join(f"{k} ({v['vertices']} vertices)"
                                           for k, v in cases.items()) + " |",
             "|---|" + "---|" * len(cases)]
