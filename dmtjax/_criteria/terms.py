@@ -117,14 +117,13 @@ def _corner_gradient(d_cross, d_dot, e0, e1, corners: _Corners) -> Float[Array, 
 class _Rings(NamedTuple):
     """The fixed ring tables of a 3D mesh (integers, from the mesh's arrays: inside the
     smoothing loop they are loop-invariant). Per ring slot
-    ``k``: its ring, its vertex ``a``, the next and the previous slot of the ring
-    (cyclically), whether the segment to the next slot exists (not the missing closing
-    segment of an open ring, nor padding); per ring: its number of slots."""
+    ``k``: its ring, its vertex ``a``, the vertex ``b`` of the next slot of the ring
+    (cyclically), whether the segment ``(a, b)`` exists (not the missing closing segment
+    of an open ring, nor padding); per ring: its number of slots."""
 
     ring: Int[Array, " k"]
     a: Int[Array, " k"]
-    nxt: Int[Array, " k"]
-    prev: Int[Array, " k"]
+    b: Int[Array, " k"]
     active: Bool[Array, " k"]
     count: Int[Array, " p"]
 
@@ -137,11 +136,10 @@ def _rings(mesh: DualMesh) -> _Rings:
     count = jnp.diff(offsets)
     # Ring ids by repeating each id over its ring's slots (faster than a search).
     ring = jnp.repeat(jnp.arange(offsets.shape[0] - 1), count, total_repeat_length=k.shape[0])
-    first, last = k == offsets[ring], k + 1 == offsets[ring + 1]
-    nxt = jnp.where(last, offsets[ring], k + 1)
-    prev = jnp.where(first, offsets[ring + 1] - 1, k - 1)
+    last = k + 1 == offsets[ring + 1]
+    b = verts[jnp.where(last, offsets[ring], k + 1)]
     active = (~last | closed[ring]) & _real(mesh)[verts]  # padding slots: padding vertices
-    return _Rings(ring, verts, nxt, prev, active, count)
+    return _Rings(ring, verts, b, active, count)
 
 
 def _ring_sums(v: Shaped[Array, "k ..."], rings: _Rings) -> Shaped[Array, "p ..."]:
@@ -157,10 +155,6 @@ def _ring_means(v: Float[Array, "k ..."], rings: _Rings) -> Float[Array, "k ..."
     return (_ring_sums(v, rings) / count.reshape(-1, *(1,) * (v.ndim - 1)))[rings.ring]
 
 
-def _columns(v: Array) -> list[Array]:
-    return [v[:, c] for c in range(v.shape[1])]
-
-
 def _cross(p: list[Array], q: list[Array]) -> list[Array]:
     return [p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]]
 
@@ -173,10 +167,10 @@ def _fan(x: Float[Array, "n 3"], rings: _Rings):
     of the segment ``(a, b)`` to the next slot, ``c`` the vertex mean of its ring (zero
     for a missing segment), and the arms ``x_a - c``, ``x_b - c`` (columns)."""
     x = jax.lax.optimization_barrier(x)  # computed once, not inside the gathers
-    xa = jax.lax.optimization_barrier(x[rings.a])
-    pa = jax.lax.optimization_barrier(xa - _ring_means(xa, rings))
-    pb = jax.lax.optimization_barrier(pa[rings.nxt])  # x_b - c: same ring
-    pa, pb = _columns(pa), _columns(pb)
+    xa, xb = x[rings.a], x[rings.b]
+    c = _ring_means(xa, rings)  # b is in a's ring
+    pa = [xa[:, i] - c[:, i] for i in range(3)]
+    pb = [xb[:, i] - c[:, i] for i in range(3)]
     tri = [jnp.where(rings.active, 0.5 * v, 0) for v in _cross(pa, pb)]
     return tri, pa, pb
 
@@ -185,14 +179,13 @@ def _fan_gradient(g: list[Array], pa, pb, rings: _Rings, n: int) -> Float[Array,
     """The gradient with respect to the positions of ``sum_k g_k . tri_k`` (``g`` zero on
     missing segments): ``tri = (x_a - c) x (x_b - c) / 2`` gives ``(x_b - c) x g / 2`` at
     ``a``, ``g x (x_a - c) / 2`` at ``b`` and minus their sum at ``c``, which spreads over
-    the ring's vertices. Per slot (in columns), its vertex's part of its own triangle, of
-    the previous slot's (whose ``b`` it is) and of its ring's centre, then one scatter of
-    the rows into the vertices."""
+    the ring's vertices. Per slot (in columns), the parts at ``a`` (with the centre's) and
+    at ``b``, then one scatter into the vertices (no gather of a computed part: XLA would
+    recompute it at each gathered slot)."""
     at_a = [0.5 * v for v in _cross(pb, g)]
-    at_b = jax.lax.optimization_barrier([0.5 * v for v in _cross(g, pa)])
-    cols = [u + v[rings.prev] - _ring_means(u + v, rings) for u, v in zip(at_a, at_b)]
-    return jnp.zeros((n, 3), cols[0].dtype).at[rings.a].add(jnp.stack(cols, axis=1),
-                                                          mode="promise_in_bounds")
+    at_b = [0.5 * v for v in _cross(g, pa)]
+    at_a = [u - _ring_means(u + v, rings) for u, v in zip(at_a, at_b)]
+    return _vertex_sums(at_a + at_b, [rings.a, rings.b], n)
 
 
 def _vertex_sums(cols: list[Array], index: list[Array], n: int, d: int = 3) -> Array:
@@ -630,7 +623,7 @@ def _partners(mesh: DualMesh, rings: _Rings) -> Int[Array, " k"]:
     sort (a lexsort was slower). Fixed topology: loop-invariant in the smoothing loop."""
     nb = jnp.asarray(mesh.neighbors)
     n, k = nb.shape
-    a, b = rings.a, rings.a[rings.nxt]
+    a, b = rings.a, rings.b
     lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
     slot = jnp.argmax(nb[lo] == hi[:, None], axis=1)
     key = jnp.where(rings.active, lo * k + slot, n * k)  # missing segments: a dummy
