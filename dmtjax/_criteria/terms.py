@@ -634,6 +634,15 @@ def _partners(mesh: DualMesh, rings: _Rings) -> Int[Array, " k"]:
     return jnp.where(rings.active & (first < second), other, -1)
 
 
+def _materialised(cols: list[Array]) -> list[Array]:
+    """``cols`` as they are, computed once: written by a scatter, which XLA does not fuse
+    into its consumers (fused into a per-slot gather, a per-ring column would be
+    recomputed at every slot, from all its inputs)."""
+    idx = jnp.arange(cols[0].shape[0])
+    return [jnp.zeros_like(v).at[idx].set(v, unique_indices=True, indices_are_sorted=True)
+            for v in cols]
+
+
 def _ring_normals(x, rings):
     """The unit normal of each ring (its fan's vector area normalised; zero for a ring
     of fewer than three vertices, whose "normal" would be rounding noise), the vector
@@ -671,8 +680,8 @@ def _bending_3d_jvp(primals, tangents):
     along = sum(g * v for g, v in zip(g_normal, normal))
     sq = sum(v * v for v in area)
     inv = jnp.where((rings.count >= 3) & (sq > 0), jax.lax.rsqrt(jnp.where(sq > 0, sq, 1)), 0)
-    g_tri = [jnp.where(rings.active, ((g - along * v) * inv)[rings.ring], 0)
-             for g, v in zip(g_normal, normal)]
+    coef = _materialised([(g - along * v) * inv for g, v in zip(g_normal, normal)])
+    g_tri = [jnp.where(rings.active, c[rings.ring], 0) for c in coef]
     grad = _fan_gradient(g_tri, pa, pb, rings, x.shape[0])
     return value, jnp.vdot(grad, tangents[0])
 
