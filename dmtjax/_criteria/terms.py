@@ -22,13 +22,16 @@ rounding of a longer sum) and zero gradient at its padding.
 Gradients: ``angle``, ``vector``, ``area``, ``laplacian`` and ``bending`` have theirs
 written out once, in the same pass as the value (``jax.custom_jvp``): gathers over the
 neighbour table (which lists every dual edge from both its ends) and over the rings,
-sorted segment sums per ring, one scatter per coordinate at most, where autodiff would
-scatter-add at every gather (the smoothing loop's cost per step). Forward-over-reverse
-(Hessian-vector products) differentiates the written gradient; the plain formulas they
-replace are the tests' reference (``tests/helpers.py``). The fixed tables (the rings'
-slots, the pairs of rings at each dual edge) are computed from the mesh's arrays: inside
-the smoothing loop they are loop-invariant (for XLA to hoist), and they cost integer
-gathers and a few scatters, less than the gradient.
+sorted segment sums per ring, one scatter into the vertices at most, where autodiff would
+scatter-add at every gather (the smoothing loop's cost per step). XLA fuses a value's
+computation into each gather of it, so what a gather reads is computed once first: the
+positions (the solvers' projection would otherwise run again at every gathered slot), and
+per-ring coefficients (written by a scatter, which XLA does not fuse into its consumers).
+Forward-over-reverse (Hessian-vector products) differentiates the written gradient; the
+plain formulas they replace are the tests' reference (``tests/helpers.py``). The fixed
+tables (the rings' slots, the pairs of rings at each dual edge) are computed from the
+mesh's arrays: inside the smoothing loop they are loop-invariant (XLA hoists them out of
+the loop), and they cost integer gathers and a few scatters, less than the gradient.
 
 Degenerate input: two vertices may coincide (both projected onto the same point of a
 shared facet), which gives zero-length edges. Every normalisation and norm here is
@@ -460,8 +463,8 @@ def area(positions: Float[Array, "n d"], mesh: DualMesh) -> Float[Array, ""]:
     return _area_3d(positions, _rings(mesh))
 
 
-# Value and gradient written out (the gradient gathered per ring slot, one segment sum
-# over the vertices), where autodiff would scatter-add at every gather.
+# Value and gradient written out (the gradient per ring slot, one scatter into the
+# vertices), where autodiff would scatter-add at every gather.
 @jax.custom_jvp
 def _area_3d(x, rings):
     return jnp.sum(_norm_cols(_fan(x, rings)[0]))
@@ -660,8 +663,8 @@ def _normal_jumps(normal, rings, partner):
 
 
 # Summed per ring slot (each shared edge seen from both its rings, so halved); value and
-# gradient written out as gathers and sorted segment sums over the rings, one segment
-# sum over the vertices.
+# gradient written out as gathers and sorted segment sums over the rings, one scatter
+# into the vertices.
 @jax.custom_jvp
 def _bending_3d(x, rings, partner):
     jump = _normal_jumps(_ring_normals(x, rings)[0], rings, partner)
