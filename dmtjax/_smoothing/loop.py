@@ -151,15 +151,16 @@ def iterate(solver, problem, x0, *, max_steps: int, record_every: int, tol, diag
     # tol an array, traced: a new tolerance compiles nothing.
     tol = None if tol is None else jnp.asarray(tol, jnp.result_type(x0))
     max_steps, record_every = int(max_steps), int(record_every)
-    slots = len(record_steps(max_steps, record_every))
+    records = slots = len(record_steps(max_steps, record_every))
     if not traced or tol is not None:
         # The while loop: the step counts are inputs and the history has room for the next
         # power of two of records, so that runs of other lengths compile nothing new.
         slots = 1 << (slots - 1).bit_length()
         max_steps, record_every = jnp.asarray(max_steps), jnp.asarray(record_every)
+        records = jnp.asarray(records)
     with _registered(callback) as token:
         out = _run(solver, problem, x0, max_steps, record_every, tol, diagnostics,
-                   traced, jnp.asarray(token, jnp.int32), slots)
+                   traced, jnp.asarray(token, jnp.int32), records, slots)
         if not traced:  # every callback of the run made before its token is released
             out = jax.block_until_ready(out)
     x, hist, k, done, r = out
@@ -214,10 +215,12 @@ def checkpointed(steps, state, m: int, segment: int):
 
 
 @eqx.filter_jit
-def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced, token, slots):
-    """The compiled loop; ``slots`` (static) the length of the history's arrays, at least
-    the number of records; ``max_steps`` and ``record_every`` Python ints (static) for the
-    scan, arrays for the while loop."""
+def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced, token,
+         records, slots):
+    """The compiled loop; ``records`` the number of records (:func:`record_steps`),
+    ``slots`` (static) the length of the history's arrays, at least ``records``;
+    ``max_steps``, ``record_every`` and ``records`` Python ints (static) for the scan,
+    arrays for the while loop."""
     problem = diagnostics.start(problem, x0)
     state = solver.init(problem, x0)
     # The loop carries the state's arrays; the rest (optimistix' closure-converted
@@ -277,14 +280,12 @@ def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced,
 
     # One while loop whose body is traced once (the record at step 0 is its first pass,
     # with no steps): half the program to compile of a loop with a record before it.
-    # Records at 0, every record_every-th step and the last (record_steps).
-    n_rec = jnp.where(max_steps > 0, (max_steps + record_every - 1) // record_every + 1, 1)
     hist = jax.tree.map(lambda v: jnp.zeros((slots,), v.dtype),
                         jax.eval_shape(record, state, jnp.asarray(0)))
 
     def cond(carry):
         _, _, done, r, _ = carry
-        return (r < n_rec) & ~done
+        return (r < records) & ~done
 
     def body(carry):
         state, k, _, r, hist = carry

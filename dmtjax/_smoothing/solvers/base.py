@@ -36,9 +36,7 @@ class Problem(eqx.Module):
         return jax.value_and_grad(self.value)(x)
 
     def project(self, x: Float[Array, "n d"]) -> Float[Array, "n d"]:
-        # Computed once: XLA would otherwise fuse the projection into each consumer,
-        # and a criterion's gathers would evaluate it again per gathered slot.
-        return jax.lax.optimization_barrier(project_prepared(x, self.prepared))
+        return project_prepared(x, self.prepared)
 
     def corners(self) -> Float[Array, "n d+1 d"]:
         """Corners of the shrunk simplices (the feasible set of each vertex)."""
