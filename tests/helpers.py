@@ -305,10 +305,11 @@ def _ref_fan(x, mesh):
     last = k + 1 == offsets[ring + 1]
     a, b = verts, verts[jnp.where(last, offsets[ring], k + 1)]
     active = (~last | closed[ring]) & _ref_real(mesh)[a]
+    fan = active & (jnp.diff(offsets)[ring] >= 3)  # a ring of two has no fan triangle
     sums = jax.ops.segment_sum(jnp.concatenate([x[a], jnp.ones_like(x[a][:, :1])], 1), ring, p)
     centre = (sums[:, :3] / jnp.maximum(sums[:, 3:], 1))[ring]
     tri = 0.5 * jnp.cross(x[a] - centre, x[b] - centre)
-    return jnp.where(active[:, None], tri, 0), ring, a, b, active
+    return jnp.where(fan[:, None], tri, 0), ring, a, b, active
 
 
 def reference_angle(x, mesh):

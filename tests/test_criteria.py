@@ -397,6 +397,21 @@ def test_gradients_match_finite_differences(name, mesh_name):
     _check_fd(lambda y: f(y, mesh), x)
 
 
+@pytest.mark.parametrize("name", ["area", "bending"])
+def test_ring_gradients_match_finite_differences_at_open_rings(name):
+    """A ball cut by the volume's edge: open rings, 14 of two vertices, whose fan triangle
+    is identically zero; compiled, rounding left it a cross product of some 1e-17, and
+    the gradient a unit normal of noise times the edge (0.16 off the differences)."""
+    from helpers import ball
+
+    import dmtjax
+
+    mesh = dmtjax.extract_volume(ball(6)[0][:, :, :4], t_in=0.0, pad=False)
+    assert (np.diff(mesh.ring_offsets) == 2).sum() > 0
+    x = perturbed(mesh, 0.2, seed=3)
+    _check_fd(jax.jit(lambda y: fn(name)(y, mesh)), x)
+
+
 # --------------------------------------------------------------------------------------
 # Degenerate input: coincident vertices, collapsed polygons
 

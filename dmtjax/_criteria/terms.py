@@ -122,12 +122,16 @@ class _Rings(NamedTuple):
     smoothing loop they are loop-invariant). Per ring slot
     ``k``: its ring, its vertex ``a``, the vertex ``b`` of the next slot of the ring
     (cyclically), whether the segment ``(a, b)`` exists (not the missing closing segment
-    of an open ring, nor padding); per ring: its number of slots."""
+    of an open ring, nor padding), whether it has a fan triangle (``fan``: it exists and
+    its ring has three slots or more; the triangle of a ring of two is identically zero,
+    but computed, rounding would give it a unit normal of noise); per ring: its number
+    of slots."""
 
     ring: Int[Array, " k"]
     a: Int[Array, " k"]
     b: Int[Array, " k"]
     active: Bool[Array, " k"]
+    fan: Bool[Array, " k"]
     count: Int[Array, " p"]
 
 
@@ -142,7 +146,7 @@ def _rings(mesh: DualMesh) -> _Rings:
     last = k + 1 == offsets[ring + 1]
     b = verts[jnp.where(last, offsets[ring], k + 1)]
     active = (~last | closed[ring]) & _real(mesh)[verts]  # padding slots: padding vertices
-    return _Rings(ring, verts, b, active, count)
+    return _Rings(ring, verts, b, active, active & (count[ring] >= 3), count)
 
 
 def _ring_sums(v: Shaped[Array, "k ..."], rings: _Rings) -> Shaped[Array, "p ..."]:
@@ -168,13 +172,14 @@ def _cross(p: list[Array], q: list[Array]) -> list[Array]:
 def _fan(x: Float[Array, "n 3"], rings: _Rings):
     """Per ring slot, the vector area ``(x_a - c) x (x_b - c) / 2`` of the fan triangle
     of the segment ``(a, b)`` to the next slot, ``c`` the vertex mean of its ring (zero
-    for a missing segment), and the arms ``x_a - c``, ``x_b - c`` (columns)."""
+    for a missing segment and in a ring of two), and the arms ``x_a - c``, ``x_b - c``
+    (columns)."""
     x = jax.lax.optimization_barrier(x)  # computed once, not inside the gathers
     xa, xb = x[rings.a], x[rings.b]
     c = _ring_means(xa, rings)  # b is in a's ring
     pa = [xa[:, i] - c[:, i] for i in range(3)]
     pb = [xb[:, i] - c[:, i] for i in range(3)]
-    tri = [jnp.where(rings.active, 0.5 * v, 0) for v in _cross(pa, pb)]
+    tri = [jnp.where(rings.fan, 0.5 * v, 0) for v in _cross(pa, pb)]
     return tri, pa, pb
 
 
