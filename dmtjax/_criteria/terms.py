@@ -657,7 +657,8 @@ def _ring_normals(x, rings):
     area, the fan's arms (columns)."""
     tri, pa, pb = _fan(x, rings)
     area = [_ring_sums(v, rings) for v in tri]
-    normal = [jnp.where(rings.count >= 3, v, 0) for v in _unit_cols(area)]
+    # Materialised: gathered per slot (the jumps), a normal would be recomputed there.
+    normal = _materialised([jnp.where(rings.count >= 3, v, 0) for v in _unit_cols(area)])
     return normal, area, pa, pb
 
 
