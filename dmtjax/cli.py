@@ -224,10 +224,12 @@ def _read(args, path: Path, kind: str):
             pts, values = io.load_points(path)
             return pts, values, {"input": str(path), "input_kind": "points",
                                  "points": len(pts)}, None
-        values, affine = io.load_volume(path, volume=args.volume, return_affine=True)
+        values, affine = io.load_volume(path, volume=args.volume, return_affine=True,
+                                        dtype=None if args.dtype == "auto" else args.dtype)
         if args.voxel_space:
             affine = np.eye(values.ndim + 1)
         info = {"input": str(path), "input_kind": "volume", "shape": list(values.shape),
+                "dtype": values.dtype.name,
                 **({} if args.volume is None else {"volume": args.volume}),
                 "coordinates": "voxel" if args.voxel_space else "world",
                 "affine": affine.tolist()}
@@ -751,6 +753,10 @@ def _add_input(p):
                    "(N, 4) is points)")
     p.add_argument("--volume", type=int, metavar="K", help="the K-th volume (from 0) of a 4D "
                    "series")
+    p.add_argument("--dtype", choices=("auto", "float32", "float64"), default="auto",
+                   help="the precision a volume is read and smoothed in (default auto: the "
+                   "file's own, float32 for values stored as float32 or as integers of up to "
+                   "16 bits, else float64; see dmtjax.io.load_volume)")
     p.add_argument("--voxel-space", action="store_true", help="write the mesh in array "
                    "indices (voxel units) instead of the file's world coordinates (the "
                    "NIfTI affine, DICOM patient space, a PNG's picture axes)")

@@ -74,7 +74,8 @@ def _unknown(path, kinds: str, known) -> ValueError:
 # volumes
 
 
-def load_volume(path, *, volume: int | None = None, return_affine: bool = False):
+def load_volume(path, *, volume: int | None = None, return_affine: bool = False,
+                dtype=np.float64):
     """Read a 2D image or 3D volume of densities.
 
     With ``return_affine=True`` it returns ``(volume, affine)``: the ``(d+1, d+1)``
@@ -111,10 +112,17 @@ def load_volume(path, *, volume: int | None = None, return_affine: bool = False)
             the last axis the series); ``None`` for a 3D file or a series of one.
         return_affine: return ``(volume, affine)`` instead of ``(volume, spacing,
             origin)``.
+        dtype: the floating dtype of the volume: float64 (the default), float32, or None
+            for the file's own precision: float32 where the values are stored as float32
+            or as integers of up to 16 bits (which float32 holds exactly: most scans, CT
+            in Hounsfield units with an integer rescale), else float64. Smoothing runs in
+            the mesh's dtype, so a float32 volume smooths in float32 (faster, half the
+            memory). The command line reads volumes with None (``--dtype``).
 
     Returns:
-        ``(volume, affine)`` or ``(volume, spacing, origin)``: a float64 ``(n0, n1[, n2])``
-        array and a float64 ``(d+1, d+1)`` matrix, or two float64 arrays of length ``d``.
+        ``(volume, affine)`` or ``(volume, spacing, origin)``: a ``(n0, n1[, n2])`` array of
+        ``dtype`` and a float64 ``(d+1, d+1)`` matrix, or two float64 arrays of length
+        ``d``.
 
     Raises:
         FileNotFoundError: no such file.
@@ -127,6 +135,8 @@ def load_volume(path, *, volume: int | None = None, return_affine: bool = False)
     if volume is not None and (isinstance(volume, bool)
                                or not isinstance(volume, int | np.integer)):
         raise _bad(path, f"volume must be an integer, got {volume!r}")
+    if dtype is not None and np.dtype(dtype) not in (np.float32, np.float64):
+        raise _bad(path, f"dtype must be float32, float64 or None, got {dtype!r}")
     if path.is_dir():
         vol, spacing, origin, affine, axes = _read_dicom(path, volume)
     else:
@@ -136,7 +146,7 @@ def load_volume(path, *, volume: int | None = None, return_affine: bool = False)
         if suffix not in readers:
             raise _unknown(path, "volume", VOLUME_FORMATS)
         vol, spacing, origin, affine, axes = readers[suffix](path, volume)
-    vol, spacing, origin = _checked_volume(path, vol, spacing, origin)
+    vol, spacing, origin = _checked_volume(path, vol, spacing, origin, dtype)
     if return_affine:
         return vol, _affine_of(spacing, origin) if affine is None else affine
     if axes is not None:
@@ -177,7 +187,9 @@ def _index(path, shape, volume) -> tuple:
     return (..., volume)
 
 
-def _checked_volume(path, vol, spacing, origin):
+def _checked_volume(path, vol, spacing, origin, dtype=np.float64):
+    """The volume in ``dtype`` (None: float32 for float32 and integers of up to 16 bits,
+    float64 else; see :func:`load_volume`) and its spacing and origin, checked."""
     vol = np.asarray(vol)
     if vol.dtype.kind not in "biuf":
         raise _bad(path, f"volume must hold real numbers, got dtype {vol.dtype}")
@@ -185,7 +197,7 @@ def _checked_volume(path, vol, spacing, origin):
         raise _bad(path, f"volume must be a 2D or 3D array, got shape {vol.shape}")
     if vol.size == 0:
         raise _bad(path, f"volume is empty (shape {vol.shape})")
-    vol = vol.astype(np.float64)
+    vol = vol.astype(np.result_type(vol.dtype, np.float32) if dtype is None else dtype)
     if not np.all(np.isfinite(vol)):
         raise _bad(path, f"volume contains NaN or inf ({int((~np.isfinite(vol)).sum())} "
                          "voxels)")
@@ -262,7 +274,7 @@ def _read_nifti(path, volume):
                          "magnitude (np.abs) or the real part as a file of its own")
     index = _index(path, img.shape, volume)
     try:
-        data = np.asarray(img.dataobj[index], np.float64)
+        data = np.asarray(img.dataobj[index])  # as stored, scaled (float64 if scaled)
     except (OSError, EOFError, ValueError, zlib.error) as e:
         raise _bad(path, f"cannot read as NIfTI: {_one_line(e)}") from e
     if data.ndim not in (2, 3):
@@ -314,7 +326,7 @@ def _read_dicom(folder: Path, volume):
     for f in files:
         try:
             ds = pydicom.dcmread(f)
-            img = ds.pixel_array.astype(np.float64)
+            img = ds.pixel_array
             iop = np.asarray(ds.ImageOrientationPatient, np.float64)
             ipp = np.asarray(ds.ImagePositionPatient, np.float64)
             ps = np.asarray(ds.PixelSpacing, np.float64)
@@ -325,6 +337,13 @@ def _read_dicom(folder: Path, volume):
             raise _bad(f, f"a DICOM slice must be one 2D image, got shape {img.shape}")
         slope = float(getattr(ds, "RescaleSlope", 1.0))
         intercept = float(getattr(ds, "RescaleIntercept", 0.0))
+        if slope.is_integer() and intercept.is_integer() and img.dtype.kind in "biu" \
+                and img.dtype.itemsize <= 2 and abs(slope) * 2**16 + abs(intercept) < 2**24:
+            # integer values below 2^24: float32 holds them exactly
+            slope, intercept = np.float32(slope), np.float32(intercept)
+            img = img.astype(np.float32)
+        else:
+            img = img.astype(np.float64)
         thickness = float(getattr(ds, "SliceThickness", 0.0) or 0.0)
         slices.append((img * slope + intercept, iop, ipp, ps, thickness))
     img0, iop, _, ps, thickness = slices[0]

@@ -279,6 +279,28 @@ def test_nifti_meshes_in_world_coordinates(tmp_path, capsys):
         assert vol > 0  # outward, although the affine flips
 
 
+def test_volumes_smooth_in_the_files_precision(tmp_path, capsys):
+    """A float32 NIfTI is read, extracted and smoothed in float32 (the library's result on
+    the float32 volume, as written); --dtype float64 reads it in float64; both check
+    0/0."""
+    nib = pytest.importorskip("nibabel")
+    vol = ball(7)[0].astype(np.float32)
+    nib.save(nib.Nifti1Image(vol, np.eye(4)), tmp_path / "b.nii.gz")
+    out = {}
+    for dtype in ("auto", "float64"):
+        code, text, _ = run(capsys, "smooth", tmp_path / "b.nii.gz", "-o",
+                            tmp_path / f"{dtype}.ply", "--t-in", 0, "--steps", 4, "--json",
+                            "-q", "--dtype", dtype)
+        assert code == 0
+        out[dtype] = json.loads(text)
+        assert out[dtype]["after"]["inclusion_violations"] == [0, 0]
+    assert (out["auto"]["dtype"], out["float64"]["dtype"]) == ("float32", "float64")
+    ref = dmtjax.relax(dmtjax.extract_volume(vol, t_in=0.0), 4)
+    n = ref.mesh.n_vertices
+    np.testing.assert_array_equal(meshio.read(tmp_path / "auto.ply").points[:n],
+                                  np.asarray(ref.mesh.positions))
+
+
 def test_png_curves_in_picture_orientation(tmp_path, capsys):
     import matplotlib.image
 

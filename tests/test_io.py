@@ -42,6 +42,25 @@ def test_npy_and_npz_volumes_round_trip(tmp_path):
     np.testing.assert_array_equal(o, [1, 2, 3])
 
 
+def test_volume_dtype(tmp_path):
+    """dtype=None keeps the file's precision: float32 for float32 and integers of up to 16
+    bits (exact in float32), float64 for wider ones; float32/float64 force one; the
+    default stays float64; anything else is refused by name."""
+    vol = np.random.default_rng(0).integers(-3000, 3000, (3, 4, 5))
+    cases = [(vol.astype(np.float32), np.float32), (vol.astype(np.int16), np.float32),
+             (vol.astype(np.uint8), np.float32), (vol.astype(np.int32), np.float64),
+             (vol.astype(np.float64), np.float64)]
+    for i, (a, want) in enumerate(cases):
+        np.save(tmp_path / f"{i}.npy", a)
+        v = io.load_volume(tmp_path / f"{i}.npy", dtype=None)[0]
+        assert v.dtype == want, a.dtype
+        np.testing.assert_array_equal(v, a)
+        assert io.load_volume(tmp_path / f"{i}.npy")[0].dtype == np.float64
+        assert io.load_volume(tmp_path / f"{i}.npy", dtype=np.float32)[0].dtype == np.float32
+    with pytest.raises(ValueError, match="dtype must be float32, float64 or None"):
+        io.load_volume(tmp_path / "0.npy", dtype=np.int16)
+
+
 def test_nifti_round_trip(tmp_path):
     nib = pytest.importorskip("nibabel")
     vol = np.random.default_rng(1).random((4, 5, 6)).astype(np.float32)
@@ -222,6 +241,10 @@ def test_dicom_series_sorted_by_position(tmp_path):
     v, s, o = io.load_volume(tmp_path)
     assert v.shape == (5, 4, 3)  # (column, row, slice): x, y, z
     np.testing.assert_array_equal(v, imgs.transpose(2, 1, 0) - 1024.0)
+    # int16 with an integer rescale: Hounsfield units, exact in float32
+    v32 = io.load_volume(tmp_path, dtype=None)[0]
+    assert v32.dtype == np.float32
+    np.testing.assert_array_equal(v32, v)
     np.testing.assert_allclose(s, [0.8, 0.5, 2.5])
     np.testing.assert_allclose(o, [-3, 4, 10])
 
