@@ -29,7 +29,7 @@ def test_regular_tetrahedra_equal_qhull(case):
     r = np.sqrt(((g - 6.5) ** 2).sum(0))
     mask = {"dense": rng.random(r.shape) < 0.9, "sparse": rng.random(r.shape) < 0.15,
             "shell": (r > 4) & (r < 6.2), "full": np.ones(r.shape, bool)}[case]
-    pts = np.argwhere(mask)
+    pts = np.argwhere(mask).astype(np.int16)  # the dtype the hole fill passes
     w = lattice_weights(np.ravel_multi_index(pts.T, mask.shape))
     ref, _ = delaunay(_compressed(pts.astype(float)), w, strict=False)
     ours = regular_tetrahedra(pts, w)
@@ -96,7 +96,7 @@ def test_hole_fill_equals_the_qhull_construction(pad):
 def test_triangulation_takes_more_points():
     """Points inserted in two batches give the triangulation of all of them."""
     rng = np.random.default_rng(3)
-    pts = np.argwhere(rng.random((9, 10, 8)) < 0.4)
+    pts = np.argwhere(rng.random((9, 10, 8)) < 0.4).astype(np.int16)
     w = lattice_weights(np.ravel_multi_index(pts.T, (9, 10, 8)))
     first = pts[:, 0] < 5
     tri = Triangulation(pts[first], w[first])

@@ -378,7 +378,10 @@ class Triangulation:
 
     def __init__(self, P: np.ndarray, W: np.ndarray):
         n = len(P)
-        self.P, self.W = P, W
+        # Contiguous: the kernels are compiled per dtype and memory layout, and a view
+        # (a slice, a transpose) would compile them once more.
+        self.P, self.W = np.ascontiguousarray(P), np.ascontiguousarray(W)
+        P, W = self.P, self.W
         self._first = _first_tetrahedron(P)
         # The tetrahedra (corners, then neighbours: one cache line, as the walk and the
         # conflict search wait on memory), their forms and marks (another line: _form,
