@@ -653,8 +653,10 @@ def test_padding_changes_no_criterion():
             "vector", "energy", "area", "laplacian", "bending", "data")
         for name in names:
             t = criteria.get(name, **({"t_iso": 0.5} if name == "data" else {}))
-            want, gw = jax.value_and_grad(t)(jnp.asarray(mesh.positions), mesh)
-            got, gp = jax.value_and_grad(t)(jnp.asarray(padded.positions), padded)
+            # One compilation each (the value and its gradient), not one per operation.
+            both = jax.jit(jax.value_and_grad(t))
+            want, gw = both(jnp.asarray(mesh.positions), mesh)
+            got, gp = both(jnp.asarray(padded.positions), padded)
             np.testing.assert_allclose(got, want, rtol=1e-13, err_msg=name)
             np.testing.assert_allclose(gp[:n], gw, rtol=1e-12, atol=1e-14, err_msg=name)
             np.testing.assert_array_equal(gp[n:], 0, err_msg=name)
