@@ -32,7 +32,10 @@ def test_relax_gradient_wrt_points_and_iso(cloud):
         r = dmtjax.relax(mesh.with_points(p), 10, record=())
         return C.energy(r.mesh.positions, mesh) + C.data(r.mesh.positions, mesh, t_iso)
 
-    gp, gt = jax.grad(f, argnums=(0, 1))(jnp.asarray(pts), -0.01)
+    # Under jax.jit: one compilation of the loop and its gradient (eager, jax.grad compiles
+    # the forward and the backward loop apart; test_relax_gradient_through_the_thesis_bounding
+    # takes the eager path).
+    gp, gt = jax.jit(jax.grad(f, argnums=(0, 1)))(jnp.asarray(pts), -0.01)
     dp = rng.standard_normal(pts.shape) * 1e-6
     fd = central(lambda p: f(p, -0.01), pts, dp)
     np.testing.assert_allclose(float(jnp.vdot(gp, dp)), fd, rtol=1e-5)
@@ -114,7 +117,7 @@ def test_padded_volume_gradients_unrolled_and_implicit(padded):
                             tol=1e-13, record=())
         return jnp.vdot(w, r.mesh.positions)
 
-    g_relax = jax.grad(relaxed)(jnp.asarray(pts))
+    g_relax = jax.jit(jax.grad(relaxed))(jnp.asarray(pts))  # (one compilation, as above)
     g_opt = jax.grad(optimised)(jnp.asarray(pts))
     dp = rng.standard_normal(pts.shape) * 1e-6
     np.testing.assert_allclose(float(jnp.vdot(g_relax, dp)), central(relaxed, pts, dp),
