@@ -75,8 +75,9 @@ out["internal_vs_user"] = float(np.max(np.abs(x[:mesh.n_vertices] - ref[lay.orde
 w = np.random.default_rng(0).normal(size=mesh.positions.shape)
 def loss(m):
     return lambda x0: jnp.sum(w * dmtjax.relax(m.with_positions(x0), 5, record=()).mesh.positions)
-g1 = jax.grad(loss(mesh))(jnp.asarray(mesh.positions))
-g4 = jax.grad(loss(sm))(jnp.asarray(mesh.positions))
+# (Under jax.jit: one compilation each of the loop and its gradient, not two.)
+g1 = jax.jit(jax.grad(loss(mesh)))(jnp.asarray(mesh.positions))
+g4 = jax.jit(jax.grad(loss(sm)))(jnp.asarray(mesh.positions))
 out["grad"] = {"diff": float(jnp.max(jnp.abs(g1 - g4))), "norm": float(jnp.max(jnp.abs(g1)))}
 print("RESULT" + json.dumps(out))
 """
