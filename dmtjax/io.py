@@ -135,7 +135,7 @@ def load_volume(path, *, volume: int | None = None, return_affine: bool = False,
     if volume is not None and (isinstance(volume, bool)
                                or not isinstance(volume, int | np.integer)):
         raise _bad(path, f"volume must be an integer, got {volume!r}")
-    if dtype is not None and np.dtype(dtype) not in (np.float32, np.float64):
+    if dtype is not None and not _is_float_dtype(dtype):
         raise _bad(path, f"dtype must be float32, float64 or None, got {dtype!r}")
     if path.is_dir():
         vol, spacing, origin, affine, axes = _read_dicom(path, volume)
@@ -152,6 +152,14 @@ def load_volume(path, *, volume: int | None = None, return_affine: bool = False,
     if axes is not None:
         _warn_orientation(path, axes)
     return vol, spacing, origin
+
+
+def _is_float_dtype(dtype) -> bool:
+    """Whether ``dtype`` names float32 or float64 (False for anything numpy cannot read)."""
+    try:
+        return np.dtype(dtype) in (np.float32, np.float64)
+    except TypeError:
+        return False
 
 
 def _affine_of(spacing, origin) -> np.ndarray:

@@ -57,8 +57,9 @@ def test_volume_dtype(tmp_path):
         np.testing.assert_array_equal(v, a)
         assert io.load_volume(tmp_path / f"{i}.npy")[0].dtype == np.float64
         assert io.load_volume(tmp_path / f"{i}.npy", dtype=np.float32)[0].dtype == np.float32
-    with pytest.raises(ValueError, match="dtype must be float32, float64 or None"):
-        io.load_volume(tmp_path / "0.npy", dtype=np.int16)
+    for bad in (np.int16, "nonsense"):
+        with pytest.raises(ValueError, match="dtype must be float32, float64 or None"):
+            io.load_volume(tmp_path / "0.npy", dtype=bad)
 
 
 def test_nifti_round_trip(tmp_path):
