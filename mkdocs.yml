@@ -30,6 +30,7 @@ nav:
       - Extraction: benchmarks/bench_extract.md
       - Files: benchmarks/bench_write.md
       - Several devices: benchmarks/bench_shard.md
+      - Start-up: benchmarks/bench_startup.md
   - API:
       - api/index.md
       - Extraction: api/extraction.md

@@ -467,14 +467,16 @@ def _check_objective(solver: str, spec: str, terms) -> None:
 
 def _cmd_extract(args) -> dict:
     from dmtjax import io
+    from dmtjax._verification.surface import reusing
 
     io.check_mesh_path(args.output)
     _check_output(args.output)
     _check_preview(args)
     mesh, info, source = _extract(args, args.output)
-    summary = {**info, **_checks(args, mesh)}
-    with _stage(args, f"write {Path(args.output).name}"):
-        io.write_mesh(mesh, args.output, kind=args.kind, labels=_written_labels(args))
+    with reusing():  # the check's surface is the one written
+        summary = {**info, **_checks(args, mesh)}
+        with _stage(args, f"write {Path(args.output).name}"):
+            io.write_mesh(mesh, args.output, kind=args.kind, labels=_written_labels(args))
     _written(args, args.output)  # (after: a failed write leaves an earlier file as it was)
     _preview(args, mesh, source, "extracted")
     return {**summary, "output": str(args.output)}
@@ -520,6 +522,7 @@ def _check_preview(args) -> None:
 
 def _cmd_smooth(args) -> dict:
     from dmtjax import io
+    from dmtjax._verification.surface import reusing
 
     _check_steps(args.steps)
     _check_solver(args.solver)
@@ -540,10 +543,12 @@ def _cmd_smooth(args) -> dict:
     smoothed, hist, run = _run(args, mesh, args.solver, [args.criterion], args.steps,
                                args.projection)
     summary = {**info, "solver": args.solver, "criterion": args.criterion, **run,
-               "criterion_start": _value(crit, mesh), "criterion_end": _value(crit, smoothed),
-               "after": _checks(args, smoothed)}
-    with _stage(args, f"write {Path(args.output).name}"):
-        io.write_mesh(smoothed, args.output, kind=args.kind, labels=_written_labels(args))
+               "criterion_start": _value(crit, mesh), "criterion_end": _value(crit, smoothed)}
+    with reusing():  # the check's surface is the one written
+        summary["after"] = _checks(args, smoothed)
+        with _stage(args, f"write {Path(args.output).name}"):
+            io.write_mesh(smoothed, args.output, kind=args.kind,
+                          labels=_written_labels(args))
     _written(args, args.output)  # (after: a failed write leaves an earlier file as it was)
     summary["output"] = str(args.output)
     if args.history:

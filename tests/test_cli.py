@@ -58,11 +58,16 @@ def test_extract_points_to_2d_curves(files, tmp_path, capsys):
     np.testing.assert_array_equal(rows[:, 1:], np.concatenate(expect))
 
 
-def test_smooth_relax_is_dmtjax_relax(files, tmp_path, capsys):
+def test_smooth_relax_is_dmtjax_relax(files, tmp_path, capsys, monkeypatch):
+    from dmtjax._verification import surface
+
+    built = []  # the conforming surface: once, for the check and the file
+    monkeypatch.setattr(surface, "_built", lambda *a, f=surface._built: built.append(a[1])
+                        or f(*a))
     code, out, _ = run(capsys, "smooth", files / "disc.npy", "-o", tmp_path / "s.vtu",
                        "--t-in", 0, "--steps", 4, "--criterion", "energy",
                        "--history", tmp_path / "h.json", "--json")
-    assert code == 0
+    assert code == 0 and built == ["conforming"]
     s = json.loads(out)
     mesh = dmtjax.extract_volume(np.load(files / "disc.npy"), t_in=0.0)
     ref = dmtjax.relax(mesh, 4, record=("energy",))  # the CLI: the library's spacing

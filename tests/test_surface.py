@@ -203,3 +203,29 @@ def test_curves_are_the_conforming_segments():
     got = np.concatenate([np.stack([p[:-1], p[1:]], axis=1) for p in lines])
     np.testing.assert_array_equal(np.sort(got.reshape(len(got), -1), axis=0),
                                   np.sort(pts[seg].reshape(len(seg), -1), axis=0))
+
+
+def test_reusing_builds_a_meshs_surface_once(monkeypatch):
+    """Inside ``reusing()`` the same mesh's surface is built once and handed out read-only
+    (a view: the mesh's own positions stay writable); outside it, afresh each time."""
+    from dmtjax._verification import surface as surf
+
+    mesh = _cases()["disc"][0].with_positions(np.array(_cases()["disc"][0].positions))
+    other = _positions(mesh, "random")
+    calls, built = [], surf._built
+    monkeypatch.setattr(surf, "_built", lambda *a: calls.append(a[0]) or built(*a))
+    with surf.reusing():
+        first, again = dmtjax.surface(mesh), dmtjax.surface(mesh)
+        moved = dmtjax.surface(other)
+        at_x = dmtjax.surface(mesh, x=np.asarray(other.positions))
+        dmtjax.surface(mesh, kind="fan")
+    assert [c is mesh for c in calls] == [True, False, True, True]
+    assert all(a is b for a, b in zip(first, again))
+    assert not first[0].flags.writeable and not first[1].flags.writeable
+    assert mesh.positions.flags.writeable
+    for a, b in zip(moved, at_x):
+        np.testing.assert_array_equal(a, b)
+    fresh = dmtjax.surface(mesh)
+    assert len(calls) == 5 and fresh[0].flags.writeable
+    for a, b in zip(first, fresh):
+        np.testing.assert_array_equal(a, b)

@@ -259,8 +259,9 @@ def _check_rounding(far, step, dtype, what: str,
 
 
 def _per_axis(name: str, v, d: int) -> np.ndarray:
-    a = np.broadcast_to(np.asarray(v, dtype=np.float64), (d,)) if np.ndim(v) == 0 else \
-        np.asarray(v, dtype=np.float64)
+    # A writable C-contiguous array either way: the compiled kernels take it as an
+    # argument, and a broadcast (read-only, strided) one would compile another copy of each.
+    a = np.full(d, v, np.float64) if np.ndim(v) == 0 else np.array(v, dtype=np.float64)
     if a.shape != (d,):
         raise ValueError(f"{name} must be a number or have length {d}, got shape {np.shape(v)}")
     _finite(name, a)

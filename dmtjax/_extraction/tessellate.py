@@ -12,7 +12,6 @@ import itertools
 
 import numba
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from .._util.threads import CPUS, in_parallel, pieces, pool
 from .fill import (
@@ -87,6 +86,9 @@ def delaunay(points: np.ndarray, weights: np.ndarray | None = None, strict: bool
         strict: raise ValueError for a flat simplex or a point left out; ``False`` leaves
             those checks to a caller that keeps only some of the simplices.
     """
+    # Imported here: only scattered points need Qhull (a volume's run never imports it).
+    from scipy.spatial import ConvexHull, QhullError, cKDTree
+
     n, d = points.shape
     c = points.mean(axis=0)
     u = (points - c) / np.abs(points - c).max()

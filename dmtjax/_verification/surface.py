@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import threading
 from typing import TYPE_CHECKING
 
 import numba
@@ -223,10 +225,40 @@ def walls(cells, pairs, selected):
     return inverse.reshape(cells.shape), pairs, used
 
 
+_reuse = threading.local()
+
+
+@contextlib.contextmanager
+def reusing():
+    """Within the block (on this thread), :func:`surface` of one mesh object at its own
+    positions is built once, and its arrays are returned read-only: the command line
+    checks a mesh and then writes it, and nothing changes the mesh in between (a mesh's
+    NumPy positions could be changed in place, so nothing is kept outside the block)."""
+    _reuse.memo = {}
+    try:
+        yield
+    finally:
+        _reuse.memo = None
+
+
 def _network(mesh: DualMesh, kind: str, x):
-    """:func:`surface`'s points and cells, and each cell's ring."""
+    """:func:`surface`'s points and cells, and each cell's ring (once per mesh and kind
+    inside :func:`reusing`)."""
     if kind not in ("conforming", "fan"):
         raise ValueError(f"kind must be 'conforming' or 'fan', got {kind!r}")
+    memo = getattr(_reuse, "memo", None)
+    if memo is None or x is not None:
+        return _built(mesh, kind, x)
+    key = (id(mesh), kind)
+    if key not in memo:  # the mesh is kept with its entry: its id is not reused
+        out = tuple(a.view() for a in _built(mesh, kind, None))
+        for a in out:  # (views: the positions may be the mesh's own array)
+            a.setflags(write=False)
+        memo[key] = (mesh, out)
+    return memo[key][1]
+
+
+def _built(mesh: DualMesh, kind: str, x):
     x = np.asarray(mesh.positions if x is None else x, np.float64)
     n, d = mesh.n_vertices, mesh.dim
     entry, nxt, ring = _ring_links(mesh)
