@@ -136,8 +136,9 @@ def _now(token, values):
 
 
 def iterate(solver, problem, x0, *, max_steps: int, record_every: int, tol, diagnostics,
-            callback=None) -> tuple[Array, dict, int, str]:
-    """Run ``solver`` from ``x0`` for at most ``max_steps`` steps.
+            callback=None, project_start: bool = False) -> tuple[Array, dict, int, str]:
+    """Run ``solver`` from ``x0`` (with ``project_start``, from ``x0`` projected onto the
+    feasible set) for at most ``max_steps`` steps.
 
     ``diagnostics(problem, x, state) -> dict`` of scalars is recorded every
     ``record_every`` steps (and at 0 and at the end), on the problem
@@ -160,7 +161,7 @@ def iterate(solver, problem, x0, *, max_steps: int, record_every: int, tol, diag
         records = jnp.asarray(records)
     with _registered(callback) as token:
         out = _run(solver, problem, x0, max_steps, record_every, tol, diagnostics,
-                   traced, jnp.asarray(token, jnp.int32), records, slots)
+                   traced, jnp.asarray(token, jnp.int32), records, slots, project_start)
         if not traced:  # every callback of the run made before its token is released
             out = jax.block_until_ready(out)
     x, hist, k, done, r = out
@@ -207,20 +208,33 @@ def checkpointed(steps, state, m: int, segment: int):
     """``steps(state, m)`` in segments of ``segment`` steps under ``jax.checkpoint``:
     reverse differentiation keeps the state at the start of each segment and recomputes
     a segment's steps from it when its gradient is taken (one more forward pass), instead
-    of keeping every step's intermediates: O(m / segment + segment) states, not O(m)."""
-    n, rest = divmod(m, segment)
-    one = jax.checkpoint(lambda s: steps(s, segment))
-    state = jax.lax.fori_loop(0, n, lambda _, s: one(s), state)
-    return jax.checkpoint(lambda s: steps(s, rest))(state) if rest else state
+    of keeping every step's intermediates: O(m / segment + segment) states, not O(m).
+    Where ``segment`` does not divide ``m``, the last segment's steps past ``m`` leave the
+    state as it is (fewer than ``segment`` steps computed in vain): one copy of the step
+    in the program, where a shorter last segment would be a second one to compile."""
+    n = -(-m // segment)
+    if m % segment == 0:
+        one = jax.checkpoint(lambda s: steps(s, segment))
+        return jax.lax.fori_loop(0, n, lambda _, s: one(s), state)
+
+    def masked(i, s):
+        def step(j, s):
+            keep = i * segment + j < m
+            return jax.tree.map(lambda a, b: jnp.where(keep, a, b), steps(s, 1), s)
+        return jax.lax.fori_loop(0, segment, step, s)
+
+    return jax.lax.fori_loop(0, n, jax.checkpoint(masked), state)
 
 
 @eqx.filter_jit
 def _run(solver, problem, x0, max_steps, record_every, tol, diagnostics, traced, token,
-         records, slots):
+         records, slots, project_start):
     """The compiled loop; ``records`` the number of records (:func:`record_steps`),
     ``slots`` (static) the length of the history's arrays, at least ``records``;
     ``max_steps``, ``record_every`` and ``records`` Python ints (static) for the scan,
     arrays for the while loop."""
+    if project_start:  # (kept apart: fused into its uses, it would be recomputed there)
+        x0 = jax.lax.optimization_barrier(problem.project(x0))
     problem = diagnostics.start(problem, x0)
     state = solver.init(problem, x0)
     # The loop carries the state's arrays; the rest (optimistix' closure-converted

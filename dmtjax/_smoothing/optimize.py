@@ -445,11 +445,12 @@ def _on_xla(how: Plan, job: Job) -> Result:
     problem = Problem(objective, prep.device_mesh(), prep.projection(),
                       {key: prep.tables(*key) for key in job.solver.tables()},
                       jnp.asarray(prep.scale(), dtype))
-    if fn is not None:
-        x0 = _project(problem, x0)
+    # An objective's run starts from x0 projected (in the loop's program: no compilation
+    # of its own); relax's starts where the mesh is.
     x, hist, k, stop = iterate(job.solver, problem, x0, max_steps=job.max_steps,
                                record_every=job.record_every, tol=job.tol,
-                               diagnostics=Diagnostics(job.terms), callback=job.callback)
+                               diagnostics=Diagnostics(job.terms), callback=job.callback,
+                               project_start=fn is not None)
     return Result(mesh.with_positions(x[:n] if x.shape[0] != n else x), hist, k, stop,
                   "xla")
 
@@ -460,11 +461,6 @@ def _concat(x, tail, dtype):
     if isinstance(x, jax.Array):
         return jnp.concatenate([x.astype(dtype), jnp.asarray(tail, dtype)])
     return to_device(np.concatenate([np.asarray(x, dtype), np.asarray(tail, dtype)]))
-
-
-@eqx.filter_jit
-def _project(problem, x):
-    return problem.project(x)
 
 
 def _empty(how: Plan, job: Job) -> Result:
