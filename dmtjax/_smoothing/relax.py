@@ -85,7 +85,8 @@ def relax(
         iterations (:func:`dmtjax._smoothing.loop.checkpointed`): it keeps the state at
         each segment's start and one segment's intermediates at a time, O(sqrt(k))
         (about ``2 sqrt(k)`` iterations' worth) instead of O(k), and pays one more
-        forward pass.
+        forward pass (and where the segment does not divide ``k``, fewer than a segment
+        of iterations computed and discarded: one copy of the iteration to compile).
         Composes with ``jax.jit`` and ``jax.vmap`` of a function of the positions, points
         or densities (the mesh's topology closed over, concrete): a traced run takes the
         XLA loop, and its history's ``time`` is NaN.
