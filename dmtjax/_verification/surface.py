@@ -234,11 +234,12 @@ def reusing():
     positions is built once, and its arrays are returned read-only: the command line
     checks a mesh and then writes it, and nothing changes the mesh in between (a mesh's
     NumPy positions could be changed in place, so nothing is kept outside the block)."""
-    _reuse.memo = {}
+    outer = getattr(_reuse, "memo", None)  # (a block inside another shares its memo)
+    _reuse.memo = {} if outer is None else outer
     try:
         yield
     finally:
-        _reuse.memo = None
+        _reuse.memo = outer
 
 
 def _network(mesh: DualMesh, kind: str, x):
