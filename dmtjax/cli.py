@@ -542,8 +542,12 @@ def _cmd_smooth(args) -> dict:
     crit = _criterion(args.criterion, args.t_in)
     smoothed, hist, run = _run(args, mesh, args.solver, [args.criterion], args.steps,
                                args.projection)
+    if args.solver in RELAX_SOLVERS:  # it starts where the mesh is and records the ends
+        ends = (float(hist[args.criterion][0]), float(hist[args.criterion][-1]))
+    else:  # (an optimiser's first record is at its start projected into the simplices)
+        ends = (_value(crit, mesh), _value(crit, smoothed))
     summary = {**info, "solver": args.solver, "criterion": args.criterion, **run,
-               "criterion_start": _value(crit, mesh), "criterion_end": _value(crit, smoothed)}
+               "criterion_start": ends[0], "criterion_end": ends[1]}
     with reusing():  # the check's surface is the one written
         summary["after"] = _checks(args, smoothed)
         with _stage(args, f"write {Path(args.output).name}"):

@@ -78,6 +78,11 @@ def test_smooth_relax_is_dmtjax_relax(files, tmp_path, capsys, monkeypatch):
     np.testing.assert_allclose(h["energy"], ref.history["energy"], rtol=1e-12)
     assert s["steps"] == 4 and s["after"]["inclusion_violations"] == [0, 0]
     assert s["criterion_end"] == pytest.approx(h["energy"][-1], rel=1e-12)
+    # (From the history: against the criterion evaluated at the two ends.)
+    assert s["criterion_start"] == pytest.approx(
+        float(dmtjax.criteria.energy(mesh.positions, mesh)), rel=1e-12)
+    assert s["criterion_end"] == pytest.approx(
+        float(dmtjax.criteria.energy(ref.mesh.positions, mesh)), rel=1e-12)
     assert s["criterion_end"] < s["criterion_start"]
 
 
