@@ -30,7 +30,8 @@ extraction beside marching cubes at the band's middle, ``relax(mesh, 100)`` (its
 update rate against the single threshold's on the same scan), the CLI's inclusion check
 (``point_inclusion`` of every corner of an active simplex), the conforming surface, the
 file in each format, and ``dmtjax smooth scan.nii.gz -o wm.ply --t-in .. --t-out ..`` as a
-subprocess (wall time and its peak resident size), beside VTK's SurfaceNets3D + 100
+subprocess (wall time and its peak resident size; the least of three fresh processes),
+beside VTK's SurfaceNets3D + 100
 iterations at the single threshold in the same run.
 
 The compare part (issue 26, item 6; ``--part compare``): ``dmtjax compare`` as a user runs
@@ -222,8 +223,11 @@ def band_case(vol, affine, band, single, t_vtk, folder) -> dict:
         os.remove(path)
     scan = os.path.join(folder, "scan.nii.gz")
     nib.save(nib.Nifti1Image(vol, affine), scan)
-    cli = run_cli(["smooth", scan, "-o", os.path.join(folder, "wm.ply"), "--t-in", str(t_in),
-                   "--t-out", str(t_out)], folder)
+    # The least of three fresh processes, as VTK's figure (each pays the imports and
+    # numba's loading of the kernels: every run is a first run).
+    cli = min((run_cli(["smooth", scan, "-o", os.path.join(folder, "wm.ply"), "--t-in",
+                        str(t_in), "--t-out", str(t_out)], folder) for _ in range(3)),
+              key=lambda c: c["wall_s"])
     r["cli_smooth_s"], r["cli_smooth_peak"] = cli["wall_s"], cli["peak"]
     r.update(vertices=mesh.n_vertices, unknown=int((dmtjax.segment(vol, t_in, t_out) < 0)
                                                      .sum()),
