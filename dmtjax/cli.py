@@ -539,10 +539,11 @@ def _cmd_smooth(args) -> dict:
         _check_output(args.history)
     _check_preview(args)
     mesh, info, source = _extract(args, args.output)
-    crit = _criterion(args.criterion, args.t_in)
+    relaxed = args.solver in RELAX_SOLVERS  # relax starts where the mesh is, records the ends
+    crit = None if relaxed else _criterion(args.criterion, args.t_in)
     smoothed, hist, run = _run(args, mesh, args.solver, [args.criterion], args.steps,
                                args.projection)
-    if args.solver in RELAX_SOLVERS:  # it starts where the mesh is and records the ends
+    if relaxed:
         ends = (float(hist[args.criterion][0]), float(hist[args.criterion][-1]))
     else:  # (an optimiser's first record is at its start projected into the simplices)
         ends = (_value(crit, mesh), _value(crit, smoothed))
