@@ -56,6 +56,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, Shaped
 
 from .._mesh import DualMesh
 from .._util.x64 import x64_for
+from .._util.xla import materialised
 
 
 def _float64_in_float64_out(fn):
@@ -642,15 +643,6 @@ def _partners(mesh: DualMesh, rings: _Rings) -> Int[Array, " k"]:
     return jnp.where(rings.active & (first < second), other, -1)
 
 
-def _materialised(cols: list[Array]) -> list[Array]:
-    """``cols`` as they are, computed once: written by a scatter, which XLA does not fuse
-    into its consumers (fused into a per-slot gather, a per-ring column would be
-    recomputed at every slot, from all its inputs)."""
-    idx = jnp.arange(cols[0].shape[0])
-    return [jnp.zeros_like(v).at[idx].set(v, unique_indices=True, indices_are_sorted=True)
-            for v in cols]
-
-
 def _ring_normals(x, rings):
     """The unit normal of each ring (its fan's vector area normalised; zero for a ring
     of fewer than three vertices, whose "normal" would be rounding noise), the vector
@@ -658,7 +650,7 @@ def _ring_normals(x, rings):
     tri, pa, pb = _fan(x, rings)
     area = [_ring_sums(v, rings) for v in tri]
     # Materialised: gathered per slot (the jumps), a normal would be recomputed there.
-    normal = _materialised([jnp.where(rings.count >= 3, v, 0) for v in _unit_cols(area)])
+    normal = [materialised(jnp.where(rings.count >= 3, v, 0)) for v in _unit_cols(area)]
     return normal, area, pa, pb
 
 
@@ -689,7 +681,8 @@ def _bending_3d_jvp(primals, tangents):
     along = sum(g * v for g, v in zip(g_normal, normal))
     sq = sum(v * v for v in area)
     inv = jnp.where((rings.count >= 3) & (sq > 0), jax.lax.rsqrt(jnp.where(sq > 0, sq, 1)), 0)
-    coef = _materialised([(g - along * v) * inv for g, v in zip(g_normal, normal)])
+    # Materialised: gathered per slot, a per-ring column would be recomputed there.
+    coef = [materialised((g - along * v) * inv) for g, v in zip(g_normal, normal)]
     g_tri = [jnp.where(rings.active, c[rings.ring], 0) for c in coef]
     grad = _fan_gradient(g_tri, pa, pb, rings, x.shape[0])
     return value, jnp.vdot(grad, tangents[0])

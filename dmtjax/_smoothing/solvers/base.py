@@ -12,6 +12,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from ..._mesh import DualMesh
+from ..._util.xla import materialised
 from ..projection import project_prepared
 
 
@@ -36,7 +37,10 @@ class Problem(eqx.Module):
         return jax.value_and_grad(self.value)(x)
 
     def project(self, x: Float[Array, "n d"]) -> Float[Array, "n d"]:
-        return project_prepared(x, self.prepared)
+        """Each vertex projected into its simplex, materialised: a projection is many
+        operations per row, and fused into each of its consumers (a step's new point and
+        its move, a residual) it would be computed, and compiled, once per consumer."""
+        return materialised(project_prepared(x, self.prepared))
 
     def corners(self) -> Float[Array, "n d+1 d"]:
         """Corners of the shrunk simplices (the feasible set of each vertex)."""
