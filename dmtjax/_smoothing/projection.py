@@ -30,6 +30,7 @@ Both return points inside their simplex bit for bit unchanged.
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import equinox as eqx
@@ -102,6 +103,10 @@ class Prepared(eqx.Module):
         inside = lam[0] >= 0
         for lj in lam[1:]:
             inside &= lj >= 0
+        # The candidates as (n, d) rows, from the per-point decisions (columns): one
+        # expression for every coordinate, emitted once (a stack of d column expressions,
+        # each deciding anew, compiled d copies of the decisions).
+        rows = functools.partial(jnp.stack, axis=1)
         # Facets: orthogonal projection onto facet j's plane, r - lam_j grad_j / |grad_j|^2,
         # feasible when it lands in the facet (if two are, they coincide).
         oks, cands = [], []
@@ -111,8 +116,8 @@ class Prepared(eqx.Module):
             for i in range(k):
                 if i != j:
                     ok &= lam[i] - s * sum(grad[i][c] * grad[j][c] for c in range(d)) >= 0
-            oks.append(ok)
-            cands.append([r[c] - s * grad[j][c] for c in range(d)])
+            oks.append(ok[:, None])
+            cands.append(rows(r) - s[:, None] * rows(grad[j]))
         # Edges (and with them corners): the nearest clamped projection.
         pts = [[jnp.zeros_like(r[0])] * d] + [[self.rel[a * d + c] for c in range(d)]
                                               for a in range(d)]
@@ -123,19 +128,18 @@ class Prepared(eqx.Module):
             t = sum(q[c] * v[c] for c in range(d)) / sum(vc * vc for vc in v)
             t = _where_max(_where_min(t, 1), 0)
             dist = sum((q[c] - t * v[c]) ** 2 for c in range(d))
-            y = [pts[a][c] + t * v[c] for c in range(d)]
+            y = rows(pts[a]) + t[:, None] * rows(v)
             if best is None:
                 best, by = dist, y
             else:
                 closer = dist < best
                 best = jnp.where(closer, dist, best)
-                by = [jnp.where(closer, y[c], by[c]) for c in range(d)]
+                by = jnp.where(closer[:, None], y, by)
         out = by
         for ok, cand in zip(oks[::-1], cands[::-1]):
-            out = [jnp.where(ok, cand[c], out[c]) for c in range(d)]
+            out = jnp.where(ok, cand, out)
         # Points inside come back bit for bit.
-        return jnp.stack([jnp.where(inside, x[:, i], out[i] + self.c0[i]) for i in range(d)],
-                         axis=1)
+        return jnp.where(inside[:, None], x, out + rows(self.c0))
 
 
 class Orthoscheme(eqx.Module):
