@@ -191,9 +191,11 @@ class Orthoscheme(eqx.Module):
                     hi = _where_max(hi, mean[j, k])
                 lo = hi if lo is None else _where_min(lo, hi)
             z.append(_where_max(_where_min(lo, 1), 0))
-        return jnp.stack([jnp.where(inside, x[:, c],
-                                    self.v0[c] + sum(z[k] * u[k * d + c] for k in range(d)))
-                          for c in range(d)], axis=1)
+        # As (n, d) rows from the decisions z (see Prepared.project).
+        rows = functools.partial(jnp.stack, axis=1)
+        step = [rows(u[k * d:(k + 1) * d]) for k in range(d)]
+        return jnp.where(inside[:, None], x,
+                         rows(self.v0) + sum(z[k][:, None] * step[k] for k in range(d)))
 
 
 class Split(eqx.Module):
