@@ -4,8 +4,9 @@ relative optimality gap of 1e-6 on the energy criterion.
 Run: python experiments/bench_optimize.py [--quick] [--part criteria|solvers|all]
 
 Criteria (issue 26, item 2): on the MNI152 T1 template that nilearn ships (white matter at
-the single threshold 0.78, float32 as loaded) and on a 128^3 ball (float32; --quick: a
-crop of the template and a 64^3 ball), the seconds per step of FISTA and PGD on each
+the single threshold 0.78, float32 as loaded), on a 128^3 ball and on a ball of a million
+scattered points (Delaunay, general simplices; float32; --quick: a crop of the template, a
+64^3 ball, 100k points), the seconds per step of FISTA and PGD on each
 library criterion (``vector``, ``area``, ``bending``, ``laplacian``, ``energy``; ``angle``
 and the 2D forms on a 2D slice of the template), read off the compiled loop's own clock
 (``history["time"]`` between its first and last record, one record of the objective and
@@ -50,7 +51,7 @@ CRITERIA = {3: ("vector", "area", "bending", "laplacian", "energy"),
 
 def meshes(quick: bool):
     """(name, float32 mesh): the MNI152 template's white matter (3D, and its middle axial
-    slice in 2D) and a ball."""
+    slice in 2D), a ball and a ball of scattered points."""
     from nilearn.datasets import load_mni152_template
 
     vol = load_mni152_template().get_fdata(dtype=np.float32)  # shipped: no download
@@ -61,6 +62,11 @@ def meshes(quick: bool):
         vol[:, :, vol.shape[2] // 2], t_in=0.78)
     yield "MNI152 T1 white matter", dmtjax.extract_volume(vol, t_in=0.78)
     yield f"ball {n}^3", dmtjax.extract_volume(ball(n).astype(np.float32), t_in=0.0)
+    # General (Delaunay) simplices, whose projection is several times an orthoscheme's.
+    pts = np.random.default_rng(0).random((100_000 if quick else 1_000_000, 3))
+    yield f"ball of {len(pts)} scattered points", dmtjax.extract(
+        pts.astype(np.float32), (1 - np.linalg.norm(pts - 0.5, axis=1) / 0.4).astype(np.float32),
+        t_in=0.0)
 
 
 def per_step(run, steps: int, repeats: int) -> float:
