@@ -12,7 +12,7 @@ import pytest
 from helpers import child_result
 
 CHILD = r"""
-import json, sys
+import glob, json, os, re, sys
 import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
@@ -56,6 +56,11 @@ for name, f in runs.items():
     if "objective" in one.history:
         out[name]["objective"] = [float(one.history["objective"][-1]),
                                   float(many.history["objective"][-1])]
+    if name == "fista":  # the all-gathers in the step of its compiled loop (the newest)
+        dumped = glob.glob(os.environ["DUMP"] + "/*jit__run*after_optimizations.txt")
+        text = open(max(dumped)).read()
+        out[name]["step_all_gathers"] = len(re.findall(
+            r"all-gather(?:-start)?\(.*op_name=\"jit\(_run\)/while/body/while/body/", text))
 
 # What the sharded runs put on the devices: the prepared internal mesh.
 placed = dmtjax.prepare(lay.internal).device_mesh()
@@ -84,9 +89,11 @@ print("RESULT" + json.dumps(out))
 
 
 @pytest.fixture(scope="module")
-def child():
-    return child_result(CHILD, env={**os.environ, "JAX_PLATFORMS": "cpu",
-                                    "XLA_FLAGS": "--xla_force_host_platform_device_count=4"})
+def child(tmp_path_factory):
+    dump = tmp_path_factory.mktemp("hlo")  # XLA's optimised programs, read by the child
+    return child_result(CHILD, env={**os.environ, "JAX_PLATFORMS": "cpu", "DUMP": str(dump),
+                                    "XLA_FLAGS": "--xla_force_host_platform_device_count=4 "
+                                    f"--xla_dump_to={dump} --xla_dump_hlo_as_text"})
 
 
 def test_layout(child):
@@ -124,6 +131,13 @@ def test_optimize_equal_to_one_device(child, name):
     a, b = r["objective"]
     assert abs(a - b) <= 1e-10 * abs(a)
     assert r["devices"] == 4
+
+
+def test_fista_step_gathers_the_positions_only(child):
+    """A sharded FISTA step all-gathers once: the positions, for the neighbour gather.
+    (The one-device loop materialises its projection by a scatter, which XLA's SPMD
+    partitioner turned into two more all-gathers, of its indices and values.)"""
+    assert child["fista"]["step_all_gathers"] == 1
 
 
 def test_padding_stays_and_internal_order(child):

@@ -444,7 +444,7 @@ def _on_xla(how: Plan, job: Job) -> Result:
                              else v, RELAXED if fn is None else fn)
     problem = Problem(objective, prep.device_mesh(), prep.projection(),
                       {key: prep.tables(*key) for key in job.solver.tables()},
-                      jnp.asarray(prep.scale(), dtype))
+                      jnp.asarray(prep.scale(), dtype), materialise=prep.place is None)
     # An objective's run starts from x0 projected (in the loop's program: no compilation
     # of its own); relax's starts where the mesh is.
     x, hist, k, stop = iterate(job.solver, problem, x0, max_steps=job.max_steps,

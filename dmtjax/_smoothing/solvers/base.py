@@ -21,7 +21,9 @@ class Problem(eqx.Module):
     simplex. ``prepared`` holds the projection (:func:`dmtjax._smoothing.projection.prepare`),
     ``tables`` the relaxation's neighbour tables by ``(schedule, projection)`` (those the
     solver's :meth:`AbstractSolver.tables` names), ``scale`` the mean simplex edge h,
-    ``step`` the gradient step of the stationarity residual (``Diagnostics.start``)."""
+    ``step`` the gradient step of the stationarity residual (``Diagnostics.start``),
+    ``materialise`` whether :meth:`project` writes its result once (off for a sharded
+    mesh: under XLA's SPMD partitioner the scatter that does so all-gathers)."""
 
     criterion: Any  # (x, mesh) -> scalar, e.g. a dmtjax.criteria.Term
     mesh: DualMesh
@@ -29,6 +31,7 @@ class Problem(eqx.Module):
     tables: dict = eqx.field(default_factory=dict)
     scale: Any = 1.0
     step: Any = 1.0
+    materialise: bool = eqx.field(static=True, default=True)
 
     def value(self, x: Float[Array, "n d"]) -> Float[Array, ""]:
         return self.criterion(x, self.mesh)
@@ -37,10 +40,12 @@ class Problem(eqx.Module):
         return jax.value_and_grad(self.value)(x)
 
     def project(self, x: Float[Array, "n d"]) -> Float[Array, "n d"]:
-        """Each vertex projected into its simplex, materialised: a projection is many
-        operations per row, and fused into each of its consumers (a step's new point and
-        its move, a residual) it would be computed, and compiled, once per consumer."""
-        return materialised(project_prepared(x, self.prepared))
+        """Each vertex projected into its simplex, materialised (see ``materialise``): a
+        projection is many operations per row, and fused into each of its consumers (a
+        step's new point and its move, a residual) it would be computed, and compiled,
+        once per consumer."""
+        y = project_prepared(x, self.prepared)
+        return materialised(y) if self.materialise else y
 
     def corners(self) -> Float[Array, "n d+1 d"]:
         """Corners of the shrunk simplices (the feasible set of each vertex)."""
