@@ -30,7 +30,6 @@ Both return points inside their simplex bit for bit unchanged.
 
 from __future__ import annotations
 
-import functools
 import itertools
 
 import equinox as eqx
@@ -49,6 +48,14 @@ def _where_min(a, b):
 
 def _where_max(a, b):
     return jnp.where(a > b, a, b)
+
+
+def _rows(cols) -> Array:
+    """Columns ``(n,)`` as the rows of one ``(n, d)`` array. A projection's result written
+    as one expression on rows, its per-point decisions as columns (``t[:, None] * rows``),
+    is compiled once for every coordinate; a stack of ``d`` column expressions compiled
+    (and computed) the decisions ``d`` times."""
+    return jnp.stack(cols, axis=1)
 
 
 def _least(values: list) -> Array:
@@ -103,10 +110,7 @@ class Prepared(eqx.Module):
         inside = lam[0] >= 0
         for lj in lam[1:]:
             inside &= lj >= 0
-        # The candidates as (n, d) rows, from the per-point decisions (columns): one
-        # expression for every coordinate, emitted once (a stack of d column expressions,
-        # each deciding anew, compiled d copies of the decisions).
-        rows = functools.partial(jnp.stack, axis=1)
+        # The candidates as (n, d) rows from the per-point decisions (columns): see _rows.
         # Facets: orthogonal projection onto facet j's plane, r - lam_j grad_j / |grad_j|^2,
         # feasible when it lands in the facet (if two are, they coincide).
         oks, cands = [], []
@@ -117,7 +121,7 @@ class Prepared(eqx.Module):
                 if i != j:
                     ok &= lam[i] - s * sum(grad[i][c] * grad[j][c] for c in range(d)) >= 0
             oks.append(ok[:, None])
-            cands.append(rows(r) - s[:, None] * rows(grad[j]))
+            cands.append(_rows(r) - s[:, None] * _rows(grad[j]))
         # Edges (and with them corners): the nearest clamped projection.
         pts = [[jnp.zeros_like(r[0])] * d] + [[self.rel[a * d + c] for c in range(d)]
                                               for a in range(d)]
@@ -128,7 +132,7 @@ class Prepared(eqx.Module):
             t = sum(q[c] * v[c] for c in range(d)) / sum(vc * vc for vc in v)
             t = _where_max(_where_min(t, 1), 0)
             dist = sum((q[c] - t * v[c]) ** 2 for c in range(d))
-            y = rows(pts[a]) + t[:, None] * rows(v)
+            y = _rows(pts[a]) + t[:, None] * _rows(v)
             if best is None:
                 best, by = dist, y
             else:
@@ -139,7 +143,7 @@ class Prepared(eqx.Module):
         for ok, cand in zip(oks[::-1], cands[::-1]):
             out = jnp.where(ok, cand, out)
         # Points inside come back bit for bit.
-        return jnp.where(inside[:, None], x, out + rows(self.c0))
+        return jnp.where(inside[:, None], x, out + _rows(self.c0))
 
 
 class Orthoscheme(eqx.Module):
@@ -191,11 +195,10 @@ class Orthoscheme(eqx.Module):
                     hi = _where_max(hi, mean[j, k])
                 lo = hi if lo is None else _where_min(lo, hi)
             z.append(_where_max(_where_min(lo, 1), 0))
-        # As (n, d) rows from the decisions z (see Prepared.project).
-        rows = functools.partial(jnp.stack, axis=1)
-        step = [rows(u[k * d:(k + 1) * d]) for k in range(d)]
+        # As (n, d) rows from the decisions z (see _rows).
+        step = [_rows(u[k * d:(k + 1) * d]) for k in range(d)]
         return jnp.where(inside[:, None], x,
-                         rows(self.v0) + sum(z[k][:, None] * step[k] for k in range(d)))
+                         _rows(self.v0) + sum(z[k][:, None] * step[k] for k in range(d)))
 
 
 class Split(eqx.Module):
