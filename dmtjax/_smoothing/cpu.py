@@ -135,7 +135,7 @@ def _muladd(typingctx, a, b, c):
     return a(a, a, a), codegen
 
 
-@numba.njit(inline="always")
+@numba.njit(forceinline=True)
 def _facet(lj, gj0, gj1, gj2, la, ga0, ga1, ga2, lb, gb0, gb1, gb2, lc, gc0, gc1, gc2,
            zero):
     """Facet ``j`` of :func:`_general` (``l``: barycentric coordinates, ``g``: their
@@ -149,7 +149,7 @@ def _facet(lj, gj0, gj1, gj2, la, ga0, ga1, ga2, lb, gb0, gb1, gb2, lc, gc0, gc1
     return ok, s
 
 
-@numba.njit(inline="always")
+@numba.njit(forceinline=True)
 def _edge(r0, r1, r2, a0, a1, a2, b0, b1, b2, one, zero):
     """The clamped projection of ``r`` onto the edge ``a b`` of :func:`_general`: its
     squared distance and the point."""
@@ -162,7 +162,7 @@ def _edge(r0, r1, r2, a0, a1, a2, b0, b1, b2, one, zero):
     return e0 * e0 + e1 * e1 + e2 * e2, a0 + t * v0, a1 + t * v1, a2 + t * v2
 
 
-@numba.njit(nogil=True)
+@numba.njit(nogil=True, _nrt=False)
 def _edges(r0, r1, r2, g, k, l0, l1, l2, l3, one, zero):
     """The edge part of :func:`_general` (``r`` relative to corner 0, ``l`` its
     barycentric coordinates): the closest point of the edges, relative to corner 0. (A
@@ -246,13 +246,20 @@ def _general(t0, t1, t2, c00, c01, c02, g, k, one, zero):
 # The general projection inlined into the steps (called from them, as a function of its
 # own, the band's steps took longer), called elsewhere (inlined everywhere, the kernels
 # took four times as long to compile).
-_general_inlined = numba.njit(inline="always")(_general)
-_general_called = numba.njit(nogil=True)(_general)
+#
+# The functions of a step are inlined by LLVM (``forceinline``: its alwaysinline
+# attribute), not by numba, and take no reference counts (``_nrt=False``: they only read
+# and write arrays they are given). The same code, the same bits, but inlined by numba
+# (``inline="always"``, which copies and retypes their IR at each site) the steps took half
+# as long again and their cold compile nearly twice as long; inlined by LLVM with
+# reference counts, the steps took 1.5-2 times as long.
+_general_inlined = numba.njit(forceinline=True, _nrt=False)(_general)
+_general_called = numba.njit(nogil=True, _nrt=False)(_general)
 
 
 def _projection(general):
     """:func:`_project` with ``general`` (a compilation of :func:`_general`)."""
-    @numba.njit(inline="always")
+    @numba.njit(forceinline=True, _nrt=False)
     def project(t0, t1, t2, v, code, o, g, i, one, zero):
         """The exact projection of one point into row ``i``'s simplex (:class:`Tables`' ``(v,
         code, o, g)``; ``one``, ``zero`` in their dtype): for an orthoscheme
@@ -296,7 +303,7 @@ _project = _projection(_general_called)
 _project_inlined = _projection(_general_inlined)
 
 
-@numba.njit(inline="always")
+@numba.njit(forceinline=True, _nrt=False)
 def _move(src, i, nb, inv_cnt, v, code, o, g, omega, over, one, zero):
     """Row ``i``'s new position: its neighbours' centroid in ``src`` (rows ``n + 1``, the
     last zero; ``nb`` is ``n`` for none), moved ``omega`` of the way from its ``src``
