@@ -265,8 +265,8 @@ def _projection(general):
         code, o, g)``; ``one``, ``zero`` in their dtype): for an orthoscheme
         ``Orthoscheme.project``, the same operations in the same order (with XLA's
         contractions, :func:`_muladd`), else :func:`_general`. (Arrays are indexed, not sliced
-        nor unpacked from a tuple, in the loops: each view or unpacking costs atomic reference
-        counts, which threads then contend for.)"""
+        nor unpacked from a tuple, in the loops: in a function with reference counts, each
+        view or unpacking costs atomic ones, which threads then contend for.)"""
         c = code[i]
         if c < 0:
             return general(t0, t1, t2, v[i, 0], v[i, 1], v[i, 2], g, -1 - c, one, zero)
