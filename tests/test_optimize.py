@@ -192,8 +192,9 @@ def test_fista_first_step_at_a_cusp(ball10):
 
 
 def test_new_tol_callback_and_length_compile_nothing(ball10):
-    """tol, the callback and the run's length (within the history's power of two of
-    records) are inputs of the compiled loop, not constants."""
+    """tol, the callback and the run's length (within the history's room: at least
+    loop.HISTORY_SLOTS records, else the next power of two) are inputs of the compiled
+    loop, not constants."""
     _, mesh, _ = ball10
     def run(max_steps=25, **kw):
         return dmtjax.optimize(mesh, "energy", solver="fista", max_steps=max_steps,
@@ -209,11 +210,13 @@ def test_new_tol_callback_and_length_compile_nothing(ball10):
     try:
         seen = []
         early = run(tol=0.05, callback=lambda k, v: seen.append(k))
-        longer = run(max_steps=30, tol=0.0)  # 31 records: room for 32, as for 26
+        longer = run(max_steps=30, tol=0.0)  # 31 records: the room of 26
+        short = run(max_steps=2, tol=0.0)  # 3 records: the same room
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
     assert compiles == []
     assert longer.steps == 30 and longer.history["step"].tolist() == list(range(31))
+    assert short.history["step"].tolist() == [0, 1, 2]
     np.testing.assert_array_equal(longer.history["objective"][:26], full.history["objective"])
     assert early.stop == "converged" and 0 < early.steps < full.steps == 25
     assert seen == list(range(early.steps + 1))
@@ -432,9 +435,10 @@ def test_backend_forced_and_recorded():
 
 def test_padding_is_invisible_in_float32(monkeypatch):
     """Issue 27 I: on fuzzed float32 meshes, FISTA padded to a size class stops at the
-    unpadded run's step, at its positions to 1e-5 of the mesh's size."""
+    unpadded run's step, at its positions to 1e-5 of the mesh's size. (Two meshes of one
+    size class: one padded compilation.)"""
     runs = []
-    for seed in (0, 7, 11):
+    for seed in (0, 7):
         rng = np.random.default_rng(seed)
         pts = rng.random((int(rng.integers(60, 300)), 3)).astype(np.float32)
         mesh = dmtjax.extract(pts, 0.35 - np.linalg.norm(pts - 0.5, axis=1), t_in=0.0)

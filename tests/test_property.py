@@ -359,8 +359,9 @@ def test_cache_keeps_no_tracer():
         "gauss-seidel": lambda m: dmtjax.relax(m, 3, schedule="gauss-seidel"),
         "sor": lambda m: dmtjax.optimize(m, "energy", solver="sor", max_steps=20),
         "record area": lambda m: dmtjax.relax(m, 3, record=("area",)),
-        "thesis": lambda m: dmtjax.relax(m, 3, schedule="gauss-seidel", projection="thesis"),
-        "callable": lambda m: dmtjax.optimize(m, objective, max_steps=20),
+        "thesis": lambda m: dmtjax.relax(m, 3, schedule="gauss-seidel", projection="thesis",
+                                         record=()),
+        "callable": lambda m: dmtjax.optimize(m, objective, max_steps=20, record=()),
     }
     want = {name: np.asarray(call(mesh).mesh.positions) for name, call in calls.items()}
     traces = {  # (Tracing alone where it reaches the same parts: no compilation.)

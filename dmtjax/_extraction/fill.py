@@ -468,9 +468,12 @@ def _first_tetrahedron(P):
 @numba.njit(cache=True, nogil=True)
 def _start(P, W, T, H, first, inf):
     """The first tetrahedron and the 4 infinite ones on its facets in ``T``; returns 5."""
-    T[0, :4] = first
+    # (Element by element here and below: an array assigned to a slice compiles the
+    # shape check's error message, seconds of numba compilation.)
+    for s in range(5):
+        for i in range(4):
+            T[s, i] = first[i]
     for j in range(4):  # corner j replaced by the infinite vertex, two others swapped
-        T[1 + j, :4] = first
         T[1 + j, j] = inf
         a, b = (j + 1) % 4, (j + 2) % 4
         T[1 + j, a], T[1 + j, b] = T[1 + j, b], T[1 + j, a]
@@ -493,7 +496,8 @@ def _finite(T, n_tets, inf):
     m = 0
     for t in range(n_tets):
         if T[t, 0] >= 0 and _infinite_at(T, t, inf) < 0:
-            out[m] = T[t, :4]
+            for i in range(4):
+                out[m, i] = T[t, i]
             m += 1
     return out
 

@@ -103,7 +103,8 @@ def _stl_records(x, t, out, a, b):
         rec[0], rec[1], rec[2] = n0, n1, n2
         for j in range(3):
             rec[3 + j], rec[6 + j], rec[9 + j] = p[j], q[j], r[j]
-        out[25 * i:25 * i + 24] = words
+        for j in range(24):  # (element by element: a slice assignment compiles its shape
+            out[25 * i + j] = words[j]  # check's error message, seconds of compilation)
         out[25 * i + 24] = 0
 
 

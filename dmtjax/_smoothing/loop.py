@@ -75,6 +75,11 @@ def objective_as(name: str, callback):
     return lambda step, values: callback(step, {**values, name: values["objective"]})
 
 
+#: The least length of the compiled loop's history arrays (see :func:`iterate`): every
+#: run of up to this many records shares one compilation.
+HISTORY_SLOTS = 64
+
+
 def record_steps(max_steps: int, record_every: int) -> np.ndarray:
     """The steps at which the loop records: 0, every ``record_every``-th, and the last."""
     return np.unique(np.r_[np.arange(0, max_steps, record_every), max_steps])
@@ -155,8 +160,9 @@ def iterate(solver, problem, x0, *, max_steps: int, record_every: int, tol, diag
     records = slots = len(record_steps(max_steps, record_every))
     if not traced or tol is not None:
         # The while loop: the step counts are inputs and the history has room for the next
-        # power of two of records, so that runs of other lengths compile nothing new.
-        slots = 1 << (slots - 1).bit_length()
+        # power of two of records, at least HISTORY_SLOTS, so that runs of other lengths
+        # compile nothing new (a few scalars per record: room costs next to nothing).
+        slots = max(HISTORY_SLOTS, 1 << (slots - 1).bit_length())
         max_steps, record_every = jnp.asarray(max_steps), jnp.asarray(record_every)
         records = jnp.asarray(records)
     with _registered(callback) as token:
