@@ -908,9 +908,12 @@ def main(argv=None) -> int:
         except _UsageError as e:
             print(f"dmtjax: error: {e} (see dmtjax {args.command} --help)", file=sys.stderr)
             return 2
-    import matplotlib
-
-    matplotlib.use("Agg")
+    # Pictures without a display. Not imported here (a fifth of a second on every command,
+    # most draw nothing): the backend for when a command imports it.
+    if "matplotlib" in sys.modules:
+        sys.modules["matplotlib"].use("Agg")
+    else:
+        os.environ["MPLBACKEND"] = "Agg"
     args.progress = None if args.quiet else "bars" if sys.stderr.isatty() else "lines"
     args.created = []  # what the command wrote, removed if it fails
     for name in ("voxel_space", "no_check", "preview", "labels"):

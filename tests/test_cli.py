@@ -466,17 +466,23 @@ def test_a_registered_solver_runs_in_optimize_and_compare(files, tmp_path, capsy
     assert code != 0 and "unknown solver 'fixed'" in err
 
 
-def test_help_does_not_import_jax():
+def test_help_does_not_import_jax(tmp_path):
+    """--help imports neither JAX nor matplotlib, and a command that draws nothing does
+    not import matplotlib."""
     import sys
     from pathlib import Path
 
     root = Path(dmtjax.__file__).parents[1]  # the package under test, not an installed one
+    np.save(tmp_path / "b.npy", ball(5)[0])
     code = ("import sys; from dmtjax import cli; cli.main(['smooth', '--help']); "
-            "print('jax' in sys.modules, 'matplotlib' in sys.modules)")
+            "print('jax' in sys.modules, 'matplotlib' in sys.modules); "
+            "cli.main(['extract', 'b.npy', '-o', 'b.ply', '--t-in', '0', '-q']); "
+            "print('matplotlib' in sys.modules)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                       timeout=60, cwd=root, env={"PYTHONPATH": str(root), "PATH": ""})
+                       timeout=120, cwd=tmp_path, env={"PYTHONPATH": str(root), "PATH": ""})
     assert r.returncode == 0, r.stderr
-    assert "--voxel-space" in r.stdout and r.stdout.splitlines()[-1] == "False False"
+    assert "--voxel-space" in r.stdout and "False False\n" in r.stdout
+    assert r.stdout.splitlines()[-1] == "False" and (tmp_path / "b.ply").exists()
 
 
 def test_console_script_help():

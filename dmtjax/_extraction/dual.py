@@ -498,6 +498,9 @@ def build(coords, point_ids, labels, densities, neighbors, simplex_ids, corners,
     n, k, d = coords.shape
     if n == 0:
         return empty_mesh(d, coords.dtype)
+    # One layout and index type from every tessellation: one compilation of each kernel.
+    coords, labels = np.ascontiguousarray(coords), np.ascontiguousarray(labels)
+    neighbors = np.ascontiguousarray(neighbors, np.int32 if n < 2**31 else np.int64)
     nb, open_ends, edges, positions = _facets_edges_centroids(coords, labels, neighbors)
     if d == 3:
         rings = _rings_3d(labels, nb, point_ids, kuhn_perm, open_ends)

@@ -60,7 +60,7 @@ def colouring(mesh: DualMesh) -> Int[np.ndarray, " n"]:
 def _two_colouring(nb: Int[np.ndarray, "n k"]) -> Int[np.ndarray, " n"] | None:
     """The parity of each vertex's graph distance to its component's first vertex, or
     None if some edge joins two vertices of equal parity (the graph is not bipartite)."""
-    side, ok = _bfs_parity(nb)
+    side, ok = _bfs_parity(np.ascontiguousarray(nb, np.int32 if len(nb) < 2**31 else np.int64))
     return side if ok else None
 
 

@@ -39,7 +39,7 @@ import numba
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._util.threads import in_parallel, pieces
+from .._util.threads import in_parallel, pieces, read_only
 
 
 def _where_min(a, b):
@@ -323,7 +323,8 @@ def prepare(simplices: Float[Array, "n d+1 d"], margin: float = 0.0, dtype=None)
     if n == 0:
         return _cast(_general(shrink(s.astype(dtype), margin), np), dtype)
     eps = np.finfo(s.dtype if s.dtype.kind == "f" else np.float64).eps
-    sd = s.astype(dtype, copy=False)
+    s = read_only(s)
+    sd = read_only(s, dtype)
     packed = np.empty((n, d + d * d + d * (d + 1) // 2), dtype)
     choice = np.empty(n, np.int64)
     in_parallel(_orthoscheme_rows, pieces(0, n), s, sd, dtype.type(1.0 - k * margin), eps,

@@ -89,6 +89,18 @@ def pieces(lo: int, hi: int) -> np.ndarray:
     return np.stack([a, np.minimum(a + ROWS, hi)], axis=1)
 
 
+def read_only(a, dtype=None) -> np.ndarray:
+    """``a`` as a C-contiguous read-only NumPy array (a view where it is one already): a
+    kernel's input, so that it compiles one numba signature whether the caller's array is
+    writable or not (arrays from JAX and the memoised surface are read-only) and
+    whatever its layout."""
+    a = np.ascontiguousarray(a, dtype)
+    if a.flags.writeable:
+        a = a.view()
+        a.flags.writeable = False
+    return a
+
+
 def in_parallel(fn, ranges: np.ndarray, *args) -> list:
     """``fn(*args, a, b)`` over the row ranges ``ranges`` ``(m, 2)``, on all cores; the
     results in the ranges' order."""

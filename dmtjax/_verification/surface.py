@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 import numba
 import numpy as np
 
-from .._util.threads import in_parallel, pieces
+from .._util.threads import in_parallel, pieces, read_only
 
 if TYPE_CHECKING:  # annotations only: DualMesh.surface() calls this module
     from .._mesh import DualMesh
@@ -63,8 +63,9 @@ def _crossings(mesh: DualMesh, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     m, d = len(e), mesh.dim
     points, inside = np.empty((m, d)), np.empty(m, bool)
     if m:
-        in_parallel(_crossing_rows, pieces(0, m), x, np.asarray(mesh.simplices, np.float64),
-                    e, np.asarray(mesh.neighbors), _FACET_EPS, points, inside)
+        in_parallel(_crossing_rows, pieces(0, m), read_only(x, np.float64),
+                    read_only(mesh.simplices, np.float64), read_only(e, np.int32),
+                    read_only(mesh.neighbors, np.int32), _FACET_EPS, points, inside)
     return points, inside
 
 

@@ -9,7 +9,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .._mesh import DualMesh
-from .._util.threads import in_parallel, pieces
+from .._util.threads import in_parallel, pieces, read_only
 from .surface import _one_label, _ring_links, barycentric_np, surface
 
 
@@ -91,10 +91,16 @@ def _normalised_volume(pts, cells) -> tuple[float, int]:
     if len(cells) == 0:
         return 0.0, 0
     p, e = _normalised(pts)
-    p = p[cells]
+    # Coordinate by coordinate, ``(m, d)`` corners each: the triple products without
+    # np.cross' temporaries (twice as fast on a brain's surface).
+    x, y, *z = (p[:, k][cells] for k in range(pts.shape[1]))
     if pts.shape[1] == 2:
-        return float(np.sum(p[:, 0, 0] * p[:, 1, 1] - p[:, 1, 0] * p[:, 0, 1]) / 2), e
-    return float(np.einsum("ni,ni->n", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6), e
+        return float(np.sum(x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0]) / 2), e
+    z = z[0]
+    v = x[:, 0] * (y[:, 1] * z[:, 2] - z[:, 1] * y[:, 2]) \
+        + y[:, 0] * (z[:, 1] * x[:, 2] - x[:, 1] * z[:, 2]) \
+        + z[:, 0] * (x[:, 1] * y[:, 2] - y[:, 1] * x[:, 2])
+    return float(v.sum() / 6), e
 
 
 def _bounds(pts):
@@ -250,8 +256,7 @@ def _crossings(p, cells, q):
     The grid has about one query per cell (its side from the queries' projected box and
     count), no more cells than queries; the surface's cells run in fixed ranges on all
     cores, each returning its crossings."""
-    p, q = np.ascontiguousarray(p, np.float64), np.ascontiguousarray(q, np.float64)
-    cells = np.ascontiguousarray(cells, np.int64)
+    p, q, cells = read_only(p, np.float64), read_only(q, np.float64), read_only(cells, np.int64)
     n = len(q)
     if n == 0 or len(cells) == 0:
         return np.zeros(n, np.int64)
@@ -263,7 +268,7 @@ def _crossings(p, cells, q):
     cell, offsets = _query_grid(q, box[0], box[2], h, ny, nz)
     order = np.argsort(cell, kind="stable")
     hits = in_parallel(_crossings_rows, pieces(0, len(cells)), p, cells,
-                       np.ascontiguousarray(q[order]), box, h, ny, nz, offsets)
+                       read_only(q[order]), box, h, ny, nz, offsets)
     w = np.empty(n, np.int64)
     w[order] = np.bincount(np.concatenate([i for i, _ in hits]), minlength=n,
                            weights=np.concatenate([s for _, s in hits])).astype(np.int64)
