@@ -11,7 +11,7 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from .._mesh import DualMesh
-from .._util.threads import in_parallel, pieces, pool
+from .._util.threads import in_turn, pieces, pool
 from .affine import check_affine, mapped
 from .dual import build, empty_mesh
 from .segment import as_native, check_thresholds, segment
@@ -437,26 +437,52 @@ def _in_memory_order(vol: np.ndarray):
 # One gather per simplex corner; in NumPy the same took a dozen passes over the corners
 # (a fifth of a brain's single-threshold extraction), so it is compiled (numba).
 @numba.njit(cache=True, nogil=True, inline="always")
-def _put_point(t, j, idx, xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill, origin,
-               spacing):
-    """Corner j of simplex t is lattice point ``idx``: its position, density and input
-    index (-1: padding)."""
-    vflat, at, valid = 0, 0, True
+def _put_point(t, j, idx, xyz, inputs, vol_shape, pad, origin, spacing):
+    """Corner j of simplex t is lattice point ``idx``: its position and input index (-1:
+    padding)."""
+    vflat, valid = 0, True
     for a in range(len(idx)):
         xyz[t, j, a] = origin[a] + idx[a] * spacing[a]
         vi = idx[a] - pad
         valid = valid and 0 <= vi < vol_shape[a]
         vflat = vflat * vol_shape[a] + vi
-        at += vi * vol_strides[a]
     inputs[t, j] = vflat if valid else -1
-    dens[t, j] = vol[at] if valid else fill
+
+
+# The corners' densities apart from their positions, in a kernel of their own: it alone
+# compiles once per volume dtype (uint8, int16, float32, ...), where the simplices'
+# kernels compile once per mesh dtype.
+@numba.njit(cache=True, nogil=True)
+def _density_rows(vol, vol_strides, vol_shape, inv_shape, inputs, fill, dens, lo, hi):
+    """Rows ``[lo, hi)`` of ``dens``: the volume's value at each corner's input index
+    ``inputs`` (flat, C order; ``vol`` in memory order, its strides ``vol_strides`` in
+    elements), ``fill`` at padding (-1)."""
+    for t in range(lo, hi):
+        for j in range(inputs.shape[1]):
+            f = inputs[t, j]
+            if f < 0:
+                dens[t, j] = fill
+                continue
+            at = 0
+            for a in range(len(vol_shape) - 1, -1, -1):
+                f, r = _divmod(f, vol_shape[a], inv_shape[a])
+                at += r * vol_strides[a]
+            dens[t, j] = vol[at]
+
+
+def _corner_phases(kernel, n, args, vol, vol_strides, vol_shape, fill, inputs, dens):
+    """``kernel`` over simplices ``[0, n)``, then their corners' densities
+    (:func:`_density_rows`), on the pool's threads for one wake-up."""
+    rows = pieces(0, n)
+    in_turn([(kernel, rows, args), (_density_rows, rows, (
+        vol, vol_strides, vol_shape, 1.0 / vol_shape, inputs, fill, dens))])
 
 
 @numba.njit(cache=True, nogil=True)
-def _kuhn_corner_rows(corner, cell_coords, shape, vol, vol_strides, vol_shape, pad, fill,
-                      origin, spacing, out, lo, hi):
-    """Simplices ``[lo, hi)`` of ``_kuhn_corner_data`` into ``out``."""
-    xyz, pts, dens, inputs = out
+def _kuhn_corner_rows(corner, cell_coords, shape, vol_shape, pad, origin, spacing, out, lo,
+                      hi):
+    """Simplices ``[lo, hi)`` of ``_kuhn_corner_data`` into ``out`` (but densities)."""
+    xyz, pts, inputs = out
     k, d = corner.shape[1], cell_coords.shape[1]
     idx = np.empty(d, np.int64)
     for t in range(lo, hi):
@@ -467,8 +493,7 @@ def _kuhn_corner_rows(corner, cell_coords, shape, vol, vol_strides, vol_shape, p
                 idx[a] = cell_coords[c, a] + ((b >> (d - 1 - a)) & 1)
                 flat = flat * shape[a] + idx[a]
             pts[t, j] = flat
-            _put_point(t, j, idx, xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill,
-                       origin, spacing)
+            _put_point(t, j, idx, xyz, inputs, vol_shape, pad, origin, spacing)
 
 
 def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, pad, fill,
@@ -478,14 +503,15 @@ def _kuhn_corner_data(corner, cell_coords, shape, vol, vol_strides, vol_shape, p
     b's binary digits, most significant first, are its offsets along the axes). ``vol``
     is the volume's data in memory order, ``vol_strides`` its strides in elements.
     Positions are ``origin + index * spacing`` in float64, then rounded to ``dtype``.
-    The simplices are written on the pool's threads (``threads.in_parallel``)."""
+    The simplices are written on the pool's threads (``threads.in_turn``)."""
     (n, k), d = corner.shape, cell_coords.shape[1]
     ids = np.int32 if np.prod(shape) < 2**31 else np.int64
-    out = (_empty((n, k, d), dtype), _empty((n, k), ids), _empty((n, k), dtype),
-           _empty((n, k), np.int64))
-    in_parallel(_kuhn_corner_rows, pieces(0, n), corner, cell_coords, shape, vol, vol_strides,
-                vol_shape, pad, fill, origin, spacing, out)
-    return out
+    xyz, pts, dens, inputs = (_empty((n, k, d), dtype), _empty((n, k), ids),
+                              _empty((n, k), dtype), _empty((n, k), np.int64))
+    _corner_phases(_kuhn_corner_rows, n, (corner, cell_coords, shape, vol_shape, pad, origin,
+                                          spacing, (xyz, pts, inputs)),
+                   vol, vol_strides, vol_shape, fill, inputs, dens)
+    return xyz, pts, dens, inputs
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -518,10 +544,11 @@ def _divmod(f, n, inv):
 # reordering and the corners' data took a dozen passes over the holes' simplices (a
 # fifth of a brain's band extraction, hole fill aside).
 @numba.njit(cache=True, nogil=True)
-def _band_rows(kuhn, rows, labels, shape, inv_shape, vol, vol_strides, vol_shape, pad,
-               fill, origin, spacing, out, lo, hi):
-    """Simplices ``[lo, hi)`` of a band (see ``_band_simplices``) into ``out``."""
-    s, lab, facets, xyz, dens, inputs = out
+def _band_rows(kuhn, rows, labels, shape, inv_shape, vol_shape, pad, origin, spacing, out,
+               lo, hi):
+    """Simplices ``[lo, hi)`` of a band (see ``_band_simplices``) into ``out`` (but
+    densities)."""
+    s, lab, facets, xyz, inputs = out
     nk, k = len(kuhn), kuhn.shape[1]
     d = k - 1
     x = np.empty((k, d), np.int64)
@@ -530,11 +557,9 @@ def _band_rows(kuhn, rows, labels, shape, inv_shape, vol, vol_strides, vol_shape
             f = s[t, j] = kuhn[t, j] if t < nk else rows[t - nk, j]
             for a in range(d - 1, -1, -1):
                 f, x[j, a] = _divmod(f, shape[a], inv_shape[a])
-            _put_point(t, j, x[j], xyz, dens, inputs, vol, vol_strides, vol_shape, pad, fill,
-                       origin, spacing)
+            _put_point(t, j, x[j], xyz, inputs, vol_shape, pad, origin, spacing)
         if t >= nk and _det(x, d) < 0:
             s[t, d - 1], s[t, d] = s[t, d], s[t, d - 1]
-            dens[t, d - 1], dens[t, d] = dens[t, d], dens[t, d - 1]
             inputs[t, d - 1], inputs[t, d] = inputs[t, d], inputs[t, d - 1]
             for a in range(d):
                 xyz[t, d - 1, a], xyz[t, d, a] = xyz[t, d, a], xyz[t, d - 1, a]
@@ -561,15 +586,18 @@ def _band_simplices(kuhn, rows, labels, shape, vol, vol_strides, vol_shape, pad,
     corners' labels, whether each facet is active (the corners other than its own carry
     two labels or more), and each corner's position, density and input index (see
     ``_kuhn_corner_data``). The simplices are independent: on the pool's
-    threads (``threads.in_parallel``).
+    threads (``threads.in_turn``).
     """
     (n, k), d = (len(kuhn) + len(rows), kuhn.shape[1]), kuhn.shape[1] - 1
     ids = np.int32 if np.prod(shape) < 2**31 else np.int64
-    out = (_empty((n, k), ids), _empty((n, k), labels.dtype), _empty((n, k), np.bool_),
-           _empty((n, k, d), dtype), _empty((n, k), dtype), _empty((n, k), np.int64))
-    in_parallel(_band_rows, pieces(0, n), kuhn, rows, labels, shape, 1.0 / shape, vol,
-                vol_strides, vol_shape, pad, fill, origin, spacing, out)
-    return out
+    s, lab, facets = (_empty((n, k), ids), _empty((n, k), labels.dtype),
+                      _empty((n, k), np.bool_))
+    xyz, dens, inputs = (_empty((n, k, d), dtype), _empty((n, k), dtype),
+                         _empty((n, k), np.int64))
+    _corner_phases(_band_rows, n, (kuhn, rows, labels, shape, 1.0 / shape, vol_shape, pad,
+                                   origin, spacing, (s, lab, facets, xyz, inputs)),
+                   vol, vol_strides, vol_shape, fill, inputs, dens)
+    return s, lab, facets, xyz, dens, inputs
 
 
 def _volume_with_unknowns(labels, vol, pad, fill, spacing, origin, dtype) -> DualMesh:

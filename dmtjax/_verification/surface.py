@@ -296,10 +296,10 @@ def _hubs(mesh: DualMesh, x: np.ndarray) -> np.ndarray:
     verts = np.asarray(mesh.ring_vertices)
     first = verts[offsets[:-1]]
     ab = np.asarray(mesh.ring_edge)[offsets[:-1]]
-    s = np.asarray(mesh.simplices, np.float64)[first]
-    a = s[np.arange(len(first)), ab[:, 0]]
-    b = s[np.arange(len(first)), ab[:, 1]]
+    s = np.asarray(mesh.simplices)  # (the two corners gathered, then in float64)
+    a = s[first, ab[:, 0]].astype(np.float64)
+    ba = s[first, ab[:, 1]].astype(np.float64) - a
     mean = np.add.reduceat(x[verts], offsets[:-1], axis=0) / np.diff(offsets)[:, None]
-    t = np.einsum("nd,nd->n", mean - a, b - a) / np.einsum("nd,nd->n", b - a, b - a)
+    t = np.einsum("nd,nd->n", mean - a, ba) / np.einsum("nd,nd->n", ba, ba)
     t = np.clip(t, _EPS, 1 - _EPS)
-    return a + t[:, None] * (b - a)
+    return a + t[:, None] * ba
