@@ -70,11 +70,18 @@ def components(mesh: DualMesh) -> tuple[int, Int[np.ndarray, " n"]]:
 
 def vertices_in_simplices(mesh: DualMesh, tol: float = 0.0) -> Bool[np.ndarray, " n"]:
     """Whether each vertex lies in its simplex: every barycentric coordinate >= -tol."""
-    if mesh.n_vertices == 0:
-        return np.zeros(0, bool)
-    lam = barycentric_np(np.asarray(mesh.positions, np.float64),
-                         np.asarray(mesh.simplices, np.float64))
-    return lam.min(axis=1) >= -tol
+    n = mesh.n_vertices
+    x, s = np.asarray(mesh.positions), np.asarray(mesh.simplices)
+    inside = np.empty(n, bool)
+    for a in range(0, n, _CHUNK):  # in float64 by chunks: no float64 copy of the mesh
+        b = min(a + _CHUNK, n)
+        lam = barycentric_np(x[a:b].astype(np.float64), s[a:b].astype(np.float64))
+        inside[a:b] = lam.min(axis=1) >= -tol
+    return inside
+
+
+#: Rows per chunk of :func:`vertices_in_simplices` (a few MiB of temporaries each).
+_CHUNK = 1 << 16
 
 
 def signed_volume(mesh: DualMesh, kind: str = "conforming") -> float:
