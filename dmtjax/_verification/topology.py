@@ -488,7 +488,7 @@ def measure(mesh: DualMesh, points: Float[np.ndarray, "N d"] | None = None,
     if (points is None) != (labels is None):
         raise ValueError("give both points and labels, or neither")
     # The checks that do not need the surface run on threads of their own while this one
-    # builds it (their NumPy and SciPy work releases the GIL: a third less time on a
+    # builds it (their NumPy and SciPy work releases the GIL: a quarter less time on a
     # brain's band on 2 cores); each is computed as it would be alone.
     work = pool("checks", 3)
     corners = work.submit(corner_points, mesh) if points is None else None
