@@ -112,12 +112,10 @@ class FISTA(AbstractSolver):
         x = problem.project(y - gy / (metric * lip))
         dx = x - y
         gx = None if state.grad_y is None else problem.value_and_grad(x)[1]
-        # The dot products in one reduction: one pass over the arrays, not one each
-        # (a faster step on the CPU).
         dots = [dx * metric * dx, gy * dx, (y - x) * (x - state.x)]
         if gx is not None:
             dots.append((gx - gy) * dx)
-        dots = jnp.sum(jnp.stack(dots, axis=-1), axis=(0, 1))
+        dots = _sums(dots)
         model, slope, restart = 0.5 * lip * dots[0], dots[1], dots[2] > 0
         if gx is None:
             ok = problem.value(x) <= fy + slope + model + eps * jnp.abs(fy)
@@ -134,3 +132,13 @@ class FISTA(AbstractSolver):
         lip = jnp.where(ok, lip * self.shrink, 2 * lip)
         return _FISTAState(keep(x, state.x), keep(y_new, y), keep(t_new, state.t), lip,
                            1 / lip, *grads)
+
+
+def _sums(arrays: list) -> list:
+    """The sums of the ``(n, d)`` ``arrays``, column by column: reductions of ``(n,)``
+    columns, which XLA:CPU fuses with the products they sum. (Stacked and summed in one
+    reduction, the products were written out and read back; an ``(n, 3)`` array's
+    reduction XLA:CPU hands to YNNPACK, slower still inside the compiled loop. One
+    variadic reduction was as fast on one device, but XLA's SPMD partitioner all-gathered
+    its operands.)"""
+    return [sum(jnp.sum(a[:, c]) for c in range(a.shape[1])) for a in arrays]

@@ -7,6 +7,10 @@ under ``optimistix.minimise`` with the stock ``BacktrackingArmijo``. It terminat
 projected-gradient norm ``max|P(y - grad) - y| <= atol``: the stock Cauchy test on f- and
 y-differences stalls near the optimum (f differences in rounding noise, every trial
 rejected) and then runs to ``max_steps``.
+Optimistix sees the positions ``(n, d)`` as the tuple of their d columns ``(n,)``: its
+search's dot products then reduce columns, which XLA:CPU fuses with their products, where
+it handed each reduction of an ``(n, 3)`` array to YNNPACK, several times slower inside
+the compiled loop (experiments/bench_optimize.py times the steps).
 Projected gradient converges linearly at a rate set by the conditioning: on a 10^3 ball
 it reaches the optimal energy to 1e-14 within 6000 steps while the residual is still ~1e-7.
 """
@@ -17,8 +21,10 @@ from collections.abc import Callable
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import optimistix as optx
+from jaxtyping import Array, Float
 
 from .base import AbstractSolver
 
@@ -29,7 +35,8 @@ class _ArcState(eqx.Module):
 
 
 class ProjectedSteepestDescent(optx.AbstractDescent):
-    """The descent ``alpha -> P(y - alpha * grad) - y`` (the projection arc)."""
+    """The descent ``alpha -> P(y - alpha * grad) - y`` (the projection arc), of any pytree
+    ``y`` that ``project`` maps."""
 
     project: Callable  # a bound method of the Problem: a pytree, not static
 
@@ -40,7 +47,7 @@ class ProjectedSteepestDescent(optx.AbstractDescent):
         return _ArcState(y, f_info.grad)
 
     def step(self, step_size, state):
-        return self.project(state.y - step_size * state.grad) - state.y, optx.RESULTS.successful
+        return _arc(self.project, state.y, state.grad, step_size), optx.RESULTS.successful
 
 
 class ProjectedGradientDescent(optx.AbstractGradientDescent):
@@ -61,7 +68,7 @@ class ProjectedGradientDescent(optx.AbstractGradientDescent):
                                               step_init=step_init)
 
     def terminate(self, fn, y, args, options, state, tags):
-        residual = self.norm(self.descent.project(y - state.f_info.grad) - y)
+        residual = self.norm(_arc(self.descent.project, y, state.f_info.grad, 1.0))
         done = ~state.first_step & (residual <= self.atol)
         return done, optx.RESULTS.successful
 
@@ -98,22 +105,51 @@ class PGD(AbstractSolver):
             g = jnp.max(jnp.abs(problem.value_and_grad(x0)[1]))
             step_init = jnp.where(g > 0, h / jnp.where(g > 0, g, 1), 1.0)
         step_init = jnp.asarray(step_init, x0.dtype)
-        m = ProjectedGradientDescent(problem.project, atol=0.0, step_init=step_init)
+        m = ProjectedGradientDescent(_OnColumns(problem.project), atol=0.0,
+                                     step_init=step_init)
         f = jnp.zeros((), x0.dtype)
-        inner = m.init(_fn, x0, problem, {}, _struct(f), None, frozenset())
+        inner = m.init(_fn, _columns(x0), problem, {}, _struct(f), None, frozenset())
         return _PGDState(x0, inner, step_init, step_init)
 
     def step(self, problem, state):
-        m = ProjectedGradientDescent(problem.project, atol=0.0, step_init=state.step_init)
-        y, inner, _ = m.step(_fn, state.x, problem, {}, state.inner, frozenset())
-        return _PGDState(y, inner, inner.search_state.step_size, state.step_init)
+        m = ProjectedGradientDescent(_OnColumns(problem.project), atol=0.0,
+                                     step_init=state.step_init)
+        y, inner, _ = m.step(_fn, _columns(state.x), problem, {}, state.inner, frozenset())
+        return _PGDState(_rows(y), inner, inner.search_state.step_size, state.step_init)
 
 
 def _fn(y, problem):
-    return problem.value(y), None
+    return problem.value(_rows(y)), None
+
+
+def _arc(project, y, grad, step_size):
+    """``P(y - step_size grad) - y`` of a pytree ``y`` that ``project`` maps, or of PGD's
+    columns (:class:`_OnColumns`)."""
+    if isinstance(project, _OnColumns):
+        return project.arc(y, grad, step_size)
+    trial = jax.tree.map(lambda a, g: a - step_size * g, y, grad)
+    return jax.tree.map(jnp.subtract, project(trial), y)
+
+
+class _OnColumns(eqx.Module):
+    """The projection of positions ``(n, d)`` for PGD, which hands optimistix their columns
+    (see the module docstring). Its arc is computed on the rows (computed column by
+    column, then stacked for the projection, the step was slower)."""
+
+    project: Callable  # a bound method of the Problem: a pytree, not static
+
+    def arc(self, y, grad, step_size):
+        x = _rows(y)
+        return _columns(self.project(x - step_size * _rows(grad)) - x)
+
+
+def _columns(x: Float[Array, "n d"]) -> tuple[Float[Array, " n"], ...]:
+    return tuple(x[:, c] for c in range(x.shape[1]))
+
+
+def _rows(columns: tuple[Float[Array, " n"], ...]) -> Float[Array, "n d"]:
+    return jnp.stack(columns, axis=1)
 
 
 def _struct(f):
-    import jax
-
     return jax.ShapeDtypeStruct(f.shape, f.dtype)
