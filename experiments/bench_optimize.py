@@ -10,7 +10,9 @@ scattered points (Delaunay, general simplices; float32; --quick: a crop of the t
 library criterion (``vector``, ``area``, ``bending``, ``laplacian``, ``energy``; ``angle``
 and the 2D forms on a 2D slice of the template), read off the compiled loop's own clock
 (``history["time"]`` between its first and last record, one record of the objective and
-its gradient included, compilation excluded), the least of --repeats runs; beside it the
+its gradient included, compilation excluded), the least of --repeats runs, each on its
+default backend (FISTA on ``area`` and ``bending`` in 3D: the CPU pass, and then JAX's
+loop beside it too); beside them the
 criterion's value and its value with gradient as compiled functions, and a step of
 ``relax`` (the default backend) measured in the same run: every figure is printed, and
 written, as a ratio to that relax step. This machine's step times vary between runs, and
@@ -112,22 +114,32 @@ def criteria_costs(quick: bool, steps: int, repeats: int) -> dict:
                            "steps": steps_here, "criteria": {}}
         print(f"\n{name}: {mesh.n_vertices} vertices, relax {relax * 1e3:.3f} ms a step "
               f"({steps_here} steps a run)", flush=True)
-        print(f"{'criterion':>10} {'fista':>7} {'pgd':>7} {'value':>7} {'v+grad':>7}   "
-              "(per step, x a relax step)")
+        print(f"{'criterion':>10} {'fista':>7} {'pgd':>7} {'fista-xla':>9} {'value':>7} "
+              f"{'v+grad':>7}   (per step, x a relax step; fista-xla: where fista ran on "
+              "the CPU pass, JAX's loop)")
         for c in CRITERIA[mesh.dim]:
             fn = criteria.get(c)
             if c in ("angle",):  # larger is smoother: optimize minimises its negative
                 fn = -fn
-            r = {s: per_step(lambda s=s: dmtjax.optimize(
-                mesh, fn, solver=s, max_steps=steps_here, tol=0.0, record=(),
-                record_every=steps_here), steps_here, repeats) for s in ("fista", "pgd")}
+            def run(solver, backend="auto", fn=fn, steps=steps_here):
+                return dmtjax.optimize(mesh, fn, solver=solver, max_steps=steps, tol=0.0,
+                                       record=(), record_every=max(steps, 1),
+                                       backend=backend)
+
+            r = {s: per_step(lambda s=s: run(s), steps_here, repeats) for s in ("fista", "pgd")}
+            # Where FISTA's default backend is the CPU pass: JAX's loop beside it.
+            on_cpu = run("fista", steps=0).backend == "cpu"
+            r["fista_xla"] = per_step(lambda: run("fista", "xla"), steps_here, repeats) \
+                if on_cpu else np.nan
             r["value"] = seconds(jax.jit(lambda x, m, f=fn: f(x, m)), x, device,
                                  repeats=repeats)
             r["value_and_grad"] = seconds(jax.jit(jax.value_and_grad(
                 lambda x, m, f=fn: f(x, m))), x, device, repeats=repeats)
             row["criteria"][c] = {**{k + "_s": v for k, v in r.items()},
                                   **{k + "_ratio": v / relax for k, v in r.items()}}
-            print(f"{c:>10} " + " ".join(f"{v / relax:>7.1f}" for v in r.values()), flush=True)
+            print(f"{c:>10} " + " ".join(f"{r[k] / relax:>{w}.1f}" for k, w in (
+                ("fista", 7), ("pgd", 7), ("fista_xla", 9), ("value", 7),
+                ("value_and_grad", 7))), flush=True)
     return out
 
 
@@ -136,9 +148,10 @@ def criteria_table(results) -> str:
     step."""
     cases = results["criteria"]
     rows = ["Per step, as a multiple of one `relax` step on the same mesh in the same run "
-            "(FISTA / PGD; in brackets the criterion's value with its gradient as one compiled "
-            "call, which also allocates its temporaries each time, where the loop allocates "
-            "them once).\n",
+            "(FISTA / PGD, each on its default backend; where FISTA's is the CPU pass "
+            "(`area`, `bending` in 3D), then JAX's loop's FISTA; in brackets the criterion's "
+            "value with its gradient as one compiled call, which also allocates its "
+            "temporaries each time, where the loop allocates them once).\n",
             "| criterion | " + " | ".join(f"{k} ({v['vertices']} vertices)"
                                           for k, v in cases.items()) + " |",
             "|---|" + "---|" * len(cases)]
@@ -147,8 +160,10 @@ def criteria_table(results) -> str:
         cells = []
         for v in cases.values():
             r = v["criteria"].get(c)
+            xla = r and r.get("fista_xla_ratio", np.nan)
             cells.append("-" if r is None else f"{r['fista_ratio']:.1f}x / {r['pgd_ratio']:.1f}x"
-                         f" ({r['value_and_grad_ratio']:.1f}x)")
+                         + ("" if np.isnan(xla) else f" / {xla:.1f}x")
+                         + f" ({r['value_and_grad_ratio']:.1f}x)")
         rows.append(f"| `{c}` | " + " | ".join(cells) + " |")
     rows.append("| relax step (steps a run) | " + " | ".join(
         f"{v['relax_s'] * 1e3:.3g} ms ({v['steps']})" for v in cases.values()) + " |")

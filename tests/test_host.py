@@ -259,3 +259,31 @@ def test_band_sor_agrees(threaded):
         for k in ("residual", "gap"):
             h, r = np.asarray(a.history[k]), np.asarray(b.history[k])
             np.testing.assert_allclose(h, r, atol=1e-9 * np.abs(r).max())
+
+
+def test_fista_pass_agrees_to_rounding(threaded):
+    """optimize(solver="fista") on a sum of area and bending (the kernels of
+    dmtjax._criteria.host) on the host pass, with the threads, against JAX's loop, on a
+    band mesh in float64: the same steps taken (step sizes, the Lipschitz estimate's
+    rejections and restarts) and the positions and records to rounding. (Further on the
+    two drift apart: area and bending are not convex, and FISTA's momentum amplifies the
+    rounding by some 10^2 every 4 steps on this mesh.)"""
+    fn = dmtjax.criteria.term("area") + 0.3 * dmtjax.criteria.term("bending")
+
+    def run(prep, backend):
+        return [dmtjax.optimize(prep, fn, solver="fista", max_steps=8, tol=0.0,
+                                record_every=4, record=("energy", "vector", "area"),
+                                backend=backend)]
+    (a,), (b,) = _runs(np.float64, run, size=8, t_out=-0.1)
+    assert a.steps == b.steps == 8 and a.solver == b.solver == "FISTA"
+    x, y = np.asarray(a.mesh.positions), np.asarray(b.mesh.positions)
+    assert np.abs(x - np.asarray(dmtjax.extract_volume(ball(8)[0], t_in=0.0, t_out=-0.1)
+                                 .positions)).max() > 0.1  # it moved
+    np.testing.assert_allclose(x, y, rtol=0, atol=1e-10 * np.abs(y).max())
+    assert a.history.keys() == b.history.keys()
+    for k in ("objective", "area", "energy", "vector", "step_size"):
+        np.testing.assert_allclose(a.history[k], b.history[k], rtol=1e-10, err_msg=k)
+    for k in ("residual", "gap"):
+        h, r = np.asarray(a.history[k]), np.asarray(b.history[k])
+        np.testing.assert_allclose(h, r, atol=1e-9 * np.abs(r).max(), err_msg=k)
+    assert threaded[0] > 0

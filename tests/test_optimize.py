@@ -417,9 +417,14 @@ def test_backend_forced_and_recorded():
     np.testing.assert_array_equal(cpu.mesh.positions, xla.mesh.positions)
     np.testing.assert_array_equal(auto.mesh.positions, xla.mesh.positions)
     assert dmtjax.optimize(mesh, "energy", solver="sor", max_steps=5).backend == "cpu"
-    assert dmtjax.optimize(mesh, "area", max_steps=2).backend == "xla"  # FISTA: no pass
+    assert dmtjax.optimize(mesh, "area", max_steps=2).backend == "cpu"  # FISTA's pass
+    assert dmtjax.optimize(mesh, "laplacian", max_steps=2).backend == "xla"  # no kernel
     for kwargs, why in [({"projection": "thesis"}, "the solver Relax has none"),
-                        ({"criterion": "area", "solver": "sor"}, "energy criterion only")]:
+                        ({"criterion": "area", "solver": "sor"},
+                         "the solver SOR has none for this objective"),
+                        ({"criterion": "vector"}, "or weighted sums of area and bending only"),
+                        ({"criterion": "energy", "solver": "fista"},
+                         "the solver FISTA has none")]:
         fn = dmtjax.relax if "criterion" not in kwargs else dmtjax.optimize
         with pytest.raises(ValueError, match=f"backend='cpu' cannot run this: .*{why}"):
             fn(mesh, backend="cpu", **kwargs)

@@ -1,7 +1,8 @@
-"""The relaxation and its records on the CPU, compiled with numba: the fast path of the CPU
-backend for 3D meshes prepared on the host: every :func:`dmtjax.extract_volume` mesh,
-its orthoschemes and, with an unknown band, the general tetrahedra of its filled holes
-(one pass, a row kind per vertex: :class:`Tables`).
+"""The relaxation, FISTA and their records on the CPU, compiled with numba: the fast path of
+the CPU backend for 3D meshes prepared on the host: every :func:`dmtjax.extract_volume`
+mesh, its orthoschemes and, with an unknown band, the general tetrahedra of its filled
+holes (one pass, a row kind per vertex: :class:`Tables`). FISTA (:class:`Accelerated`)
+minimises the criteria with kernels in :mod:`dmtjax._criteria.host`.
 
 Why a second implementation of the step. XLA:CPU compiles the JAX step (``neighbours.move``
 with ``Orthoscheme.project``) into one loop per output coordinate, each recomputing the
@@ -37,6 +38,7 @@ from llvmlite import ir
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from .._criteria import host as _kernels
 from .._util.threads import in_parallel as _in_parallel
 from .._util.threads import in_turn as _in_turn
 from .._util.threads import pieces
@@ -395,11 +397,12 @@ def _sweep_estimate(x, d, start, nb, inv_cnt, ortho, step, one, zero, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
-def _records(x, nb, ortho, weight, step, objective, one, zero, lo, hi):
+def _records(x, nb, ortho, weight, step, objective, given, one, zero, lo, hi):
     """Over rows ``lo:hi``, float64 sums of the energy and the vector criterion (times the
-    vertex count) and, with ``objective`` (the energy times ``weight``), the stationarity
-    residual's max (of the gradient step ``step``), the Frank-Wolfe gap and the gradient's
-    max (see ``optimize.Diagnostics``). Each row's
+    vertex count) and, with ``objective`` (1: the energy times ``weight``; 2: the
+    objective whose gradient is ``given``, ``(n + 1, 3)``), the stationarity residual's
+    max (of the gradient step ``step``), the Frank-Wolfe gap and the gradient's max (see
+    ``optimize.Diagnostics``). Each row's
     terms are computed in the positions' dtype, as the XLA path computes them (in float32,
     faster than float64 arithmetic; ``v + v``, not ``2 * v``, which numba computes in
     float64, slowing a float32 record with the objective), and summed in float64. (``x``
@@ -420,7 +423,7 @@ def _records(x, nb, ortho, weight, step, objective, one, zero, lo, hi):
                 v0, v1, v2 = x[j, 0] - x0, x[j, 1] - x1, x[j, 2] - x2
                 sq = v0 * v0 + v1 * v1 + v2 * v2
                 e += sq
-                if objective:  # (a test the compiler takes out of the loops)
+                if objective == 1:  # (a test the compiler takes out of the loops)
                     g0, g1, g2 = g0 - (v0 + v0), g1 - (v1 + v1), g2 - (v2 + v2)
                 if sq > 0:
                     inv = one / np.sqrt(sq)
@@ -429,7 +432,10 @@ def _records(x, nb, ortho, weight, step, objective, one, zero, lo, hi):
         if deg >= 2:
             vec += np.sqrt(np.float64(t0 * t0 + t1 * t1 + t2 * t2)) / deg
         if objective:
-            g0, g1, g2 = g0 * weight, g1 * weight, g2 * weight
+            if objective == 1:
+                g0, g1, g2 = g0 * weight, g1 * weight, g2 * weight
+            else:
+                g0, g1, g2 = given[i, 0], given[i, 1], given[i, 2]
             most = max(most, abs(g0), abs(g1), abs(g2))
             p0, p1, p2 = _project(x0 - step * g0, x1 - step * g1, x2 - step * g2, v, code,
                                   o, gt, i, one, zero)
@@ -484,7 +490,8 @@ def _rows(projection) -> tuple:
 class Tables:
     """What the host pass needs of one prepared mesh: neighbours (``n`` for none), the
     reciprocal counts (0 for a vertex without neighbours), the simplices (:func:`_rows`),
-    in mesh order and (for Gauss-Seidel, built on first use) in class order.
+    in mesh order and (for Gauss-Seidel, built on first use) in class order; the rings
+    (:meth:`rings`) and the shrunk simplices' mean edge, for :class:`Accelerated`.
 
     Orthoscheme rows, and the relaxation's damping, are computed as the XLA path's step
     is, contractions into fused multiply-adds included (:func:`_muladd`): positions bit
@@ -495,12 +502,21 @@ class Tables:
     not fixed by the operations. On those rows (and, through the neighbour sums, on the
     rows they reach) the two paths agree to rounding (tested)."""
 
-    def __init__(self, nb, inv_cnt, projection, colour):
+    def __init__(self, nb, inv_cnt, projection, colour, rings=None, mean_edge=1.0):
         self.nb, self.inv_cnt = nb.astype(np.int32), inv_cnt
         self.ortho = _rows(projection)  # (v, code, o, g)
         self._colour = colour  # () -> the colouring (_sweep.colouring's)
+        self._rings, self.mean_edge = rings, mean_edge
         self._class_order = None
         self._lock = threading.Lock()
+
+    def rings(self):
+        """The mesh's rings for the criteria's kernels (``dmtjax._criteria.host.HostRings``,
+        built on first use by the ``rings`` given)."""
+        with self._lock:
+            if not isinstance(self._rings, _kernels.HostRings):
+                self._rings = self._rings()
+            return self._rings
 
     def class_order(self) -> types.SimpleNamespace:
         """The tables in class order (class ``c`` the rows ``bounds[c]:bounds[c + 1]``):
@@ -553,6 +569,7 @@ class Pass:
 
     def __init__(self, tables: Tables, x0: np.ndarray, class_order: bool, step_size):
         self.n = n = len(x0)
+        self.tables = tables
         self.classes = tables.class_order() if class_order else None
         c = self.classes if class_order else tables
         self.nb, self.inv_cnt, self.ortho = c.nb, c.inv_cnt, c.ortho
@@ -578,16 +595,30 @@ class Pass:
         """The positions in mesh order ``(n, 3)``."""
         return self.x[:self.n] if self.classes is None else self.x[self.classes.inverse]
 
-    def records(self, weight=None, step=1.0) -> tuple:
+    def records(self, weight=None, step=1.0, given=None) -> tuple:
         """``(energy, vector, residual max, gap, gradient max)`` at the positions, summed
         in float64 (in the pass' row order); the last three of ``weight * energy`` (None:
-        0), the residual of the gradient step ``step``."""
+        0), or of the objective whose gradient at the positions is ``given`` (``(n + 1,
+        3)``), the residual of the gradient step ``step``."""
         dtype = self.x.dtype.type
+        mode = 0 if weight is None and given is None else 1 if given is None else 2
         e, v, r, g, m = zip(*_in_parallel(
             _records, self.rows, self.x, self.nb, self.ortho,
-            dtype(1.0 if weight is None else weight), dtype(step), weight is not None,
-            self.one, self.zero))
+            dtype(1.0 if weight is None else weight), dtype(step), mode,
+            self.x[:1] if given is None else given, self.one, self.zero))
         return sum(e), sum(v) / max(self.n, 1), max(r), sum(g), max(m)
+
+    def value(self, terms) -> float:
+        """A weighted sum of ``area`` and ``bending`` (``terms``, as
+        ``dmtjax._criteria.host.terms`` gives it) at the positions."""
+        x = self.x if self.classes is None else self.padded(self.positions())
+        return _kernels.HostCriterion(terms, self.tables.rings(), x.dtype).value_and_grad(x)
+
+    def diagnostics(self, weight, step=1.0) -> tuple:
+        """``(objective, energy, vector, residual max, gap, gradient max)`` (as
+        :meth:`records`) of the objective ``weight`` times the energy."""
+        e, v, r, g, m = self.records(weight, step)
+        return weight * e, e, v, r, g, m
 
     def _class_sweeps(self, over: bool) -> list:
         """The phases (``threads.in_turn``) of one Gauss-Seidel step: one class after
@@ -667,3 +698,114 @@ class SuccessiveOverRelaxation(Pass):
         if phases:
             _in_turn(phases)
         self.count += m
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # (no test per division)
+def _trial(y, g, metric, lip, x, trial, ortho, one, zero, lo, hi):
+    """Rows ``lo:hi`` of FISTA's trial ``P(y - g / (D L))`` (``metric`` D, ``lip`` ``[L]``)
+    into ``trial``; float64 sums of ``dx D dx``, ``g . dx`` and ``(y - trial) . (trial -
+    x)`` (``dx = trial - y``), as ``FISTA.step``'s."""
+    v, code, o, gt = ortho
+    dd = slope = turn = 0.0
+    for i in range(lo, hi):
+        d = metric[i] * lip[0]
+        y0, y1, y2 = y[i, 0], y[i, 1], y[i, 2]
+        p0, p1, p2 = _project(y0 - g[i, 0] / d, y1 - g[i, 1] / d, y2 - g[i, 2] / d, v, code,
+                              o, gt, i, one, zero)
+        trial[i, 0], trial[i, 1], trial[i, 2] = p0, p1, p2
+        d0, d1, d2 = p0 - y0, p1 - y1, p2 - y2
+        dd += np.float64(d0 * metric[i] * d0 + d1 * metric[i] * d1 + d2 * metric[i] * d2)
+        slope += np.float64(g[i, 0] * d0 + g[i, 1] * d1 + g[i, 2] * d2)
+        turn += np.float64(-d0 * (p0 - x[i, 0]) - d1 * (p1 - x[i, 1]) - d2 * (p2 - x[i, 2]))
+    return dd, slope, turn
+
+
+@numba.njit(cache=True, nogil=True)
+def _advance(x, y, trial, decision, lo, hi):
+    """Rows ``lo:hi`` after FISTA's test: where the trial was taken (``decision[0]``),
+    ``y = trial + beta (trial - x)`` (``beta = decision[1]``) and ``x = trial``."""
+    if decision[0] == 0:
+        return 0.0
+    beta = decision[1]
+    for i in range(lo, hi):
+        for c in range(3):
+            y[i, c] = trial[i, c] + beta * (trial[i, c] - x[i, c])
+            x[i, c] = trial[i, c]
+    return 0.0
+
+
+class Accelerated(Pass):
+    """:class:`dmtjax.solvers.FISTA` on the host, minimising a criterion of
+    :mod:`dmtjax._criteria.host` (``criterion``, a ``HostCriterion``) from ``x0``
+    (feasible): ``FISTA.init``'s secant estimate of L and ``FISTA.step``'s trial,
+    acceptance test, restart and update of L, each step as the phases of one call of
+    the threads (:func:`threads.in_turn`: the value and gradient at y, the projected
+    trial with its sums, the value there, the decision, the update), all the steps
+    between two records in one call. The sums are taken in float64 (the XLA step's in the
+    positions' dtype), so the two agree to rounding; the test and the scalars (t, L) are
+    computed in the positions' dtype, as there. ``mean_edge`` is the shrunk simplices'
+    mean edge (``Problem.mean_edge``)."""
+
+    def __init__(self, tables: Tables, x0, solver, criterion, mean_edge: float):
+        super().__init__(tables, x0, False, 1.0)
+        dtype = self.x.dtype.type
+        self.f = criterion
+        deg = np.sum(self.nb < self.n, axis=1)
+        self.metric = (2.0 * np.maximum(deg, 1)).astype(dtype) if solver.precondition \
+            else np.ones(self.n, dtype)
+        self.y, self.trial, self.g = self.x.copy(), self.x.copy(), np.zeros_like(self.x)
+        self.shrink, self.t = dtype(solver.shrink), dtype(1)
+        self.eps = 100 * float(np.finfo(dtype).eps)
+        self.decision = np.zeros(2, dtype)  # taken (1 or 0), beta
+        lip = solver.lipschitz0
+        self.lip = np.array([self._secant(dtype(mean_edge)) if lip is None else lip], dtype)
+        self.step[0] = 1 / self.lip[0]
+
+    def _secant(self, h):
+        """``FISTA.init``'s curvature along the first preconditioned step, over a move of
+        the fastest vertex by ``h``."""
+        self.f.value_and_grad(self.x, self.g)
+        n, g = self.n, self.g[:self.n]
+        v = g / self.metric[:, None]
+        most = np.max(np.abs(v), initial=0)
+        s = h / (most if most > 0 else 1)
+        moved = self.padded(self.x[:n] - s * v)
+        other = np.zeros_like(self.x)
+        self.f.value_and_grad(moved, other)
+        curv = np.vdot(v, g - other[:n]) / (s * np.vdot(v, self.metric[:, None] * v))
+        return curv if curv > 0 else (1 / s if most > 0 else 1)
+
+    def _decide(self, results, at_fy, at_sums, at_fx) -> None:
+        fy, fx = self.f.value(results, *at_fy), self.f.value(results, *at_fx)
+        dd, slope, turn = (sum(c) for c in zip(*results[at_sums]))
+        lip = self.lip[0]
+        ok = fx <= fy + slope + 0.5 * float(lip) * dd + self.eps * abs(fy)
+        restart = turn > 0
+        t_new = self.t.dtype.type(1) if restart else (1 + np.sqrt(1 + 4 * self.t ** 2)) / 2
+        self.decision[:] = ok, 0 if restart else (self.t - 1) / t_new
+        if ok:
+            self.t = t_new
+        self.lip[0] = lip * self.shrink if ok else 2 * lip
+        self.step[0] = 1 / self.lip[0]
+
+    def steps(self, m: int) -> None:
+        phases = []
+        for _ in range(m):
+            at_y, fy = self.f.phases(self.y, self.g)
+            at_x, fx = self.f.phases(self.trial)
+            k = len(phases)
+            phases += at_y
+            phases.append((_trial, self.rows, (self.y, self.g, self.metric, self.lip, self.x,
+                                               self.trial, self.ortho, self.one, self.zero)))
+            phases += at_x
+            phases.append((self._decide, None, ((fy, k), k + len(at_y),
+                                                (fx, k + len(at_y) + 1))))
+            phases.append((_advance, self.rows, (self.x, self.y, self.trial, self.decision)))
+        if phases:
+            _in_turn(phases)
+
+    def diagnostics(self, weight, step=1.0) -> tuple:
+        """As :meth:`Pass.diagnostics`, of the pass' criterion (``weight`` is in it)."""
+        f = self.f.value_and_grad(self.x, self.g)
+        e, v, r, g, m = self.records(None, step, self.g)
+        return f, e, v, r, g, m

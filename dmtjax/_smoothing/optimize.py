@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import criteria
+from .._criteria import host as _kernels
 from .._mesh import DualMesh
 from .._util import threads as _threads
 from .._util.x64 import x64_for
@@ -125,23 +126,30 @@ class Diagnostics(eqx.Module):
 
     def start_on_host(self, run, weight, scale) -> float:
         """:meth:`start`'s step for a CPU pass ``run`` at its start, its objective
-        ``weight`` times the energy."""
-        return float(residual_step(scale, run.records(weight)[4], np))
+        ``weight`` times the energy (or its own criterion, :meth:`on_host`)."""
+        return float(residual_step(scale, run.diagnostics(weight)[5], np))
 
     def on_host(self, run, weight, scale, step, device_mesh) -> dict:
         """The same values from a CPU pass ``run`` (:class:`dmtjax._smoothing.cpu.Pass`), its
-        objective ``weight`` times the energy, the residual's step ``step``: ``energy``
-        and ``vector`` from one compiled pass, other criteria from the compiled JAX
-        criterion on ``device_mesh()``."""
-        e, v, r, g, _ = run.records(weight, step)
+        objective ``weight`` times the energy (relax, SOR) or its own criterion (FISTA's
+        :class:`dmtjax._smoothing.cpu.Accelerated`), the residual's step ``step``:
+        ``energy`` and ``vector`` from one compiled pass, ``area`` and ``bending`` from
+        their kernels (:mod:`dmtjax._criteria.host`), other criteria from the compiled
+        JAX criterion on ``device_mesh()``."""
+        f, e, v, r, g, _ = run.diagnostics(weight, step)
         host = {"energy": e, "vector": v}
         dtype = run.x.dtype.type
         out = {}
         for name, fn in self.terms:
-            kind = _host_term(fn)
-            out[name] = dtype(float(fn.weight) * host[kind]) if kind else \
-                dtype(_criterion_value(fn, jnp.asarray(run.positions()), device_mesh()))
-        out.update(objective=dtype(weight * e), residual=dtype(r / scale), gap=dtype(g),
+            kind, kernels = _host_term(fn), _kernels.terms(fn)
+            if kind:
+                out[name] = dtype(float(fn.weight) * host[kind])
+            elif kernels:
+                out[name] = dtype(run.value(kernels))
+            else:
+                out[name] = dtype(_criterion_value(fn, jnp.asarray(run.positions()),
+                                                   device_mesh()))
+        out.update(objective=dtype(f), residual=dtype(r / scale), gap=dtype(g),
                    step_size=run.step_size)
         return out
 
@@ -224,11 +232,14 @@ def optimize(
             (``"cpu"``, :mod:`dmtjax._smoothing.cpu`) wherever it can run and JAX's default device
             is the CPU, else JAX's compiled loop (``"xla"``: any device, differentiation,
             sharding, every solver and criterion); ``"cpu"`` or ``"xla"`` force one
-            (``"cpu"`` raises a ValueError where it cannot run: a traced run, an
-            objective other than the energy, a solver without a pass (only relax with
-            the exact projection and sor have one), a 2D or sharded mesh).
-            ``Result.backend`` says which ran; the two agree bit for bit where their
-            arithmetic is the same (orthoschemes; to rounding on general simplices).
+            (``"cpu"`` raises a ValueError where it cannot run: a traced run, a
+            solver and objective without a pass (relax with the exact projection and
+            sor have one on the energy, fista on ``area``, ``bending`` and weighted sums
+            of them), a 2D or sharded mesh). ``Result.backend`` says which ran; the two
+            agree bit for bit where their arithmetic is the same (relax and sor on
+            orthoschemes), else to rounding (general simplices; fista, whose runs on
+            these non-convex criteria drift apart as rounding grows over tens of
+            steps).
 
     Returns:
         :class:`Result`, as :func:`dmtjax.relax`'s: ``.mesh`` and ``.history`` with, at
@@ -369,8 +380,10 @@ def _no_host_pass(prep, fn, solver):
     """``(why not, None)`` where the CPU pass cannot run, else ``(None, its pass)``."""
     if _is_traced((fn, prep.mesh)):
         return "the run is traced (jax.jit, jax.vmap or jax.grad): JAX's loop traces", None
-    if fn is not None and _host_term(fn) != "energy":
-        return "the CPU pass minimises the energy criterion only (times a weight)", None
+    terms = None if fn is None or _host_term(fn) == "energy" else _kernels.terms(fn)
+    if fn is not None and _host_term(fn) != "energy" and terms is None:
+        return ("the CPU pass minimises the energy criterion (times a weight) or weighted "
+                "sums of area and bending only"), None
     if prep.place is not None:
         return "the mesh is laid out on devices (dmtjax.shard)", None
     tables = prep.host()
@@ -378,16 +391,19 @@ def _no_host_pass(prep, fn, solver):
         return "the CPU pass is for 3D meshes with vertices", None
     if type(solver).on_host is AbstractSolver.on_host:  # (before projecting the start)
         return _no_pass(solver), None
+    criterion = None if terms is None else _kernels.HostCriterion(
+        terms, tables.rings(), prep.dtype)
     x0 = np.asarray(prep.mesh.positions, prep.dtype)
-    run = solver.on_host(tables, x0 if fn is None else _host.project(tables, x0))
+    run = solver.on_host(tables, x0 if fn is None else _host.project(tables, x0), criterion)
     if run is None:
         return _no_pass(solver), None
     return None, run
 
 
 def _no_pass(solver) -> str:
-    return (f"the solver {type(solver).__name__} has none (relax with the exact projection "
-            "and SOR have one)")
+    return (f"the solver {type(solver).__name__} has none for this objective (relax with "
+            "the exact projection and SOR have one on the energy, FISTA on area and "
+            "bending)")
 
 
 def run(mesh, job: Job) -> Result:
@@ -412,7 +428,8 @@ def _on_host(how: Plan, job: Job) -> Result:
     """The run of the plan's CPU pass on the host loop
     (:func:`dmtjax._smoothing.loop.iterate_host`)."""
     prep, run, fn = how.prep, how.host_pass, job.fn
-    weight = 1.0 if fn is None else float(fn.weight)  # relax: RELAXED
+    # The energy's weight (relax: RELAXED); FISTA's pass has its criterion's in it.
+    weight = float(fn.weight) if _host_term(fn) == "energy" else 1.0
     scale = prep.scale()
     diagnostics = Diagnostics(job.terms)
     step = diagnostics.start_on_host(run, weight, scale)

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._criteria.host import HostRings
 from .._extraction.segment import as_native
 from .._mesh import DualMesh
 from .._util.x64 import x64_for
@@ -168,9 +169,13 @@ class PreparedMesh:
             inv_cnt = reciprocal_counts(cnt, self.dtype)
             # Only the neighbours, not the mesh: the cache lets a preparation go with its
             # mesh, which its parts must then not keep alive.
-            graph, colour = types.SimpleNamespace(neighbors=self.mesh.neighbors), self.colour
+            m = self.mesh
+            graph, colour = types.SimpleNamespace(neighbors=m.neighbors), self.colour
+            rings = (m.ring_offsets, m.ring_vertices, m.ring_closed, m.n_vertices)
+            k = m.simplices.shape[1]  # shrink's factor on every edge
             return _host.Tables(nb, inv_cnt, proj,
-                                lambda: colouring(graph) if colour is None else colour)
+                                lambda: colouring(graph) if colour is None else colour,
+                                lambda: HostRings(*rings), (1 - k * self.margin) * self.scale())
         return self._part("host", build)
 
     def extent(self) -> float:

@@ -12,6 +12,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .. import cpu as _host
 from .base import AbstractSolver
 
 
@@ -132,6 +133,12 @@ class FISTA(AbstractSolver):
         lip = jnp.where(ok, lip * self.shrink, 2 * lip)
         return _FISTAState(keep(x, state.x), keep(y_new, y), keep(t_new, state.t), lip,
                            1 / lip, *grads)
+
+
+    def on_host(self, tables, x0, criterion=None):
+        if criterion is None:  # the energy: SOR is the fastest there (solver="auto")
+            return None
+        return _host.Accelerated(tables, x0, self, criterion, tables.mean_edge)
 
 
 def _sums(arrays: list) -> list:

@@ -1,0 +1,138 @@
+"""The CPU kernels of ``area`` and ``bending`` (dmtjax._criteria.host) against JAX's autodiff
+of the plain formulas (tests/helpers.py: the bending's ring pairs by brute force), against
+their own central differences, against the written-out JAX criteria in float32 and at
+degenerate positions; on the threads (every pass in ranges of 64 rings or rows)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import REFERENCE_CRITERIA, ball
+
+import dmtjax
+from dmtjax import criteria
+from dmtjax._criteria import host
+from dmtjax._util import threads as _threads
+
+KINDS = ("area", "bending")
+
+
+@pytest.fixture
+def threaded(monkeypatch):
+    monkeypatch.setattr(_threads, "ROWS", 64)
+    monkeypatch.setattr(_threads, "PARALLEL", 1)
+    monkeypatch.setattr(_threads, "CPUS", max(_threads.CPUS, 2))
+
+
+def _meshes():
+    """Open rings (rings of two among them: a ball cut by the volume's edge) and a band
+    mesh (general simplices, rings of every length)."""
+    return [dmtjax.extract_volume(ball(6)[0][:, :, :4], t_in=0.0, pad=False),
+            dmtjax.extract_volume(ball(9)[0], t_in=0.0, t_out=-0.1)]
+
+
+def _rings(mesh):
+    return host.HostRings(mesh.ring_offsets, mesh.ring_vertices, mesh.ring_closed,
+                          mesh.n_vertices)
+
+
+def _host(terms, mesh, x):
+    """The value and gradient of ``terms`` at ``x`` ``(n, 3)`` by the kernels."""
+    f = host.HostCriterion(terms, _rings(mesh), x.dtype)
+    xp, g = np.zeros((len(x) + 1, 3), x.dtype), np.zeros((len(x) + 1, 3), x.dtype)
+    xp[:-1] = x
+    value = f.value_and_grad(xp, g)
+    assert value == f.value_and_grad(xp)  # the value alone: the same sums
+    return value, g[:-1]
+
+
+def test_kernels_match_the_plain_formulas(threaded):
+    rng = np.random.default_rng(4)
+    meshes = _meshes()
+    lengths = np.concatenate([np.diff(m.ring_offsets) for m in meshes])
+    assert (lengths == 2).any() and (lengths > 6).any() and not meshes[0].ring_closed.all()
+    for mesh in meshes:
+        x = np.asarray(mesh.positions) + 0.2 * rng.standard_normal(mesh.positions.shape)
+        for kind in KINDS:
+            value, grad = _host(((kind, 1.5),), mesh, x)
+            want, gwant = jax.value_and_grad(
+                lambda y, k=kind: 1.5 * REFERENCE_CRITERIA[k](y, mesh))(jnp.asarray(x))
+            assert float(want) > 0
+            np.testing.assert_allclose(value, float(want), rtol=1e-12, err_msg=kind)
+            scale = float(jnp.max(jnp.abs(gwant)))
+            np.testing.assert_allclose(grad, gwant, rtol=1e-10, atol=1e-12 * scale,
+                                       err_msg=kind)
+
+
+def test_sums_and_central_differences(threaded):
+    """A weighted sum is the sum of its terms; its gradient against central differences
+    of the kernels' own value (60 coordinates)."""
+    mesh = _meshes()[0]
+    rng = np.random.default_rng(5)
+    x = np.asarray(mesh.positions) + 0.2 * rng.standard_normal(mesh.positions.shape)
+    terms = (("area", 0.7), ("bending", 2.0))
+    value, grad = _host(terms, mesh, x)
+    parts = [_host((t,), mesh, x) for t in terms]
+    np.testing.assert_allclose(value, parts[0][0] + parts[1][0], rtol=1e-14)
+    np.testing.assert_allclose(grad, parts[0][1] + parts[1][1], rtol=1e-13, atol=1e-14)
+    h = 1e-6
+    for k in rng.choice(x.size, 60, replace=False):
+        e = np.zeros(x.size)
+        e[k] = h
+        e = e.reshape(x.shape)
+        fd = (_host(terms, mesh, x + e)[0] - _host(terms, mesh, x - e)[0]) / (2 * h)
+        np.testing.assert_allclose(grad.ravel()[k], fd, rtol=1e-6, atol=1e-8 * value)
+
+
+def test_float32_and_degenerate_positions():
+    """float32 in, float32 gradients out, as JAX's criteria to their rounding. Degenerate
+    positions give finite values and gradients: rings collapsed to a point (zero-length
+    edges, and neighbouring rings with collinear arms, where rounding leaves a normal of
+    noise: JAX's two formulas disagree there too, so only finiteness is compared); every
+    vertex at one point: zero, with zero gradient (the criteria's convention)."""
+    mesh = _meshes()[1]
+    x = np.asarray(mesh.positions, np.float32)
+    for kind in KINDS:
+        value, grad = _host(((kind, 1.0),), mesh, x)
+        want, gwant = jax.value_and_grad(lambda y, k=kind: getattr(criteria, k)(y, mesh))(
+            jnp.asarray(x))
+        assert grad.dtype == np.float32
+        np.testing.assert_allclose(value, float(want), rtol=1e-5)
+        np.testing.assert_allclose(grad, gwant, atol=1e-5 * float(jnp.max(jnp.abs(gwant))))
+    x = np.asarray(mesh.positions).copy()
+    offsets, verts = mesh.ring_offsets, mesh.ring_vertices
+    for p in range(0, len(offsets) - 1, 7):  # every 7th ring collapsed
+        x[verts[offsets[p]:offsets[p + 1]]] = x[verts[offsets[p]]]
+    for kind in KINDS:
+        value, grad = _host(((kind, 1.0),), mesh, x)
+        assert np.isfinite(value) and np.isfinite(grad).all()
+        value, grad = _host(((kind, 1.0),), mesh, np.ones_like(x))
+        assert value == 0 and not grad.any()
+
+
+def test_tables():
+    """The vertex-to-slot table lists each slot once; the partner table is JAX's
+    (``terms._partners``: scatter-min and -max on edge names)."""
+    from dmtjax._criteria.terms import _partners
+    from dmtjax._criteria.terms import _rings as rings_of
+
+    mesh = _meshes()[1]
+    r = _rings(mesh)
+    slots = r.slots()
+    listed = np.sort(slots[slots >= 0])
+    np.testing.assert_array_equal(listed, np.arange(len(mesh.ring_vertices)))
+    for v in range(mesh.n_vertices):
+        assert (np.asarray(mesh.ring_vertices)[slots[v][slots[v] >= 0]] == v).all()
+    want = _partners(mesh, rings_of(mesh))
+    np.testing.assert_array_equal(r.partner(), want)
+    assert (r.partner() >= 0).sum() > len(mesh.ring_vertices) // 2
+
+
+def test_which_criteria_have_kernels():
+    term = criteria.term
+    assert host.terms(term("area")) == (("area", 1.0),)
+    assert host.terms(2 * term("bending") + term("area")) == (("bending", 2.0),
+                                                              ("area", 1.0))
+    for fn in (term("vector"), term("area") + term("energy"), lambda x, m: 0.0,
+               criteria.Energy(())):
+        assert host.terms(fn) is None
