@@ -1,4 +1,4 @@
-"""The CPU kernels of ``area`` and ``bending`` (dmtjax._criteria.host) against JAX's autodiff
+"""The CPU kernels of ``area``, ``bending`` and ``vector`` (dmtjax._criteria.host) against JAX's autodiff
 of the plain formulas (tests/helpers.py: the bending's ring pairs by brute force), against
 their own central differences, against the written-out JAX criteria in float32 and at
 degenerate positions; on the threads (every pass in ranges of 64 rings or rows)."""
@@ -12,9 +12,10 @@ from helpers import REFERENCE_CRITERIA, ball
 import dmtjax
 from dmtjax import criteria
 from dmtjax._criteria import host
+from dmtjax._smoothing.neighbours import padded_neighbors
 from dmtjax._util import threads as _threads
 
-KINDS = ("area", "bending")
+KINDS = ("area", "bending", "vector")
 
 
 @pytest.fixture
@@ -38,7 +39,7 @@ def _rings(mesh):
 
 def _host(terms, mesh, x):
     """The value and gradient of ``terms`` at ``x`` ``(n, 3)`` by the kernels."""
-    f = host.HostCriterion(terms, _rings(mesh), x.dtype)
+    f = host.HostCriterion(terms, _rings(mesh), padded_neighbors(mesh)[0], x.dtype)
     xp, g = np.zeros((len(x) + 1, 3), x.dtype), np.zeros((len(x) + 1, 3), x.dtype)
     xp[:-1] = x
     value = f.value_and_grad(xp, g)
@@ -70,11 +71,11 @@ def test_sums_and_central_differences(threaded):
     mesh = _meshes()[0]
     rng = np.random.default_rng(5)
     x = np.asarray(mesh.positions) + 0.2 * rng.standard_normal(mesh.positions.shape)
-    terms = (("area", 0.7), ("bending", 2.0))
+    terms = (("area", 0.7), ("bending", 2.0), ("vector", 300.0))
     value, grad = _host(terms, mesh, x)
     parts = [_host((t,), mesh, x) for t in terms]
-    np.testing.assert_allclose(value, parts[0][0] + parts[1][0], rtol=1e-14)
-    np.testing.assert_allclose(grad, parts[0][1] + parts[1][1], rtol=1e-13, atol=1e-14)
+    np.testing.assert_allclose(value, sum(p[0] for p in parts), rtol=1e-14)
+    np.testing.assert_allclose(grad, sum(p[1] for p in parts), rtol=1e-13, atol=1e-14)
     h = 1e-6
     for k in rng.choice(x.size, 60, replace=False):
         e = np.zeros(x.size)
@@ -133,6 +134,7 @@ def test_which_criteria_have_kernels():
     assert host.terms(term("area")) == (("area", 1.0),)
     assert host.terms(2 * term("bending") + term("area")) == (("bending", 2.0),
                                                               ("area", 1.0))
-    for fn in (term("vector"), term("area") + term("energy"), lambda x, m: 0.0,
-               criteria.Energy(())):
+    assert host.terms(term("vector") - term("area")) == (("vector", 1.0), ("area", -1.0))
+    for fn in (term("laplacian"), term("area") + term("energy"), lambda x, m: 0.0,
+               criteria.Energy(()), term("data", t_iso=0.5)):
         assert host.terms(fn) is None

@@ -262,13 +262,14 @@ def test_band_sor_agrees(threaded):
 
 
 def test_fista_pass_agrees_to_rounding(threaded):
-    """optimize(solver="fista") on a sum of area and bending (the kernels of
+    """optimize(solver="fista") on a sum of area, bending and vector (the kernels of
     dmtjax._criteria.host) on the host pass, with the threads, against JAX's loop, on a
     band mesh in float64: the same steps taken (step sizes, the Lipschitz estimate's
     rejections and restarts) and the positions and records to rounding. (Further on the
-    two drift apart: area and bending are not convex, and FISTA's momentum amplifies the
+    two drift apart: these criteria are not convex, and FISTA's momentum amplifies the
     rounding by some 10^2 every 4 steps on this mesh.)"""
-    fn = dmtjax.criteria.term("area") + 0.3 * dmtjax.criteria.term("bending")
+    term = dmtjax.criteria.term
+    fn = term("area") + 0.3 * term("bending") + 100.0 * term("vector")
 
     def run(prep, backend):
         return [dmtjax.optimize(prep, fn, solver="fista", max_steps=8, tol=0.0,

@@ -418,11 +418,12 @@ def test_backend_forced_and_recorded():
     np.testing.assert_array_equal(auto.mesh.positions, xla.mesh.positions)
     assert dmtjax.optimize(mesh, "energy", solver="sor", max_steps=5).backend == "cpu"
     assert dmtjax.optimize(mesh, "area", max_steps=2).backend == "cpu"  # FISTA's pass
+    assert dmtjax.optimize(mesh, "vector", max_steps=2).backend == "cpu"
     assert dmtjax.optimize(mesh, "laplacian", max_steps=2).backend == "xla"  # no kernel
     for kwargs, why in [({"projection": "thesis"}, "the solver Relax has none"),
                         ({"criterion": "area", "solver": "sor"},
                          "the solver SOR has none for this objective"),
-                        ({"criterion": "vector"}, "or weighted sums of area and bending only"),
+                        ({"criterion": "laplacian"}, "sums of area, bending and vector only"),
                         ({"criterion": "energy", "solver": "fista"},
                          "the solver FISTA has none")]:
         fn = dmtjax.relax if "criterion" not in kwargs else dmtjax.optimize

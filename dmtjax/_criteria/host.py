@@ -1,17 +1,19 @@
-"""``area`` and ``bending`` of a 3D mesh, value and gradient, on the CPU compiled with numba:
-the criteria of the CPU backend's accelerated pass (:class:`dmtjax._smoothing.cpu.Accelerated`).
+"""``area``, ``bending`` and ``vector`` of a 3D mesh, value and gradient, on the CPU compiled
+with numba: the criteria of the CPU backend's accelerated pass
+(:class:`dmtjax._smoothing.cpu.Accelerated`).
 
 Why a second implementation. In JAX's loop on the CPU a step of FISTA on these criteria
-took 9-20 relaxation steps: every gather, sorted segment sum and scatter over the ring
-slots is a pass of its own over memory (about 1 ms each at 750k slots), and the gradient
-has ten to twenty of them. Here a ring is read once per pass, in cache, and its slots'
-parts of the gradient are gathered per vertex (``HostRings.slots``): two passes for
-``area``, three for ``bending``. The formulas are those of :mod:`dmtjax._criteria.terms`
-(``_fan``, ``_fan_gradient``, ``_ring_normals``, ``_bending_3d``), in the same operations
-per slot, computed in the positions' dtype; sums over rings are taken in float64, over
-fixed ranges of rings (:func:`dmtjax._util.threads.pieces`), so the value is the same on
-every thread count. They agree with JAX's to rounding (tested against both the written
-gradient and ``jax.grad`` of the plain formula).
+took 7-20 relaxation steps: every gather, sorted segment sum and scatter is a pass of its
+own over memory (about 1 ms each over 750k ring slots), and the gradients have ten to
+twenty of them. Here a ring (a vertex's neighbours, for ``vector``) is read once per
+pass, in cache, and the slots' parts of the gradient are gathered per vertex
+(``HostRings.slots``): two passes for ``area`` and ``vector``, three for ``bending``.
+The formulas are those of :mod:`dmtjax._criteria.terms` (``_fan``, ``_fan_gradient``,
+``_ring_normals``, ``_bending_3d``, ``_vector_jvp``), in the same operations per slot,
+computed in the positions' dtype; sums are taken in float64, over fixed ranges of rings
+or rows (:func:`dmtjax._util.threads.pieces`), so the value is the same on every thread
+count. They agree with JAX's to rounding (tested against ``jax.grad`` of the plain
+formulas and central differences).
 
 Conventions: positions ``x`` have ``n + 1`` rows (the host pass' layout, the last row
 unused); a ring's slots are ``ring_vertices[ring_offsets[p]:ring_offsets[p + 1]]``, the
@@ -243,6 +245,66 @@ def _bending(x, offsets, verts, closed, count, longest, partner, normal, inv, to
 
 
 @_kernel
+def _vector_means(x, nb, n_real, w, grad, half, lo, hi):
+    """Rows ``lo:hi``: the sum of the vector criterion's terms ``|t_v| / |E_v|`` over
+    ``n_real`` (``terms._vector``; ``t_v`` the sum of the unit vectors along ``v``'s edges,
+    ``nb`` the neighbours, ``n`` for none) and, with ``grad``, ``w_v = t_v / (|t_v| |E_v|
+    n_real)``, the value's gradient with respect to ``t_v``, into ``w``."""
+    n, zero, one = x.shape[0] - 1, half - half, half + half
+    value = 0.0
+    for i in range(lo, hi):
+        t0 = t1 = t2 = zero
+        deg = 0
+        for k in range(nb.shape[1]):
+            j = nb[i, k]
+            if j < n:
+                deg += 1
+                v0, v1, v2 = x[j, 0] - x[i, 0], x[j, 1] - x[i, 1], x[j, 2] - x[i, 2]
+                sq = v0 * v0 + v1 * v1 + v2 * v2
+                if sq > zero:  # a zero-length edge counts in |E_v|, with no vector
+                    inv = one / np.sqrt(sq)
+                    t0, t1, t2 = t0 + v0 * inv, t1 + v1 * inv, t2 + v2 * inv
+        sq = t0 * t0 + t1 * t1 + t2 * t2
+        s = 0.0
+        if deg >= 2 and sq > zero:
+            length = np.float64(np.sqrt(sq))
+            value += length / deg
+            s = 1 / (length * deg * n_real)
+        if grad:
+            w[i, 0], w[i, 1], w[i, 2] = t0 * s, t1 * s, t2 * s
+    return value / n_real
+
+
+@_kernel
+def _vector_grad(x, nb, w, weight, add, grad, half, lo, hi):
+    """Rows ``lo:hi`` of the vector criterion's gradient from ``w`` (:func:`_vector_means`):
+    through each unit vector ``u = e / |e|`` of an edge ``e = x_j - x_v``,
+    ``sum_j (I - u u^T) (w_j - w_v) / |e|`` (``terms._vector_jvp``), times ``weight``,
+    written into ``grad`` (added to it with ``add``)."""
+    n, zero, one = x.shape[0] - 1, half - half, half + half
+    for i in range(lo, hi):
+        g0 = g1 = g2 = zero
+        for k in range(nb.shape[1]):
+            j = nb[i, k]
+            if j < n:
+                v0, v1, v2 = x[j, 0] - x[i, 0], x[j, 1] - x[i, 1], x[j, 2] - x[i, 2]
+                sq = v0 * v0 + v1 * v1 + v2 * v2
+                if sq > zero:
+                    inv = one / np.sqrt(sq)
+                    u0, u1, u2 = v0 * inv, v1 * inv, v2 * inv
+                    d0, d1, d2 = w[j, 0] - w[i, 0], w[j, 1] - w[i, 1], w[j, 2] - w[i, 2]
+                    along = u0 * d0 + u1 * d1 + u2 * d2
+                    g0 += (d0 - along * u0) * inv
+                    g1 += (d1 - along * u1) * inv
+                    g2 += (d2 - along * u2) * inv
+        g0, g1, g2 = weight * g0, weight * g1, weight * g2
+        if add:
+            g0, g1, g2 = grad[i, 0] + g0, grad[i, 1] + g1, grad[i, 2] + g2
+        grad[i, 0], grad[i, 1], grad[i, 2] = g0, g1, g2
+    return 0.0
+
+
+@_kernel
 def _gather(tot, slots, weight, add, grad, lo, hi):
     """Rows ``lo:hi`` of the gradient: ``weight`` times the sum of each vertex's slots'
     parts in ``tot``, written into ``grad`` (added to it with ``add``)."""
@@ -260,12 +322,12 @@ def _gather(tot, slots, weight, add, grad, lo, hi):
 
 
 #: The criteria with a kernel here.
-KERNELS = {criteria.area: "area", criteria.bending: "bending"}
+KERNELS = {criteria.area: "area", criteria.bending: "bending", criteria.vector: "vector"}
 
 
 def terms(fn) -> tuple | None:
-    """``((kind, weight), ...)`` where ``fn`` is a weighted sum of ``area`` and
-    ``bending`` (a ``criteria.Term`` or ``criteria.Energy``, weights concrete numbers),
+    """``((kind, weight), ...)`` where ``fn`` is a weighted sum of ``area``, ``bending`` and
+    ``vector`` (a ``criteria.Term`` or ``criteria.Energy``, weights concrete numbers),
     else None."""
     if not isinstance(fn, criteria.Term | criteria.Energy):
         return None
@@ -278,23 +340,28 @@ def terms(fn) -> tuple | None:
 
 
 class HostCriterion:
-    """A weighted sum of these criteria (``terms``, :func:`terms`) on the CPU over a
-    mesh's ``rings`` (:class:`HostRings`), for positions of ``dtype``: :meth:`phases` (to
-    run with other phases in one call of the threads,
+    """A weighted sum of these criteria (``terms``, :func:`terms`) on the CPU for
+    positions of ``dtype``, over a mesh's ``rings`` (:class:`HostRings`; for ``area`` and
+    ``bending``) and its neighbours ``nb`` (``(n, d + 1)``, ``n`` for none; for
+    ``vector``): :meth:`phases` (to run with other phases in one call of the threads,
     :func:`dmtjax._util.threads.in_turn`), :meth:`value_and_grad`."""
 
-    def __init__(self, terms: tuple, rings: HostRings, dtype):
-        self.rings = rings
+    def __init__(self, terms: tuple, rings: HostRings, nb, dtype):
+        self.rings, self.nb = rings, nb
         self.dtype = np.dtype(dtype).type
         self.terms = [(kind, self.dtype(w)) for kind, w in terms]
         self.half = self.dtype(0.5)
-        self.count = rings.count(dtype)
-        self.slots = rings.slots()
-        self.tot = np.zeros((len(rings.verts), 3), dtype)
-        if any(kind == "bending" for kind, _ in terms):
+        kinds = {kind for kind, _ in terms}
+        self.count = rings.count(dtype) if kinds & {"area", "bending"} else None
+        if self.count is not None:
+            self.slots = rings.slots()
+            self.tot = np.zeros((len(rings.verts), 3), dtype)
+        if "bending" in kinds:
             self.partner = rings.partner()
             self.normal = np.zeros((len(rings.closed), 3), dtype)
             self.inv = np.zeros(len(rings.closed), dtype)
+        if "vector" in kinds:
+            self.w = np.zeros((rings.n + 1, 3), dtype)
 
     def phases(self, x, grad=None) -> tuple[list, list]:
         """The phases that compute the value at ``x`` (``(n + 1, 3)``) and, into ``grad``
@@ -304,6 +371,14 @@ class HostCriterion:
         ring = (x, r.offsets, r.verts, r.closed, self.count, r.longest)
         out, at = [], []
         for t, (kind, weight) in enumerate(self.terms):
+            if kind == "vector":
+                out.append((_vector_means, r.rows, (x, self.nb, float(r.n), self.w,
+                                                    grad is not None, self.half)))
+                at.append(len(out) - 1)
+                if grad is not None:
+                    out.append((_vector_grad, r.rows, (x, self.nb, self.w, weight, t > 0,
+                                                       grad, self.half)))
+                continue
             if kind == "area":
                 out.append((_area, r.rings, ring + (self.tot, grad is not None, self.half)))
             else:

@@ -612,7 +612,8 @@ class Pass:
         """A weighted sum of ``area`` and ``bending`` (``terms``, as
         ``dmtjax._criteria.host.terms`` gives it) at the positions."""
         x = self.x if self.classes is None else self.padded(self.positions())
-        return _kernels.HostCriterion(terms, self.tables.rings(), x.dtype).value_and_grad(x)
+        return _kernels.HostCriterion(terms, self.tables.rings(), self.tables.nb,
+                                      x.dtype).value_and_grad(x)
 
     def diagnostics(self, weight, step=1.0) -> tuple:
         """``(objective, energy, vector, residual max, gap, gradient max)`` (as

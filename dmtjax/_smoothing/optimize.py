@@ -234,8 +234,8 @@ def optimize(
             sharding, every solver and criterion); ``"cpu"`` or ``"xla"`` force one
             (``"cpu"`` raises a ValueError where it cannot run: a traced run, a
             solver and objective without a pass (relax with the exact projection and
-            sor have one on the energy, fista on ``area``, ``bending`` and weighted sums
-            of them), a 2D or sharded mesh). ``Result.backend`` says which ran; the two
+            sor have one on the energy, fista on ``area``, ``bending``, ``vector`` and
+            weighted sums of them), a 2D or sharded mesh). ``Result.backend`` says which ran; the two
             agree bit for bit where their arithmetic is the same (relax and sor on
             orthoschemes), else to rounding (general simplices; fista, whose runs on
             these non-convex criteria drift apart as rounding grows over tens of
@@ -383,7 +383,7 @@ def _no_host_pass(prep, fn, solver):
     terms = None if fn is None or _host_term(fn) == "energy" else _kernels.terms(fn)
     if fn is not None and _host_term(fn) != "energy" and terms is None:
         return ("the CPU pass minimises the energy criterion (times a weight) or weighted "
-                "sums of area and bending only"), None
+                "sums of area, bending and vector only"), None
     if prep.place is not None:
         return "the mesh is laid out on devices (dmtjax.shard)", None
     tables = prep.host()
@@ -392,7 +392,7 @@ def _no_host_pass(prep, fn, solver):
     if type(solver).on_host is AbstractSolver.on_host:  # (before projecting the start)
         return _no_pass(solver), None
     criterion = None if terms is None else _kernels.HostCriterion(
-        terms, tables.rings(), prep.dtype)
+        terms, tables.rings(), tables.nb, prep.dtype)
     x0 = np.asarray(prep.mesh.positions, prep.dtype)
     run = solver.on_host(tables, x0 if fn is None else _host.project(tables, x0), criterion)
     if run is None:
@@ -402,8 +402,8 @@ def _no_host_pass(prep, fn, solver):
 
 def _no_pass(solver) -> str:
     return (f"the solver {type(solver).__name__} has none for this objective (relax with "
-            "the exact projection and SOR have one on the energy, FISTA on area and "
-            "bending)")
+            "the exact projection and SOR have one on the energy, FISTA on area, "
+            "bending and vector)")
 
 
 def run(mesh, job: Job) -> Result:
