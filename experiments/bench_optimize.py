@@ -149,8 +149,8 @@ def criteria_table(results) -> str:
     cases = results["criteria"]
     rows = ["Per step, as a multiple of one `relax` step on the same mesh in the same run "
             "(FISTA / PGD, each on its default backend; where FISTA's is the CPU pass "
-            "(`vector`, `area`, `bending` in 3D), then JAX's loop's FISTA; in brackets the criterion's "
-            "value with its gradient as one compiled call, which also allocates its "
+            "(`vector`, `area`, `bending` in 3D), then JAX's loop's FISTA; in brackets the "
+            "criterion's value with its gradient as one compiled call, which also allocates its "
             "temporaries each time, where the loop allocates them once).\n",
             "| criterion | " + " | ".join(f"{k} ({v['vertices']} vertices)"
                                           for k, v in cases.items()) + " |",

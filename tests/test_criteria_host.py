@@ -1,7 +1,8 @@
-"""The CPU kernels of ``area``, ``bending`` and ``vector`` (dmtjax._criteria.host) against JAX's autodiff
-of the plain formulas (tests/helpers.py: the bending's ring pairs by brute force), against
-their own central differences, against the written-out JAX criteria in float32 and at
-degenerate positions; on the threads (every pass in ranges of 64 rings or rows)."""
+"""The CPU kernels of ``area``, ``bending`` and ``vector`` (dmtjax._criteria.host) against
+JAX's autodiff of the plain formulas (tests/helpers.py: the bending's ring pairs by brute
+force), against their own central differences, against the written-out JAX criteria in
+float32 and at degenerate positions; on the threads (every pass in ranges of 64 rings or
+rows)."""
 
 import jax
 import jax.numpy as jnp

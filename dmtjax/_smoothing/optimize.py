@@ -235,11 +235,11 @@ def optimize(
             (``"cpu"`` raises a ValueError where it cannot run: a traced run, a
             solver and objective without a pass (relax with the exact projection and
             sor have one on the energy, fista on ``area``, ``bending``, ``vector`` and
-            weighted sums of them), a 2D or sharded mesh). ``Result.backend`` says which ran; the two
-            agree bit for bit where their arithmetic is the same (relax and sor on
-            orthoschemes), else to rounding (general simplices; fista, whose runs on
-            these non-convex criteria drift apart as rounding grows over tens of
-            steps).
+            weighted sums of them), a 2D or sharded mesh). ``Result.backend`` says
+            which ran; the two agree bit for bit where their arithmetic is the same
+            (relax and sor on orthoschemes), else to rounding (general simplices;
+            fista, whose runs on these non-convex criteria drift apart as rounding
+            grows over tens of steps).
 
     Returns:
         :class:`Result`, as :func:`dmtjax.relax`'s: ``.mesh`` and ``.history`` with, at
