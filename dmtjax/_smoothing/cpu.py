@@ -491,7 +491,8 @@ class Tables:
     """What the host pass needs of one prepared mesh: neighbours (``n`` for none), the
     reciprocal counts (0 for a vertex without neighbours), the simplices (:func:`_rows`),
     in mesh order and (for Gauss-Seidel, built on first use) in class order; the rings
-    (:meth:`rings`) and the shrunk simplices' mean edge, for :class:`Accelerated`.
+    (:meth:`rings`) and the shrunk simplices' mean edge (``Problem.mean_edge``), for
+    :class:`Accelerated`.
 
     Orthoscheme rows, and the relaxation's damping, are computed as the XLA path's step
     is, contractions into fused multiply-adds included (:func:`_muladd`): positions bit
@@ -736,21 +737,20 @@ def _advance(x, y, trial, decision, lo, hi):
 
 
 class Accelerated(Pass):
-    """:class:`dmtjax.solvers.FISTA` on the host, minimising a criterion of
-    :mod:`dmtjax._criteria.host` (``criterion``, a ``HostCriterion``) from ``x0``
+    """:class:`dmtjax.solvers.FISTA` on the host, minimising a weighted sum of the criteria
+    of :mod:`dmtjax._criteria.host` (``terms``, as its ``terms`` gives them) from ``x0``
     (feasible): ``FISTA.init``'s secant estimate of L and ``FISTA.step``'s trial,
     acceptance test, restart and update of L, each step as the phases of one call of
     the threads (:func:`threads.in_turn`: the value and gradient at y, the projected
     trial with its sums, the value there, the decision, the update), all the steps
     between two records in one call. The sums are taken in float64 (the XLA step's in the
     positions' dtype), so the two agree to rounding; the test and the scalars (t, L) are
-    computed in the positions' dtype, as there. ``mean_edge`` is the shrunk simplices'
-    mean edge (``Problem.mean_edge``)."""
+    computed in the positions' dtype, as there."""
 
-    def __init__(self, tables: Tables, x0, solver, criterion, mean_edge: float):
+    def __init__(self, tables: Tables, x0, solver, terms):
         super().__init__(tables, x0, False, 1.0)
         dtype = self.x.dtype.type
-        self.f = criterion
+        self.f = _kernels.HostCriterion(terms, tables.rings(), tables.nb, dtype)
         deg = np.sum(self.nb < self.n, axis=1)
         self.metric = (2.0 * np.maximum(deg, 1)).astype(dtype) if solver.precondition \
             else np.ones(self.n, dtype)
@@ -759,7 +759,8 @@ class Accelerated(Pass):
         self.eps = 100 * float(np.finfo(dtype).eps)
         self.decision = np.zeros(2, dtype)  # taken (1 or 0), beta
         lip = solver.lipschitz0
-        self.lip = np.array([self._secant(dtype(mean_edge)) if lip is None else lip], dtype)
+        self.lip = np.array([self._secant(dtype(tables.mean_edge)) if lip is None else lip],
+                            dtype)
         self.step[0] = 1 / self.lip[0]
 
     def _secant(self, h):

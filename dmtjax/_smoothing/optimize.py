@@ -391,10 +391,8 @@ def _no_host_pass(prep, fn, solver):
         return "the CPU pass is for 3D meshes with vertices", None
     if type(solver).on_host is AbstractSolver.on_host:  # (before projecting the start)
         return _no_pass(solver), None
-    criterion = None if terms is None else _kernels.HostCriterion(
-        terms, tables.rings(), tables.nb, prep.dtype)
     x0 = np.asarray(prep.mesh.positions, prep.dtype)
-    run = solver.on_host(tables, x0 if fn is None else _host.project(tables, x0), criterion)
+    run = solver.on_host(tables, x0 if fn is None else _host.project(tables, x0), terms)
     if run is None:
         return _no_pass(solver), None
     return None, run

@@ -71,7 +71,7 @@ class AbstractSolver(eqx.Module):
       (default ``state.x``);
     - ``terminate(problem, state, values, tol)``: whether to stop, from the recorded
       ``values`` (default: the stationarity residual ``<= tol``);
-    - ``on_host(tables, x0, criterion)``: its pass on the CPU, or None (see :meth:`on_host`).
+    - ``on_host(tables, x0, terms)``: its pass on the CPU, or None (see :meth:`on_host`).
 
     Every state has ``step_size``. Fields are validated at construction (``ValueError``).
     """
@@ -90,12 +90,13 @@ class AbstractSolver(eqx.Module):
             return jnp.asarray(False)
         return values["residual"] <= tol
 
-    def on_host(self, tables, x0: np.ndarray, criterion=None):
+    def on_host(self, tables, x0: np.ndarray, terms=None):
         """The solver's pass on the CPU (:class:`dmtjax._smoothing.cpu.Pass`, compiled with numba)
         from ``x0`` ``(n, 3)`` on a mesh's host ``tables``, which
-        :func:`dmtjax._smoothing.loop.iterate_host` runs, minimising ``criterion`` (a
-        ``dmtjax._criteria.host.HostCriterion``; None: the energy, or relax's steps);
-        None (the default): the solver has none, and runs in the compiled loop."""
+        :func:`dmtjax._smoothing.loop.iterate_host` runs, minimising ``terms`` (the
+        objective's criteria with CPU kernels, ``dmtjax._criteria.host.terms``; None:
+        the energy, or relax's steps); None (the default): the solver has none, and runs
+        in the compiled loop."""
         return None
 
     def tables(self) -> tuple[tuple[str, str], ...]:

@@ -50,6 +50,9 @@ class FISTA(AbstractSolver):
     the plain step with L = 1 is then exactly the Jacobi relaxation, and FISTA accelerates
     it (L <= 2 for the normalised graph Laplacian).
 
+    On the CPU, for ``vector``, ``area``, ``bending`` and weighted sums of them, the same
+    steps run as a compiled pass (:class:`dmtjax._smoothing.cpu.Accelerated`).
+
     ``lipschitz0`` is the first L; the default (None) is the curvature of the criterion
     along the first step, as a secant over a move of about one simplex edge (see
     ``init``), so that criteria of any scale (``vector`` is normalised by the number of
@@ -134,11 +137,10 @@ class FISTA(AbstractSolver):
         return _FISTAState(keep(x, state.x), keep(y_new, y), keep(t_new, state.t), lip,
                            1 / lip, *grads)
 
-
-    def on_host(self, tables, x0, criterion=None):
-        if criterion is None:  # the energy: SOR is the fastest there (solver="auto")
+    def on_host(self, tables, x0, terms=None):
+        if terms is None:  # the energy: SOR is the fastest there (solver="auto")
             return None
-        return _host.Accelerated(tables, x0, self, criterion, tables.mean_edge)
+        return _host.Accelerated(tables, x0, self, terms)
 
 
 def _sums(arrays: list) -> list:

@@ -76,8 +76,8 @@ class Relax(AbstractSolver):
         step = step_fn(self.schedule, self.projection, float(self.relaxation), ordered=True)
         return _RelaxState(step(state.x, self._topo(problem)), state.step_size)
 
-    def on_host(self, tables, x0, criterion=None):
-        if self.projection != "exact" or criterion is not None:
+    def on_host(self, tables, x0, terms=None):
+        if self.projection != "exact" or terms is not None:
             return None
         return _host.Relaxation(tables, x0, self.schedule, self.relaxation)
 
@@ -152,8 +152,8 @@ class SOR(AbstractSolver):
     def positions(self, problem, state):
         return state.xc[problem.tables["gauss-seidel", "exact"]["inverse"]]
 
-    def on_host(self, tables, x0, criterion=None):
-        if criterion is not None:
+    def on_host(self, tables, x0, terms=None):
+        if terms is not None:
             return None
         return _host.SuccessiveOverRelaxation(tables, x0, self)
 
