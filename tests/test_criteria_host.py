@@ -57,8 +57,8 @@ def test_kernels_match_the_plain_formulas(threaded):
         x = np.asarray(mesh.positions) + 0.2 * rng.standard_normal(mesh.positions.shape)
         for kind in KINDS:
             value, grad = _host(((kind, 1.5),), mesh, x)
-            want, gwant = jax.value_and_grad(
-                lambda y, k=kind: 1.5 * REFERENCE_CRITERIA[k](y, mesh))(jnp.asarray(x))
+            want, gwant = jax.jit(jax.value_and_grad(
+                lambda y, k=kind: 1.5 * REFERENCE_CRITERIA[k](y, mesh)))(jnp.asarray(x))
             assert float(want) > 0
             np.testing.assert_allclose(value, float(want), rtol=1e-12, err_msg=kind)
             scale = float(jnp.max(jnp.abs(gwant)))
