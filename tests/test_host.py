@@ -288,3 +288,19 @@ def test_fista_pass_agrees_to_rounding(threaded):
         h, r = np.asarray(a.history[k]), np.asarray(b.history[k])
         np.testing.assert_allclose(h, r, atol=1e-9 * np.abs(r).max(), err_msg=k)
     assert threaded[0] > 0
+
+
+def test_fista_pass_is_the_same_on_any_thread_count(threaded, monkeypatch):
+    """The same FISTA run on the host pass (float32, the kernels' sums over fixed ranges)
+    on one thread and on the pool's: the same positions and history, bit for bit."""
+    mesh = dmtjax.extract_volume(ball(9)[0].astype(np.float32), t_in=0.0, t_out=-0.1)
+    fn = dmtjax.criteria.term("bending") + 0.5 * dmtjax.criteria.term("vector")
+    runs = []
+    for cpus in (1, 2):
+        monkeypatch.setattr(_threads, "CPUS", cpus)
+        runs.append(dmtjax.optimize(mesh, fn, max_steps=30, tol=0.0, record_every=10))
+    a, b = runs
+    assert a.backend == b.backend == "cpu" and threaded[0] > 0
+    np.testing.assert_array_equal(a.mesh.positions, b.mesh.positions)
+    for k in set(a.history) - {"time"}:
+        np.testing.assert_array_equal(a.history[k], b.history[k])
