@@ -167,7 +167,8 @@ def _area(x, offsets, verts, closed, count, longest, tot, grad, half, lo, hi):
         for j in range(m):
             part[j, 0] = part[j, 1] = part[j, 2] = zero
         # No fan in a ring of two (terms._Rings.fan): its triangle is zero but by rounding.
-        for j in range(m if closed[p] else m - 1) if m >= 3 else range(0):
+        segments = (m if closed[p] else m - 1) if m >= 3 else 0
+        for j in range(segments):
             jn, t0, t1, t2 = _triangle(arm, j, m, half)
             sq = t0 * t0 + t1 * t1 + t2 * t2
             if sq > zero:

@@ -570,7 +570,7 @@ class Pass:
 
     def __init__(self, tables: Tables, x0: np.ndarray, class_order: bool, step_size):
         self.n = n = len(x0)
-        self.tables = tables
+        self.tables, self._recorded = tables, {}
         self.classes = tables.class_order() if class_order else None
         c = self.classes if class_order else tables
         self.nb, self.inv_cnt, self.ortho = c.nb, c.inv_cnt, c.ortho
@@ -613,8 +613,10 @@ class Pass:
         """A weighted sum of ``area`` and ``bending`` (``terms``, as
         ``dmtjax._criteria.host.terms`` gives it) at the positions."""
         x = self.x if self.classes is None else self.padded(self.positions())
-        return _kernels.HostCriterion(terms, self.tables.rings(), self.tables.nb,
-                                      x.dtype).value_and_grad(x)
+        if terms not in self._recorded:  # its buffers, allocated once per run
+            self._recorded[terms] = _kernels.HostCriterion(terms, self.tables.rings(),
+                                                           self.tables.nb, x.dtype)
+        return self._recorded[terms].value_and_grad(x)
 
     def diagnostics(self, weight, step=1.0) -> tuple:
         """``(objective, energy, vector, residual max, gap, gradient max)`` (as
@@ -793,15 +795,15 @@ class Accelerated(Pass):
     def steps(self, m: int) -> None:
         phases = []
         for _ in range(m):
-            at_y, fy = self.f.phases(self.y, self.g)
-            at_x, fx = self.f.phases(self.trial)
+            at_y, fy = self.f.phases(self.y, self.g)  # (phases, their value indices)
+            at_trial, ftrial = self.f.phases(self.trial)
             k = len(phases)
             phases += at_y
             phases.append((_trial, self.rows, (self.y, self.g, self.metric, self.lip, self.x,
                                                self.trial, self.ortho, self.one, self.zero)))
-            phases += at_x
+            phases += at_trial
             phases.append((self._decide, None, ((fy, k), k + len(at_y),
-                                                (fx, k + len(at_y) + 1))))
+                                                (ftrial, k + len(at_y) + 1))))
             phases.append((_advance, self.rows, (self.x, self.y, self.trial, self.decision)))
         if phases:
             _in_turn(phases)
