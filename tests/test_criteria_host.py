@@ -1,8 +1,8 @@
-"""The CPU kernels of ``area``, ``bending`` and ``vector`` (dmtjax._criteria.host) against
-JAX's autodiff of the plain formulas (tests/helpers.py: the bending's ring pairs by brute
-force), against their own central differences, against the written-out JAX criteria in
-float32 and at degenerate positions; on the threads (every pass in ranges of 64 rings or
-rows)."""
+"""The CPU kernels of ``area``, ``bending``, ``vector`` and ``laplacian``
+(dmtjax._criteria.host) against JAX's autodiff of the plain formulas (tests/helpers.py:
+the bending's ring pairs by brute force), against their own central differences, against
+the written-out JAX criteria in float32 and at degenerate positions; on the threads
+(every pass in ranges of 64 rings or rows, chunks of 64 rings)."""
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +16,7 @@ from dmtjax._criteria import host
 from dmtjax._smoothing.neighbours import padded_neighbors
 from dmtjax._util import threads as _threads
 
-KINDS = ("area", "bending", "vector")
+KINDS = ("area", "bending", "vector", "laplacian")
 
 
 @pytest.fixture
@@ -72,7 +72,7 @@ def test_sums_and_central_differences(threaded):
     mesh = _meshes()[0]
     rng = np.random.default_rng(5)
     x = np.asarray(mesh.positions) + 0.2 * rng.standard_normal(mesh.positions.shape)
-    terms = (("area", 0.7), ("bending", 2.0), ("vector", 300.0))
+    terms = (("area", 0.7), ("bending", 2.0), ("vector", 300.0), ("laplacian", 0.2))
     value, grad = _host(terms, mesh, x)
     parts = [_host((t,), mesh, x) for t in terms]
     np.testing.assert_allclose(value, sum(p[0] for p in parts), rtol=1e-14)
@@ -112,22 +112,41 @@ def test_float32_and_degenerate_positions():
         assert value == 0 and not grad.any()
 
 
-def test_tables():
-    """The vertex-to-slot table lists each slot once; the partner table is JAX's
-    (``terms._partners``: scatter-min and -max on edge names)."""
+def test_tables(threaded):
+    """The layout: chunks of at most ``lanes`` rings of one length and closedness, a
+    permutation of the mesh's rings and slots; the vertex-to-slot table lists each slot
+    once; the partner table is JAX's (``terms._partners``: scatter-min and -max on edge
+    names)."""
     from dmtjax._criteria.terms import _partners
     from dmtjax._criteria.terms import _rings as rings_of
 
     mesh = _meshes()[1]
     r = _rings(mesh)
+    offsets, verts = np.asarray(mesh.ring_offsets), np.asarray(mesh.ring_vertices)
+    assert r.lanes == 64 and len(r.chunk_m) > len(set(np.diff(offsets)))
+    np.testing.assert_array_equal(np.sort(r.order), np.arange(len(mesh.ring_closed)))
+    np.testing.assert_array_equal(np.sort(r.perm), np.arange(len(verts)))
+    for c in range(len(r.chunk_m)):
+        rings = r.order[r.chunk_ring[c]:r.chunk_ring[c + 1]]
+        assert 0 < len(rings) <= r.lanes
+        assert (np.diff(offsets)[rings] == r.chunk_m[c]).all()
+        assert (np.asarray(mesh.ring_closed)[rings] == r.chunk_closed[c]).all()
+        for i, p in enumerate(rings):  # slot j of lane i
+            at = r.chunk_slot[c] + np.arange(r.chunk_m[c]) * len(rings) + i
+            np.testing.assert_array_equal(r.perm[at], np.arange(offsets[p], offsets[p + 1]))
+    np.testing.assert_array_equal(r.verts, verts[r.perm])
+    assert (r.rings[:, 0] == np.r_[0, r.rings[:-1, 1]]).all()
+    assert r.rings[-1, 1] == len(r.order) and np.isin(r.rings, r.chunk_ring).all()
     slots = r.slots()
     listed = np.sort(slots[slots >= 0])
-    np.testing.assert_array_equal(listed, np.arange(len(mesh.ring_vertices)))
+    np.testing.assert_array_equal(listed, np.arange(len(verts)))
     for v in range(mesh.n_vertices):
-        assert (np.asarray(mesh.ring_vertices)[slots[v][slots[v] >= 0]] == v).all()
-    want = _partners(mesh, rings_of(mesh))
-    np.testing.assert_array_equal(r.partner(), want)
-    assert (r.partner() >= 0).sum() > len(mesh.ring_vertices) // 2
+        assert (r.verts[slots[v][slots[v] >= 0]] == v).all()
+    want = np.asarray(_partners(mesh, rings_of(mesh)))[r.perm]
+    got = r.partner()
+    np.testing.assert_array_equal(got >= 0, want >= 0)
+    np.testing.assert_array_equal(r.order[got[got >= 0]], want[want >= 0])
+    assert (got >= 0).sum() > len(verts) // 2
 
 
 def test_which_criteria_have_kernels():
@@ -136,6 +155,8 @@ def test_which_criteria_have_kernels():
     assert host.terms(2 * term("bending") + term("area")) == (("bending", 2.0),
                                                               ("area", 1.0))
     assert host.terms(term("vector") - term("area")) == (("vector", 1.0), ("area", -1.0))
-    for fn in (term("laplacian"), term("area") + term("energy"), lambda x, m: 0.0,
+    assert host.terms(term("laplacian") + term("area")) == (("laplacian", 1.0),
+                                                            ("area", 1.0))
+    for fn in (term("energy"), term("area") + term("energy"), lambda x, m: 0.0,
                criteria.Energy(()), term("data", t_iso=0.5)):
         assert host.terms(fn) is None

@@ -419,11 +419,15 @@ def test_backend_forced_and_recorded():
     assert dmtjax.optimize(mesh, "energy", solver="sor", max_steps=5).backend == "cpu"
     assert dmtjax.optimize(mesh, "area", max_steps=2).backend == "cpu"  # FISTA's pass
     assert dmtjax.optimize(mesh, "vector", max_steps=2).backend == "cpu"
-    assert dmtjax.optimize(mesh, "laplacian", max_steps=2).backend == "xla"  # no kernel
+    assert dmtjax.optimize(mesh, "laplacian", max_steps=2).backend == "cpu"
+    term = dmtjax.criteria.term
+    no_kernel = term("energy") + 0.1 * term("data", t_iso=0.5)
+    assert dmtjax.optimize(mesh, no_kernel, max_steps=2).backend == "xla"
     for kwargs, why in [({"projection": "thesis"}, "the solver Relax has none"),
                         ({"criterion": "area", "solver": "sor"},
                          "the solver SOR has none for this objective"),
-                        ({"criterion": "laplacian"}, "sums of area, bending and vector only"),
+                        ({"criterion": no_kernel},
+                         "sums of area, bending, vector and laplacian only"),
                         ({"criterion": "energy", "solver": "fista"},
                          "the solver FISTA has none")]:
         fn = dmtjax.relax if "criterion" not in kwargs else dmtjax.optimize

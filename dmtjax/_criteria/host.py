@@ -1,23 +1,26 @@
-"""``area``, ``bending`` and ``vector`` of a 3D mesh, value and gradient, on the CPU compiled
-with numba: the criteria of the CPU backend's accelerated pass
+"""``area``, ``bending``, ``vector`` and ``laplacian`` of a 3D mesh, value and gradient, on
+the CPU compiled with numba: the criteria of the CPU backend's accelerated pass
 (:class:`dmtjax._smoothing.cpu.Accelerated`).
 
 Why a second implementation. In JAX's loop on the CPU a step of FISTA on these criteria
-took 7-20 relaxation steps: every gather, sorted segment sum and scatter is a pass of its
+took 5-20 relaxation steps: every gather, sorted segment sum and scatter is a pass of its
 own over memory (about 1 ms each over 750k ring slots), and the gradients have ten to
-twenty of them. Here a ring (a vertex's neighbours, for ``vector``) is read once per
-pass, in cache, and the slots' parts of the gradient are gathered per vertex
-(``HostRings.slots``): two passes for ``area`` and ``vector``, three for ``bending``.
-The formulas are those of :mod:`dmtjax._criteria.terms` (``_fan``, ``_fan_gradient``,
-``_ring_normals``, ``_bending_3d``, ``_vector_jvp``), in the same operations per slot,
-computed in the positions' dtype; sums are taken in float64, over fixed ranges of rings
-or rows (:func:`dmtjax._util.threads.pieces`), so the value is the same on every thread
-count. They agree with JAX's to rounding (tested against ``jax.grad`` of the plain
-formulas and central differences).
+twenty of them. Here the rings come in chunks of one length (:class:`HostRings`), and
+each inner loop runs across a chunk's rings, a ring a lane, so that LLVM vectorises it
+(one ring at a time, the same arithmetic ran scalar, several times slower); the vertex
+criteria run the same way across blocks of rows. A chunk's slots are read once per
+pass into buffers that stay in cache, and the slots' parts of the gradient are gathered
+per vertex (``HostRings.slots``): two passes for ``area``, ``vector`` and ``laplacian``,
+three for ``bending``. The formulas are those of :mod:`dmtjax._criteria.terms`
+(``_fan``, ``_fan_gradient``, ``_ring_normals``, ``_bending_3d``, ``_vector_jvp``,
+``_laplacian_jvp``), in the same operations per slot, computed in the positions' dtype;
+sums are taken in float64, over fixed ranges of rings or rows
+(:func:`dmtjax._util.threads.pieces`), so the value is the same on every thread count.
+They agree with JAX's to rounding (tested against ``jax.grad`` of the plain formulas
+and central differences).
 
 Conventions: positions ``x`` have ``n + 1`` rows (the host pass' layout, the last row
-unused); a ring's slots are ``ring_vertices[ring_offsets[p]:ring_offsets[p + 1]]``, the
-segment from a slot to the next (cyclically), the closing one absent in an open ring.
+unused); lane buffers are ``(3, slots, lanes)`` or ``(3, lanes)``, a coordinate a plane.
 """
 
 from __future__ import annotations
@@ -28,26 +31,59 @@ import numba
 import numpy as np
 
 from .. import criteria
+from .._util import threads
 from .._util.threads import in_turn, pieces
+
+#: The rings of a chunk at most: the ring kernels' inner loops run across a chunk's rings
+#: (a ring a lane) so that LLVM vectorises them, and a chunk's buffers (a few arrays of
+#: ``3 x slots x LANES``) stay in the core's cache. Fewer where ``threads.ROWS`` is smaller.
+LANES = 256
 
 
 class HostRings:
-    """The ring tables of a mesh in NumPy: ``offsets`` ``(p + 1,)``, ``verts`` ``(k,)``,
-    ``closed`` ``(p,)``; built on first use: ``count`` (the slots of each ring, in the
-    positions' dtype: the fan centre's divisor), ``slots`` ``(n, s)`` (each vertex's ring
-    slots, ``-1`` for none; a vertex lies in the rings of its tetrahedron's active edges,
-    at most four), ``partner`` ``(k,)`` (the other ring of the dual edge from a slot to the
-    next, or -1: as ``terms._partners``)."""
+    """The ring tables of a mesh (``offsets`` ``(p + 1,)``, ``verts`` ``(k,)``, ``closed``
+    ``(p,)``, ``n`` vertices) in the kernels' layout.
+
+    Layout: the rings in chunks of at most :data:`LANES` rings of one length and
+    closedness, in order of length, closedness and ring; chunk ``c`` holds the ring
+    positions ``chunk_ring[c]:chunk_ring[c + 1]`` (``order``: the mesh's ring at each) and
+    their slots, slot ``j`` of its ``i``-th ring at ``chunk_slot[c] + j * w + i`` (``w`` its
+    rings; ``verts``: the vertex at each slot, ``perm``: the mesh's slot). Built on first
+    use: ``count`` (each chunk's ring length in the positions' dtype: the fan centre's
+    divisor), ``slots`` ``(n, s)`` (each vertex's slots, ``-1`` for none; a vertex lies in
+    the rings of its tetrahedron's active edges, at most four), ``partner`` ``(k,)`` (the
+    ring position of the other ring of the dual edge from a slot to the next, or -1: as
+    ``terms._partners``)."""
 
     def __init__(self, offsets, verts, closed, n: int):
-        self.offsets = np.ascontiguousarray(offsets, np.int64)
-        self.verts = np.ascontiguousarray(verts, np.int32)
-        self.closed = np.ascontiguousarray(closed, np.bool_)
+        offsets = np.asarray(offsets, np.int64)
+        closed = np.asarray(closed, np.bool_)
+        length = np.diff(offsets)
+        self.order = np.lexsort((closed, length))
+        self.lanes = max(1, min(LANES, threads.ROWS))
+        m, shut = length[self.order], closed[self.order]
+        group = np.r_[True, (m[1:] != m[:-1]) | (shut[1:] != shut[:-1])]
+        rank = np.arange(len(m)) - np.flatnonzero(group)[np.cumsum(group) - 1]
+        first = np.flatnonzero(group | (rank % self.lanes == 0))
+        self.chunk_ring = np.r_[first, len(m)].astype(np.int64)
+        self.chunk_m = m[first].astype(np.int64)
+        self.chunk_closed = shut[first]
+        width = np.diff(self.chunk_ring)
+        self.chunk_slot = np.r_[0, np.cumsum(width * self.chunk_m)].astype(np.int64)
+        c = np.repeat(np.arange(len(first)), width * self.chunk_m)
+        local = np.arange(len(c)) - self.chunk_slot[c]
+        self.perm = offsets[self.order[self.chunk_ring[c] + local % width[c]]] + \
+            local // width[c]
+        self.verts = np.ascontiguousarray(np.asarray(verts, np.uint32)[self.perm])
         self.n = n
-        self.rings = pieces(0, len(self.closed))
+        self.longest = int(self.chunk_m.max(initial=1))
+        # Ranges of rings on chunk bounds, about threads.ROWS rings each (one, maybe empty,
+        # at least).
+        cut = np.searchsorted(self.chunk_ring, np.arange(0, max(len(m), 1), threads.ROWS))
+        cut = np.unique(np.minimum(cut, max(len(first) - 1, 0)))
+        self.rings = np.stack([self.chunk_ring[cut], self.chunk_ring[np.r_[cut[1:], -1]]], 1)
         self.rows = pieces(0, n)
-        self.longest = int(np.diff(self.offsets).max(initial=1))
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # (a part may be built from another)
         self._parts = {}
 
     def _part(self, key, build):
@@ -57,8 +93,7 @@ class HostRings:
             return self._parts[key]
 
     def count(self, dtype) -> np.ndarray:
-        return self._part(("count", np.dtype(dtype)),
-                          lambda: np.diff(self.offsets).astype(dtype))
+        return self._part(("count", np.dtype(dtype)), lambda: self.chunk_m.astype(dtype))
 
     def slots(self) -> np.ndarray:
         def build():
@@ -71,21 +106,44 @@ class HostRings:
             return out
         return self._part("slots", build)
 
+    def edges(self, nb) -> tuple:
+        """The neighbour table ``nb`` (``(n, d + 1)``, ``n`` for none) with each vertex
+        itself for none (its edge zero), in ``uint32`` (no index wraparound), and the
+        neighbour counts ``(n,)``."""
+        def build():
+            real = nb[:self.n] < self.n
+            own = np.arange(self.n, dtype=np.uint32)[:, None]
+            return (np.ascontiguousarray(np.where(real, nb[:self.n], own), np.uint32),
+                    real.sum(1).astype(np.int32))
+        return self._part("edges", build)
+
+    def partners(self) -> np.ndarray:
+        """:meth:`partner` for the kernels: each slot's own ring for none, in ``uint32``."""
+        def build():
+            width = np.diff(self.chunk_ring)
+            c = np.repeat(np.arange(len(width)), width * self.chunk_m)
+            own = self.chunk_ring[c] + (np.arange(len(c)) - self.chunk_slot[c]) % width[c]
+            q = self.partner()
+            return np.where(q >= 0, q, own).astype(np.uint32)
+        return self._part("partners", build)
+
     def partner(self) -> np.ndarray:
         def build():
-            k, p = len(self.verts), len(self.closed)
-            ring = np.repeat(np.arange(p, dtype=np.int64), np.diff(self.offsets))
-            s = np.arange(k)
-            last = s + 1 == self.offsets[ring + 1]
-            b = self.verts[np.where(last, self.offsets[ring], s + 1)].astype(np.int64)
-            a = self.verts.astype(np.int64)
-            active = ~last | self.closed[ring]
+            width = np.diff(self.chunk_ring)
+            c = np.repeat(np.arange(len(width)), width * self.chunk_m)
+            s = np.arange(len(c))
+            local = s - self.chunk_slot[c]
+            ring = self.chunk_ring[c] + local % width[c]
+            last = local // width[c] + 1 == self.chunk_m[c]
+            b = self.verts[np.where(last, s - local + local % width[c], s + width[c])]
+            a, b = self.verts.astype(np.int64), b.astype(np.int64)
+            active = ~last | self.chunk_closed[c]
             key = np.where(active, np.minimum(a, b) * self.n + np.maximum(a, b), -1)
             order = np.argsort(key, kind="stable")
             ks, rs = key[order], ring[order]
             # Each dual edge lies in at most two rings: equal keys come in pairs.
             pair = (ks[1:] == ks[:-1]) & (ks[1:] >= 0) & (rs[1:] != rs[:-1])
-            out = np.full(k, -1, np.int32)
+            out = np.full(len(s), -1, np.int32)
             i = np.flatnonzero(pair)
             out[order[i]], out[order[i + 1]] = rs[i + 1], rs[i]
             return out
@@ -96,20 +154,9 @@ class HostRings:
 # default tests every division and raises (a branch per division, in the inner loops).
 _kernel = numba.njit(cache=True, nogil=True, error_model="numpy")
 _inline = numba.njit(forceinline=True, _nrt=False, error_model="numpy")
-
-
-@_inline
-def _arms(x, verts, o, m, count, p, arm, zero):
-    """Ring ``p``'s (slots ``o:o + m``) arms ``x_a - c`` into ``arm[:m]``, ``c`` its vertex
-    mean (``terms._fan``: the mean of the slots, then the differences)."""
-    c0 = c1 = c2 = zero
-    for j in range(m):
-        v = verts[o + j]
-        arm[j, 0], arm[j, 1], arm[j, 2] = x[v, 0], x[v, 1], x[v, 2]
-        c0, c1, c2 = c0 + arm[j, 0], c1 + arm[j, 1], c2 + arm[j, 2]
-    c0, c1, c2 = c0 / count[p], c1 / count[p], c2 / count[p]
-    for j in range(m):
-        arm[j, 0], arm[j, 1], arm[j, 2] = arm[j, 0] - c0, arm[j, 1] - c1, arm[j, 2] - c2
+# A loop across a chunk's lanes: a function of its own (not inlined by numba), which LLVM
+# vectorises before it is inlined into its caller; inlined by numba, the same loops were not.
+_lanes = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 
 @_inline
@@ -118,191 +165,405 @@ def _cross(a0, a1, a2, b0, b1, b2, half):
     return half * (a1 * b2 - a2 * b1), half * (a2 * b0 - a0 * b2), half * (a0 * b1 - a1 * b0)
 
 
-@_inline
-def _triangle(arm, j, m, half):
-    """The fan triangle of slot ``j``'s segment, ``(a x b) / 2`` with ``a``, ``b`` the arms
-    of the slot and the next (cyclically): the next slot and the triangle."""
-    jn = j + 1 if j + 1 < m else 0
-    t0, t1, t2 = _cross(arm[j, 0], arm[j, 1], arm[j, 2], arm[jn, 0], arm[jn, 1], arm[jn, 2],
-                        half)
-    return jn, t0, t1, t2
-
-
-@_inline
-def _segment(arm, part, j, jn, g0, g1, g2, half):
-    """The gradient of ``g . tri`` for slot ``j``'s fan triangle (``terms._fan_gradient``):
-    ``(b x g) / 2`` added to slot ``j``'s part, ``(g x a) / 2`` to slot ``jn``'s; their
-    sum (the centre's share) returned."""
-    u0, u1, u2 = _cross(arm[jn, 0], arm[jn, 1], arm[jn, 2], g0, g1, g2, half)
-    w0, w1, w2 = _cross(g0, g1, g2, arm[j, 0], arm[j, 1], arm[j, 2], half)
-    part[j, 0], part[j, 1], part[j, 2] = part[j, 0] + u0, part[j, 1] + u1, part[j, 2] + u2
-    part[jn, 0], part[jn, 1], part[jn, 2] = part[jn, 0] + w0, part[jn, 1] + w1, \
-        part[jn, 2] + w2
-    return u0 + w0, u1 + w1, u2 + w2
-
-
-@_inline
-def _write(tot, part, o, m, s0, s1, s2, cnt):
-    """The ring's slot parts into ``tot``, less the centre's share: the sum of the parts
-    over the ring's count (the centre is the vertex mean)."""
-    s0, s1, s2 = s0 / cnt, s1 / cnt, s2 / cnt
+@_lanes
+def _mean(buf, m, w, count, out):
+    """The sum over ``j < m`` of ``buf[:, j, :w]``, in order, over ``count``, into ``out``."""
+    zero = count - count
+    for i in range(w):
+        out[0, i] = out[1, i] = out[2, i] = zero
     for j in range(m):
-        tot[o + j, 0], tot[o + j, 1], tot[o + j, 2] = part[j, 0] - s0, part[j, 1] - s1, \
-            part[j, 2] - s2
+        for i in range(w):
+            out[0, i] += buf[0, j, i]
+            out[1, i] += buf[1, j, i]
+            out[2, i] += buf[2, j, i]
+    for i in range(w):
+        out[0, i], out[1, i], out[2, i] = out[0, i] / count, out[1, i] / count, \
+            out[2, i] / count
+
+
+@_lanes
+def _arms(x, verts, b, m, w, count, arm, centre):
+    """A chunk's (slots from ``b``, rings of ``m`` slots, ``w`` lanes) arms ``x_a - c`` into
+    ``arm[:, :m, :w]`` (``(3, slots, lanes)``), ``c`` the ring's vertex mean
+    (``terms._fan``: the mean of the slots, then the differences)."""
+    for j in range(m):
+        for i in range(w):
+            v = verts[b + j * w + i]
+            arm[0, j, i], arm[1, j, i], arm[2, j, i] = x[v, 0], x[v, 1], x[v, 2]
+    _mean(arm, m, w, count, centre)
+    for j in range(m):
+        for i in range(w):
+            arm[0, j, i] -= centre[0, i]
+            arm[1, j, i] -= centre[1, i]
+            arm[2, j, i] -= centre[2, i]
+
+
+@_lanes
+def _triangles(arm, j, jn, w, half, tri):
+    """The fan triangles ``(a x b) / 2`` of the segment from slot ``j`` to ``jn`` (``a``,
+    ``b`` their arms) into ``tri`` ``(3, lanes)``."""
+    for i in range(w):
+        tri[0, i], tri[1, i], tri[2, i] = _cross(arm[0, j, i], arm[1, j, i], arm[2, j, i],
+                                                 arm[0, jn, i], arm[1, jn, i], arm[2, jn, i],
+                                                 half)
+
+
+@_lanes
+def _lengths(tri, w, one, value, unit):
+    """Adds each triangle's area ``|tri|`` (in float64) to ``value`` ``(lanes,)``; the unit
+    vectors ``tri / |tri|`` into ``unit`` (zero for a zero triangle)."""
+    zero = one - one
+    for i in range(w):
+        t0, t1, t2 = tri[0, i], tri[1, i], tri[2, i]
+        sq = t0 * t0 + t1 * t1 + t2 * t2
+        r = np.sqrt(sq)
+        value[i] += np.float64(r) if sq > zero else 0.0
+        inv = one / r if sq > zero else zero
+        unit[0, i], unit[1, i], unit[2, i] = t0 * inv, t1 * inv, t2 * inv
+
+
+@_lanes
+def _segment(arm, part, g, j, jn, w, half):
+    """The gradient of ``g . tri`` for the fan triangle of the segment from slot ``j`` to
+    ``jn`` (``terms._fan_gradient``; ``g`` ``(3, lanes)``): ``(b x g) / 2`` added to slot
+    ``j``'s part, ``(g x a) / 2`` to slot ``jn``'s. (Two loops: in one, LLVM's vectorised
+    loop was several times slower.)"""
+    for i in range(w):
+        u0, u1, u2 = _cross(arm[0, jn, i], arm[1, jn, i], arm[2, jn, i], g[0, i], g[1, i],
+                            g[2, i], half)
+        part[0, j, i] += u0
+        part[1, j, i] += u1
+        part[2, j, i] += u2
+    for i in range(w):
+        v0, v1, v2 = _cross(g[0, i], g[1, i], g[2, i], arm[0, j, i], arm[1, j, i],
+                            arm[2, j, i], half)
+        part[0, jn, i] += v0
+        part[1, jn, i] += v1
+        part[2, jn, i] += v2
+
+
+@_lanes
+def _clear(part, m, w, zero):
+    for j in range(m):
+        for i in range(w):
+            part[0, j, i] = part[1, j, i] = part[2, j, i] = zero
+
+
+@_lanes
+def _write(tot, part, share, b, m, w, count):
+    """The chunk's slot parts into ``tot`` ``(k, 3)``, less the centre's share: the sum of
+    the ring's parts over its count (the centre is the vertex mean)."""
+    _mean(part, m, w, count, share)
+    for j in range(m):
+        for i in range(w):
+            s = b + j * w + i
+            tot[s, 0] = part[0, j, i] - share[0, i]
+            tot[s, 1] = part[1, j, i] - share[1, i]
+            tot[s, 2] = part[2, j, i] - share[2, i]
 
 
 @_kernel
-def _area(x, offsets, verts, closed, count, longest, tot, grad, half, lo, hi):
-    """Rings ``lo:hi`` (of at most ``longest`` slots): the float64 sum of their fan areas
-    (``terms._area_3d``) and, with ``grad``, each slot's part of the gradient in ``tot``
-    ``(k, 3)``."""
-    zero = half - half
-    one = half + half
-    arm, part = np.empty((longest, 3), x.dtype), np.zeros((longest, 3), x.dtype)
-    value = 0.0
-    for p in range(lo, hi):
-        o, m = offsets[p], offsets[p + 1] - offsets[p]
-        _arms(x, verts, o, m, count, p, arm, zero)
-        s0 = s1 = s2 = zero
-        for j in range(m):
-            part[j, 0] = part[j, 1] = part[j, 2] = zero
+def _area(x, verts, cm, cclosed, cring, cslot, count, longest, lanes, tot, grad, half, lo,
+          hi):
+    """The rings ``lo:hi`` (whole chunks of :class:`HostRings`): the float64 sum of their fan
+    areas (``terms._area_3d``) and, with ``grad``, each slot's part of the gradient in
+    ``tot`` ``(k, 3)``."""
+    arm, part = np.empty((3, longest, lanes), x.dtype), np.empty((3, longest, lanes), x.dtype)
+    centre, share = np.empty((3, lanes), x.dtype), np.empty((3, lanes), x.dtype)
+    tri, unit = np.empty((3, lanes), x.dtype), np.empty((3, lanes), x.dtype)
+    value = np.zeros(lanes)
+    for c in range(np.searchsorted(cring, lo), np.searchsorted(cring, hi)):
+        m, w, b = cm[c], cring[c + 1] - cring[c], cslot[c]
+        _arms(x, verts, b, m, w, count[c], arm, centre)
+        _clear(part, m, w, half - half)
         # No fan in a ring of two (terms._Rings.fan): its triangle is zero but by rounding.
-        segments = (m if closed[p] else m - 1) if m >= 3 else 0
-        for j in range(segments):
-            jn, t0, t1, t2 = _triangle(arm, j, m, half)
-            sq = t0 * t0 + t1 * t1 + t2 * t2
-            if sq > zero:
-                r = np.sqrt(sq)
-                value += np.float64(r)
-                if grad:
-                    inv = one / r
-                    d0, d1, d2 = _segment(arm, part, j, jn, t0 * inv, t1 * inv, t2 * inv,
-                                          half)
-                    s0, s1, s2 = s0 + d0, s1 + d1, s2 + d2
+        for j in range((m if cclosed[c] else m - 1) if m >= 3 else 0):
+            jn = j + 1 if j + 1 < m else 0
+            _triangles(arm, j, jn, w, half, tri)
+            _lengths(tri, w, half + half, value, unit)
+            if grad:
+                _segment(arm, part, unit, j, jn, w, half)
         if grad:
-            _write(tot, part, o, m, s0, s1, s2, count[p])
-    return value
+            _write(tot, part, share, b, m, w, count[c])
+    return _total(value)
+
+
+@_lanes
+def _total(value):
+    """The lanes' float64 sums, in lane order."""
+    out = 0.0
+    for i in range(len(value)):
+        out += value[i]
+    return out
+
+
+@_lanes
+def _add(tri, w, total):
+    for i in range(w):
+        total[0, i] += tri[0, i]
+        total[1, i] += tri[1, i]
+        total[2, i] += tri[2, i]
 
 
 @_kernel
-def _normals(x, offsets, verts, closed, count, longest, normal, inv, half, lo, hi):
-    """Rings ``lo:hi``: the unit normal of each (its fan's vector area normalised,
+def _normals(x, verts, cm, cclosed, cring, cslot, count, longest, lanes, normal, inv, half,
+             lo, hi):
+    """The rings ``lo:hi``: the unit normal of each (its fan's vector area normalised,
     ``terms._ring_normals``; zero for fewer than three slots or a zero area) into
-    ``normal`` ``(p, 3)``, and ``1 / |area|`` (0 there) into ``inv``."""
-    zero = half - half
-    arm = np.empty((longest, 3), x.dtype)
-    for p in range(lo, hi):
-        o, m = offsets[p], offsets[p + 1] - offsets[p]
-        s0 = s1 = s2 = zero
+    ``normal`` ``(p, 3)`` (by ring position), and ``1 / |area|`` (0 there) into ``inv``."""
+    arm = np.empty((3, longest, lanes), x.dtype)
+    centre, tri = np.empty((3, lanes), x.dtype), np.empty((3, lanes), x.dtype)
+    area = np.empty((3, lanes), x.dtype)
+    zero, one = half - half, half + half
+    for c in range(np.searchsorted(cring, lo), np.searchsorted(cring, hi)):
+        m, w, b, q = cm[c], cring[c + 1] - cring[c], cslot[c], cring[c]
+        for i in range(w):
+            area[0, i] = area[1, i] = area[2, i] = zero
         if m >= 3:
-            _arms(x, verts, o, m, count, p, arm, zero)
-            for j in range(m if closed[p] else m - 1):
-                _, t0, t1, t2 = _triangle(arm, j, m, half)
-                s0, s1, s2 = s0 + t0, s1 + t1, s2 + t2
-        sq = s0 * s0 + s1 * s1 + s2 * s2
-        r = (half + half) / np.sqrt(sq) if m >= 3 and sq > zero else zero
-        normal[p, 0], normal[p, 1], normal[p, 2] = s0 * r, s1 * r, s2 * r
-        inv[p] = r
+            _arms(x, verts, b, m, w, count[c], arm, centre)
+            for j in range(m if cclosed[c] else m - 1):
+                _triangles(arm, j, j + 1 if j + 1 < m else 0, w, half, tri)
+                _add(tri, w, area)
+        for i in range(w):
+            s0, s1, s2 = area[0, i], area[1, i], area[2, i]
+            sq = s0 * s0 + s1 * s1 + s2 * s2
+            r = one / np.sqrt(sq) if m >= 3 and sq > zero else zero
+            normal[q + i, 0], normal[q + i, 1], normal[q + i, 2] = s0 * r, s1 * r, s2 * r
+            inv[q + i] = r
     return 0.0
 
 
 @_kernel
-def _bending(x, offsets, verts, closed, count, longest, partner, normal, inv, tot, grad,
-             half, lo, hi):
-    """Rings ``lo:hi``: half the float64 sum over their slots of ``|n_p - n_q|^2``, q the
+def _bending(x, verts, cm, cclosed, cring, cslot, count, longest, lanes, partner, normal,
+             inv, tot, grad, half, lo, hi):
+    """The rings ``lo:hi``: half the float64 sum over their slots of ``|n_p - n_q|^2``, q the
     partner ring (``terms._bending_3d``) and, with ``grad``, each slot's part of the
     gradient in ``tot``: through ``n = A / |A|`` into the fan of each ring."""
+    arm, part = np.empty((3, longest, lanes), x.dtype), np.empty((3, longest, lanes), x.dtype)
+    centre, share = np.empty((3, lanes), x.dtype), np.empty((3, lanes), x.dtype)
+    g = np.empty((3, lanes), x.dtype)
     zero = half - half
-    arm, part = np.empty((longest, 3), x.dtype), np.zeros((longest, 3), x.dtype)
-    value = 0.0
-    for p in range(lo, hi):
-        o, m = offsets[p], offsets[p + 1] - offsets[p]
-        j0 = j1 = j2 = zero
+    value = np.zeros(lanes)
+    for c in range(np.searchsorted(cring, lo), np.searchsorted(cring, hi)):
+        m, w, b, q = cm[c], cring[c + 1] - cring[c], cslot[c], cring[c]
+        for i in range(w):
+            g[0, i] = g[1, i] = g[2, i] = zero
         for j in range(m):
-            q = partner[o + j]
-            if q >= 0:
-                d0, d1, d2 = normal[p, 0] - normal[q, 0], normal[p, 1] - normal[q, 1], \
-                    normal[p, 2] - normal[q, 2]
-                value += 0.5 * np.float64(d0 * d0 + d1 * d1 + d2 * d2)
-                j0, j1, j2 = j0 + d0, j1 + d1, j2 + d2
+            _jumps(normal, partner, b + j * w, q, w, value, g)
+        _direction(normal, inv, q, w, g)
         if not grad:
             continue
-        for j in range(m):
-            part[j, 0] = part[j, 1] = part[j, 2] = zero
-        s0 = s1 = s2 = zero
-        if inv[p] != zero:  # else no normal, and no gradient through it
-            g0, g1, g2 = j0 + j0, j1 + j1, j2 + j2  # d/dn_p: 2 (n_p - n_q) summed
-            n0, n1, n2 = normal[p, 0], normal[p, 1], normal[p, 2]
-            along = g0 * n0 + g1 * n1 + g2 * n2
-            g0, g1, g2 = (g0 - along * n0) * inv[p], (g1 - along * n1) * inv[p], \
-                (g2 - along * n2) * inv[p]
-            _arms(x, verts, o, m, count, p, arm, zero)
-            for j in range(m if closed[p] else m - 1):
-                jn = j + 1 if j + 1 < m else 0
-                d0, d1, d2 = _segment(arm, part, j, jn, g0, g1, g2, half)
-                s0, s1, s2 = s0 + d0, s1 + d1, s2 + d2
-        _write(tot, part, o, m, s0, s1, s2, count[p])
-    return value
+        _clear(part, m, w, half - half)
+        if m >= 3:
+            _arms(x, verts, b, m, w, count[c], arm, centre)
+            for j in range(m if cclosed[c] else m - 1):
+                _segment(arm, part, g, j, j + 1 if j + 1 < m else 0, w, half)
+        _write(tot, part, share, b, m, w, count[c])
+        for i in range(w):  # rounding's normal-less rings: no gradient, whatever the arms
+            if inv[q + i] == zero:
+                for j in range(m):
+                    tot[b + j * w + i, 0] = tot[b + j * w + i, 1] = tot[b + j * w + i, 2] = zero
+    return _total(value)
 
 
-@_kernel
-def _vector_means(x, nb, n_real, w, grad, half, lo, hi):
-    """Rows ``lo:hi``: the sum of the vector criterion's terms ``|t_v| / |E_v|`` over
-    ``n_real`` (``terms._vector``; ``t_v`` the sum of the unit vectors along ``v``'s edges,
-    ``nb`` the neighbours, ``n`` for none) and, with ``grad``, ``w_v = t_v / (|t_v| |E_v|
-    n_real)``, the value's gradient with respect to ``t_v``, into ``w``."""
-    n, zero, one = x.shape[0] - 1, half - half, half + half
-    value = 0.0
-    for i in range(lo, hi):
-        t0 = t1 = t2 = zero
-        deg = 0
-        for k in range(nb.shape[1]):
-            j = nb[i, k]
-            if j < n:
-                deg += 1
-                v0, v1, v2 = x[j, 0] - x[i, 0], x[j, 1] - x[i, 1], x[j, 2] - x[i, 2]
-                sq = v0 * v0 + v1 * v1 + v2 * v2
-                if sq > zero:  # a zero-length edge counts in |E_v|, with no vector
-                    inv = one / np.sqrt(sq)
-                    t0, t1, t2 = t0 + v0 * inv, t1 + v1 * inv, t2 + v2 * inv
+@_lanes
+def _jumps(normal, partner, s, q, w, value, jump):
+    """For the slots ``s:s + w`` (a slot of each lane of a chunk, its rings the positions
+    ``q:q + w``): adds ``|n_p - n_r|^2 / 2`` (in float64) to ``value``, ``n_p - n_r`` to
+    ``jump``, ``r`` the slot's partner (``HostRings.partners``: the ring itself for none,
+    a zero jump: no branch in the loop)."""
+    for i in range(w):
+        p, r = q + i, partner[s + i]
+        d0, d1, d2 = normal[p, 0] - normal[r, 0], normal[p, 1] - normal[r, 1], \
+            normal[p, 2] - normal[r, 2]
+        value[i] += 0.5 * np.float64(d0 * d0 + d1 * d1 + d2 * d2)
+        jump[0, i] += d0
+        jump[1, i] += d1
+        jump[2, i] += d2
+
+
+@_lanes
+def _direction(normal, inv, q, w, g):
+    """The gradient with respect to each ring's fan area ``A_p`` from the sums of its
+    jumps in ``g``: ``d/dn_p = 2 (n_p - n_r)`` summed, less its part along ``n_p``, over
+    ``|A_p|`` (zero where the ring has no normal, and so no gradient through it)."""
+    for i in range(w):
+        p = q + i
+        j0, j1, j2 = g[0, i] + g[0, i], g[1, i] + g[1, i], g[2, i] + g[2, i]
+        n0, n1, n2 = normal[p, 0], normal[p, 1], normal[p, 2]
+        along = j0 * n0 + j1 * n1 + j2 * n2
+        g[0, i], g[1, i], g[2, i] = (j0 - along * n0) * inv[p], (j1 - along * n1) * inv[p], \
+            (j2 - along * n2) * inv[p]
+
+
+@_lanes
+def _edges(x, nb, r, w, k, e):
+    """For the rows ``r:r + w`` (a lane each), their ``k``-th edge ``x_j - x_v`` into ``e``
+    ``(3, lanes)`` (``nb`` as :meth:`HostRings.edges`: zero for none)."""
+    for i in range(w):
+        v = r + i
+        j = nb[v, k]
+        e[0, i] = x[j, 0] - x[v, 0]
+        e[1, i] = x[j, 1] - x[v, 1]
+        e[2, i] = x[j, 2] - x[v, 2]
+
+
+@_lanes
+def _units(e, w, one, t):
+    """Adds each lane's unit edge vector ``e / |e|`` to ``t`` (none for a zero edge)."""
+    zero = one - one
+    for i in range(w):
+        e0, e1, e2 = e[0, i], e[1, i], e[2, i]
+        sq = e0 * e0 + e1 * e1 + e2 * e2
+        inv = one / np.sqrt(sq) if sq > zero else zero
+        t[0, i] += e0 * inv
+        t[1, i] += e1 * inv
+        t[2, i] += e2 * inv
+
+
+@_inline
+def _around(x, nb, r, w, one, unit, e, t):
+    """For the rows ``r:r + w`` (a lane each), the sum over their edges ``x_j - x_v`` of
+    the unit vectors (``unit``, :func:`_units`) or of the edges themselves, into ``t``."""
+    zero = one - one
+    for i in range(w):
+        t[0, i] = t[1, i] = t[2, i] = zero
+    for k in range(nb.shape[1]):
+        _edges(x, nb, r, w, k, e)
+        if unit:
+            _units(e, w, one, t)
+        else:
+            _add(e, w, t)
+
+
+@_lanes
+def _means(t, deg, r, w, n_real, value, w_out, grad):
+    """Adds ``|t_v| / |E_v|`` (in float64, for ``|E_v| >= 2``; ``deg`` the ``|E_v|``) to
+    ``value``; with ``grad``, ``w_v = t_v / (|t_v| |E_v| n_real)`` into ``w_out``."""
+    for i in range(w):
+        t0, t1, t2 = t[0, i], t[1, i], t[2, i]
         sq = t0 * t0 + t1 * t1 + t2 * t2
-        s = 0.0
-        if deg >= 2 and sq > zero:
-            length = np.float64(np.sqrt(sq))
-            value += length / deg
-            s = 1 / (length * deg * n_real)
+        d = deg[r + i]
+        some = d >= 2 and sq > sq - sq
+        length = np.float64(np.sqrt(sq))
+        value[i] += length / d if some else 0.0
         if grad:
-            w[i, 0], w[i, 1], w[i, 2] = t0 * s, t1 * s, t2 * s
-    return value / n_real
+            s = 1 / (length * d * n_real) if some else 0.0
+            w_out[r + i, 0], w_out[r + i, 1], w_out[r + i, 2] = t0 * s, t1 * s, t2 * s
 
 
 @_kernel
-def _vector_grad(x, nb, w, weight, add, grad, half, lo, hi):
-    """Rows ``lo:hi`` of the vector criterion's gradient from ``w`` (:func:`_vector_means`):
+def _vector_means(x, nb, deg, n_real, w_out, grad, half, lanes, lo, hi):
+    """Rows ``lo:hi``: the sum of the vector criterion's terms ``|t_v| / |E_v|`` over
+    ``n_real`` (``terms._vector``; ``t_v`` the sum of the unit vectors along ``v``'s edges:
+    ``nb``, ``deg`` as :meth:`HostRings.edges`; a zero-length edge counts in ``|E_v|``,
+    with no vector) and, with ``grad``, ``w_v = t_v / (|t_v| |E_v| n_real)``, the value's
+    gradient with respect to ``t_v``, into ``w_out``."""
+    e, t = np.empty((3, lanes), x.dtype), np.empty((3, lanes), x.dtype)
+    value = np.zeros(lanes)
+    for r in range(lo, hi, lanes):
+        w = min(lanes, hi - r)
+        _around(x, nb, r, w, half + half, True, e, t)
+        _means(t, deg, r, w, n_real, value, w_out, grad)
+    return _total(value) / n_real
+
+
+@_lanes
+def _projected(e, dw, w, one, g):
+    """Adds ``(I - u u^T) dw / |e|`` to ``g``, ``u = e / |e|`` each lane's unit edge (none
+    for a zero edge)."""
+    zero = one - one
+    for i in range(w):
+        e0, e1, e2 = e[0, i], e[1, i], e[2, i]
+        sq = e0 * e0 + e1 * e1 + e2 * e2
+        inv = one / np.sqrt(sq) if sq > zero else zero
+        u0, u1, u2 = e0 * inv, e1 * inv, e2 * inv
+        d0, d1, d2 = dw[0, i], dw[1, i], dw[2, i]
+        along = u0 * d0 + u1 * d1 + u2 * d2
+        g[0, i] += (d0 - along * u0) * inv
+        g[1, i] += (d1 - along * u1) * inv
+        g[2, i] += (d2 - along * u2) * inv
+
+
+@_kernel
+def _vector_grad(x, nb, w_of, weight, add, grad, half, lanes, lo, hi):
+    """Rows ``lo:hi`` of the vector criterion's gradient from ``w_of`` (:func:`_vector_means`):
     through each unit vector ``u = e / |e|`` of an edge ``e = x_j - x_v``,
     ``sum_j (I - u u^T) (w_j - w_v) / |e|`` (``terms._vector_jvp``), times ``weight``,
     written into ``grad`` (added to it with ``add``)."""
-    n, zero, one = x.shape[0] - 1, half - half, half + half
-    for i in range(lo, hi):
-        g0 = g1 = g2 = zero
+    zero, one = half - half, half + half
+    e, dw, g = np.empty((3, lanes), x.dtype), np.empty((3, lanes), x.dtype), \
+        np.empty((3, lanes), x.dtype)
+    for r in range(lo, hi, lanes):
+        w = min(lanes, hi - r)
+        for i in range(w):
+            g[0, i] = g[1, i] = g[2, i] = zero
         for k in range(nb.shape[1]):
-            j = nb[i, k]
-            if j < n:
-                v0, v1, v2 = x[j, 0] - x[i, 0], x[j, 1] - x[i, 1], x[j, 2] - x[i, 2]
-                sq = v0 * v0 + v1 * v1 + v2 * v2
-                if sq > zero:
-                    inv = one / np.sqrt(sq)
-                    u0, u1, u2 = v0 * inv, v1 * inv, v2 * inv
-                    d0, d1, d2 = w[j, 0] - w[i, 0], w[j, 1] - w[i, 1], w[j, 2] - w[i, 2]
-                    along = u0 * d0 + u1 * d1 + u2 * d2
-                    g0 += (d0 - along * u0) * inv
-                    g1 += (d1 - along * u1) * inv
-                    g2 += (d2 - along * u2) * inv
-        g0, g1, g2 = weight * g0, weight * g1, weight * g2
-        if add:
-            g0, g1, g2 = grad[i, 0] + g0, grad[i, 1] + g1, grad[i, 2] + g2
-        grad[i, 0], grad[i, 1], grad[i, 2] = g0, g1, g2
+            _edges(x, nb, r, w, k, e)
+            _edges(w_of, nb, r, w, k, dw)
+            _projected(e, dw, w, one, g)
+        _store(g, w, weight, add, grad, r)
     return 0.0
+
+
+@_lanes
+def _umbrella(s, inv, r, w, value, own, w_out, grad):
+    """From each lane's edge sum ``s = sum_j (x_j - x_v)``: adds ``|lap_v|^2`` (in float64;
+    ``lap_v = -s / |N_v|``, ``inv`` the ``1 / max(|N_v|, 1)``) to ``value``; with ``grad``,
+    ``2 lap_v`` into ``own`` and ``2 lap_v / |N_v|`` into ``w_out``."""
+    for i in range(w):
+        v = r + i
+        l0, l1, l2 = -s[0, i] * inv[v], -s[1, i] * inv[v], -s[2, i] * inv[v]
+        value[i] += np.float64(l0 * l0 + l1 * l1 + l2 * l2)
+        if grad:
+            own[v, 0], own[v, 1], own[v, 2] = l0 + l0, l1 + l1, l2 + l2
+            w_out[v, 0], w_out[v, 1], w_out[v, 2] = (l0 + l0) * inv[v], (l1 + l1) * inv[v], \
+                (l2 + l2) * inv[v]
+
+
+@_kernel
+def _laplacian(x, nb, inv, own, w_out, grad, half, lanes, lo, hi):
+    """Rows ``lo:hi``: the float64 sum of the umbrella energy's terms ``|lap_v|^2``
+    (``terms._laplacian``: ``lap_v = x_v - mean_j x_j`` over the neighbours, ``nb`` as
+    :meth:`HostRings.edges`, ``inv`` the ``1 / max(|N_v|, 1)``) and, with ``grad``,
+    ``2 lap_v`` into ``own`` and ``2 lap_v / |N_v|`` into ``w_out``, for
+    :func:`_laplacian_grad`."""
+    e, t = np.empty((3, lanes), x.dtype), np.empty((3, lanes), x.dtype)
+    value = np.zeros(lanes)
+    for r in range(lo, hi, lanes):
+        w = min(lanes, hi - r)
+        _around(x, nb, r, w, half + half, False, e, t)
+        _umbrella(t, inv, r, w, value, own, w_out, grad)
+    return _total(value)
+
+
+@_kernel
+def _laplacian_grad(own, nb, deg, w_of, weight, add, grad, half, lanes, lo, hi):
+    """Rows ``lo:hi`` of the umbrella energy's gradient ``2 lap_v - sum_j 2 lap_j / |N_j|``
+    (``terms._laplacian_jvp``: ``own - sum_j (w_j - w_v) - |N_v| w_v``, from
+    :func:`_laplacian`; ``deg`` the ``|N_v|`` in the positions' dtype), times ``weight``,
+    written into ``grad`` (added with ``add``)."""
+    e, t = np.empty((3, lanes), own.dtype), np.empty((3, lanes), own.dtype)
+    for r in range(lo, hi, lanes):
+        w = min(lanes, hi - r)
+        _around(w_of, nb, r, w, half + half, False, e, t)
+        for i in range(w):
+            v = r + i
+            t[0, i] = own[v, 0] - t[0, i] - deg[v] * w_of[v, 0]
+            t[1, i] = own[v, 1] - t[1, i] - deg[v] * w_of[v, 1]
+            t[2, i] = own[v, 2] - t[2, i] - deg[v] * w_of[v, 2]
+        _store(t, w, weight, add, grad, r)
+    return 0.0
+
+
+@_lanes
+def _store(g, w, weight, add, grad, r):
+    """``weight * g`` into ``grad[r:r + w]`` (added to it with ``add``)."""
+    for i in range(w):
+        g0, g1, g2 = weight * g[0, i], weight * g[1, i], weight * g[2, i]
+        if add:
+            g0, g1, g2 = grad[r + i, 0] + g0, grad[r + i, 1] + g1, grad[r + i, 2] + g2
+        grad[r + i, 0], grad[r + i, 1], grad[r + i, 2] = g0, g1, g2
 
 
 @_kernel
@@ -323,13 +584,14 @@ def _gather(tot, slots, weight, add, grad, lo, hi):
 
 
 #: The criteria with a kernel here.
-KERNELS = {criteria.area: "area", criteria.bending: "bending", criteria.vector: "vector"}
+KERNELS = {criteria.area: "area", criteria.bending: "bending", criteria.vector: "vector",
+           criteria.laplacian: "laplacian"}
 
 
 def terms(fn) -> tuple | None:
-    """``((kind, weight), ...)`` where ``fn`` is a weighted sum of ``area``, ``bending`` and
-    ``vector`` (a ``criteria.Term`` or ``criteria.Energy``, weights concrete numbers),
-    else None."""
+    """``((kind, weight), ...)`` where ``fn`` is a weighted sum of ``area``, ``bending``,
+    ``vector`` and ``laplacian`` (a ``criteria.Term`` or ``criteria.Energy``, weights
+    concrete numbers), else None."""
     if not isinstance(fn, criteria.Term | criteria.Energy):
         return None
     out = []
@@ -348,7 +610,7 @@ class HostCriterion:
     :func:`dmtjax._util.threads.in_turn`), :meth:`value_and_grad`."""
 
     def __init__(self, terms: tuple, rings: HostRings, nb, dtype):
-        self.rings, self.nb = rings, nb
+        self.rings = rings
         self.dtype = np.dtype(dtype).type
         self.terms = [(kind, self.dtype(w)) for kind, w in terms]
         self.half = self.dtype(0.5)
@@ -358,27 +620,42 @@ class HostCriterion:
             self.slots = rings.slots()
             self.tot = np.zeros((len(rings.verts), 3), dtype)
         if "bending" in kinds:
-            self.partner = rings.partner()
-            self.normal = np.zeros((len(rings.closed), 3), dtype)
-            self.inv = np.zeros(len(rings.closed), dtype)
-        if "vector" in kinds:
+            self.partner = rings.partners()
+            self.normal = np.zeros((len(rings.order), 3), dtype)
+            self.inv = np.zeros(len(rings.order), dtype)
+        if kinds & {"vector", "laplacian"}:
+            self.nb, self.deg = rings.edges(nb)
             self.w = np.zeros((rings.n + 1, 3), dtype)
+        if "laplacian" in kinds:
+            self.own = np.zeros((rings.n + 1, 3), dtype)
+            self.inv_deg = (1 / np.maximum(self.deg, 1)).astype(dtype)
+            self.deg_f = self.deg.astype(dtype)
 
     def phases(self, x, grad=None) -> tuple[list, list]:
         """The phases that compute the value at ``x`` (``(n + 1, 3)``) and, into ``grad``
         where given, its gradient; and the indices among them of the phases whose results
         give the value (:meth:`value`)."""
         r = self.rings
-        ring = (x, r.offsets, r.verts, r.closed, self.count, r.longest)
+        ring = (x, r.verts, r.chunk_m, r.chunk_closed, r.chunk_ring, r.chunk_slot, self.count,
+                r.longest, r.lanes)
         out, at = [], []
         for t, (kind, weight) in enumerate(self.terms):
+            if kind == "laplacian":
+                out.append((_laplacian, r.rows, (x, self.nb, self.inv_deg, self.own, self.w,
+                                                 grad is not None, self.half, r.lanes)))
+                at.append(len(out) - 1)
+                if grad is not None:
+                    out.append((_laplacian_grad, r.rows, (self.own, self.nb, self.deg_f, self.w,
+                                                          weight, t > 0, grad, self.half,
+                                                          r.lanes)))
+                continue
             if kind == "vector":
-                out.append((_vector_means, r.rows, (x, self.nb, float(r.n), self.w,
-                                                    grad is not None, self.half)))
+                out.append((_vector_means, r.rows, (x, self.nb, self.deg, float(r.n), self.w,
+                                                    grad is not None, self.half, r.lanes)))
                 at.append(len(out) - 1)
                 if grad is not None:
                     out.append((_vector_grad, r.rows, (x, self.nb, self.w, weight, t > 0,
-                                                       grad, self.half)))
+                                                       grad, self.half, r.lanes)))
                 continue
             if kind == "area":
                 out.append((_area, r.rings, ring + (self.tot, grad is not None, self.half)))

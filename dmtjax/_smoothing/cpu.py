@@ -725,9 +725,11 @@ def _trial(y, g, metric, lip, x, trial, ortho, one, zero, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
-def _advance(x, y, trial, decision, lo, hi):
+def _advance(x, y, trial, decision, quadratic, gx, gy, gt, lo, hi):
     """Rows ``lo:hi`` after FISTA's test: where the trial was taken (``decision[0]``),
-    ``y = trial + beta (trial - x)`` (``beta = decision[1]``) and ``x = trial``."""
+    ``y = trial + beta (trial - x)`` (``beta = decision[1]``) and ``x = trial``; for a
+    ``quadratic`` criterion, whose gradient is affine, with the trial's gradient ``gt``,
+    also ``gy = gt + beta (gt - gx)`` (the gradient at the new y) and ``gx = gt``."""
     if decision[0] == 0:
         return 0.0
     beta = decision[1]
@@ -735,7 +737,20 @@ def _advance(x, y, trial, decision, lo, hi):
         for c in range(3):
             y[i, c] = trial[i, c] + beta * (trial[i, c] - x[i, c])
             x[i, c] = trial[i, c]
+            if quadratic:
+                gy[i, c] = gt[i, c] + beta * (gt[i, c] - gx[i, c])
+                gx[i, c] = gt[i, c]
     return 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _change(gt, gy, trial, y, lo, hi):
+    """Rows ``lo:hi``: the float64 sum of ``(gt - gy) . (trial - y)``."""
+    out = 0.0
+    for i in range(lo, hi):
+        for c in range(3):
+            out += np.float64((gt[i, c] - gy[i, c]) * (trial[i, c] - y[i, c]))
+    return out
 
 
 class Accelerated(Pass):
@@ -747,12 +762,16 @@ class Accelerated(Pass):
     trial with its sums, the value there, the decision, the update), all the steps
     between two records in one call. The sums are taken in float64 (the XLA step's in the
     positions' dtype), so the two agree to rounding; the test and the scalars (t, L) are
-    computed in the positions' dtype, as there."""
+    computed in the positions' dtype, as there. For a quadratic criterion (``laplacian``
+    and its multiples) the steps are ``FISTA.step``'s without function values: the
+    gradient at the trial, and at y as the combination of those at x and the trial."""
 
     def __init__(self, tables: Tables, x0, solver, terms):
         super().__init__(tables, x0, False, 1.0)
         dtype = self.x.dtype.type
         self.f = _kernels.HostCriterion(terms, tables.rings(), tables.nb, dtype)
+        # Of the kernels' criteria only laplacian is quadratic (criterion.quadratic).
+        self.quadratic = all(kind == "laplacian" for kind, _ in terms)
         deg = np.sum(self.nb < self.n, axis=1)
         self.metric = (2.0 * np.maximum(deg, 1)).astype(dtype) if solver.precondition \
             else np.ones(self.n, dtype)
@@ -764,6 +783,11 @@ class Accelerated(Pass):
         self.lip = np.array([self._secant(dtype(tables.mean_edge)) if lip is None else lip],
                             dtype)
         self.step[0] = 1 / self.lip[0]
+        if self.quadratic:  # the gradients at x and y (x0 both), and at the trial
+            self.f.value_and_grad(self.x, self.g)
+            self.gx, self.gt = self.g.copy(), np.zeros_like(self.g)
+        else:
+            self.gx = self.gt = self.g  # (unused)
 
     def _secant(self, h):
         """``FISTA.init``'s curvature along the first preconditioned step, over a move of
@@ -784,7 +808,17 @@ class Accelerated(Pass):
         dd, slope, turn = (sum(c) for c in zip(*results[at_sums]))
         lip = self.lip[0]
         ok = fx <= fy + slope + 0.5 * float(lip) * dd + self.eps * abs(fy)
-        restart = turn > 0
+        self._update(ok, turn > 0, lip)
+
+    def _decide_quadratic(self, results, at_sums, at_change) -> None:
+        dd, slope, turn = (sum(c) for c in zip(*results[at_sums]))
+        change = sum(results[at_change])
+        lip = self.lip[0]
+        ok = 0.5 * change <= 0.5 * float(lip) * dd + self.eps * abs(slope)
+        self._update(ok, turn > 0, lip)
+
+    def _update(self, ok, restart, lip) -> None:
+        """The momentum, the decision for :func:`_advance`, and L after the test."""
         t_new = self.t.dtype.type(1) if restart else (1 + np.sqrt(1 + 4 * self.t ** 2)) / 2
         self.decision[:] = ok, 0 if restart else (self.t - 1) / t_new
         if ok:
@@ -794,22 +828,32 @@ class Accelerated(Pass):
 
     def steps(self, m: int) -> None:
         phases = []
+        trial = (_trial, self.rows, (self.y, self.g, self.metric, self.lip, self.x, self.trial,
+                                     self.ortho, self.one, self.zero))
+        advance = (_advance, self.rows, (self.x, self.y, self.trial, self.decision,
+                                         self.quadratic, self.gx, self.g, self.gt))
         for _ in range(m):
+            if self.quadratic:
+                at_trial, _ = self.f.phases(self.trial, self.gt)
+                k = len(phases)
+                phases += [trial, *at_trial,
+                           (_change, self.rows, (self.gt, self.g, self.trial, self.y))]
+                phases.append((self._decide_quadratic, None, (k, len(phases) - 1)))
+                phases.append(advance)
+                continue
             at_y, fy = self.f.phases(self.y, self.g)  # (phases, their value indices)
             at_trial, ftrial = self.f.phases(self.trial)
             k = len(phases)
-            phases += at_y
-            phases.append((_trial, self.rows, (self.y, self.g, self.metric, self.lip, self.x,
-                                               self.trial, self.ortho, self.one, self.zero)))
-            phases += at_trial
+            phases += [*at_y, trial, *at_trial]
             phases.append((self._decide, None, ((fy, k), k + len(at_y),
                                                 (ftrial, k + len(at_y) + 1))))
-            phases.append((_advance, self.rows, (self.x, self.y, self.trial, self.decision)))
+            phases.append(advance)
         if phases:
             _in_turn(phases)
 
     def diagnostics(self, weight, step=1.0) -> tuple:
         """As :meth:`Pass.diagnostics`, of the pass' criterion (``weight`` is in it)."""
-        f = self.f.value_and_grad(self.x, self.g)
-        e, v, r, g, m = self.records(None, step, self.g)
+        g = np.zeros_like(self.x)  # (the quadratic steps keep self.g)
+        f = self.f.value_and_grad(self.x, g)
+        e, v, r, g, m = self.records(None, step, g)
         return f, e, v, r, g, m

@@ -383,7 +383,7 @@ def _no_host_pass(prep, fn, solver):
     terms = None if fn is None or _host_term(fn) == "energy" else _kernels.terms(fn)
     if fn is not None and _host_term(fn) != "energy" and terms is None:
         return ("the CPU pass minimises the energy criterion (times a weight) or weighted "
-                "sums of area, bending and vector only"), None
+                "sums of area, bending, vector and laplacian only"), None
     if prep.place is not None:
         return "the mesh is laid out on devices (dmtjax.shard)", None
     tables = prep.host()
@@ -401,7 +401,7 @@ def _no_host_pass(prep, fn, solver):
 def _no_pass(solver) -> str:
     return (f"the solver {type(solver).__name__} has none for this objective (relax with "
             "the exact projection and SOR have one on the energy, FISTA on area, "
-            "bending and vector)")
+            "bending, vector and laplacian)")
 
 
 def run(mesh, job: Job) -> Result:

@@ -50,8 +50,8 @@ class FISTA(AbstractSolver):
     the plain step with L = 1 is then exactly the Jacobi relaxation, and FISTA accelerates
     it (L <= 2 for the normalised graph Laplacian).
 
-    On the CPU, for ``vector``, ``area``, ``bending`` and weighted sums of them, the same
-    steps run as a compiled pass (:class:`dmtjax._smoothing.cpu.Accelerated`).
+    On the CPU, for ``vector``, ``area``, ``bending``, ``laplacian`` and weighted sums of
+    them, the same steps run as a compiled pass (:class:`dmtjax._smoothing.cpu.Accelerated`).
 
     ``lipschitz0`` is the first L; the default (None) is the curvature of the criterion
     along the first step, as a secant over a move of about one simplex edge (see
