@@ -261,26 +261,28 @@ def test_band_sor_agrees(threaded):
             np.testing.assert_allclose(h, r, atol=1e-9 * np.abs(r).max())
 
 
+@pytest.mark.parametrize("solver", ["fista", "pgd"])
 @pytest.mark.parametrize("kind", ["sum", "laplacian"])
-def test_fista_pass_agrees_to_rounding(threaded, kind):
-    """optimize(solver="fista") on the host pass, with the threads, against JAX's loop, on
-    a band mesh in float64: on a sum of area, bending and vector (the kernels of
-    dmtjax._criteria.host; a function value per step) and on laplacian (quadratic: FISTA's
-    gradient-only steps). The same steps taken (step sizes, the Lipschitz estimate's
-    rejections and restarts) and the positions and records to rounding. (Further on, the
-    sum's two runs drift apart: it is not convex, and FISTA's momentum amplifies the
-    rounding by some 10^2 every 4 steps on this mesh; laplacian's are compared for 40.)"""
+def test_descent_pass_agrees_to_rounding(threaded, kind, solver):
+    """optimize(solver="fista"|"pgd") on the host pass, with the threads, against JAX's
+    loop, on a band mesh in float64: on a sum of area, bending and vector (the kernels of
+    dmtjax._criteria.host) and on laplacian (quadratic: FISTA's gradient-only steps). The
+    same steps taken (step sizes: FISTA's Lipschitz estimate, its rejections and
+    restarts; PGD's Armijo backtracking) and the positions and records to rounding.
+    (Further on, the sum's two FISTA runs drift apart: it is not convex, and the momentum
+    amplifies the rounding by some 10^2 every 4 steps on this mesh; laplacian's are
+    compared for 40.)"""
     term = dmtjax.criteria.term
     fn = term("area") + 0.3 * term("bending") + 100.0 * term("vector") if kind == "sum" \
         else 2.0 * term("laplacian")
     steps = 8 if kind == "sum" else 40
 
     def run(prep, backend):
-        return [dmtjax.optimize(prep, fn, solver="fista", max_steps=steps, tol=0.0,
+        return [dmtjax.optimize(prep, fn, solver=solver, max_steps=steps, tol=0.0,
                                 record_every=4, record=("energy", "vector", "area"),
                                 backend=backend)]
     (a,), (b,) = _runs(np.float64, run, size=8, t_out=-0.1)
-    assert a.steps == b.steps == steps and a.solver == b.solver == "FISTA"
+    assert a.steps == b.steps == steps and a.solver == b.solver == solver.upper()
     x, y = np.asarray(a.mesh.positions), np.asarray(b.mesh.positions)
     assert np.abs(x - np.asarray(dmtjax.extract_volume(ball(8)[0], t_in=0.0, t_out=-0.1)
                                  .positions)).max() > 0.1  # it moved

@@ -420,6 +420,7 @@ def test_backend_forced_and_recorded():
     assert dmtjax.optimize(mesh, "area", max_steps=2).backend == "cpu"  # FISTA's pass
     assert dmtjax.optimize(mesh, "vector", max_steps=2).backend == "cpu"
     assert dmtjax.optimize(mesh, "laplacian", max_steps=2).backend == "cpu"
+    assert dmtjax.optimize(mesh, "bending", solver="pgd", max_steps=2).backend == "cpu"
     term = dmtjax.criteria.term
     no_kernel = term("energy") + 0.1 * term("data", t_iso=0.5)
     assert dmtjax.optimize(mesh, no_kernel, max_steps=2).backend == "xla"

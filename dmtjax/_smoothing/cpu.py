@@ -857,3 +857,86 @@ class Accelerated(Pass):
         f = self.f.value_and_grad(self.x, g)
         e, v, r, g, m = self.records(None, step, g)
         return f, e, v, r, g, m
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _arc(x, g, y_eval, g_eval, decision, ortho, one, zero, lo, hi):
+    """Rows ``lo:hi`` of PGD's move (``decision``: taken, 1 or 0, and the next step size
+    ``s``): where the trial was taken, ``x = y_eval`` and ``g = g_eval``; then the next
+    trial ``y_eval = x + (P(x - s g) - x)`` (optimistix' descent along the projection
+    arc, in its order of operations). The float64 sum of ``g . (y_eval - x)``, the
+    Armijo test's predicted reduction."""
+    v, code, o, gt = ortho
+    s = decision[1]
+    pred = 0.0
+    for i in range(lo, hi):
+        if decision[0] != 0:
+            for c in range(3):
+                x[i, c], g[i, c] = y_eval[i, c], g_eval[i, c]
+        x0, x1, x2 = x[i, 0], x[i, 1], x[i, 2]
+        p0, p1, p2 = _project(x0 - s * g[i, 0], x1 - s * g[i, 1], x2 - s * g[i, 2], v, code,
+                              o, gt, i, one, zero)
+        y_eval[i, 0], y_eval[i, 1], y_eval[i, 2] = x0 + (p0 - x0), x1 + (p1 - x1), \
+            x2 + (p2 - x2)
+        pred += np.float64(g[i, 0] * (y_eval[i, 0] - x0) + g[i, 1] * (y_eval[i, 1] - x1)
+                           + g[i, 2] * (y_eval[i, 2] - x2))
+    return pred
+
+
+class Descent(Pass):
+    """:class:`dmtjax.solvers.PGD` on the host, minimising a weighted sum of the criteria
+    of :mod:`dmtjax._criteria.host` (``terms``) from ``x0`` (feasible): optimistix'
+    gradient descent with ``BacktrackingArmijo`` (``decrease_factor`` 0.5, ``slope`` 0.1)
+    along the projection arc, as ``PGD.step`` runs it: per step the value and gradient
+    at the trial, the Armijo test (the first step always taken), then the taken point and
+    the next trial from it with the step size ``step_init`` (taken) or half the last
+    (rejected); each step as phases of one call of the threads, all the steps between
+    two records in one call. The sums are taken in float64 (optimistix' in the positions'
+    dtype), so the two agree to rounding."""
+
+    def __init__(self, tables: Tables, x0, solver, terms):
+        super().__init__(tables, x0, False, 1.0)
+        dtype = self.x.dtype.type
+        self.f = _kernels.HostCriterion(terms, tables.rings(), tables.nb, dtype)
+        self.g, self.g_eval = np.zeros_like(self.x), np.zeros_like(self.x)
+        self.y_eval = self.x.copy()
+        init = solver.step_init
+        if init is None:  # PGD.init's: a first trial moving the fastest vertex by h
+            self.f.value_and_grad(self.x, self.g_eval)
+            most = float(np.max(np.abs(self.g_eval), initial=0))
+            init = dtype(tables.mean_edge) / dtype(most) if most > 0 else 1.0
+        self.step_init = dtype(init)
+        self.step[0] = self.step_init
+        self.first, self.fx, self.pred = True, 0.0, 0.0
+        self.decision = np.zeros(2, dtype)  # taken (1 or 0), the next step size
+
+    def _decide(self, results, at) -> None:
+        f = self.f.value(results, *at)
+        taken = self.first or (f - self.fx <= 0.1 * self.pred and self.pred <= 0)
+        self.step[0] = self.step_init if taken else self.step[0] * self.step.dtype.type(0.5)
+        self.decision[:] = taken, self.step[0]
+        self.first = False
+        if taken:
+            self.fx = f
+
+    def _predicted(self, results, at) -> None:
+        self.pred = sum(results[at])
+
+    def steps(self, m: int) -> None:
+        phases = []
+        move = (_arc, self.rows, (self.x, self.g, self.y_eval, self.g_eval, self.decision,
+                                  self.ortho, self.one, self.zero))
+        for _ in range(m):
+            at_eval, f = self.f.phases(self.y_eval, self.g_eval)
+            k = len(phases)
+            phases += [*at_eval, (self._decide, None, ((f, k),)), move]
+            phases.append((self._predicted, None, (len(phases) - 1,)))
+        if phases:
+            _in_turn(phases)
+
+    def diagnostics(self, weight, step=1.0) -> tuple:
+        """As :meth:`Pass.diagnostics`, of the pass' criterion (``weight`` is in it)."""
+        g = np.zeros_like(self.x)
+        f = self.f.value_and_grad(self.x, g)
+        e, v, r, g, m = self.records(None, step, g)
+        return f, e, v, r, g, m

@@ -400,8 +400,8 @@ def _no_host_pass(prep, fn, solver):
 
 def _no_pass(solver) -> str:
     return (f"the solver {type(solver).__name__} has none for this objective (relax with "
-            "the exact projection and SOR have one on the energy, FISTA on area, "
-            "bending, vector and laplacian)")
+            "the exact projection and SOR have one on the energy, FISTA and PGD on "
+            "area, bending, vector and laplacian)")
 
 
 def run(mesh, job: Job) -> Result:

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Float
 
+from .. import cpu as _host
 from .base import AbstractSolver
 
 
@@ -89,6 +90,9 @@ class PGD(AbstractSolver):
     of the simplices: a first trial that moves the fastest vertex by about one simplex.
     (A fixed 1.0 barely moves normalised criteria such as ``vector``, whose gradients are
     O(1/n), and overshoots ``energy`` on fine meshes.)
+
+    On the CPU, for ``vector``, ``area``, ``bending``, ``laplacian`` and weighted sums of
+    them, the same steps run as a compiled pass (:class:`dmtjax._smoothing.cpu.Descent`).
     """
 
     step_init: float | None = None
@@ -116,6 +120,11 @@ class PGD(AbstractSolver):
                                      step_init=state.step_init)
         y, inner, _ = m.step(_fn, _columns(state.x), problem, {}, state.inner, frozenset())
         return _PGDState(_rows(y), inner, inner.search_state.step_size, state.step_init)
+
+    def on_host(self, tables, x0, terms=None):
+        if terms is None:  # the energy: SOR is the fastest there (solver="auto")
+            return None
+        return _host.Descent(tables, x0, self, terms)
 
 
 def _fn(y, problem):
