@@ -11,8 +11,8 @@ library criterion (``vector``, ``area``, ``bending``, ``laplacian``, ``energy``;
 and the 2D forms on a 2D slice of the template), read off the compiled loop's own clock
 (``history["time"]`` between its first and last record, one record of the objective and
 its gradient included, compilation excluded), the least of --repeats runs, each on its
-default backend (FISTA on ``vector``, ``area`` and ``bending`` in 3D: the CPU pass, and then JAX's
-loop beside it too); beside them the
+default backend (FISTA and PGD on ``vector``, ``area``, ``bending`` and ``laplacian`` in
+3D: the CPU pass, and then JAX's loop beside it too); beside them the
 criterion's value and its value with gradient as compiled functions, and a step of
 ``relax`` (the default backend) measured in the same run: every figure is printed, and
 written, as a ratio to that relax step. This machine's step times vary between runs, and
@@ -114,9 +114,9 @@ def criteria_costs(quick: bool, steps: int, repeats: int) -> dict:
                            "steps": steps_here, "criteria": {}}
         print(f"\n{name}: {mesh.n_vertices} vertices, relax {relax * 1e3:.3f} ms a step "
               f"({steps_here} steps a run)", flush=True)
-        print(f"{'criterion':>10} {'fista':>7} {'pgd':>7} {'fista-xla':>9} {'value':>7} "
-              f"{'v+grad':>7}   (per step, x a relax step; fista-xla: where fista ran on "
-              "the CPU pass, JAX's loop)")
+        print(f"{'criterion':>10} {'fista':>7} {'pgd':>7} {'fista-xla':>9} {'pgd-xla':>7} "
+              f"{'value':>7} {'v+grad':>7}   (per step, x a relax step; -xla: where the "
+              "solver ran on the CPU pass, JAX's loop)")
         for c in CRITERIA[mesh.dim]:
             fn = criteria.get(c)
             if c in ("angle",):  # larger is smoother: optimize minimises its negative
@@ -127,10 +127,9 @@ def criteria_costs(quick: bool, steps: int, repeats: int) -> dict:
                                        backend=backend)
 
             r = {s: per_step(lambda s=s: run(s), steps_here, repeats) for s in ("fista", "pgd")}
-            # Where FISTA's default backend is the CPU pass: JAX's loop beside it.
-            on_cpu = run("fista", steps=0).backend == "cpu"
-            r["fista_xla"] = per_step(lambda: run("fista", "xla"), steps_here, repeats) \
-                if on_cpu else np.nan
+            for s in ("fista", "pgd"):  # where the default is the CPU pass: JAX's loop too
+                r[s + "_xla"] = per_step(lambda s=s: run(s, "xla"), steps_here, repeats) \
+                    if run(s, steps=0).backend == "cpu" else np.nan
             r["value"] = seconds(jax.jit(lambda x, m, f=fn: f(x, m)), x, device,
                                  repeats=repeats)
             r["value_and_grad"] = seconds(jax.jit(jax.value_and_grad(
@@ -138,7 +137,7 @@ def criteria_costs(quick: bool, steps: int, repeats: int) -> dict:
             row["criteria"][c] = {**{k + "_s": v for k, v in r.items()},
                                   **{k + "_ratio": v / relax for k, v in r.items()}}
             print(f"{c:>10} " + " ".join(f"{r[k] / relax:>{w}.1f}" for k, w in (
-                ("fista", 7), ("pgd", 7), ("fista_xla", 9), ("value", 7),
+                ("fista", 7), ("pgd", 7), ("fista_xla", 9), ("pgd_xla", 7), ("value", 7),
                 ("value_and_grad", 7))), flush=True)
     return out
 
@@ -148,8 +147,9 @@ def criteria_table(results) -> str:
     step."""
     cases = results["criteria"]
     rows = ["Per step, as a multiple of one `relax` step on the same mesh in the same run "
-            "(FISTA / PGD, each on its default backend; where FISTA's is the CPU pass "
-            "(`vector`, `area`, `bending` in 3D), then JAX's loop's FISTA; in brackets the "
+            "(FISTA / PGD, each on its default backend; where that is the CPU pass "
+            "(`vector`, `area`, `bending`, `laplacian` in 3D), then in square brackets "
+            "JAX's loop's FISTA / PGD; in round brackets the "
             "criterion's value with its gradient as one compiled call, which also allocates its "
             "temporaries each time, where the loop allocates them once).\n",
             "| criterion | " + " | ".join(f"{k} ({v['vertices']} vertices)"
@@ -160,9 +160,10 @@ def criteria_table(results) -> str:
         cells = []
         for v in cases.values():
             r = v["criteria"].get(c)
-            xla = r and r.get("fista_xla_ratio", np.nan)
+            xla = [r.get(s + "_xla_ratio", np.nan) for s in ("fista", "pgd")] if r else []
             cells.append("-" if r is None else f"{r['fista_ratio']:.1f}x / {r['pgd_ratio']:.1f}x"
-                         + ("" if np.isnan(xla) else f" / {xla:.1f}x")
+                         + ("" if np.isnan(xla).all() else " [" + " / ".join(
+                             "-" if np.isnan(a) else f"{a:.1f}x" for a in xla) + "]")
                          + f" ({r['value_and_grad_ratio']:.1f}x)")
         rows.append(f"| `{c}` | " + " | ".join(cells) + " |")
     rows.append("| relax step (steps a run) | " + " | ".join(
