@@ -1,8 +1,9 @@
-"""The relaxation, FISTA and their records on the CPU, compiled with numba: the fast path of
-the CPU backend for 3D meshes prepared on the host: every :func:`dmtjax.extract_volume`
+"""The relaxation, FISTA, PGD and their records on the CPU, compiled with numba: the fast path
+of the CPU backend for 3D meshes prepared on the host: every :func:`dmtjax.extract_volume`
 mesh, its orthoschemes and, with an unknown band, the general tetrahedra of its filled
 holes (one pass, a row kind per vertex: :class:`Tables`). FISTA (:class:`Accelerated`)
-minimises the criteria with kernels in :mod:`dmtjax._criteria.host`.
+and PGD (:class:`Descent`) minimise the criteria with kernels in
+:mod:`dmtjax._criteria.host`.
 
 Why a second implementation of the step. XLA:CPU compiles the JAX step (``neighbours.move``
 with ``Orthoscheme.project``) into one loop per output coordinate, each recomputing the
@@ -753,7 +754,23 @@ def _change(gt, gy, trial, y, lo, hi):
     return out
 
 
-class Accelerated(Pass):
+class _OnKernels(Pass):
+    """A pass minimising a weighted sum of the criteria of :mod:`dmtjax._criteria.host`
+    (``terms``, as its ``terms`` gives them): ``f``, its value and gradient."""
+
+    def __init__(self, tables: Tables, x0, terms):
+        super().__init__(tables, x0, False, 1.0)
+        self.f = _kernels.HostCriterion(terms, tables.rings(), tables.nb, self.x.dtype)
+
+    def diagnostics(self, weight, step=1.0) -> tuple:
+        """As :meth:`Pass.diagnostics`, of the pass' criterion (``weight`` is in it)."""
+        g = np.zeros_like(self.x)  # (a pass' own gradients are its state)
+        f = self.f.value_and_grad(self.x, g)
+        e, v, r, g, m = self.records(None, step, g)
+        return f, e, v, r, g, m
+
+
+class Accelerated(_OnKernels):
     """:class:`dmtjax.solvers.FISTA` on the host, minimising a weighted sum of the criteria
     of :mod:`dmtjax._criteria.host` (``terms``, as its ``terms`` gives them) from ``x0``
     (feasible): ``FISTA.init``'s secant estimate of L and ``FISTA.step``'s trial,
@@ -767,9 +784,8 @@ class Accelerated(Pass):
     gradient at the trial, and at y as the combination of those at x and the trial."""
 
     def __init__(self, tables: Tables, x0, solver, terms):
-        super().__init__(tables, x0, False, 1.0)
+        super().__init__(tables, x0, terms)
         dtype = self.x.dtype.type
-        self.f = _kernels.HostCriterion(terms, tables.rings(), tables.nb, dtype)
         # Of the kernels' criteria only laplacian is quadratic (criterion.quadratic).
         self.quadratic = all(kind == "laplacian" for kind, _ in terms)
         deg = np.sum(self.nb < self.n, axis=1)
@@ -851,12 +867,6 @@ class Accelerated(Pass):
         if phases:
             _in_turn(phases)
 
-    def diagnostics(self, weight, step=1.0) -> tuple:
-        """As :meth:`Pass.diagnostics`, of the pass' criterion (``weight`` is in it)."""
-        g = np.zeros_like(self.x)  # (the quadratic steps keep self.g)
-        f = self.f.value_and_grad(self.x, g)
-        e, v, r, g, m = self.records(None, step, g)
-        return f, e, v, r, g, m
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -883,7 +893,7 @@ def _arc(x, g, y_eval, g_eval, decision, ortho, one, zero, lo, hi):
     return pred
 
 
-class Descent(Pass):
+class Descent(_OnKernels):
     """:class:`dmtjax.solvers.PGD` on the host, minimising a weighted sum of the criteria
     of :mod:`dmtjax._criteria.host` (``terms``) from ``x0`` (feasible): optimistix'
     gradient descent with ``BacktrackingArmijo`` (``decrease_factor`` 0.5, ``slope`` 0.1)
@@ -895,9 +905,8 @@ class Descent(Pass):
     dtype), so the two agree to rounding."""
 
     def __init__(self, tables: Tables, x0, solver, terms):
-        super().__init__(tables, x0, False, 1.0)
+        super().__init__(tables, x0, terms)
         dtype = self.x.dtype.type
-        self.f = _kernels.HostCriterion(terms, tables.rings(), tables.nb, dtype)
         self.g, self.g_eval = np.zeros_like(self.x), np.zeros_like(self.x)
         self.y_eval = self.x.copy()
         init = solver.step_init
@@ -934,9 +943,3 @@ class Descent(Pass):
         if phases:
             _in_turn(phases)
 
-    def diagnostics(self, weight, step=1.0) -> tuple:
-        """As :meth:`Pass.diagnostics`, of the pass' criterion (``weight`` is in it)."""
-        g = np.zeros_like(self.x)
-        f = self.f.value_and_grad(self.x, g)
-        e, v, r, g, m = self.records(None, step, g)
-        return f, e, v, r, g, m
