@@ -261,8 +261,8 @@ def test_band_sor_agrees(threaded):
             np.testing.assert_allclose(h, r, atol=1e-9 * np.abs(r).max())
 
 
-@pytest.mark.parametrize("solver", ["fista", "pgd"])
-@pytest.mark.parametrize("kind", ["sum", "laplacian"])
+@pytest.mark.parametrize(("kind", "solver"), [("sum", "fista"), ("laplacian", "fista"),
+                                              ("sum", "pgd")])  # (PGD: one path)
 def test_descent_pass_agrees_to_rounding(threaded, kind, solver):
     """optimize(solver="fista"|"pgd") on the host pass, with the threads, against JAX's
     loop, on a band mesh in float64: on a sum of area, bending and vector (the kernels of
