@@ -70,10 +70,8 @@ class HostRings:
         self.chunk_closed = shut[first]
         width = np.diff(self.chunk_ring)
         self.chunk_slot = np.r_[0, np.cumsum(width * self.chunk_m)].astype(np.int64)
-        c = np.repeat(np.arange(len(first)), width * self.chunk_m)
-        local = np.arange(len(c)) - self.chunk_slot[c]
-        self.perm = offsets[self.order[self.chunk_ring[c] + local % width[c]]] + \
-            local // width[c]
+        c, lane, j = self._places()
+        self.perm = offsets[self.order[self.chunk_ring[c] + lane]] + j
         self.verts = np.ascontiguousarray(np.asarray(verts, np.uint32)[self.perm])
         self.n = n
         self.longest = int(self.chunk_m.max(initial=1))
@@ -85,6 +83,14 @@ class HostRings:
         self.rows = pieces(0, n)
         self._lock = threading.RLock()  # (a part may be built from another)
         self._parts = {}
+
+    def _places(self) -> tuple:
+        """Per slot ``(k,)``: its chunk, lane (its ring in the chunk) and index in the ring
+        (computed when asked: three ``int64`` arrays of every slot)."""
+        width = np.diff(self.chunk_ring)
+        c = np.repeat(np.arange(len(width)), width * self.chunk_m)
+        local = np.arange(len(c)) - self.chunk_slot[c]
+        return c, local % width[c], local // width[c]
 
     def _part(self, key, build):
         with self._lock:
@@ -120,22 +126,19 @@ class HostRings:
     def partners(self) -> np.ndarray:
         """:meth:`partner` for the kernels: each slot's own ring for none, in ``uint32``."""
         def build():
-            width = np.diff(self.chunk_ring)
-            c = np.repeat(np.arange(len(width)), width * self.chunk_m)
-            own = self.chunk_ring[c] + (np.arange(len(c)) - self.chunk_slot[c]) % width[c]
+            c, lane, _ = self._places()
+            own = self.chunk_ring[c] + lane
             q = self.partner()
             return np.where(q >= 0, q, own).astype(np.uint32)
         return self._part("partners", build)
 
     def partner(self) -> np.ndarray:
         def build():
-            width = np.diff(self.chunk_ring)
-            c = np.repeat(np.arange(len(width)), width * self.chunk_m)
-            s = np.arange(len(c))
-            local = s - self.chunk_slot[c]
-            ring = self.chunk_ring[c] + local % width[c]
-            last = local // width[c] + 1 == self.chunk_m[c]
-            b = self.verts[np.where(last, s - local + local % width[c], s + width[c])]
+            c, lane, j = self._places()
+            s, width = np.arange(len(c)), np.diff(self.chunk_ring)[c]
+            ring = self.chunk_ring[c] + lane
+            last = j + 1 == self.chunk_m[c]  # the next slot: the ring's first, or j + 1's
+            b = self.verts[np.where(last, self.chunk_slot[c] + lane, s + width)]
             a, b = self.verts.astype(np.int64), b.astype(np.int64)
             active = ~last | self.chunk_closed[c]
             key = np.where(active, np.minimum(a, b) * self.n + np.maximum(a, b), -1)
