@@ -353,9 +353,9 @@ def _bending(x, verts, cm, cclosed, cring, cslot, count, longest, lanes, partner
             g[0, i] = g[1, i] = g[2, i] = zero
         for j in range(m):
             _jumps(normal, partner, b + j * w, q, w, value, g)
-        _direction(normal, inv, q, w, g)
         if not grad:
             continue
+        _direction(normal, inv, q, w, g)
         _clear(part, m, w, half - half)
         if m >= 3:
             _arms(x, verts, b, m, w, count[c], arm, centre)

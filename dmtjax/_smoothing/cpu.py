@@ -800,7 +800,8 @@ class Accelerated(_OnKernels):
                             dtype)
         self.step[0] = 1 / self.lip[0]
         if self.quadratic:  # the gradients at x and y (x0 both), and at the trial
-            self.f.value_and_grad(self.x, self.g)
+            if lip is not None:  # (else the secant left the gradient at x0 in self.g)
+                self.f.value_and_grad(self.x, self.g)
             self.gx, self.gt = self.g.copy(), np.zeros_like(self.g)
         else:
             self.gx = self.gt = self.g  # (unused)
