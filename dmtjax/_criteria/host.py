@@ -11,7 +11,9 @@ each inner loop runs across a chunk's rings, a ring a lane, so that LLVM vectori
 criteria run the same way across blocks of rows. A chunk's slots are read once per
 pass into buffers that stay in cache, and the slots' parts of the gradient are gathered
 per vertex (``HostRings.slots``): two passes for ``area``, ``vector`` and ``laplacian``,
-three for ``bending``. The formulas are those of :mod:`dmtjax._criteria.terms`
+three for ``bending`` (the normals; the jumps between them; per vertex the gradient
+through the areas of its closed rings, ``(x_after - x_before) x g / 2`` a slot, which
+needs no ring centre). The formulas are those of :mod:`dmtjax._criteria.terms`
 (``_fan``, ``_fan_gradient``, ``_ring_normals``, ``_bending_3d``, ``_vector_jvp``,
 ``_laplacian_jvp``), in the same operations per slot, computed in the positions' dtype;
 sums are taken in float64, over fixed ranges of rings or rows
@@ -51,7 +53,8 @@ class HostRings:
     rings; ``verts``: the vertex at each slot, ``perm``: the mesh's slot). Built on first
     use: ``count`` (each chunk's ring length in the positions' dtype: the fan centre's
     divisor), ``slots`` ``(n, s)`` (each vertex's slots, ``-1`` for none; a vertex lies in
-    the rings of its tetrahedron's active edges, at most four), ``partner`` ``(k,)`` (the
+    the rings of its tetrahedron's active edges, at most four), ``turns`` (the same for
+    the gradient through closed rings' areas), ``partner`` ``(k,)`` (the
     ring position of the other ring of the dual edge from a slot to the next, or -1: as
     ``terms._partners``)."""
 
@@ -101,16 +104,43 @@ class HostRings:
     def count(self, dtype) -> np.ndarray:
         return self._part(("count", np.dtype(dtype)), lambda: self.chunk_m.astype(dtype))
 
+    def _by_vertex(self, which) -> np.ndarray:
+        """The slots ``which`` (a mask of the slots) by vertex: ``(n, s)``, each vertex's,
+        ``-1`` for none (``s`` the most of a vertex, maybe 0)."""
+        at = np.flatnonzero(which)
+        order = at[np.argsort(self.verts[at], kind="stable")]
+        per = np.bincount(self.verts[at], minlength=self.n)
+        first = np.cumsum(per) - per
+        rank = np.arange(len(order)) - np.repeat(first, per)
+        out = np.full((self.n, int(per.max(initial=0))), -1, np.int32)
+        out[self.verts[order], rank] = order
+        return out
+
     def slots(self) -> np.ndarray:
+        return self._part("slots", lambda: self._by_vertex(np.ones(len(self.verts), bool)))
+
+    def turns(self) -> tuple:
+        """The slots of closed rings by vertex (``(n, s)`` each, ``uint32``): the ring
+        position (``p``, a row of zeros, for none) and the vertices at the slots after
+        and before (the vertex itself for none); and the other slots (``slots``' table of
+        open rings' slots). The gradient of ``g . A`` for a closed ring's fan area
+        ``A`` is ``((x_after - x_before) x g) / 2`` at each slot (:func:`_bending`)."""
         def build():
-            order = np.argsort(self.verts, kind="stable")
-            per = np.bincount(self.verts, minlength=self.n)
-            first = np.cumsum(per) - per
-            rank = np.arange(len(order)) - np.repeat(first, per)
-            out = np.full((self.n, max(int(per.max(initial=0)), 1)), -1, np.int32)
-            out[self.verts[order], rank] = order
-            return out
-        return self._part("slots", build)
+            c, lane, j = self._places()
+            closed = self.chunk_closed[c]
+            width, m = np.diff(self.chunk_ring)[c], self.chunk_m[c]
+            first = self.chunk_slot[c] + lane
+            ring = self.chunk_ring[c] + lane
+            after = self.verts[first + (j + 1) % m * width]
+            before = self.verts[first + (j - 1) % m * width]
+            at = self._by_vertex(closed)
+            own = np.arange(self.n, dtype=np.uint32)[:, None]
+            some = at >= 0
+            return (np.where(some, ring[at], len(self.order)).astype(np.uint32),
+                    np.where(some, after[at], own).astype(np.uint32),
+                    np.where(some, before[at], own).astype(np.uint32),
+                    self._by_vertex(~closed))
+        return self._part("turns", build)
 
     def edges(self, nb) -> tuple:
         """The neighbour table ``nb`` (``(n, d + 1)``, ``n`` for none) with each vertex
@@ -163,6 +193,13 @@ _lanes = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 
 @_inline
+def _u(a, i):
+    """The index ``a + i`` as ``uint64``: numba tests a signed index for wraparound, and
+    the test keeps LLVM from vectorising the loop around it."""
+    return np.uint64(a) + np.uint64(i)
+
+
+@_inline
 def _cross(a0, a1, a2, b0, b1, b2, half):
     """``(a x b) / 2``."""
     return half * (a1 * b2 - a2 * b1), half * (a2 * b0 - a0 * b2), half * (a0 * b1 - a1 * b0)
@@ -185,14 +222,20 @@ def _mean(buf, m, w, count, out):
 
 
 @_lanes
-def _arms(x, verts, b, m, w, count, arm, centre):
-    """A chunk's (slots from ``b``, rings of ``m`` slots, ``w`` lanes) arms ``x_a - c`` into
-    ``arm[:, :m, :w]`` (``(3, slots, lanes)``), ``c`` the ring's vertex mean
-    (``terms._fan``: the mean of the slots, then the differences)."""
+def _load(x, verts, b, m, w, arm):
+    """A chunk's (slots from ``b``, rings of ``m`` slots, ``w`` lanes) positions into
+    ``arm[:, :m, :w]`` (``(3, slots, lanes)``)."""
     for j in range(m):
         for i in range(w):
-            v = verts[b + j * w + i]
+            v = verts[_u(b + j * w, i)]
             arm[0, j, i], arm[1, j, i], arm[2, j, i] = x[v, 0], x[v, 1], x[v, 2]
+
+
+@_lanes
+def _arms(x, verts, b, m, w, count, arm, centre):
+    """A chunk's arms ``x_a - c`` into ``arm`` (as :func:`_load`), ``c`` the ring's vertex
+    mean (``terms._fan``: the mean of the slots, then the differences)."""
+    _load(x, verts, b, m, w, arm)
     _mean(arm, m, w, count, centre)
     for j in range(m):
         for i in range(w):
@@ -259,7 +302,7 @@ def _write(tot, part, share, b, m, w, count):
     _mean(part, m, w, count, share)
     for j in range(m):
         for i in range(w):
-            s = b + j * w + i
+            s = _u(b + j * w, i)
             tot[s, 0] = part[0, j, i] - share[0, i]
             tot[s, 1] = part[1, j, i] - share[1, i]
             tot[s, 2] = part[2, j, i] - share[2, i]
@@ -301,6 +344,20 @@ def _total(value):
 
 
 @_lanes
+def _corner(pos, j, w, half, total):
+    """Adds ``((x_j - x_0) x (x_{j+1} - x_0)) / 2`` to ``total`` ``(3, lanes)``."""
+    for i in range(w):
+        a0, a1, a2 = pos[0, j, i] - pos[0, 0, i], pos[1, j, i] - pos[1, 0, i], \
+            pos[2, j, i] - pos[2, 0, i]
+        b0, b1, b2 = pos[0, j + 1, i] - pos[0, 0, i], pos[1, j + 1, i] - pos[1, 0, i], \
+            pos[2, j + 1, i] - pos[2, 0, i]
+        t0, t1, t2 = _cross(a0, a1, a2, b0, b1, b2, half)
+        total[0, i] += t0
+        total[1, i] += t1
+        total[2, i] += t2
+
+
+@_lanes
 def _add(tri, w, total):
     for i in range(w):
         total[0, i] += tri[0, i]
@@ -312,7 +369,8 @@ def _add(tri, w, total):
 def _normals(x, verts, cm, cclosed, cring, cslot, count, longest, lanes, normal, inv, half,
              lo, hi):
     """The rings ``lo:hi``: the unit normal of each (its fan's vector area normalised,
-    ``terms._ring_normals``; zero for fewer than three slots or a zero area) into
+    ``terms._ring_normals``, a closed ring's as the polygon's, from its first slot; zero
+    for fewer than three slots or a zero area) into
     ``normal`` ``(p, 3)`` (by ring position), and ``1 / |area|`` (0 there) into ``inv``."""
     arm = np.empty((3, longest, lanes), x.dtype)
     centre, tri = np.empty((3, lanes), x.dtype), np.empty((3, lanes), x.dtype)
@@ -322,26 +380,33 @@ def _normals(x, verts, cm, cclosed, cring, cslot, count, longest, lanes, normal,
         m, w, b, q = cm[c], cring[c + 1] - cring[c], cslot[c], cring[c]
         for i in range(w):
             area[0, i] = area[1, i] = area[2, i] = zero
-        if m >= 3:
+        if m >= 3 and cclosed[c]:  # the closed polygon's area: the fan from slot 0
+            _load(x, verts, b, m, w, arm)
+            for j in range(1, m - 1):
+                _corner(arm, j, w, half, area)
+        elif m >= 3:
             _arms(x, verts, b, m, w, count[c], arm, centre)
-            for j in range(m if cclosed[c] else m - 1):
-                _triangles(arm, j, j + 1 if j + 1 < m else 0, w, half, tri)
+            for j in range(m - 1):
+                _triangles(arm, j, j + 1, w, half, tri)
                 _add(tri, w, area)
         for i in range(w):
             s0, s1, s2 = area[0, i], area[1, i], area[2, i]
             sq = s0 * s0 + s1 * s1 + s2 * s2
             r = one / np.sqrt(sq) if m >= 3 and sq > zero else zero
-            normal[q + i, 0], normal[q + i, 1], normal[q + i, 2] = s0 * r, s1 * r, s2 * r
-            inv[q + i] = r
+            p = _u(q, i)
+            normal[p, 0], normal[p, 1], normal[p, 2] = s0 * r, s1 * r, s2 * r
+            inv[p] = r
     return 0.0
 
 
 @_kernel
 def _bending(x, verts, cm, cclosed, cring, cslot, count, longest, lanes, partner, normal,
-             inv, tot, grad, half, lo, hi):
+             inv, tot, turn, grad, half, lo, hi):
     """The rings ``lo:hi``: half the float64 sum over their slots of ``|n_p - n_q|^2``, q the
-    partner ring (``terms._bending_3d``) and, with ``grad``, each slot's part of the
-    gradient in ``tot``: through ``n = A / |A|`` into the fan of each ring."""
+    partner ring (``terms._bending_3d``) and, with ``grad``, the gradient through ``n = A /
+    |A|`` into the fan of each ring: for a closed ring, half its gradient with respect to
+    ``A`` in ``turn`` ``(p + 1, 3)`` (:meth:`HostRings.turns`), for an open one each slot's
+    part in ``tot``."""
     arm, part = np.empty((3, longest, lanes), x.dtype), np.empty((3, longest, lanes), x.dtype)
     centre, share = np.empty((3, lanes), x.dtype), np.empty((3, lanes), x.dtype)
     g = np.empty((3, lanes), x.dtype)
@@ -356,16 +421,17 @@ def _bending(x, verts, cm, cclosed, cring, cslot, count, longest, lanes, partner
         if not grad:
             continue
         _direction(normal, inv, q, w, g)
-        _clear(part, m, w, half - half)
+        if cclosed[c]:  # (a normal-less ring's is zero: so is its gradient)
+            for i in range(w):
+                turn[q + i, 0], turn[q + i, 1], turn[q + i, 2] = half * g[0, i], \
+                    half * g[1, i], half * g[2, i]
+            continue
+        _clear(part, m, w, zero)
         if m >= 3:
             _arms(x, verts, b, m, w, count[c], arm, centre)
-            for j in range(m if cclosed[c] else m - 1):
-                _segment(arm, part, g, j, j + 1 if j + 1 < m else 0, w, half)
+            for j in range(m - 1):
+                _segment(arm, part, g, j, j + 1, w, half)
         _write(tot, part, share, b, m, w, count[c])
-        for i in range(w):  # rounding's normal-less rings: no gradient, whatever the arms
-            if inv[q + i] == zero:
-                for j in range(m):
-                    tot[b + j * w + i, 0] = tot[b + j * w + i, 1] = tot[b + j * w + i, 2] = zero
     return _total(value)
 
 
@@ -376,7 +442,7 @@ def _jumps(normal, partner, s, q, w, value, jump):
     ``jump``, ``r`` the slot's partner (``HostRings.partners``: the ring itself for none,
     a zero jump: no branch in the loop)."""
     for i in range(w):
-        p, r = q + i, partner[s + i]
+        p, r = _u(q, i), partner[_u(s, i)]
         d0, d1, d2 = normal[p, 0] - normal[r, 0], normal[p, 1] - normal[r, 1], \
             normal[p, 2] - normal[r, 2]
         value[i] += 0.5 * np.float64(d0 * d0 + d1 * d1 + d2 * d2)
@@ -391,7 +457,7 @@ def _direction(normal, inv, q, w, g):
     jumps in ``g``: ``d/dn_p = 2 (n_p - n_r)`` summed, less its part along ``n_p``, over
     ``|A_p|`` (zero where the ring has no normal, and so no gradient through it)."""
     for i in range(w):
-        p = q + i
+        p = _u(q, i)
         j0, j1, j2 = g[0, i] + g[0, i], g[1, i] + g[1, i], g[2, i] + g[2, i]
         n0, n1, n2 = normal[p, 0], normal[p, 1], normal[p, 2]
         along = j0 * n0 + j1 * n1 + j2 * n2
@@ -404,7 +470,7 @@ def _edges(x, nb, r, w, k, e):
     """For the rows ``r:r + w`` (a lane each), their ``k``-th edge ``x_j - x_v`` into ``e``
     ``(3, lanes)`` (``nb`` as :meth:`HostRings.edges`: zero for none)."""
     for i in range(w):
-        v = r + i
+        v = _u(r, i)
         j = nb[v, k]
         e[0, i] = x[j, 0] - x[v, 0]
         e[1, i] = x[j, 1] - x[v, 1]
@@ -446,13 +512,14 @@ def _means(t, deg, r, w, n_real, value, w_out, grad):
     for i in range(w):
         t0, t1, t2 = t[0, i], t[1, i], t[2, i]
         sq = t0 * t0 + t1 * t1 + t2 * t2
-        d = deg[r + i]
+        v = _u(r, i)
+        d = deg[v]
         some = d >= 2 and sq > sq - sq
         length = np.float64(np.sqrt(sq))
         value[i] += length / d if some else 0.0
         if grad:
             s = 1 / (length * d * n_real) if some else 0.0
-            w_out[r + i, 0], w_out[r + i, 1], w_out[r + i, 2] = t0 * s, t1 * s, t2 * s
+            w_out[v, 0], w_out[v, 1], w_out[v, 2] = t0 * s, t1 * s, t2 * s
 
 
 @_kernel
@@ -515,7 +582,7 @@ def _umbrella(s, inv, r, w, value, own, w_out, grad):
     ``lap_v = -s / |N_v|``, ``inv`` the ``1 / max(|N_v|, 1)``) to ``value``; with ``grad``,
     ``2 lap_v`` into ``own`` and ``2 lap_v / |N_v|`` into ``w_out``."""
     for i in range(w):
-        v = r + i
+        v = _u(r, i)
         l0, l1, l2 = -s[0, i] * inv[v], -s[1, i] * inv[v], -s[2, i] * inv[v]
         value[i] += np.float64(l0 * l0 + l1 * l1 + l2 * l2)
         if grad:
@@ -551,7 +618,7 @@ def _laplacian_grad(own, nb, deg, w_of, weight, add, grad, half, lanes, lo, hi):
         w = min(lanes, hi - r)
         _around(w_of, nb, r, w, half + half, False, e, t)
         for i in range(w):
-            v = r + i
+            v = _u(r, i)
             t[0, i] = own[v, 0] - t[0, i] - deg[v] * w_of[v, 0]
             t[1, i] = own[v, 1] - t[1, i] - deg[v] * w_of[v, 1]
             t[2, i] = own[v, 2] - t[2, i] - deg[v] * w_of[v, 2]
@@ -563,22 +630,30 @@ def _laplacian_grad(own, nb, deg, w_of, weight, add, grad, half, lanes, lo, hi):
 def _store(g, w, weight, add, grad, r):
     """``weight * g`` into ``grad[r:r + w]`` (added to it with ``add``)."""
     for i in range(w):
+        v = _u(r, i)
         g0, g1, g2 = weight * g[0, i], weight * g[1, i], weight * g[2, i]
         if add:
-            g0, g1, g2 = grad[r + i, 0] + g0, grad[r + i, 1] + g1, grad[r + i, 2] + g2
-        grad[r + i, 0], grad[r + i, 1], grad[r + i, 2] = g0, g1, g2
+            g0, g1, g2 = grad[v, 0] + g0, grad[v, 1] + g1, grad[v, 2] + g2
+        grad[v, 0], grad[v, 1], grad[v, 2] = g0, g1, g2
 
 
 @_kernel
-def _gather(tot, slots, weight, add, grad, lo, hi):
+def _gather(tot, slots, x, turn, ring, after, before, weight, add, grad, lo, hi):
     """Rows ``lo:hi`` of the gradient: ``weight`` times the sum of each vertex's slots'
-    parts in ``tot``, written into ``grad`` (added to it with ``add``)."""
+    parts in ``tot`` and of ``(x_after - x_before) x turn_ring`` over its slots in
+    closed rings (:meth:`HostRings.turns`), written into ``grad`` (added with ``add``)."""
     for i in range(lo, hi):
         g0 = g1 = g2 = weight - weight
         for k in range(slots.shape[1]):
             s = slots[i, k]
             if s >= 0:
                 g0, g1, g2 = g0 + tot[s, 0], g1 + tot[s, 1], g2 + tot[s, 2]
+        for k in range(ring.shape[1]):
+            r, a, b = ring[i, k], after[i, k], before[i, k]
+            d0, d1, d2 = x[a, 0] - x[b, 0], x[a, 1] - x[b, 1], x[a, 2] - x[b, 2]
+            u0, u1, u2 = turn[r, 0], turn[r, 1], turn[r, 2]
+            g0, g1, g2 = g0 + (d1 * u2 - d2 * u1), g1 + (d2 * u0 - d0 * u2), \
+                g2 + (d0 * u1 - d1 * u0)
         g0, g1, g2 = weight * g0, weight * g1, weight * g2
         if add:
             g0, g1, g2 = grad[i, 0] + g0, grad[i, 1] + g1, grad[i, 2] + g2
@@ -620,12 +695,18 @@ class HostCriterion:
         kinds = {kind for kind, _ in terms}
         self.count = rings.count(dtype) if kinds & {"area", "bending"} else None
         if self.count is not None:
-            self.slots = rings.slots()
             self.tot = np.zeros((len(rings.verts), 3), dtype)
+            none = np.zeros((rings.n, 0), np.uint32)
+            self.none = (np.zeros((1, 3), dtype), none, none, none)
+        if "area" in kinds:
+            self.slots = rings.slots()
         if "bending" in kinds:
             self.partner = rings.partners()
-            self.normal = np.zeros((len(rings.order), 3), dtype)
-            self.inv = np.zeros(len(rings.order), dtype)
+            p = len(rings.order)
+            self.normal = np.zeros((p, 3), dtype)
+            self.inv = np.zeros(p, dtype)
+            self.turn = np.zeros((p + 1, 3), dtype)  # (row p: none)
+            *self.turns, self.open = rings.turns()
         if kinds & {"vector", "laplacian"}:
             self.nb, self.deg = rings.edges(nb)
             self.w = np.zeros((rings.n + 1, 3), dtype)
@@ -662,13 +743,16 @@ class HostCriterion:
                 continue
             if kind == "area":
                 out.append((_area, r.rings, ring + (self.tot, grad is not None, self.half)))
+                parts = (self.tot, self.slots, x, *self.none)
             else:
                 out += [(_normals, r.rings, ring + (self.normal, self.inv, self.half)),
                         (_bending, r.rings, ring + (self.partner, self.normal, self.inv,
-                                                    self.tot, grad is not None, self.half))]
+                                                    self.tot, self.turn, grad is not None,
+                                                    self.half))]
+                parts = (self.tot, self.open, x, self.turn, *self.turns)
             at.append(len(out) - 1)
             if grad is not None:
-                out.append((_gather, r.rows, (self.tot, self.slots, weight, t > 0, grad)))
+                out.append((_gather, r.rows, (*parts, weight, t > 0, grad)))
         return out, at
 
     def value(self, results, at, base: int = 0) -> float:
