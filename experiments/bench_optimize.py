@@ -11,7 +11,7 @@ library criterion (``vector``, ``area``, ``bending``, ``laplacian``, ``energy``;
 and the 2D forms on a 2D slice of the template), read off the compiled loop's own clock
 (``history["time"]`` between its first and last record, one record of the objective and
 its gradient included, compilation excluded), the least of --repeats runs, each on its
-default backend (FISTA and PGD on ``vector``, ``area``, ``bending`` and ``laplacian`` in
+default backend (FISTA and PGD on ``vector``, ``area``, ``bending``, ``laplacian`` and ``energy`` in
 3D: the CPU pass, and then JAX's loop beside it too); beside them the
 criterion's value and its value with gradient as compiled functions, and a step of
 ``relax`` (the default backend) measured in the same run: every figure is printed, and
@@ -148,7 +148,7 @@ def criteria_table(results) -> str:
     cases = results["criteria"]
     rows = ["Per step, as a multiple of one `relax` step on the same mesh in the same run "
             "(FISTA / PGD, each on its default backend; where that is the CPU pass "
-            "(`vector`, `area`, `bending`, `laplacian` in 3D), then in square brackets "
+            "(`vector`, `area`, `bending`, `laplacian`, `energy` in 3D), then in square brackets "
             "JAX's loop's FISTA / PGD; in round brackets the "
             "criterion's value with its gradient as one compiled call, which also allocates its "
             "temporaries each time, where the loop allocates them once).\n",

@@ -357,6 +357,14 @@ def reference_laplacian(x, mesh):
     return jnp.sum(jnp.where((deg > 0) & _ref_real(mesh)[:, None], lap * lap, 0))
 
 
+def reference_energy(x, mesh):
+    """The sum over the mesh's edge list of ``|x_i - x_j|^2``."""
+    import jax.numpy as jnp
+
+    i, j = _ref_edges(mesh)
+    return jnp.sum((x[i] - x[j]) ** 2)
+
+
 def reference_bending(x, mesh):
     """3D: the pairs of rings of each dual edge found by brute force in NumPy."""
     import jax
@@ -384,7 +392,7 @@ def reference_bending(x, mesh):
 
 REFERENCE_CRITERIA = {"angle": reference_angle, "vector": reference_vector,
                       "area": reference_area, "laplacian": reference_laplacian,
-                      "bending": reference_bending}
+                      "bending": reference_bending, "energy": reference_energy}
 
 
 def child_result(code, *args, env):

@@ -1,4 +1,4 @@
-"""The CPU kernels of ``area``, ``bending``, ``vector`` and ``laplacian``
+"""The CPU kernels of ``area``, ``bending``, ``vector``, ``laplacian`` and ``energy``
 (dmtjax._criteria.host) against JAX's autodiff of the plain formulas (tests/helpers.py:
 the bending's ring pairs by brute force), against their own central differences, against
 the written-out JAX criteria in float32 and at degenerate positions; on the threads
@@ -16,7 +16,7 @@ from dmtjax._criteria import host
 from dmtjax._smoothing.neighbours import padded_neighbors
 from dmtjax._util import threads as _threads
 
-KINDS = ("area", "bending", "vector", "laplacian")
+KINDS = ("area", "bending", "vector", "laplacian", "energy")
 
 
 @pytest.fixture
@@ -72,7 +72,8 @@ def test_sums_and_central_differences(threaded):
     mesh = _meshes()[0]
     rng = np.random.default_rng(5)
     x = np.asarray(mesh.positions) + 0.2 * rng.standard_normal(mesh.positions.shape)
-    terms = (("area", 0.7), ("bending", 2.0), ("vector", 300.0), ("laplacian", 0.2))
+    terms = (("area", 0.7), ("bending", 2.0), ("vector", 300.0), ("laplacian", 0.2),
+             ("energy", 0.05))
     value, grad = _host(terms, mesh, x)
     parts = [_host((t,), mesh, x) for t in terms]
     np.testing.assert_allclose(value, sum(p[0] for p in parts), rtol=1e-14)
@@ -157,6 +158,9 @@ def test_which_criteria_have_kernels():
     assert host.terms(term("vector") - term("area")) == (("vector", 1.0), ("area", -1.0))
     assert host.terms(term("laplacian") + term("area")) == (("laplacian", 1.0),
                                                             ("area", 1.0))
-    for fn in (term("energy"), term("area") + term("energy"), lambda x, m: 0.0,
-               criteria.Energy(()), term("data", t_iso=0.5)):
+    assert host.terms(term("area") + 3 * term("energy")) == (("area", 1.0), ("energy", 3.0))
+    assert host.energy_only(host.terms(2 * term("energy"))) and host.energy_only(None)
+    assert not host.energy_only(host.terms(term("energy") + term("area")))
+    for fn in (lambda x, m: 0.0, criteria.Energy(()),
+               term("data", t_iso=0.5), term("energy") + term("data", t_iso=0.5)):
         assert host.terms(fn) is None

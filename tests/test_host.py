@@ -261,20 +261,21 @@ def test_band_sor_agrees(threaded):
             np.testing.assert_allclose(h, r, atol=1e-9 * np.abs(r).max())
 
 
-@pytest.mark.parametrize(("kind", "solver"), [("sum", "fista"), ("laplacian", "fista"),
+@pytest.mark.parametrize(("kind", "solver"), [("sum", "fista"), ("quadratic", "fista"),
                                               ("sum", "pgd")])  # (PGD: one path)
 def test_descent_pass_agrees_to_rounding(threaded, kind, solver):
     """optimize(solver="fista"|"pgd") on the host pass, with the threads, against JAX's
     loop, on a band mesh in float64: on a sum of area, bending and vector (the kernels of
-    dmtjax._criteria.host) and on laplacian (quadratic: FISTA's gradient-only steps). The
+    dmtjax._criteria.host) and on laplacian plus energy (quadratic: FISTA's gradient-only
+    steps). The
     same steps taken (step sizes: FISTA's Lipschitz estimate, its rejections and
     restarts; PGD's Armijo backtracking) and the positions and records to rounding.
     (Further on, the sum's two FISTA runs drift apart: it is not convex, and the momentum
-    amplifies the rounding by some 10^2 every 4 steps on this mesh; laplacian's are
+    amplifies the rounding by some 10^2 every 4 steps on this mesh; the quadratic's are
     compared for 40.)"""
     term = dmtjax.criteria.term
     fn = term("area") + 0.3 * term("bending") + 100.0 * term("vector") if kind == "sum" \
-        else 2.0 * term("laplacian")
+        else 2.0 * term("laplacian") + 0.5 * term("energy")
     steps = 8 if kind == "sum" else 40
 
     def run(prep, backend):

@@ -113,7 +113,7 @@ def test_projected_gradient_runs_under_optimistix_minimise(ball10):
     assert abs(float(problem.value(sol.value)) - e_star) <= 1e-6 * e_star
     # Stepping it ourselves reproduces minimise exactly.
     res = dmtjax.optimize(mesh, "energy", solver=dmtjax.solvers.PGD(step_init=1.0),
-                          max_steps=50, tol=0.0)
+                          max_steps=50, tol=0.0, backend="xla")
     sol50 = optx.minimise(lambda y, p: p.value(y), ProjectedGradientDescent(
         problem.project, atol=0.0), problem.project(jnp.asarray(mesh.positions)),
         args=problem, max_steps=50, throw=False, adjoint=optx.RecursiveCheckpointAdjoint())
@@ -123,7 +123,7 @@ def test_projected_gradient_runs_under_optimistix_minimise(ball10):
 def test_history_shape_and_time(ball10):
     _, mesh, _ = ball10
     res = dmtjax.optimize(mesh, "energy", solver="fista", max_steps=25, tol=0.0,
-                          record=("vector",), record_every=1)
+                          record=("vector",), record_every=1, backend="xla")
     assert res.steps == 25 and res.stop == "max_steps"
     for key in ("energy", "objective", "vector", "residual", "gap", "step_size", "time"):
         assert len(res.history[key]) == 26
@@ -131,7 +131,7 @@ def test_history_shape_and_time(ball10):
     # By default every 20 steps or ten records a run, whichever are fewer, the last one
     # at the last step; the same values.
     sparse = dmtjax.optimize(mesh, "energy", solver="fista", max_steps=25, tol=0.0,
-                             record=("vector",))
+                             record=("vector",), backend="xla")
     np.testing.assert_array_equal(sparse.history["step"], [0, 20, 25])
     longer = dmtjax.optimize(mesh, "energy", max_steps=250, tol=0.0, record=(),
                              solver="sor")
@@ -198,7 +198,7 @@ def test_new_tol_callback_and_length_compile_nothing(ball10):
     _, mesh, _ = ball10
     def run(max_steps=25, **kw):
         return dmtjax.optimize(mesh, "energy", solver="fista", max_steps=max_steps,
-                               record=("vector",), record_every=1, **kw)
+                               record=("vector",), record_every=1, backend="xla", **kw)
     full = run(tol=0.0)  # (the loop of test_history_shape_and_time)
     compiles = []
 
@@ -331,7 +331,8 @@ def test_one_compile_per_size_class(same_class, monkeypatch):
     for mesh in same_class:
         res = dmtjax.relax(mesh, 3, record=(), backend="xla")
         assert res.mesh.n_vertices == mesh.n_vertices  # the user sees the real vertices
-        dmtjax.optimize(mesh, "energy", solver="fista", max_steps=3, record=())
+        dmtjax.optimize(mesh, "energy", solver="fista", max_steps=3, record=(),
+                        backend="xla")
     assert count[0] == 2  # one relax loop, one FISTA loop
     # Not vacuous: unpadded, each size compiles its own loop.
     _unbucketed(monkeypatch)
@@ -421,6 +422,7 @@ def test_backend_forced_and_recorded():
     assert dmtjax.optimize(mesh, "vector", max_steps=2).backend == "cpu"
     assert dmtjax.optimize(mesh, "laplacian", max_steps=2).backend == "cpu"
     assert dmtjax.optimize(mesh, "bending", solver="pgd", max_steps=2).backend == "cpu"
+    assert dmtjax.optimize(mesh, "energy", solver="fista", max_steps=2).backend == "cpu"
     term = dmtjax.criteria.term
     no_kernel = term("energy") + 0.1 * term("data", t_iso=0.5)
     assert dmtjax.optimize(mesh, no_kernel, max_steps=2).backend == "xla"
@@ -428,9 +430,9 @@ def test_backend_forced_and_recorded():
                         ({"criterion": "area", "solver": "sor"},
                          "the solver SOR has none for this objective"),
                         ({"criterion": no_kernel},
-                         "sums of area, bending, vector and laplacian only"),
-                        ({"criterion": "energy", "solver": "fista"},
-                         "the solver FISTA has none")]:
+                         "sums of energy, area, bending, vector and laplacian only"),
+                        ({"criterion": "energy", "solver": "bfgs"},
+                         "the solver BFGS has none")]:
         fn = dmtjax.relax if "criterion" not in kwargs else dmtjax.optimize
         with pytest.raises(ValueError, match=f"backend='cpu' cannot run this: .*{why}"):
             fn(mesh, backend="cpu", **kwargs)
@@ -454,10 +456,11 @@ def test_padding_is_invisible_in_float32(monkeypatch):
         pts = rng.random((int(rng.integers(60, 300)), 3)).astype(np.float32)
         mesh = dmtjax.extract(pts, 0.35 - np.linalg.norm(pts - 0.5, axis=1), t_in=0.0)
         runs.append((mesh, dmtjax.optimize(mesh, "energy", solver="fista", max_steps=150,
-                                           record=())))
+                                           record=(), backend="xla")))
     _unbucketed(monkeypatch)
     for mesh, padded in runs:
-        want = dmtjax.optimize(mesh, "energy", solver="fista", max_steps=150, record=())
+        want = dmtjax.optimize(mesh, "energy", solver="fista", max_steps=150, record=(),
+                               backend="xla")
         assert padded.mesh.positions.dtype == np.float32
         assert (padded.steps, padded.stop) == (want.steps, want.stop)
         assert padded.stop == "converged"

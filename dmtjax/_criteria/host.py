@@ -1,6 +1,6 @@
-"""``area``, ``bending``, ``vector`` and ``laplacian`` of a 3D mesh, value and gradient, on
-the CPU compiled with numba: the criteria of the CPU backend's accelerated pass
-(:class:`dmtjax._smoothing.cpu.Accelerated`).
+"""``area``, ``bending``, ``vector``, ``laplacian`` and ``energy`` of a 3D mesh, value and
+gradient, on the CPU compiled with numba: the criteria of the CPU backend's FISTA and PGD
+passes (:class:`dmtjax._smoothing.cpu.Accelerated`, :class:`dmtjax._smoothing.cpu.Descent`).
 
 Why a second implementation. In JAX's loop on the CPU a step of FISTA on these criteria
 took 5-20 relaxation steps: every gather, sorted segment sum and scatter is a pass of its
@@ -10,13 +10,14 @@ each inner loop runs across a chunk's rings, a ring a lane, so that LLVM vectori
 (one ring at a time, the same arithmetic ran scalar, several times slower); the vertex
 criteria run the same way across blocks of rows. A chunk's slots are read once per
 pass into buffers that stay in cache, and the slots' parts of the gradient are gathered
-per vertex (``HostRings.slots``): two passes for ``area``, ``vector`` and ``laplacian``,
-three for ``bending`` (the normals; the jumps between them; per vertex the gradient
-through the areas of its closed rings, ``(x_after - x_before) x g / 2`` a slot, which
-needs no ring centre). The formulas are those of :mod:`dmtjax._criteria.terms`
-(``_fan``, ``_fan_gradient``, ``_ring_normals``, ``_bending_3d``, ``_vector_jvp``,
-``_laplacian_jvp``), in the same operations per slot, computed in the positions' dtype;
-sums are taken in float64, over fixed ranges of rings or rows
+per vertex (``HostRings.slots``): one pass for ``energy``, two for ``area``, ``vector``
+and ``laplacian``, three for ``bending`` (the normals; the jumps between them; per
+vertex the gradient through the areas of its closed rings, ``(x_after - x_before) x g /
+2`` a slot, which needs no ring centre). The formulas are those of
+:mod:`dmtjax._criteria.terms` (``_fan``, ``_fan_gradient``, ``_ring_normals``,
+``_bending_3d``, ``_vector_jvp``, ``_laplacian_jvp``, ``_energy_jvp``), in the same
+operations per slot, computed in the positions' dtype; sums are taken in float64, over
+fixed ranges of rings or rows
 (:func:`dmtjax._util.threads.pieces`), so the value is the same on every thread count.
 They agree with JAX's to rounding (tested against ``jax.grad`` of the plain formulas
 and central differences).
@@ -627,6 +628,35 @@ def _laplacian_grad(own, nb, deg, w_of, weight, add, grad, half, lanes, lo, hi):
 
 
 @_lanes
+def _springs(e, w, value):
+    """Adds each lane's ``|e|^2 / 2`` (in float64) to ``value``."""
+    for i in range(w):
+        value[i] += 0.5 * np.float64(e[0, i] * e[0, i] + e[1, i] * e[1, i] + e[2, i] * e[2, i])
+
+
+@_kernel
+def _energy(x, nb, weight, add, grad, with_grad, half, lanes, lo, hi):
+    """Rows ``lo:hi``: the float64 sum of the Surface Nets energy's terms ``|x_j - x_v|^2 /
+    2`` over their edges (``terms._energy``: each edge seen from both ends; ``nb`` as
+    :meth:`HostRings.edges`) and, ``with_grad``, its gradient ``-2 sum_j (x_j - x_v)``
+    (``terms._energy_jvp``) times ``weight``, written into ``grad`` (added with ``add``)."""
+    zero = half - half
+    e, t = np.empty((3, lanes), x.dtype), np.empty((3, lanes), x.dtype)
+    value = np.zeros(lanes)
+    for r in range(lo, hi, lanes):
+        w = min(lanes, hi - r)
+        for i in range(w):
+            t[0, i] = t[1, i] = t[2, i] = zero
+        for k in range(nb.shape[1]):
+            _edges(x, nb, r, w, k, e)
+            _add(e, w, t)
+            _springs(e, w, value)
+        if with_grad:
+            _store(t, w, -(weight + weight), add, grad, r)
+    return _total(value)
+
+
+@_lanes
 def _store(g, w, weight, add, grad, r):
     """``weight * g`` into ``grad[r:r + w]`` (added to it with ``add``)."""
     for i in range(w):
@@ -663,13 +693,15 @@ def _gather(tot, slots, x, turn, ring, after, before, weight, add, grad, lo, hi)
 
 #: The criteria with a kernel here.
 KERNELS = {criteria.area: "area", criteria.bending: "bending", criteria.vector: "vector",
-           criteria.laplacian: "laplacian"}
+           criteria.laplacian: "laplacian", criteria.energy: "energy"}
+#: Those whose value is a quadratic function of the positions (``Term.quadratic``).
+QUADRATIC = {"laplacian", "energy"}
 
 
 def terms(fn) -> tuple | None:
     """``((kind, weight), ...)`` where ``fn`` is a weighted sum of ``area``, ``bending``,
-    ``vector`` and ``laplacian`` (a ``criteria.Term`` or ``criteria.Energy``, weights
-    concrete numbers), else None."""
+    ``vector``, ``laplacian`` and ``energy`` (a ``criteria.Term`` or ``criteria.Energy``,
+    weights concrete numbers), else None."""
     if not isinstance(fn, criteria.Term | criteria.Energy):
         return None
     out = []
@@ -680,11 +712,17 @@ def terms(fn) -> tuple | None:
     return tuple(out) or None
 
 
+def energy_only(terms) -> bool:
+    """Whether ``terms`` (:func:`terms`) is the energy times a weight, or None (no
+    objective): what the relaxations' passes descend."""
+    return terms is None or all(kind == "energy" for kind, _ in terms)
+
+
 class HostCriterion:
     """A weighted sum of these criteria (``terms``, :func:`terms`) on the CPU for
     positions of ``dtype``, over a mesh's ``rings`` (:class:`HostRings`; for ``area`` and
-    ``bending``) and its neighbours ``nb`` (``(n, d + 1)``, ``n`` for none; for
-    ``vector``): :meth:`phases` (to run with other phases in one call of the threads,
+    ``bending``) and its neighbours ``nb`` (``(n, d + 1)``, ``n`` for none; for the
+    others): :meth:`phases` (to run with other phases in one call of the threads,
     :func:`dmtjax._util.threads.in_turn`), :meth:`value_and_grad`."""
 
     def __init__(self, terms: tuple, rings: HostRings, nb, dtype):
@@ -707,7 +745,7 @@ class HostCriterion:
             self.inv = np.zeros(p, dtype)
             self.turn = np.zeros((p + 1, 3), dtype)  # (row p: none)
             *self.turns, self.open = rings.turns()
-        if kinds & {"vector", "laplacian"}:
+        if kinds & {"vector", "laplacian", "energy"}:
             self.nb, self.deg = rings.edges(nb)
             self.w = np.zeros((rings.n + 1, 3), dtype)
         if "laplacian" in kinds:
@@ -724,6 +762,12 @@ class HostCriterion:
                 r.longest, r.lanes)
         out, at = [], []
         for t, (kind, weight) in enumerate(self.terms):
+            if kind == "energy":
+                out.append((_energy, r.rows, (x, self.nb, weight, t > 0,
+                                              self.w if grad is None else grad,
+                                              grad is not None, self.half, r.lanes)))
+                at.append(len(out) - 1)
+                continue
             if kind == "laplacian":
                 out.append((_laplacian, r.rows, (x, self.nb, self.inv_deg, self.own, self.w,
                                                  grad is not None, self.half, r.lanes)))

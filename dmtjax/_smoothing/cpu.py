@@ -779,15 +779,14 @@ class Accelerated(_OnKernels):
     trial with its sums, the value there, the decision, the update), all the steps
     between two records in one call. The sums are taken in float64 (the XLA step's in the
     positions' dtype), so the two agree to rounding; the test and the scalars (t, L) are
-    computed in the positions' dtype, as there. For a quadratic criterion (``laplacian``
-    and its multiples) the steps are ``FISTA.step``'s without function values: the
+    computed in the positions' dtype, as there. For a quadratic criterion (``laplacian``,
+    ``energy`` and their weighted sums) the steps are ``FISTA.step``'s without function values: the
     gradient at the trial, and at y as the combination of those at x and the trial."""
 
     def __init__(self, tables: Tables, x0, solver, terms):
         super().__init__(tables, x0, terms)
         dtype = self.x.dtype.type
-        # Of the kernels' criteria only laplacian is quadratic (criterion.quadratic).
-        self.quadratic = all(kind == "laplacian" for kind, _ in terms)
+        self.quadratic = all(kind in _kernels.QUADRATIC for kind, _ in terms)
         deg = np.sum(self.nb < self.n, axis=1)
         self.metric = (2.0 * np.maximum(deg, 1)).astype(dtype) if solver.precondition \
             else np.ones(self.n, dtype)

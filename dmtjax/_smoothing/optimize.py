@@ -380,10 +380,10 @@ def _no_host_pass(prep, fn, solver):
     """``(why not, None)`` where the CPU pass cannot run, else ``(None, its pass)``."""
     if _is_traced((fn, prep.mesh)):
         return "the run is traced (jax.jit, jax.vmap or jax.grad): JAX's loop traces", None
-    terms = None if fn is None or _host_term(fn) == "energy" else _kernels.terms(fn)
-    if fn is not None and _host_term(fn) != "energy" and terms is None:
-        return ("the CPU pass minimises the energy criterion (times a weight) or weighted "
-                "sums of area, bending, vector and laplacian only"), None
+    terms = None if fn is None else _kernels.terms(fn)
+    if fn is not None and terms is None:
+        return ("the CPU pass minimises weighted sums of energy, area, bending, vector and "
+                "laplacian only"), None
     if prep.place is not None:
         return "the mesh is laid out on devices (dmtjax.shard)", None
     tables = prep.host()
@@ -401,7 +401,7 @@ def _no_host_pass(prep, fn, solver):
 def _no_pass(solver) -> str:
     return (f"the solver {type(solver).__name__} has none for this objective (relax with "
             "the exact projection and SOR have one on the energy, FISTA and PGD on "
-            "area, bending, vector and laplacian)")
+            "energy, area, bending, vector and laplacian)")
 
 
 def run(mesh, job: Job) -> Result:

@@ -95,7 +95,7 @@ class AbstractSolver(eqx.Module):
         from ``x0`` ``(n, 3)`` on a mesh's host ``tables``, which
         :func:`dmtjax._smoothing.loop.iterate_host` runs, minimising ``terms`` (the
         objective's criteria with CPU kernels, ``dmtjax._criteria.host.terms``; None:
-        the energy, or relax's steps); None (the default): the solver has none, and runs
+        relax's steps, no objective); None (the default): the solver has none, and runs
         in the compiled loop."""
         return None
 

@@ -50,8 +50,9 @@ class FISTA(AbstractSolver):
     the plain step with L = 1 is then exactly the Jacobi relaxation, and FISTA accelerates
     it (L <= 2 for the normalised graph Laplacian).
 
-    On the CPU, for ``vector``, ``area``, ``bending``, ``laplacian`` and weighted sums of
-    them, the same steps run as a compiled pass (:class:`dmtjax._smoothing.cpu.Accelerated`).
+    On the CPU, for ``energy``, ``vector``, ``area``, ``bending``, ``laplacian`` and
+    weighted sums of them, the same steps run as a compiled pass
+    (:class:`dmtjax._smoothing.cpu.Accelerated`).
 
     ``lipschitz0`` is the first L; the default (None) is the curvature of the criterion
     along the first step, as a secant over a move of about one simplex edge (see
@@ -138,7 +139,7 @@ class FISTA(AbstractSolver):
                            1 / lip, *grads)
 
     def on_host(self, tables, x0, terms=None):
-        if terms is None:  # the energy: SOR is the fastest there (solver="auto")
+        if terms is None:  # (relax's steps)
             return None
         return _host.Accelerated(tables, x0, self, terms)
 

@@ -91,8 +91,9 @@ class PGD(AbstractSolver):
     (A fixed 1.0 barely moves normalised criteria such as ``vector``, whose gradients are
     O(1/n), and overshoots ``energy`` on fine meshes.)
 
-    On the CPU, for ``vector``, ``area``, ``bending``, ``laplacian`` and weighted sums of
-    them, the same steps run as a compiled pass (:class:`dmtjax._smoothing.cpu.Descent`).
+    On the CPU, for ``energy``, ``vector``, ``area``, ``bending``, ``laplacian`` and
+    weighted sums of them, the same steps run as a compiled pass
+    (:class:`dmtjax._smoothing.cpu.Descent`).
     """
 
     step_init: float | None = None
@@ -122,7 +123,7 @@ class PGD(AbstractSolver):
         return _PGDState(_rows(y), inner, inner.search_state.step_size, state.step_init)
 
     def on_host(self, tables, x0, terms=None):
-        if terms is None:  # the energy: SOR is the fastest there (solver="auto")
+        if terms is None:  # (relax's steps)
             return None
         return _host.Descent(tables, x0, self, terms)
 

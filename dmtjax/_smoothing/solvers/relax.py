@@ -9,6 +9,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ..._criteria import host as _kernels
 from .. import cpu as _host
 from ..neighbours import neighbour_sum, padded, step_fn
 from ..schedules import estimate_due, omega_from
@@ -77,7 +78,7 @@ class Relax(AbstractSolver):
         return _RelaxState(step(state.x, self._topo(problem)), state.step_size)
 
     def on_host(self, tables, x0, terms=None):
-        if self.projection != "exact" or terms is not None:
+        if self.projection != "exact" or not _kernels.energy_only(terms):
             return None
         return _host.Relaxation(tables, x0, self.schedule, self.relaxation)
 
@@ -153,7 +154,7 @@ class SOR(AbstractSolver):
         return state.xc[problem.tables["gauss-seidel", "exact"]["inverse"]]
 
     def on_host(self, tables, x0, terms=None):
-        if terms is not None:
+        if not _kernels.energy_only(terms):
             return None
         return _host.SuccessiveOverRelaxation(tables, x0, self)
 
