@@ -40,7 +40,7 @@ for backend in ("cpu", "xla"):
     runs["relax-" + backend] = dmtjax.relax(mesh, 30, backend=backend)
     runs["sor-" + backend] = dmtjax.optimize(mesh, "energy", solver="sor", backend=backend)
 runs["default"] = dmtjax.optimize(mesh)  # SOR on the energy: the CPU pass
-runs["fista"] = dmtjax.optimize(mesh, solver="fista")  # JAX's loop
+runs["fista"] = dmtjax.optimize(mesh, solver="fista")  # its CPU pass
 for name, r in runs.items():
     arrays[name] = np.asarray(r.mesh.positions)
     out[name] = {"backend": r.backend, "steps": int(r.steps), "stop": r.stop,
@@ -101,8 +101,8 @@ def test_float32_relax_on_both_backends(child, ball10):
 
 
 def test_float32_optimize_reaches_the_qp_optimum(child, ball10):
-    """SOR on both backends, the default optimize (SOR on the CPU) and FISTA, each
-    stopping by its default tolerance, reach in float32 the energy optimum of an
+    """SOR on both backends, the default optimize (SOR on the CPU) and FISTA (its CPU
+    pass), each stopping by its default tolerance, reach in float32 the energy optimum of an
     independent float64 QP solver, to float32's rounding, inside their simplices and with
     every lattice point on its side."""
     out, arrays = child
@@ -110,7 +110,7 @@ def test_float32_optimize_reaches_the_qp_optimum(child, ball10):
     e_star = qp_energy_optimum(mesh, 1e-3)[0]
     assert out["default"]["solver"] == "SOR" and out["fista"]["solver"] == "FISTA"
     for name, backend in (("sor-cpu", "cpu"), ("sor-xla", "xla"), ("default", "cpu"),
-                          ("fista", "xla")):
+                          ("fista", "cpu")):
         assert out[name]["stop"] == "converged", name
         r = out[name]
         assert (r["backend"], r["dtype"]) == (backend, "float32")
