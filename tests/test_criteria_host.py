@@ -116,8 +116,9 @@ def test_float32_and_degenerate_positions():
 def test_tables(threaded):
     """The layout: chunks of at most ``lanes`` rings of one length and closedness, a
     permutation of the mesh's rings and slots; the vertex-to-slot table lists each slot
-    once; the partner table is JAX's (``terms._partners``: scatter-min and -max on edge
-    names)."""
+    once, and the tables of closed rings' slots (ring, vertices after and before) are the
+    mesh's rings'; the partner table is JAX's (``terms._partners``: scatter-min and -max
+    on edge names)."""
     from dmtjax._criteria.terms import _partners
     from dmtjax._criteria.terms import _rings as rings_of
 
@@ -143,6 +144,24 @@ def test_tables(threaded):
     np.testing.assert_array_equal(listed, np.arange(len(verts)))
     for v in range(mesh.n_vertices):
         assert (r.verts[slots[v][slots[v] >= 0]] == v).all()
+    for m in _meshes():  # the closed rings' slots by vertex, and the open ones'
+        rm = _rings(m)
+        ring, after, before, open_ = rm.turns()
+        offs, vs = np.asarray(m.ring_offsets), np.asarray(m.ring_vertices)
+        shut = np.asarray(m.ring_closed)
+        want = sorted((int(vs[offs[p] + j]), p, int(vs[offs[p] + (j + 1) % (k - offs[p])]),
+                       int(vs[offs[p] + (j - 1) % (k - offs[p])]))
+                      for p, k in enumerate(offs[1:]) if shut[p]
+                      for j in range(k - offs[p]))
+        v, col = np.nonzero(ring < len(rm.order))
+        got = sorted(zip(v.tolist(), rm.order[ring[v, col]].tolist(),
+                         after[v, col].tolist(), before[v, col].tolist()))
+        assert got == want and len(want) > 0
+        none = ring == len(rm.order)
+        assert (after[none] == np.nonzero(none)[0]).all() and (before == after)[none].all()
+        listed = np.sort(rm.perm[open_[open_ >= 0]])
+        np.testing.assert_array_equal(listed, np.flatnonzero(np.repeat(~shut, np.diff(offs))))
+    assert not _meshes()[0].ring_closed.all()
     want = np.asarray(_partners(mesh, rings_of(mesh)))[r.perm]
     got = r.partner()
     np.testing.assert_array_equal(got >= 0, want >= 0)

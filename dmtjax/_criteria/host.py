@@ -733,11 +733,11 @@ class HostCriterion:
         kinds = {kind for kind, _ in terms}
         self.count = rings.count(dtype) if kinds & {"area", "bending"} else None
         if self.count is not None:
-            self.tot = np.zeros((len(rings.verts), 3), dtype)
-            none = np.zeros((rings.n, 0), np.uint32)
-            self.none = (np.zeros((1, 3), dtype), none, none, none)
+            self.tot = np.zeros((len(rings.verts), 3), dtype)  # (the slots' parts)
         if "area" in kinds:
             self.slots = rings.slots()
+            none = np.zeros((rings.n, 0), np.uint32)  # (no closed rings' tables)
+            self.none = (np.zeros((1, 3), dtype), none, none, none)
         if "bending" in kinds:
             self.partner = rings.partners()
             p = len(rings.order)
