@@ -666,12 +666,15 @@ def test_padding_changes_no_criterion():
         # neighbour table, rings and simplices.
         names = ("angle", "bending", "area", "laplacian", "vector") if d == 2 else (
             "vector", "energy", "area", "laplacian", "bending", "data")
-        for name in names:
-            t = criteria.get(name, **({"t_iso": 0.5} if name == "data" else {}))
-            # One compilation each (the value and its gradient), not one per operation.
-            both = jax.jit(jax.value_and_grad(t))
-            want, gw = both(jnp.asarray(mesh.positions), mesh)
-            got, gp = both(jnp.asarray(padded.positions), padded)
+        terms = [criteria.get(name, **({"t_iso": 0.5} if name == "data" else {}))
+                 for name in names]
+        # One compilation for all (each value and its gradient, on both meshes), not one
+        # per criterion and mesh.
+        every = jax.jit(lambda x, m, xp, mp: [(jax.value_and_grad(t)(x, m),
+                                               jax.value_and_grad(t)(xp, mp)) for t in terms])
+        results = every(jnp.asarray(mesh.positions), mesh, jnp.asarray(padded.positions),
+                        padded)
+        for name, ((want, gw), (got, gp)) in zip(names, results):
             np.testing.assert_allclose(got, want, rtol=1e-13, err_msg=name)
             np.testing.assert_allclose(gp[:n], gw, rtol=1e-12, atol=1e-14, err_msg=name)
             np.testing.assert_array_equal(gp[n:], 0, err_msg=name)
@@ -700,12 +703,13 @@ def test_written_out_gradients_match_the_plain_formulas():
         # 2D: the paths of their own (vector and laplacian share the 3D code).
         names = ("angle", "bending", "area") if mesh.dim == 2 else (
             "vector", "area", "bending", "laplacian")
-        for name in names:
-            # One compilation each: the value, and the gradient with the Hessian-vector
-            # product (the primal and tangent of a jvp of the gradient).
-            (val, grad, hvp), (want, gwant, hwant) = (jax.jit(lambda x, v, f=f: (
-                f(x, mesh), *jax.jvp(lambda y: jax.grad(f)(y, mesh), (x,), (v,))))(x, v)
-                for f in (getattr(criteria, name), REFERENCE_CRITERIA[name]))
+        # One compilation a mesh: per criterion and formula the value, and the gradient
+        # with the Hessian-vector product (the primal and tangent of a jvp of the gradient).
+        # (The mesh a constant: the reference bending pairs its rings in NumPy.)
+        every = jax.jit(lambda x, v, m=mesh: [[
+            (f(x, m), *jax.jvp(lambda y, f=f: jax.grad(f)(y, m), (x,), (v,)))
+            for f in (getattr(criteria, name), REFERENCE_CRITERIA[name])] for name in names])
+        for name, ((val, grad, hvp), (want, gwant, hwant)) in zip(names, every(x, v)):
             assert abs(float(want)) > 0 and float(jnp.max(jnp.abs(gwant))) > 0, name
             np.testing.assert_allclose(val, want, rtol=1e-12, err_msg=name)
             scale = float(jnp.max(jnp.abs(gwant)))

@@ -364,12 +364,12 @@ def test_cache_keeps_no_tracer():
         "callable": lambda m: dmtjax.optimize(m, objective, max_steps=20, record=()),
     }
     want = {name: np.asarray(call(mesh).mesh.positions) for name, call in calls.items()}
-    traces = {  # (Tracing alone where it reaches the same parts: no compilation.)
-        "positions, Gauss-Seidel": lambda m: jax.grad(lambda x: dmtjax.relax(
+    traces = {  # (Traced, the gradients too: the same parts reached, no compilation.)
+        "positions, Gauss-Seidel": lambda m: jax.make_jaxpr(jax.grad(lambda x: dmtjax.relax(
             m.with_positions(x), 3, schedule="gauss-seidel", record=()
-        ).mesh.positions.sum())(jnp.asarray(m.positions)),
-        "positions, Jacobi": lambda m: jax.grad(lambda x: dmtjax.relax(
-            m.with_positions(x), 3, record=("area",)).mesh.positions.sum())(
+        ).mesh.positions.sum()))(jnp.asarray(m.positions)),
+        "positions, Jacobi": lambda m: jax.make_jaxpr(jax.grad(lambda x: dmtjax.relax(
+            m.with_positions(x), 3, record=("area",)).mesh.positions.sum()))(
                 jnp.asarray(m.positions)),
         "points": lambda m: jax.make_jaxpr(lambda p: dmtjax.relax(
             m.with_points(p), 3, record=("area",)).mesh.positions)(points),
