@@ -779,9 +779,12 @@ class Accelerated(_OnKernels):
     trial with its sums, the value there, the decision, the update), all the steps
     between two records in one call. The sums are taken in float64 (the XLA step's in the
     positions' dtype), so the two agree to rounding; the test and the scalars (t, L) are
-    computed in the positions' dtype, as there. For a quadratic criterion (``laplacian``,
-    ``energy`` and their weighted sums) the steps are ``FISTA.step``'s without function values: the
-    gradient at the trial, and at y as the combination of those at x and the trial."""
+    computed in the positions' dtype, as there. After a rejected trial y has not moved:
+    the next step keeps its value and gradient rather than computing them again (the same
+    numbers; early in a run a third of the trials on ``vector`` and ``bending`` are
+    rejected). For a quadratic criterion (``laplacian``, ``energy`` and their weighted
+    sums) the steps are ``FISTA.step``'s without function values: the gradient at the
+    trial, and at y as the combination of those at x and the trial."""
 
     def __init__(self, tables: Tables, x0, solver, terms):
         super().__init__(tables, x0, terms)
@@ -791,6 +794,7 @@ class Accelerated(_OnKernels):
         self.metric = (2.0 * np.maximum(deg, 1)).astype(dtype) if solver.precondition \
             else np.ones(self.n, dtype)
         self.y, self.trial, self.g = self.x.copy(), self.x.copy(), np.zeros_like(self.x)
+        self.moved, self.fy = True, 0.0  # (whether y moved in the last step; f there)
         self.shrink, self.t = dtype(solver.shrink), dtype(1)
         self.eps = 100 * float(np.finfo(dtype).eps)
         self.decision = np.zeros(2, dtype)  # taken (1 or 0), beta
@@ -820,7 +824,9 @@ class Accelerated(_OnKernels):
         return curv if curv > 0 else (1 / s if most > 0 else 1)
 
     def _decide(self, results, at_fy, at_sums, at_fx) -> None:
-        fy, fx = self.f.value(results, *at_fy), self.f.value(results, *at_fx)
+        fy = self.f.value(results, *at_fy) if self.moved else self.fy
+        fx = self.f.value(results, *at_fx)
+        self.fy = fy
         dd, slope, turn = (sum(c) for c in zip(*results[at_sums]))
         lip = self.lip[0]
         ok = fx <= fy + slope + 0.5 * float(lip) * dd + self.eps * abs(fy)
@@ -833,10 +839,16 @@ class Accelerated(_OnKernels):
         ok = 0.5 * change <= 0.5 * float(lip) * dd + self.eps * abs(slope)
         self._update(ok, turn > 0, lip)
 
+    def _unless_still(self, fn):
+        """``fn`` (a phase's kernel), skipped where the last trial was rejected: y has not
+        moved, and ``g`` holds its gradient (``_decide`` keeps its value)."""
+        return lambda *args: fn(*args) if self.moved else 0.0
+
     def _update(self, ok, restart, lip) -> None:
         """The momentum, the decision for :func:`_advance`, and L after the test."""
         t_new = self.t.dtype.type(1) if restart else (1 + np.sqrt(1 + 4 * self.t ** 2)) / 2
         self.decision[:] = ok, 0 if restart else (self.t - 1) / t_new
+        self.moved = bool(ok)  # (else y stays, and so do its value and gradient)
         if ok:
             self.t = t_new
         self.lip[0] = lip * self.shrink if ok else 2 * lip
@@ -858,6 +870,7 @@ class Accelerated(_OnKernels):
                 phases.append(advance)
                 continue
             at_y, fy = self.f.phases(self.y, self.g)  # (phases, their value indices)
+            at_y = [(self._unless_still(fn), r, a) for fn, r, a in at_y]
             at_trial, ftrial = self.f.phases(self.trial)
             k = len(phases)
             phases += [*at_y, trial, *at_trial]
