@@ -732,8 +732,6 @@ class HostCriterion:
         self.half = self.dtype(0.5)
         kinds = {kind for kind, _ in terms}
         self.count = rings.count(dtype) if kinds & {"area", "bending"} else None
-        if self.count is not None:
-            self.tot = np.zeros((len(rings.verts), 3), dtype)  # (the slots' parts)
         if "area" in kinds:
             self.slots = rings.slots()
             none = np.zeros((rings.n, 0), np.uint32)  # (no closed rings' tables)
@@ -745,6 +743,9 @@ class HostCriterion:
             self.inv = np.zeros(p, dtype)
             self.turn = np.zeros((p + 1, 3), dtype)  # (row p: none)
             *self.turns, self.open = rings.turns()
+        if self.count is not None:  # the slots' parts: area's, and open rings' bending's
+            some = "area" in kinds or self.open.shape[1] > 0
+            self.tot = np.zeros((len(rings.verts) if some else 0, 3), dtype)
         if kinds & {"vector", "laplacian", "energy"}:
             self.nb, self.deg = rings.edges(nb)
             self.w = np.zeros((rings.n + 1, 3), dtype)

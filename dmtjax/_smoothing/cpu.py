@@ -881,7 +881,6 @@ class Accelerated(_OnKernels):
             _in_turn(phases)
 
 
-
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _arc(x, g, y_eval, g_eval, decision, ortho, one, zero, lo, hi):
     """Rows ``lo:hi`` of PGD's move (``decision``: taken, 1 or 0, and the next step size
@@ -955,4 +954,3 @@ class Descent(_OnKernels):
             phases.append((self._predicted, None, (len(phases) - 1,)))
         if phases:
             _in_turn(phases)
-
