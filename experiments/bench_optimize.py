@@ -8,14 +8,15 @@ the single threshold 0.78, float32 as loaded), on a 128^3 ball and on a ball of 
 scattered points (Delaunay, general simplices; float32; --quick: a crop of the template, a
 64^3 ball, 100k points), the seconds per step of FISTA and PGD on each
 library criterion (``vector``, ``area``, ``bending``, ``laplacian``, ``energy``; ``angle``
-and the 2D forms on a 2D slice of the template), read off the compiled loop's own clock
+and the 2D forms on a 2D slice of the template and on a disc of 200k scattered points,
+Delaunay triangles), read off the compiled loop's own clock
 (``history["time"]`` between its first and last record, one record of the objective and
 its gradient included, compilation excluded), the least of --repeats runs, each on its
-default backend (FISTA and PGD on ``vector``, ``area``, ``bending``, ``laplacian`` and ``energy`` in
-3D: the CPU pass, and then JAX's loop beside it too); beside them the
-criterion's value and its value with gradient as compiled functions, and a step of
-``relax`` (the default backend) measured in the same run: every figure is printed, and
-written, as a ratio to that relax step. This machine's step times vary between runs, and
+default backend (FISTA and PGD on every criterion here: the CPU pass, and then JAX's loop
+beside it too); beside them the criterion's value and its value with gradient as compiled
+functions, and a step of ``relax`` (the default backend, the CPU pass; JAX's loop's too)
+measured in the same run: every figure is printed, and written, as a ratio to that relax
+step. This machine's step times vary between runs, and
 its other load varies: only the ratios compare.
 
 Solvers: for ball meshes (64^3 and 128^3 lattices; --quick: 32^3 and 64^3) every solver runs long;
@@ -53,7 +54,8 @@ CRITERIA = {3: ("vector", "area", "bending", "laplacian", "energy"),
 
 def meshes(quick: bool):
     """(name, float32 mesh): the MNI152 template's white matter (3D, and its middle axial
-    slice in 2D), a ball and a ball of scattered points."""
+    slice in 2D), a disc of scattered points (2D: Delaunay triangles), a ball and a ball
+    of scattered points."""
     from nilearn.datasets import load_mni152_template
 
     vol = load_mni152_template().get_fdata(dtype=np.float32)  # shipped: no download
@@ -62,6 +64,10 @@ def meshes(quick: bool):
     n = 64 if quick else 128
     yield "MNI152 T1 white matter, 2D slice", dmtjax.extract_volume(
         vol[:, :, vol.shape[2] // 2], t_in=0.78)
+    flat = np.random.default_rng(0).random((20_000 if quick else 200_000, 2))
+    yield f"disc of {len(flat)} scattered points (2D)", dmtjax.extract(
+        flat.astype(np.float32),
+        (1 - np.linalg.norm(flat - 0.5, axis=1) / 0.4).astype(np.float32), t_in=0.0)
     yield "MNI152 T1 white matter", dmtjax.extract_volume(vol, t_in=0.78)
     yield f"ball {n}^3", dmtjax.extract_volume(ball(n).astype(np.float32), t_in=0.0)
     # General (Delaunay) simplices, whose projection is several times an orthoscheme's.
@@ -108,12 +114,15 @@ def criteria_costs(quick: bool, steps: int, repeats: int) -> dict:
         # small meshes.
         steps_here = int(np.clip(1.0 / relax_step(steps), steps, 100 * steps))
         relax = relax_step(steps_here)
+        relax_xla = per_step(lambda: dmtjax.relax(mesh, steps_here, record=(),
+                                                  record_every=steps_here, backend="xla"),
+                             steps_here, repeats)
         device = prepare(mesh).device_mesh()
         x = device.positions
         row = out[name] = {"vertices": mesh.n_vertices, "dim": mesh.dim, "relax_s": relax,
-                           "steps": steps_here, "criteria": {}}
+                           "relax_xla_s": relax_xla, "steps": steps_here, "criteria": {}}
         print(f"\n{name}: {mesh.n_vertices} vertices, relax {relax * 1e3:.3f} ms a step "
-              f"({steps_here} steps a run)", flush=True)
+              f"(JAX's loop: {relax_xla * 1e3:.3f} ms; {steps_here} steps a run)", flush=True)
         print(f"{'criterion':>10} {'fista':>7} {'pgd':>7} {'fista-xla':>9} {'pgd-xla':>7} "
               f"{'value':>7} {'v+grad':>7}   (per step, x a relax step; -xla: where the "
               "solver ran on the CPU pass, JAX's loop)")
@@ -148,7 +157,7 @@ def criteria_table(results) -> str:
     cases = results["criteria"]
     rows = ["Per step, as a multiple of one `relax` step on the same mesh in the same run "
             "(FISTA / PGD, each on its default backend; where that is the CPU pass "
-            "(`vector`, `area`, `bending`, `laplacian`, `energy` in 3D), then in square brackets "
+            "(every criterion here), then in square brackets "
             "JAX's loop's FISTA / PGD; in round brackets the "
             "criterion's value with its gradient as one compiled call, which also allocates its "
             "temporaries each time, where the loop allocates them once).\n",
@@ -168,6 +177,9 @@ def criteria_table(results) -> str:
         rows.append(f"| `{c}` | " + " | ".join(cells) + " |")
     rows.append("| relax step (steps a run) | " + " | ".join(
         f"{v['relax_s'] * 1e3:.3g} ms ({v['steps']})" for v in cases.values()) + " |")
+    rows.append("| relax step, JAX's loop | " + " | ".join(
+        f"{v['relax_xla_s'] * 1e3:.3g} ms ({v['relax_xla_s'] / v['relax_s']:.1f}x)"
+        if "relax_xla_s" in v else "-" for v in cases.values()) + " |")
     return "\n".join(rows) + "\n"
 
 

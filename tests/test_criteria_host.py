@@ -1,8 +1,9 @@
-"""The CPU kernels of ``area``, ``bending``, ``vector``, ``laplacian`` and ``energy``
-(dmtjax._criteria.host) against JAX's autodiff of the plain formulas (tests/helpers.py:
-the bending's ring pairs by brute force), against their own central differences, against
-the written-out JAX criteria in float32 and at degenerate positions; on the threads
-(every pass in ranges of 64 rings or rows, chunks of 64 rings)."""
+"""The CPU kernels of ``area``, ``bending``, ``vector``, ``laplacian`` and ``energy``, and
+in 2D of ``angle`` and the 2D forms (curve length, turning angles), (dmtjax._criteria.host)
+against JAX's autodiff of the plain formulas (tests/helpers.py: the bending's ring pairs
+by brute force), against their own central differences, against the written-out JAX
+criteria in float32 and at degenerate positions; on the threads (every pass in ranges of
+64 rings or rows, chunks of 64 rings)."""
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +17,8 @@ from dmtjax._criteria import host
 from dmtjax._smoothing.neighbours import padded_neighbors
 from dmtjax._util import threads as _threads
 
-KINDS = ("area", "bending", "vector", "laplacian", "energy")
+KINDS = {3: ("area", "bending", "vector", "laplacian", "energy"),
+         2: ("angle", "area", "bending", "vector", "laplacian", "energy")}
 
 
 @pytest.fixture
@@ -33,19 +35,29 @@ def _meshes():
             dmtjax.extract_volume(ball(9)[0], t_in=0.0, t_out=-0.1)]
 
 
+def _planar():
+    """2D: open curves (a disc cut by the image's edge: ends with one edge) and a band
+    mesh (general triangles among right ones)."""
+    return [dmtjax.extract_volume(ball(14, d=2)[0][:, :6], t_in=0.0, pad=False),
+            dmtjax.extract_volume(ball(20, d=2)[0], t_in=0.0, t_out=-0.2)]
+
+
 def _rings(mesh):
     return host.HostRings(mesh.ring_offsets, mesh.ring_vertices, mesh.ring_closed,
                           mesh.n_vertices)
 
 
 def _host(terms, mesh, x):
-    """The value and gradient of ``terms`` at ``x`` ``(n, 3)`` by the kernels."""
-    f = host.HostCriterion(terms, _rings(mesh), padded_neighbors(mesh)[0], x.dtype)
-    xp, g = np.zeros((len(x) + 1, 3), x.dtype), np.zeros((len(x) + 1, 3), x.dtype)
-    xp[:-1] = x
+    """The value and gradient of ``terms`` at ``x`` ``(n, d)`` by the kernels (in 2D on
+    positions with a third coordinate 0, which the gradient keeps)."""
+    d = x.shape[1]
+    f = host.HostCriterion(terms, _rings(mesh), padded_neighbors(mesh)[0], x.dtype, d)
+    xp, g = np.zeros((len(x) + 1, 3), x.dtype), np.full((len(x) + 1, 3), np.nan, x.dtype)
+    xp[:-1, :d] = x
     value = f.value_and_grad(xp, g)
     assert value == f.value_and_grad(xp)  # the value alone: the same sums
-    return value, g[:-1]
+    assert not g[:-1, d:].any()
+    return value, g[:-1, :d]
 
 
 def test_kernels_match_the_plain_formulas(threaded):
@@ -53,9 +65,12 @@ def test_kernels_match_the_plain_formulas(threaded):
     meshes = _meshes()
     lengths = np.concatenate([np.diff(m.ring_offsets) for m in meshes])
     assert (lengths == 2).any() and (lengths > 6).any() and not meshes[0].ring_closed.all()
-    for mesh in meshes:
+    ends = (np.asarray(_planar()[0].neighbors) >= 0).sum(1)
+    assert (ends == 1).any() and (ends == 2).any()
+    assert (dmtjax.prepare(_planar()[1]).host().ortho[1] < 0).sum() > 20  # general ones
+    for mesh in meshes + _planar():
         x = np.asarray(mesh.positions) + 0.2 * rng.standard_normal(mesh.positions.shape)
-        for kind in KINDS:
+        for kind in KINDS[mesh.dim]:
             value, grad = _host(((kind, 1.5),), mesh, x)
             want, gwant = jax.jit(jax.value_and_grad(
                 lambda y, k=kind: 1.5 * REFERENCE_CRITERIA[k](y, mesh)))(jnp.asarray(x))
@@ -69,11 +84,17 @@ def test_kernels_match_the_plain_formulas(threaded):
 def test_sums_and_central_differences(threaded):
     """A weighted sum is the sum of its terms; its gradient against central differences
     of the kernels' own value (60 coordinates)."""
-    mesh = _meshes()[0]
+    for mesh, terms in [
+            (_meshes()[0], (("area", 0.7), ("bending", 2.0), ("vector", 300.0),
+                            ("laplacian", 0.2), ("energy", 0.05))),
+            (_planar()[1], (("angle", -0.3), ("area", 0.7), ("bending", 2.0),
+                            ("vector", 300.0), ("laplacian", 0.2), ("energy", 0.05)))]:
+        _sums_and_differences(mesh, terms)
+
+
+def _sums_and_differences(mesh, terms):
     rng = np.random.default_rng(5)
     x = np.asarray(mesh.positions) + 0.2 * rng.standard_normal(mesh.positions.shape)
-    terms = (("area", 0.7), ("bending", 2.0), ("vector", 300.0), ("laplacian", 0.2),
-             ("energy", 0.05))
     value, grad = _host(terms, mesh, x)
     parts = [_host((t,), mesh, x) for t in terms]
     np.testing.assert_allclose(value, sum(p[0] for p in parts), rtol=1e-14)
@@ -91,22 +112,43 @@ def test_float32_and_degenerate_positions():
     """float32 in, float32 gradients out, as JAX's criteria to their rounding. Degenerate
     positions give finite values and gradients: rings collapsed to a point (zero-length
     edges, and neighbouring rings with collinear arms, where rounding leaves a normal of
-    noise: JAX's two formulas disagree there too, so only finiteness is compared); every
-    vertex at one point: zero, with zero gradient (the criteria's convention)."""
+    noise: JAX's two formulas disagree there too, so only finiteness is compared); in 2D
+    straight corners and zero edges (the values as JAX's); every vertex at one point:
+    zero, with zero gradient (the criteria's convention; the angle's corners count 180)."""
+    for mesh in (_meshes()[1], _planar()[1]):
+        x = np.asarray(mesh.positions, np.float32)
+        x = x + np.random.default_rng(6).uniform(-0.1, 0.1, x.shape).astype(np.float32)
+        for kind in KINDS[mesh.dim]:
+            value, grad = _host(((kind, 1.0),), mesh, x)
+            want, gwant = jax.value_and_grad(lambda y, k=kind: getattr(criteria, k)(y, mesh))(
+                jnp.asarray(x))
+            assert grad.dtype == np.float32
+            np.testing.assert_allclose(value, float(want), rtol=1e-5, err_msg=kind)
+            np.testing.assert_allclose(grad, gwant, atol=1e-5 * float(jnp.max(jnp.abs(gwant))),
+                                       err_msg=kind)
+    for mesh in _planar():  # straight and folded-back corners, zero edges, one point
+        x = np.asarray(mesh.positions).copy()
+        nb = np.asarray(mesh.neighbors)
+        two = np.flatnonzero((nb >= 0).sum(1) == 2)[::3]
+        a, b = np.sort(nb[two], axis=1)[:, 1:].T
+        x[two[::2]] = (x[a] + x[b])[::2] / 2  # straight (on their neighbours' segment)
+        x[two[1::2]] = x[a[1::2]]  # a zero edge
+        for kind in KINDS[2]:
+            value, grad = _host(((kind, 1.0),), mesh, x)
+            assert np.isfinite(grad).all()
+            if kind in ("angle", "bending"):  # the corners' conventions, as JAX's
+                np.testing.assert_allclose(value, float(getattr(criteria, kind)(x, mesh)),
+                                           rtol=1e-12, err_msg=kind)
+            value, grad = _host(((kind, 1.0),), mesh, np.ones_like(x))
+            straight = 180 * np.mean((nb >= 0).sum(1) == 2) if kind == "angle" else 0
+            np.testing.assert_allclose(value, straight, rtol=1e-14)
+            assert not grad.any()
     mesh = _meshes()[1]
-    x = np.asarray(mesh.positions, np.float32)
-    for kind in KINDS:
-        value, grad = _host(((kind, 1.0),), mesh, x)
-        want, gwant = jax.value_and_grad(lambda y, k=kind: getattr(criteria, k)(y, mesh))(
-            jnp.asarray(x))
-        assert grad.dtype == np.float32
-        np.testing.assert_allclose(value, float(want), rtol=1e-5)
-        np.testing.assert_allclose(grad, gwant, atol=1e-5 * float(jnp.max(jnp.abs(gwant))))
     x = np.asarray(mesh.positions).copy()
     offsets, verts = mesh.ring_offsets, mesh.ring_vertices
     for p in range(0, len(offsets) - 1, 7):  # every 7th ring collapsed
         x[verts[offsets[p]:offsets[p + 1]]] = x[verts[offsets[p]]]
-    for kind in KINDS:
+    for kind in KINDS[3]:
         value, grad = _host(((kind, 1.0),), mesh, x)
         assert np.isfinite(value) and np.isfinite(grad).all()
         value, grad = _host(((kind, 1.0),), mesh, np.ones_like(x))
@@ -178,6 +220,9 @@ def test_which_criteria_have_kernels():
     assert host.terms(term("laplacian") + term("area")) == (("laplacian", 1.0),
                                                             ("area", 1.0))
     assert host.terms(term("area") + 3 * term("energy")) == (("area", 1.0), ("energy", 3.0))
+    assert host.terms(-term("angle")) == (("angle", -1.0),)
+    with pytest.raises(ValueError, match="angle.. is a 2D criterion"):
+        host.HostCriterion((("angle", 1.0),), _rings(_meshes()[0]), None, np.float64, 3)
     assert host.energy_only(host.terms(2 * term("energy"))) and host.energy_only(None)
     assert not host.energy_only(host.terms(term("energy") + term("area")))
     for fn in (lambda x, m: 0.0, criteria.Energy(()),

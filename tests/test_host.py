@@ -85,8 +85,8 @@ def test_the_pass_applies_where_it_can():
     band = dmtjax.extract_volume(dens, t_in=0.1, t_out=-0.1)  # hole fills: not orthoschemes
     code = dmtjax.prepare(band).host().ortho[1]
     assert (code < 0).any() and (code >= 0).any()  # general rows among orthoschemes
-    flat = dmtjax.extract_volume(ball(8, d=2)[0], t_in=0.0)  # 2D stays on XLA
-    assert dmtjax.prepare(flat).host() is None
+    flat = dmtjax.prepare(dmtjax.extract_volume(ball(8, d=2)[0], t_in=0.0)).host()
+    assert flat.dim == 2 and not flat.ortho[0][:, 2].any()  # 2D: lifted to z = 0
     res = dmtjax.relax(band, 3, record=())
     assert jnp.isfinite(res.mesh.positions).all()
 
@@ -210,11 +210,14 @@ def test_band_relaxation_agrees_to_rounding(dtype, threaded):
     assert threaded[0] > 0
 
 
-def test_general_projection_against_the_face_enumeration():
+@pytest.mark.parametrize("d", [3, 2])
+def test_general_projection_against_the_face_enumeration(d):
     """The host pass' projection on a band mesh against dmtjax.project's exact closest
     point (every face's projection, the nearest feasible), an independent algorithm:
-    points far outside, near, and inside their simplices."""
-    mesh = dmtjax.extract_volume(ball(7)[0], t_in=0.0, t_out=-0.15)
+    points far outside, near, and inside their simplices; in 2D the triangles lifted to
+    the plane z = 0 (``cpu._lifted``)."""
+    mesh = dmtjax.extract_volume(ball(7)[0], t_in=0.0, t_out=-0.15) if d == 3 else \
+        dmtjax.extract_volume(ball(20, d=2)[0], t_in=0.0, t_out=-0.2)
     tables = dmtjax.prepare(mesh, 0.01).host()
     s = np.asarray(mesh.simplices)
     rng = np.random.default_rng(3)
@@ -225,12 +228,12 @@ def test_general_projection_against_the_face_enumeration():
         want = np.asarray(dmtjax.project(x, s, margin=0.01))
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
     general = tables.ortho[1] < 0
-    assert general.sum() > 20
+    assert general.sum() > 20 and tables.dim == d
     np.testing.assert_array_equal(_host.project(tables, g), g)  # centroids stay
     # Beyond each corner and each edge's midpoint, away from the centroid: the edge and
     # corner cases, where only the edges of facets with a negative coordinate are tried.
-    ends = [s[:, a] for a in range(4)] + [(s[:, a] + s[:, b]) / 2
-                                          for a in range(4) for b in range(a + 1, 4)]
+    ends = [s[:, a] for a in range(d + 1)] + [(s[:, a] + s[:, b]) / 2 for a in range(d + 1)
+                                              for b in range(a + 1, d + 1)]
     on_edges = 0
     for e in ends:
         for far in (0.3, 2.0):
@@ -242,7 +245,8 @@ def test_general_projection_against_the_face_enumeration():
                 s[:, 1:] - s[:, :1], 1, 2)), want - s[:, 0])
             lam = np.column_stack([1 - lam.sum(axis=1), lam])
             on_edges += ((np.abs(lam - 0.01) < 1e-9).sum(axis=1) >= 2)[general].sum()
-    assert on_edges > 100  # general rows whose closest point is on an edge or a corner
+    # general rows whose closest point is on an edge or a corner (in 2D: a corner)
+    assert on_edges > (100 if d == 3 else 20)
 
 
 def test_band_sor_agrees(threaded):
@@ -311,3 +315,48 @@ def test_fista_pass_is_the_same_on_any_thread_count(threaded, monkeypatch):
     np.testing.assert_array_equal(a.mesh.positions, b.mesh.positions)
     for k in set(a.history) - {"time"}:
         np.testing.assert_array_equal(a.history[k], b.history[k])
+
+
+def test_planar_passes_agree(threaded):
+    """A 2D band mesh (right triangles and general ones, float64) on the host pass, its
+    positions with a third coordinate 0 (``cpu._lifted``), against JAX's 2D loop, with the
+    threads: a Jacobi step bit for bit on the right triangles' rows and to rounding on the
+    others; FISTA and PGD on a sum of the 2D kernels (angle, turning, length, vector) and
+    FISTA on laplacian plus energy, the same steps and records to rounding. From positions
+    spread through their triangles: at the lattice's symmetric start ``vector`` and
+    ``angle`` have kinks (a zero vector sum, a straight corner), where the two paths'
+    rounding picks different sides."""
+    mesh = dmtjax.extract_volume(ball(20, d=2)[0], t_in=0.0, t_out=-0.2)
+    s = np.asarray(mesh.simplices)
+    w = np.random.default_rng(2).dirichlet(np.ones(3), len(s))
+    mesh = mesh.with_positions(np.einsum("nk,nkd->nd", w, s))
+    term = dmtjax.criteria.term
+    curve = -0.01 * term("angle") + 0.3 * term("bending") + term("area") + 5.0 * term("vector")
+    quadratic = 2.0 * term("laplacian") + 0.5 * term("energy")
+
+    def run(prep, backend):
+        return [dmtjax.relax(prep, 1, record=(), backend=backend)] + [
+            dmtjax.optimize(prep, fn, solver=solver, max_steps=steps, tol=0.0, record_every=4,
+                            record=("energy", "vector", "angle"), backend=backend)
+            for fn, solver, steps in [(curve, "fista", 8), (curve, "pgd", 8),
+                                      (quadratic, "fista", 40)]]
+    a, b = [], []
+    for backend, out in (("cpu", a), ("xla", b)):
+        out += run(dmtjax.prepare(mesh), backend)
+        assert {r.backend for r in out} == {backend}
+    code = dmtjax.prepare(mesh).host().ortho[1]
+    assert (code < 0).sum() > 20 and (code >= 0).sum() > 20
+    x, y = np.asarray(a[0].mesh.positions), np.asarray(b[0].mesh.positions)
+    np.testing.assert_array_equal(x[code >= 0], y[code >= 0])
+    for p, q in zip(a, b):
+        x, y = np.asarray(p.mesh.positions), np.asarray(q.mesh.positions)
+        assert x.shape == y.shape == (mesh.n_vertices, 2) and p.steps == q.steps
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-10 * np.abs(y).max())
+        assert p.history.keys() == q.history.keys()
+        for k in set(p.history) - {"step", "time", "residual", "gap"}:
+            np.testing.assert_allclose(p.history[k], q.history[k], rtol=1e-10, err_msg=k)
+        for k in {"residual", "gap"} & set(p.history):
+            h, r = np.asarray(p.history[k]), np.asarray(q.history[k])
+            np.testing.assert_allclose(h, r, atol=1e-9 * np.abs(r).max(), err_msg=k)
+    assert np.abs(np.asarray(a[1].mesh.positions) - np.asarray(mesh.positions)).max() > 0.1
+    assert threaded[0] > 0

@@ -430,15 +430,17 @@ def test_backend_forced_and_recorded():
                         ({"criterion": "area", "solver": "sor"},
                          "the solver SOR has none for this objective"),
                         ({"criterion": no_kernel},
-                         "sums of energy, area, bending, vector and laplacian only"),
+                         "sums of energy, area, bending, vector, laplacian and angle"),
                         ({"criterion": "energy", "solver": "bfgs"},
                          "the solver BFGS has none")]:
         fn = dmtjax.relax if "criterion" not in kwargs else dmtjax.optimize
         with pytest.raises(ValueError, match=f"backend='cpu' cannot run this: .*{why}"):
             fn(mesh, backend="cpu", **kwargs)
-    disc = dmtjax.extract_volume(ball(6, d=2)[0], t_in=0.0)
-    with pytest.raises(ValueError, match="for 3D meshes"):
-        dmtjax.relax(disc, 2, backend="cpu")
+    disc = dmtjax.extract_volume(ball(6, d=2)[0], t_in=0.0)  # 2D: its positions z = 0
+    assert dmtjax.relax(disc, 2).backend == "cpu"
+    assert dmtjax.optimize(disc, -dmtjax.criteria.get("angle"), max_steps=2).backend == "cpu"
+    with pytest.raises(ValueError, match="angle.. is a 2D criterion"):
+        dmtjax.optimize(mesh, -dmtjax.criteria.get("angle"), max_steps=2, backend="cpu")
     with pytest.raises(ValueError, match="backend must be one of"):
         dmtjax.relax(mesh, 2, backend="gpu")
     with pytest.raises(ValueError, match="the run is traced"):

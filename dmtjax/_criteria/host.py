@@ -1,6 +1,9 @@
-"""``area``, ``bending``, ``vector``, ``laplacian`` and ``energy`` of a 3D mesh, value and
-gradient, on the CPU compiled with numba: the criteria of the CPU backend's FISTA and PGD
-passes (:class:`dmtjax._smoothing.cpu.Accelerated`, :class:`dmtjax._smoothing.cpu.Descent`).
+"""``area``, ``bending``, ``vector``, ``laplacian`` and ``energy`` of a mesh, and ``angle`` of
+a 2D one, value and gradient, on the CPU compiled with numba: the criteria of the CPU
+backend's FISTA and PGD passes (:class:`dmtjax._smoothing.cpu.Accelerated`,
+:class:`dmtjax._smoothing.cpu.Descent`). In 2D ``area`` and ``bending`` are the curve's
+length and turning angles (:data:`PLANAR`), over each vertex's two edges, and a 2D
+mesh's positions have a third coordinate 0, which every kernel keeps.
 
 Why a second implementation. In JAX's loop on the CPU a step of FISTA on these criteria
 took 5-20 relaxation steps: every gather, sorted segment sum and scatter is a pass of its
@@ -153,6 +156,26 @@ class HostRings:
             return (np.ascontiguousarray(np.where(real, nb[:self.n], own), np.uint32),
                     real.sum(1).astype(np.int32))
         return self._part("edges", build)
+
+    def corners(self, nb) -> tuple:
+        """2D: each vertex' two neighbours ``j0``, ``j1`` (``uint32``, ``terms._corners``'
+        largest and other; the vertex itself for both where it has not two), and for the
+        gradient the columns of a ``(2, 2 n + 1)`` table of the corners' parts (column
+        ``j``: ``j``'s with respect to ``e0``, ``n + j``: to ``e1``, ``2 n``: zero) that each
+        vertex gathers: ``(n, d + 1)`` over its neighbour slots (:func:`_corner_grad`)."""
+        def build():
+            n = self.n
+            nb_, deg = self.edges(nb)
+            own = np.arange(n, dtype=np.int64)
+            ix = nb_.astype(np.int64)
+            real, two = ix != own[:, None], deg == 2
+            largest = np.where(real, ix, -1).max(1, initial=-1)
+            other = np.where(real, ix, 0).sum(1) - largest
+            j0, j1 = np.where(two, largest, own), np.where(two, other, own)
+            # (a neighbour without two edges has zero parts: column n + j)
+            back = np.where(real, np.where(j0[ix] == own[:, None], ix, n + ix), 2 * n)
+            return j0.astype(np.uint32), j1.astype(np.uint32), back.astype(np.uint32)
+        return self._part("corners", build)
 
     def partners(self) -> np.ndarray:
         """:meth:`partner` for the kernels: each slot's own ring for none, in ``uint32``."""
@@ -634,12 +657,30 @@ def _springs(e, w, value):
         value[i] += 0.5 * np.float64(e[0, i] * e[0, i] + e[1, i] * e[1, i] + e[2, i] * e[2, i])
 
 
+@_lanes
+def _reaches(e, w, one, value, t):
+    """Adds each lane's ``|e| / 2`` (in float64) to ``value`` and its unit edge vector
+    ``e / |e|`` to ``t`` (none for a zero edge)."""
+    zero = one - one
+    for i in range(w):
+        e0, e1, e2 = e[0, i], e[1, i], e[2, i]
+        sq = e0 * e0 + e1 * e1 + e2 * e2
+        r = np.sqrt(sq)
+        value[i] += 0.5 * np.float64(r)
+        inv = one / r if sq > zero else zero
+        t[0, i] += e0 * inv
+        t[1, i] += e1 * inv
+        t[2, i] += e2 * inv
+
+
 @_kernel
-def _energy(x, nb, weight, add, grad, with_grad, half, lanes, lo, hi):
-    """Rows ``lo:hi``: the float64 sum of the Surface Nets energy's terms ``|x_j - x_v|^2 /
-    2`` over their edges (``terms._energy``: each edge seen from both ends; ``nb`` as
-    :meth:`HostRings.edges`) and, ``with_grad``, its gradient ``-2 sum_j (x_j - x_v)``
-    (``terms._energy_jvp``) times ``weight``, written into ``grad`` (added with ``add``)."""
+def _edge_sums(x, nb, length, weight, add, grad, with_grad, half, lanes, lo, hi):
+    """Rows ``lo:hi``: the float64 sum of the terms over their edges ``e = x_j - x_v``
+    (each edge seen from both ends; ``nb`` as :meth:`HostRings.edges`) of the Surface Nets
+    energy, ``|e|^2 / 2`` (``terms._energy``), or with ``length`` of the 2D curve's length,
+    ``|e| / 2`` (``terms._length``); ``with_grad``, the gradient, ``-2 sum_j e``
+    (``terms._energy_jvp``) or ``-sum_j e / |e|`` (``terms._length_jvp``), times
+    ``weight``, written into ``grad`` (added with ``add``)."""
     zero = half - half
     e, t = np.empty((3, lanes), x.dtype), np.empty((3, lanes), x.dtype)
     value = np.zeros(lanes)
@@ -649,11 +690,157 @@ def _energy(x, nb, weight, add, grad, with_grad, half, lanes, lo, hi):
             t[0, i] = t[1, i] = t[2, i] = zero
         for k in range(nb.shape[1]):
             _edges(x, nb, r, w, k, e)
-            _add(e, w, t)
-            _springs(e, w, value)
+            if length:
+                _reaches(e, w, half + half, value, t)
+            else:
+                _add(e, w, t)
+                _springs(e, w, value)
         if with_grad:
-            _store(t, w, -(weight + weight), add, grad, r)
+            _store(t, w, -weight if length else -(weight + weight), add, grad, r)
     return _total(value)
+
+
+# Cephes' arctangent (``atan.c``: its rational approximation on [0, 0.66] and the
+# reduction above it), correct to an ulp or two in float64: libm's atan2, called, kept
+# the turning criteria's loops scalar and took most of their time.
+_ATAN_P = (-8.750608600031904122785e-1, -1.615753718733365076637e1,
+           -7.500855792314704667340e1, -1.228866684490136173410e2,
+           -6.485021904942025371773e1)
+_ATAN_Q = (2.485846490142306297962e1, 1.650270098316988542046e2, 4.328810604912902668951e2,
+           4.853903996359136964868e2, 1.945506571482613964425e2)
+
+
+@_inline
+def _atan2(y, x):
+    """``arctan2(y, x)`` in float64, branch free (so that loops over it vectorise): the
+    angle of ``min / max`` of ``|x|, |y|`` in [0, pi/4] (0 where both are 0), then
+    reflected into its octant; the sign of ``y`` (``-0`` too) is the result's."""
+    ax, ay = abs(np.float64(x)), abs(np.float64(y))
+    swap = ay > ax
+    hi, lo = (ay, ax) if swap else (ax, ay)
+    t = lo / hi if hi > 0.0 else 0.0
+    big = t > 0.66
+    u = (t - 1.0) / (t + 1.0) if big else t
+    z = u * u
+    p = (((_ATAN_P[0] * z + _ATAN_P[1]) * z + _ATAN_P[2]) * z + _ATAN_P[3]) * z + _ATAN_P[4]
+    q = ((((z + _ATAN_Q[0]) * z + _ATAN_Q[1]) * z + _ATAN_Q[2]) * z + _ATAN_Q[3]) * z \
+        + _ATAN_Q[4]
+    a = u + u * (z * p / q)
+    # pi/4, pi/2 and pi as the double nearest and the rest (Cephes' MOREBITS).
+    a = (a + 3.061616997868383e-17) + 0.7853981633974483 if big else a
+    a = (6.123233995736766e-17 - a) + 1.5707963267948966 if swap else a
+    a = (1.2246467991473532e-16 - a) + 3.141592653589793 if x < 0 else a
+    return -a if np.signbit(y) else a
+
+
+@_lanes
+def _corner_edges(x, j0, j1, r, w, e):
+    """For the rows ``r:r + w`` (a lane each) of a 2D mesh (:meth:`HostRings.corners`):
+    ``e0 = x_j0 - x_v``, ``e1 = x_j1 - x_v`` into ``e[0:2]``, ``e[2:4]``, and in ``e[4]``
+    1 where the vertex has two edges (else 0)."""
+    for i in range(w):
+        v = _u(r, i)
+        a, b = j0[v], j1[v]
+        e[0, i], e[1, i] = x[a, 0] - x[v, 0], x[a, 1] - x[v, 1]
+        e[2, i], e[3, i] = x[b, 0] - x[v, 0], x[b, 1] - x[v, 1]
+        e[4, i] = 1 if a != v else 0
+
+
+@_inline
+def _corner_parts(dc, dd, e00, e01, e10, e11, r, i, n, part):
+    """The gradients of ``dc cross + dd dot`` with respect to ``e0`` and ``e1``
+    (``terms._corner_gradient``) into ``part[:, v]``, ``part[:, n + v]``, ``v = r + i``."""
+    v, u = _u(r, i), _u(r + n, i)
+    part[0, v], part[1, v] = dc * e11 + dd * e10, dd * e11 - dc * e10
+    part[0, u], part[1, u] = dd * e00 - dc * e01, dc * e00 + dd * e01
+
+
+@_inline
+def _cross_dot(e, i):
+    """Lane ``i``'s edges (:func:`_corner_edges`) in float64, their cross and dot
+    products and ``|e0|^2 |e1|^2`` (0 unless both are nonzero)."""
+    e00, e01 = np.float64(e[0, i]), np.float64(e[1, i])
+    e10, e11 = np.float64(e[2, i]), np.float64(e[3, i])
+    cross, dot = e00 * e11 - e01 * e10, e00 * e10 + e01 * e11
+    return e00, e01, e10, e11, cross, dot, cross * cross + dot * dot
+
+
+# The terms of _turns per lane, in float64 (a loop that mixed float32 edges and the
+# float64 arctangent, or held both criteria, stayed scalar), one function a criterion.
+@_lanes
+def _turning_terms(e, r, w, value, part, grad, n):
+    """Adds each lane's ``theta^2`` to ``value``; with ``grad``, its gradients with
+    respect to the edges into ``part`` (:func:`_corner_parts`)."""
+    for i in range(w):
+        e00, e01, e10, e11, cross, dot, sq = _cross_dot(e, i)
+        ok = sq > 0.0
+        theta = _atan2(cross, -dot if ok else 1.0)
+        value[i] += theta * theta
+        if grad:
+            twice = (theta + theta) / sq if ok else 0.0
+            _corner_parts(-dot * twice, cross * twice, e00, e01, e10, e11, r, i, n, part)
+
+
+@_lanes
+def _angle_terms(e, r, w, degrees, n_real, value, part, grad, n):
+    """Adds each lane's ``c(v)`` in ``degrees`` to ``value`` (where it has two edges);
+    with ``grad``, its gradients (over ``n_real``) with respect to the edges into
+    ``part`` (:func:`_corner_parts`)."""
+    for i in range(w):
+        e00, e01, e10, e11, cross, dot, sq = _cross_dot(e, i)
+        ok = sq > 0.0
+        value[i] += _atan2(abs(cross), dot if ok else -1.0) * degrees * e[4, i]
+        if grad:
+            unit = degrees / (n_real * sq) if ok else 0.0
+            sign = 1.0 if cross > 0.0 else -1.0 if cross < 0.0 else 0.0
+            _corner_parts(sign * dot * unit, -abs(cross) * unit, e00, e01, e10, e11, r, i, n,
+                          part)
+
+
+@_kernel
+def _turns(x, j0, j1, turning, degrees, n_real, part, grad, lanes, lo, hi):
+    """Rows ``lo:hi`` of a 2D mesh (``j0``, ``j1``: :meth:`HostRings.corners`), with ``e0 =
+    x_j0 - x_v``, ``e1 = x_j1 - x_v`` and their ``cross``, ``dot`` (``terms._corner_terms``):
+    ``turning``, the float64 sum of ``theta_v^2``, ``theta_v = atan2(cross, -dot)``
+    (``terms._turning``), else the angle criterion's sum of ``c(v) = atan2(|cross|, dot)``
+    in ``degrees`` (``180 / pi``) over ``n_real`` (``terms._angle``). A vertex with a zero
+    edge turns by 0 (for the angle it counts 180), with no gradient. With ``grad``, the
+    gradients with respect to ``e0`` and ``e1`` (``terms._turning_jvp``,
+    ``terms._angle_jvp``) into ``part`` ``(2, 2 n + 1)``, columns ``v`` and ``n + v``
+    (:func:`_corner_grad`)."""
+    e = np.empty((5, lanes), x.dtype)
+    value = np.zeros(lanes)
+    n = len(j0)
+    for r in range(lo, hi, lanes):
+        w = min(lanes, hi - r)
+        _corner_edges(x, j0, j1, r, w, e)
+        if turning:
+            _turning_terms(e, r, w, value, part, grad, n)
+        else:
+            _angle_terms(e, r, w, degrees, n_real, value, part, grad, n)
+    return _total(value) if turning else _total(value) / n_real
+
+
+@_kernel
+def _corner_grad(part, back, weight, add, grad, lo, hi):
+    """Rows ``lo:hi`` of a 2D corner criterion's gradient from its parts (:func:`_turns`):
+    the parts of the neighbours whose corner the vertex is (``back``,
+    :meth:`HostRings.corners`) less its own two, times ``weight``, written into ``grad``
+    (added with ``add``; the third coordinate 0)."""
+    n = back.shape[0]
+    for i in range(lo, hi):
+        g0 = -(part[0, i] + part[0, n + i])
+        g1 = -(part[1, i] + part[1, n + i])
+        for k in range(back.shape[1]):
+            r = back[i, k]
+            g0, g1 = g0 + part[0, r], g1 + part[1, r]
+        g0, g1 = weight * g0, weight * g1
+        if add:
+            g0, g1 = grad[i, 0] + g0, grad[i, 1] + g1
+        else:
+            grad[i, 2] = weight - weight
+        grad[i, 0], grad[i, 1] = g0, g1
+    return 0.0
 
 
 @_lanes
@@ -693,15 +880,19 @@ def _gather(tot, slots, x, turn, ring, after, before, weight, add, grad, lo, hi)
 
 #: The criteria with a kernel here.
 KERNELS = {criteria.area: "area", criteria.bending: "bending", criteria.vector: "vector",
-           criteria.laplacian: "laplacian", criteria.energy: "energy"}
+           criteria.laplacian: "laplacian", criteria.energy: "energy",
+           criteria.angle: "angle"}
+#: A 2D mesh's kernels for the criteria whose 2D forms differ: the curve's length and its
+#: turning angles (``terms.area``, ``terms.bending``).
+PLANAR = {"area": "length", "bending": "turning"}
 #: Those whose value is a quadratic function of the positions (``Term.quadratic``).
 QUADRATIC = {"laplacian", "energy"}
 
 
 def terms(fn) -> tuple | None:
     """``((kind, weight), ...)`` where ``fn`` is a weighted sum of ``area``, ``bending``,
-    ``vector``, ``laplacian`` and ``energy`` (a ``criteria.Term`` or ``criteria.Energy``,
-    weights concrete numbers), else None."""
+    ``vector``, ``laplacian``, ``energy`` and ``angle`` (a ``criteria.Term`` or
+    ``criteria.Energy``, weights concrete numbers), else None."""
     if not isinstance(fn, criteria.Term | criteria.Energy):
         return None
     out = []
@@ -720,14 +911,20 @@ def energy_only(terms) -> bool:
 
 class HostCriterion:
     """A weighted sum of these criteria (``terms``, :func:`terms`) on the CPU for
-    positions of ``dtype``, over a mesh's ``rings`` (:class:`HostRings`; for ``area`` and
-    ``bending``) and its neighbours ``nb`` (``(n, d + 1)``, ``n`` for none; for the
-    others): :meth:`phases` (to run with other phases in one call of the threads,
-    :func:`dmtjax._util.threads.in_turn`), :meth:`value_and_grad`."""
+    positions of ``dtype`` of a ``dim``-D mesh, over its ``rings`` (:class:`HostRings`; for
+    ``area`` and ``bending`` in 3D) and its neighbours ``nb`` (``(n, d + 1)``, ``n`` for
+    none; for the others): :meth:`phases` (to run with other phases in one call of the
+    threads, :func:`dmtjax._util.threads.in_turn`), :meth:`value_and_grad`. A 2D mesh's
+    positions have a third coordinate 0 (``cpu._lifted``), which every kernel keeps."""
 
-    def __init__(self, terms: tuple, rings: HostRings, nb, dtype):
+    def __init__(self, terms: tuple, rings: HostRings, nb, dtype, dim: int = 3):
         self.rings = rings
         self.dtype = np.dtype(dtype).type
+        kinds = {kind for kind, _ in terms}
+        if dim == 2:
+            terms = [(PLANAR.get(kind, kind), w) for kind, w in terms]
+        elif "angle" in kinds:  # (terms.angle's error)
+            raise ValueError(f"angle() is a 2D criterion; got {dim}D positions")
         self.terms = [(kind, self.dtype(w)) for kind, w in terms]
         self.half = self.dtype(0.5)
         kinds = {kind for kind, _ in terms}
@@ -746,9 +943,13 @@ class HostCriterion:
         if self.count is not None:  # the slots' parts: area's, and open rings' bending's
             some = "area" in kinds or self.open.shape[1] > 0
             self.tot = np.zeros((len(rings.verts) if some else 0, 3), dtype)
-        if kinds & {"vector", "laplacian", "energy"}:
+        if kinds & {"vector", "laplacian", "energy", "length"}:
             self.nb, self.deg = rings.edges(nb)
             self.w = np.zeros((rings.n + 1, 3), dtype)
+        if kinds & {"angle", "turning"}:
+            self.j0, self.j1, self.back = rings.corners(nb)
+            self.part = np.zeros((2, 2 * rings.n + 1), dtype)  # (column 2 n: none)
+            self.degrees, self.n_real = 180 / np.pi, float(rings.n)
         if "laplacian" in kinds:
             self.own = np.zeros((rings.n + 1, 3), dtype)
             self.inv_deg = (1 / np.maximum(self.deg, 1)).astype(dtype)
@@ -763,11 +964,21 @@ class HostCriterion:
                 r.longest, r.lanes)
         out, at = [], []
         for t, (kind, weight) in enumerate(self.terms):
-            if kind == "energy":
-                out.append((_energy, r.rows, (x, self.nb, weight, t > 0,
-                                              self.w if grad is None else grad,
-                                              grad is not None, self.half, r.lanes)))
+            if kind in ("energy", "length"):
+                out.append((_edge_sums, r.rows,
+                            (x, self.nb, kind == "length", weight, t > 0,
+                             self.w if grad is None else grad, grad is not None, self.half,
+                             r.lanes)))
                 at.append(len(out) - 1)
+                continue
+            if kind in ("angle", "turning"):
+                out.append((_turns, r.rows, (x, self.j0, self.j1, kind == "turning",
+                                             self.degrees, self.n_real, self.part,
+                                             grad is not None, r.lanes)))
+                at.append(len(out) - 1)
+                if grad is not None:
+                    out.append((_corner_grad, r.rows, (self.part, self.back, weight, t > 0,
+                                                       grad)))
                 continue
             if kind == "laplacian":
                 out.append((_laplacian, r.rows, (x, self.nb, self.inv_deg, self.own, self.w,

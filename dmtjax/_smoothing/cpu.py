@@ -1,9 +1,10 @@
 """The relaxation, FISTA, PGD and their records on the CPU, compiled with numba: the fast path
-of the CPU backend for 3D meshes prepared on the host: every :func:`dmtjax.extract_volume`
+of the CPU backend for meshes prepared on the host: every :func:`dmtjax.extract_volume`
 mesh, its orthoschemes and, with an unknown band, the general tetrahedra of its filled
-holes (one pass, a row kind per vertex: :class:`Tables`). FISTA (:class:`Accelerated`)
-and PGD (:class:`Descent`) minimise the criteria with kernels in
-:mod:`dmtjax._criteria.host`.
+holes (one pass, a row kind per vertex: :class:`Tables`), and :func:`dmtjax.extract`'s
+Delaunay simplices; a 2D mesh as its positions with a third coordinate 0 (its triangles
+lifted to that plane, :func:`_lifted`). FISTA (:class:`Accelerated`) and PGD
+(:class:`Descent`) minimise the criteria with kernels in :mod:`dmtjax._criteria.host`.
 
 Why a second implementation of the step. XLA:CPU compiles the JAX step (``neighbours.move``
 with ``Orthoscheme.project``) into one loop per output coordinate, each recomputing the
@@ -23,7 +24,7 @@ positions, damped or not (and SOR's with a fixed omega), are bit for bit those o
 path, on one thread or many (tested); on general simplices they agree to rounding (see
 :class:`Tables`), and so does SOR's estimated omega (its quotient is summed in another
 order). The records sum in float64 (the XLA path sums in the positions' dtype, so they
-agree to its rounding). The XLA path stays for everything else: other devices, 2D, the
+agree to its rounding). The XLA path stays for everything else: other devices, the
 thesis' projection, differentiation, other solvers and objectives.
 """
 
@@ -158,7 +159,8 @@ def _edge(r0, r1, r2, a0, a1, a2, b0, b1, b2, one, zero):
     squared distance and the point."""
     v0, v1, v2 = b0 - a0, b1 - a1, b2 - a2
     q0, q1, q2 = r0 - a0, r1 - a1, r2 - a2
-    t = (q0 * v0 + q1 * v1 + q2 * v2) / (v0 * v0 + v1 * v1 + v2 * v2)
+    vv = v0 * v0 + v1 * v1 + v2 * v2  # 0 only in a lifted triangle (_lifted): its corner a
+    t = (q0 * v0 + q1 * v1 + q2 * v2) / vv if vv > zero else zero
     t = t if t < one else one
     t = t if t > zero else zero
     e0, e1, e2 = q0 - t * v0, q1 - t * v1, q2 - t * v2
@@ -466,14 +468,64 @@ def _sums(parts):
     return sum(e), sum(v), max(r), sum(g)
 
 
+def _lifted(p):
+    """A part of a 2D projection (``Orthoscheme`` or ``Prepared``, NumPy) as a 3D one, flat
+    in ``z = 0``, whose projection of a point with ``z = 0`` is the 2D projection with
+    ``z = 0``: the passes here then run a 2D mesh as its positions with a third coordinate
+    0, which every step, gradient and record keeps (each product with it is 0, and adds
+    nothing). The third step (an orthoscheme's; a general simplex' corner 3 and the last
+    row of its inverse) is zero. An orthoscheme's reciprocal sums through the third step
+    are half the second's: its mean is 0 (``p_2 = 0``), and the means ``m_02``,
+    ``m_12`` have the signs of ``m_01``, ``m_11`` and no larger magnitude, so the min-max
+    gives the 2D ``z_0``, ``z_1`` after clipping, bit for bit, and ``z_2 = 0``. A general
+    one's facet 3 is never crossed (its ``l_3 = 0``), its facets 0-2 move in the plane,
+    and of its edges those to corner 3 (at corner 0) give their first corners
+    (:func:`_edge`)."""
+    if p.dim == 3:
+        return p
+    if isinstance(p, Orthoscheme):
+        zero = np.zeros_like(p.v0[0])
+        (a0, a1, b0, b1), inv = p.steps, p.inv_sums
+        return Orthoscheme(
+            (*p.v0, zero), (a0, a1, zero, b0, b1, zero, zero, zero, zero),
+            {**inv, (0, 2): inv[0, 1] * 0.5, (1, 2): inv[1, 1] * 0.5,
+             (2, 2): np.ones_like(zero)}, 3)
+    zero = np.zeros_like(p.c0[0])
+    (u0, u1, v0, v1), (i00, i01, i10, i11) = p.rel, p.inv
+    return Prepared((*p.c0, zero), (u0, u1, zero, v0, v1, zero, zero, zero, zero),
+                    (i00, i01, zero, i10, i11, zero, zero, zero, zero), 3)
+
+
+def _parts(projection) -> tuple:
+    """The parts of a projection and the rows of each."""
+    return (projection.parts, projection.index) if isinstance(projection, Split) \
+        else ((projection,), (slice(None),))
+
+
+def mean_edge(projection) -> float:
+    """``Problem.mean_edge`` of a projection prepared on the host: the mean length of its
+    simplices' edges from their corner 0 (an orthoscheme's: its path's first), summed in
+    float64."""
+    total, count = 0.0, 0
+    for p in _parts(projection)[0]:
+        d, path = p.dim, isinstance(p, Orthoscheme)
+        cols, corner = p.steps if path else p.rel, 0.0
+        for k in range(d):  # corner k + 1 relative to corner 0: a path's partial sums
+            edge = np.stack(cols[k * d:(k + 1) * d], axis=1).astype(np.float64)
+            corner = corner + edge if path else edge
+            total += float(np.sqrt(np.einsum("nd,nd->n", corner, corner)).sum())
+            count += len(edge)
+    return total / count if count else 1.0
+
+
 def _rows(projection) -> tuple:
     """The simplices of a projection (``projection.prepare``'s) as one row kind
     per vertex: ``(v (n, 3), code (n,) int32, o (m, 15), g (k, 18))``. An orthoscheme row
     has ``v`` its first corner and ``code`` its row of ``o`` (:func:`_compact`); a general
     one ``v`` its corner 0 and ``code = -1 - j`` for row ``j`` of ``g`` (``Prepared``'s
     other corners relative to corner 0, then its inverse edge matrix)."""
-    parts, index = (projection.parts, projection.index) if isinstance(projection, Split) \
-        else ((projection,), (slice(None),))
+    parts, index = _parts(projection)
+    parts = [_lifted(p) for p in parts]
     first = [np.asarray((p.v0 if isinstance(p, Orthoscheme) else p.c0)[0]) for p in parts]
     v = np.empty((sum(map(len, first)), 3), first[0].dtype)
     code = np.empty(len(v), np.int32)
@@ -506,6 +558,7 @@ class Tables:
 
     def __init__(self, nb, inv_cnt, projection, colour, rings=None, mean_edge=1.0):
         self.nb, self.inv_cnt = nb.astype(np.int32), inv_cnt
+        self.dim = _parts(projection)[0][0].dim  # 2: run with z = 0 (_lifted)
         self.ortho = _rows(projection)  # (v, code, o, g)
         self._colour = colour  # () -> the colouring (_sweep.colouring's)
         self._rings, self.mean_edge = rings, mean_edge
@@ -538,11 +591,11 @@ class Tables:
 
 
 def eligible(mesh, projection) -> bool:
-    """Whether the host pass can run on the mesh: 3D, the projection prepared on the host
-    (orthoschemes, general simplices or both: not traced). (Whether it should, beside
+    """Whether the host pass can run on the mesh: 2D or 3D, the projection prepared on the
+    host (orthoschemes, general simplices or both: not traced). (Whether it should, beside
     JAX's loop, is :func:`dmtjax._smoothing.optimize.plan`'s to decide.)"""
-    parts = projection.parts if isinstance(projection, Split) else (projection,)
-    return (mesh.dim == 3 and mesh.n_vertices > 0
+    parts = _parts(projection)[0]
+    return (mesh.dim in (2, 3) and mesh.n_vertices > 0
             and all(isinstance(p, Orthoscheme | Prepared) for p in parts)
             and all(isinstance(a, np.ndarray) for a in jax.tree.leaves(projection)))
 
@@ -557,11 +610,11 @@ def _project_rows(x, ortho, one, zero, lo, hi):
 
 
 def project(tables: Tables, x: np.ndarray) -> np.ndarray:
-    """``(n, 3)`` positions (mesh order) projected into the shrunk simplices: a copy."""
-    x = np.array(x, order="C")
-    _in_parallel(_project_rows, pieces(0, len(x)), x, tables.ortho, x.dtype.type(1),
+    """``(n, d)`` positions (mesh order) projected into the shrunk simplices: a copy."""
+    out = Pass.padded(x)
+    _in_parallel(_project_rows, pieces(0, len(x)), out, tables.ortho, x.dtype.type(1),
                  x.dtype.type(0))
-    return x
+    return out[:len(x), :x.shape[1]]
 
 
 class Pass:
@@ -582,10 +635,12 @@ class Pass:
 
     @staticmethod
     def padded(x: np.ndarray) -> np.ndarray:
-        """``(n, 3)`` rows as an ``(n + 1, 3)`` array, the last row zero: the row that
-        the neighbour tables' ``n`` (none) reads (:func:`_move`)."""
-        out = np.empty((len(x) + 1, x.shape[1]), x.dtype)
-        out[:-1], out[-1] = x, 0
+        """``(n, d)`` rows as an ``(n + 1, 3)`` array, the last row zero: the row that
+        the neighbour tables' ``n`` (none) reads (:func:`_move`); a 2D mesh's third
+        coordinate 0 (:func:`_lifted`)."""
+        out = np.empty((len(x) + 1, 3), x.dtype)
+        out[:-1, :x.shape[1]], out[-1] = x, 0
+        out[:-1, x.shape[1]:] = 0
         return out
 
     @property
@@ -594,8 +649,9 @@ class Pass:
         return self.step[0]
 
     def positions(self) -> np.ndarray:
-        """The positions in mesh order ``(n, 3)``."""
-        return self.x[:self.n] if self.classes is None else self.x[self.classes.inverse]
+        """The positions in mesh order ``(n, d)``."""
+        x = self.x[:self.n] if self.classes is None else self.x[self.classes.inverse]
+        return x[:, :self.tables.dim]
 
     def records(self, weight=None, step=1.0, given=None) -> tuple:
         """``(energy, vector, residual max, gap, gradient max)`` at the positions, summed
@@ -615,8 +671,8 @@ class Pass:
         ``dmtjax._criteria.host.terms`` gives it) at the positions."""
         x = self.x if self.classes is None else self.padded(self.positions())
         if terms not in self._recorded:  # its buffers, allocated once per run
-            self._recorded[terms] = _kernels.HostCriterion(terms, self.tables.rings(),
-                                                           self.tables.nb, x.dtype)
+            self._recorded[terms] = _kernels.HostCriterion(
+                terms, self.tables.rings(), self.tables.nb, x.dtype, self.tables.dim)
         return self._recorded[terms].value_and_grad(x)
 
     def diagnostics(self, weight, step=1.0) -> tuple:
@@ -725,32 +781,38 @@ def _trial(y, g, metric, lip, x, trial, ortho, one, zero, lo, hi):
     return dd, slope, turn
 
 
+# Over the rows' numbers as one flat array (``(n + 1, 3)`` arrays' ``reshape(-1)``), with
+# unsigned indices: numba tests a signed index for wraparound, and with that test (or
+# over a row's three coordinates) the loops stayed scalar, several times slower.
 @numba.njit(cache=True, nogil=True)
 def _advance(x, y, trial, decision, quadratic, gx, gy, gt, lo, hi):
-    """Rows ``lo:hi`` after FISTA's test: where the trial was taken (``decision[0]``),
-    ``y = trial + beta (trial - x)`` (``beta = decision[1]``) and ``x = trial``; for a
-    ``quadratic`` criterion, whose gradient is affine, with the trial's gradient ``gt``,
-    also ``gy = gt + beta (gt - gx)`` (the gradient at the new y) and ``gx = gt``."""
+    """Rows ``lo:hi`` (of flat ``(n + 1, 3)`` arrays) after FISTA's test: where the trial
+    was taken (``decision[0]``), ``y = trial + beta (trial - x)`` (``beta = decision[1]``)
+    and ``x = trial``; for a ``quadratic`` criterion, whose gradient is affine, with the
+    trial's gradient ``gt``, also ``gy = gt + beta (gt - gx)`` (the gradient at the new y)
+    and ``gx = gt``."""
     if decision[0] == 0:
         return 0.0
     beta = decision[1]
-    for i in range(lo, hi):
-        for c in range(3):
-            y[i, c] = trial[i, c] + beta * (trial[i, c] - x[i, c])
-            x[i, c] = trial[i, c]
-            if quadratic:
-                gy[i, c] = gt[i, c] + beta * (gt[i, c] - gx[i, c])
-                gx[i, c] = gt[i, c]
+    for k in range(np.uint64(3 * lo), np.uint64(3 * hi)):
+        y[k] = trial[k] + beta * (trial[k] - x[k])
+        x[k] = trial[k]
+    if quadratic:
+        for k in range(np.uint64(3 * lo), np.uint64(3 * hi)):
+            gy[k] = gt[k] + beta * (gt[k] - gx[k])
+            gx[k] = gt[k]
     return 0.0
 
 
 @numba.njit(cache=True, nogil=True)
 def _change(gt, gy, trial, y, lo, hi):
-    """Rows ``lo:hi``: the float64 sum of ``(gt - gy) . (trial - y)``."""
+    """Rows ``lo:hi`` (of flat ``(n + 1, 3)`` arrays): the float64 sum of ``(gt - gy) .
+    (trial - y)``, a row's terms summed first."""
     out = 0.0
-    for i in range(lo, hi):
-        for c in range(3):
-            out += np.float64((gt[i, c] - gy[i, c]) * (trial[i, c] - y[i, c]))
+    for i in range(np.uint64(3 * lo), np.uint64(3 * hi), np.uint64(3)):
+        out += np.float64((gt[i] - gy[i]) * (trial[i] - y[i])) \
+            + np.float64((gt[i + 1] - gy[i + 1]) * (trial[i + 1] - y[i + 1])) \
+            + np.float64((gt[i + 2] - gy[i + 2]) * (trial[i + 2] - y[i + 2]))
     return out
 
 
@@ -760,7 +822,8 @@ class _OnKernels(Pass):
 
     def __init__(self, tables: Tables, x0, terms):
         super().__init__(tables, x0, False, 1.0)
-        self.f = _kernels.HostCriterion(terms, tables.rings(), tables.nb, self.x.dtype)
+        self.f = _kernels.HostCriterion(terms, tables.rings(), tables.nb, self.x.dtype,
+                                        tables.dim)
 
     def diagnostics(self, weight, step=1.0) -> tuple:
         """As :meth:`Pass.diagnostics`, of the pass' criterion (``weight`` is in it)."""
@@ -858,14 +921,15 @@ class Accelerated(_OnKernels):
         phases = []
         trial = (_trial, self.rows, (self.y, self.g, self.metric, self.lip, self.x, self.trial,
                                      self.ortho, self.one, self.zero))
-        advance = (_advance, self.rows, (self.x, self.y, self.trial, self.decision,
-                                         self.quadratic, self.gx, self.g, self.gt))
+        x, y, tr, gx, g, gt = (a.reshape(-1) for a in (self.x, self.y, self.trial, self.gx,
+                                                        self.g, self.gt))  # flat views
+        advance = (_advance, self.rows, (x, y, tr, self.decision, self.quadratic, gx, g, gt))
         for _ in range(m):
             if self.quadratic:
                 at_trial, _ = self.f.phases(self.trial, self.gt)
                 k = len(phases)
                 phases += [trial, *at_trial,
-                           (_change, self.rows, (self.gt, self.g, self.trial, self.y))]
+                           (_change, self.rows, (gt, g, tr, y))]
                 phases.append((self._decide_quadratic, None, (k, len(phases) - 1)))
                 phases.append(advance)
                 continue

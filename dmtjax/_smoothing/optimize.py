@@ -234,8 +234,9 @@ def optimize(
             sharding, every solver and criterion); ``"cpu"`` or ``"xla"`` force one
             (``"cpu"`` raises a ValueError where it cannot run: a traced run, a
             solver and objective without a pass (relax with the exact projection and
-            sor have one on the energy, fista on ``area``, ``bending``, ``vector`` and
-            weighted sums of them), a 2D or sharded mesh). ``Result.backend`` says
+            sor have one on the energy, fista and pgd on ``energy``, ``area``,
+            ``bending``, ``vector``, ``laplacian``, ``angle`` and weighted sums of
+            them), a sharded mesh). ``Result.backend`` says
             which ran; the two agree bit for bit where their arithmetic is the same
             (relax and sor on orthoschemes), else to rounding (general simplices;
             fista, whose runs on these non-convex criteria drift apart as rounding
@@ -382,13 +383,13 @@ def _no_host_pass(prep, fn, solver):
         return "the run is traced (jax.jit, jax.vmap or jax.grad): JAX's loop traces", None
     terms = None if fn is None else _kernels.terms(fn)
     if fn is not None and terms is None:
-        return ("the CPU pass minimises weighted sums of energy, area, bending, vector and "
-                "laplacian only"), None
+        return ("the CPU pass minimises weighted sums of energy, area, bending, vector, "
+                "laplacian and angle only"), None
     if prep.place is not None:
         return "the mesh is laid out on devices (dmtjax.shard)", None
     tables = prep.host()
     if tables is None:
-        return "the CPU pass is for 3D meshes with vertices", None
+        return "the mesh's projection is not prepared on the host", None
     if type(solver).on_host is AbstractSolver.on_host:  # (before projecting the start)
         return _no_pass(solver), None
     x0 = np.asarray(prep.mesh.positions, prep.dtype)
@@ -401,7 +402,7 @@ def _no_host_pass(prep, fn, solver):
 def _no_pass(solver) -> str:
     return (f"the solver {type(solver).__name__} has none for this objective (relax with "
             "the exact projection and SOR have one on the energy, FISTA and PGD on "
-            "energy, area, bending, vector and laplacian)")
+            "energy, area, bending, vector, laplacian and angle)")
 
 
 def run(mesh, job: Job) -> Result:

@@ -172,10 +172,9 @@ class PreparedMesh:
             m = self.mesh
             graph, colour = types.SimpleNamespace(neighbors=m.neighbors), self.colour
             rings = (m.ring_offsets, m.ring_vertices, m.ring_closed, m.n_vertices)
-            k = m.simplices.shape[1]  # shrink's factor on every edge
             return _host.Tables(nb, inv_cnt, proj,
                                 lambda: colouring(graph) if colour is None else colour,
-                                lambda: HostRings(*rings), (1 - k * self.margin) * self.scale())
+                                lambda: HostRings(*rings), _host.mean_edge(proj))
         return self._part("host", build)
 
     def extent(self) -> float:

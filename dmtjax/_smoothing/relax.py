@@ -68,7 +68,7 @@ def relax(
             is the CPU, else JAX's compiled loop (``"xla"``: any device, differentiation,
             sharding, every solver and criterion); ``"cpu"`` or ``"xla"`` force one
             (``"cpu"`` raises a ValueError where it cannot run: a traced run, the thesis
-            projection, a 2D or sharded mesh).
+            projection, a sharded mesh).
             ``Result.backend`` says which ran; the two agree bit for bit where their
             arithmetic is the same (orthoschemes; to rounding on general simplices).
 

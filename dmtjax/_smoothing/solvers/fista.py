@@ -50,7 +50,7 @@ class FISTA(AbstractSolver):
     the plain step with L = 1 is then exactly the Jacobi relaxation, and FISTA accelerates
     it (L <= 2 for the normalised graph Laplacian).
 
-    On the CPU, for ``energy``, ``vector``, ``area``, ``bending``, ``laplacian`` and
+    On the CPU, for ``energy``, ``vector``, ``area``, ``bending``, ``laplacian``, ``angle`` and
     weighted sums of them, the same steps run as a compiled pass
     (:class:`dmtjax._smoothing.cpu.Accelerated`).
 

@@ -91,7 +91,7 @@ class PGD(AbstractSolver):
     (A fixed 1.0 barely moves normalised criteria such as ``vector``, whose gradients are
     O(1/n), and overshoots ``energy`` on fine meshes.)
 
-    On the CPU, for ``energy``, ``vector``, ``area``, ``bending``, ``laplacian`` and
+    On the CPU, for ``energy``, ``vector``, ``area``, ``bending``, ``laplacian``, ``angle`` and
     weighted sums of them, the same steps run as a compiled pass
     (:class:`dmtjax._smoothing.cpu.Descent`).
     """
