@@ -1,7 +1,7 @@
 """The CPU pass (dmtjax._smoothing.cpu) against the XLA path it replaces: the same positions bit for
 bit on orthoschemes (Jacobi, Gauss-Seidel, damped or not, below and above the threads'
 threshold), to rounding on general simplices (a band's filled holes) and for SOR's
-estimated omega, the same records."""
+estimated omega, the same records; 2D meshes lifted to the plane z = 0 likewise."""
 
 import jax.numpy as jnp
 import numpy as np
