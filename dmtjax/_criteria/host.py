@@ -147,19 +147,14 @@ class HostRings:
         return self._part("turns", build)
 
     def edges(self, nb) -> tuple:
-        """The neighbour table ``nb`` (``(n, d + 1)``, ``n`` for none) with each vertex's
-        neighbours first, in their order, then the vertex itself for none (its edge
-        zero), as wide as the most neighbours of a vertex (in 2D: 2 of 3 slots), in
-        ``uint32`` (no index wraparound); and the neighbour counts ``(n,)``."""
+        """The neighbour table ``nb`` (``(n, k)``, ``n`` for none: the host pass' table,
+        ``neighbours.first_neighbors``) with each vertex itself for none (its edge zero),
+        in ``uint32`` (no index wraparound), and the neighbour counts ``(n,)``."""
         def build():
             real = nb[:self.n] < self.n
-            first = np.argsort(~real, axis=1, kind="stable")
-            deg = real.sum(1)
-            real = np.take_along_axis(real, first, 1)[:, :deg.max(initial=0)]
-            near = np.take_along_axis(nb[:self.n], first, 1)[:, :real.shape[1]]
             own = np.arange(self.n, dtype=np.uint32)[:, None]
-            return (np.ascontiguousarray(np.where(real, near, own), np.uint32),
-                    deg.astype(np.int32))
+            return (np.ascontiguousarray(np.where(real, nb[:self.n], own), np.uint32),
+                    real.sum(1).astype(np.int32))
         return self._part("edges", build)
 
     def corners(self, nb) -> tuple:

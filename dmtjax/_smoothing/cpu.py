@@ -44,7 +44,7 @@ from .._criteria import host as _kernels
 from .._util.threads import in_parallel as _in_parallel
 from .._util.threads import in_turn as _in_turn
 from .._util.threads import pieces
-from .neighbours import class_order_of
+from .neighbours import class_order_of, first_neighbors
 from .projection import Orthoscheme, Prepared, Split
 from .schedules import estimate_due, omega_from
 
@@ -557,7 +557,7 @@ class Tables:
     rows they reach) the two paths agree to rounding (tested)."""
 
     def __init__(self, nb, inv_cnt, projection, colour, rings=None, mean_edge=1.0):
-        self.nb, self.inv_cnt = nb.astype(np.int32), inv_cnt
+        self.nb, self.inv_cnt = first_neighbors(nb).astype(np.int32), inv_cnt
         self.dim = _parts(projection)[0][0].dim  # 2: run with z = 0 (_lifted)
         self.ortho = _rows(projection)  # (v, code, o, g)
         self._colour = colour  # () -> the colouring (_sweep.colouring's)

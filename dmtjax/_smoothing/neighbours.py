@@ -21,6 +21,17 @@ def padded_neighbors(mesh: DualMesh) -> tuple[np.ndarray, np.ndarray]:
     return np.where(nb >= 0, nb, n), (nb >= 0).sum(axis=1)
 
 
+def first_neighbors(nb: np.ndarray) -> np.ndarray:
+    """A neighbour table ``(n, k)`` (``n`` for none) with each row's neighbours first, in
+    their order, then ``n``, as wide as the most neighbours of a row (in 2D two of the
+    three slots): the same sums over a row, the empty slots' zero rows left out."""
+    n = len(nb)
+    real = nb < n
+    first = np.argsort(~real, axis=1, kind="stable")
+    width = int(real.sum(1).max(initial=0))
+    return np.ascontiguousarray(np.take_along_axis(nb, first, 1)[:, :width])
+
+
 def colouring(mesh: DualMesh) -> Int[np.ndarray, " n"]:
     """A deterministic colouring of the dual graph: no two neighbours share a colour.
 
