@@ -638,9 +638,8 @@ class Pass:
         """``(n, d)`` rows as an ``(n + 1, 3)`` array, the last row zero: the row that
         the neighbour tables' ``n`` (none) reads (:func:`_move`); a 2D mesh's third
         coordinate 0 (:func:`_lifted`)."""
-        out = np.empty((len(x) + 1, 3), x.dtype)
-        out[:-1, :x.shape[1]], out[-1] = x, 0
-        out[:-1, x.shape[1]:] = 0
+        out = np.zeros((len(x) + 1, 3), x.dtype)
+        out[:-1, :x.shape[1]] = x
         return out
 
     @property
